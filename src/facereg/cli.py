@@ -1,0 +1,111 @@
+"""The `facereg` command line: each command parses options, calls one library function, reports.
+
+User errors (FaceRegError) print one line ``error: <file>: <what is wrong and what to do>`` to
+stderr and exit with status 2; progress goes to stderr too.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from facereg import __version__
+from facereg.errors import FaceRegError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Raw textured 3D face scans to animated faces (structural registration).")
+data_app = typer.Typer(no_args_is_help=True, help="Sample data and the synthetic scan database.")
+evaluate_app = typer.Typer(no_args_is_help=True, help="Measure landmarking, registration, transfer.")
+mpeg4_app = typer.Typer(no_args_is_help=True, help="MPEG-4 parametric animation.")
+app.add_typer(data_app, name="data")
+app.add_typer(evaluate_app, name="evaluate")
+app.add_typer(mpeg4_app, name="mpeg4")
+
+err = Console(stderr=True)
+out = Console()
+
+UnitOption = Annotated[Optional[str], typer.Option("--unit", help="Unit of the input mesh: m, cm, mm "
+                                                   "or um (guessed from its size when omitted).")]
+
+
+def user_errors(function):
+    """Turn FaceRegError into one line on stderr and exit status 2 (no traceback)."""
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        try:
+            return function(*args, **kwargs)
+        except FaceRegError as exc:
+            err.print(f"error: {exc}", soft_wrap=True, markup=False, highlight=False)
+            raise typer.Exit(code=2) from None
+
+    return wrapper
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"facereg {__version__}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                               help="Print the version and exit.")] = False) -> None:
+    """facereg: landmark, register and animate raw textured 3D face scans."""
+
+
+@app.command()
+@user_errors
+def info(mesh: Annotated[Path, typer.Argument(help="Mesh file (.obj, .ply, .stl, .glb).")],
+         unit: UnitOption = None) -> None:
+    """Counts, bounding box and guessed unit, colour source, borders, components, degenerate faces."""
+    from facereg.io import load_mesh
+    from facereg.mesh import mesh_report
+    from facereg.units import MM_PER_UNIT
+
+    loaded = load_mesh(mesh, unit=unit)
+    report = mesh_report(loaded)
+    factor = MM_PER_UNIT[report.source_unit]
+    size = report.bbox_max_mm - report.bbox_min_mm
+    guessed = "given" if unit else "guessed"
+    color = {"texture": f"UVs + texture ({report.texture_size[0]}x{report.texture_size[1]} px, "
+                        f"{report.uv_count} UVs)" if report.texture_size else "UVs, no texture",
+             "vertex": "per-vertex RGB colours",
+             "false-colour": "per-vertex false colours (not skin; ignored for appearance)",
+             "none": "none"}[report.color_kind]
+    if report.color_kind == "none" and report.uv_count:
+        color = f"UVs ({report.uv_count}) but no texture image"
+    lines = [
+        f"file:            {mesh}",
+        f"vertices:        {report.vertex_count}",
+        f"faces:           {report.face_count} triangles",
+        f"unit:            {report.source_unit} ({guessed}); shown below in mm",
+        "bounding box:    min ({:.2f}, {:.2f}, {:.2f})  max ({:.2f}, {:.2f}, {:.2f})".format(
+            *report.bbox_min_mm, *report.bbox_max_mm),
+        "size:            {:.1f} x {:.1f} x {:.1f} mm ({:g} x {:g} x {:g} {})".format(
+            *size, *(round(float(s) / factor, 3) for s in size), report.source_unit),
+        f"colour:          {color}",
+        f"boundary loops:  {report.boundary_loops}",
+        f"components:      {report.components}",
+        f"degenerate faces: {report.degenerate_faces}",
+    ]
+    if report.unused_vertices:
+        lines.append(f"unused vertices: {report.unused_vertices}")
+    out.print("\n".join(lines), highlight=False, markup=False)
+
+
+@data_app.command("sample")
+@user_errors
+def data_sample(force: Annotated[bool, typer.Option(help="Fetch again even if cached.")] = False) -> None:
+    """Make the menpo3d sample (james scan + template, with landmarks) available in the cache."""
+    from facereg.datasets.sample import fetch_sample
+
+    folder = fetch_sample(force=force)
+    out.print(str(folder), highlight=False)
+
+
+# --- commands of later pipeline stages are added below ---------------------------------------------

@@ -1,0 +1,201 @@
+"""Array-only geometry kernels: normals, areas, edges, boundaries, components, similarity fits.
+
+Every function takes plain numpy arrays (vertices (n, 3) float in mm, faces (m, 3) int) and
+returns new arrays; nothing is modified in place.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+from numpy.typing import ArrayLike, NDArray
+
+from facereg._validate import as_points
+
+
+def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
+    """(m, 3) cross products of two triangle edges; length = 2 x triangle area."""
+    corners = vertices[faces]
+    return np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+
+
+def normalize_rows(vectors: NDArray) -> NDArray[np.float64]:
+    """Unit rows; rows of length 0 stay zero vectors (not NaN) so kd-trees and writers accept them."""
+    length = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors, dtype=np.float64), where=length > 0)
+
+
+def face_areas(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
+    """(m,) triangle areas in mm^2."""
+    return 0.5 * np.linalg.norm(face_normals_unnormalized(vertices, faces), axis=1)
+
+
+def face_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
+    """(m, 3) unit face normals (zero for degenerate faces)."""
+    return normalize_rows(face_normals_unnormalized(vertices, faces))
+
+
+def vertex_face_incidence(faces: NDArray, vertex_count: int) -> scipy.sparse.csr_matrix:
+    """(n, m) sparse matrix with a 1 where vertex i is a corner of face j."""
+    m = len(faces)
+    return scipy.sparse.csr_matrix(
+        (np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))), shape=(vertex_count, m))
+
+
+def vertex_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
+    """(n, 3) area-weighted unit vertex normals; zero for vertices no face uses."""
+    incidence = vertex_face_incidence(faces, len(vertices))
+    return normalize_rows(incidence @ face_normals_unnormalized(vertices, faces))
+
+
+def unique_edges(faces: NDArray) -> NDArray[np.int64]:
+    """(e, 2) undirected edges (sorted pairs), each once."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    return np.unique(edges, axis=0)
+
+
+def boundary_edges(faces: NDArray) -> NDArray[np.int64]:
+    """(b, 2) undirected edges used by exactly one face."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    return unique[counts == 1]
+
+
+def vertex_adjacency(faces: NDArray, vertex_count: int, *, weights: NDArray | None = None
+                     ) -> scipy.sparse.csr_matrix:
+    """(n, n) symmetric sparse adjacency of the mesh edges (weights default to 1)."""
+    edges = unique_edges(faces)
+    data = np.ones(len(edges)) if weights is None else weights
+    adjacency = scipy.sparse.coo_matrix((data, (edges[:, 0], edges[:, 1])),
+                                        shape=(vertex_count, vertex_count))
+    return (adjacency + adjacency.T).tocsr()
+
+
+def edge_length_adjacency(vertices: NDArray, faces: NDArray) -> scipy.sparse.csr_matrix:
+    """(n, n) sparse adjacency whose values are edge lengths in mm (for Dijkstra)."""
+    edges = unique_edges(faces)
+    lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    # Coincident vertices would give 0, which scipy reads as "no edge": keep a tiny positive length.
+    return vertex_adjacency(faces, len(vertices), weights=np.maximum(lengths, 1e-9))
+
+
+def boundary_loop_count(faces: NDArray, vertex_count: int) -> int:
+    """Number of connected chains of boundary edges (holes plus the outer border)."""
+    edges = boundary_edges(faces)
+    if len(edges) == 0:
+        return 0
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                                    shape=(vertex_count, vertex_count))
+    count, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return len(np.unique(labels[np.unique(edges)]))
+
+
+def connected_component_labels(faces: NDArray, vertex_count: int) -> NDArray[np.int64]:
+    """(n,) component label per vertex (vertices used by no face get their own label)."""
+    _, labels = scipy.sparse.csgraph.connected_components(
+        vertex_adjacency(faces, vertex_count), directed=False)
+    return labels.astype(np.int64)
+
+
+def degenerate_face_mask(vertices: NDArray, faces: NDArray, *, min_area_mm2: float = 1e-10
+                         ) -> NDArray[np.bool_]:
+    """(m,) True for faces with a repeated index or (near) zero area."""
+    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    return repeated | (face_areas(vertices, faces) <= min_area_mm2)
+
+
+class SimilarityFit(NamedTuple):
+    """A similarity transform x -> scale * rotation @ x + translation."""
+
+    matrix: NDArray[np.float64]   # (4, 4), maps source points onto target points
+    scale: float
+    rotation: NDArray[np.float64]  # (3, 3) proper rotation
+    translation: NDArray[np.float64]  # (3,)
+    rms_mm: float                 # weighted RMS residual after alignment
+
+
+def similarity_align(source: ArrayLike, target: ArrayLike, *, weights: ArrayLike | None = None,
+                     allow_scale: bool = True) -> SimilarityFit:
+    """Least-squares similarity (or rigid) transform taking `source` onto `target` (Umeyama 1991).
+
+    Parameters
+    ----------
+    source, target : (n, 3) float
+        Corresponding points; row i of each is the same point.
+    weights : (n,) float, optional
+        Non-negative weight per pair (robust refits pass down-weighted outliers).
+    allow_scale : bool
+        Fit one uniform scale too (inputs of unknown unit); False gives a rigid fit.
+    """
+    source = as_points(source, name="source")
+    target = as_points(target, name="target", count=len(source))
+    w = np.ones(len(source)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mu_s, mu_t = w @ source, w @ target
+    s0, t0 = source - mu_s, target - mu_t
+    covariance = (t0 * w[:, None]).T @ s0
+    u, sigma, vt = np.linalg.svd(covariance)
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2] = -1.0
+    rotation = (u * d) @ vt
+    variance = float(w @ (s0 ** 2).sum(axis=1))
+    scale = float((sigma * d).sum() / variance) if allow_scale and variance > 0 else 1.0
+    translation = mu_t - scale * rotation @ mu_s
+    matrix = np.eye(4)
+    matrix[:3, :3] = scale * rotation
+    matrix[:3, 3] = translation
+    residual = target - (scale * source @ rotation.T + translation)
+    rms = float(np.sqrt(w @ (residual ** 2).sum(axis=1)))
+    return SimilarityFit(matrix, scale, rotation, translation, rms)
+
+
+def transform_points(points: ArrayLike, matrix: ArrayLike) -> NDArray[np.float64]:
+    """Apply a (4, 4) homogeneous transform to (n, 3) points."""
+    points = np.asarray(points, dtype=np.float64)
+    matrix = np.asarray(matrix, dtype=np.float64)
+    return points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def transform_vectors(vectors: ArrayLike, matrix: ArrayLike) -> NDArray[np.float64]:
+    """Rotate (n, 3) direction vectors by a (4, 4) transform's linear part, renormalised."""
+    return normalize_rows(np.asarray(vectors, dtype=np.float64) @ np.asarray(matrix)[:3, :3].T)
+
+
+def barycentric_coordinates(points: NDArray, triangles: NDArray) -> NDArray[np.float64]:
+    """(n, 3) barycentric coordinates of points (n, 3) in triangles (n, 3, 3), projected to the plane."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    v0, v1, v2 = b - a, c - a, points - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    denom = d00 * d11 - d01 * d01
+    denom = np.where(np.abs(denom) > 1e-30, denom, 1e-30)
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    return np.stack([1.0 - v - w, v, w], axis=1)
+
+
+def sample_texture(texture: NDArray, uv: NDArray) -> NDArray[np.float64]:
+    """Bilinear colour of `texture` (h, w, c) uint8 at `uv` (n, 2) in [0, 1] (v up); (n, c) in [0, 1].
+
+    UVs outside [0, 1] are clamped to the border pixels.
+    """
+    height, width = texture.shape[:2]
+    x = np.clip(uv[:, 0], 0.0, 1.0) * (width - 1)
+    y = (1.0 - np.clip(uv[:, 1], 0.0, 1.0)) * (height - 1)
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, width - 2 if width > 1 else 0)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, height - 2 if height > 1 else 0)
+    x1 = np.minimum(x0 + 1, width - 1)
+    y1 = np.minimum(y0 + 1, height - 1)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    image = texture.reshape(height, width, -1).astype(np.float64) / 255.0
+    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
+    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy

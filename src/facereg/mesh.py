@@ -1,0 +1,324 @@
+"""FaceMesh: the one mesh type of the pipeline.
+
+Coordinates are millimetres. Source arrays are read-only from construction on, so every derived
+quantity (normals, adjacency, kd-tree, ray index) is computed once and can never go stale; edits
+make a new mesh with :func:`dataclasses.replace` or :meth:`FaceMesh.with_vertices`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facereg import geometry
+
+
+def _frozen(array: ArrayLike | None, dtype) -> NDArray | None:
+    if array is None:
+        return None
+    copy = np.array(array, dtype=dtype, order="C")   # copy: never alias the caller's array
+    copy.flags.writeable = False
+    return copy
+
+
+class ClosestPoints(NamedTuple):
+    points: NDArray[np.float64]       # (k, 3) closest surface points, mm
+    distance_mm: NDArray[np.float64]  # (k,)
+    face_index: NDArray[np.int64]     # (k,) triangle containing each point
+    barycentric: NDArray[np.float64]  # (k, 3) coordinates of the point in that triangle
+
+
+class RayHits(NamedTuple):
+    hit: NDArray[np.bool_]            # (k,) whether ray k hit the surface
+    points: NDArray[np.float64]       # (k, 3) first hit (NaN where no hit)
+    distance_mm: NDArray[np.float64]  # (k,) distance along the ray (inf where no hit)
+    face_index: NDArray[np.int64]     # (k,) -1 where no hit
+
+
+@dataclass(frozen=True, eq=False)   # eq=False: == on arrays is ambiguous
+class FaceMesh:
+    """Triangulated face scan in millimetres.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64
+        Positions in mm.
+    faces : (m, 3) int64
+        Triangles indexing `vertices` (quads are split on reading).
+    uv : (k, 2) float64 or None
+        Texture coordinates in [0, 1], v up (OBJ convention). Stored per corner through
+        `face_uv`, so a vertex on a UV seam can have several.
+    face_uv : (m, 3) int64 or None
+        Row j gives the `uv` index of each corner of face j.
+    texture : (h, w, 3) uint8 or None
+        The colour image the UVs map into (RGB, row 0 at the top).
+    vertex_colors : (n, 3) uint8 or None
+        Per-vertex RGB.
+    colors_are_false : bool
+        True when the colours are a false-colour map (not skin): appearance steps ignore them.
+    source_unit : str
+        Unit of the file the mesh came from ('m', 'cm', 'mm', 'um'); vertices are already mm.
+    name : str
+        Where the mesh came from, for messages.
+    """
+
+    vertices: NDArray[np.float64]
+    faces: NDArray[np.int64]
+    uv: NDArray[np.float64] | None = None
+    face_uv: NDArray[np.int64] | None = None
+    texture: NDArray[np.uint8] | None = None
+    vertex_colors: NDArray[np.uint8] | None = None
+    colors_are_false: bool = False
+    source_unit: str = "mm"
+    name: str = ""
+    texture_name: str | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        vertices = _frozen(self.vertices, np.float64)
+        if vertices.ndim != 2 or vertices.shape[1] != 3:
+            raise ValueError(f"vertices must have shape (n, 3), got {vertices.shape}")
+        faces = _frozen(np.asarray(self.faces).reshape(-1, 3), np.int64)
+        if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+            raise ValueError(f"faces index out of range [0, {len(vertices)})")
+        object.__setattr__(self, "vertices", vertices)
+        object.__setattr__(self, "faces", faces)
+        if (self.uv is None) != (self.face_uv is None):
+            raise ValueError("uv and face_uv must be given together")
+        if self.uv is not None:
+            uv = _frozen(self.uv, np.float64)
+            face_uv = _frozen(np.asarray(self.face_uv).reshape(-1, 3), np.int64)
+            if face_uv.shape != faces.shape:
+                raise ValueError(f"face_uv must have shape {faces.shape}, got {face_uv.shape}")
+            if face_uv.size and (face_uv.min() < 0 or face_uv.max() >= len(uv)):
+                raise ValueError(f"face_uv index out of range [0, {len(uv)})")
+            object.__setattr__(self, "uv", uv)
+            object.__setattr__(self, "face_uv", face_uv)
+        if self.texture is not None:
+            texture = _frozen(self.texture, np.uint8)
+            if texture.ndim == 2:
+                texture = _frozen(np.repeat(texture[:, :, None], 3, axis=2), np.uint8)
+            object.__setattr__(self, "texture", texture[:, :, :3] if texture.shape[2] > 3 else texture)
+        if self.vertex_colors is not None:
+            colors = _frozen(np.asarray(self.vertex_colors)[:, :3], np.uint8)
+            if len(colors) != len(vertices):
+                raise ValueError(f"vertex_colors must have {len(vertices)} rows, got {len(colors)}")
+            object.__setattr__(self, "vertex_colors", colors)
+
+    # ----- construction helpers -------------------------------------------------------------
+    def with_vertices(self, vertices: ArrayLike) -> "FaceMesh":
+        """Same topology, UVs and colours with new vertex positions (n, 3) mm."""
+        return dataclasses.replace(self, vertices=vertices)
+
+    def transformed(self, matrix: ArrayLike) -> "FaceMesh":
+        """The mesh moved by a (4, 4) similarity transform."""
+        return self.with_vertices(geometry.transform_points(self.vertices, matrix))
+
+    # ----- sizes and colour --------------------------------------------------------------------
+    @property
+    def vertex_count(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def face_count(self) -> int:
+        return len(self.faces)
+
+    @property
+    def has_texture(self) -> bool:
+        return self.texture is not None and self.uv is not None
+
+    @property
+    def color_kind(self) -> str:
+        """'texture', 'vertex', 'false-colour' or 'none': where a vertex's real colour comes from."""
+        if self.has_texture:
+            return "texture"
+        if self.vertex_colors is not None:
+            return "false-colour" if self.colors_are_false else "vertex"
+        return "none"
+
+    @property
+    def has_real_color(self) -> bool:
+        return self.color_kind in ("texture", "vertex")
+
+    @cached_property
+    def vertex_uv(self) -> NDArray[np.float64] | None:
+        """(n, 2) one UV per vertex (the last corner written for it); None without UVs."""
+        if self.uv is None:
+            return None
+        out = np.full((self.vertex_count, 2), np.nan)
+        out[self.faces.ravel()] = self.uv[self.face_uv.ravel()]
+        out.flags.writeable = False
+        return out
+
+    @cached_property
+    def vertex_rgb(self) -> NDArray[np.float64] | None:
+        """(n, 3) real colour per vertex in [0, 1] (texture or vertex colours); None without."""
+        kind = self.color_kind
+        if kind == "texture":
+            uv = np.nan_to_num(self.vertex_uv, nan=0.0)
+            rgb = geometry.sample_texture(self.texture, uv)
+        elif kind == "vertex":
+            rgb = self.vertex_colors.astype(np.float64) / 255.0
+        else:
+            return None
+        rgb.flags.writeable = False
+        return rgb
+
+    def surface_rgb(self, face_index: NDArray, barycentric: NDArray) -> NDArray[np.float64] | None:
+        """(k, 3) real colour at surface points given by triangle and barycentric coordinates."""
+        kind = self.color_kind
+        if kind == "texture":
+            uv = np.einsum("kj,kjd->kd", barycentric, self.uv[self.face_uv[face_index]])
+            return geometry.sample_texture(self.texture, uv)
+        if kind == "vertex":
+            rgb = self.vertex_colors[self.faces[face_index]].astype(np.float64) / 255.0
+            return np.einsum("kj,kjd->kd", barycentric, rgb)
+        return None
+
+    # ----- derived geometry (computed once) -----------------------------------------------------
+    def _freeze(self, array):
+        array.flags.writeable = False
+        return array
+
+    @cached_property
+    def face_normals(self) -> NDArray[np.float64]:
+        """(m, 3) unit face normals."""
+        return self._freeze(geometry.face_normals(self.vertices, self.faces))
+
+    @cached_property
+    def vertex_normals(self) -> NDArray[np.float64]:
+        """(n, 3) area-weighted unit vertex normals; zero where no face."""
+        return self._freeze(geometry.vertex_normals(self.vertices, self.faces))
+
+    @cached_property
+    def face_areas(self) -> NDArray[np.float64]:
+        """(m,) triangle areas in mm^2."""
+        return self._freeze(geometry.face_areas(self.vertices, self.faces))
+
+    @cached_property
+    def edges(self) -> NDArray[np.int64]:
+        """(e, 2) unique undirected edges."""
+        return self._freeze(geometry.unique_edges(self.faces))
+
+    @cached_property
+    def mean_edge_length(self) -> float:
+        e = self.edges
+        return float(np.linalg.norm(self.vertices[e[:, 0]] - self.vertices[e[:, 1]], axis=1).mean())
+
+    @cached_property
+    def adjacency(self) -> scipy.sparse.csr_matrix:
+        """(n, n) edge-length adjacency (mm), for graph distances on the surface."""
+        return geometry.edge_length_adjacency(self.vertices, self.faces)
+
+    @cached_property
+    def boundary_vertex_mask(self) -> NDArray[np.bool_]:
+        """(n,) True on vertices of boundary edges (scan borders and holes)."""
+        mask = np.zeros(self.vertex_count, dtype=bool)
+        mask[geometry.boundary_edges(self.faces).ravel()] = True
+        return self._freeze(mask)
+
+    @cached_property
+    def kdtree(self) -> cKDTree:
+        """kd-tree over the vertices."""
+        return cKDTree(self.vertices)
+
+    @cached_property
+    def trimesh(self):
+        """A trimesh.Trimesh view (no processing: vertex order kept) for rays and proximity."""
+        import trimesh
+
+        return trimesh.Trimesh(vertices=np.array(self.vertices), faces=np.array(self.faces),
+                               process=False, validate=False)
+
+    @cached_property
+    def _ray_intersector(self):
+        import trimesh.ray.ray_pyembree as ray_pyembree
+
+        return ray_pyembree.RayMeshIntersector(self.trimesh)
+
+    @cached_property
+    def _aabb(self):
+        import igl
+
+        tree = igl.AABB() if hasattr(igl, "AABB") else None
+        if tree is not None:
+            tree.init(self.vertices, self.faces)
+        return tree
+
+    def closest_points(self, points: ArrayLike) -> ClosestPoints:
+        """Closest points on the surface to `points` (k, 3) mm (libigl AABB tree)."""
+        import igl
+
+        query = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if self._aabb is not None:
+            sq, face_index, closest = self._aabb.squared_distance(self.vertices, self.faces, query)
+        else:
+            sq, face_index, closest = igl.point_mesh_squared_distance(query, self.vertices, self.faces)
+        face_index = np.asarray(face_index, dtype=np.int64).ravel()
+        closest = np.asarray(closest).reshape(-1, 3)
+        bary = geometry.barycentric_coordinates(closest, self.vertices[self.faces[face_index]])
+        bary = np.clip(bary, 0.0, 1.0)
+        bary /= bary.sum(axis=1, keepdims=True)
+        return ClosestPoints(closest, np.sqrt(np.asarray(sq).ravel()), face_index, bary)
+
+    def cast_rays(self, origins: ArrayLike, directions: ArrayLike) -> RayHits:
+        """First hit of each ray (embree). origins, directions : (k, 3)."""
+        origins = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+        directions = geometry.normalize_rows(np.asarray(directions, dtype=np.float64).reshape(-1, 3))
+        k = len(origins)
+        points = np.full((k, 3), np.nan)
+        distance = np.full(k, np.inf)
+        face_index = np.full(k, -1, dtype=np.int64)
+        if k:
+            locations, ray_index, tri_index = self._ray_intersector.intersects_location(
+                origins, directions, multiple_hits=False)
+            if len(ray_index):
+                points[ray_index] = locations
+                distance[ray_index] = np.einsum("ij,ij->i", locations - origins[ray_index],
+                                                directions[ray_index])
+                face_index[ray_index] = tri_index
+        return RayHits(face_index >= 0, points, distance, face_index)
+
+    def barycentric_to_points(self, face_index: NDArray, barycentric: NDArray) -> NDArray[np.float64]:
+        """(k, 3) surface points from triangle indices (k,) and barycentric coordinates (k, 3)."""
+        return np.einsum("kj,kjd->kd", barycentric, self.vertices[self.faces[face_index]])
+
+
+class MeshReport(NamedTuple):
+    """What `facereg info` prints about a mesh."""
+
+    vertex_count: int
+    face_count: int
+    bbox_min_mm: NDArray[np.float64]
+    bbox_max_mm: NDArray[np.float64]
+    source_unit: str
+    color_kind: str              # 'texture', 'vertex', 'false-colour' or 'none'
+    texture_size: tuple[int, int] | None   # (width, height) px
+    uv_count: int
+    boundary_loops: int
+    components: int
+    degenerate_faces: int
+    unused_vertices: int
+
+
+def mesh_report(mesh: FaceMesh) -> MeshReport:
+    """Counts, bounding box, colour source and topology checks of `mesh`."""
+    used = np.zeros(mesh.vertex_count, dtype=bool)
+    used[mesh.faces.ravel()] = True
+    labels = geometry.connected_component_labels(mesh.faces, mesh.vertex_count)
+    texture_size = None if mesh.texture is None else (mesh.texture.shape[1], mesh.texture.shape[0])
+    return MeshReport(
+        vertex_count=mesh.vertex_count, face_count=mesh.face_count,
+        bbox_min_mm=mesh.vertices[used].min(axis=0), bbox_max_mm=mesh.vertices[used].max(axis=0),
+        source_unit=mesh.source_unit, color_kind=mesh.color_kind, texture_size=texture_size,
+        uv_count=0 if mesh.uv is None else len(mesh.uv),
+        boundary_loops=geometry.boundary_loop_count(mesh.faces, mesh.vertex_count),
+        components=len(np.unique(labels[used])),
+        degenerate_faces=int(geometry.degenerate_face_mask(mesh.vertices, mesh.faces).sum()),
+        unused_vertices=int((~used).sum()))

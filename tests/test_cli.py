@@ -1,0 +1,52 @@
+"""The command line: info output, version, and user errors as one line with exit status 2."""
+
+from __future__ import annotations
+
+from typer.testing import CliRunner
+
+from facereg import __version__
+from facereg.cli import app
+
+runner = CliRunner()
+
+
+def test_version():
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.stdout.strip() == f"facereg {__version__}"
+
+
+def test_info_on_james(menpo_dir):
+    result = runner.invoke(app, ["info", str(menpo_dir / "james.obj")])
+    assert result.exit_code == 0, result.output
+    assert "vertices:        6393" in result.stdout
+    assert "faces:           12228 triangles" in result.stdout
+    assert "unit:            mm (guessed)" in result.stdout
+    assert "UVs + texture (2400x1600 px, 6680 UVs)" in result.stdout
+
+
+def test_info_on_template(menpo_dir):
+    result = runner.invoke(app, ["info", str(menpo_dir / "template.ply")])
+    assert result.exit_code == 0, result.output
+    assert "vertices:        53349" in result.stdout
+    assert "unit:            um (guessed)" in result.stdout
+    assert "false colours" in result.stdout
+    assert "180069 x 210725 x 148018 um" in result.stdout
+
+
+def test_user_error_is_one_line_exit_2(tmp_path):
+    path = tmp_path / "broken.obj"
+    path.write_text("v 0 0 0\nv 1 x 0\nf 1 2 3\n")
+    result = runner.invoke(app, ["info", str(path)])
+    assert result.exit_code == 2
+    assert result.stderr == f"error: {path}: line 2: cannot read vertex '1 x 0' (corrupt or truncated file?)\n"
+    assert "Traceback" not in result.output
+
+
+def test_unit_option(tmp_path):
+    path = tmp_path / "m.obj"
+    path.write_text("v 0 0 0\nv 0.15 0 0\nv 0 0.2 0\nf 1 2 3\n")
+    result = runner.invoke(app, ["info", str(path), "--unit", "mm"])
+    assert result.exit_code == 2
+    assert "with --unit mm this mesh would be 0.2 mm across, not a face; its size suggests m" in result.stderr
+    result = runner.invoke(app, ["info", str(path), "--unit", "m"])
+    assert result.exit_code == 0 and "unit:            m (given)" in result.stdout
