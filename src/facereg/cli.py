@@ -109,3 +109,56 @@ def data_sample(force: Annotated[bool, typer.Option(help="Fetch again even if ca
 
 
 # --- commands of later pipeline stages are added below ---------------------------------------------
+
+ict_app = typer.Typer(no_args_is_help=True, help="The ICT-FaceKit face model (facereg.models.ict).")
+app.add_typer(ict_app, name="ict")
+IctSourceOption = Annotated[Optional[Path], typer.Option("--source", help="FaceXModel.tar.xz or an "
+                                                         "ICT-FaceKit clone (default: ../shared).")]
+
+
+@ict_app.command("info")
+@user_errors
+def ict_info(source: IctSourceOption = None) -> None:
+    """Load the ICT model (building its cache on first use) and print its sizes."""
+    from facereg.models.ict import PART_VERTEX_RANGES, load_ict
+
+    model = load_ict(source)
+    out.print(f"{model.vertex_count} vertices, {len(model.faces)} triangles, {model.identity_count} "
+              f"identity modes, {model.expression_count} expressions\nparts: "
+              f"{', '.join(PART_VERTEX_RANGES)}", highlight=False, markup=False)
+
+
+@ict_app.command("instance")
+@user_errors
+def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="Output mesh (.obj, .ply, .glb).")],
+                 source: IctSourceOption = None,
+                 seed: Annotated[Optional[int], typer.Option(help="Random N(0,1) identity from this seed; "
+                                                                  "the generic neutral if unset.")] = None,
+                 expression: Annotated[Optional[list[str]], typer.Option(
+                     help="NAME=WEIGHT with an ARKit shape name; repeatable.")] = None,
+                 parts: Annotated[Optional[str], typer.Option(help="Comma-separated parts or groups "
+                                                                   "(e.g. scan = skin + eyeballs).")] = None) -> None:
+    """Write one ICT model instance (mm, UVs kept)."""
+    from facereg.io import save_mesh
+    from facereg.models.ict import load_ict
+
+    model = load_ict(source)
+    weights = {}
+    for item in expression or []:
+        name, _, value = item.partition("=")
+        try:
+            weights[name] = float(value)
+        except ValueError:
+            weights[name] = None
+        if name not in model.expression_names or weights[name] is None:
+            raise FaceRegError(f"bad --expression {item!r}; use NAME=WEIGHT with NAME one of "
+                               f"{', '.join(model.expression_names)}")
+    part_list = parts.split(",") if parts else None
+    if part_list:
+        try:
+            model.part_names(part_list)
+        except ValueError as exc:
+            raise FaceRegError(str(exc)) from None
+    identity = None if seed is None else model.random_identity_weights(seed)
+    save_mesh(out_path, model.instance_mesh(identity, weights, parts=part_list))
+    out.print(str(out_path), highlight=False)

@@ -199,3 +199,30 @@ def sample_texture(texture: NDArray, uv: NDArray) -> NDArray[np.float64]:
     top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
     bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
     return top * (1 - fy) + bottom * fy
+
+
+def split_uv_seams(faces: ArrayLike, face_uv: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64],
+                                                                  NDArray[np.int64]]:
+    """Per-vertex indexing for per-corner UVs: one output vertex per distinct (vertex, uv) pair.
+
+    GPUs, glTF and the browser viewer need one UV per vertex; scans have seams.
+
+    Parameters
+    ----------
+    faces, face_uv : (m, 3) int
+        Vertex and UV index of each triangle corner.
+
+    Returns
+    -------
+    new_faces : (m, 3) int64
+        Faces indexing the split vertices.
+    source_vertex : (n',) int64
+        Input vertex each split vertex copies (positions, normals, morph displacements).
+    source_uv : (n',) int64
+        UV index each split vertex takes.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    face_uv = np.asarray(face_uv, dtype=np.int64)
+    pairs = np.stack([faces.ravel(), face_uv.ravel()], axis=1)
+    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    return inverse.reshape(faces.shape).astype(np.int64), unique[:, 0].copy(), unique[:, 1].copy()

@@ -254,18 +254,19 @@ def _parse_values(number: int, line: str, mask: NDArray[np.bool_], mask_line: in
     expression = np.full(6, np.nan)
     if n_viseme:
         viseme[:] = numbers[:4] if n_viseme == 4 else (numbers[0], 0, 63, 0)
-        _check_high_level(number, viseme, "viseme", 14, (1,), fail)
+        _check_high_level(number, viseme, "viseme", fail)
     if n_expression:
         chunk = numbers[n_viseme:n_viseme + n_expression]
         expression[:] = chunk if n_expression == 6 else (chunk[0], 63, 0, 0, 0, 0)
-        _check_high_level(number, expression, "expression", 6, (2,), fail)
+        _check_high_level(number, expression, "expression", fail)
     values = np.full(FAP_COUNT, np.nan)
     values[mask] = [viseme[0]] * bool(n_viseme) + [expression[0]] * bool(n_expression) \
         + numbers[n_viseme + n_expression:]
     return frame_number, values, viseme, expression
 
 
-def _check_high_level(number: int, fields: NDArray, what: str, top: int, _, fail) -> None:
+def _check_high_level(number: int, fields: NDArray, what: str, fail) -> None:
+    top = 14 if what == "viseme" else 6
     selects = fields[[0, 1]] if what == "viseme" else fields[[0, 2]]
     weights = fields[[2]] if what == "viseme" else fields[[1, 3]]
     if not (np.all(selects == np.round(selects)) and np.all((selects >= 0) & (selects <= top))):
@@ -412,9 +413,12 @@ class FdpFile(NamedTuple):
 def read_fdp(path: Path | str) -> FdpFile:
     """Read an Xface .fdp file (e.g. ``xface/alice.fdp``). FAP ids are converted to 1-based numbers."""
     path = Path(path)
-    text = _read_text(path)
     try:
-        root = ET.fromstring(text.encode("utf-8"))
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputFileError(f"cannot read: {exc.strerror or exc}", path=path) from None
+    try:
+        root = ET.fromstring(data)
     except ET.ParseError as exc:
         line = exc.position[0] if exc.position else "?"
         raise InputFileError(f"line {line}: not valid FDP XML ({exc})", path=path) from None

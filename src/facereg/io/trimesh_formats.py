@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from facereg.errors import InputFileError, MeshQualityError
+from facereg.geometry import split_uv_seams
 from facereg.io.atomic import atomic_output
 
 
@@ -113,13 +114,11 @@ def write_glb_static(path: Path, mesh) -> list[Path]:
     vertices = np.array(mesh.vertices) / 1000.0
     if mesh.has_texture:
         # glTF needs one UV per vertex: split vertices along UV seams (corner -> own vertex).
-        corner_v = mesh.faces.ravel()
-        corner_t = mesh.face_uv.ravel()
-        pairs, inverse = np.unique(np.stack([corner_v, corner_t], 1), axis=0, return_inverse=True)
+        faces, source_vertex, source_uv = split_uv_seams(mesh.faces, mesh.face_uv)
         material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(mesh.texture),
                                                        metallicFactor=0.0, roughnessFactor=0.9)
-        visual = trimesh.visual.TextureVisuals(uv=mesh.uv[pairs[:, 1]], material=material)
-        tm = trimesh.Trimesh(vertices=vertices[pairs[:, 0]], faces=inverse.reshape(-1, 3),
+        visual = trimesh.visual.TextureVisuals(uv=mesh.uv[source_uv], material=material)
+        tm = trimesh.Trimesh(vertices=vertices[source_vertex], faces=faces,
                              visual=visual, process=False, validate=False)
     else:
         colors = mesh.vertex_colors

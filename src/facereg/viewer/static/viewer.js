@@ -1,0 +1,239 @@
+// facereg landmark correction: a small WebGL viewer (no external libraries, works offline).
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const state = { mesh: null, lm: null, selected: -1, yaw: 0, pitch: 0, distance: 1, center: [0, 0, 0],
+                radius: 1, drag: null, gl: null };
+
+// ---- small matrix helpers (column-major, as WebGL expects) ----
+function perspective(fovy, aspect, near, far) {
+  const f = 1 / Math.tan(fovy / 2), nf = 1 / (near - far);
+  return [f / aspect, 0, 0, 0, 0, f, 0, 0, 0, 0, (far + near) * nf, -1, 0, 0, 2 * far * near * nf, 0];
+}
+function multiply(a, b) {
+  const o = new Array(16).fill(0);
+  for (let c = 0; c < 4; c++) for (let r = 0; r < 4; r++)
+    for (let k = 0; k < 4; k++) o[c * 4 + r] += a[k * 4 + r] * b[c * 4 + k];
+  return o;
+}
+function invert(m) {
+  const inv = new Array(16); const [a00,a01,a02,a03,a10,a11,a12,a13,a20,a21,a22,a23,a30,a31,a32,a33] = m;
+  const b00=a00*a11-a01*a10, b01=a00*a12-a02*a10, b02=a00*a13-a03*a10, b03=a01*a12-a02*a11,
+        b04=a01*a13-a03*a11, b05=a02*a13-a03*a12, b06=a20*a31-a21*a30, b07=a20*a32-a22*a30,
+        b08=a20*a33-a23*a30, b09=a21*a32-a22*a31, b10=a21*a33-a23*a31, b11=a22*a33-a23*a32;
+  const det = 1 / (b00*b11 - b01*b10 + b02*b09 + b03*b08 - b04*b07 + b05*b06);
+  inv[0]=(a11*b11-a12*b10+a13*b09)*det; inv[1]=(a02*b10-a01*b11-a03*b09)*det; inv[2]=(a31*b05-a32*b04+a33*b03)*det;
+  inv[3]=(a22*b04-a21*b05-a23*b03)*det; inv[4]=(a12*b08-a10*b11-a13*b07)*det; inv[5]=(a00*b11-a02*b08+a03*b07)*det;
+  inv[6]=(a32*b02-a30*b05-a33*b01)*det; inv[7]=(a20*b05-a22*b02+a23*b01)*det; inv[8]=(a10*b10-a11*b08+a13*b06)*det;
+  inv[9]=(a01*b08-a00*b10-a03*b06)*det; inv[10]=(a30*b04-a31*b02+a33*b00)*det; inv[11]=(a21*b02-a20*b04-a23*b00)*det;
+  inv[12]=(a11*b07-a10*b09-a12*b06)*det; inv[13]=(a00*b09-a01*b07+a02*b06)*det; inv[14]=(a31*b01-a30*b03-a32*b00)*det;
+  inv[15]=(a20*b03-a21*b01+a22*b00)*det; return inv;
+}
+function transform(m, p) {
+  const x = p[0], y = p[1], z = p[2];
+  const w = m[3]*x + m[7]*y + m[11]*z + m[15];
+  return [(m[0]*x + m[4]*y + m[8]*z + m[12]) / w, (m[1]*x + m[5]*y + m[9]*z + m[13]) / w,
+          (m[2]*x + m[6]*y + m[10]*z + m[14]) / w];
+}
+function eye() {
+  const cy = Math.cos(state.yaw), sy = Math.sin(state.yaw), cp = Math.cos(state.pitch), sp = Math.sin(state.pitch);
+  return [state.center[0] + state.distance * sy * cp, state.center[1] + state.distance * sp,
+          state.center[2] + state.distance * cy * cp];
+}
+function lookAt(e, c, up) {
+  let z = [e[0]-c[0], e[1]-c[1], e[2]-c[2]]; let l = Math.hypot(...z); z = z.map(v => v / l);
+  let x = [up[1]*z[2]-up[2]*z[1], up[2]*z[0]-up[0]*z[2], up[0]*z[1]-up[1]*z[0]]; l = Math.hypot(...x); x = x.map(v => v / l);
+  const y = [z[1]*x[2]-z[2]*x[1], z[2]*x[0]-z[0]*x[2], z[0]*x[1]-z[1]*x[0]];
+  return [x[0], y[0], z[0], 0, x[1], y[1], z[1], 0, x[2], y[2], z[2], 0,
+          -(x[0]*e[0]+x[1]*e[1]+x[2]*e[2]), -(y[0]*e[0]+y[1]*e[1]+y[2]*e[2]), -(z[0]*e[0]+z[1]*e[1]+z[2]*e[2]), 1];
+}
+function viewProjection() {
+  const canvas = $("canvas");
+  const proj = perspective(30 * Math.PI / 180, canvas.width / canvas.height, state.radius * 0.05, state.radius * 20);
+  return multiply(proj, lookAt(eye(), state.center, [0, 1, 0]));
+}
+
+// ---- WebGL setup ----
+function shader(gl, type, source) {
+  const s = gl.createShader(type); gl.shaderSource(s, source); gl.compileShader(s);
+  if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s));
+  return s;
+}
+function program(gl, vs, fs) {
+  const p = gl.createProgram();
+  gl.attachShader(p, shader(gl, gl.VERTEX_SHADER, vs)); gl.attachShader(p, shader(gl, gl.FRAGMENT_SHADER, fs));
+  gl.linkProgram(p); if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(p));
+  return p;
+}
+const MESH_VS = `attribute vec3 position; attribute vec3 normal; attribute vec2 uv; attribute vec3 color;
+uniform mat4 mvp; uniform vec3 eye; varying vec3 vNormal; varying vec2 vUv; varying vec3 vColor; varying vec3 vView;
+void main() { vNormal = normal; vUv = uv; vColor = color; vView = normalize(eye - position); gl_Position = mvp * vec4(position, 1.0); }`;
+const MESH_FS = `precision mediump float; varying vec3 vNormal; varying vec2 vUv; varying vec3 vColor; varying vec3 vView;
+uniform sampler2D tex; uniform int mode;
+void main() { vec3 base = mode == 0 ? texture2D(tex, vec2(vUv.x, 1.0 - vUv.y)).rgb : (mode == 1 ? vColor : vec3(0.78, 0.74, 0.7));
+  float light = 0.35 + 0.65 * abs(dot(normalize(vNormal), vView)); gl_FragColor = vec4(base * light, 1.0); }`;
+const POINT_VS = `attribute vec3 position; attribute vec3 color; uniform mat4 mvp; uniform float size; varying vec3 vColor;
+void main() { vColor = color; gl_Position = mvp * vec4(position, 1.0); gl_PointSize = size; }`;
+const POINT_FS = `precision mediump float; varying vec3 vColor;
+void main() { vec2 d = gl_PointCoord - 0.5; if (dot(d, d) > 0.25) discard; gl_FragColor = vec4(vColor, 1.0); }`;
+
+function buffer(gl, data, target = gl.ARRAY_BUFFER) {
+  const b = gl.createBuffer(); gl.bindBuffer(target, b); gl.bufferData(target, data, gl.STATIC_DRAW); return b;
+}
+
+function setupGL(mesh, image) {
+  const canvas = $("canvas");
+  const gl = canvas.getContext("webgl", { antialias: true, preserveDrawingBuffer: true });
+  if (!gl) throw new Error("this browser has no WebGL");
+  if (!gl.getExtension("OES_element_index_uint")) throw new Error("WebGL lacks 32-bit indices");
+  state.gl = gl;
+  state.meshProgram = program(gl, MESH_VS, MESH_FS);
+  state.pointProgram = program(gl, POINT_VS, POINT_FS);
+  state.buffers = {
+    position: buffer(gl, new Float32Array(mesh.positions)),
+    normal: buffer(gl, new Float32Array(mesh.normals)),
+    uv: buffer(gl, new Float32Array(mesh.uv || new Array(mesh.positions.length / 3 * 2).fill(0))),
+    color: buffer(gl, new Float32Array(mesh.colors || new Array(mesh.positions.length).fill(0.7))),
+    index: buffer(gl, new Uint32Array(mesh.faces), gl.ELEMENT_ARRAY_BUFFER),
+    points: gl.createBuffer(), pointColors: gl.createBuffer(),
+  };
+  state.mode = image ? 0 : (mesh.colors ? 1 : 2);
+  if (image) {
+    const tex = gl.createTexture(); gl.bindTexture(gl.TEXTURE_2D, tex);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGB, gl.RGB, gl.UNSIGNED_BYTE, image);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  }
+}
+
+function attribute(gl, prog, name, buf, size) {
+  const loc = gl.getAttribLocation(prog, name); if (loc < 0) return;
+  gl.bindBuffer(gl.ARRAY_BUFFER, buf); gl.enableVertexAttribArray(loc); gl.vertexAttribPointer(loc, size, gl.FLOAT, false, 0, 0);
+}
+
+function landmarkColor(i) {
+  const lm = state.lm;
+  if (i === state.selected) return [1, 0.9, 0.1];
+  if (lm.pinned[i]) return [0.3, 0.6, 1];
+  const c = lm.confidence ? lm.confidence[i] : 1;
+  return [Math.min(1, 2 * (1 - c)), Math.min(1, 2 * c), 0.15];
+}
+
+function draw() {
+  const gl = state.gl, canvas = $("canvas");
+  const dpr = window.devicePixelRatio || 1;
+  const w = Math.round(canvas.clientWidth * dpr), h = Math.round(canvas.clientHeight * dpr);
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  gl.viewport(0, 0, w, h); gl.clearColor(0.12, 0.13, 0.15, 1); gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+  const mvp = viewProjection(); state.mvp = mvp;
+  gl.enable(gl.DEPTH_TEST);
+  let p = state.meshProgram; gl.useProgram(p);
+  attribute(gl, p, "position", state.buffers.position, 3); attribute(gl, p, "normal", state.buffers.normal, 3);
+  attribute(gl, p, "uv", state.buffers.uv, 2); attribute(gl, p, "color", state.buffers.color, 3);
+  gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
+  gl.uniform3fv(gl.getUniformLocation(p, "eye"), new Float32Array(eye()));
+  gl.uniform1i(gl.getUniformLocation(p, "mode"), state.mode);
+  gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, state.buffers.index);
+  gl.drawElements(gl.TRIANGLES, state.mesh.faces.length, gl.UNSIGNED_INT, 0);
+  // Landmarks on top, so one hidden behind a bump can still be found and moved.
+  gl.disable(gl.DEPTH_TEST);
+  p = state.pointProgram; gl.useProgram(p);
+  const positions = state.lm.positions.flat(), colors = state.lm.positions.map((_, i) => landmarkColor(i)).flat();
+  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(positions), gl.DYNAMIC_DRAW);
+  attribute(gl, p, "position", state.buffers.points, 3);
+  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(colors), gl.DYNAMIC_DRAW);
+  attribute(gl, p, "color", state.buffers.pointColors, 3);
+  gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
+  gl.uniform1f(gl.getUniformLocation(p, "size"), 9 * dpr);
+  gl.drawArrays(gl.POINTS, 0, state.lm.positions.length);
+}
+
+// ---- panel ----
+function renderList() {
+  const lm = state.lm, list = $("list"); list.innerHTML = "";
+  lm.names.forEach((name, i) => {
+    const row = document.createElement("div"); row.className = "row" + (i === state.selected ? " selected" : "");
+    const c = landmarkColor(i).map(v => Math.round(v * 255));
+    row.innerHTML = `<span class="swatch" style="background: rgb(${c})"></span><span class="name">${i}: ${name}</span>` +
+      `<span class="conf">${lm.confidence ? lm.confidence[i].toFixed(2) : ""}</span><span class="pin">${lm.pinned[i] ? "📌" : ""}</span>`;
+    row.onclick = () => select(i); list.appendChild(row);
+  });
+  const pinned = lm.pinned.filter(Boolean).length;
+  $("summary").textContent = `${lm.names.length} landmarks, ${pinned} pinned · saves to ${lm.out_path}`;
+  $("rematch").disabled = !lm.can_rematch;
+  $("unpin").disabled = state.selected < 0 || !lm.pinned[state.selected];
+}
+function select(i) { state.selected = i; renderList(); draw(); status(i >= 0 ? `Selected ${i}: ${state.lm.names[i]} — click the surface to move it` : ""); }
+function status(text) { $("status").textContent = text; }
+async function api(path, body) {
+  const response = await fetch(path, { method: body === undefined ? "GET" : "POST", body: body === undefined ? undefined : JSON.stringify(body) });
+  const data = await response.json(); if (!response.ok) throw new Error(data.error || response.statusText); return data;
+}
+
+// ---- interaction ----
+function screenToRay(x, y) {
+  const canvas = $("canvas"), rect = canvas.getBoundingClientRect();
+  const nx = (x - rect.left) / rect.width * 2 - 1, ny = 1 - (y - rect.top) / rect.height * 2;
+  const inv = invert(state.mvp), near = transform(inv, [nx, ny, -1]), far = transform(inv, [nx, ny, 1]);
+  return { origin: near, direction: [far[0] - near[0], far[1] - near[1], far[2] - near[2]] };
+}
+function nearestLandmark(x, y) {
+  const canvas = $("canvas"), rect = canvas.getBoundingClientRect(); let best = -1, bestD = 10;
+  state.lm.positions.forEach((p, i) => {
+    const s = transform(state.mvp, p); const sx = (s[0] + 1) / 2 * rect.width + rect.left, sy = (1 - s[1]) / 2 * rect.height + rect.top;
+    const d = Math.hypot(sx - x, sy - y); if (d < bestD) { bestD = d; best = i; }
+  });
+  return best;
+}
+async function click(x, y) {
+  const near = nearestLandmark(x, y);
+  if (near >= 0 && near !== state.selected) { select(near); return; }
+  if (state.selected < 0) { status("Select a landmark first (click it or pick it in the list)"); return; }
+  const hit = await api("/api/pick", screenToRay(x, y));
+  if (!hit.hit) { status("No surface under the cursor"); return; }
+  state.lm = await api("/api/move", { index: state.selected, point: hit.point });
+  status(`Moved and pinned ${state.selected}: ${state.lm.names[state.selected]}`); renderList(); draw();
+}
+function nextLeastConfident() {
+  const lm = state.lm; if (!lm.confidence) return;
+  const order = lm.confidence.map((c, i) => [c, i]).filter(([, i]) => !lm.pinned[i]).sort((a, b) => a[0] - b[0]);
+  if (order.length) select(order[0][1]);
+}
+function resetView() { state.yaw = 0; state.pitch = 0; state.distance = state.radius * 4.2; draw(); }
+
+async function main() {
+  const [mesh, lm] = await Promise.all([api("/api/mesh"), api("/api/landmarks")]);
+  state.mesh = mesh; state.lm = lm; $("title").textContent = mesh.name;
+  let image = null;
+  if (mesh.has_texture) { image = new Image(); image.src = "/api/texture.png"; await image.decode(); }
+  const p = mesh.positions; let lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < p.length; i += 3) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[i + k]); hi[k] = Math.max(hi[k], p[i + k]); }
+  // Centre the view on the landmarks: scans often carry neck and shoulders around the face.
+  const c = [0, 0, 0]; lm.positions.forEach(q => { c[0] += q[0]; c[1] += q[1]; c[2] += q[2]; });
+  state.center = c.map(v => v / lm.positions.length);
+  state.radius = Math.max(60, Math.hypot(hi[0] - lo[0], hi[1] - lo[1]) / 4);
+  setupGL(mesh, image); resetView(); renderList();
+  status("Ready. Red = low confidence. N jumps to the least confident unpinned landmark.");
+  const canvas = $("canvas");
+  canvas.addEventListener("mousedown", e => { state.drag = { x: e.clientX, y: e.clientY, moved: false }; });
+  window.addEventListener("mousemove", e => {
+    if (!state.drag) return; const dx = e.clientX - state.drag.x, dy = e.clientY - state.drag.y;
+    if (Math.abs(dx) + Math.abs(dy) > 3) state.drag.moved = true;
+    if (state.drag.moved) { state.yaw -= dx * 0.01; state.pitch = Math.max(-1.4, Math.min(1.4, state.pitch + dy * 0.01));
+      state.drag.x = e.clientX; state.drag.y = e.clientY; draw(); }
+  });
+  window.addEventListener("mouseup", e => { const d = state.drag; state.drag = null;
+    if (d && !d.moved) click(e.clientX, e.clientY).catch(err => status("Error: " + err.message)); });
+  canvas.addEventListener("wheel", e => { e.preventDefault(); state.distance *= Math.exp(e.deltaY * 0.001); draw(); }, { passive: false });
+  window.addEventListener("keydown", e => { if (e.key === "n" || e.key === "N") nextLeastConfident(); if (e.key === "Escape") select(-1); });
+  window.addEventListener("resize", draw);
+  $("reset").onclick = resetView;
+  $("save").onclick = async () => { try { const r = await api("/api/save", {}); status("Saved " + r.path); } catch (err) { status("Error: " + err.message); } };
+  $("unpin").onclick = async () => { state.lm = await api("/api/unpin", { index: state.selected }); renderList(); draw(); };
+  $("rematch").onclick = async () => { status("Re-running the matching around the pinned landmarks…");
+    try { state.lm = await api("/api/rematch", {}); renderList(); draw(); status("Matching done; pinned landmarks kept."); }
+    catch (err) { status("Error: " + err.message); } };
+  window.faceregReady = true;
+}
+main().catch(err => { status("Error: " + err.message); window.faceregError = err.message; });
