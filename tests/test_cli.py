@@ -50,3 +50,20 @@ def test_unit_option(tmp_path):
     assert "with --unit mm this mesh would be 0.2 mm across, not a face; its size suggests m" in result.stderr
     result = runner.invoke(app, ["info", str(path), "--unit", "m"])
     assert result.exit_code == 0 and "unit:            m (given)" in result.stdout
+
+
+def test_render_png_and_bad_output(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from facereg.io import save_mesh
+    from helpers import grid_mesh
+
+    save_mesh(tmp_path / "g.obj", grid_mesh())
+    result = runner.invoke(app, ["render", str(tmp_path / "g.obj"), "-o", str(tmp_path / "g.png"), "--size", "64"])
+    assert result.exit_code == 0, result.output
+    image = np.asarray(Image.open(tmp_path / "g.png"))
+    assert image.shape == (64, 64, 3) and (image != 255).any()
+    result = runner.invoke(app, ["render", str(tmp_path / "g.obj"), "-o", str(tmp_path / "g.bmp")])
+    assert result.exit_code == 2
+    assert result.stderr == f"error: {tmp_path / 'g.bmp'}: unsupported output '.bmp'; use .png, .gif or .mp4\n"

@@ -162,3 +162,26 @@ def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="O
     identity = None if seed is None else model.random_identity_weights(seed)
     save_mesh(out_path, model.instance_mesh(identity, weights, parts=part_list))
     out.print(str(out_path), highlight=False)
+
+
+@app.command()
+@user_errors
+def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mesh (.obj, .ply, .stl, .glb). "
+                                                      "An animated .glb renders its animation.")],
+           output: Annotated[Path, typer.Option("-o", "--output", help="Output .png (still) or .gif/.mp4 "
+                                                "(turntable, or the animation of an animated .glb).")],
+           yaw: Annotated[float, typer.Option(help="Camera yaw, degrees; + moves the camera toward +x.")] = 0.0,
+           pitch: Annotated[float, typer.Option(help="Camera pitch, degrees; + looks down from above.")] = 0.0,
+           size: Annotated[int, typer.Option(help="Image width and height, pixels.")] = 512,
+           frames: Annotated[int, typer.Option(help="Turntable frames for .gif/.mp4.")] = 36,
+           fps: Annotated[float, typer.Option(help="Video frames per second.")] = 24.0,
+           turntable_video: Annotated[bool, typer.Option("--turntable/--no-turntable",
+                                                         help="For an animated .glb: a turntable instead of its animation.")] = False,
+           antialias: Annotated[int, typer.Option(help="Supersampling factor per axis.")] = 2,
+           unit: UnitOption = None) -> None:
+    """Render a mesh with the CPU renderer: a still, a turntable video, or a GLB's morph animation."""
+    from facereg.render.preview import render_file
+
+    render_file(input_path, output, yaw_deg=yaw, pitch_deg=pitch, size=size, frame_count=frames, fps=fps,
+                turntable_video=turntable_video, antialias=antialias, unit=unit, console=err)
+    err.print(f"wrote {output}", highlight=False)

@@ -26,6 +26,10 @@ def atomic_output(path: Path | str, *, suffix: str | None = None) -> Iterator[Pa
                                     suffix=suffix if suffix is not None else path.suffix)
     os.close(fd)
     tmp = Path(tmp_name)
+    # mkstemp makes 0600 files; outputs should get the usual permissions (0666 less the umask).
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         yield tmp
         os.replace(tmp, path)

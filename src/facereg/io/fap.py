@@ -97,7 +97,7 @@ class FapStream:
         if not (np.isfinite(self.frame_rate) and self.frame_rate > 0):
             raise ValueError(f"frame_rate must be positive, got {self.frame_rate}")
         high = {}
-        for column, (field, width) in enumerate((("viseme", 4), ("expression", 6))):
+        for field, width in (("viseme", 4), ("expression", 6)):
             array = getattr(self, field)
             array = (np.full((frames, width), np.nan) if array is None
                      else np.array(array, dtype=np.float64))
