@@ -185,3 +185,36 @@ def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mes
     render_file(input_path, output, yaw_deg=yaw, pitch_deg=pitch, size=size, frame_count=frames, fps=fps,
                 turntable_video=turntable_video, antialias=antialias, unit=unit, console=err)
     err.print(f"wrote {output}", highlight=False)
+
+
+@mpeg4_app.command("info")
+@user_errors
+def mpeg4_info(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", help="ASCII MPEG-4 .fap file.")]) -> None:
+    """Summarise a .fap file: header, frames, and the range of each FAP it sends."""
+    from facereg.mpeg4.describe import describe_fap_file
+
+    out.print(describe_fap_file(fap_file), highlight=False, markup=False)
+
+
+@mpeg4_app.command("fap-visemes")
+@user_errors
+def mpeg4_fap_visemes(
+        phonemes: Annotated[str, typer.Argument(help='Phonemes, e.g. "HH AH0 L OW1" or "p:0.08 A::0.25 sil".')],
+        out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .fap file.")],
+        fps: Annotated[float, typer.Option(help="Frames per second.")] = 25.0,
+        phoneme_duration: Annotated[float, typer.Option(help="Seconds per phoneme without its own.")] = 0.1,
+        transition: Annotated[float, typer.Option(help="Cross-fade between visemes, seconds.")] = 0.06,
+        alphabet: Annotated[str, typer.Option(help="auto, sampa or arpabet.")] = "auto",
+        expand: Annotated[bool, typer.Option(help="Write low-level FAPs instead of FAP 1.")] = False) -> None:
+    """Write a viseme track (FAP 1, or expanded low-level FAPs) for a phoneme string as a .fap file."""
+    from facereg.io.fap import fap_stream_from_amplitudes, write_fap
+    from facereg.mpeg4.recipes import expand_high_level, phonemes_to_fap_stream
+
+    if alphabet not in ("auto", "sampa", "arpabet"):
+        raise FaceRegError(f"unknown --alphabet {alphabet!r}; use auto, sampa or arpabet")
+    stream = phonemes_to_fap_stream(phonemes, frame_rate=fps, phoneme_duration_s=phoneme_duration,
+                                    transition_s=transition, alphabet=alphabet)
+    if expand:
+        stream = fap_stream_from_amplitudes(expand_high_level(stream), frame_rate=fps, name="visemes")
+    write_fap(out_path, stream)
+    err.print(f"wrote {out_path}: {stream.frame_count} frames at {fps:g} fps", highlight=False)
