@@ -1,0 +1,1 @@
+"""Structural landmarking (paper Sec. III-A): candidates, graphs and matching."""
