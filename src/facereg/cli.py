@@ -218,3 +218,103 @@ def mpeg4_fap_visemes(
         stream = fap_stream_from_amplitudes(expand_high_level(stream), frame_rate=fps, name="visemes")
     write_fap(out_path, stream)
     err.print(f"wrote {out_path}: {stream.frame_count} frames at {fps:g} fps", highlight=False)
+
+
+@app.command("animate")
+@user_errors
+def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) in the registered dataset.")],
+            out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .glb (morph targets + animation).")],
+            dataset: Annotated[Path, typer.Option(help="Registered-dataset folder.")] = Path("registered"),
+            sequence: Annotated[Optional[str], typer.Option(help="Comma-separated keyposes, e.g. "
+                      "neutral,joy,neutral,surprise (default: every expression from and back to neutral).")] = None,
+            fps: Annotated[float, typer.Option(help="Samples per second.")] = 30.0,
+            hold: Annotated[float, typer.Option(help="Seconds each keypose is held.")] = 0.5,
+            transition: Annotated[float, typer.Option(help="Seconds of each blend.")] = 0.5,
+            ease: Annotated[str, typer.Option(help="linear or ease-in-out.")] = "linear",
+            obj_sequence: Annotated[Optional[Path], typer.Option(help="Also write one OBJ per frame here.")] = None) -> None:
+    """Interpolate a person's registered expressions (paper fig. 9) into an animated GLB."""
+    from facereg.animation import animate_person
+    from facereg.export import write_glb, write_obj_sequence
+
+    if ease not in ("linear", "ease-in-out"):
+        raise FaceRegError(f"unknown --ease {ease!r}; use linear or ease-in-out")
+    anim = animate_person(dataset, person, sequence=sequence.split(",") if sequence else None, fps=fps,
+                          hold_s=hold, transition_s=transition, ease=ease)
+    info = write_glb(out_path, **anim.glb_arguments())
+    if obj_sequence is not None:
+        write_obj_sequence(obj_sequence, anim.frames(), anim.faces, uv=anim.uv, face_uv=anim.face_uv,
+                           texture=anim.texture)
+    err.print(f"{out_path}: {len(info.target_names)} morph targets, {len(anim.times_s)} keyframes, "
+              f"{anim.times_s[-1]:.1f} s", highlight=False)
+
+
+@app.command("transfer")
+@user_errors
+def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb (one morph target per "
+                                                    "expression) or a folder (one OBJ per expression).")],
+             source: Annotated[Optional[list[Path]], typer.Option(help="Registered source expression (.obj); repeatable.")] = None,
+             source_neutral: Annotated[Optional[Path], typer.Option(help="Registered source neutral (.obj).")] = None,
+             target: Annotated[Optional[Path], typer.Option(help="Registered target neutral (.obj).")] = None,
+             dataset: Annotated[Optional[Path], typer.Option(help="Registered-dataset folder (with --source-person/--target-person).")] = None,
+             source_person: Annotated[Optional[str], typer.Option(help="Source person in --dataset.")] = None,
+             target_person: Annotated[Optional[str], typer.Option(help="Target person in --dataset.")] = None,
+             method: Annotated[str, typer.Option(help="plain, scaled or deformation.")] = "plain",
+             unit: UnitOption = None) -> None:
+    """Apply one person's expressions to another registered neutral face (paper fig. 8)."""
+    from facereg.animation import METHODS, transfer_expressions, transfer_person, write_expression_objs
+    from facereg.export import write_glb
+
+    if method not in METHODS:
+        raise FaceRegError(f"unknown --method {method!r}; use one of {', '.join(METHODS)}")
+    if dataset is not None:
+        if not (source_person and target_person):
+            raise FaceRegError("--dataset needs --source-person and --target-person")
+        anim = transfer_person(dataset, source_person, target_person, method=method)
+    else:
+        if source_neutral is None or target is None or not source:
+            raise FaceRegError("give --source-neutral, --source (repeatable) and --target, or --dataset")
+        anim = transfer_expressions(source_neutral, source, target, method=method, unit=unit)
+    if out_path.suffix.lower() == ".glb":
+        write_glb(out_path, **anim.glb_arguments())
+    else:
+        write_expression_objs(out_path, anim)
+    err.print(f"{out_path}: {', '.join(anim.target_names)} ({method})", highlight=False)
+
+
+@app.command("caricature")
+@user_errors
+def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb (morph from the mean "
+                                                          "to the caricature) or .obj/.ply (static caricature).")],
+                   dataset: Annotated[Path, typer.Option(help="Registered-dataset folder (its mean face).")],
+                   person: Annotated[str, typer.Option(help="Person to caricature.")],
+                   factor: Annotated[float, typer.Option(help="0 = mean face, 1 = the person, >1 exaggerates.")] = 1.5,
+                   scale: Annotated[bool, typer.Option(help="Similarity (size-free) mean instead of rigid.")] = False) -> None:
+    """Exaggerate a person's difference from the dataset's mean face (paper fig. 10)."""
+    from facereg.animation import caricature
+    from facereg.export import write_glb
+    from facereg.io import save_mesh
+    from facereg.mesh import FaceMesh
+
+    result = caricature(dataset, person, factor=factor, allow_scale=scale)
+    if out_path.suffix.lower() == ".glb":
+        write_glb(out_path, **result.animation.glb_arguments())
+    else:
+        a = result.animation
+        save_mesh(out_path, FaceMesh(result.vertices, a.faces, uv=a.uv, face_uv=a.face_uv, texture=a.texture))
+    err.print(f"{out_path}: caricature of {person} x{factor} against the mean of {len(result.people)} people",
+              highlight=False)
+
+
+@evaluate_app.command("transfer")
+@user_errors
+def evaluate_transfer_cmd(dataset: Annotated[Path, typer.Argument(help="Registered-dataset folder.")],
+                          pairs: Annotated[int, typer.Option(help="Number of person pairs A -> B.")] = 6,
+                          out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the Markdown table here.")] = None) -> None:
+    """Transfer every expression A -> B and compare with B's registered one (mean / p95 mm)."""
+    from facereg.animation import evaluate_transfer
+    from facereg.io.atomic import atomic_write_text
+
+    table = evaluate_transfer(dataset, max_pairs=pairs).markdown()
+    out.print(table, markup=False, highlight=False)
+    if out_path is not None:
+        atomic_write_text(out_path, table + "\n")

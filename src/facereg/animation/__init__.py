@@ -1,0 +1,40 @@
+"""Animation of registered faces (paper section IV): interpolation, expression transfer, caricature.
+
+Everything works on registered meshes in one shared topology: plain (n, 3) vertex arrays in mm per
+pose and one (m, 3) face array; row i of every array is the same facial point.
+
+* :mod:`~facereg.animation.align`: robust rigid alignment of each expression to its neutral on the
+  stable region (forehead, nose bridge, upper head), IRLS with Tukey or Huber weights.
+* :mod:`~facereg.animation.interpolate`: displacement matrices ``M^k = V_k - V_0``, keyframe
+  weights, frames, and :class:`MorphAnimation` (what a glTF with morph targets stores).
+* :mod:`~facereg.animation.transfer`: plain, scaled and deformation transfer (Sumner & Popovic 2004).
+* :mod:`~facereg.animation.caricature`: mean face and exaggeration of a person's difference from it.
+* :mod:`~facereg.animation.evaluate`: transfer error against real registered expressions.
+
+The high-level functions (:func:`animate_person`, :func:`transfer_expressions`,
+:func:`transfer_person`, :func:`caricature`) return arrays; writing a GLB is the export layer's job
+(``facereg.export.gltf.write_glb(path, **animation.glb_arguments())``), as the import-layer contract
+puts ``facereg.export`` above ``facereg.animation``.
+"""
+
+from facereg.animation.align import (AlignedExpressions, RigidFit, align_expressions, robust_rigid_fit,
+                                     stable_mask_from_base, stable_vertex_mask)
+from facereg.animation.caricature import (Caricature, MeanFace, caricature, caricature_animation, exaggerate,
+                                          mean_face, mean_onto)
+from facereg.animation.evaluate import TransferEvaluation, TransferRecord, evaluate_transfer
+from facereg.animation.interpolate import (Keyframes, MorphAnimation, animate_person, default_sequence,
+                                           displacement_matrices, frames_from_weights, sequence_targets,
+                                           sequence_weights)
+from facereg.animation.transfer import (METHODS, DeformationTransfer, deformation_gradients, face_size_ratio,
+                                        neutral_similarity, transfer_displacements, transfer_expressions,
+                                        transfer_person, write_expression_objs)
+
+__all__ = [
+    "AlignedExpressions", "Caricature", "DeformationTransfer", "Keyframes", "METHODS", "MeanFace", "MorphAnimation",
+    "RigidFit", "TransferEvaluation", "TransferRecord", "align_expressions", "animate_person", "caricature",
+    "caricature_animation", "default_sequence", "deformation_gradients", "displacement_matrices",
+    "evaluate_transfer", "exaggerate", "face_size_ratio", "frames_from_weights", "mean_face", "mean_onto",
+    "neutral_similarity", "robust_rigid_fit", "sequence_targets", "sequence_weights", "stable_mask_from_base",
+    "stable_vertex_mask", "transfer_displacements", "transfer_expressions", "transfer_person",
+    "write_expression_objs",
+]

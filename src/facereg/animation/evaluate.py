@@ -1,0 +1,136 @@
+"""Evaluation of expression transfer against real registered expressions (issue 6).
+
+For pairs of people A -> B of a registered dataset, every expression A has is transferred onto B's
+neutral and compared with B's own registered expression of the same name (aligned to B's neutral
+the same way): per-vertex error in mm, its mean and 95th percentile, for plain, scaled and
+deformation transfer, and for the baseline of no motion (B's neutral itself). With the synthetic
+database, B's registered expression is the truth the scans were made from.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from typing import NamedTuple
+
+import numpy as np
+
+from facereg.animation._data import NEUTRAL, open_registered_set
+from facereg.animation.align import align_expressions
+from facereg.animation.transfer import METHODS, DeformationTransfer, transfer_displacements
+from facereg.errors import DatasetError
+
+BASELINE = "no motion"
+
+
+class TransferRecord(NamedTuple):
+    source: str
+    target: str
+    expression: str
+    method: str            # "no motion", "plain", "scaled" or "deformation"
+    mean_mm: float         # mean vertex error
+    p95_mm: float          # 95th-percentile vertex error
+
+
+class TransferEvaluation(NamedTuple):
+    """All records, and Markdown summaries."""
+
+    records: list[TransferRecord]
+    pairs: list[tuple[str, str]]
+
+    def summary(self) -> dict[str, tuple[float, float]]:
+        """Method -> (mean of mean errors, mean of p95 errors) over pairs and expressions, mm."""
+        out = {}
+        for method in (BASELINE, *METHODS):
+            rows = [r for r in self.records if r.method == method]
+            if rows:
+                out[method] = (float(np.mean([r.mean_mm for r in rows])), float(np.mean([r.p95_mm for r in rows])))
+        return out
+
+    def markdown(self) -> str:
+        """Two Markdown tables: by method, and by expression x method (mean / p95 mm)."""
+        lines = [f"Expression transfer, {len(self.pairs)} pairs (A -> B), error against B's registered "
+                 "expression, mm", "", "| method | mean error | 95th percentile |", "|---|---:|---:|"]
+        for method, (mean, p95) in self.summary().items():
+            lines.append(f"| {method} | {mean:.3f} | {p95:.3f} |")
+        expressions = list(dict.fromkeys(r.expression for r in self.records))
+        methods = [m for m in (BASELINE, *METHODS) if any(r.method == m for r in self.records)]
+        lines += ["", "| expression | " + " | ".join(f"{m} mean / p95" for m in methods) + " |",
+                  "|---|" + "---:|" * len(methods)]
+        for expression in expressions:
+            cells = []
+            for method in methods:
+                rows = [r for r in self.records if r.expression == expression and r.method == method]
+                cells.append(f"{np.mean([r.mean_mm for r in rows]):.3f} / {np.mean([r.p95_mm for r in rows]):.3f}")
+            lines.append(f"| {expression} | " + " | ".join(cells) + " |")
+        return "\n".join(lines) + "\n"
+
+
+def _pairs(subjects: list[str], max_pairs: int) -> list[tuple[str, str]]:
+    ring = [(subjects[i], subjects[(i + 1) % len(subjects)]) for i in range(len(subjects))]
+    rest = [p for p in itertools.permutations(subjects, 2) if p not in ring]
+    return (ring + rest)[:max(1, max_pairs)]
+
+
+def evaluate_transfer(registered_dir: str | os.PathLike, *, pairs: list[tuple[str, str]] | None = None,
+                      max_pairs: int = 6, methods: tuple[str, ...] = METHODS) -> TransferEvaluation:
+    """Transfer every expression from person A to person B and compare with B's real one.
+
+    Parameters
+    ----------
+    registered_dir : path
+        Registered-dataset folder with at least two people having a neutral and common expressions.
+    pairs : list of (source, target), optional
+        Default: the ring s0 -> s1 -> ... -> s0, then the other ordered pairs, up to `max_pairs`.
+    methods : tuple of str
+        Transfer methods to evaluate (subset of "plain", "scaled", "deformation").
+
+    Returns
+    -------
+    TransferEvaluation
+        Records per (pair, expression, method); ``.markdown()`` for the report table.
+    """
+    dataset = open_registered_set(registered_dir)
+    people = [s for s in dataset.subjects if NEUTRAL in dataset.expressions(s)]
+    if len(people) < 2:
+        raise DatasetError(f"transfer evaluation needs 2 people with a registered neutral, found {len(people)}",
+                           path=dataset.root)
+    pairs = _pairs(people, max_pairs) if pairs is None else [tuple(p) for p in pairs]
+    faces = dataset.faces
+    cache: dict[str, tuple] = {}
+
+    def person(name: str):   # neutral, {expression: aligned vertices}, stable mask; once per person
+        if name not in cache:
+            neutral = dataset.vertices(name, NEUTRAL)
+            names = [e for e in dataset.expressions(name) if e != NEUTRAL]
+            aligned = align_expressions(neutral, np.stack([dataset.vertices(name, e) for e in names])) \
+                if names else None
+            cache[name] = (neutral, dict(zip(names, aligned.vertices)) if names else {},
+                           aligned.mask if names else None)
+        return cache[name]
+
+    solvers: dict[str, DeformationTransfer] = {}
+    records: list[TransferRecord] = []
+    for source, target in pairs:
+        source_neutral, source_expressions, mask = person(source)
+        target_neutral, target_expressions, _ = person(target)
+        common = [e for e in source_expressions if e in target_expressions]
+        if not common:
+            continue
+        displacements = np.stack([source_expressions[e] for e in common]) - source_neutral[None]
+        truth = np.stack([target_expressions[e] for e in common])
+        results = {BASELINE: np.zeros_like(displacements)}
+        for method in methods:
+            solver = None
+            if method == "deformation":
+                solver = solvers.get(target) or solvers.setdefault(target, DeformationTransfer(target_neutral, faces))
+            results[method] = transfer_displacements(source_neutral, displacements, target_neutral, method=method,
+                                                     faces=faces, mask=mask, solver=solver)
+        for method, moved in results.items():
+            error = np.linalg.norm(target_neutral[None] + moved - truth, axis=2)    # (k, n)
+            for expression, row in zip(common, error):
+                records.append(TransferRecord(source, target, expression, method, float(row.mean()),
+                                              float(np.percentile(row, 95))))
+    if not records:
+        raise DatasetError("no pair of people shares a registered expression besides neutral", path=dataset.root)
+    return TransferEvaluation(records, list(pairs))
