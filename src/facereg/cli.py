@@ -108,6 +108,32 @@ def data_sample(force: Annotated[bool, typer.Option(help="Fetch again even if ca
     out.print(str(folder), highlight=False)
 
 
+
+@data_app.command("synth")
+@user_errors
+def data_synth(
+        out_dir: Annotated[Path, typer.Option("--out", help="New or empty folder (or an earlier synthetic dataset).")],
+        subjects: Annotated[int, typer.Option(help="Number of people (s00, s01, ...).")] = 30,
+        seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same bytes.")] = 0,
+        width: Annotated[int, typer.Option(help="Range image width in pixels.")] = 300,
+        height: Annotated[int, typer.Option(help="Range image height in pixels (300x360: ~55k vertices).")] = 360,
+        noise: Annotated[float, typer.Option(help="Depth noise along each ray, standard deviation in mm.")] = 0.1,
+        holes: Annotated[float, typer.Option(help="Mean number of random holes per scan.")] = 2.0,
+        expressions: Annotated[Optional[str], typer.Option(
+            help="Comma-separated subset of neutral,joy,sadness,surprise,anger,disgust,fear.")] = None,
+        texture_scale: Annotated[int, typer.Option(help="Photo resolution as a multiple of the range image.")] = 2,
+        workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True) -> None:
+    """Synthesize raw textured scans of ICT-FaceKit people with exact ground truth (virtual scanner)."""
+    from facereg.datasets.synth import EXPRESSIONS, synthesize_dataset
+
+    chosen = tuple(e.strip() for e in expressions.split(",") if e.strip()) if expressions else EXPRESSIONS
+    manifest = synthesize_dataset(out_dir, subjects=subjects, seed=seed, width=width, height=height,
+                                  noise_mm=noise, holes=holes, expressions=chosen, texture_scale=texture_scale,
+                                  workers=workers, progress=progress)
+    out.print(str(manifest), highlight=False)
+
+
 # --- commands of later pipeline stages are added below ---------------------------------------------
 
 ict_app = typer.Typer(no_args_is_help=True, help="The ICT-FaceKit face model (facereg.models.ict).")
@@ -318,3 +344,72 @@ def evaluate_transfer_cmd(dataset: Annotated[Path, typer.Argument(help="Register
     out.print(table, markup=False, highlight=False)
     if out_path is not None:
         atomic_write_text(out_path, table + "\n")
+
+
+@app.command("register")
+@user_errors
+def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Raw scan (.obj, .ply, ...).")],
+                 landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Landmarks (.json, .pp, .ljson).")],
+                 out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .obj in the shared topology "
+                                                        "(+ .mtl/.png and a .reg.npz sidecar of vertex flags).")],
+                 levels: Annotated[int, typer.Option(help="Subdivision levels (each splits every triangle in 4).")] = 4,
+                 base: Annotated[Optional[str], typer.Option(help="Base model: ibug68, facereg48 or a base JSON "
+                                                             "(default: by the landmarks' scheme).")] = None,
+                 unit: UnitOption = None) -> None:
+    """Register a scan into the shared topology: base triangulation, subdivision, projection (paper III.B)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import check_landmarks_fit, read_landmarks
+    from facereg.registration import register as register_scan
+    from facereg.registration.dataset import save_registration
+
+    mesh = load_mesh(input_mesh, unit=unit)
+    landmarks = read_landmarks(landmarks_path, unit=mesh.source_unit)
+    check_landmarks_fit(landmarks, mesh, path=landmarks_path)
+    registration = register_scan(mesh, landmarks, base=base, levels=levels)
+    save_registration(out_path, registration, mesh)
+    counts = registration.status_counts()
+    err.print(f"{out_path}: {registration.vertex_count} vertices, coverage {registration.coverage:.1%}, "
+              f"{registration.fold_count} fold-overs, flags {counts}", highlight=False)
+
+
+@app.command("register-dataset")
+@user_errors
+def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder (facereg data synth layout).")],
+                         out_dir: Annotated[Path, typer.Option("--out", help="Registered dataset folder to write.")],
+                         landmarks: Annotated[str, typer.Option(help="truth (the landmark files) or auto "
+                                                                "(structural matching from the first neutral).")] = "truth",
+                         levels: Annotated[int, typer.Option(help="Subdivision levels.")] = 4,
+                         base: Annotated[str, typer.Option(help="ibug68, facereg48 or a base JSON.")] = "ibug68",
+                         workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+                         write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True) -> None:
+    """Landmark and register every scan of a dataset into one shared topology, in parallel."""
+    from rich.progress import Progress
+
+    from facereg.registration.dataset import register_dataset
+
+    if landmarks not in ("truth", "auto"):
+        raise FaceRegError(f"unknown --landmarks {landmarks!r}; use truth or auto")
+    with Progress(console=err, transient=True) as bar:
+        task = bar.add_task("Registering", total=None)
+        registered = register_dataset(dataset, out_dir, landmarks=landmarks, base=base, levels=levels,
+                                      workers=workers, write_obj=write_obj,
+                                      progress=lambda done, total: bar.update(task, completed=done, total=total))
+    err.print(f"{out_dir}: {len(registered.subjects)} people x {len(registered.expressions)} expressions",
+              highlight=False)
+
+
+@evaluate_app.command("registration")
+@user_errors
+def evaluate_registration_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder with ground truth.")],
+                              registered: Annotated[Path, typer.Option(help="Its registered dataset folder.")],
+                              out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the report (JSON) here.")] = None) -> None:
+    """Correspondence error against the ground truth, surface distance, coverage, fold-overs."""
+    import json
+
+    from facereg.io.atomic import atomic_write_text
+    from facereg.registration.evaluate import evaluate_registration
+
+    report = json.dumps(evaluate_registration(dataset, registered), indent=1)
+    out.print(report, highlight=False, markup=False)
+    if out_path is not None:
+        atomic_write_text(out_path, report + "\n")

@@ -58,3 +58,26 @@ def scheme_for_count(count: int) -> Scheme | None:
     """The scheme with `count` landmarks, if exactly one has it."""
     matches = [s for s in SCHEMES.values() if len(s.names) == count]
     return matches[0] if len(matches) == 1 else None
+
+
+def schematic_ibug68_mm():
+    """(68, 2) frontal positions (mm, x toward the subject's left, y up) of a schematic face.
+
+    Built from simple shapes (an elliptic jaw arc, arched brows, almond eyes, lip ellipses) with
+    average adult proportions; not measured on any dataset. For plots, tests and default layouts.
+    """
+    import numpy as np
+
+    t = np.linspace(0.0, np.pi, 17)
+    jaw = np.column_stack([-72.0 * np.cos(t), 10.0 - 85.0 * np.sin(t)])
+    brow_right = np.array([[-55, 38], [-46, 44], [-35, 46], [-23, 45], [-12, 41]], dtype=float)
+    brow_left = brow_right[::-1] * [-1, 1]
+    nose = np.array([[0, 28], [0, 18], [0, 8], [0, -2], [-16, -12], [-8, -15], [0, -17], [8, -15],
+                     [16, -12]], dtype=float)
+    eye_right = np.array([[-45, 22], [-38, 27], [-27, 27], [-18, 22], [-27, 18], [-38, 18]], dtype=float)
+    eye_left = eye_right[[3, 2, 1, 0, 5, 4]] * [-1, 1]
+    lips_outer = np.array([[-25, -40], [-16, -33], [-6, -30], [0, -31], [6, -30], [16, -33], [25, -40],
+                           [16, -47], [6, -50], [0, -51], [-6, -50], [-16, -47]], dtype=float)
+    lips_inner = np.array([[-21, -40], [-8, -37], [0, -37], [8, -37], [21, -40], [8, -43], [0, -43],
+                           [-8, -43]], dtype=float)
+    return np.vstack([jaw, brow_right, brow_left, nose, eye_right, eye_left, lips_outer, lips_inner])

@@ -1,0 +1,1 @@
+"""Datasets: the menpo3d sample, the synthetic scan database, evaluation protocols."""

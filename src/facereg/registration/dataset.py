@@ -1,0 +1,291 @@
+"""Registered datasets: every scan of a scan database resampled in one shared topology.
+
+Input: a scan folder laid out as the synthetic database (``facereg.datasets.synth``) writes it,
+``DIR/<subject>/<expression>.obj`` with ``<expression>.landmarks.json`` beside it. The folder is
+read directly (this layer sits below ``facereg.datasets``).
+
+Output folder::
+
+    OUT/manifest.json                 base, levels, landmark source, per-scan statistics
+    OUT/topology.npz                  faces and the Topology arrays (shared by every scan)
+    OUT/<subject>/<expr>.npy          (n, 3) float64 registered vertices, mm, scan frame
+    OUT/<subject>/<expr>.reg.npz      sidecar: status flags, scan_face, scan_barycentric, uv, folds
+    OUT/<subject>/<expr>.obj          (+ .mtl/.png) textured mesh in the shared topology, for users
+
+Read it back with :func:`open_registered`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facereg.errors import DatasetError
+from facereg.io.atomic import atomic_write_bytes, atomic_write_text
+from facereg.registration.base import BaseModel, load_base
+from facereg.registration.subdivide import Registration, Topology, register, subdivide
+
+FORMAT_NAME = "facereg.registered"
+FORMAT_VERSION = 1
+#: Expression order of the paper's database (neutral + Ekman's six).
+EXPRESSIONS = ("neutral", "joy", "sadness", "surprise", "anger", "disgust", "fear")
+SIDECAR_SUFFIX = ".reg.npz"
+
+
+def _npz_bytes(**arrays) -> bytes:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def sidecar_path(obj_path: Path | str) -> Path:
+    """``face.obj`` -> ``face.reg.npz``."""
+    path = Path(obj_path)
+    return path.with_name(path.stem + SIDECAR_SUFFIX)
+
+
+def save_registration(path: Path | str, registration: Registration, scan=None, *, uv_mode: str = "baked",
+                      texture_size: int = 1024) -> list[Path]:
+    """Write a registration as OBJ (shared vertex order, textured from `scan`) + sidecar.
+
+    `uv_mode` and `texture_size` as in :meth:`Registration.to_mesh`; the sidecar keeps the UVs
+    into the scan's own texture either way.
+
+    The sidecar ``<stem>.reg.npz`` holds ``status`` (uint8 flags), ``scan_face``,
+    ``scan_barycentric``, ``uv``, ``fold_mask``, ``base_name`` and ``levels``. Returns the files.
+    """
+    from facereg.io import save_mesh
+
+    path = Path(path)
+    written = list(save_mesh(path, registration.to_mesh(scan, uv_mode=uv_mode, texture_size=texture_size)))
+    side = sidecar_path(path) if path.suffix.lower() == ".obj" else path.with_suffix(SIDECAR_SUFFIX)
+    atomic_write_bytes(side, _sidecar_bytes(registration))
+    return written + [side]
+
+
+def _sidecar_bytes(registration: Registration) -> bytes:
+    uv = registration.uv if registration.uv is not None else np.zeros((0, 2))
+    return _npz_bytes(status=registration.status, scan_face=registration.scan_face,
+                      scan_barycentric=registration.scan_barycentric, uv=uv,
+                      fold_mask=registration.fold_mask, base_name=np.str_(registration.topology.base_name),
+                      levels=np.int64(registration.topology.levels))
+
+
+# ----- reading scan folders ---------------------------------------------------------------------
+def _expression_key(name: str):
+    return (EXPRESSIONS.index(name), name) if name in EXPRESSIONS else (len(EXPRESSIONS), name)
+
+
+def list_scans(dataset_dir: Path | str) -> list[tuple[str, str]]:
+    """(subject, expression) pairs of a scan folder (``<subject>/<expr>.obj``), in a stable order."""
+    root = Path(dataset_dir)
+    if not root.is_dir():
+        raise DatasetError("dataset folder not found; give a folder made by `facereg synth`", path=root)
+    scans = []
+    for subject in sorted(p for p in root.iterdir() if p.is_dir()):
+        expressions = sorted((p.stem for p in subject.glob("*.obj")), key=_expression_key)
+        scans += [(subject.name, e) for e in expressions]
+    if not scans:
+        raise DatasetError("no scans found (expected <subject>/<expression>.obj)", path=root)
+    return scans
+
+
+def _landmark_path(dataset_dir: Path, subject: str, expression: str) -> Path:
+    return dataset_dir / subject / f"{expression}.landmarks.json"
+
+
+# ----- registering a dataset --------------------------------------------------------------------
+def _register_one(task: dict) -> dict:
+    """Worker: register one scan and write its files (top-level so it pickles)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+
+    started = time.perf_counter()
+    dataset_dir, out_dir = Path(task["dataset_dir"]), Path(task["out_dir"])
+    subject, expression = task["subject"], task["expression"]
+    mesh = load_mesh(dataset_dir / subject / f"{expression}.obj", unit="mm")
+    if task["landmarks"] == "truth" or task.get("is_model"):
+        landmarks = read_landmarks(_landmark_path(dataset_dir, subject, expression), unit="mm")
+    else:
+        from facereg.landmarks.match import match_landmarks
+
+        model_mesh = load_mesh(Path(task["model_scan"]), unit="mm")
+        model_landmarks = read_landmarks(Path(task["model_landmarks"]), unit="mm")
+        landmarks = match_landmarks(model_mesh, model_landmarks, mesh).landmarks
+    landmark_time = time.perf_counter() - started
+    registration = register(mesh, landmarks, base=task["base"], levels=task["levels"])
+    folder = out_dir / subject
+    folder.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    np.save(buffer, np.asarray(registration.vertices, dtype=np.float64))
+    atomic_write_bytes(folder / f"{expression}.npy", buffer.getvalue())
+    if task["write_obj"]:
+        save_registration(folder / f"{expression}.obj", registration, mesh)
+    else:
+        atomic_write_bytes(folder / f"{expression}{SIDECAR_SUFFIX}", _sidecar_bytes(registration))
+    counts = registration.status_counts()
+    return {"subject": subject, "expression": expression, "fold_count": registration.fold_count,
+            "coverage": registration.coverage, "status_counts": counts,
+            "landmark_time_s": round(landmark_time, 3),
+            "time_s": round(time.perf_counter() - started, 3)}
+
+
+def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks: str = "truth",
+                     base: "str | Path | BaseModel" = "ibug68", levels: int = 4, workers: int | None = None,
+                     write_obj: bool = True, progress: Callable[[int, int], None] | None = None,
+                     model: tuple[str, str] | None = None) -> "RegisteredDataset":
+    """Landmark (ground truth or automatic) and register every scan of a scan folder.
+
+    Parameters
+    ----------
+    dataset_dir : path
+        Scan folder (``<subject>/<expr>.obj`` + ``<expr>.landmarks.json``).
+    out_dir : path
+        Registered dataset folder to write (see module docstring).
+    landmarks : {'truth', 'auto'}
+        'truth' reads each scan's landmark file; 'auto' matches landmarks structurally
+        (:func:`facereg.landmarks.match.match_landmarks`) from one model scan (default: the first
+        subject's neutral, with its landmark file, as in the paper's model/input scheme).
+    base : str or path
+        Base model ('ibug68', 'facereg48' or a JSON file).
+    levels : int
+        Subdivision levels.
+    workers : int, optional
+        Worker processes (default: ``os.cpu_count()``; 1 runs in this process).
+    write_obj : bool
+        Also write a textured OBJ per scan.
+    progress : callable(done, total), optional
+        Called after each scan.
+    model : (subject, expression), optional
+        Model scan for ``landmarks='auto'``.
+    """
+    if landmarks not in ("truth", "auto"):
+        raise ValueError(f"landmarks must be 'truth' or 'auto', got {landmarks!r}")
+    dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
+    scans = list_scans(dataset_dir)
+    base_model = load_base(base)
+    topology = subdivide(base_model, levels)
+    model = model or next(((s, e) for s, e in scans if e == "neutral"), scans[0])
+    for subject, expression in scans if landmarks == "truth" else [model]:
+        if not _landmark_path(dataset_dir, subject, expression).is_file():
+            raise DatasetError(f"missing landmarks {subject}/{expression}.landmarks.json; use "
+                               "--landmarks auto or regenerate the dataset", path=dataset_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out_dir / "topology.npz", _npz_bytes(**topology.arrays()))
+    tasks = [{"dataset_dir": str(dataset_dir), "out_dir": str(out_dir), "subject": s, "expression": e,
+              "landmarks": landmarks, "base": base_model,
+              "levels": levels, "write_obj": write_obj, "is_model": (s, e) == tuple(model),
+              "model_scan": str(dataset_dir / model[0] / f"{model[1]}.obj"),
+              "model_landmarks": str(_landmark_path(dataset_dir, *model))} for s, e in scans]
+    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    records = []
+    if workers == 1:
+        for task in tasks:
+            records.append(_register_one(task))
+            if progress:
+                progress(len(records), len(tasks))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for record in pool.map(_register_one, tasks):
+                records.append(record)
+                if progress:
+                    progress(len(records), len(tasks))
+    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "base": base_model.name,
+                "levels": int(levels), "vertex_count": topology.vertex_count,
+                "face_count": int(len(topology.faces)), "landmarks": landmarks,
+                "landmark_model": list(model) if landmarks == "auto" else None,
+                "source": str(dataset_dir.resolve()),
+                "subjects": sorted({s for s, _ in scans}),
+                "expressions": sorted({e for _, e in scans}, key=_expression_key),
+                "scans": records}
+    atomic_write_text(out_dir / "manifest.json", json.dumps(manifest, indent=1) + "\n")
+    return open_registered(out_dir)
+
+
+# ----- reading a registered dataset -------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class RegisteredDataset:
+    """A registered dataset folder (see module docstring); arrays are loaded on demand."""
+
+    root: Path
+    manifest: dict
+
+    @property
+    def subjects(self) -> tuple[str, ...]:
+        return tuple(self.manifest["subjects"])
+
+    @property
+    def expressions(self) -> tuple[str, ...]:
+        return tuple(self.manifest["expressions"])
+
+    @property
+    def scans(self) -> tuple[tuple[str, str], ...]:
+        return tuple((r["subject"], r["expression"]) for r in self.manifest["scans"])
+
+    @cached_property
+    def topology(self) -> Topology:
+        with np.load(self.root / "topology.npz") as arrays:
+            return Topology.from_arrays(arrays)
+
+    @property
+    def faces(self) -> NDArray[np.int64]:
+        return self.topology.faces
+
+    def has(self, subject: str, expression: str) -> bool:
+        return (self.root / subject / f"{expression}.npy").is_file()
+
+    def vertices(self, subject: str, expression: str) -> NDArray[np.float64]:
+        """(n, 3) registered vertices (mm) of one scan."""
+        path = self.root / subject / f"{expression}.npy"
+        if not path.is_file():
+            raise DatasetError(f"no registration for {subject}/{expression}", path=self.root)
+        return np.load(path)
+
+    def sidecar(self, subject: str, expression: str) -> dict:
+        """Status flags, scan_face, scan_barycentric, uv, fold_mask of one scan."""
+        path = self.root / subject / f"{expression}{SIDECAR_SUFFIX}"
+        if not path.is_file():
+            raise DatasetError(f"no sidecar for {subject}/{expression}", path=self.root)
+        with np.load(path) as arrays:
+            return {key: arrays[key] for key in arrays.files}
+
+    def status(self, subject: str, expression: str) -> NDArray[np.uint8]:
+        return self.sidecar(subject, expression)["status"]
+
+    def mesh(self, subject: str, expression: str):
+        """FaceMesh (no texture) of one registration."""
+        from facereg.mesh import FaceMesh
+
+        return FaceMesh(self.vertices(subject, expression), self.faces,
+                        name=f"{subject}/{expression} (registered)")
+
+
+def open_registered(root: Path | str) -> RegisteredDataset:
+    """Open a registered dataset folder written by :func:`register_dataset`."""
+    root = Path(root)
+    try:
+        manifest = json.loads((root / "manifest.json").read_text())
+    except FileNotFoundError:
+        raise DatasetError("not a registered dataset (no manifest.json); run "
+                           "`facereg register-dataset` first", path=root) from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"cannot read manifest.json: {exc}", path=root) from None
+    if manifest.get("format") != FORMAT_NAME:
+        raise DatasetError(f"manifest.json is not a {FORMAT_NAME!r} manifest", path=root)
+    if not (root / "topology.npz").is_file():
+        raise DatasetError("topology.npz is missing", path=root)
+    return RegisteredDataset(root, manifest)
+
+
+__all__ = ["register_dataset", "open_registered", "RegisteredDataset", "save_registration",
+           "sidecar_path", "list_scans", "EXPRESSIONS"]

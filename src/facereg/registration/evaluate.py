@@ -1,0 +1,162 @@
+"""Evaluation of registrations against the synthetic database's ground truth.
+
+Every synthetic scan vertex j knows the point of the ICT-FaceKit model it was sampled from
+(``gt.npz``: ICT triangle ``vertex_face[j]``, barycentric ``vertex_barycentric[j]``). A registered
+vertex lies on scan triangle t at barycentric b; its facial point in a common reference is
+
+    P = sum_j b_j * R_j,    R_j = sum_k c_jk * reference[ict_faces[vertex_face[j], k]],
+
+with the reference the ICT *generic neutral* mesh: the same facial point has the same reference
+coordinates in every person and expression. Correspondence error of vertex i between two
+registrations A and B is ``|P_A(i) - P_B(i)|`` in mm, over vertices on the scan in both; pairs are
+the same person across expressions (neutral vs each expression) and different people with the same
+expression (first subject vs each other one).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facereg.errors import DatasetError
+from facereg.registration.base import load_base
+from facereg.registration.dataset import open_registered
+from facereg.registration.subdivide import FALLBACK, PROJECTED
+
+
+def reference_points(scan_faces: NDArray, scan_face: NDArray, scan_barycentric: NDArray,
+                     vertex_face: NDArray, vertex_barycentric: NDArray, reference_vertices: NDArray,
+                     reference_faces: NDArray) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Reference-mesh coordinates of points on a scan.
+
+    Parameters
+    ----------
+    scan_faces : (m, 3) int
+        The scan's triangles.
+    scan_face, scan_barycentric : (k,) int, (k, 3) float
+        The points, as scan triangle + barycentric coordinates.
+    vertex_face, vertex_barycentric : (n,) int, (n, 3) float
+        Ground truth per scan vertex: reference triangle and barycentric (-1: no ground truth).
+    reference_vertices, reference_faces : (r, 3) float, (f, 3) int
+        The common reference mesh (ICT generic neutral), mm.
+
+    Returns
+    -------
+    points : (k, 3) float
+        Reference coordinates (mm); NaN where invalid.
+    valid : (k,) bool
+        All three scan corners have ground truth.
+    """
+    vertex_face = np.asarray(vertex_face, dtype=np.int64)
+    has_truth = vertex_face >= 0
+    per_vertex = np.einsum("nj,njd->nd", vertex_barycentric,
+                           reference_vertices[reference_faces[np.maximum(vertex_face, 0)]])
+    corners = scan_faces[scan_face]                       # (k, 3) scan vertex indices
+    valid = has_truth[corners].all(axis=1) & (scan_face >= 0)
+    points = np.einsum("kj,kjd->kd", scan_barycentric, per_vertex[corners])
+    points[~valid] = np.nan
+    return points, valid
+
+
+def _load_reference(reference):
+    if reference is not None:
+        return np.asarray(reference[0], dtype=np.float64), np.asarray(reference[1], dtype=np.int64)
+    from facereg.models.ict import load_ict
+
+    model = load_ict()
+    return model.neutral, model.faces
+
+
+def _summary(errors: list[NDArray]) -> dict:
+    if not errors:
+        return {"pairs": 0}
+    flat = np.concatenate(errors)
+    return {"pairs": len(errors), "mean_mm": float(flat.mean()), "median_mm": float(np.median(flat)),
+            "p95_mm": float(np.percentile(flat, 95)), "max_mm": float(flat.max()),
+            "pair_means_mm": [float(e.mean()) for e in errors]}
+
+
+def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *,
+                          reference: tuple[NDArray, NDArray] | None = None) -> dict:
+    """Correspondence error, surface distance, coverage and fold-overs of a registered dataset.
+
+    Parameters
+    ----------
+    dataset_dir : path
+        The scan folder with ground truth (``<subject>/<expr>.obj`` + ``<expr>.gt.npz``).
+    registered_dir : path
+        Its registered dataset (:func:`~facereg.registration.dataset.register_dataset`).
+    reference : (vertices, faces), optional
+        Reference mesh the ground truth indexes; default the ICT generic neutral mesh.
+
+    Returns
+    -------
+    dict with ``same_person`` and ``across_people`` correspondence summaries (mm; mean, median,
+    p95, max over all vertex pairs), ``by_region`` (mean per base region over all pairs),
+    ``surface_distance_mm`` (mean/max over on-scan vertices), ``coverage`` (fraction on the scan),
+    ``fold_overs`` (per scan and total), ``scans``.
+    """
+    from facereg.io import load_mesh
+
+    dataset_dir = Path(dataset_dir)
+    registered = open_registered(registered_dir)
+    reference_vertices, reference_faces = _load_reference(reference)
+    topology = registered.topology
+    try:
+        base = load_base(registered.manifest["base"])
+        regions = np.array(base.regions)[topology.vertex_parent_face]
+    except Exception:   # a custom base not shipped: no region breakdown
+        regions = np.array(["face"] * topology.vertex_count)
+    points, distances, coverage, folds = {}, [], [], {}
+    for subject, expression in registered.scans:
+        gt_path = dataset_dir / subject / f"{expression}.gt.npz"
+        if not gt_path.is_file():
+            raise DatasetError(f"no ground truth {subject}/{expression}.gt.npz", path=dataset_dir)
+        with np.load(gt_path) as gt:
+            vertex_face, vertex_bary = gt["vertex_face"], gt["vertex_barycentric"]
+        scan = load_mesh(dataset_dir / subject / f"{expression}.obj", unit="mm", load_texture=False)
+        side = registered.sidecar(subject, expression)
+        on_scan = (side["status"] & (PROJECTED | FALLBACK)) > 0
+        p, valid = reference_points(scan.faces, side["scan_face"], side["scan_barycentric"], vertex_face,
+                                    vertex_bary, reference_vertices, reference_faces)
+        points[subject, expression] = (p, valid & on_scan)
+        vertices = registered.vertices(subject, expression)
+        distances.append(scan.closest_points(vertices[on_scan]).distance_mm)
+        coverage.append(float(on_scan.mean()))
+        folds[f"{subject}/{expression}"] = int(side["fold_mask"].sum())
+
+    same, across, region_errors = [], [], {r: [] for r in np.unique(regions)}
+
+    def add(errors_list, a, b):
+        both = a[1] & b[1]
+        if not both.any():
+            return
+        error = np.linalg.norm(a[0][both] - b[0][both], axis=1)
+        errors_list.append(error)
+        for region in region_errors:
+            mask = regions[both] == region
+            if mask.any():
+                region_errors[region].append(error[mask])
+
+    subjects = sorted({s for s, _ in points})
+    for subject in subjects:
+        if (subject, "neutral") in points:
+            for (s, e) in points:
+                if s == subject and e != "neutral":
+                    add(same, points[subject, "neutral"], points[s, e])
+    expressions = sorted({e for _, e in points})
+    for expression in expressions:
+        have = [s for s in subjects if (s, expression) in points]
+        for other in have[1:]:
+            add(across, points[have[0], expression], points[other, expression])
+    all_distance = np.concatenate(distances) if distances else np.array([0.0])
+    return {"scans": len(points), "vertex_count": topology.vertex_count,
+            "base": registered.manifest["base"], "levels": registered.manifest["levels"],
+            "landmarks": registered.manifest.get("landmarks"),
+            "same_person": _summary(same), "across_people": _summary(across),
+            "by_region": {r: float(np.concatenate(e).mean()) for r, e in region_errors.items() if e},
+            "surface_distance_mm": {"mean": float(all_distance.mean()), "max": float(all_distance.max())},
+            "coverage": {"mean": float(np.mean(coverage)), "min": float(np.min(coverage))},
+            "fold_overs": {"total": int(sum(folds.values())), "per_scan": folds}}

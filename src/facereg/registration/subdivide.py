@@ -1,0 +1,491 @@
+"""Dense registration by subdivision and normal projection (paper Sec. III-B).
+
+Following Guskov et al. (normal meshes, SIGGRAPH 2000) and Golovinskiy et al. (2006): the base
+triangulation over the landmarks is placed on the scan, then refined level by level. Each level
+splits every triangle into four (one new vertex per edge, shared by both triangles of the edge);
+each new vertex starts at the edge midpoint of the current (piecewise-linear, coarse) surface and
+is moved along the interpolated vertex normal onto the raw scan: rays both ways, nearest hit
+within half the edge length, on a triangle facing the same way. Where the scan has a hole or a
+border no valid hit exists: the closest scan point is used if it is within the same bound and not
+on a border edge (flag FALLBACK), else the vertex stays on the smooth coarse surface (flag OUTSIDE),
+so holes are flagged instead of filled with points from the hole's rim.
+
+An optional light tangential relaxation between levels (umbrella Laplacian with its normal part
+removed, then back onto the scan by closest point, moves that flip a triangle undone; base points
+and the mesh border fixed) evens out the spacing. It is off by default: measured on james and the
+menpo3d template at level 4 the plain midpoint-and-project scheme has fewer fold-overs (3 and 72 vs
+65 and 101 with 2 passes) and fewer sliver triangles (12 and 0 vs 120 and 159 below 5 % of the mean
+area), because the subdivision parameter is already uniform inside each base triangle and the
+closest-point reprojection slides vertices across creases. Fold-overs (fine triangles whose normal points against their base triangle's)
+are counted and reported.
+
+The topology (:func:`subdivide`) depends only on the base model and the number of levels, so every
+scan registered with the same base and levels has the same faces array: vertex i is the same facial
+point in all of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import NDArray
+
+from facereg import geometry
+from facereg.errors import LandmarkFitError, MeshQualityError
+from facereg.registration.base import BaseModel, base_for_landmarks, load_base
+
+#: Status flags (bits of ``Registration.status``). Exactly one of PROJECTED, FALLBACK, OUTSIDE is set.
+PROJECTED = np.uint8(1)   # on the scan, reached by a ray along the normal
+FALLBACK = np.uint8(2)    # on the scan, closest point (no valid ray hit)
+OUTSIDE = np.uint8(4)     # no scan surface here (hole, border): left on the smooth coarse surface
+BASE = np.uint8(8)        # a base point (landmark or derived point)
+STATUS_NAMES = {"projected": PROJECTED, "fallback": FALLBACK, "outside": OUTSIDE, "base": BASE}
+
+MAX_LEVELS = 7
+
+
+class Topology(NamedTuple):
+    """Shared connectivity of every registration made with one base model and level count.
+
+    faces : (m, 3) int64
+        Fine triangles; ``m = t * 4**levels``.
+    face_parent : (m,) int64
+        Base triangle each fine face lies in.
+    vertex_parent_face : (n,) int64
+        A base triangle containing each fine vertex.
+    vertex_barycentric : (n, 3) float64
+        Position of each fine vertex in that base triangle (the subdivision parameter).
+    base_count : int
+        The first `base_count` fine vertices are the base points, in the base model's order.
+    vertex_edge : (n, 2) int64
+        The two coarser vertices whose edge vertex i splits (-1 for base points).
+    level_vertex_count : (levels + 1,) int64
+        Vertices present after each level (level 0 = base points).
+    levels : int
+    base_name : str
+    """
+
+    faces: NDArray[np.int64]
+    face_parent: NDArray[np.int64]
+    vertex_parent_face: NDArray[np.int64]
+    vertex_barycentric: NDArray[np.float64]
+    base_count: int
+    vertex_edge: NDArray[np.int64]
+    level_vertex_count: NDArray[np.int64]
+    levels: int
+    base_name: str
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.vertex_edge)
+
+    def arrays(self) -> dict:
+        """The arrays (and scalars as 0-d arrays) for ``np.savez``."""
+        return {"faces": self.faces, "face_parent": self.face_parent,
+                "vertex_parent_face": self.vertex_parent_face,
+                "vertex_barycentric": self.vertex_barycentric, "base_count": np.int64(self.base_count),
+                "vertex_edge": self.vertex_edge, "level_vertex_count": self.level_vertex_count,
+                "levels": np.int64(self.levels), "base_name": np.str_(self.base_name)}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "Topology":
+        return cls(np.asarray(arrays["faces"], dtype=np.int64),
+                   np.asarray(arrays["face_parent"], dtype=np.int64),
+                   np.asarray(arrays["vertex_parent_face"], dtype=np.int64),
+                   np.asarray(arrays["vertex_barycentric"], dtype=np.float64),
+                   int(arrays["base_count"]), np.asarray(arrays["vertex_edge"], dtype=np.int64),
+                   np.asarray(arrays["level_vertex_count"], dtype=np.int64), int(arrays["levels"]),
+                   str(arrays["base_name"]))
+
+
+def _freeze(*arrays):
+    for array in arrays:
+        array.flags.writeable = False
+
+
+@lru_cache(maxsize=32)
+def _subdivide_cached(triangles_bytes: bytes, base_count: int, levels: int, base_name: str) -> Topology:
+    faces = np.frombuffer(triangles_bytes, dtype=np.int64).reshape(-1, 3).copy()
+    t = len(faces)
+    face_parent = np.arange(t, dtype=np.int64)
+    corner_bary = np.broadcast_to(np.eye(3), (t, 3, 3)).copy()   # (m, corner, base barycentric)
+    vertex_edge = np.full((base_count, 2), -1, dtype=np.int64)
+    counts = [base_count]
+    n = base_count
+    for _ in range(levels):
+        # One new vertex per unique edge, numbered in sorted-edge order: deterministic, and both
+        # triangles of an edge get the same vertex, so the mesh stays connected.
+        half_edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 3, 2), axis=2)
+        edges, inverse = np.unique(half_edges.reshape(-1, 2), axis=0, return_inverse=True)
+        mid = n + inverse.reshape(-1, 3)          # (m, 3): vertex on edge ab, bc, ca
+        a, b, c = faces.T
+        ab, bc, ca = mid.T
+        faces = np.stack([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1),
+                          np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1).reshape(-1, 3)
+        qa, qb, qc = corner_bary[:, 0], corner_bary[:, 1], corner_bary[:, 2]
+        qab, qbc, qca = (qa + qb) / 2, (qb + qc) / 2, (qc + qa) / 2
+        corner_bary = np.stack([np.stack([qa, qab, qca], 1), np.stack([qab, qb, qbc], 1),
+                                np.stack([qca, qbc, qc], 1), np.stack([qab, qbc, qca], 1)],
+                               axis=1).reshape(-1, 3, 3)
+        face_parent = np.repeat(face_parent, 4)
+        vertex_edge = np.vstack([vertex_edge, edges])
+        n += len(edges)
+        counts.append(n)
+    first = np.full(n, -1, dtype=np.int64)
+    _, position = np.unique(faces.ravel(), return_index=True)
+    used = np.unique(faces.ravel())
+    first[used] = position
+    vertex_parent_face = np.where(first >= 0, face_parent[np.maximum(first, 0) // 3], -1)
+    vertex_barycentric = np.where((first >= 0)[:, None],
+                                  corner_bary[np.maximum(first, 0) // 3, np.maximum(first, 0) % 3], 0.0)
+    level_vertex_count = np.array(counts, dtype=np.int64)
+    _freeze(faces, face_parent, vertex_parent_face, vertex_barycentric, vertex_edge, level_vertex_count)
+    return Topology(faces, face_parent, vertex_parent_face, vertex_barycentric, base_count,
+                    vertex_edge, level_vertex_count, levels, base_name)
+
+
+def subdivide(base: BaseModel | str, levels: int = 4) -> Topology:
+    """Topology of `base` after `levels` 1-to-4 splits (identical for every scan).
+
+    Parameters
+    ----------
+    base : BaseModel or str
+        A base model or a name/path for :func:`~facereg.registration.base.load_base`.
+    levels : int
+        Number of subdivision levels, 0..7 (a base of ~130 triangles has ~34k faces at level 4).
+    """
+    base = load_base(base)
+    if not 0 <= int(levels) <= MAX_LEVELS:
+        raise ValueError(f"levels must be in [0, {MAX_LEVELS}], got {levels}")
+    return _subdivide_cached(np.ascontiguousarray(base.triangles, dtype=np.int64).tobytes(),
+                             base.point_count, int(levels), base.name)
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """A scan resampled in the shared topology.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64
+        Registered vertices in mm, in the scan's frame, in the shared order.
+    faces : (m, 3) int64
+        The shared faces (``topology.faces``).
+    uv : (n, 2) float64 or None
+        Texture coordinates into the scan's own texture (None if the scan has no UVs).
+    status : (n,) uint8
+        Flags :data:`PROJECTED` / :data:`FALLBACK` / :data:`OUTSIDE`, plus :data:`BASE`.
+    topology : Topology
+    scan_face : (n,) int64
+        Scan triangle under each vertex (for OUTSIDE vertices: the closest one).
+    scan_barycentric : (n, 3) float64
+        Barycentric coordinates of each vertex's scan point in `scan_face`.
+    fold_count : int
+        Fine triangles whose normal points against their base triangle's normal.
+    fold_mask : (m,) bool
+        Those triangles.
+    base : BaseModel
+        The base model the topology subdivides (gives the shared UV layout).
+    """
+
+    vertices: NDArray[np.float64]
+    faces: NDArray[np.int64]
+    uv: NDArray[np.float64] | None
+    status: NDArray[np.uint8]
+    topology: Topology
+    scan_face: NDArray[np.int64]
+    scan_barycentric: NDArray[np.float64]
+    fold_count: int
+    fold_mask: NDArray[np.bool_]
+    base: BaseModel | None = None
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def on_scan_mask(self) -> NDArray[np.bool_]:
+        """(n,) True for vertices on the scan surface (PROJECTED or FALLBACK)."""
+        return (self.status & (PROJECTED | FALLBACK)) > 0
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of vertices on the scan surface."""
+        return float(self.on_scan_mask.mean())
+
+    def status_counts(self) -> dict[str, int]:
+        return {name: int(((self.status & flag) > 0).sum()) for name, flag in STATUS_NAMES.items()}
+
+    def to_mesh(self, scan=None, *, uv_mode: str = "baked", texture_size: int = 1024):
+        """A FaceMesh in the shared topology carrying the scan's photo.
+
+        uv_mode 'baked' (default): the shared UV layout (identical for every scan) with the scan's
+        colour baked into it (:mod:`facereg.registration.texture`); 'scan': per-vertex UVs into the
+        scan's own texture (exact inside one atlas chart, smeared where a face crosses a chart seam).
+        """
+        from facereg.mesh import FaceMesh
+        from facereg.registration.base import load_base
+        from facereg.registration.texture import bake_texture, shared_uv
+
+        name = f"registered {getattr(scan, 'name', '')}".strip()
+        if uv_mode not in ("baked", "scan"):
+            raise ValueError(f"uv_mode must be 'baked' or 'scan', got {uv_mode!r}")
+        if scan is None or not scan.has_real_color:
+            return FaceMesh(self.vertices, self.faces, name=name)
+        if uv_mode == "baked":
+            uv = shared_uv(self.base or load_base(self.topology.base_name), self.topology)
+            texture = bake_texture(self.vertices, self.faces, uv, scan, size=texture_size)
+            return FaceMesh(self.vertices, self.faces, uv=uv, face_uv=self.faces, texture=texture, name=name)
+        if self.uv is None or scan.texture is None:
+            return FaceMesh(self.vertices, self.faces, name=name)
+        return FaceMesh(self.vertices, self.faces, uv=np.nan_to_num(self.uv), face_uv=self.faces,
+                        texture=scan.texture, name=name, texture_name=scan.texture_name)
+
+
+class _Projection(NamedTuple):
+    points: NDArray[np.float64]
+    face: NDArray[np.int64]
+    barycentric: NDArray[np.float64]
+    status: NDArray[np.uint8]
+
+
+class _ScanIndex:
+    """Per-scan data the projection needs: face normals (outward sign), border-edge table."""
+
+    def __init__(self, mesh):
+        self.mesh = mesh
+        self.face_normals = mesh.face_normals
+        faces = mesh.faces
+        # border[f, k]: the edge opposite corner k of face f is a boundary edge (one face only).
+        opposite = np.sort(faces[:, [1, 2, 2, 0, 0, 1]].reshape(-1, 2), axis=1)
+        _, inverse, counts = np.unique(opposite, axis=0, return_inverse=True, return_counts=True)
+        self.border = (counts[inverse.ravel()] == 1).reshape(-1, 3)
+        self.sign = 1.0
+
+    def on_border(self, face: NDArray, barycentric: NDArray, *, tol: float = 1e-6) -> NDArray[np.bool_]:
+        return np.any(self.border[face] & (barycentric <= tol), axis=1)
+
+
+def _project(scan: _ScanIndex, points: NDArray, normals: NDArray, bound: NDArray) -> _Projection:
+    """Move `points` along `normals` onto the scan (nearest valid hit within `bound`)."""
+    mesh = scan.mesh
+    k = len(points)
+    eps = 1e-4 * bound + 1e-6
+    best = np.full(k, np.inf)
+    hit_points = np.array(points, dtype=np.float64)
+    hit_face = np.full(k, -1, dtype=np.int64)
+    for direction in (1.0, -1.0):
+        # Start a hair behind the point so a point already on the surface hits at distance ~0.
+        rays = mesh.cast_rays(points - direction * eps[:, None] * normals, direction * normals)
+        distance = rays.distance_mm - eps
+        facing = np.zeros(k, dtype=bool)
+        facing[rays.hit] = np.einsum("ij,ij->i", scan.sign * scan.face_normals[rays.face_index[rays.hit]],
+                                     normals[rays.hit]) > 0.0
+        better = rays.hit & facing & (distance <= bound) & (distance < best)
+        best[better] = distance[better]
+        hit_points[better] = rays.points[better]
+        hit_face[better] = rays.face_index[better]
+    status = np.where(hit_face >= 0, PROJECTED, OUTSIDE).astype(np.uint8)
+    barycentric = np.zeros((k, 3))
+    hit = hit_face >= 0
+    if hit.any():
+        bary = geometry.barycentric_coordinates(hit_points[hit], mesh.vertices[mesh.faces[hit_face[hit]]])
+        bary = np.clip(bary, 0.0, 1.0)
+        barycentric[hit] = bary / bary.sum(axis=1, keepdims=True)
+    miss = ~hit
+    if miss.any():
+        closest = mesh.closest_points(points[miss])
+        accept = (closest.distance_mm <= bound[miss]) & ~scan.on_border(closest.face_index,
+                                                                          closest.barycentric)
+        index = np.flatnonzero(miss)
+        hit_face[index] = closest.face_index
+        barycentric[index] = closest.barycentric
+        hit_points[index[accept]] = closest.points[accept]
+        status[index[accept]] = FALLBACK
+    return _Projection(hit_points, hit_face, barycentric, status)
+
+
+def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, vertices, face, bary, status):
+    """Put derived base points on the scan along the face's frontal axis (in place).
+
+    A derived point is defined by its position across the face; its depth (an affine combination
+    of landmarks lies inside or in front of the surface) is meaningless, so it is projected
+    orthographically from the front: the first scan surface met by a ray coming from in front of
+    the face along -z of :func:`~facereg.registration.rigid.face_frame`.
+    """
+    from facereg.registration.rigid import FRAME_LANDMARKS, face_frame
+
+    if not all(n in landmarks.names for n in FRAME_LANDMARKS):
+        return
+    frontal = face_frame(landmarks)[2, :3]
+    index = np.flatnonzero(derived)
+    extent = float(np.ptp(scan.mesh.vertices, axis=0).max()) + 1.0
+    rays = scan.mesh.cast_rays(base_points[index] + extent * frontal, np.broadcast_to(-frontal, (len(index), 3)))
+    facing = np.zeros(len(index), dtype=bool)
+    facing[rays.hit] = (scan.sign * scan.face_normals[rays.face_index[rays.hit]]) @ frontal > 0.0
+    ok = rays.hit & facing
+    index = index[ok]
+    vertices[index] = rays.points[ok]
+    face[index] = rays.face_index[ok]
+    triangles = scan.mesh.vertices[scan.mesh.faces[face[index]]]
+    b = np.clip(geometry.barycentric_coordinates(vertices[index], triangles), 0.0, 1.0)
+    bary[index] = b / b.sum(axis=1, keepdims=True)
+    status[index] = PROJECTED
+
+
+def _umbrella(faces: NDArray, n: int) -> tuple[scipy.sparse.csr_matrix, NDArray[np.bool_]]:
+    adjacency = geometry.vertex_adjacency(faces, n)
+    adjacency.data[:] = 1.0
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    umbrella = scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
+    border = np.zeros(n, dtype=bool)
+    border[geometry.boundary_edges(faces).ravel()] = True
+    return umbrella.tocsr(), border
+
+
+def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: int = 4,
+             relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5) -> Registration:
+    """Register a scan into the shared topology of `base` subdivided `levels` times.
+
+    Parameters
+    ----------
+    mesh : FaceMesh
+        The raw scan (mm).
+    landmarks : Landmarks
+        Landmarks on the scan (mm, same frame), containing every name the base model needs.
+    base : BaseModel or str, optional
+        Base model or its name/path; default: ibug68 when the 68 landmarks are there, else facereg48.
+    levels : int
+        Subdivision levels (4 gives ~34k faces with the ibug68 base).
+    relax_iterations : int
+        Tangential relaxation passes after each level (default 0: off, see the module notes).
+    relax_step : float
+        Fraction of the tangential umbrella vector moved per pass.
+    max_offset : float
+        Largest projection distance as a fraction of the length of the edge being split (base
+        points: of their mean base edge length).
+
+    Returns
+    -------
+    Registration
+    """
+    base = base_for_landmarks(landmarks) if base is None else load_base(base)
+    if mesh.face_count == 0:
+        raise MeshQualityError("the scan has no triangles; registration needs a surface")
+    topology = subdivide(base, levels)
+    scan = _ScanIndex(mesh)
+    b = base.point_count
+    base_points = base.point_positions(landmarks)
+    if not np.all(np.isfinite(base_points)):
+        raise LandmarkFitError("landmark positions contain NaN or inf")
+    base_faces = base.triangles
+    # Orient the scan: the base triangles are CCW seen from the front, so compare the scan's
+    # normals at the landmarks with the base normals and flip the scan's sign if most disagree.
+    base_normals = geometry.vertex_normals(base_points, base_faces)
+    edge_index = geometry.unique_edges(base_faces)
+    edge_length = np.linalg.norm(base_points[edge_index[:, 0]] - base_points[edge_index[:, 1]], axis=1)
+    incident = np.bincount(edge_index.ravel(), weights=np.repeat(edge_length, 2), minlength=b)
+    valence = np.bincount(edge_index.ravel(), minlength=b)
+    base_bound = max_offset * incident / np.maximum(valence, 1)
+    closest = mesh.closest_points(base_points)
+    agreement = np.einsum("ij,ij->i", mesh.face_normals[closest.face_index], base_normals)
+    scan.sign = 1.0 if agreement.sum() >= 0 else -1.0
+
+    projection = _project(scan, base_points, base_normals, base_bound)
+    vertices = projection.points
+    face, bary, status = projection.face, projection.barycentric, projection.status
+    derived = base.derived_mask
+    if derived.any():
+        _frontal_projection(scan, landmarks, base_points, derived, vertices, face, bary, status)
+    landmark_mask = ~base.derived_mask
+    # Landmarks are points of the scan by definition: snap them even where no ray reaches.
+    snap = landmark_mask & (status == OUTSIDE)
+    vertices[snap] = closest.points[snap]
+    face[snap], bary[snap], status[snap] = closest.face_index[snap], closest.barycentric[snap], FALLBACK
+    # A derived point beyond the scan's border (a forehead cropped by hair or the scanner's field
+    # of view) is pulled toward its main landmark until it lands on the scan; flagged FALLBACK.
+    anchor = np.array([base.point_names.index(max(w, key=w.get)) if max(w, key=w.get) in base.point_names
+                       else i for i, w in enumerate(base.point_weights)])
+    for shrink in (0.85, 0.7, 0.55, 0.4):
+        retry = np.flatnonzero(status == OUTSIDE)
+        if len(retry) == 0:
+            break
+        target = vertices[anchor[retry]] + shrink * (base_points[retry] - vertices[anchor[retry]])
+        again = _project(scan, target, base_normals[retry], base_bound[retry])
+        ok = again.status != OUTSIDE
+        index = retry[ok]
+        vertices[index], face[index], bary[index] = again.points[ok], again.face[ok], again.barycentric[ok]
+        status[index] = FALLBACK
+    fixed = np.ones(b, dtype=bool)
+
+    for level in range(1, levels + 1):
+        coarse = subdivide(base, level - 1).faces
+        normals = geometry.vertex_normals(vertices, coarse)
+        start, stop = topology.level_vertex_count[level - 1], topology.level_vertex_count[level]
+        ends = topology.vertex_edge[start:stop]
+        a, c = vertices[ends[:, 0]], vertices[ends[:, 1]]
+        midpoint = 0.5 * (a + c)
+        direction = geometry.normalize_rows(normals[ends[:, 0]] + normals[ends[:, 1]])
+        bound = max_offset * np.linalg.norm(a - c, axis=1)
+        step = _project(scan, midpoint, direction, bound)
+        vertices = np.vstack([vertices, step.points])
+        face = np.concatenate([face, step.face])
+        bary = np.vstack([bary, step.barycentric])
+        status = np.concatenate([status, step.status])
+        fixed = np.concatenate([fixed, np.zeros(len(step.points), dtype=bool)])
+        if relax_iterations:
+            vertices, face, bary = _relax(scan, vertices, face, bary, status, fixed,
+                                          subdivide(base, level).faces, relax_iterations, relax_step)
+
+    status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
+    fine_normals = geometry.face_normals(vertices, topology.faces)
+    parent_normals = geometry.face_normals(vertices[:b], base_faces)[topology.face_parent]
+    fold_mask = np.einsum("ij,ij->i", fine_normals, parent_normals) < 0
+    uv = None
+    if mesh.uv is not None:
+        uv = np.einsum("kj,kjd->kd", bary, mesh.uv[mesh.face_uv[face]])
+    for array in (vertices, status, face, bary, fold_mask) + ((uv,) if uv is not None else ()):
+        array.flags.writeable = False
+    return Registration(vertices, topology.faces, uv, status, topology, face, bary,
+                        int(fold_mask.sum()), fold_mask, base)
+
+
+def _relax(scan: _ScanIndex, vertices, face, bary, status, fixed, faces, iterations: int, step: float):
+    """Tangential umbrella smoothing of the free vertices, kept on the scan by closest point.
+
+    A move that would turn a triangle by more than 90 degrees (a fold-over) is undone for the
+    vertices of that triangle, so relaxation only ever evens out spacing.
+    """
+    n = len(vertices)
+    umbrella, border = _umbrella(faces, n)
+    free = ~fixed & ~border
+    on_scan = free & (status != OUTSIDE)
+    vertices = vertices.copy()
+    face, bary = face.copy(), bary.copy()
+    for _ in range(iterations):
+        before = geometry.face_normals_unnormalized(vertices, faces)
+        normals = geometry.vertex_normals(vertices, faces)
+        delta = umbrella @ vertices - vertices
+        delta -= np.einsum("ij,ij->i", delta, normals)[:, None] * normals
+        moved = vertices.copy()
+        moved[free] += step * delta[free]
+        moved_face, moved_bary = face.copy(), bary.copy()
+        if on_scan.any():
+            closest = scan.mesh.closest_points(moved[on_scan])
+            moved[on_scan] = closest.points
+            moved_face[on_scan] = closest.face_index
+            moved_bary[on_scan] = closest.barycentric
+        for _ in range(3):   # undo moves around triangles that flipped
+            after = geometry.face_normals_unnormalized(moved, faces)
+            flipped = np.einsum("ij,ij->i", before, after) <= 0
+            if not flipped.any():
+                break
+            undo = np.zeros(n, dtype=bool)
+            undo[faces[flipped].ravel()] = True
+            moved[undo], moved_face[undo], moved_bary[undo] = vertices[undo], face[undo], bary[undo]
+        vertices, face, bary = moved, moved_face, moved_bary
+    return vertices, face, bary
