@@ -152,16 +152,29 @@ def _read_mtl_texture(mtl_path: Path, *, obj_path: Path) -> tuple[Path | None, s
     return None, None
 
 
-def read_obj(path: Path, *, load_texture: bool = True) -> dict:
-    """Read an OBJ file into FaceMesh keyword arrays (vertices in the file's unit).
+def _scan_lines(text: str):
+    """Statement lines of an OBJ by kind, with their 1-based line numbers.
 
-    Returns a dict with ``vertices``, ``faces`` and, when present, ``uv``/``face_uv``,
-    ``texture``/``texture_name`` and ``vertex_colors``.
+    Files written by scanners and tools have one space between tokens and none in front: those take
+    the fast path (prefix tests in comprehensions). Anything else (tabs, runs of spaces, leading
+    blanks) goes through the per-line normalising path.
     """
-    path = Path(path)
-    text = _decode(path.read_bytes())
+    lines = text.splitlines()
+    regular = "\t" not in text and "  " not in text and "\n " not in text and not text.startswith(" ")
+    if regular:
+        v_lines = [i for i, line in enumerate(lines) if line.startswith("v ")]
+        vt_lines = [i for i, line in enumerate(lines) if line.startswith("vt ")]
+        f_lines = [i for i, line in enumerate(lines) if line.startswith("f ")]
+        v_rows = [lines[i][2:].rstrip() for i in v_lines]
+        vt_rows = [lines[i][3:].rstrip() for i in vt_lines]
+        v_before = np.searchsorted(v_lines, f_lines)
+        t_before = np.searchsorted(vt_lines, f_lines)
+        face_rows = [(i + 1, lines[i][2:].rstrip(), int(a), int(b))
+                     for i, a, b in zip(f_lines, v_before, t_before)]
+        mtllibs = [line[7:].strip() for line in lines if line.startswith("mtllib ")]
+        return v_rows, [i + 1 for i in v_lines], vt_rows, [i + 1 for i in vt_lines], face_rows, mtllibs
     v_rows, v_lines, vt_rows, vt_lines, face_rows, mtllibs = [], [], [], [], [], []
-    for number, raw in enumerate(text.splitlines(), start=1):
+    for number, raw in enumerate(lines, start=1):
         line = raw.strip()
         if not line or line[0] == "#":
             continue
@@ -177,6 +190,18 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
             face_rows.append((number, rest, len(v_rows), len(vt_rows)))
         elif key == "mtllib":
             mtllibs.append(rest)
+    return v_rows, v_lines, vt_rows, vt_lines, face_rows, mtllibs
+
+
+def read_obj(path: Path, *, load_texture: bool = True) -> dict:
+    """Read an OBJ file into FaceMesh keyword arrays (vertices in the file's unit).
+
+    Returns a dict with ``vertices``, ``faces`` and, when present, ``uv``/``face_uv``,
+    ``texture``/``texture_name`` and ``vertex_colors``.
+    """
+    path = Path(path)
+    text = _decode(path.read_bytes())
+    v_rows, v_lines, vt_rows, vt_lines, face_rows, mtllibs = _scan_lines(text)
     vertices = _floats(v_rows, 3, path=path, what="vertex", line_numbers=v_lines)
     out: dict = {}
     if vertices.shape[1] >= 6:

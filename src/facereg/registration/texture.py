@@ -38,6 +38,22 @@ def shared_uv(base, topology) -> NDArray[np.float64]:
     return planar * scale + centre
 
 
+_RASTER_CACHE: dict = {}
+
+
+def _uv_raster(uv: NDArray, faces: NDArray, size: int):
+    """Covered texels, their triangle and barycentric coordinates; cached, since every scan
+    registered in one topology has the same UVs and faces (the rasterisation is shared)."""
+    key = (hash(np.ascontiguousarray(uv).tobytes()), hash(np.ascontiguousarray(faces).tobytes()), size)
+    if key not in _RASTER_CACHE:
+        pixels = np.column_stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5])
+        lookup = rasterize_triangles(pixels[faces], (size, size))
+        covered = lookup.face_index >= 0
+        _RASTER_CACHE.clear()   # one topology at a time is the common case; keep memory bounded
+        _RASTER_CACHE[key] = (covered, lookup.face_index[covered], lookup.barycentric[covered].astype(np.float64))
+    return _RASTER_CACHE[key]
+
+
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
                  size: int = 1024) -> NDArray[np.uint8] | None:
     """(size, size, 3) texture for a mesh with per-vertex `uv`, read from `scan`'s real colour.
@@ -56,11 +72,7 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
     """
     if not scan.has_real_color:
         return None
-    pixels = np.column_stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5])
-    lookup = rasterize_triangles(pixels[faces], (size, size))
-    covered = lookup.face_index >= 0
-    face_index = lookup.face_index[covered]
-    bary = lookup.barycentric[covered].astype(np.float64)
+    covered, face_index, bary = _uv_raster(uv, faces, size)
     points = np.einsum("kj,kjd->kd", bary, vertices[faces[face_index]])
     closest = scan.closest_points(points)
     colors = scan.surface_rgb(closest.face_index, closest.barycentric)

@@ -100,6 +100,23 @@ def _size(size: int | tuple[int, int]) -> tuple[int, int]:
     return int(width), int(height)
 
 
+def project_points(points: ArrayLike, camera: Camera, *, size: int | tuple[int, int] = 512
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Pixel positions (k, 2) (x right, y down; pixel centres at +0.5) and depths (k,) mm of points.
+
+    Points behind the camera's near plane get depth inf (and the image centre as pixel).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    width, height = _size(size)
+    view = (points - camera.position) @ camera.rotation          # camera coordinates, looking along -z
+    depth = -view[:, 2]
+    focal = (height / 2) / np.tan(np.radians(camera.fov_deg) / 2)
+    safe = np.where(depth > 1e-3 * camera.distance_mm, depth, np.inf)
+    pixels = np.column_stack([width / 2 + focal * view[:, 0] / safe,
+                              height / 2 - focal * view[:, 1] / safe])   # rows grow downward
+    return pixels, safe
+
+
 def rasterize(vertices: ArrayLike, faces: ArrayLike, camera: Camera, *, size: int | tuple[int, int] = 512
               ) -> Fragments:
     """Z-buffer rasterisation: the nearest triangle and its barycentric weights at every pixel centre.
@@ -118,13 +135,10 @@ def rasterize(vertices: ArrayLike, faces: ArrayLike, camera: Camera, *, size: in
     vertices = as_points(vertices, name="vertices")
     faces = as_faces(faces, vertex_count=len(vertices))
     width, height = _size(size)
-    view = (vertices - camera.position) @ camera.rotation          # camera coordinates, looking along -z
-    depth = -view[:, 2]
-    focal = (height / 2) / np.tan(np.radians(camera.fov_deg) / 2)
     near = 1e-3 * camera.distance_mm
-    safe = np.where(depth > near, depth, np.inf)
-    screen_x = width / 2 + focal * view[:, 0] / safe
-    screen_y = height / 2 - focal * view[:, 1] / safe               # rows grow downward
+    pixels, safe = project_points(vertices, camera, size=(width, height))
+    depth = np.where(np.isfinite(safe), safe, -1.0)
+    screen_x, screen_y = pixels[:, 0], pixels[:, 1]
     inv_depth = 1.0 / safe
 
     face_index = np.full(height * width, -1, dtype=np.int64)

@@ -1,0 +1,248 @@
+"""`make demo`: the main pipeline on the sample data, with its results and pictures.
+
+Run as ``python -m facereg.demo --out out/demo``. Steps (each writes into the output folder):
+
+1. the menpo3d sample (james scan, template) fetched into the cache; `facereg info` of both;
+2. structural landmarking: the template (model, hand-marked landmarks) -> james, scored against
+   james's own landmarks; a picture of matched vs true landmarks;
+3. dense registration of james and the template into one shared topology (renders);
+4. caricature of james against the template (a mean face): GLB morph + contact sheet;
+5. where the ICT-FaceKit data is present: a small synthetic scan database, its registration,
+   interpolation of one person's expressions (GLB + MP4) and transfer of them onto james;
+6. MPEG-4: the six parametric expressions on james, and playback of a real .fap file;
+7. ``README.md`` and ``results.json`` with the figures measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+
+from facereg.errors import FaceRegError
+
+console = Console(stderr=True)
+
+
+class _Log:
+    def __init__(self):
+        self.lines: list[str] = []
+        self.results: dict = {}
+
+    def step(self, title: str):
+        console.rule(title)
+        self.lines += ["", f"## {title}", ""]
+
+    def say(self, text: str):
+        console.print(text, highlight=False, markup=False)
+        self.lines.append(text)
+
+
+def _picture_row(images, labels, *, title=None):
+    from facereg.render import contact_sheet
+
+    return contact_sheet([images], col_labels=labels, row_labels=[title] if title else None)
+
+
+def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 384) -> Path:
+    """Run every demo step into `out_dir`; returns the README path."""
+    from facereg.animation import caricature_animation, exaggerate, mean_onto
+    from facereg.datasets.sample import load_sample
+    from facereg.export import write_glb
+    from facereg.io import save_mesh
+    from facereg.io.landmarks import write_landmarks
+    from facereg.mesh import mesh_report
+    from facereg.registration import register
+    from facereg.registration.dataset import save_registration
+    from facereg.render import render_mesh, save_png, write_video
+    from facereg.render.overlay import render_with_points
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = _Log()
+    started = time.perf_counter()
+
+    # 1. Sample data ------------------------------------------------------------------------------
+    log.step("1. Sample data")
+    sample = load_sample()
+    for name, mesh in (("james.obj", sample.james), ("template.ply", sample.template)):
+        report = mesh_report(mesh)
+        log.say(f"- `{name}`: {report.vertex_count} vertices, {report.face_count} faces, unit "
+                f"{report.source_unit} (guessed), colour {report.color_kind}, "
+                f"{report.boundary_loops} boundary loops, {report.components} components")
+    write_landmarks(out_dir / "james.truth.pp", sample.james_landmarks, unit="mm", mesh_name="james.obj")
+
+    # 2. Landmarking --------------------------------------------------------------------------------
+    log.step("2. Structural landmarking: template -> james")
+    from facereg.landmarks.match import match_landmarks
+
+    t0 = time.perf_counter()
+    match = match_landmarks(sample.template, sample.template_landmarks, sample.james)
+    seconds = time.perf_counter() - t0
+    matched = match.landmarks
+    truth = sample.james_landmarks.positions
+    error = np.linalg.norm(matched.positions - truth, axis=1)
+    iod = float(np.linalg.norm(truth[36] - truth[45]))
+    mismatch = float((error > 0.1 * iod).mean() * 100)
+    write_landmarks(out_dir / "james.matched.json", matched)
+    write_landmarks(out_dir / "james.matched.pp", matched, unit="mm", mesh_name="james.obj")
+    picture = render_with_points(sample.james.vertices, sample.james.faces,
+                                 [(truth, (40, 220, 60)), (matched.positions, (230, 40, 40))],
+                                 lines=[(truth, matched.positions, (255, 255, 0))], fit_to=truth, size=640,
+                                 uv=sample.james.uv, face_uv=sample.james.face_uv, texture=sample.james.texture)
+    save_png(out_dir / "landmarks_template_to_james.png", picture)
+    log.results["landmarks"] = {"mean_error_mm": float(error.mean()), "median_error_mm": float(np.median(error)),
+                                "mismatch_percent": mismatch, "nme": float(error.mean() / iod), "seconds": seconds}
+    log.say(f"68 landmarks found in {seconds:.1f} s: mean error {error.mean():.2f} mm (median "
+            f"{np.median(error):.2f}), NME {error.mean() / iod:.3f}, mismatches (> 0.1 x outer IOD = "
+            f"{0.1 * iod:.1f} mm) {mismatch:.1f} %. Picture: `landmarks_template_to_james.png` "
+            "(green truth, red matched). Files: `james.matched.json`, `james.matched.pp` (MeshLab).")
+
+    # 3. Registration -------------------------------------------------------------------------------
+    log.step("3. Dense registration by subdivision")
+    registered = {}
+    for name, mesh, landmarks in (("james", sample.james, sample.james_landmarks),
+                                  ("template", sample.template, sample.template_landmarks)):
+        t0 = time.perf_counter()
+        registration = register(mesh, landmarks, base="ibug68", levels=levels)
+        seconds = time.perf_counter() - t0
+        save_registration(out_dir / f"{name}.registered.obj", registration, mesh)
+        registered[name] = registration
+        counts = registration.status_counts()
+        log.say(f"- {name}: {registration.vertex_count} vertices in {seconds:.1f} s, coverage "
+                f"{registration.coverage:.1%}, fold-overs {registration.fold_count}, flags {counts}")
+        log.results[f"registration_{name}"] = {"seconds": seconds, "coverage": registration.coverage,
+                                               "fold_overs": registration.fold_count}
+    same = np.array_equal(registered["james"].faces, registered["template"].faces)
+    log.say(f"Same faces array for both: {same} (vertex i is the same facial point).")
+    james_reg = registered["james"].to_mesh(sample.james)
+    renders = [render_mesh(sample.james.vertices, sample.james.faces, uv=sample.james.uv,
+                           face_uv=sample.james.face_uv, texture=sample.james.texture, size=size),
+               render_mesh(james_reg.vertices, james_reg.faces, uv=james_reg.uv, face_uv=james_reg.face_uv,
+                           texture=james_reg.texture, size=size),
+               render_mesh(registered["template"].vertices, registered["template"].faces, size=size)]
+    save_png(out_dir / "registration.png", _picture_row(renders, ["raw james scan", "james registered",
+                                                                  "template registered"]))
+
+    # 4. Caricature ---------------------------------------------------------------------------------
+    log.step("4. Caricature of james against the template (a mean face)")
+    person = registered["james"].vertices
+    mean = mean_onto(person, registered["template"].vertices)
+    animation = caricature_animation(person, mean, james_reg.faces, factor=2.0, uv=james_reg.uv,
+                                     face_uv=james_reg.face_uv, texture=james_reg.texture)
+    write_glb(out_dir / "caricature_james.glb", **animation.glb_arguments())
+    faces_row = [render_mesh(exaggerate(person, mean, f), james_reg.faces, uv=james_reg.uv,
+                             face_uv=james_reg.face_uv, texture=james_reg.texture, size=size, yaw_deg=25)
+                 for f in (0.0, 1.0, 1.5, 2.0)]
+    save_png(out_dir / "caricature.png", _picture_row(faces_row, ["mean (template)", "james (x1)", "x1.5", "x2"]))
+    log.say("`caricature_james.glb`: morph from the template to james x2; `caricature.png`.")
+
+    # 5. Synthetic database: interpolation and transfer --------------------------------------------
+    log.step("5. Synthetic scans: interpolation and expression transfer onto james")
+    try:
+        from facereg.models.ict import load_ict
+
+        load_ict()
+        have_ict = True
+    except FaceRegError as exc:
+        have_ict = False
+        log.say(f"Skipped: the ICT-FaceKit model is not available ({exc}).")
+    if have_ict:
+        _synthetic_steps(out_dir, log, sample, james_reg, registered["james"], subjects=subjects,
+                         levels=levels, size=size)
+
+    # 6. MPEG-4 -------------------------------------------------------------------------------------
+    log.step("6. MPEG-4 parametric animation on james")
+    _mpeg4_steps(out_dir, log, james_reg, sample, size=size)
+
+    log.results["total_seconds"] = time.perf_counter() - started
+    (out_dir / "results.json").write_text(json.dumps(log.results, indent=1) + "\n")
+    readme = out_dir / "README.md"
+    readme.write_text("# facereg demo results\n\nWritten by `make demo` "
+                      f"({log.results['total_seconds']:.0f} s). Figures are also in `results.json`.\n"
+                      + "\n".join(log.lines) + "\n")
+    console.print(f"wrote {readme}", highlight=False)
+    return readme
+
+
+def _synthetic_steps(out_dir, log, sample, james_mesh, james_registration, *, subjects, levels, size):
+    from facereg.animation import animate_person, transfer_displacements
+    from facereg.datasets.synth import synthesize_dataset
+    from facereg.export import write_glb
+    from facereg.registration.dataset import open_registered, register_dataset
+    from facereg.render import contact_sheet, render_mesh, render_sequence, save_png, write_video
+
+    synth_dir = out_dir / "synth"
+    t0 = time.perf_counter()
+    synthesize_dataset(synth_dir, subjects=subjects, seed=0, workers=2, progress=True)
+    log.say(f"Synthetic database: {subjects} people x 7 expressions in {time.perf_counter() - t0:.0f} s "
+            "(`synth/preview.png`).")
+    t0 = time.perf_counter()
+    registered_dir = out_dir / "synth_registered"
+    register_dataset(synth_dir, registered_dir, landmarks="truth", base="ibug68", levels=levels, workers=2)
+    log.say(f"Registered with ground-truth landmarks in {time.perf_counter() - t0:.0f} s.")
+    dataset = open_registered(registered_dir)
+    source = dataset.subjects[0]
+
+    animation = animate_person(registered_dir, source, fps=25, hold_s=0.4, transition_s=0.6, ease="ease-in-out")
+    write_glb(out_dir / f"animation_{source}.glb", **animation.glb_arguments())
+    frames = animation.frames()
+    images = render_sequence(frames, animation.faces, uv=animation.uv, face_uv=animation.face_uv,
+                             texture=animation.texture, size=size // 4 * 4)
+    write_video(out_dir / f"animation_{source}.mp4", images, fps=25)
+    log.say(f"`animation_{source}.glb` / `.mp4`: {source}'s registered expressions interpolated "
+            f"({len(animation.target_names)} morph targets, {animation.times_s[-1]:.1f} s).")
+
+    expressions = [e for e in dataset.expressions if e != "neutral" and dataset.has(source, e)]
+    neutral = dataset.vertices(source, "neutral")
+    displacements = np.stack([dataset.vertices(source, e) - neutral for e in expressions])
+    from facereg.animation import align_expressions
+
+    aligned = align_expressions(neutral, np.stack([dataset.vertices(source, e) for e in expressions]))
+    displacements = aligned.vertices - neutral[None]
+    moved = transfer_displacements(neutral, displacements, james_registration.vertices, method="scaled",
+                                   faces=dataset.faces)
+    morphs = {e: d for e, d in zip(expressions, moved)}
+    write_glb(out_dir / "transfer_to_james.glb", vertices=james_mesh.vertices, faces=james_mesh.faces,
+              uv=james_mesh.uv, face_uv=james_mesh.face_uv, texture=james_mesh.texture, morph_targets=morphs)
+    src_mesh = dataset.mesh(source, "neutral")
+    top = [render_mesh(neutral + d, dataset.faces, uv=src_mesh.uv, face_uv=src_mesh.face_uv,
+                       texture=src_mesh.texture, size=size // 2) for d in displacements]
+    bottom = [render_mesh(james_mesh.vertices + d, james_mesh.faces, uv=james_mesh.uv, face_uv=james_mesh.face_uv,
+                          texture=james_mesh.texture, size=size // 2) for d in moved]
+    save_png(out_dir / "transfer.png", contact_sheet([top, bottom], row_labels=[f"{source} (source)", "james"],
+                                                     col_labels=expressions))
+    log.say("`transfer_to_james.glb` (one morph target per expression) and `transfer.png`: "
+            f"{source}'s expressions transferred onto james (scaled transfer).")
+
+
+def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
+    try:
+        from facereg.mpeg4.animate import demo_pictures
+    except ImportError:
+        log.say("Skipped: MPEG-4 deformation is not available in this build.")
+        return
+    for line in demo_pictures(out_dir, james_mesh, sample, size=size):
+        log.say(line)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("out/demo"))
+    parser.add_argument("--subjects", type=int, default=3)
+    args = parser.parse_args(argv)
+    try:
+        run_demo(args.out, subjects=args.subjects)
+    except FaceRegError as exc:
+        console.print(f"error: {exc}", soft_wrap=True, markup=False, highlight=False)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
