@@ -206,7 +206,7 @@ def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mes
            antialias: Annotated[int, typer.Option(help="Supersampling factor per axis.")] = 2,
            unit: UnitOption = None) -> None:
     """Render a mesh with the CPU renderer: a still, a turntable video, or a GLB's morph animation."""
-    from facereg.render.preview import render_file
+    from facereg.export.preview import render_file
 
     render_file(input_path, output, yaw_deg=yaw, pitch_deg=pitch, size=size, frame_count=frames, fps=fps,
                 turntable_video=turntable_video, antialias=antialias, unit=unit, console=err)

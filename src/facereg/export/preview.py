@@ -1,4 +1,6 @@
-"""Render a mesh file to a picture or video: what `facereg render` calls."""
+"""Render a mesh or GLB file to a picture or video: what `facereg render` calls.
+
+In export (above render) because it reads animated GLBs through facereg.export.gltf."""
 
 from __future__ import annotations
 
