@@ -3,6 +3,10 @@
 Everything works on registered meshes in one shared topology: plain (n, 3) vertex arrays in mm per
 pose and one (m, 3) face array; row i of every array is the same facial point.
 
+* :mod:`~facereg.animation.person`: a person's registered expressions (registered dataset or OBJ
+  files with their ``.reg.npz`` sidecars) and their displacement matrices.
+* :mod:`~facereg.animation.reliability`: which vertices carry motion (status flags), alignment
+  weights, harmonic fill of the displacements of vertices off the scan.
 * :mod:`~facereg.animation.align`: robust rigid alignment of each expression to its neutral on the
   stable region (forehead, nose bridge, upper head), IRLS with Tukey or Huber weights.
 * :mod:`~facereg.animation.interpolate`: displacement matrices ``M^k = V_k - V_0``, keyframe
@@ -25,12 +29,17 @@ from facereg.animation.evaluate import TransferEvaluation, TransferRecord, evalu
 from facereg.animation.interpolate import (Keyframes, MorphAnimation, animate_person, default_sequence,
                                            displacement_matrices, frames_from_weights, sequence_targets,
                                            sequence_weights)
+from facereg.animation.person import (PersonExpressions, PersonMotion, person_from_dataset, person_from_files,
+                                      person_motion)
+from facereg.animation.reliability import HarmonicFill, fill_unreliable, reliable_vertices, vertex_weights
 from facereg.animation.transfer import (METHODS, DeformationTransfer, deformation_gradients, face_size_ratio,
                                         neutral_similarity, transfer_displacements, transfer_expressions,
-                                        transfer_person, write_expression_objs)
+                                        transfer_motion, transfer_person, write_expression_objs)
 
 __all__ = [
-    "AlignedExpressions", "Caricature", "DeformationTransfer", "Keyframes", "METHODS", "MeanFace", "MorphAnimation",
+    "AlignedExpressions", "Caricature", "DeformationTransfer", "HarmonicFill", "Keyframes", "METHODS", "MeanFace",
+    "MorphAnimation", "PersonExpressions", "PersonMotion", "fill_unreliable", "person_from_dataset",
+    "person_from_files", "person_motion", "reliable_vertices", "transfer_motion", "vertex_weights",
     "RigidFit", "TransferEvaluation", "TransferRecord", "align_expressions", "animate_person", "caricature",
     "caricature_animation", "default_sequence", "deformation_gradients", "displacement_matrices",
     "evaluate_transfer", "exaggerate", "face_size_ratio", "frames_from_weights", "mean_face", "mean_onto",

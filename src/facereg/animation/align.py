@@ -134,7 +134,7 @@ def robust_rigid_fit(source: ArrayLike, target: ArrayLike, *, mask: ArrayLike | 
 
 
 def stable_vertex_mask(neutral: ArrayLike, expressions: ArrayLike, *, fraction: float = 0.35,
-                       estimator: str = "tukey") -> NDArray[np.bool_]:
+                       estimator: str = "tukey", weights: ArrayLike | None = None) -> NDArray[np.bool_]:
     """Default stable region from vertex motion statistics: the vertices expressions move least.
 
     Every expression is first fitted robustly onto the neutral with all vertices as candidates;
@@ -149,6 +149,9 @@ def stable_vertex_mask(neutral: ArrayLike, expressions: ArrayLike, *, fraction: 
         Registered expressions in any head pose, mm.
     fraction : float in (0, 1]
         Share of vertices kept.
+    weights : (k, n) or (n,) float, optional
+        Reliability weight of each vertex in each expression (:func:`~facereg.animation.reliability.vertex_weights`):
+        the fits use them, and a vertex with weight 0 in any expression is never stable.
 
     Returns
     -------
@@ -158,15 +161,29 @@ def stable_vertex_mask(neutral: ArrayLike, expressions: ArrayLike, *, fraction: 
     expressions = _as_stack(expressions, len(neutral), name="expressions")
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+    per_expression = _expression_weights(weights, expressions.shape[:2])
     motion = np.zeros(len(neutral))
-    for expression in expressions:
-        fit = robust_rigid_fit(expression, neutral, estimator=estimator)
+    for expression, w in zip(expressions, per_expression):
+        fit = robust_rigid_fit(expression, neutral, estimator=estimator, mask=w)
         residual = np.linalg.norm(neutral - transform_points(expression, fit.matrix), axis=1)
-        motion = np.maximum(motion, residual)
+        motion = np.maximum(motion, np.where(w > 0, residual, np.inf) if w is not None else residual)
     keep = max(3, int(round(fraction * len(neutral))))
+    keep = max(3, min(keep, int(np.isfinite(motion).sum())))
     mask = np.zeros(len(neutral), dtype=bool)
     mask[np.argsort(motion, kind="stable")[:keep]] = True
     return mask
+
+
+def _expression_weights(weights: ArrayLike | None, shape: tuple[int, int]) -> list:
+    """Per-expression (n,) weights (or Nones) from None, (n,) or (k, n)."""
+    if weights is None:
+        return [None] * shape[0]
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.ndim == 1:
+        weights = np.broadcast_to(weights, shape)
+    if weights.shape != shape:
+        raise ValueError(f"weights must have shape {shape} or ({shape[1]},), got {weights.shape}")
+    return list(weights)
 
 
 def stable_mask_from_base(point_names: Sequence[str], base_triangles: ArrayLike, vertex_parent_face: ArrayLike,
@@ -201,8 +218,8 @@ def stable_mask_from_base(point_names: Sequence[str], base_triangles: ArrayLike,
 
 
 def align_expressions(neutral: ArrayLike, expressions: ArrayLike, *, mask: ArrayLike | None = None,
-                      estimator: str = "tukey", fraction: float = 0.35,
-                      min_scale_mm: float = 0.05) -> AlignedExpressions:
+                      estimator: str = "tukey", fraction: float = 0.35, min_scale_mm: float = 0.05,
+                      weights: ArrayLike | None = None) -> AlignedExpressions:
     """Move every registered expression rigidly onto its neutral, robustly, on the stable region.
 
     Parameters
@@ -216,6 +233,9 @@ def align_expressions(neutral: ArrayLike, expressions: ArrayLike, *, mask: Array
         :func:`stable_vertex_mask` with `fraction`.
     estimator : {"tukey", "huber"}
         Robust weight function on the residuals (see :func:`robust_rigid_fit`).
+    weights : (k, n) or (n,) float, optional
+        Reliability of each vertex in each expression, multiplying the prior (0 for vertices off
+        the scan, lower for fallback ones: :func:`~facereg.animation.reliability.vertex_weights`).
 
     Returns
     -------
@@ -224,12 +244,15 @@ def align_expressions(neutral: ArrayLike, expressions: ArrayLike, *, mask: Array
     """
     neutral = as_points(neutral, name="neutral")
     expressions = _as_stack(expressions, len(neutral), name="expressions")
+    per_expression = _expression_weights(weights, expressions.shape[:2])
     if mask is None:
-        prior = stable_vertex_mask(neutral, expressions, fraction=fraction, estimator=estimator).astype(np.float64)
+        prior = stable_vertex_mask(neutral, expressions, fraction=fraction, estimator=estimator,
+                                   weights=weights).astype(np.float64)
     else:
         prior = _prior_weights(mask, len(neutral))
-    fits = [robust_rigid_fit(expression, neutral, mask=prior, estimator=estimator, min_scale_mm=min_scale_mm)
-            for expression in expressions]
+    fits = [robust_rigid_fit(expression, neutral, mask=prior if w is None else prior * w, estimator=estimator,
+                             min_scale_mm=min_scale_mm)
+            for expression, w in zip(expressions, per_expression)]
     aligned = np.stack([transform_points(e, f.matrix) for e, f in zip(expressions, fits)]) if fits else \
         np.zeros((0, len(neutral), 3))
     return AlignedExpressions(aligned, fits, prior)

@@ -9,15 +9,14 @@ mean is the base mesh and one morph target ``f (P - mu)`` is animated from weigh
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facereg._validate import as_points
-from facereg.animation._data import NEUTRAL, open_registered_set
 from facereg.animation.interpolate import MorphAnimation
+from facereg.animation.person import NEUTRAL
 from facereg.errors import DatasetError
 from facereg.geometry import similarity_align, transform_points
 
@@ -129,13 +128,13 @@ class Caricature(NamedTuple):
     people: list[str]                 # whose neutrals made the mean
 
 
-def caricature(registered_dir: str | os.PathLike, person: str, *, factor: float = 1.5,
+def caricature(registered_dir, person: str, *, factor: float = 1.5,
                expression: str = NEUTRAL, allow_scale: bool = False, duration_s: float = 2.0) -> Caricature:
     """Caricature of one person of a registered dataset against the dataset's mean neutral.
 
     Parameters
     ----------
-    registered_dir : path
+    registered_dir : path or RegisteredDataset
         Registered-dataset folder; every subject with a registered neutral joins the mean.
     person : str
         Subject to caricature.
@@ -152,10 +151,12 @@ def caricature(registered_dir: str | os.PathLike, person: str, *, factor: float 
         Write ``result.animation`` with ``write_glb(out, **result.animation.glb_arguments())``, or
         the static ``result.vertices`` with the person's mesh (``save_mesh``).
     """
-    dataset = open_registered_set(registered_dir)
-    people = [s for s in dataset.subjects if NEUTRAL in dataset.expressions(s)]
-    if person not in dataset.subjects:
-        dataset.expressions(person)    # raises DatasetError listing the subjects
+    from facereg.registration.dataset import RegisteredDataset, open_registered
+
+    dataset = registered_dir if isinstance(registered_dir, RegisteredDataset) else open_registered(registered_dir)
+    people = [s for s in dataset.subjects if dataset.has(s, NEUTRAL)]
+    if expression not in dataset.subject_expressions(person):   # DatasetError for an unknown person
+        raise DatasetError(f"{person} has no registered {expression!r}", path=dataset.root / person)
     if len(people) < 2:
         raise DatasetError(f"a mean face needs at least 2 registered neutrals, found {len(people)}",
                            path=dataset.root)

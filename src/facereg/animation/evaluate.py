@@ -10,14 +10,13 @@ database, B's registered expression is the truth the scans were made from.
 from __future__ import annotations
 
 import itertools
-import os
 from typing import NamedTuple
 
 import numpy as np
 
-from facereg.animation._data import NEUTRAL, open_registered_set
-from facereg.animation.align import align_expressions
-from facereg.animation.transfer import METHODS, DeformationTransfer, transfer_displacements
+from facereg.animation.person import NEUTRAL, dataset_status, person_from_dataset, person_motion
+from facereg.animation.reliability import HarmonicFill, fill_unreliable
+from facereg.animation.transfer import METHODS, DeformationTransfer, frame_mask, transfer_displacements
 from facereg.errors import DatasetError
 
 BASELINE = "no motion"
@@ -30,6 +29,7 @@ class TransferRecord(NamedTuple):
     method: str            # "no motion", "plain", "scaled" or "deformation"
     mean_mm: float         # mean vertex error
     p95_mm: float          # 95th-percentile vertex error
+    vertex_count: int = 0  # vertices compared (those where B's expression is measured, not OUTSIDE)
 
 
 class TransferEvaluation(NamedTuple):
@@ -72,65 +72,84 @@ def _pairs(subjects: list[str], max_pairs: int) -> list[tuple[str, str]]:
     return (ring + rest)[:max(1, max_pairs)]
 
 
-def evaluate_transfer(registered_dir: str | os.PathLike, *, pairs: list[tuple[str, str]] | None = None,
-                      max_pairs: int = 6, methods: tuple[str, ...] = METHODS) -> TransferEvaluation:
+def evaluate_transfer(registered_dir, *, pairs: list[tuple[str, str]] | None = None,
+                      max_pairs: int = 6, methods: tuple[str, ...] = METHODS, fill: bool = True) -> TransferEvaluation:
     """Transfer every expression from person A to person B and compare with B's real one.
+
+    A's displacements are taken as :func:`~facereg.animation.person.person_motion` does (aligned,
+    vertices off the scan weighted 0 and, with `fill`, filled from reliable neighbours). B's
+    registered expression, aligned to B's neutral the same way, is the truth; the error is
+    measured on the vertices where it is a measurement (on the scan in B's neutral and
+    expression; ``vertex_count`` of each record), since elsewhere it is not a face either.
 
     Parameters
     ----------
-    registered_dir : path
+    registered_dir : path or RegisteredDataset
         Registered-dataset folder with at least two people having a neutral and common expressions.
     pairs : list of (source, target), optional
         Default: the ring s0 -> s1 -> ... -> s0, then the other ordered pairs, up to `max_pairs`.
     methods : tuple of str
         Transfer methods to evaluate (subset of "plain", "scaled", "deformation").
+    fill : bool
+        Fill A's unreliable displacements (False measures what the fill gains).
 
     Returns
     -------
     TransferEvaluation
         Records per (pair, expression, method); ``.markdown()`` for the report table.
     """
-    dataset = open_registered_set(registered_dir)
-    people = [s for s in dataset.subjects if NEUTRAL in dataset.expressions(s)]
+    from facereg.registration.dataset import RegisteredDataset, open_registered
+
+    dataset = registered_dir if isinstance(registered_dir, RegisteredDataset) else open_registered(registered_dir)
+    people = [s for s in dataset.subjects if dataset.has(s, NEUTRAL)]
     if len(people) < 2:
         raise DatasetError(f"transfer evaluation needs 2 people with a registered neutral, found {len(people)}",
                            path=dataset.root)
     pairs = _pairs(people, max_pairs) if pairs is None else [tuple(p) for p in pairs]
     faces = dataset.faces
+    filler = HarmonicFill(faces, int(faces.max()) + 1)
     cache: dict[str, tuple] = {}
 
-    def person(name: str):   # neutral, {expression: aligned vertices}, stable mask; once per person
+    def person(name: str):   # motion (A side), measured motion (B side), neutral status; once per person
         if name not in cache:
-            neutral = dataset.vertices(name, NEUTRAL)
-            names = [e for e in dataset.expressions(name) if e != NEUTRAL]
-            aligned = align_expressions(neutral, np.stack([dataset.vertices(name, e) for e in names])) \
-                if names else None
-            cache[name] = (neutral, dict(zip(names, aligned.vertices)) if names else {},
-                           aligned.mask if names else None)
+            expressions = person_from_dataset(dataset, name)
+            measured = person_motion(expressions, fill=False)
+            used = measured
+            if fill and measured.reliable is not None:
+                used = measured._replace(displacements=fill_unreliable(measured.displacements, faces,
+                                                                       measured.reliable, filler=filler))
+            cache[name] = (used, measured, dataset_status(dataset, name, NEUTRAL))
         return cache[name]
 
     solvers: dict[str, DeformationTransfer] = {}
     records: list[TransferRecord] = []
     for source, target in pairs:
-        source_neutral, source_expressions, mask = person(source)
-        target_neutral, target_expressions, _ = person(target)
-        common = [e for e in source_expressions if e in target_expressions]
+        motion, _, _ = person(source)
+        _, truth_motion, target_status = person(target)
+        common = [e for e in motion.names if e in truth_motion.names]
         if not common:
             continue
-        displacements = np.stack([source_expressions[e] for e in common]) - source_neutral[None]
-        truth = np.stack([target_expressions[e] for e in common])
+        rows = [motion.names.index(e) for e in common]
+        truth_rows = [truth_motion.names.index(e) for e in common]
+        displacements = motion.displacements[rows]
+        target_neutral = truth_motion.neutral
+        truth = target_neutral[None] + truth_motion.displacements[truth_rows]
+        measured = np.ones(truth.shape[:2], dtype=bool) if truth_motion.reliable is None else \
+            truth_motion.reliable[truth_rows]
+        mask = frame_mask(motion, target_status)
         results = {BASELINE: np.zeros_like(displacements)}
         for method in methods:
             solver = None
             if method == "deformation":
                 solver = solvers.get(target) or solvers.setdefault(target, DeformationTransfer(target_neutral, faces))
-            results[method] = transfer_displacements(source_neutral, displacements, target_neutral, method=method,
+            results[method] = transfer_displacements(motion.neutral, displacements, target_neutral, method=method,
                                                      faces=faces, mask=mask, solver=solver)
         for method, moved in results.items():
             error = np.linalg.norm(target_neutral[None] + moved - truth, axis=2)    # (k, n)
-            for expression, row in zip(common, error):
-                records.append(TransferRecord(source, target, expression, method, float(row.mean()),
-                                              float(np.percentile(row, 95))))
+            for expression, row, keep in zip(common, error, measured):
+                values = row[keep] if keep.any() else row
+                records.append(TransferRecord(source, target, expression, method, float(values.mean()),
+                                              float(np.percentile(values, 95)), int(keep.sum())))
     if not records:
         raise DatasetError("no pair of people shares a registered expression besides neutral", path=dataset.root)
     return TransferEvaluation(records, list(pairs))

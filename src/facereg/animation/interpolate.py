@@ -13,7 +13,6 @@ weights over time, which is what a glTF file with morph targets stores
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -21,8 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facereg._validate import as_points
-from facereg.animation._data import NEUTRAL, open_registered_set
-from facereg.animation.align import align_expressions
+from facereg.animation.person import NEUTRAL, person_from_dataset, person_motion
 from facereg.errors import DatasetError
 
 EASES = ("linear", "ease-in-out")
@@ -193,19 +191,21 @@ def default_sequence(expressions: Sequence[str], *, neutral: str = NEUTRAL) -> l
     return sequence
 
 
-def animate_person(registered_dir: str | os.PathLike, person: str, *, sequence: Sequence[str] | None = None,
+def animate_person(registered_dir, person: str, *, sequence: Sequence[str] | None = None,
                    fps: float = 30.0, hold_s: float = 0.5, transition_s: float = 0.5, ease: str = "linear",
-                   mask: ArrayLike | None = None) -> MorphAnimation:
+                   mask: ArrayLike | None = None, fill: bool = True) -> MorphAnimation:
     """Interpolation animation of one person of a registered dataset (paper figure 9).
 
     Every expression of `person` is aligned rigidly to the neutral on its stable region
-    (:func:`~facereg.animation.align.align_expressions`), its displacement matrix becomes a morph
-    target, and the weights follow :func:`sequence_weights`.
+    (:func:`~facereg.animation.align.align_expressions`; vertices off the scan weigh 0), its
+    displacement matrix becomes a morph target, with the displacements of vertices off the scan
+    filled from their neighbours (:mod:`facereg.animation.reliability`), and the weights follow
+    :func:`sequence_weights`.
 
     Parameters
     ----------
-    registered_dir : path
-        Registered-dataset folder (``topology.npz``, ``<person>/<expression>.npy`` [+ .obj]).
+    registered_dir : path or RegisteredDataset
+        Registered-dataset folder (:func:`facereg.registration.dataset.open_registered`).
     person : str
         Subject folder name.
     sequence : sequence of str, optional
@@ -214,40 +214,36 @@ def animate_person(registered_dir: str | os.PathLike, person: str, *, sequence: 
         See :func:`sequence_weights`.
     mask : (n,) bool or float, optional
         Stable region for the alignment; default from vertex motion statistics.
+    fill : bool
+        Fill the displacements of vertices off the scan (status OUTSIDE in the sidecars).
 
     Returns
     -------
     MorphAnimation
-        In the neutral's frame, with the neutral's UVs and texture when its .obj is present. Write
-        it with ``write_glb(out, **animation.glb_arguments())`` and, for an OBJ sequence,
-        ``write_obj_sequence(folder, animation.frames(), animation.faces, uv=..., face_uv=..., texture=...)``.
+        In the neutral's frame, with the neutral's shared UVs and baked texture when its .obj is
+        present. Write it with ``write_glb(out, **animation.glb_arguments())`` and, for an OBJ
+        sequence, ``write_obj_sequence(folder, animation.frames(), animation.faces, uv=..., face_uv=..., texture=...)``.
 
     Raises
     ------
     DatasetError
         The person, the neutral or an expression of the sequence is missing.
     """
-    dataset = open_registered_set(registered_dir)
-    available = dataset.expressions(person)
-    if NEUTRAL not in available:
-        raise DatasetError(f"{person} has no registered neutral; register {person}/neutral first",
-                           path=dataset.root / person)
+    everything = person_from_dataset(registered_dir, person)
+    available = [NEUTRAL, *everything.names]
     sequence = default_sequence(available) if sequence is None else list(sequence)
     unknown = [name for name in sequence if name not in available]
     if unknown:
         raise DatasetError(f"{person} has no registered {', '.join(map(repr, unknown))}; it has "
-                           f"{', '.join(available)}", path=dataset.root / person)
+                           f"{', '.join(available)}")
     targets = sequence_targets(sequence)
-    neutral_mesh = dataset.mesh(person, NEUTRAL)
-    neutral = neutral_mesh.vertices
-    if targets:
-        expressions = np.stack([dataset.vertices(person, name) for name in targets])
-        aligned = align_expressions(neutral, expressions, mask=mask).vertices
-        displacements = displacement_matrices(neutral, aligned)
-    else:
-        displacements = np.zeros((0, len(neutral), 3))
+    rows = [everything.names.index(name) for name in targets]
+    chosen = everything._replace(names=targets, vertices=everything.vertices[rows],
+                                 statuses=[everything.statuses[i] for i in rows])
+    motion = person_motion(chosen, mask=mask, fill=fill)
+    neutral_mesh = everything.neutral
     keyframes = sequence_weights(sequence, fps=fps, hold_s=hold_s, transition_s=transition_s, ease=ease,
                                  targets=targets)
-    return MorphAnimation(np.array(neutral), np.array(dataset.faces), targets, displacements,
-                          keyframes.times_s, keyframes.weights, neutral_mesh.uv, neutral_mesh.face_uv,
-                          neutral_mesh.texture, name=person)
+    return MorphAnimation(np.array(neutral_mesh.vertices), np.array(neutral_mesh.faces), targets,
+                          motion.displacements, keyframes.times_s, keyframes.weights, neutral_mesh.uv,
+                          neutral_mesh.face_uv, neutral_mesh.texture, name=person)

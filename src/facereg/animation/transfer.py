@@ -36,9 +36,11 @@ import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from facereg._validate import as_faces, as_points
-from facereg.animation._data import NEUTRAL, check_same_topology, load_registered_mesh, open_registered_set
-from facereg.animation.align import align_expressions
 from facereg.animation.interpolate import MorphAnimation, default_sequence, sequence_weights
+from facereg.animation.person import (NEUTRAL, PersonMotion, check_same_topology, dataset_status,
+                                      load_registered_mesh, person_from_dataset, person_from_files,
+                                      person_motion, read_status)
+from facereg.animation.reliability import vertex_weights
 from facereg.errors import DatasetError, InputFileError
 from facereg.geometry import SimilarityFit, connected_component_labels, similarity_align
 from facereg.io import save_mesh
@@ -273,23 +275,42 @@ def transfer_displacements(source_neutral: ArrayLike, source_displacements: Arra
 
 
 # ----- high-level: files in, MorphAnimation out ------------------------------------------------------
-def _transfer_animation(source_neutral: NDArray, source_expressions: NDArray, names: list[str],
-                        target: FaceMesh, *, method: str, mask: ArrayLike | None, fps: float, hold_s: float,
-                        transition_s: float, ease: str) -> MorphAnimation:
-    aligned = align_expressions(source_neutral, source_expressions, mask=mask)
-    displacements = aligned.vertices - source_neutral[None]
-    target_displacements = transfer_displacements(source_neutral, displacements, target.vertices, method=method,
-                                                  faces=target.faces, mask=aligned.mask)
+def frame_mask(motion: PersonMotion, target_status: ArrayLike | None = None) -> NDArray[np.float64]:
+    """(n,) weights of the neutral-to-neutral fit: the source's stable region x both neutrals' reliability."""
+    mask = np.asarray(motion.mask, dtype=np.float64)
+    for weights in (motion.weights, vertex_weights(target_status)):
+        if weights is not None and (mask * weights).sum() > 0:
+            mask = mask * weights
+    return mask
+
+
+def transfer_motion(motion: PersonMotion, target: FaceMesh, *, method: str = "plain",
+                    target_status: ArrayLike | None = None, solver: DeformationTransfer | None = None,
+                    fps: float = 30.0, hold_s: float = 0.5, transition_s: float = 0.5,
+                    ease: str = "linear") -> MorphAnimation:
+    """A source person's motion (:func:`~facereg.animation.person.person_motion`) on a target neutral.
+
+    The neutral-to-neutral similarity (frame and size) is fitted on the source's stable region,
+    weighted by the reliability of both neutrals' vertices (`target_status`: the target's
+    registration flags, if known). The animation visits the expressions in turn from and back
+    to neutral; the target keeps its UVs and texture.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    mask = frame_mask(motion, target_status)
+    target_displacements = transfer_displacements(motion.neutral, motion.displacements, target.vertices,
+                                                  method=method, faces=target.faces, mask=mask, solver=solver)
+    names = list(motion.names)
     keyframes = sequence_weights(default_sequence(names), fps=fps, hold_s=hold_s, transition_s=transition_s,
                                  ease=ease, targets=names)
-    return MorphAnimation(np.array(target.vertices), np.array(target.faces), list(names), target_displacements,
+    return MorphAnimation(np.array(target.vertices), np.array(target.faces), names, target_displacements,
                           keyframes.times_s, keyframes.weights, target.uv, target.face_uv, target.texture,
                           name="transfer")
 
 
 def transfer_expressions(source_neutral: str | os.PathLike, sources: Sequence[str | os.PathLike],
                          target: str | os.PathLike, *, method: str = "plain", unit: str | None = None,
-                         mask: ArrayLike | None = None, fps: float = 30.0, hold_s: float = 0.5,
+                         mask: ArrayLike | None = None, fill: bool = True, fps: float = 30.0, hold_s: float = 0.5,
                          transition_s: float = 0.5, ease: str = "linear") -> MorphAnimation:
     """Transfer expressions given as registered OBJ files onto a registered target neutral (OBJ).
 
@@ -297,6 +318,10 @@ def transfer_expressions(source_neutral: str | os.PathLike, sources: Sequence[st
     displacements are transferred (`method`, see :func:`transfer_displacements`) and become one
     morph target named after the source file's stem; the animation visits them in turn from and
     back to neutral. The target keeps its UVs and texture.
+
+    When a registration sidecar ``<stem>.reg.npz`` is beside a file (``facereg register`` and
+    ``register-dataset`` write one), its status flags are used: vertices off the scan weigh 0 in
+    the alignment and their displacements are filled from reliable neighbours (`fill`).
 
     Write the result with ``write_glb(out.glb, **result.glb_arguments())`` or one OBJ per
     expression with :func:`write_expression_objs`.
@@ -312,44 +337,34 @@ def transfer_expressions(source_neutral: str | os.PathLike, sources: Sequence[st
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not sources:
         raise InputFileError("no source expressions given; pass at least one --source mesh")
-    paths = [Path(p) for p in sources]
-    names = [p.stem for p in paths]
-    duplicates = sorted({n for n in names if names.count(n) > 1})
-    if duplicates:
-        raise InputFileError(f"several sources are named {duplicates[0]!r}; morph targets need distinct "
-                             "file names", path=paths[names.index(duplicates[0])])
-    meshes = {str(source_neutral): load_registered_mesh(source_neutral, unit=unit)}
-    meshes.update({str(p): load_registered_mesh(p, unit=unit) for p in paths})
+    person = person_from_files(source_neutral, sources, unit=unit)
     target_mesh = load_registered_mesh(target, unit=unit)
-    meshes[str(target)] = target_mesh
-    check_same_topology(meshes)
-    neutral = meshes[str(source_neutral)].vertices
-    expressions = np.stack([meshes[str(p)].vertices for p in paths])
-    return _transfer_animation(neutral, expressions, names, target_mesh, method=method, mask=mask, fps=fps,
-                               hold_s=hold_s, transition_s=transition_s, ease=ease)
+    check_same_topology({str(source_neutral): person.neutral, str(target): target_mesh})
+    motion = person_motion(person, mask=mask, fill=fill)
+    return transfer_motion(motion, target_mesh, method=method,
+                           target_status=read_status(target, target_mesh.vertex_count), fps=fps, hold_s=hold_s,
+                           transition_s=transition_s, ease=ease)
 
 
-def transfer_person(registered_dir: str | os.PathLike, source: str, target: str, *,
+def transfer_person(registered_dir, source: str, target: str, *,
                     expressions: Sequence[str] | None = None, method: str = "plain",
-                    mask: ArrayLike | None = None, fps: float = 30.0, hold_s: float = 0.5,
+                    mask: ArrayLike | None = None, fill: bool = True, fps: float = 30.0, hold_s: float = 0.5,
                     transition_s: float = 0.5, ease: str = "linear") -> MorphAnimation:
     """:func:`transfer_expressions` for two people of a registered-dataset folder.
 
-    `expressions` defaults to every non-neutral expression the source has.
+    `expressions` defaults to every non-neutral expression the source has. The target is the
+    target person's registered neutral with its baked texture; the sidecars' status flags are
+    used as in :func:`transfer_expressions`.
     """
-    dataset = open_registered_set(registered_dir)
-    available = dataset.expressions(source)
-    if NEUTRAL not in available:
-        raise DatasetError(f"{source} has no registered neutral", path=dataset.root / source)
-    names = [e for e in available if e != NEUTRAL] if expressions is None else list(expressions)
-    missing = [e for e in names if e not in available]
-    if missing:
-        raise DatasetError(f"{source} has no registered {', '.join(map(repr, missing))}; it has "
-                           f"{', '.join(available)}", path=dataset.root / source)
-    neutral = dataset.vertices(source, NEUTRAL)
-    stack = np.stack([dataset.vertices(source, e) for e in names])
-    return _transfer_animation(neutral, stack, names, dataset.mesh(target, NEUTRAL), method=method, mask=mask,
-                               fps=fps, hold_s=hold_s, transition_s=transition_s, ease=ease)
+    from facereg.registration.dataset import RegisteredDataset, open_registered
+
+    dataset = registered_dir if isinstance(registered_dir, RegisteredDataset) else open_registered(registered_dir)
+    motion = person_motion(person_from_dataset(dataset, source, expressions=expressions), mask=mask, fill=fill)
+    if NEUTRAL not in dataset.subject_expressions(target):
+        raise DatasetError(f"{target} has no registered neutral", path=dataset.root / target)
+    return transfer_motion(motion, dataset.mesh(target, NEUTRAL), method=method,
+                           target_status=dataset_status(dataset, target, NEUTRAL), fps=fps, hold_s=hold_s,
+                           transition_s=transition_s, ease=ease)
 
 
 def write_expression_objs(folder: str | os.PathLike, animation: MorphAnimation, *,

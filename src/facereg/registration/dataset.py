@@ -17,6 +17,7 @@ Read it back with :func:`open_registered`.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -262,12 +263,32 @@ class RegisteredDataset:
     def status(self, subject: str, expression: str) -> NDArray[np.uint8]:
         return self.sidecar(subject, expression)["status"]
 
+    def subject_expressions(self, subject: str) -> tuple[str, ...]:
+        """Expressions registered for `subject` (database order); DatasetError for an unknown subject."""
+        if subject not in self.subjects:
+            raise DatasetError(f"no person {subject!r} in the registered dataset; it has "
+                               f"{', '.join(self.subjects) or 'none'}", path=self.root)
+        return tuple(e for e in self.expressions if self.has(subject, e))
+
     def mesh(self, subject: str, expression: str):
-        """FaceMesh (no texture) of one registration."""
+        """FaceMesh of one registration: the ``.npy`` vertices, with the baked texture and shared UVs.
+
+        When ``<expr>.obj`` (written by ``write_obj=True``) is beside the ``.npy`` and has the
+        topology's vertex and face counts, its UVs (the shared layout of
+        :mod:`facereg.registration.texture`) and texture are kept and only the vertex positions
+        are taken from the ``.npy`` (full float64 precision). Otherwise the mesh has no texture.
+        """
+        from facereg.io import load_mesh
         from facereg.mesh import FaceMesh
 
-        return FaceMesh(self.vertices(subject, expression), self.faces,
-                        name=f"{subject}/{expression} (registered)")
+        vertices = self.vertices(subject, expression)
+        name = f"{subject}/{expression} (registered)"
+        obj = self.root / subject / f"{expression}.obj"
+        if obj.is_file():
+            textured = load_mesh(obj, unit="mm")
+            if textured.vertex_count == len(vertices) and np.array_equal(textured.faces, self.faces):
+                return dataclasses.replace(textured.with_vertices(vertices), name=name)
+        return FaceMesh(vertices, self.faces, name=name)
 
 
 def open_registered(root: Path | str) -> RegisteredDataset:

@@ -1,0 +1,133 @@
+"""Contact sheets and videos of the animation results (paper figures 8-10): interpolation, transfer, caricature.
+
+Each function renders with the CPU renderer (:func:`facereg.render.render_mesh`), one camera per
+row so that the faces of a row are directly comparable, and returns an RGB image (save it with
+:func:`facereg.render.save_png`). A small yaw (default 20 degrees) shows the side of the face,
+where unreliable registrations show up first.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facereg.animation import MorphAnimation, exaggerate
+from facereg.render.raster import contact_sheet, render_sequence, write_video
+
+
+def _options(animation: MorphAnimation, size: int) -> dict:
+    options = dict(size=size, antialias=2)
+    if animation.uv is not None and animation.texture is not None:
+        options.update(uv=animation.uv, face_uv=animation.face_uv, texture=animation.texture)
+    return options
+
+
+def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int = 256, yaw_deg: float = 20.0,
+                        targets: Sequence[str] | None = None) -> NDArray[np.uint8]:
+    """One row per morph target: the neutral blended into it at weights 0, 1/(steps-1), ..., 1 (fig. 9).
+
+    Parameters
+    ----------
+    animation : MorphAnimation
+        E.g. :func:`facereg.animation.animate_person`.
+    steps : int
+        Columns per row (>= 2).
+    targets : sequence of str, optional
+        Rows; default every target.
+    """
+    if steps < 2:
+        raise ValueError("steps must be >= 2")
+    names = list(animation.target_names if targets is None else targets)
+    weights = np.linspace(0.0, 1.0, steps)
+    rows = []
+    for name in names:
+        displacement = animation.displacements[animation.target_names.index(name)]
+        frames = animation.vertices[None] + weights[:, None, None] * displacement[None]
+        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_options(animation, size)))
+    return contact_sheet(rows, row_labels=names, col_labels=[f"w = {w:.2f}" for w in weights])
+
+
+def transfer_sheet(source: MorphAnimation, transferred: Sequence[MorphAnimation], *,
+                   labels: Sequence[str] | None = None, size: int = 192, yaw_deg: float = 20.0,
+                   expressions: Sequence[str] | None = None) -> NDArray[np.uint8]:
+    """Source expressions (top row) and the same expressions transferred onto other faces (fig. 8).
+
+    Parameters
+    ----------
+    source : MorphAnimation
+        The source person's expressions (:func:`facereg.animation.animate_person`).
+    transferred : sequence of MorphAnimation
+        One per row (:func:`facereg.animation.transfer_person` / ``transfer_expressions``, e.g. one
+        per method or per target person); each must have the expressions' targets.
+    labels : sequence of str, optional
+        Row labels of the transferred rows (default "transfer 1", ...).
+    expressions : sequence of str, optional
+        Columns after the neutral; default the source's targets.
+    """
+    names = list(source.target_names if expressions is None else expressions)
+    labels = list(labels) if labels is not None else [f"transfer {i + 1}" for i in range(len(transferred))]
+    rows = []
+    for animation in [source, *transferred]:
+        frames = np.stack([animation.vertices] + [animation.target(name) for name in names])
+        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_options(animation, size)))
+    return contact_sheet(rows, row_labels=[f"{source.name} (source)", *labels], col_labels=["neutral", *names])
+
+
+def caricature_sheet(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *,
+                     factors: Sequence[float] = (0.0, 1.0, 1.5, 2.0), uv: ArrayLike | None = None,
+                     face_uv: ArrayLike | None = None, texture: ArrayLike | None = None, size: int = 256,
+                     yaw_deg: float = 25.0, views: Sequence[float] | None = None) -> NDArray[np.uint8]:
+    """``mean + f (person - mean)`` for each factor (0 the mean, 1 the person; fig. 10).
+
+    Parameters
+    ----------
+    person, mean : (n, 3) float
+        The person and the mean face aligned onto it (:func:`facereg.animation.mean_onto`;
+        ``Caricature.mean``), mm.
+    faces : (m, 3) int
+    factors : sequence of float
+        One column each.
+    uv, face_uv, texture
+        The person's texture (e.g. the registered mesh's shared UVs and baked texture).
+    views : sequence of float, optional
+        Yaw angles, one row each (default: just `yaw_deg`).
+    """
+    person = np.asarray(person, dtype=np.float64)
+    mean = np.asarray(mean, dtype=np.float64)
+    frames = np.stack([exaggerate(person, mean, f) for f in factors])
+    options = dict(size=size, antialias=2)
+    if uv is not None and texture is not None:
+        options.update(uv=uv, face_uv=face_uv, texture=texture)
+    views = [yaw_deg] if views is None else list(views)
+    rows = [render_sequence(frames, faces, yaw_deg=yaw, **options) for yaw in views]
+    labels = ["mean" if f == 0 else "person" if f == 1 else f"x{f:g}" for f in factors]
+    return contact_sheet(rows, row_labels=[f"yaw {v:g}" for v in views] if len(views) > 1 else None,
+                         col_labels=labels)
+
+
+def animation_video(path: str | os.PathLike, animation: MorphAnimation, *, fps: float = 25.0, size: int = 320,
+                    yaw_deg: float = 0.0, progress=None) -> Path:
+    """Render a MorphAnimation's weight animation to an .mp4 or .gif (one camera for all frames).
+
+    The keyframed weights are resampled at `fps` (linear between keyframes, as glTF plays them).
+    `progress(done, total)` is called after each frame.
+    """
+    if animation.times_s is None or animation.weights is None or not len(animation.target_names):
+        frames = animation.vertices[None]
+    else:
+        times, keys = animation.times_s, animation.weights
+        count = max(2, int(np.floor((times[-1] - times[0]) * fps)) + 1)
+        at = times[0] + np.arange(count) / fps
+        weights = np.column_stack([np.interp(at, times, keys[:, j]) for j in range(keys.shape[1])])
+        frames = animation.vertices[None] + np.einsum("kt,tnd->knd", weights, animation.displacements)
+    size = max(16, size // 16 * 16)     # video codecs want sizes divisible by 16
+    images = render_sequence(frames, animation.faces, yaw_deg=yaw_deg, progress=progress,
+                             **_options(animation, size))
+    return write_video(path, images, fps=fps)
+
+
+__all__ = ["animation_video", "caricature_sheet", "interpolation_sheet", "transfer_sheet"]
