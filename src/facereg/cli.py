@@ -413,3 +413,96 @@ def evaluate_registration_cmd(dataset: Annotated[Path, typer.Argument(help="Scan
     out.print(report, highlight=False, markup=False)
     if out_path is not None:
         atomic_write_text(out_path, report + "\n")
+
+
+FaceOption = Annotated[Path, typer.Option("--face", help="Registered OBJ (landmark file or .reg.npz beside it), "
+                                          "or any face mesh with STEM.landmarks.json/.ljson/.pp beside it.")]
+LandmarksOption = Annotated[Optional[Path], typer.Option("--landmarks", help="iBUG-68 landmarks of --face.")]
+AnimationOutOption = Annotated[Path, typer.Option("-o", "--out", help="Output .glb (morph targets + animation) "
+                                                  "or .mp4/.gif (rendered).")]
+SizeOption = Annotated[int, typer.Option(help="Video frame size in pixels.")]
+
+
+def _write_mpeg4(path: Path, animation, *, size: int) -> None:
+    from facereg.export.animation import write_mpeg4_animation
+    from facereg.render import rich_progress
+
+    with rich_progress("Rendering", console=err) as progress:
+        write_mpeg4_animation(path, animation, size=size, progress=progress)
+    note = f"; not on a surface face: FAPs {list(animation.unsupported)}" if animation.unsupported else ""
+    err.print(f"wrote {path}: {animation.frame_count} frames, {len(animation.targets)} morph targets{note}",
+              highlight=False)
+
+
+@mpeg4_app.command("expression")
+@user_errors
+def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness, anger, fear, disgust or surprise.")],
+                         face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
+                         intensity: Annotated[float, typer.Option(help="1 = the full recipe.")] = 1.0,
+                         duration: Annotated[float, typer.Option(help="Seconds, neutral -> expression -> neutral.")] = 2.0,
+                         size: SizeOption = 512) -> None:
+    """Show an MPEG-4 expression (FAP 2 recipe) on a face (paper fig. 12-13)."""
+    from facereg.mpeg4.animate import mpeg4_expression
+    from facereg.mpeg4.face import load_face
+
+    _write_mpeg4(out_path, mpeg4_expression(load_face(face, landmarks_path=landmarks), name, intensity=intensity,
+                                            duration_s=duration), size=size)
+
+
+@mpeg4_app.command("visemes")
+@user_errors
+def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.g. "h @ l @U" or "HH AH0 L OW1".')],
+                      face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
+                      fps: Annotated[float, typer.Option(help="Frames per second.")] = 25.0,
+                      phoneme_duration: Annotated[float, typer.Option(help="Seconds per phoneme.")] = 0.12,
+                      size: SizeOption = 512) -> None:
+    """Speak a phoneme string with MPEG-4 visemes on a face."""
+    from facereg.mpeg4.animate import mpeg4_visemes
+    from facereg.mpeg4.face import load_face
+
+    _write_mpeg4(out_path, mpeg4_visemes(phonemes, face=load_face(face, landmarks_path=landmarks), frame_rate=fps,
+                                         phoneme_duration_s=phoneme_duration), size=size)
+
+
+@mpeg4_app.command("play")
+@user_errors
+def mpeg4_play_cmd(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", help="ASCII MPEG-4 .fap stream.")],
+                   face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
+                   size: SizeOption = 512) -> None:
+    """Play a real .fap stream on a face (GLB or video)."""
+    from facereg.mpeg4.animate import mpeg4_play
+    from facereg.mpeg4.face import load_face
+
+    _write_mpeg4(out_path, mpeg4_play(fap_file, face=load_face(face, landmarks_path=landmarks)), size=size)
+
+
+@mpeg4_app.command("fit")
+@user_errors
+def mpeg4_fit_cmd(expression: Annotated[Path, typer.Argument(metavar="EXPRESSION_REGISTERED",
+                                                             help="Registered expression scan (.obj).")],
+                  neutral: Annotated[Path, typer.Option("--neutral", help="Registered neutral of the same person.")],
+                  out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .fap file.")]) -> None:
+    """The FAP values that best reproduce a registered expression (least squares over the FAP basis)."""
+    from facereg.mpeg4.animate import mpeg4_fit
+
+    fit = mpeg4_fit(expression, neutral=neutral, out=out_path)
+    err.print(f"wrote {out_path}: {int((abs(fit.values) >= 0.5).sum())} FAPs; RMS {fit.rms_mm:.2f} mm "
+              f"(no motion {fit.baseline_rms_mm:.2f} mm)", highlight=False)
+
+
+@evaluate_app.command("mpeg4")
+@user_errors
+def evaluate_mpeg4_cmd(dataset: Annotated[Optional[Path], typer.Argument(help="Registered dataset or synth "
+                                                                        "database; omit for ICT instances.")] = None,
+                       subjects: Annotated[Optional[int], typer.Option(help="Only the first N subjects.")] = None,
+                       out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write JSON here.")] = None) -> None:
+    """Fit FAPs to every expression against its neutral: RMS / mean / p95 mm against no motion."""
+    import json
+
+    from facereg.io.atomic import atomic_write_text
+    from facereg.mpeg4.evaluate import evaluate_mpeg4, format_table
+
+    result = evaluate_mpeg4(dataset, subjects=subjects)
+    out.print(format_table(result), markup=False, highlight=False)
+    if out_path is not None:
+        atomic_write_text(out_path, json.dumps(result, indent=1) + "\n")

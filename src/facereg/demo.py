@@ -51,7 +51,7 @@ def _picture_row(images, labels, *, title=None):
 
 def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 384) -> Path:
     """Run every demo step into `out_dir`; returns the README path."""
-    from facereg.animation import caricature_animation, exaggerate, mean_onto
+    from facereg.animation import caricature_animation, mean_onto
     from facereg.datasets.sample import load_sample
     from facereg.export import write_glb
     from facereg.io import save_mesh
@@ -59,8 +59,9 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     from facereg.mesh import mesh_report
     from facereg.registration import register
     from facereg.registration.dataset import save_registration
-    from facereg.render import render_mesh, save_png, write_video
+    from facereg.render import render_mesh, save_png
     from facereg.render.overlay import render_with_points
+    from facereg.render.sheets import caricature_sheet
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -136,10 +137,9 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     animation = caricature_animation(person, mean, james_reg.faces, factor=2.0, uv=james_reg.uv,
                                      face_uv=james_reg.face_uv, texture=james_reg.texture)
     write_glb(out_dir / "caricature_james.glb", **animation.glb_arguments())
-    faces_row = [render_mesh(exaggerate(person, mean, f), james_reg.faces, uv=james_reg.uv,
-                             face_uv=james_reg.face_uv, texture=james_reg.texture, size=size, yaw_deg=25)
-                 for f in (0.0, 1.0, 1.5, 2.0)]
-    save_png(out_dir / "caricature.png", _picture_row(faces_row, ["mean (template)", "james (x1)", "x1.5", "x2"]))
+    save_png(out_dir / "caricature.png",
+             caricature_sheet(person, mean, james_reg.faces, factors=(0.0, 1.0, 1.5, 2.0), uv=james_reg.uv,
+                              face_uv=james_reg.face_uv, texture=james_reg.texture, size=size // 2, views=[0, 25]))
     log.say("`caricature_james.glb`: morph from the template to james x2; `caricature.png`.")
 
     # 5. Synthetic database: interpolation and transfer --------------------------------------------
@@ -171,11 +171,12 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
 
 
 def _synthetic_steps(out_dir, log, sample, james_mesh, james_registration, *, subjects, levels, size):
-    from facereg.animation import animate_person, transfer_displacements
+    from facereg.animation import animate_person, person_from_dataset, person_motion, transfer_motion
     from facereg.datasets.synth import synthesize_dataset
     from facereg.export import write_glb
     from facereg.registration.dataset import open_registered, register_dataset
-    from facereg.render import contact_sheet, render_mesh, render_sequence, save_png, write_video
+    from facereg.render import save_png
+    from facereg.render.sheets import animation_video, interpolation_sheet, transfer_sheet
 
     synth_dir = out_dir / "synth"
     t0 = time.perf_counter()
@@ -189,46 +190,54 @@ def _synthetic_steps(out_dir, log, sample, james_mesh, james_registration, *, su
     dataset = open_registered(registered_dir)
     source = dataset.subjects[0]
 
-    animation = animate_person(registered_dir, source, fps=25, hold_s=0.4, transition_s=0.6, ease="ease-in-out")
+    animation = animate_person(dataset, source, fps=25, hold_s=0.4, transition_s=0.6, ease="ease-in-out")
     write_glb(out_dir / f"animation_{source}.glb", **animation.glb_arguments())
-    frames = animation.frames()
-    images = render_sequence(frames, animation.faces, uv=animation.uv, face_uv=animation.face_uv,
-                             texture=animation.texture, size=size // 4 * 4)
-    write_video(out_dir / f"animation_{source}.mp4", images, fps=25)
-    log.say(f"`animation_{source}.glb` / `.mp4`: {source}'s registered expressions interpolated "
-            f"({len(animation.target_names)} morph targets, {animation.times_s[-1]:.1f} s).")
+    animation_video(out_dir / f"animation_{source}.mp4", animation, fps=25, size=size // 4 * 4)
+    save_png(out_dir / "interpolation.png",
+             interpolation_sheet(animation, targets=["joy", "surprise", "anger"], size=size // 2))
+    log.say(f"`animation_{source}.glb` / `.mp4`, `interpolation.png`: {source}'s registered expressions "
+            f"interpolated ({len(animation.target_names)} morph targets, {animation.times_s[-1]:.1f} s).")
 
-    expressions = [e for e in dataset.expressions if e != "neutral" and dataset.has(source, e)]
-    neutral = dataset.vertices(source, "neutral")
-    displacements = np.stack([dataset.vertices(source, e) - neutral for e in expressions])
-    from facereg.animation import align_expressions
-
-    aligned = align_expressions(neutral, np.stack([dataset.vertices(source, e) for e in expressions]))
-    displacements = aligned.vertices - neutral[None]
-    moved = transfer_displacements(neutral, displacements, james_registration.vertices, method="scaled",
-                                   faces=dataset.faces)
-    morphs = {e: d for e, d in zip(expressions, moved)}
-    write_glb(out_dir / "transfer_to_james.glb", vertices=james_mesh.vertices, faces=james_mesh.faces,
-              uv=james_mesh.uv, face_uv=james_mesh.face_uv, texture=james_mesh.texture, morph_targets=morphs)
-    src_mesh = dataset.mesh(source, "neutral")
-    top = [render_mesh(neutral + d, dataset.faces, uv=src_mesh.uv, face_uv=src_mesh.face_uv,
-                       texture=src_mesh.texture, size=size // 2) for d in displacements]
-    bottom = [render_mesh(james_mesh.vertices + d, james_mesh.faces, uv=james_mesh.uv, face_uv=james_mesh.face_uv,
-                          texture=james_mesh.texture, size=size // 2) for d in moved]
-    save_png(out_dir / "transfer.png", contact_sheet([top, bottom], row_labels=[f"{source} (source)", "james"],
-                                                     col_labels=expressions))
+    motion = person_motion(person_from_dataset(dataset, source))
+    moved = transfer_motion(motion, james_mesh, method="scaled", target_status=james_registration.status)
+    write_glb(out_dir / "transfer_to_james.glb", **moved.glb_arguments())
+    save_png(out_dir / "transfer.png", transfer_sheet(animation, [moved], labels=["james (scaled)"], size=size // 2))
     log.say("`transfer_to_james.glb` (one morph target per expression) and `transfer.png`: "
-            f"{source}'s expressions transferred onto james (scaled transfer).")
+            f"{source}'s expressions transferred onto james (scaled transfer; unreliable vertices filled).")
 
 
 def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
-    try:
-        from facereg.mpeg4.animate import demo_pictures
-    except ImportError:
-        log.say("Skipped: MPEG-4 deformation is not available in this build.")
-        return
-    for line in demo_pictures(out_dir, james_mesh, sample, size=size):
-        log.say(line)
+    from facereg.export.animation import write_mpeg4_animation
+    from facereg.mpeg4.animate import expression, mpeg4_expression, mpeg4_play, mpeg4_visemes
+    from facereg.mpeg4.face import load_face
+    from facereg.paths import shared_dir
+    from facereg.render import contact_sheet, render_mesh, save_png
+
+    face = load_face(out_dir / "james.registered.obj")
+    names = ("neutral", "joy", "sadness", "anger", "fear", "disgust", "surprise")
+    texture = dict(uv=james_mesh.uv, face_uv=james_mesh.face_uv, texture=james_mesh.texture)
+    row = [render_mesh(face.vertices if n == "neutral" else expression(face, n), face.faces, size=size // 2,
+                       **texture) for n in names]
+    save_png(out_dir / "mpeg4_expressions.png", contact_sheet([row], col_labels=list(names)))
+    f = face.fapu
+    log.say(f"FAPU on registered james (mm): ES0 {f.es0_mm:.1f}, IRISD0 {f.irisd0_mm:.1f}, ENS0 {f.ens0_mm:.1f}, "
+            f"MNS0 {f.mns0_mm:.1f}, MW0 {f.mw0_mm:.1f}. `mpeg4_expressions.png`: the six parametric "
+            "expressions (paper fig. 13).")
+    write_mpeg4_animation(out_dir / "mpeg4_joy.glb", mpeg4_expression(face, "joy"))
+    speech = mpeg4_visemes("h @ l @U w 3: l d", face=face, frame_rate=25)
+    write_mpeg4_animation(out_dir / "mpeg4_hello_world.mp4", speech, size=size // 4 * 4)
+    log.say("`mpeg4_joy.glb` (joy as FAP morph targets) and `mpeg4_hello_world.mp4` (visemes for "
+            "'hello world').")
+    samples = shared_dir() / "data" / "mpeg4-fap-samples"
+    fap = samples / "vreng" / "surp.fap"
+    if fap.is_file():
+        played = mpeg4_play(fap, face=face)
+        write_mpeg4_animation(out_dir / "mpeg4_play_surp.glb", played)
+        write_mpeg4_animation(out_dir / "mpeg4_play_surp.mp4", played, size=size // 4 * 4)
+        log.say(f"`mpeg4_play_surp.glb` / `.mp4`: the real VREng file surp.fap ({played.frame_count} frames) "
+                "played on james.")
+    else:
+        log.say(f"Skipped .fap playback: {samples} is not there.")
 
 
 def main(argv=None) -> int:

@@ -81,3 +81,24 @@ def schematic_ibug68_mm():
     lips_inner = np.array([[-21, -40], [-8, -37], [0, -37], [8, -37], [21, -40], [8, -43], [0, -43],
                            [-8, -43]], dtype=float)
     return np.vstack([jaw, brow_right, brow_left, nose, eye_right, eye_left, lips_outer, lips_inner])
+
+
+def schematic_ibug68_3d_mm():
+    """(68, 3) the schematic face of :func:`schematic_ibug68_mm` given depth (mm, +z forward).
+
+    Depth is a formula, not a measurement: a head-width cylinder (z falls off as x^2 toward the
+    ears), a jaw line from the chin back to the ears, the nose ridge rising to the tip, the lips a little proud of the cheeks. Upright: +y up,
+    +x the subject's left. Used where a rough upright face is enough (the MPEG-4 frame's rotation).
+    """
+    import numpy as np
+
+    flat = schematic_ibug68_mm()
+    x, y = flat[:, 0], flat[:, 1]
+    z = 28.0 - 70.0 * (x / 75.0) ** 2
+    # The jaw line runs back from a chin below the lips to the ears.
+    z[:17] = -55.0 + 65.0 * np.sin(np.linspace(0.0, np.pi, 17)) ** 2
+    nose_ridge = np.arange(27, 31)
+    z[nose_ridge] += 0.6 * (28.0 - y[nose_ridge])
+    z[31:36] += 4.0
+    z[48:68] += 5.0
+    return np.column_stack([x, y, z])

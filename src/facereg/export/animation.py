@@ -1,0 +1,27 @@
+"""Write an MPEG-4 animation (morph targets with animated weights) as GLB or MP4."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from facereg.errors import FaceRegError
+from facereg.export.gltf import write_glb
+from facereg.render.raster import render_sequence, write_video
+
+
+def write_mpeg4_animation(path: Path | str, animation, *, size: int = 512, progress=None) -> Path:
+    """Write a :class:`facereg.mpeg4.animate.Mpeg4Animation` by extension: .glb (one morph target per
+    used FAP, weights animated per frame) or .mp4/.gif (rendered frames)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".glb":
+        write_glb(path, vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets,
+                  animation=(animation.times_s, animation.weights), name=animation.name,
+                  animation_name=animation.name, **animation.texture)
+    elif suffix in (".mp4", ".gif"):
+        frames = render_sequence(animation.frames(), animation.faces, size=size, progress=progress,
+                                 **animation.texture)
+        write_video(path, frames, fps=animation.frame_rate)
+    else:
+        raise FaceRegError(f"output must be .glb, .mp4 or .gif, got {path.name!r}", path=path)
+    return path
