@@ -506,3 +506,36 @@ def evaluate_mpeg4_cmd(dataset: Annotated[Optional[Path], typer.Argument(help="R
     out.print(format_table(result), markup=False, highlight=False)
     if out_path is not None:
         atomic_write_text(out_path, json.dumps(result, indent=1) + "\n")
+
+
+@app.command("correct")
+@user_errors
+def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")],
+                landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
+                                                               "e.g. the output of `facereg landmark`.")],
+                out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Where Save writes (default: "
+                                                                 "LANDMARKS itself is never overwritten: STEM.corrected.json).")] = None,
+                model: Annotated[Optional[Path], typer.Option(help="Model mesh, to re-run the matching around pinned landmarks.")] = None,
+                model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
+                port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (0 = any free port).")] = 0,
+                open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
+                unit: UnitOption = None) -> None:
+    """Inspect matched landmarks in 3D in the browser, re-mark wrong ones, re-run the matching with them pinned."""
+    import webbrowser
+
+    from facereg.viewer.session import open_session
+    from facereg.viewer.server import serve
+
+    session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
+                           model_landmarks_path=model_landmarks, unit=unit)
+    server = serve(session, port=port)
+    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    err.print(f"correction tool at {url} (Ctrl+C to stop); Save writes {session.out_path}", highlight=False)
+    if open_browser:
+        webbrowser.open(url)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()

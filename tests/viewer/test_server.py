@@ -93,3 +93,31 @@ def test_pick_that_misses_and_bad_requests(running):
     assert status == 400 and error["error"] == "no landmark 99; there are 48"
     status, error = _post(base + "/api/move", {"point": [0, 0, 0]})
     assert status == 400 and error["error"].startswith("bad request")
+
+
+def test_session_from_files_rematches_around_pins(menpo_dir, tmp_path):
+    from facereg.viewer.session import open_session
+
+    session = open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson",
+                           model_path=menpo_dir / "template.ply", model_landmarks_path=menpo_dir / "template.ljson")
+    assert session.out_path == menpo_dir / "james.corrected.json"
+    session.out_path = tmp_path / "fixed.json"
+    truth = session.landmarks.positions.copy()
+    session.move(36, truth[36])
+    session.move(45, truth[45])
+    pinned_at = session.landmarks.positions[[36, 45]].copy()   # snapped onto the surface
+    assert np.linalg.norm(pinned_at - truth[[36, 45]], axis=1).max() < 0.5
+    payload = session.rematch()
+    positions = np.array(payload["positions"])
+    assert np.array_equal(session.landmarks.positions[[36, 45]], pinned_at)   # pins kept exactly
+    assert payload["pinned"][36] and payload["pinned"][45] and sum(payload["pinned"]) == 2
+    assert np.median(np.linalg.norm(positions - truth, axis=1)) < 15.0     # the rest matched near the face
+
+
+def test_session_refuses_to_overwrite_its_input(menpo_dir, tmp_path):
+    from facereg.errors import InputFileError
+    from facereg.viewer.session import open_session
+
+    with pytest.raises(InputFileError) as info:
+        open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=menpo_dir / "james.ljson")
+    assert info.value.message == "the output would overwrite the input landmarks; pass another -o"

@@ -1,0 +1,55 @@
+"""Build a correction session from files (what `facereg correct` calls)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from facereg.errors import InputFileError
+from facereg.io import load_mesh
+from facereg.io.landmarks import Landmarks, check_landmarks_fit, read_landmarks
+from facereg.landmarks.match import match_landmarks
+from facereg.viewer.server import CorrectionSession
+
+
+def corrected_path(landmarks_path: Path) -> Path:
+    """Default output: ``STEM.corrected.json`` beside the input (inputs are never overwritten)."""
+    return landmarks_path.with_name(f"{landmarks_path.stem}.corrected.json")
+
+
+def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path: Path | str | None = None,
+                 model_path: Path | str | None = None, model_landmarks_path: Path | str | None = None,
+                 unit: str | None = None) -> CorrectionSession:
+    """A CorrectionSession for a scan and its landmarks; with a model, "Re-run matching" is enabled.
+
+    The re-matching calls :func:`facereg.landmarks.match.match_landmarks` with the pinned landmarks,
+    so they keep their positions and the rest are matched around them.
+    """
+    mesh_path, landmarks_path = Path(mesh_path), Path(landmarks_path)
+    mesh = load_mesh(mesh_path, unit=unit)
+    landmarks = read_landmarks(landmarks_path, unit=mesh.source_unit)
+    check_landmarks_fit(landmarks, mesh, path=landmarks_path)
+    out_path = Path(out_path) if out_path is not None else corrected_path(landmarks_path)
+    if out_path.resolve() == landmarks_path.resolve():
+        raise InputFileError("the output would overwrite the input landmarks; pass another -o", path=out_path)
+    rematch = None
+    if (model_path is None) != (model_landmarks_path is None):
+        raise InputFileError("re-matching needs both --model and --model-landmarks",
+                             path=model_path or model_landmarks_path)
+    if model_path is not None:
+        model = load_mesh(model_path)
+        model_landmarks = read_landmarks(model_landmarks_path, unit=model.source_unit)
+        check_landmarks_fit(model_landmarks, model, path=model_landmarks_path)
+
+        def rematch(current: Landmarks) -> Landmarks:
+            pinned = None
+            if current.pinned.any():
+                names = [n for n, p in zip(current.names, current.pinned) if p]
+                pinned = replace(current.subset(names), pinned=np.ones(len(names), dtype=bool))
+            result = match_landmarks(model, model_landmarks, mesh, pinned=pinned).landmarks
+            reordered = result.subset(current.names)
+            return replace(reordered, scheme=current.scheme, pinned=reordered.pinned | current.pinned)
+
+    return CorrectionSession(mesh, landmarks, out_path=out_path, rematch=rematch)
