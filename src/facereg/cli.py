@@ -539,3 +539,46 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
         pass
     finally:
         server.server_close()
+
+
+@app.command("landmark")
+@user_errors
+def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Scan to landmark (.obj, .ply, .stl, .glb).")],
+                 model: Annotated[Path, typer.Option("--model", help="The hand-landmarked model mesh.")],
+                 model_landmarks: Annotated[Path, typer.Option("--model-landmarks", help="The model's landmarks (.json, .pp, .ljson).")],
+                 out_path: Annotated[Path, typer.Option("-o", "--out", help="Output landmarks: .json (positions, "
+                                                        "costs, confidence), .pp or .ljson (positions).")],
+                 pinned: Annotated[Optional[Path], typer.Option("--pinned", help="Landmarks known on the input, kept "
+                                                                "exactly; the rest are matched around them.")] = None,
+                 unit: UnitOption = None,
+                 model_unit: Annotated[Optional[str], typer.Option(help="Unit of the model mesh (guessed when omitted).")] = None) -> None:
+    """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import check_landmarks_fit, read_landmarks, write_landmarks
+    from facereg.landmarks.match import match_landmarks
+
+    model_mesh = load_mesh(model, unit=model_unit)
+    model_lm = read_landmarks(model_landmarks, unit=model_mesh.source_unit)
+    check_landmarks_fit(model_lm, model_mesh, path=model_landmarks)
+    scan = load_mesh(input_mesh, unit=unit)
+    fixed = read_landmarks(pinned, unit=scan.source_unit) if pinned else None
+    if fixed is not None:
+        check_landmarks_fit(fixed, scan, path=pinned)
+    result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed)
+    write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
+                    mesh_name=input_mesh.name)
+    confidence = result.landmarks.extras["confidence"]
+    err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence "
+              f"(check them with `facereg correct`)", highlight=False)
+
+
+@evaluate_app.command("landmarks")
+@user_errors
+def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthetic scan database folder.")],
+                           out_dir: Annotated[Path, typer.Option("--out", help="Folder for landmarks.md/.json and the error pictures.")] = Path("eval"),
+                           subjects: Annotated[Optional[int], typer.Option(help="Use only the first N subjects.")] = None) -> None:
+    """The paper's protocols II and III (Tables II and III) on a synthetic database, beside the paper's numbers."""
+    from facereg.landmarks.evaluate import evaluate_landmarks, markdown_table
+
+    table = evaluate_landmarks(dataset, out_dir=out_dir, subjects=subjects)
+    out.print(markdown_table(table), markup=False, highlight=False)

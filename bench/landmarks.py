@@ -1,0 +1,138 @@
+"""Landmarking benchmark: structural matching vs two peers, accuracy and time, one run.
+
+Peers a user could pick instead:
+  (a) "snap": the model's landmarks moved by the same similarity pre-alignment
+      (facereg.landmarks.align.align_model), each snapped to the closest input surface point;
+  (b) "nricp": non-rigid ICP template fitting (trimesh.registration.nricp_amberg) of the model's
+      face crop (decimated to ~3k vertices), started from the same pre-alignment, then landmark
+      transfer through the barycentric position of each landmark in the crop.
+
+Pairs: protocols II and III of the paper on a synthetic database (facereg.datasets.synth), plus the
+real case template.ply -> james.obj. Writes bench/results/landmarks.json and prints ratios.
+
+    PYTHONPATH=src python bench/landmarks.py [DATASET_DIR] [--subjects N] [--nricp-pairs N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from facereg.geometry import transform_points
+from facereg.io import load_mesh
+from facereg.io.landmarks import read_landmarks
+from facereg.landmarks.align import align_model
+from facereg.landmarks.evaluate import PAPER_TABLE_II, PAPER_TABLE_III, cell_statistics, run_protocols
+from facereg.landmarks.match import crop_mesh, match_landmarks
+from facereg.paths import cache_dir, shared_dir
+
+RESULTS = Path(__file__).parent / "results" / "landmarks.json"
+
+
+def ours(model_mesh, model_lm, input_mesh):
+    return match_landmarks(model_mesh, model_lm, input_mesh).landmarks.positions
+
+
+def peer_snap(model_mesh, model_lm, input_mesh):
+    alignment = align_model(model_mesh, model_lm, input_mesh)
+    moved = transform_points(model_mesh.closest_points(model_lm.positions).points, alignment.matrix)
+    return input_mesh.closest_points(moved).points
+
+
+def peer_nricp(model_mesh, model_lm, input_mesh, *, target_vertices: int = 3000):
+    import trimesh
+    from scipy.spatial import cKDTree
+    from trimesh.registration import nricp_amberg
+
+    alignment = align_model(model_mesh, model_lm, input_mesh)
+    near = cKDTree(model_lm.positions).query(model_mesh.vertices)[0] <= 15.0
+    crop, _ = crop_mesh(model_mesh, near)
+    source = trimesh.Trimesh(transform_points(crop.vertices, alignment.matrix), crop.faces, process=True)
+    source.update_faces(source.nondegenerate_faces())
+    source.remove_unreferenced_vertices()
+    if len(source.vertices) > target_vertices:
+        try:
+            source = source.simplify_quadric_decimation(face_count=2 * target_vertices)
+        except Exception:   # no decimation backend: keep the full crop
+            pass
+    landmarks_on = source.nearest.on_surface(transform_points(model_lm.positions, alignment.matrix))
+    face_index = landmarks_on[2]
+    bary = trimesh.triangles.points_to_barycentric(source.triangles[face_index], landmarks_on[0])
+    target = trimesh.Trimesh(input_mesh.vertices, input_mesh.faces, process=False)
+    fitted = nricp_amberg(source, target, distance_threshold=10.0)
+    corners = fitted[source.faces[face_index]]
+    return input_mesh.closest_points(np.einsum("kj,kjd->kd", bary, corners)).points
+
+
+def _summary(results):
+    table = {}
+    for protocol, paper in (("II", PAPER_TABLE_II), ("III", PAPER_TABLE_III)):
+        for expression in paper:
+            chosen = [r for r in results if r.protocol == protocol and r.expression == expression]
+            if chosen:
+                table.setdefault(protocol, {})[expression] = {**cell_statistics(chosen), "paper_pct": paper[expression]}
+    everything = cell_statistics(results) if results else {}
+    return {"cells": table, "overall": everything,
+            "seconds_mean": float(np.mean([r.seconds for r in results])) if results else None}
+
+
+def real_case():
+    folder = shared_dir() / "data" / "menpo3d-sample"
+    if not folder.is_dir():
+        return None
+    model = load_mesh(folder / "template.ply")
+    model_lm = read_landmarks(folder / "template.ljson", unit="um")
+    scan = load_mesh(folder / "james.obj")
+    truth = scan.closest_points(read_landmarks(folder / "james.ljson", unit="mm").positions).points
+    iod = float(np.linalg.norm(truth[36] - truth[45]))
+    out = {}
+    for name, method in (("ours", ours), ("snap", peer_snap), ("nricp", peer_nricp)):
+        start = time.perf_counter()
+        found = method(model, model_lm, scan)
+        seconds = time.perf_counter() - start
+        errors = np.linalg.norm(found - truth, axis=1)
+        out[name] = {"mean_error_mm": float(errors.mean()), "median_error_mm": float(np.median(errors)),
+                     "mismatch_pct": float(100 * (errors > 0.1 * iod).mean()), "seconds": seconds}
+        print(f"real case template -> james, {name}: {out[name]}")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("dataset", nargs="?", default=str(cache_dir() / "synth"))
+    parser.add_argument("--subjects", type=int, default=None)
+    parser.add_argument("--nricp-pairs", type=int, default=4, help="nricp is slow: run it on this many pairs")
+    args = parser.parse_args()
+    report = {"dataset": args.dataset}
+    if (Path(args.dataset) / "manifest.json").is_file():
+        for name, method in (("ours", ours), ("snap", peer_snap)):
+            results = run_protocols(args.dataset, matcher=method, subjects=args.subjects)
+            report[name] = _summary(results)
+            print(name, json.dumps(report[name]["overall"]), f"{report[name]['seconds_mean']:.2f} s/scan")
+        try:
+            few = run_protocols(args.dataset, matcher=peer_nricp, subjects=1, protocols=("II",))[: args.nricp_pairs]
+        except (RuntimeError, ValueError) as exc:   # trimesh's solver can fail on a scan crop
+            print(f"nricp failed: {exc}")
+            few = []
+        same = run_protocols(args.dataset, subjects=1, protocols=("II",))[: args.nricp_pairs]
+        report["nricp_subset"] = {"nricp": _summary(few), "ours_same_pairs": _summary(same)}
+        print("nricp subset", json.dumps(report["nricp_subset"]["nricp"]["overall"]),
+              report["nricp_subset"]["nricp"]["seconds_mean"], "s/scan; ours on the same pairs",
+              json.dumps(report["nricp_subset"]["ours_same_pairs"]["overall"]))
+        o, s = report["ours"]["overall"], report["snap"]["overall"]
+        print(f"ratios: snap/ours mean error {s['mean_error_mm'] / o['mean_error_mm']:.2f}, "
+              f"snap/ours mismatch {s['mismatch_pct'] / max(o['mismatch_pct'], 1e-9):.2f}")
+    else:
+        print(f"no synthetic dataset at {args.dataset}: only the real case runs")
+    report["real_case"] = real_case()
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

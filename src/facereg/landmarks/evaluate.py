@@ -1,0 +1,239 @@
+"""The paper's landmarking protocols (Sec. III-A.3, Tables II and III) on a synthetic scan database.
+
+* **II, same person**: each subject's neutral scan (with its ground-truth landmarks) is the model,
+  each of its six expressions the input.
+* **III, different people**: for each expression, a fixed model person (the first subject) against
+  every other subject showing the same expression.
+
+Per cell: the mismatch rate (share of landmarks farther than 0.1 x the outer inter-ocular
+distance, iBUG 36-45, of the true input landmarks, from the truth: the paper's "error"), the mean
+error in mm and the NME (mean error / outer inter-ocular distance). Landmarks the virtual scanner
+did not see (``visible`` false in the truth file) are left out of every statistic.
+
+The database is read through its file layout (``manifest.json``, ``<subject>/<expr>.obj`` and
+``.landmarks.json``), not through :mod:`facereg.datasets`, which sits above this layer.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facereg.errors import DatasetError
+from facereg.io import load_mesh
+from facereg.io.landmarks import Landmarks, read_landmarks
+
+#: The paper's mismatch rates (%), Tables II and III.
+PAPER_TABLE_II = {"joy": 6.0, "sadness": 0.6, "surprise": 10.0, "anger": 3.0, "disgust": 3.0, "fear": 6.0}
+PAPER_TABLE_III = {"neutral": 3.0, "joy": 4.0, "sadness": 5.0, "surprise": 9.0, "anger": 8.0,
+                   "disgust": 7.0, "fear": 9.0}
+MISMATCH_FRACTION_OF_IOD = 0.1
+
+
+class PairResult(NamedTuple):
+    protocol: str            # "II" or "III"
+    expression: str
+    model: str               # "s00/neutral"
+    input: str
+    errors_mm: NDArray       # (k,) nan where the truth landmark is not visible
+    iod_mm: float
+    seconds: float
+
+
+def _visible(landmarks: Landmarks) -> NDArray[np.bool_]:
+    visible = landmarks.extras.get("visible")
+    return np.ones(len(landmarks.names), bool) if visible is None else np.asarray(visible, dtype=bool)
+
+
+def pair_errors(found: NDArray, truth: Landmarks) -> tuple[NDArray, float]:
+    """Per-landmark error (k,) mm (nan where not visible) and the outer inter-ocular distance."""
+    errors = np.linalg.norm(np.asarray(found) - truth.positions, axis=1)
+    errors[~_visible(truth)] = np.nan
+    iod = float(np.linalg.norm(truth.positions[36] - truth.positions[45]))
+    return errors, iod
+
+
+def cell_statistics(results: list[PairResult]) -> dict:
+    """Mismatch rate (%), mean error (mm) and NME (%) over the pairs of one cell."""
+    mismatched, total, error_sum, nme = 0, 0, 0.0, []
+    for r in results:
+        e = r.errors_mm[np.isfinite(r.errors_mm)]
+        mismatched += int((e > MISMATCH_FRACTION_OF_IOD * r.iod_mm).sum())
+        total += len(e)
+        error_sum += float(e.sum())
+        nme.append(float(e.mean() / r.iod_mm))
+    return {"pairs": len(results), "mismatch_pct": 100.0 * mismatched / max(total, 1),
+            "mean_error_mm": error_sum / max(total, 1), "nme_pct": 100.0 * float(np.mean(nme)) if nme else float("nan")}
+
+
+def _open(dataset_dir: Path) -> tuple[list[str], list[str]]:
+    path = dataset_dir / "manifest.json"
+    if not path.is_file():
+        raise DatasetError("no manifest.json: not a synthetic dataset (make one with facereg data synth)",
+                           path=dataset_dir)
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+    return list(manifest["subjects"]), list(manifest["expressions"])
+
+
+def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None = None,
+                  protocols: tuple[str, ...] = ("II", "III"), model_subject: str | None = None,
+                  progress=None) -> list[PairResult]:
+    """Run protocols II and III; `matcher(model_mesh, model_lm, input_mesh) -> (k, 3)` positions.
+
+    The default matcher is :func:`facereg.landmarks.match.match_landmarks`. `subjects` limits the
+    people used (the first n).
+    """
+    from facereg.landmarks.match import match_landmarks
+
+    dataset_dir = Path(dataset_dir)
+    names, expressions = _open(dataset_dir)
+    names = names[:subjects] if subjects else names
+    if matcher is None:
+        def matcher(model_mesh, model_lm, input_mesh):
+            return match_landmarks(model_mesh, model_lm, input_mesh).landmarks.positions
+    cache: dict = {}
+
+    def scan(subject, expression):
+        key = (subject, expression)
+        if key not in cache:
+            if len(cache) > 16:
+                cache.pop(next(iter(cache)))
+            stem = dataset_dir / subject / expression
+            cache[key] = (load_mesh(stem.with_suffix(".obj"), unit="mm"),
+                          read_landmarks(stem.parent / f"{expression}.landmarks.json", unit="mm"))
+        return cache[key]
+
+    jobs = []
+    if "II" in protocols and "neutral" in expressions:
+        jobs += [("II", e, (s, "neutral"), (s, e)) for s in names for e in expressions if e != "neutral"]
+    if "III" in protocols:
+        fixed = model_subject or names[0]
+        jobs += [("III", e, (fixed, e), (s, e)) for e in expressions for s in names if s != fixed]
+    results = []
+    for protocol, expression, model_key, input_key in jobs:
+        model_mesh, model_lm = scan(*model_key)
+        input_mesh, truth = scan(*input_key)
+        start = time.perf_counter()
+        found = matcher(model_mesh, model_lm, input_mesh)
+        seconds = time.perf_counter() - start
+        errors, iod = pair_errors(found, truth)
+        results.append(PairResult(protocol, expression, "/".join(model_key), "/".join(input_key),
+                                  errors, iod, seconds))
+        if progress is not None:
+            progress(results[-1])
+    return results
+
+
+def summary_table(results: list[PairResult]) -> dict:
+    """{protocol: {expression: cell statistics + 'paper_pct'}}."""
+    table: dict = {}
+    for protocol, paper in (("II", PAPER_TABLE_II), ("III", PAPER_TABLE_III)):
+        cells = {}
+        for expression in paper:
+            chosen = [r for r in results if r.protocol == protocol and r.expression == expression]
+            if chosen:
+                cells[expression] = {**cell_statistics(chosen), "paper_pct": paper[expression]}
+        if cells:
+            table[protocol] = cells
+    return table
+
+
+def markdown_table(table: dict) -> str:
+    """The summary as Markdown: one row per protocol and measure, the paper's row beside it."""
+    lines = []
+    for protocol, title in (("II", "Table II: same person, neutral model -> expression"),
+                            ("III", "Table III: different people, same expression")):
+        cells = table.get(protocol)
+        if not cells:
+            continue
+        expressions = list(cells)
+        lines += [f"### {title}", "", "| | " + " | ".join(expressions) + " |",
+                  "|---|" + "---|" * len(expressions)]
+        lines.append("| paper mismatch % | " + " | ".join(f"{cells[e]['paper_pct']:g}" for e in expressions) + " |")
+        lines.append("| ours mismatch % | " + " | ".join(f"{cells[e]['mismatch_pct']:.1f}" for e in expressions) + " |")
+        lines.append("| ours mean error mm | " + " | ".join(f"{cells[e]['mean_error_mm']:.2f}" for e in expressions) + " |")
+        lines.append("| ours NME % | " + " | ".join(f"{cells[e]['nme_pct']:.2f}" for e in expressions) + " |")
+        lines.append("| pairs | " + " | ".join(str(cells[e]['pairs']) for e in expressions) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def error_picture(results: list[PairResult], reference: Landmarks, path: Path | str, *, title: str = "") -> Path:
+    """PNG of the mean error per landmark (colour and size) on a frontal view of `reference`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from facereg.landmarks.graph import graph_edges
+
+    stacked = np.stack([r.errors_mm for r in results])
+    seen = np.isfinite(stacked).sum(axis=0)
+    errors = np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
+    points = reference.positions - reference.positions.mean(axis=0)
+    # Frontal view: the plane of the landmarks, x from the subject's right eye to the left one.
+    right_to_left = points[45] - points[36]
+    normal = np.linalg.svd(points, full_matrices=False)[2][2]
+    up = np.cross(normal, right_to_left)
+    if up @ (points[27] - points[8]) < 0:
+        up = -up
+    x = points @ (right_to_left / np.linalg.norm(right_to_left))
+    y = points @ (up / np.linalg.norm(up))
+    figure, axis = plt.subplots(figsize=(6, 7))
+    for a, b in graph_edges(reference.names):
+        axis.plot(x[[a, b]], y[[a, b]], color="0.8", lw=0.6, zorder=1)
+    dots = axis.scatter(x, y, c=errors, s=20 + 12 * np.nan_to_num(errors), cmap="magma_r", zorder=2,
+                        vmin=0, vmax=max(5.0, float(np.nanmax(errors))))
+    figure.colorbar(dots, ax=axis, label="mean error (mm)")
+    axis.set_aspect("equal")
+    axis.set_title(title or "mean landmark error")
+    axis.set_axis_off()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(figure)
+    return path
+
+
+def evaluate_landmarks(dataset_dir: Path | str, *, out_dir: Path | str, subjects: int | None = None,
+                       matcher=None, progress=None) -> dict:
+    """Run protocols II and III and write ``landmarks.md``, ``landmarks.json`` and
+    ``landmark_errors_II.png`` / ``_III.png`` in `out_dir`; returns the summary table.
+
+    Parameters
+    ----------
+    dataset_dir : path
+        A synthetic scan database (:mod:`facereg.datasets.synth` layout).
+    out_dir : path
+        Folder for the report files (created).
+    subjects : int, optional
+        Use only the first n subjects.
+    matcher : callable, optional
+        ``(model_mesh, model_landmarks, input_mesh) -> (k, 3)``; default the structural matcher.
+    """
+    from facereg.io.atomic import atomic_write_text
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results = run_protocols(dataset_dir, matcher=matcher, subjects=subjects, progress=progress)
+    if not results:
+        raise DatasetError("the dataset has no pairs to evaluate (needs neutral + expressions, or "
+                           "two subjects)", path=dataset_dir)
+    table = summary_table(results)
+    seconds = [r.seconds for r in results]
+    table["timing_s"] = {"mean": float(np.mean(seconds)), "max": float(np.max(seconds))}
+    atomic_write_text(out / "landmarks.md", markdown_table(table) + "\n")
+    atomic_write_text(out / "landmarks.json", json.dumps(table, indent=1) + "\n")
+    first = results[0]
+    reference = read_landmarks(Path(dataset_dir) / first.model.split("/")[0] / "neutral.landmarks.json", unit="mm")
+    for protocol in ("II", "III"):
+        chosen = [r for r in results if r.protocol == protocol]
+        if chosen:
+            error_picture(chosen, reference, out / f"landmark_errors_{protocol}.png",
+                          title=f"protocol {protocol}: mean error per landmark (mm)")
+    return table

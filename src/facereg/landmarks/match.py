@@ -1,0 +1,473 @@
+"""Structural landmark matching (paper Sec. III-A, eqs. 1-4): one landmarked model -> an input scan.
+
+Every model landmark v_m is assigned an input point v_i minimising
+
+    E(v_m, v_i) = lam d_A + (1 - lam) d_S                                        (eq. 1)
+    d_A = lam_a d_UV + (1 - lam_a) d_HK,  d_UV = |mu_UV(m) - mu_UV(i)| / C_UV,
+                                          d_HK = |mu_HK(m) - mu_HK(i)| / C_HK     (eq. 2)
+    d_S = mean over the edges (m, j) of G_m of c_vec(P0_j - P0_m, Pd_j - x_i)     (eq. 3)
+    c_vec(v1, v2) = lam_s |cos(theta) - 1| / 2 + (1 - lam_s) ||v1| - |v2|| / C_S  (eq. 4)
+
+with P0 the model landmarks after pre-alignment (the model graph G_m in the input frame) and Pd
+the deformation graph G_d. All weights are keyword arguments. lam_a = lam_s = 0.5 as the paper
+states; the paper gives no lam, and lam = 0.25 (structure weighted 3:1) measured best: protocol
+II on 2 synthetic subjects (12 pairs), mean error / mismatch 2.99 mm / 3.4 % at lam = 0.25,
+3.70 mm / 6.3 % at 0.5, 3.45 mm / 6.7 % at 0.1 (18 pairs); the "align and snap" peer 3.25 mm / 7.7 %.
+
+Pipeline
+--------
+1. Pre-alignment (:func:`facereg.landmarks.align.align_model`): similarity ICP of the model's face
+   onto the input, so that P0 lies near the truth and edge vectors are comparable.
+2. Attributes: mu_UV = vertex colour (:func:`facereg.attributes.vertex_colors`, blurred ~1.5 mm),
+   z-scored per channel over each face (``color_normalize``: different lighting and skin tones
+   shift whole faces, which raw RGB distances would punish); none when either mesh lacks real
+   colour (e.g. the menpo3d template's false colours), then d_A = d_HK. mu_HK =
+   :func:`facereg.attributes.hk_attribute` (soft Table I classes) from quadric-fit curvatures over
+   a ball of `curvature_radius_mm`. Both are computed on a crop of each mesh around the
+   landmarks only (cost independent of the extent of the scan).
+3. Candidates (the input graph G_i): :func:`facereg.landmarks.candidates.detect_candidates` on the
+   input's face region (Shi-Tomasi corners on the texture + curvature extrema + a fallback grid).
+4. Greedy assignment: G_d starts as a copy of G_m (pinned landmarks at their pinned positions).
+   Each step evaluates E for every unassigned landmark against the candidates within
+   `gate_radius_mm` of its current G_d position, assigns one pair (``order``), and updates G_d.
+   A candidate serves one landmark (the paper's isomorphism).
+5. Refinement (``refine_radius_mm`` > 0, default 5 mm): each landmark is moved to the input
+   vertex within that radius minimising the same E with its neighbours at their final positions
+   (two sweeps): it removes the quantisation of the candidate set (3 mm spacing) and lets the
+   appearance term settle brows and lip contours (same person, joy: 3.5 -> 2.8 mm mean error).
+
+Choices where the paper is vague (measured on the synthetic database and template -> james,
+bench/landmarks.py; numbers in its results file)
+-------------------------------------------------------------------------------------------
+* ``order``: ``"best-first"`` (default; the paper's "select the lowest cost matching": the
+  globally cheapest pair), ``"confident-first"`` (largest gap between a landmark's best candidate
+  and its best candidate more than 5 mm away), ``"fixed"`` (model order). On four synthetic ICT
+  pairs (same person joy/surprise, other people neutral/anger, posed) best-first gave mean
+  errors 2.8/4.4/5.2/4.6 mm against 3.5/6.8/4.9/4.9 mm for confident-first.
+* G_d update (``propagate``): assigned points replace model points; unassigned ones follow the
+  assigned displacements by Shepard interpolation with Gaussian weights of
+  `propagate_sigma_mm` plus a weight of 0.05 on "no displacement" (``"shepard"``, default) or stay
+  at their model positions (``"none"``, the literal copy; measured worse on expressions, e.g.
+  joy 3.8 vs 3.5 mm, surprise 6.4 vs 6.8 mm with confident-first).
+* C_A (``c_a``): ``"auto"``: per attribute, the median distance from the model landmarks'
+  attributes to those of all input candidates, i.e. d = 1 is "as unlike as a random point"; or a
+  number used for both.
+* C_S (``c_s``): ``"edge"``: the model edge's own length (relative length change); or a number in
+  mm.
+* Gating: candidates within `gate_radius_mm` of the landmark's current G_d position (not of the
+  fixed model point: once the mouth corners are assigned, the lip points' gates move with them).
+  A landmark with no candidate in its gate takes the closest input surface point to its G_d
+  position, cost of that point.
+* Pinned landmarks (``pinned``: Landmarks on the input, a subset by name) keep their positions
+  exactly, start assigned, drive G_d, and with three or more also give the pre-alignment start.
+
+Confidence is ``1 - E_best / E_alt`` with E_alt the best cost more than 5 mm from the chosen
+point (1 for pinned landmarks): low values mark ambiguous landmarks for the correction tool.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from facereg import geometry
+from facereg.errors import LandmarkFitError
+from facereg.io.landmarks import Landmarks
+from facereg.landmarks.align import Alignment, align_model
+from facereg.landmarks.graph import graph_edges, neighbor_lists
+from facereg.mesh import FaceMesh
+
+ORDERS = ("confident-first", "best-first", "fixed")
+PROPAGATIONS = ("shepard", "none")
+_ALT_DISTANCE_MM = 5.0
+_SHEPARD_PRIOR = 0.05
+
+
+class MatchResult(NamedTuple):
+    landmarks: Landmarks                 # on the input: positions mm, vertex_index, extras
+    alignment: Alignment                 # model -> input pre-alignment
+    initial_positions: NDArray[np.float64]   # (k, 3) model landmarks after pre-alignment (G_m)
+    greedy_positions: NDArray[np.float64]    # (k, 3) after the greedy assignment, before refinement
+    candidate_points: NDArray[np.float64]    # (c, 3) the input candidates used
+    edges: NDArray[np.int64]             # (e, 2) the graph's edges
+    order: NDArray[np.int64]             # (k,) landmark indices in assignment order (pinned first)
+
+
+class _Attributes(NamedTuple):
+    color: NDArray | None    # (n, 3) normalised colour per crop vertex, or None
+    hk: NDArray              # (n, 2) mu_HK per crop vertex
+
+
+def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[np.int64]]:
+    """Sub-mesh of the faces whose three vertices are in `vertex_mask`; returns it and the
+    original index (n_sub,) of each of its vertices."""
+    face_keep = vertex_mask[mesh.faces].all(axis=1)
+    faces = mesh.faces[face_keep]
+    used = np.unique(faces)
+    remap = np.full(mesh.vertex_count, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    sub = FaceMesh(
+        vertices=mesh.vertices[used], faces=remap[faces],
+        uv=mesh.uv, face_uv=None if mesh.face_uv is None else mesh.face_uv[face_keep],
+        texture=mesh.texture,
+        vertex_colors=None if mesh.vertex_colors is None else mesh.vertex_colors[used],
+        colors_are_false=mesh.colors_are_false, source_unit=mesh.source_unit, name=mesh.name)
+    return sub, used
+
+
+def _attributes(mesh: FaceMesh, *, curvature_radius_mm: float, use_color: bool, color_space: str,
+                normalize_mask: NDArray, color_normalize: bool) -> tuple[_Attributes, object]:
+    from facereg.attributes import hk_attribute, principal_curvatures, vertex_colors
+
+    curvatures = principal_curvatures(mesh.vertices, mesh.faces, radius_mm=curvature_radius_mm)
+    hk = hk_attribute(curvatures.H, curvatures.K)
+    color = vertex_colors(mesh, space=color_space) if use_color else None
+    if color is not None and color_normalize:
+        reference = color[normalize_mask] if normalize_mask.sum() >= 10 else color
+        color = (color - reference.mean(axis=0)) / np.maximum(reference.std(axis=0), 1e-3)
+    return _Attributes(color, hk), curvatures
+
+
+def _at_points(values: NDArray | None, mesh: FaceMesh, face_index: NDArray, barycentric: NDArray):
+    if values is None:
+        return None
+    return np.einsum("kj,kjd->kd", barycentric, values[mesh.faces[face_index]])
+
+
+def _pinned_index(pinned: Landmarks | None, names: tuple[str, ...]) -> tuple[NDArray, NDArray]:
+    """Indices into `names` of the pinned landmarks and their positions (p, 3)."""
+    if pinned is None:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    mask = np.asarray(pinned.pinned, dtype=bool)
+    if not mask.any():   # a file of fixed points without flags: all of them are pinned
+        mask = np.ones(len(pinned.names), dtype=bool)
+    unknown = [n for n, m in zip(pinned.names, mask) if m and n not in names]
+    if unknown:
+        raise LandmarkFitError(f"pinned landmarks {unknown[:5]} are not among the model's landmarks; "
+                               "use the model's landmark names")
+    index = np.array([names.index(n) for n, m in zip(pinned.names, mask) if m], dtype=np.int64)
+    return index, np.asarray(pinned.positions, dtype=np.float64)[mask]
+
+
+class _Costs:
+    """Vectorised E (eq. 1) for many (landmark, point) pairs given the current G_d."""
+
+    def __init__(self, *, model_positions, neighbors, model_color, model_hk, lam, lam_a, lam_s,
+                 c_uv, c_hk, c_s):
+        self.p0 = model_positions
+        k = len(model_positions)
+        degree = max(1, max(len(n) for n in neighbors))
+        self.nbr = np.zeros((k, degree), dtype=np.int64)
+        self.nbr_mask = np.zeros((k, degree), dtype=bool)
+        for i, n in enumerate(neighbors):
+            self.nbr[i, :len(n)] = n
+            self.nbr_mask[i, :len(n)] = True
+        self.model_edges = model_positions[self.nbr] - model_positions[:, None, :]   # (k, deg, 3)
+        self.model_length = np.linalg.norm(self.model_edges, axis=2)
+        self.model_color, self.model_hk = model_color, model_hk
+        self.lam, self.lam_a, self.lam_s = lam, lam_a, lam_s
+        self.c_uv, self.c_hk, self.c_s = c_uv, c_hk, c_s
+
+    def appearance(self, landmark: NDArray, color: NDArray | None, hk: NDArray) -> NDArray:
+        d_hk = np.linalg.norm(self.model_hk[landmark] - hk, axis=1) / self.c_hk
+        if color is None or self.model_color is None:
+            return d_hk
+        d_uv = np.linalg.norm(self.model_color[landmark] - color, axis=1) / self.c_uv
+        return self.lam_a * d_uv + (1.0 - self.lam_a) * d_hk
+
+    def structure(self, landmark: NDArray, points: NDArray, deformed: NDArray) -> NDArray:
+        v1 = self.model_edges[landmark]                                  # (p, deg, 3)
+        v2 = deformed[self.nbr[landmark]] - points[:, None, :]
+        len1, len2 = self.model_length[landmark], np.linalg.norm(v2, axis=2)
+        cos = np.einsum("pdj,pdj->pd", v1, v2) / np.maximum(len1 * len2, 1e-12)
+        d_ang = np.abs(cos - 1.0) / 2.0
+        scale = np.maximum(len1, 1e-6) if self.c_s == "edge" else float(self.c_s)
+        d_mod = np.abs(len1 - len2) / scale
+        cost = self.lam_s * d_ang + (1.0 - self.lam_s) * d_mod
+        mask = self.nbr_mask[landmark]
+        return (cost * mask).sum(axis=1) / np.maximum(mask.sum(axis=1), 1)
+
+    def total(self, landmark, points, color, hk, deformed) -> tuple[NDArray, NDArray, NDArray]:
+        d_a = self.appearance(landmark, color, hk)
+        d_s = self.structure(landmark, points, deformed)
+        return self.lam * d_a + (1.0 - self.lam) * d_s, d_a, d_s
+
+
+def _propagate(p0: NDArray, assigned: NDArray, positions: NDArray, *, mode: str, sigma_mm: float
+               ) -> NDArray[np.float64]:
+    """G_d: assigned landmarks at their positions, the others moved by interpolated displacements."""
+    deformed = p0.copy()
+    deformed[assigned] = positions[assigned]
+    if mode == "none" or not assigned.any():
+        return deformed
+    free = ~assigned
+    displacement = positions[assigned] - p0[assigned]
+    squared = ((p0[free][:, None, :] - p0[assigned][None, :, :]) ** 2).sum(axis=2)
+    weight = np.exp(-squared / (2.0 * sigma_mm ** 2))
+    deformed[free] = p0[free] + weight @ displacement / (_SHEPARD_PRIOR + weight.sum(axis=1, keepdims=True))
+    return deformed
+
+
+def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
+                    pinned: Landmarks | None = None, edges=None, lam: float = 0.25, lam_a: float = 0.5,
+                    lam_s: float = 0.5, c_a: str | float = "auto", c_s: str | float = "edge",
+                    gate_radius_mm: float = 12.0, order: str = "best-first",
+                    propagate: str = "shepard", propagate_sigma_mm: float = 25.0,
+                    refine_radius_mm: float = 5.0, curvature_radius_mm: float = 10.0,
+                    use_color: bool = True, color_space: str = "rgb", color_normalize: bool = True,
+                    candidate_options: dict | None = None, alignment: Alignment | None = None,
+                    rng: np.random.Generator | int | None = 0) -> MatchResult:
+    """Find the model's landmarks on the input scan by structural graph matching (paper III-A).
+
+    Parameters
+    ----------
+    model_mesh : FaceMesh
+        The landmarked model, mm.
+    model_landmarks : Landmarks
+        Landmarks on `model_mesh` (any scheme; iBUG-68 subsets use the shipped graph).
+    input_mesh : FaceMesh
+        The scan to landmark, mm, any pose and position.
+    pinned : Landmarks, optional
+        Landmarks already known on the input (names from the model's); those flagged pinned (or
+        all, when none is flagged) are kept exactly and the rest are matched around them.
+    edges : (e, 2) int or sequence of name pairs, optional
+        Model graph G_m (default: :func:`facereg.landmarks.graph.graph_edges`).
+    lam, lam_a, lam_s : float in [0, 1]
+        Weights of eqs. 1, 2 and 4 (the paper states lam_a = lam_s = 0.5; lam = 0.25 measured
+        best, see the module docstring).
+    c_a : "auto" or float
+        Appearance normalisation C_A (see the module docstring).
+    c_s : "edge" or float
+        Edge-length normalisation C_S: relative to the model edge, or in mm.
+    gate_radius_mm : float
+        Candidates farther than this from a landmark's current G_d position are not considered.
+    order : {"confident-first", "best-first", "fixed"}
+        Which pair the greedy step assigns next.
+    propagate : {"shepard", "none"}
+        How unassigned points of G_d follow the assigned ones.
+    propagate_sigma_mm : float
+        Width of the Shepard weights.
+    refine_radius_mm : float
+        Radius of the final per-landmark search over input vertices (0 = off).
+    curvature_radius_mm : float
+        Ball radius of the quadric-fit curvature behind mu_HK.
+    use_color : bool
+        Use mu_UV when both meshes have real colour.
+    color_space : {"rgb", "lab"}
+        Space of mu_UV.
+    color_normalize : bool
+        z-score colours per face before comparing.
+    candidate_options : dict, optional
+        Keyword arguments for :func:`facereg.landmarks.candidates.detect_candidates`.
+    alignment : Alignment, optional
+        A precomputed pre-alignment (skips :func:`align_model`).
+    rng : Generator, int or None
+        Seeds the candidate grid.
+
+    Returns
+    -------
+    MatchResult
+        ``landmarks`` has the model's scheme and names, positions on the input surface (mm), the
+        nearest input vertex, ``pinned`` flags and extras ``cost``, ``d_a``, ``d_s``,
+        ``confidence`` (k,).
+    """
+    from facereg.landmarks.candidates import detect_candidates
+
+    for name, value in (("lam", lam), ("lam_a", lam_a), ("lam_s", lam_s)):
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{name} must be in [0, 1], got {value}")
+    if order not in ORDERS:
+        raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+    if propagate not in PROPAGATIONS:
+        raise ValueError(f"propagate must be one of {PROPAGATIONS}, got {propagate!r}")
+    names = tuple(model_landmarks.names)
+    k = len(names)
+    if k < 3:
+        raise LandmarkFitError(f"the model has {k} landmarks; at least 3 are needed")
+    edges = graph_edges(names, edges=edges)
+    neighbors = neighbor_lists(edges, k)
+    pinned_index, pinned_positions = _pinned_index(pinned, names)
+
+    # 1. Pre-alignment.
+    model_closest = model_mesh.closest_points(model_landmarks.positions)
+    if alignment is None:
+        pairs = (model_closest.points[pinned_index], pinned_positions) if len(pinned_index) >= 3 else None
+        alignment = align_model(model_mesh, model_landmarks, input_mesh, pinned_pairs=pairs)
+    # Work in the model's orientation: the input is turned by the inverse of the alignment's rigid
+    # part (its mm scale kept), so the axis-aligned cells of the curvature sampler and the candidate
+    # grid see the same face whatever the input's pose (exact invariance to a rigid motion).
+    scale = float(np.cbrt(np.linalg.det(alignment.matrix[:3, :3])))
+    rigid = alignment.matrix.copy()
+    rigid[:3, :3] /= scale
+    to_canonical = np.linalg.inv(rigid)
+    input_mesh = input_mesh.transformed(to_canonical)
+    given_pinned = pinned_positions
+    pinned_positions = geometry.transform_points(pinned_positions, to_canonical)
+    p0 = geometry.transform_points(model_closest.points, to_canonical @ alignment.matrix)
+
+    # 2. Attributes on crops of both meshes.
+    margin = gate_radius_mm + refine_radius_mm + curvature_radius_mm + 5.0
+    both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
+    model_near = cKDTree(model_closest.points).query(model_mesh.vertices, distance_upper_bound=margin)[0]
+    model_crop, _ = crop_mesh(model_mesh, np.isfinite(model_near))
+    model_region = cKDTree(model_closest.points).query(model_crop.vertices)[0] <= 15.0
+    model_attr, _ = _attributes(model_crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
+                                color_space=color_space, normalize_mask=model_region,
+                                color_normalize=color_normalize)
+    on_crop = model_crop.closest_points(model_closest.points)
+    model_color = _at_points(model_attr.color, model_crop, on_crop.face_index, on_crop.barycentric)
+    model_hk = _at_points(model_attr.hk, model_crop, on_crop.face_index, on_crop.barycentric)
+
+    anchors = np.concatenate([p0, pinned_positions])
+    input_near = cKDTree(anchors).query(input_mesh.vertices, distance_upper_bound=margin)[0]
+    if np.isfinite(input_near).sum() < 30:
+        raise LandmarkFitError("the model did not align onto the input (no input surface near the "
+                               "aligned landmarks): is the input a face scan in mm?",
+                               path=input_mesh.name or None)
+    crop, crop_to_input = crop_mesh(input_mesh, np.isfinite(input_near))
+    region_distance = cKDTree(anchors).query(crop.vertices)[0]
+    input_attr, curvatures = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
+                                         color_space=color_space, normalize_mask=region_distance <= 15.0,
+                                         color_normalize=color_normalize)
+
+    # 3. Candidates on the input's face region.
+    options = {"vertex_mask": region_distance <= gate_radius_mm + 2.0, "rng": rng}
+    options.update(candidate_options or {})
+    candidates = detect_candidates(crop, **options)
+    cand_points = candidates.points
+    cand_color = _at_points(input_attr.color, crop, candidates.face_index, candidates.barycentric)
+    cand_hk = _at_points(input_attr.hk, crop, candidates.face_index, candidates.barycentric)
+
+    if c_a == "auto":
+        c_uv = (float(np.median(np.linalg.norm(model_color[:, None] - cand_color[None], axis=2)))
+                if model_color is not None and cand_color is not None and len(cand_points) else 1.0)
+        c_hk = float(np.median(np.linalg.norm(model_hk[:, None] - cand_hk[None], axis=2))) if len(cand_points) else 1.0
+        c_uv, c_hk = max(c_uv, 1e-6), max(c_hk, 1e-6)
+    else:
+        c_uv = c_hk = float(c_a)
+    costs = _Costs(model_positions=p0, neighbors=neighbors, model_color=model_color, model_hk=model_hk,
+                   lam=lam, lam_a=lam_a, lam_s=lam_s, c_uv=c_uv, c_hk=c_hk, c_s=c_s)
+
+    # 4. Greedy assignment.
+    positions = p0.copy()
+    assigned = np.zeros(k, dtype=bool)
+    positions[pinned_index] = pinned_positions
+    assigned[pinned_index] = True
+    deformed = _propagate(p0, assigned, positions, mode=propagate, sigma_mm=propagate_sigma_mm)
+    cost = np.zeros(k)
+    d_a_out, d_s_out = np.zeros(k), np.zeros(k)
+    confidence = np.ones(k)
+    used = np.zeros(len(cand_points), dtype=bool)
+    tree = cKDTree(cand_points) if len(cand_points) else None
+    assignment_order = list(pinned_index)
+    for _ in range(k - int(assigned.sum())):
+        free = np.flatnonzero(~assigned)
+        groups = tree.query_ball_point(deformed[free], gate_radius_mm) if tree is not None else [[] for _ in free]
+        best = _best_per_landmark(costs, free, groups, used, cand_points, cand_color, cand_hk, deformed)
+        if order == "best-first":
+            pick = int(np.argmin(best["cost"]))
+        elif order == "confident-first":
+            pick = int(np.argmax(best["margin"]))
+        else:
+            pick = 0
+        m = int(free[pick])
+        if best["index"][pick] >= 0:
+            c = int(best["index"][pick])
+            positions[m] = cand_points[c]
+            used[c] = True
+        else:   # empty gate: the closest surface point to the G_d position
+            positions[m] = crop.closest_points(deformed[m][None]).points[0]
+        cost[m], d_a_out[m], d_s_out[m] = best["cost"][pick], best["d_a"][pick], best["d_s"][pick]
+        confidence[m] = best["confidence"][pick]
+        assigned[m] = True
+        assignment_order.append(m)
+        deformed = _propagate(p0, assigned, positions, mode=propagate, sigma_mm=propagate_sigma_mm)
+    greedy_positions = positions.copy()
+
+    # 5. Local refinement over input vertices.
+    if refine_radius_mm > 0:
+        vertex_tree = crop.kdtree
+        movable = np.setdiff1d(np.arange(k), pinned_index)
+        for _sweep in range(2):
+            for m in movable:
+                near = np.asarray(vertex_tree.query_ball_point(positions[m], refine_radius_mm), dtype=np.int64)
+                if len(near) == 0:
+                    continue
+                color = None if input_attr.color is None else input_attr.color[near]
+                total, d_a, d_s = costs.total(np.full(len(near), m), crop.vertices[near], color,
+                                              input_attr.hk[near], positions)
+                j = int(np.argmin(total))
+                if total[j] < cost[m] or _sweep == 0:
+                    positions[m] = crop.vertices[near[j]]
+                    cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
+
+    vertex_index = crop_to_input[crop.kdtree.query(positions)[1]]
+    if len(pinned_index):
+        vertex_index[pinned_index] = input_mesh.kdtree.query(positions[pinned_index])[1]
+    positions = geometry.transform_points(positions, rigid)
+    greedy_positions = geometry.transform_points(greedy_positions, rigid)
+    p0 = geometry.transform_points(p0, rigid)
+    cand_points = geometry.transform_points(cand_points, rigid)
+    positions[pinned_index] = given_pinned              # exactly as given
+    cost[pinned_index] = d_a_out[pinned_index] = d_s_out[pinned_index] = 0.0
+    pinned_flags = np.zeros(k, dtype=bool)
+    pinned_flags[pinned_index] = True
+    landmarks = Landmarks(model_landmarks.scheme, names, positions, vertex_index, pinned_flags,
+                          {"cost": cost, "d_a": d_a_out, "d_s": d_s_out, "confidence": confidence})
+    return MatchResult(landmarks, alignment, p0, greedy_positions, cand_points, edges,
+                       np.array(assignment_order, dtype=np.int64))
+
+
+def _best_per_landmark(costs: _Costs, free: NDArray, groups, used: NDArray, points: NDArray,
+                       color: NDArray | None, hk: NDArray, deformed: NDArray) -> dict:
+    """Best candidate, its cost terms, margin and confidence for each free landmark."""
+    count = len(free)
+    landmark_of, cand = [], []
+    for i, group in enumerate(groups):
+        group = np.asarray(group, dtype=np.int64)
+        group = group[~used[group]] if len(group) else group
+        landmark_of.append(np.full(len(group), i, dtype=np.int64))
+        cand.append(group)
+    landmark_of = np.concatenate(landmark_of) if count else np.zeros(0, np.int64)
+    cand = np.concatenate(cand) if count else np.zeros(0, np.int64)
+    out = {"index": np.full(count, -1), "cost": np.full(count, np.inf), "d_a": np.zeros(count),
+           "d_s": np.zeros(count), "margin": np.full(count, -np.inf), "confidence": np.zeros(count)}
+    if len(cand) == 0:
+        return _fill_empty(costs, free, out, deformed)
+    total, d_a, d_s = costs.total(free[landmark_of], points[cand], None if color is None else color[cand],
+                                  hk[cand], deformed)
+    order = np.lexsort((total, landmark_of))
+    landmark_sorted = landmark_of[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = landmark_sorted[1:] != landmark_sorted[:-1]
+    best_rows = order[first]
+    who = landmark_of[best_rows]
+    out["index"][who] = cand[best_rows]
+    out["cost"][who], out["d_a"][who], out["d_s"][who] = total[best_rows], d_a[best_rows], d_s[best_rows]
+    # The best alternative more than 5 mm from each landmark's best point.
+    best_point = np.zeros((count, 3))
+    best_point[who] = points[cand[best_rows]]
+    far = np.linalg.norm(points[cand] - best_point[landmark_of], axis=1) > _ALT_DISTANCE_MM
+    alt = np.full(count, np.inf)
+    np.minimum.at(alt, landmark_of[far], total[far])
+    best_cost = out["cost"]
+    found = np.isfinite(best_cost)
+    alt = np.where(np.isfinite(alt), alt, np.where(found, best_cost, 0.0) + 1.0)
+    out["margin"][found] = alt[found] - best_cost[found]
+    out["confidence"][found] = np.clip(1.0 - best_cost[found] / np.maximum(alt[found], 1e-12), 0.0, 1.0)
+    missing = out["index"] < 0
+    if missing.any() and missing.all():
+        return _fill_empty(costs, free, out, deformed)
+    return out
+
+
+def _fill_empty(costs: _Costs, free: NDArray, out: dict, deformed: NDArray) -> dict:
+    """All gates empty: every landmark would take its G_d point; structure cost decides order."""
+    d_s = costs.structure(free, deformed[free], deformed)
+    out["cost"] = (1.0 - costs.lam) * d_s + costs.lam
+    out["d_a"], out["d_s"] = np.ones(len(free)), d_s
+    out["margin"] = -out["cost"]
+    return out
