@@ -1,5 +1,6 @@
-"""Play every sample .fap on james and an ICT face to GLB and MP4, draw the figure-13 contact sheet and
-the fit-error table; writes bench/results/mpeg4.json (outputs under $FACEREG_CACHE/bench/mpeg4)."""
+"""Play every sample .fap on james (raw and registered), a registered synthetic face and an ICT face to
+GLB and MP4, draw the figure-13 contact sheet and the fit-error table on a registered synthetic
+database; writes bench/results/mpeg4.json (outputs under $FACEREG_CACHE/bench/mpeg4)."""
 
 from __future__ import annotations
 
@@ -8,27 +9,15 @@ import sys
 import time
 from pathlib import Path
 
-from facereg.export.gltf import write_glb
-from facereg.mpeg4.animate import Mpeg4Animation, expression, mpeg4_play
+from facereg.export.animation import write_mpeg4_animation as write_animation
+from facereg.mpeg4.animate import expression, mpeg4_play
 from facereg.mpeg4.evaluate import evaluate_mpeg4, format_table
 from facereg.mpeg4.face import ict_face, load_face
 from facereg.paths import cache_dir
-from facereg.render.raster import contact_sheet, fit_camera, render_mesh, render_sequence, save_png, write_video
+from facereg.render.raster import contact_sheet, fit_camera, render_mesh, save_png
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 NAMES = ("neutral", "joy", "sadness", "anger", "fear", "disgust", "surprise")
-
-
-def write_animation(out: Path, animation: Mpeg4Animation, *, size: int = 512) -> Path:
-    """The writer proposed for the CLI layer: .glb (morph targets + weights) or .mp4 (rendered)."""
-    if out.suffix.lower() == ".glb":
-        write_glb(out, vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets,
-                  animation=(animation.times_s, animation.weights), name=animation.name,
-                  animation_name=animation.name, **animation.texture)
-    else:
-        images = render_sequence(animation.frames(), animation.faces, size=size, **animation.texture)
-        write_video(out, images, fps=animation.frame_rate)
-    return out
 
 
 def sheet_row(face, size=300):
@@ -39,6 +28,20 @@ def sheet_row(face, size=300):
     kw = ({"uv": mesh.uv, "face_uv": mesh.face_uv, "texture": mesh.texture}
           if mesh is not None and mesh.texture is not None else {})
     return [render_mesh(v, face.faces, camera=camera, size=size, **kw) for v in frames]
+
+
+def synth_registered() -> Path:
+    """A 3-person x 7-expression synthetic database, registered with its ground-truth landmarks (cached)."""
+    from facereg.datasets.synth import synthesize_dataset
+    from facereg.registration.dataset import register_dataset
+
+    root = cache_dir() / "bench" / "mpeg4_synth"
+    registered = cache_dir() / "bench" / "mpeg4_synth_registered"
+    if not (root / "manifest.json").is_file():
+        synthesize_dataset(root, subjects=3, seed=0, workers=2, progress=False, preview=False)
+    if not (registered / "manifest.json").is_file():
+        register_dataset(root, registered, landmarks="truth", base="ibug68", levels=4, workers=2)
+    return registered
 
 
 def main(mp4: bool = True) -> None:
@@ -58,8 +61,10 @@ def main(mp4: bool = True) -> None:
         mesh = registration.to_mesh(scan)
         faces["james_registered"] = face_from_mesh(mesh, mesh.vertices[:68],
                                                    face_parent=registration.topology.face_parent)
-    except Exception as exc:   # registration is developed in parallel: the bench still runs without it
+    except Exception as exc:   # the bench still runs without the sample's registration
         print(f"registration unavailable: {exc}")
+    registered = synth_registered()
+    faces["synth_registered"] = load_face(registered / "s00" / "neutral.obj")
     sheet = contact_sheet([sheet_row(f) for f in faces.values()], col_labels=list(NAMES),
                           row_labels=list(faces))
     save_png(out / "figure13_expressions.png", sheet)
@@ -77,12 +82,7 @@ def main(mp4: bool = True) -> None:
                              "bytes": written.stat().st_size,
                              "seconds": round(time.perf_counter() - start, 2)})
                 print(runs[-1], flush=True)
-    tables = []
-    synth = cache_dir() / "bench" / "synth_reg"
-    tables.append(evaluate_mpeg4(synth if (synth / "manifest.json").is_file() else None))
-    registered = cache_dir() / "bench" / "synth_registered"
-    if (registered / "topology.npz").is_file():
-        tables.append(evaluate_mpeg4(registered))
+    tables = [evaluate_mpeg4(None), evaluate_mpeg4(registered)]
     for table in tables:
         print(format_table(table))
     results = {"faces": {k: {"vertices": f.vertex_count, "fapu_mm": f.fapu._asdict()} for k, f in faces.items()},

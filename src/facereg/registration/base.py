@@ -32,7 +32,9 @@ Derived points (same rules in both models, using only landmarks of the 48-point 
 * ``chin``, ``chin_right``, ``chin_left``: midpoints of ``lip_outer_09/11/07`` and ``jaw_08/06/10``.
 
 Derived points generally lie off the scan; :func:`facereg.registration.register` projects them
-onto the scan along the face's frontal axis before subdividing.
+onto the scan along the face's frontal axis before subdividing (a point whose ray misses the scan,
+e.g. a forehead cut by the field of view, is flagged OUTSIDE and left at its affine position).
+Landmarks farther than ``landmark_tolerance_mm`` (2 mm) from the scan are flagged OUTSIDE too.
 """
 
 from __future__ import annotations

@@ -25,6 +25,74 @@ from facereg.registration.base import load_base
 from facereg.registration.dataset import open_registered
 from facereg.registration.subdivide import FALLBACK, PROJECTED
 
+#: Zones of :func:`vertex_zones`, in report order.
+ZONES = ("centre", "forehead", "cheek_nose", "side", "lips", "eye_right", "eye_left")
+
+
+def design_layout(base) -> NDArray[np.float64]:
+    """(b, 2) frontal design position of each base point (mm, x to the subject's left, y up).
+
+    The base model's own ``layout`` when it has one, else its rules applied to the schematic face
+    of :func:`facereg.schemes.schematic_ibug68_mm` (origin near the nose tip).
+    """
+    if base.layout is not None:
+        return np.asarray(base.layout, dtype=np.float64)
+    from facereg.io.landmarks import Landmarks
+    from facereg.schemes import SCHEMES, schematic_ibug68_mm
+
+    flat = schematic_ibug68_mm()[list(SCHEMES[base.scheme].ibug_index)]
+    landmarks = Landmarks.from_scheme(base.scheme, np.column_stack([flat, np.zeros(len(flat))]))
+    return base.point_positions(landmarks)[:, :2]
+
+
+def vertex_zones(base, topology) -> NDArray[np.str_]:
+    """(n,) zone name per fine vertex, from its frontal design position (see :data:`ZONES`).
+
+    Triangles of the base regions 'lips', 'eye_right', 'eye_left' give their region; the rest of
+    the face is split on the schematic layout (mm): 'side' where |x| > 50 (beyond the outer eye
+    corners: temples, jaw sides), 'forehead' above y = 48 (the brow line), 'cheek_nose' for
+    12 < |x| <= 50 and -25 < y < 15 (cheeks and nose sides), 'centre' elsewhere (nose ridge,
+    brows, chin, around the mouth).
+    """
+    layout = design_layout(base)
+    xy = np.einsum("nj,njd->nd", topology.vertex_barycentric,
+                   layout[base.triangles[topology.vertex_parent_face]])
+    region = np.array(base.regions)[topology.vertex_parent_face]
+    ax, y = np.abs(xy[:, 0]), xy[:, 1]
+    zone = np.full(len(xy), "centre", dtype=object)
+    zone[ax > 50] = "side"
+    zone[(ax <= 50) & (y > 48)] = "forehead"
+    zone[(ax > 12) & (ax <= 50) & (y > -25) & (y < 15)] = "cheek_nose"
+    zone[region != "face"] = region[region != "face"]
+    return zone.astype(str)
+
+
+def vertex_levels(topology) -> NDArray[np.int64]:
+    """(n,) subdivision level at which each fine vertex appears (0 = base point)."""
+    counts = np.asarray(topology.level_vertex_count)
+    return np.searchsorted(counts, np.arange(topology.vertex_count), side="right")
+
+
+def error_table(errors: list[NDArray], labels: list[NDArray]) -> dict:
+    """Mean / p95 / share above 10 mm of correspondence errors grouped by a per-vertex label.
+
+    Parameters
+    ----------
+    errors : list of (k_i,) float
+        Errors of one pair each (mm).
+    labels : list of (k_i,)
+        The label of each error's vertex (zone, region, level, ...).
+    """
+    if not errors:
+        return {}
+    flat, keys = np.concatenate(errors), np.concatenate(labels)
+    table = {}
+    for key in sorted(set(keys.tolist()), key=lambda k: (ZONES.index(k) if k in ZONES else len(ZONES), str(k))):
+        e = flat[keys == key]
+        table[str(key)] = {"mean_mm": round(float(e.mean()), 3), "p95_mm": round(float(np.percentile(e, 95)), 3),
+                           "over_10mm": round(float((e > 10.0).mean()), 4), "count": int(len(e))}
+    return table
+
 
 def reference_points(scan_faces: NDArray, scan_face: NDArray, scan_barycentric: NDArray,
                      vertex_face: NDArray, vertex_barycentric: NDArray, reference_vertices: NDArray,
@@ -94,7 +162,9 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
     Returns
     -------
     dict with ``same_person`` and ``across_people`` correspondence summaries (mm; mean, median,
-    p95, max over all vertex pairs), ``by_region`` (mean per base region over all pairs),
+    p95, max over all vertex pairs; each with ``by_zone``, ``by_region`` and ``by_level`` tables of
+    mean / p95 / share above 10 mm, see :func:`vertex_zones`), ``by_region`` (mean per base region
+    over all pairs),
     ``surface_distance_mm`` (mean/max over on-scan vertices), ``coverage`` (fraction on the scan),
     ``fold_overs`` (per scan and total), ``scans``.
     """
@@ -107,8 +177,11 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
     try:
         base = load_base(registered.manifest["base"])
         regions = np.array(base.regions)[topology.vertex_parent_face]
+        zones = vertex_zones(base, topology)
     except Exception:   # a custom base not shipped: no region breakdown
         regions = np.array(["face"] * topology.vertex_count)
+        zones = regions
+    levels = vertex_levels(topology)
     points, distances, coverage, folds = {}, [], [], {}
     for subject, expression in registered.scans:
         gt_path = dataset_dir / subject / f"{expression}.gt.npz"
@@ -128,6 +201,7 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
         folds[f"{subject}/{expression}"] = int(side["fold_mask"].sum())
 
     same, across, region_errors = [], [], {r: [] for r in np.unique(regions)}
+    where = {"same": [], "across": []}
 
     def add(errors_list, a, b):
         both = a[1] & b[1]
@@ -135,6 +209,7 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
             return
         error = np.linalg.norm(a[0][both] - b[0][both], axis=1)
         errors_list.append(error)
+        where["same" if errors_list is same else "across"].append(np.flatnonzero(both))
         for region in region_errors:
             mask = regions[both] == region
             if mask.any():
@@ -152,10 +227,16 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
         for other in have[1:]:
             add(across, points[have[0], expression], points[other, expression])
     all_distance = np.concatenate(distances) if distances else np.array([0.0])
+    summaries = {}
+    for key, errors in (("same", same), ("across", across)):
+        summary = _summary(errors)
+        for name, label in (("by_zone", zones), ("by_region", regions), ("by_level", levels)):
+            summary[name] = error_table(errors, [label[i] for i in where[key]])
+        summaries[key] = summary
     return {"scans": len(points), "vertex_count": topology.vertex_count,
             "base": registered.manifest["base"], "levels": registered.manifest["levels"],
             "landmarks": registered.manifest.get("landmarks"),
-            "same_person": _summary(same), "across_people": _summary(across),
+            "same_person": summaries["same"], "across_people": summaries["across"],
             "by_region": {r: float(np.concatenate(e).mean()) for r, e in region_errors.items() if e},
             "surface_distance_mm": {"mean": float(all_distance.mean()), "max": float(all_distance.max())},
             "coverage": {"mean": float(np.mean(coverage)), "min": float(np.min(coverage))},

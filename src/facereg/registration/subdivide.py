@@ -10,6 +10,26 @@ border no valid hit exists: the closest scan point is used if it is within the s
 on a border edge (flag FALLBACK), else the vertex stays on the smooth coarse surface (flag OUTSIDE),
 so holes are flagged instead of filled with points from the hole's rim.
 
+Base points. A landmark within ``landmark_tolerance_mm`` of the scan is put on its closest scan
+point; a landmark farther away (the synthetic database gives the exact position of landmarks the
+scanner did not see, e.g. the Multi-PIE jaw contour on the far side of a turned head, 20-40 mm
+from any scan surface) is kept where it is and flagged OUTSIDE: snapping it to the closest scan
+point would put it on a different facial point at the scan's border, and every vertex subdivided
+from it would then slide along the surface between scans of the same person. A derived point is
+projected along the face's frontal axis; where that ray misses the scan (a cropped forehead) it is
+flagged OUTSIDE instead of being moved toward a landmark until it lands on the scan (which made it a
+different facial point in every scan).
+
+Measured on a synthetic database (3 people x 7 expressions, ground-truth landmarks, level 4;
+errors through the ICT correspondence): same-person correspondence mean 1.44 -> 0.69 mm, p95
+5.6 -> 2.2 mm, vertices off by more than 15 mm 1.5 % -> 0 %; at the face sides (frontal design
+position more than 50 mm from the midline) mean 7.4 -> 0.9 mm, p95 23 -> 2.6 mm. Across people
+2.16 -> 1.31 mm. Coverage (on the scan in both scans of a pair) 0.91 -> 0.86: the vertices no
+longer on the scan are the ones the scanner did not see. Also measured and not adopted (no gain,
+within 0.02 mm): rejecting ray hits whose scan normal is more than 70 degrees from the
+interpolated normal, starting new vertices on the PN-triangle (cubic) edge midpoint instead of the
+flat one, a tighter bound (0.3 of the edge: -0.01 mm for 1 % less coverage).
+
 An optional light tangential relaxation between levels (umbrella Laplacian with its normal part
 removed, then back onto the scan by closest point, moves that flip a triangle undone; base points
 and the mesh border fixed) evens out the spacing. It is off by default: measured on james and the
@@ -264,10 +284,22 @@ class _ScanIndex:
         opposite = np.sort(faces[:, [1, 2, 2, 0, 0, 1]].reshape(-1, 2), axis=1)
         _, inverse, counts = np.unique(opposite, axis=0, return_inverse=True, return_counts=True)
         self.border = (counts[inverse.ravel()] == 1).reshape(-1, 3)
+        # border_vertex[f, k]: corner k of face f lies on a boundary edge of any face.
+        on_boundary = np.zeros(mesh.vertex_count, dtype=bool)
+        on_boundary[opposite[counts[inverse.ravel()] == 1].ravel()] = True
+        self.border_vertex = on_boundary[faces]
         self.sign = 1.0
 
     def on_border(self, face: NDArray, barycentric: NDArray, *, tol: float = 1e-6) -> NDArray[np.bool_]:
-        return np.any(self.border[face] & (barycentric <= tol), axis=1)
+        """Points (scan face + barycentric) on a boundary edge or at a boundary vertex.
+
+        A closest point beyond a jagged border often lands on a border *vertex* through a face
+        whose own edges there are interior; that is the border too (else the closest-point
+        fallback slides vertices along the scan's rim).
+        """
+        on_edge = np.any(self.border[face] & (barycentric <= tol), axis=1)
+        at_vertex = np.any(self.border_vertex[face] & (barycentric >= 1.0 - tol), axis=1)
+        return on_edge | at_vertex
 
 
 def _project(scan: _ScanIndex, points: NDArray, normals: NDArray, bound: NDArray) -> _Projection:
@@ -315,7 +347,9 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     A derived point is defined by its position across the face; its depth (an affine combination
     of landmarks lies inside or in front of the surface) is meaningless, so it is projected
     orthographically from the front: the first scan surface met by a ray coming from in front of
-    the face along -z of :func:`~facereg.registration.rigid.face_frame`.
+    the face along -z of :func:`~facereg.registration.rigid.face_frame`. A point whose ray misses
+    is flagged OUTSIDE and left at its affine position (moving it to the depth of the other
+    derived points gave 0.4 % more coverage but a worse side p95, 2.6 -> 4.0 mm same-person).
     """
     from facereg.registration.rigid import FRAME_LANDMARKS, face_frame
 
@@ -328,6 +362,9 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     facing = np.zeros(len(index), dtype=bool)
     facing[rays.hit] = (scan.sign * scan.face_normals[rays.face_index[rays.hit]]) @ frontal > 0.0
     ok = rays.hit & facing
+    missed = index[~ok]
+    vertices[missed] = base_points[missed]
+    status[missed] = OUTSIDE
     index = index[ok]
     vertices[index] = rays.points[ok]
     face[index] = rays.face_index[ok]
@@ -348,7 +385,8 @@ def _umbrella(faces: NDArray, n: int) -> tuple[scipy.sparse.csr_matrix, NDArray[
 
 
 def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: int = 4,
-             relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5) -> Registration:
+             relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5,
+             landmark_tolerance_mm: float = 2.0) -> Registration:
     """Register a scan into the shared topology of `base` subdivided `levels` times.
 
     Parameters
@@ -368,6 +406,10 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     max_offset : float
         Largest projection distance as a fraction of the length of the edge being split (base
         points: of their mean base edge length).
+    landmark_tolerance_mm : float
+        A landmark within this distance of the scan is put on its closest scan point; a landmark
+        farther away is not on the scan (not seen by the scanner) and is kept in place, flagged
+        OUTSIDE (see the module notes).
 
     Returns
     -------
@@ -392,7 +434,10 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     valence = np.bincount(edge_index.ravel(), minlength=b)
     base_bound = max_offset * incident / np.maximum(valence, 1)
     closest = mesh.closest_points(base_points)
-    agreement = np.einsum("ij,ij->i", mesh.face_normals[closest.face_index], base_normals)
+    landmark_mask = ~base.derived_mask
+    near = landmark_mask & (closest.distance_mm <= landmark_tolerance_mm)
+    use = near if near.any() else np.ones(b, dtype=bool)
+    agreement = np.einsum("ij,ij->i", mesh.face_normals[closest.face_index[use]], base_normals[use])
     scan.sign = 1.0 if agreement.sum() >= 0 else -1.0
 
     projection = _project(scan, base_points, base_normals, base_bound)
@@ -401,25 +446,13 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     derived = base.derived_mask
     if derived.any():
         _frontal_projection(scan, landmarks, base_points, derived, vertices, face, bary, status)
-    landmark_mask = ~base.derived_mask
-    # Landmarks are points of the scan by definition: snap them even where no ray reaches.
-    snap = landmark_mask & (status == OUTSIDE)
-    vertices[snap] = closest.points[snap]
-    face[snap], bary[snap], status[snap] = closest.face_index[snap], closest.barycentric[snap], FALLBACK
-    # A derived point beyond the scan's border (a forehead cropped by hair or the scanner's field
-    # of view) is pulled toward its main landmark until it lands on the scan; flagged FALLBACK.
-    anchor = np.array([base.point_names.index(max(w, key=w.get)) if max(w, key=w.get) in base.point_names
-                       else i for i, w in enumerate(base.point_weights)])
-    for shrink in (0.85, 0.7, 0.55, 0.4):
-        retry = np.flatnonzero(status == OUTSIDE)
-        if len(retry) == 0:
-            break
-        target = vertices[anchor[retry]] + shrink * (base_points[retry] - vertices[anchor[retry]])
-        again = _project(scan, target, base_normals[retry], base_bound[retry])
-        ok = again.status != OUTSIDE
-        index = retry[ok]
-        vertices[index], face[index], bary[index] = again.points[ok], again.face[ok], again.barycentric[ok]
-        status[index] = FALLBACK
+    # Landmarks on the scan sit at their closest scan point; landmarks the scan does not reach stay
+    # where they are (their facial point is not on this scan), flagged OUTSIDE.
+    far = landmark_mask & ~near
+    vertices[near] = closest.points[near]
+    face[near], bary[near], status[near] = closest.face_index[near], closest.barycentric[near], PROJECTED
+    vertices[far] = base_points[far]
+    face[far], bary[far], status[far] = closest.face_index[far], closest.barycentric[far], OUTSIDE
     fixed = np.ones(b, dtype=bool)
 
     for level in range(1, levels + 1):
