@@ -403,16 +403,16 @@ def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan fold
 def evaluate_registration_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder with ground truth.")],
                               registered: Annotated[Path, typer.Option(help="Its registered dataset folder.")],
                               out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the report (JSON) here.")] = None) -> None:
-    """Correspondence error against the ground truth, surface distance, coverage, fold-overs."""
+    """Correspondence error against the ground truth (per zone), surface distance, coverage, fold-overs."""
     import json
 
     from facereg.io.atomic import atomic_write_text
-    from facereg.registration.evaluate import evaluate_registration
+    from facereg.registration.evaluate import evaluate_registration, format_registration_report
 
-    report = json.dumps(evaluate_registration(dataset, registered), indent=1)
-    out.print(report, highlight=False, markup=False)
+    report = evaluate_registration(dataset, registered)
+    out.print(format_registration_report(report), highlight=False, markup=False)
     if out_path is not None:
-        atomic_write_text(out_path, report + "\n")
+        atomic_write_text(out_path, json.dumps(report, indent=1, default=str) + "\n")
 
 
 FaceOption = Annotated[Path, typer.Option("--face", help="Registered OBJ (landmark file or .reg.npz beside it), "

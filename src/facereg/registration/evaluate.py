@@ -241,3 +241,25 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
             "surface_distance_mm": {"mean": float(all_distance.mean()), "max": float(all_distance.max())},
             "coverage": {"mean": float(np.mean(coverage)), "min": float(np.min(coverage))},
             "fold_overs": {"total": int(sum(folds.values())), "per_scan": folds}}
+
+
+def format_registration_report(report: dict) -> str:
+    """A Markdown summary of :func:`evaluate_registration`'s report: totals, then per zone."""
+    lines = [f"Registration of {report['scans']} scans ({report['base']}, {report['levels']} levels, "
+             f"{report['vertex_count']} vertices), landmarks: {report.get('landmarks', '?')}", "",
+             "| correspondence | pairs | mean mm | median mm | p95 mm |", "|---|---:|---:|---:|---:|"]
+    for kind in ("same_person", "across_people"):
+        row = report[kind]
+        lines.append(f"| {kind.replace('_', ' ')} | {row['pairs']} | {row['mean_mm']:.2f} | {row['median_mm']:.2f} "
+                     f"| {row['p95_mm']:.2f} |")
+    lines += ["", "| zone | same person mean / p95 mm | across people mean / p95 mm |", "|---|---:|---:|"]
+    zones = list(report["same_person"].get("by_zone", {}))
+    for zone in zones:
+        same = report["same_person"]["by_zone"][zone]
+        across = report["across_people"].get("by_zone", {}).get(zone)
+        across_text = f"{across['mean_mm']:.2f} / {across['p95_mm']:.2f}" if across else "-"
+        lines.append(f"| {zone} | {same['mean_mm']:.2f} / {same['p95_mm']:.2f} | {across_text} |")
+    coverage, folds = report["coverage"], report["fold_overs"]
+    lines += ["", f"surface distance {report['surface_distance_mm']['mean']:.3g} mm mean; coverage "
+              f"{coverage['mean']:.1%} mean ({coverage['min']:.1%} min); fold-overs {folds['total']} in all"]
+    return "\n".join(lines)
