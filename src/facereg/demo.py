@@ -51,7 +51,7 @@ def _picture_row(images, labels, *, title=None):
 
 def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 384) -> Path:
     """Run every demo step into `out_dir`; returns the README path."""
-    from facereg.animation import caricature_animation, mean_onto
+    from facereg.animation import caricature_animation, mean_onto, reliable_vertices
     from facereg.datasets.sample import load_sample
     from facereg.export import write_glb
     from facereg.io import save_mesh
@@ -134,12 +134,16 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     log.step("4. Caricature of james against the template (a mean face)")
     person = registered["james"].vertices
     mean = mean_onto(person, registered["template"].vertices)
+    # The template stops above the brows: its forehead vertices are flagged outside and the
+    # difference there is filled from the measured surface instead of being exaggerated.
+    reliable = reliable_vertices(registered["james"].status, registered["template"].status)
     animation = caricature_animation(person, mean, james_reg.faces, factor=2.0, uv=james_reg.uv,
-                                     face_uv=james_reg.face_uv, texture=james_reg.texture)
+                                     face_uv=james_reg.face_uv, texture=james_reg.texture, reliable=reliable)
     write_glb(out_dir / "caricature_james.glb", **animation.glb_arguments())
     save_png(out_dir / "caricature.png",
              caricature_sheet(person, mean, james_reg.faces, factors=(0.0, 1.0, 1.5, 2.0), uv=james_reg.uv,
-                              face_uv=james_reg.face_uv, texture=james_reg.texture, size=size // 2, views=[0, 25]))
+                              face_uv=james_reg.face_uv, texture=james_reg.texture, size=size // 2, views=[0, 25],
+                              reliable=reliable))
     log.say("`caricature_james.glb`: morph from the template to james x2; `caricature.png`.")
 
     # 5. Synthetic database: interpolation and transfer --------------------------------------------

@@ -69,3 +69,21 @@ def test_a_mean_needs_two_people(sphere, helpers, tmp_path):
     root = helpers.registered(tmp_path / "reg", faces, {"s00": {"neutral": vertices}})
     with pytest.raises(DatasetError, match="at least 2"):
         caricature(root, "s00")
+
+
+def test_unreliable_vertices_are_filled_not_exaggerated():
+    import trimesh
+
+    from facereg.animation import exaggerate
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
+    mean = np.asarray(sphere.vertices)
+    person = mean * 1.05                            # a smooth, uniform difference
+    broken = person.copy()
+    reliable = mean[:, 2] < 60.0                    # the cap above z = 60 was not scanned ...
+    broken[~reliable] += [0.0, 0.0, 40.0]           # ... and holds garbage
+    truth = exaggerate(person, mean, 2.0)
+    filled = exaggerate(broken, mean, 2.0, faces=sphere.faces, reliable=reliable)
+    assert np.abs(exaggerate(broken, mean, 2.0) - truth)[~reliable].max() > 70.0
+    assert np.linalg.norm(filled - truth, axis=1)[~reliable].max() < 4.0
+    assert np.allclose(filled[reliable], truth[reliable])

@@ -16,7 +16,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from facereg._validate import as_points
 from facereg.animation.interpolate import MorphAnimation
-from facereg.animation.person import NEUTRAL
+from facereg.animation.person import NEUTRAL, dataset_status
+from facereg.animation.reliability import fill_unreliable, reliable_vertices
 from facereg.errors import DatasetError
 from facereg.geometry import similarity_align, transform_points
 
@@ -91,27 +92,40 @@ def mean_onto(person: ArrayLike, mean: ArrayLike, *, mask: ArrayLike | None = No
     return transform_points(mean, fit.matrix)
 
 
-def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float) -> NDArray[np.float64]:
-    """``mean + factor (person - mean)``: 0 gives the mean, 1 the person (both in one frame, mm)."""
+def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float, *, faces: ArrayLike | None = None,
+               reliable: ArrayLike | None = None) -> NDArray[np.float64]:
+    """``mean + factor (person - mean)``: 0 gives the mean, 1 the person (both in one frame, mm).
+
+    With `faces` and `reliable` ((n,) bool: vertices on the scan in both faces, e.g.
+    :func:`~facereg.animation.reliability.reliable_vertices` of their statuses), the difference at the
+    other vertices is filled smoothly from reliable neighbours, so a border or hole of either face is
+    not exaggerated into a spike.
+    """
     person = as_points(person, name="person")
     mean = as_points(mean, name="mean", count=len(person))
-    return mean + float(factor) * (person - mean)
+    difference = person - mean
+    if reliable is not None:
+        if faces is None:
+            raise ValueError("reliable needs faces")
+        difference = fill_unreliable(difference, faces, reliable)
+    return mean + float(factor) * difference
 
 
 def caricature_animation(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *, factor: float = 1.5,
                          duration_s: float = 2.0, uv: ArrayLike | None = None, face_uv: ArrayLike | None = None,
-                         texture: ArrayLike | None = None, name: str = "caricature") -> MorphAnimation:
+                         texture: ArrayLike | None = None, name: str = "caricature",
+                         reliable: ArrayLike | None = None) -> MorphAnimation:
     """Morph from the mean (weight 0) to the caricature of `factor` (weight 1) over `duration_s`.
 
     `mean` must already be in the person's frame (:func:`mean_onto`). The morph target
     ``"caricature"`` is ``factor (person - mean)``, so weight w shows the caricature of factor
-    ``w x factor``; weight ``1 / factor`` is the person.
+    ``w x factor``; weight ``1 / factor`` is the person. `reliable` as in :func:`exaggerate`.
     """
     person = as_points(person, name="person")
     mean = as_points(mean, name="mean", count=len(person))
     if duration_s <= 0:
         raise ValueError("duration_s must be > 0")
-    displacement = (exaggerate(person, mean, factor) - mean)[None]
+    displacement = (exaggerate(person, mean, factor, faces=faces, reliable=reliable) - mean)[None]
     times = np.array([0.0, float(duration_s)])
     weights = np.array([[0.0], [1.0]])
     return MorphAnimation(mean, np.asarray(faces, dtype=np.int64), ["caricature"], displacement, times, weights,
@@ -164,7 +178,11 @@ def caricature(registered_dir, person: str, *, factor: float = 1.5,
     mean = mean_face(neutrals, allow_scale=allow_scale).mean
     person_mesh = dataset.mesh(person, expression)
     mean_here = mean_onto(person_mesh.vertices, mean, allow_scale=allow_scale)
+    # The mean is measured only where every face that made it is on its scan.
+    reliable = reliable_vertices(*(dataset_status(dataset, p, NEUTRAL) for p in people),
+                                 dataset_status(dataset, person, expression))
     animation = caricature_animation(person_mesh.vertices, mean_here, dataset.faces, factor=factor,
                                      duration_s=duration_s, uv=person_mesh.uv, face_uv=person_mesh.face_uv,
-                                     texture=person_mesh.texture, name=f"{person}_caricature")
-    return Caricature(exaggerate(person_mesh.vertices, mean_here, factor), mean_here, animation, people)
+                                     texture=person_mesh.texture, name=f"{person}_caricature", reliable=reliable)
+    vertices = exaggerate(person_mesh.vertices, mean_here, factor, faces=dataset.faces, reliable=reliable)
+    return Caricature(vertices, mean_here, animation, people)

@@ -80,7 +80,8 @@ def transfer_sheet(source: MorphAnimation, transferred: Sequence[MorphAnimation]
 def caricature_sheet(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *,
                      factors: Sequence[float] = (0.0, 1.0, 1.5, 2.0), uv: ArrayLike | None = None,
                      face_uv: ArrayLike | None = None, texture: ArrayLike | None = None, size: int = 256,
-                     yaw_deg: float = 25.0, views: Sequence[float] | None = None) -> NDArray[np.uint8]:
+                     yaw_deg: float = 25.0, views: Sequence[float] | None = None,
+                     reliable: ArrayLike | None = None) -> NDArray[np.uint8]:
     """``mean + f (person - mean)`` for each factor (0 the mean, 1 the person; fig. 10).
 
     Parameters
@@ -93,12 +94,15 @@ def caricature_sheet(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *,
         One column each.
     uv, face_uv, texture
         The person's texture (e.g. the registered mesh's shared UVs and baked texture).
+    reliable : (n,) bool, optional
+        Vertices on the scan in both faces; the difference elsewhere is filled smoothly
+        (:func:`facereg.animation.exaggerate`).
     views : sequence of float, optional
         Yaw angles, one row each (default: just `yaw_deg`).
     """
     person = np.asarray(person, dtype=np.float64)
     mean = np.asarray(mean, dtype=np.float64)
-    frames = np.stack([exaggerate(person, mean, f) for f in factors])
+    frames = np.stack([exaggerate(person, mean, f, faces=faces, reliable=reliable) for f in factors])
     options = dict(size=size, antialias=2)
     if uv is not None and texture is not None:
         options.update(uv=uv, face_uv=face_uv, texture=texture)
