@@ -7,10 +7,15 @@ Peers a user could pick instead:
       face crop (decimated to ~3k vertices), started from the same pre-alignment, then landmark
       transfer through the barycentric position of each landmark in the crop.
 
-Pairs: protocols II and III of the paper on a synthetic database (facereg.datasets.synth), plus the
-real case template.ply -> james.obj. Writes bench/results/landmarks.json and prints ratios.
+Ablation: "ours_rigid" is the structural matcher on the similarity pre-alignment alone (deform=False,
+no prior: the paper's literal pipeline); "deform_snap" is the non-rigid pre-alignment alone (its
+deformed landmarks snapped to the input), i.e. ours without the structural stage.
 
-    PYTHONPATH=src python bench/landmarks.py [DATASET_DIR] [--subjects N] [--nricp-pairs N]
+Pairs: protocols II and III of the paper on a synthetic database (facereg.datasets.synth), plus the
+real case template.ply -> james.obj. Writes bench/results/landmarks.json (per-cell tables beside
+the paper, per-landmark mean errors, timings) and prints ratios.
+
+    PYTHONPATH=src python bench/landmarks.py [DATASET_DIR] [--subjects N] [--nricp-pairs N] [--no-ablation]
 """
 
 from __future__ import annotations
@@ -25,8 +30,9 @@ import numpy as np
 from facereg.geometry import transform_points
 from facereg.io import load_mesh
 from facereg.io.landmarks import read_landmarks
-from facereg.landmarks.align import align_model
-from facereg.landmarks.evaluate import PAPER_TABLE_II, PAPER_TABLE_III, cell_statistics, run_protocols
+from facereg.landmarks.align import align_model, deform_model
+from facereg.landmarks.evaluate import (PAPER_TABLE_II, PAPER_TABLE_III, cell_statistics, markdown_table,
+                                        run_protocols, summary_table)
 from facereg.landmarks.match import crop_mesh, match_landmarks
 from facereg.paths import cache_dir, shared_dir
 
@@ -35,6 +41,19 @@ RESULTS = Path(__file__).parent / "results" / "landmarks.json"
 
 def ours(model_mesh, model_lm, input_mesh):
     return match_landmarks(model_mesh, model_lm, input_mesh).landmarks.positions
+
+
+def ours_rigid(model_mesh, model_lm, input_mesh):
+    return match_landmarks(model_mesh, model_lm, input_mesh, deform=False, prior_weight=0.0, lam=0.25,
+                           gate_radius_mm=12.0).landmarks.positions
+
+
+def deform_snap(model_mesh, model_lm, input_mesh):
+    alignment = align_model(model_mesh, model_lm, input_mesh)
+    closest = model_mesh.closest_points(model_lm.positions)
+    source = np.where((closest.distance_mm <= 2.0)[:, None], closest.points, model_lm.positions)
+    field = deform_model(model_mesh, model_lm, input_mesh, alignment)
+    return input_mesh.closest_points(field.displace(transform_points(source, alignment.matrix))).points
 
 
 def peer_snap(model_mesh, model_lm, input_mesh):
@@ -76,8 +95,21 @@ def _summary(results):
             if chosen:
                 table.setdefault(protocol, {})[expression] = {**cell_statistics(chosen), "paper_pct": paper[expression]}
     everything = cell_statistics(results) if results else {}
-    return {"cells": table, "overall": everything,
-            "seconds_mean": float(np.mean([r.seconds for r in results])) if results else None}
+    out = {"cells": table, "overall": everything,
+           "seconds_mean": float(np.mean([r.seconds for r in results])) if results else None,
+           "seconds_max": float(np.max([r.seconds for r in results])) if results else None}
+    if results:
+        beaten = [c["mismatch_pct"] < c["paper_pct"] for cells in table.values() for c in cells.values()]
+        out["cells_below_paper"] = f"{sum(beaten)}/{len(beaten)}"
+        out["markdown"] = markdown_table(summary_table(results))
+        for protocol in ("II", "III"):
+            chosen = [r.errors_mm for r in results if r.protocol == protocol]
+            if chosen:
+                stacked = np.stack(chosen)
+                seen = np.isfinite(stacked).sum(axis=0)
+                mean = np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
+                out[f"per_landmark_mean_error_mm_{protocol}"] = [round(float(v), 2) for v in mean]
+    return out
 
 
 def real_case():
@@ -90,7 +122,8 @@ def real_case():
     truth = scan.closest_points(read_landmarks(folder / "james.ljson", unit="mm").positions).points
     iod = float(np.linalg.norm(truth[36] - truth[45]))
     out = {}
-    for name, method in (("ours", ours), ("snap", peer_snap), ("nricp", peer_nricp)):
+    for name, method in (("ours", ours), ("ours_rigid", ours_rigid), ("deform_snap", deform_snap),
+                         ("snap", peer_snap), ("nricp", peer_nricp)):
         start = time.perf_counter()
         found = method(model, model_lm, scan)
         seconds = time.perf_counter() - start
@@ -106,20 +139,41 @@ def main() -> None:
     parser.add_argument("dataset", nargs="?", default=str(cache_dir() / "synth"))
     parser.add_argument("--subjects", type=int, default=None)
     parser.add_argument("--nricp-pairs", type=int, default=4, help="nricp is slow: run it on this many pairs")
+    parser.add_argument("--no-ablation", action="store_true", help="skip deform_snap on the database")
+    parser.add_argument("--rigid-ablation", action="store_true", help="also run ours_rigid on the database (slow)")
     args = parser.parse_args()
-    report = {"dataset": args.dataset}
+    report = {"dataset": args.dataset, "subjects": args.subjects}
     if (Path(args.dataset) / "manifest.json").is_file():
-        for name, method in (("ours", ours), ("snap", peer_snap)):
+        manifest = json.loads((Path(args.dataset) / "manifest.json").read_text(encoding="utf-8"))
+        report["seed"] = manifest.get("seed")
+        methods = [("ours", ours), ("snap", peer_snap)]
+        if not args.no_ablation:
+            methods.append(("deform_snap", deform_snap))
+        if args.rigid_ablation:
+            methods.append(("ours_rigid", ours_rigid))
+        for name, method in methods:
             results = run_protocols(args.dataset, matcher=method, subjects=args.subjects)
             report[name] = _summary(results)
-            print(name, json.dumps(report[name]["overall"]), f"{report[name]['seconds_mean']:.2f} s/scan")
-        try:
-            few = run_protocols(args.dataset, matcher=peer_nricp, subjects=1, protocols=("II",))[: args.nricp_pairs]
-        except (RuntimeError, ValueError) as exc:   # trimesh's solver can fail on a scan crop
-            print(f"nricp failed: {exc}")
-            few = []
-        same = run_protocols(args.dataset, subjects=1, protocols=("II",))[: args.nricp_pairs]
-        report["nricp_subset"] = {"nricp": _summary(few), "ours_same_pairs": _summary(same)}
+            print(name, json.dumps(report[name]["overall"]), f"{report[name]['seconds_mean']:.2f} s/scan,",
+                  "cells below the paper", report[name]["cells_below_paper"], flush=True)
+        print(report["ours"]["markdown"])
+        failures = []
+
+        def nricp_or_nan(model_mesh, model_lm, input_mesh):
+            if len(failures) >= 3 * args.nricp_pairs:
+                return np.full((len(model_lm.names), 3), np.nan)
+            try:
+                return peer_nricp(model_mesh, model_lm, input_mesh)
+            except (RuntimeError, ValueError) as exc:   # trimesh's solver can fail on a scan crop
+                failures.append(f"{input_mesh.name}: {exc}")
+                return np.full((len(model_lm.names), 3), np.nan)
+
+        few = [r for r in run_protocols(args.dataset, matcher=nricp_or_nan, subjects=1, protocols=("II",))
+               if np.isfinite(r.errors_mm).any()][: args.nricp_pairs]
+        inputs = {r.input for r in few}
+        same = [r for r in run_protocols(args.dataset, subjects=1, protocols=("II",)) if r.input in inputs]
+        report["nricp_subset"] = {"nricp": _summary(few), "ours_same_pairs": _summary(same),
+                                  "nricp_failures": failures}
         print("nricp subset", json.dumps(report["nricp_subset"]["nricp"]["overall"]),
               report["nricp_subset"]["nricp"]["seconds_mean"], "s/scan; ours on the same pairs",
               json.dumps(report["nricp_subset"]["ours_same_pairs"]["overall"]))

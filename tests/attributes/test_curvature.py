@@ -181,3 +181,16 @@ def test_vertices_without_faces_get_zero_curvature():
     faces = np.array([[0, 1, 2]])
     result = curv.principal_curvatures(vertices, faces)
     assert np.all(result.H == 0) and np.all(np.isfinite(result.d1))
+
+
+def test_vertex_mask_computes_only_there_and_agrees_with_the_full_field():
+    rng = np.random.default_rng(5)
+    vertices, faces, interior, H_true, _ = _surface("sphere", rng)
+    mask = np.linalg.norm(vertices[:, :2] - [5.0, -3.0], axis=1) < 8.0
+    full = curv.principal_curvatures(vertices, faces, radius_mm=12.0)
+    part = curv.principal_curvatures(vertices, faces, radius_mm=12.0, vertex_mask=mask)
+    assert np.all(part.H[~mask] == 0.0) and np.all(part.K[~mask] == 0.0)
+    assert np.median(np.abs(part.H[mask] - H_true[mask])) < 1.5e-3
+    assert np.median(np.abs(part.H[mask] - full.H[mask])) < 1e-3
+    empty = curv.principal_curvatures(vertices, faces, radius_mm=12.0, vertex_mask=np.zeros(len(vertices), bool))
+    assert not empty.H.any()

@@ -79,6 +79,45 @@ def test_align_handles_an_upside_down_axis_convention(ict_ready):
     assert error.max() < 1.0
 
 
+# ----- non-rigid pre-alignment ---------------------------------------------------------------------
+def test_deformation_of_a_mesh_onto_itself_is_near_zero(ict_ready):
+    from facereg.landmarks.align import align_model, deform_model
+
+    model, model_lm = ict_face(0)
+    target = model.transformed(pose_matrix(12, -6, 3, (30.0, 10.0, 450.0)))
+    fit = align_model(model, model_lm, target)
+    field = deform_model(model, model_lm, target, fit)
+    aligned = transform_points(model_lm.positions, fit.matrix)
+    assert _errors(field.displace(aligned), aligned).max() < 0.5
+    assert np.median(np.linalg.norm(field.translations, axis=1)) < 0.1
+    assert field.inlier_fraction > 0.9
+
+
+def test_deformation_follows_an_expression_and_carries_landmarks(ict_ready):
+    from facereg.landmarks.align import align_model, deform_model
+
+    model, model_lm = ict_face(0)
+    scan, truth = ict_face(0, "surprise", pose=pose_matrix(-15, 8, -4, (20.0, 0.0, 500.0)))
+    fit = align_model(model, model_lm, scan)
+    aligned = transform_points(model_lm.positions, fit.matrix)
+    field = deform_model(model, model_lm, scan, fit)
+    rigid_error = _errors(aligned, truth.positions)
+    error = _errors(field.displace(aligned), truth.positions)
+    assert error.mean() < 0.6 * rigid_error.mean()
+    assert error.mean() < 3.0 and field.rms_mm < 1.5
+
+
+def test_deformation_anchors_pull_points_to_their_targets(ict_ready):
+    from facereg.landmarks.align import align_model, deform_model
+
+    model, model_lm = ict_face(0)
+    fit = align_model(model, model_lm, model)
+    source = model_lm.positions[[48, 54]]
+    target = source + [0.0, 4.0, 0.0]
+    field = deform_model(model, model_lm, model, fit, anchors=(source, target), anchor_weight=200.0)
+    assert _errors(field.displace(source), target).max() < 1.5
+
+
 # ----- matching --------------------------------------------------------------------------------
 def test_self_match_finds_the_model_landmarks(ict_ready):
     from facereg.landmarks.match import match_landmarks
@@ -102,10 +141,24 @@ def test_same_person_expression_errors_under_thresholds(ict_ready):
     scan, truth = ict_face(0, "joy", pose=pose_matrix(20, -10, 6, (100.0, -40.0, 600.0)))
     result = match_landmarks(model, model_lm, scan)
     errors = _errors(result.landmarks.positions, truth.positions)
-    initial = _errors(result.initial_positions, truth.positions)
-    assert errors.mean() < 4.0
-    assert _mismatch(errors, truth.positions) < 0.12
-    assert errors.mean() < initial.mean()         # matching beats the aligned model alone
+    rigid = match_landmarks(model, model_lm, scan, deform=False, prior_weight=0.0).landmarks.positions
+    assert errors.mean() < 2.5
+    assert _mismatch(errors, truth.positions) < 0.03
+    assert errors.mean() < _errors(rigid, truth.positions).mean()   # the deformation pays
+
+
+def test_model_landmarks_off_the_model_surface_are_carried_by_the_field(ict_ready):
+    from facereg.landmarks.match import match_landmarks
+
+    model, model_lm = ict_face(0)
+    scan, truth = ict_face(0, "joy", pose=pose_matrix(10, 0, 0, (0.0, 0.0, 300.0)))
+    # Lift three jaw landmarks 6 mm off the model (as for points a scanner did not see).
+    lifted = model_lm.positions.copy()
+    lifted[[0, 1, 2]] += 6.0 * model.vertex_normals[model_lm.vertex_index[[0, 1, 2]]]
+    moved = Landmarks(model_lm.scheme, model_lm.names, lifted, model_lm.vertex_index)
+    result = match_landmarks(model, moved, scan)
+    errors = _errors(result.landmarks.positions, truth.positions)
+    assert np.isfinite(errors).all() and errors.mean() < 3.5
 
 
 def test_invariant_to_rigid_motion_of_the_input(ict_ready):

@@ -95,7 +95,8 @@ def _weighted_quadric_fit(u: NDArray, v: NDArray, w: NDArray, weight: NDArray) -
 
 
 def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: float = 12.0,
-                         max_neighbors: int = 128, normals: ArrayLike | None = None) -> Curvatures:
+                         max_neighbors: int = 128, normals: ArrayLike | None = None,
+                         vertex_mask: ArrayLike | None = None) -> Curvatures:
     """Principal curvatures by weighted quadric fitting over a metric ball (robust to scanner noise).
 
     For every vertex, the points of a ball of `radius_mm` are expressed in its tangent frame
@@ -118,6 +119,9 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
         Cap on the points per ball.
     normals : (n, 3) float, optional
         Outward unit normals to use for the frames (default: area-weighted vertex normals).
+    vertex_mask : (n,) bool, optional
+        Compute only at these vertices (the balls still use every vertex); the others get zero.
+        The cost scales with the masked area, e.g. the surroundings of a few landmarks.
 
     Returns
     -------
@@ -143,10 +147,17 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
     used[faces.ravel()] = True
 
     used_index = np.flatnonzero(used)
+    wanted = used.copy()
+    if vertex_mask is not None:
+        wanted &= np.asarray(vertex_mask, dtype=bool).reshape(n)
+    wanted_index = np.flatnonzero(wanted)
+    if len(wanted_index) == 0:
+        zeros = np.zeros(n)
+        return Curvatures(zeros, zeros.copy(), zeros.copy(), zeros.copy(), np.zeros((n, 3)), np.zeros((n, 3)))
     # Fits are made at centres ~radius/4 apart and each vertex reads the quadric of its nearest
     # centre at its own position (exact derivatives of that patch there): curvature at a 12 mm
     # scale varies little over 3 mm, and this is ~6x cheaper than one fit per vertex of a dense scan.
-    centre_index = used_index[_subsample(vertices[used_index], radius_mm / 4.0)]
+    centre_index = wanted_index[_subsample(vertices[wanted_index], radius_mm / 4.0)]
     pool = vertices[used_index[_subsample(vertices[used_index], radius_mm / 6.0)]]
     centres = vertices[centre_index]
     centre_normals = normals[centre_index]
@@ -197,7 +208,7 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
                                  + param[:, [1]] * (t2 + fy[:, None] * frame_normals))
     d2 = geometry.normalize_rows(np.cross(surface_normal, d1))
 
-    bad = (support[nearest] < 6) | ~used | ~np.isfinite(H) | ~np.isfinite(K)
+    bad = (support[nearest] < 6) | ~wanted | ~np.isfinite(H) | ~np.isfinite(K)
     for array in (k1, k2, H, K):
         array[bad] = 0.0
     d1[bad] = 0.0

@@ -1,4 +1,4 @@
-"""Similarity pre-alignment of a landmarked model face onto an input scan.
+"""Pre-alignment of a landmarked model face onto an input scan: similarity, then non-rigid.
 
 Scans arrive in any pose and position (the unit is already mm: :func:`facereg.io.load_mesh`
 converted it). Before the structural matcher compares edge vectors, the model's face and
@@ -23,10 +23,18 @@ uniform scale for the size difference between people):
    the person differs). All starts run 8 rigid iterations on a coarse sample against the nearest
    input vertices (kd-tree, ~20x cheaper than exact closest points); the best (truncated mean
    distance, 10 mm cap; the runner-up too when within 15 %) is refined on the full sample
-   against exact closest surface points.
+   against the nearest input vertices (``exact=True``: exact closest surface points).
 
 With three or more pinned landmarks the similarity between the model's and the pinned positions
-is the only start. Measured on the menpo3d pair (template -> james, 6.8 % size difference) and
+is the only start.
+
+Then :func:`deform_model` bends the aligned model face onto the input: an embedded deformation
+field (translations on nodes 10 mm apart, Gaussian weights) fitted by point-to-plane pairs in
+both directions (model samples -> nearest input vertices, input samples -> nearest model samples)
+with a bending penalty on the node graph relaxed from stiff to soft (30, 10, 3, 1, 0.3, 0.1; 2
+iterations each) and sparse solves; ~0.35 s for ~270 nodes and ~1000 samples each way. On synthetic ICT scans
+(4 subjects, protocols II + III) the landmarks it carries have 1.98 mm mean error against ~3.5 mm
+for the similarity alone. Measured on the menpo3d pair (template -> james, 6.8 % size difference) and
 on synthetic scans (yaw +-20 deg, pitch +-10 deg, roll +-6 deg, any translation), see
 bench/landmarks.py.
 """
@@ -191,8 +199,8 @@ def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDA
 def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
                 pinned_pairs: tuple[ArrayLike, ArrayLike] | None = None, margin_mm: float = 15.0,
                 spacing_mm: float = 4.0, trim: float = 0.7, iterations: int = 20,
-                max_scale_change: float = 0.25, rolls_deg: ArrayLike = (0.0, 90.0, 180.0, 270.0)
-                ) -> Alignment:
+                max_scale_change: float = 0.25, rolls_deg: ArrayLike = (0.0, 90.0, 180.0, 270.0),
+                coarse_iterations: int = 8, exact: bool = False) -> Alignment:
     """Similarity transform taking the model face (and its landmarks) onto the input scan.
 
     Parameters
@@ -213,7 +221,13 @@ def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
     trim : float
         Fraction of the closest pairs kept per ICP iteration.
     iterations : int
-        Fine ICP iterations (the coarse stage runs 8 per start).
+        Fine ICP iterations.
+    coarse_iterations : int
+        Rigid ICP iterations per coarse start.
+    exact : bool
+        Pair the fine stage with exact closest surface points (AABB tree) instead of the nearest
+        input vertices and their normals (point-to-plane makes the two agree to a fraction of the
+        vertex spacing on a dense scan; the non-rigid stage follows anyway).
     max_scale_change : float
         Bound on the relative size difference of the two faces.
     rolls_deg : sequence of float
@@ -248,7 +262,7 @@ def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
         coarse_results = [(starts[0], 0.0, 0.0)]
     else:
         coarse_results = [_icp(model_mesh.vertices[coarse], normals[coarse], input_mesh, m,
-                               iterations=8, trim=trim, scale_bounds=(1.0, 1.0), exact=False)
+                               iterations=coarse_iterations, trim=trim, scale_bounds=(1.0, 1.0), exact=False)
                           for m in starts]
         scores = np.array([r[1] for r in coarse_results])
         order = np.argsort(scores)
@@ -257,11 +271,11 @@ def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
     refined = []
     for i in best_index:
         matrix, score, rms = _icp(model_mesh.vertices[fine], normals[fine], input_mesh, coarse_results[i][0],
-                                  iterations=iterations, trim=trim, scale_bounds=bounds)
+                                  iterations=iterations, trim=trim, scale_bounds=bounds, exact=exact)
         refined.append((score, int(i), matrix, rms))
     score, winner, matrix, rms = min(refined, key=lambda r: r[0])
     moved = geometry.transform_points(model_mesh.vertices[fine], matrix)
-    inliers = float((input_mesh.closest_points(moved).distance_mm <= 3.0).mean())
+    inliers = float((_pairs(input_mesh, moved, exact)[1] <= 3.0).mean())
     scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
     return Alignment(matrix, scale, rms, inliers, -1 if pinned_pairs is not None and len(starts) == 1
                      and len(pinned_pairs[0]) >= 3 else winner)
@@ -312,3 +326,205 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
             rotation = input_frame @ local @ model_frame.T
             starts.append(_matrix(rotation, 1.0, input_tip - rotation @ model_tip))
     return starts
+
+
+# ----- non-rigid pre-alignment -------------------------------------------------------------------
+
+class Deformation(NamedTuple):
+    """A smooth displacement field d(x) = sum_j w_j(x) t_j over embedded nodes (input frame, mm)."""
+
+    nodes: NDArray[np.float64]          # (N, 3) node positions (model after the similarity)
+    translations: NDArray[np.float64]   # (N, 3) node displacements, mm
+    sigma_mm: float                     # Gaussian width of the node weights
+    rms_mm: float                       # RMS point-to-plane residual of the kept model samples at the end
+    inlier_fraction: float              # share of model face samples paired with the input at the end
+
+    def displace(self, points: ArrayLike) -> NDArray[np.float64]:
+        """Points (k, 3) moved by the field."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        index, weight = _node_weights(self.nodes, points, self.sigma_mm)
+        return points + np.einsum("pk,pkd->pd", weight, self.translations[index])
+
+
+def _node_weights(nodes: NDArray, points: NDArray, sigma: float, k: int = 8
+                  ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Indices (p, k) of the `k` nearest nodes of each point and their normalised Gaussian weights."""
+    from scipy.spatial import cKDTree
+
+    k = int(min(k, len(nodes)))
+    distance, index = cKDTree(nodes).query(points, k=k)
+    distance, index = distance.reshape(len(points), k), index.reshape(len(points), k)
+    # Relative to the nearest node: a point far from every node still gets finite weights.
+    weight = np.exp(-0.5 * ((distance ** 2 - distance[:, :1] ** 2) / sigma ** 2))
+    return index, weight / weight.sum(axis=1, keepdims=True)
+
+
+def _node_laplacian(nodes: NDArray, k: int = 8):
+    """(N, N) sparse uniform graph Laplacian I - D^-1 A over the symmetrised k-nearest-node graph."""
+    import scipy.sparse
+    from scipy.spatial import cKDTree
+
+    n = len(nodes)
+    k = int(min(k + 1, n))
+    _, index = cKDTree(nodes).query(nodes, k=k)
+    rows = np.repeat(np.arange(n), k - 1)
+    adjacency = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, index[:, 1:].ravel())), shape=(n, n)).tocsr()
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64)
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    return scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
+
+
+def _field_rows(index: NDArray, weight: NDArray, vectors: NDArray | None, n_nodes: int):
+    """Sparse (p, 3N) rows of sum_j w_j (v . t_j) (vectors (p, 3)), or (3p, 3N) of sum_j w_j t_j."""
+    import scipy.sparse
+
+    p, k = index.shape
+    if vectors is not None:
+        rows = np.repeat(np.arange(p), 3 * k)
+        cols = (3 * index[:, :, None] + np.arange(3)).ravel()
+        values = (weight[:, :, None] * vectors[:, None, :]).ravel()
+        return scipy.sparse.csr_matrix((values, (rows, cols)), shape=(p, 3 * n_nodes))
+    rows = (3 * np.arange(p)[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
+    cols = (3 * index[:, :, None] + np.arange(3)).repeat(1, axis=2)
+    cols = np.broadcast_to(cols, rows.shape)
+    values = np.broadcast_to(weight[:, :, None], rows.shape)
+    return scipy.sparse.csr_matrix((values.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * p, 3 * n_nodes))
+
+
+def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, alignment: Alignment, *,
+                 margin_mm: float = 15.0, sample_spacing_mm: float = 4.0, node_spacing_mm: float = 10.0,
+                 stiffness: ArrayLike = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1), iterations_per_stage: int = 2,
+                 point_weight: float = 0.1, reverse_weight: float = 1.0,
+                 max_distance_mm: ArrayLike = 10.0, anchors: tuple[ArrayLike, ArrayLike] | None = None,
+                 anchor_weight: float = 30.0) -> Deformation:
+    """Smooth non-rigid fit of the model's face onto the input, after the similarity `alignment`.
+
+    An embedded deformation field (Sumner et al. 2007, translations only): nodes one per cell of
+    `node_spacing_mm` over the model's face region, Gaussian weights (sigma = node spacing) over
+    the 8 nearest nodes. Each iteration pairs the face samples (one per `sample_spacing_mm`) with
+    their nearest input vertices, and input samples near the deformed face with their nearest
+    model sample (`reverse_weight`: input surface the model lacks, e.g. an opened jaw, pulls the
+    model), and solves the sparse linear least squares
+
+        sum_pairs (n . (x + d(x) - q))^2 + point_weight |x + d(x) - q|^2 + stiffness * P / N * |L t|^2
+
+    (point-to-plane data, a little point-to-point for tangential stability, bending of the node
+    graph with L its Laplacian: affine fields are free), with pairs dropped when farther than
+    `max_distance_mm` (one value or one per stage), when the normals disagree, or when the offset
+    is mostly tangential (the nearest point is on a border or hole). The stiffness is relaxed
+    stage by stage (coarse to fine, as in Amberg et al. 2007's optimal-step NICP).
+
+    Parameters
+    ----------
+    model_mesh, model_landmarks, input_mesh
+        As for :func:`align_model`.
+    alignment : Alignment
+        The similarity pre-alignment (model -> input).
+    margin_mm : float
+        Model vertices within this distance of a landmark are fitted.
+    sample_spacing_mm, node_spacing_mm : float
+        Spacing of the data samples (model and input) and of the deformation nodes.
+    stiffness : sequence of float
+        Bending weight per stage, relaxed from coarse to fine.
+    iterations_per_stage : int
+        Closest-point iterations per stage.
+    point_weight, reverse_weight : float
+        Weights of the point-to-point term and of the input -> model pairs.
+    max_distance_mm : float or sequence of float
+        Pairs farther apart are dropped (one value, or one per stage).
+    anchors : ((p, 3), (p, 3)) float, optional
+        Model points (already moved by `alignment`) that must go to given input points (pinned
+        landmarks), each weighted like `anchor_weight` samples.
+
+    Returns
+    -------
+    Deformation
+        The field in the input frame, applying to model points already moved by `alignment`.
+    """
+    import scipy.sparse
+    import scipy.sparse.linalg
+    from scipy.spatial import cKDTree
+
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    region = np.flatnonzero(face_region_mask(model_mesh, positions, margin_mm=margin_mm))
+    moved_vertices = geometry.transform_points(model_mesh.vertices[region], alignment.matrix)
+    samples_index = _thin(moved_vertices, sample_spacing_mm)
+    samples = moved_vertices[samples_index]
+    sample_normals = geometry.normalize_rows(
+        geometry.transform_vectors(model_mesh.vertex_normals[region[samples_index]], alignment.matrix))
+    nodes = samples[_thin(samples, node_spacing_mm)]
+    sigma = float(node_spacing_mm)
+    w_index, w_value = _node_weights(nodes, samples, sigma)
+    laplacian = _node_laplacian(nodes)
+    n_nodes = len(nodes)
+    bending = scipy.sparse.kron(laplacian.T @ laplacian, scipy.sparse.identity(3)).tocsr()
+    regular = 1e-6 * scipy.sparse.identity(3 * n_nodes)
+    translations = np.zeros((n_nodes, 3))
+    input_vertices, input_normals = input_mesh.vertices, input_mesh.vertex_normals
+    tree = input_mesh.kdtree
+    # Input samples: the input thinned like the model, near the aligned model face.
+    if reverse_weight > 0:
+        near = np.flatnonzero(np.isfinite(cKDTree(samples).query(input_vertices, distance_upper_bound=20.0)[0]))
+        input_index = near[_thin(input_vertices[near], sample_spacing_mm)]
+    else:
+        input_index = np.zeros(0, dtype=np.int64)
+    input_samples, input_sample_normals = input_vertices[input_index], input_normals[input_index]
+    if anchors is not None and len(anchors[0]):
+        anchor_source = np.asarray(anchors[0], dtype=np.float64).reshape(-1, 3)
+        anchor_rows = _field_rows(*_node_weights(nodes, anchor_source, sigma), None, n_nodes)
+        anchor_lhs = anchor_weight * (anchor_rows.T @ anchor_rows)
+        anchor_rhs = anchor_weight * (anchor_rows.T @ (np.asarray(anchors[1], dtype=np.float64).reshape(-1, 3)
+                                                       - anchor_source).ravel())
+    else:
+        anchor_lhs, anchor_rhs = None, None
+    stages = np.asarray(stiffness, dtype=np.float64).ravel()
+    limits = np.broadcast_to(np.asarray(max_distance_mm, dtype=np.float64), stages.shape)
+
+    def usable(offset, distance, normal_a, normal_b):
+        along = np.abs(np.einsum("ij,ij->i", offset, normal_b)) / np.maximum(distance, 1e-9)
+        return (np.einsum("ij,ij->i", normal_a, normal_b) > 0.5) & ((along > 0.6) | (distance < 1.0))
+
+    keep = np.ones(len(samples), dtype=bool)
+    residual = np.zeros(len(samples))
+    for stage, limit in zip(stages, limits):
+        for _ in range(iterations_per_stage):
+            current = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
+            # Forward pairs: model sample -> nearest input vertex.
+            distance, index = tree.query(current, distance_upper_bound=limit)
+            found = np.isfinite(distance)
+            index = np.where(found, index, 0)
+            target, normal = input_vertices[index], input_normals[index]
+            keep = found & usable(target - current, distance, sample_normals, normal)
+            which, normals_, targets, row_weight = [np.flatnonzero(keep)], [normal[keep]], [target[keep]], \
+                [np.ones(int(keep.sum()))]
+            if len(input_index):   # reverse pairs: input sample -> nearest deformed model sample
+                back_distance, back = cKDTree(current).query(input_samples, distance_upper_bound=limit)
+                ok = np.isfinite(back_distance)
+                back = np.where(ok, back, 0)
+                ok &= usable(input_samples - current[back], back_distance, input_sample_normals,
+                             sample_normals[back])
+                which.append(back[ok])
+                normals_.append(sample_normals[back[ok]])
+                targets.append(input_samples[ok])
+                row_weight.append(np.full(int(ok.sum()), reverse_weight))
+            which = np.concatenate(which)
+            if len(which) < 10:
+                break
+            n_rows, q_rows = np.concatenate(normals_), np.concatenate(targets)
+            wt = np.concatenate(row_weight)
+            x_rows = samples[which]
+            plane = _field_rows(w_index[which], w_value[which], n_rows, n_nodes)
+            point = _field_rows(w_index[which], w_value[which], None, n_nodes)
+            wt3 = np.repeat(wt, 3)
+            lhs = plane.T @ scipy.sparse.diags(wt) @ plane \
+                + point_weight * (point.T @ scipy.sparse.diags(wt3) @ point) \
+                + (stage * wt.sum() / n_nodes) * bending + regular
+            rhs = plane.T @ (wt * np.einsum("ij,ij->i", n_rows, q_rows - x_rows)) \
+                + point_weight * (point.T @ (wt3 * (q_rows - x_rows).ravel()))
+            if anchor_lhs is not None:
+                lhs, rhs = lhs + anchor_lhs, rhs + anchor_rhs
+            translations = scipy.sparse.linalg.spsolve(lhs.tocsc(), rhs).reshape(n_nodes, 3)
+            moved = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
+            residual = np.einsum("ij,ij->i", normal, moved - target)
+    rms = float(np.sqrt(np.mean(residual[keep] ** 2))) if keep.any() else float("nan")
+    return Deformation(nodes, translations, sigma, rms, float(keep.mean()))

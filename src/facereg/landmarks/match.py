@@ -2,64 +2,106 @@
 
 Every model landmark v_m is assigned an input point v_i minimising
 
-    E(v_m, v_i) = lam d_A + (1 - lam) d_S                                        (eq. 1)
+    E(v_m, v_i) = lam d_A + (1 - lam) d_S [+ prior_weight |v_i - P0_m| / prior_mm]  (eq. 1)
     d_A = lam_a d_UV + (1 - lam_a) d_HK,  d_UV = |mu_UV(m) - mu_UV(i)| / C_UV,
                                           d_HK = |mu_HK(m) - mu_HK(i)| / C_HK     (eq. 2)
     d_S = mean over the edges (m, j) of G_m of c_vec(P0_j - P0_m, Pd_j - x_i)     (eq. 3)
     c_vec(v1, v2) = lam_s |cos(theta) - 1| / 2 + (1 - lam_s) ||v1| - |v2|| / C_S  (eq. 4)
 
-with P0 the model landmarks after pre-alignment (the model graph G_m in the input frame) and Pd
-the deformation graph G_d. All weights are keyword arguments. lam_a = lam_s = 0.5 as the paper
-states; the paper gives no lam, and lam = 0.25 (structure weighted 3:1) measured best: protocol
-II on 2 synthetic subjects (12 pairs), mean error / mismatch 2.99 mm / 3.4 % at lam = 0.25,
-3.70 mm / 6.3 % at 0.5, 3.45 mm / 6.7 % at 0.1 (18 pairs); the "align and snap" peer 3.25 mm / 7.7 %.
+with P0 the model landmarks after the pre-alignment (the model graph G_m in the input frame) and
+Pd the deformation graph G_d. All weights are keyword arguments; lam = lam_a = lam_s = 0.5 (the
+paper's values). The bracketed prior is our addition (see "Choices" below).
 
 Pipeline
 --------
-1. Pre-alignment (:func:`facereg.landmarks.align.align_model`): similarity ICP of the model's face
-   onto the input, so that P0 lies near the truth and edge vectors are comparable.
-2. Attributes: mu_UV = vertex colour (:func:`facereg.attributes.vertex_colors`, blurred ~1.5 mm),
-   z-scored per channel over each face (``color_normalize``: different lighting and skin tones
-   shift whole faces, which raw RGB distances would punish); none when either mesh lacks real
+1. Similarity pre-alignment (:func:`facereg.landmarks.align.align_model`): trimmed
+   point-to-plane ICP of the model's face onto the input.
+2. Non-rigid pre-alignment (:func:`facereg.landmarks.align.deform_model`, ``deform=True``): a
+   smooth embedded-deformation field (~270 nodes 10 mm apart, ~1000 samples each way,
+   point-to-plane, bending stiffness relaxed 30 -> 0.1 over 6 stages of 2 iterations, sparse
+   solves, ~0.35 s) fits the model's face to the input; the model landmarks carried by the field,
+   put on the input surface, are P0 = G_m. This is the paper's deformation-graph idea made
+   dense: the graph's edges are then compared against a model already bent onto this face
+   (expression and identity), not against a rigid copy. Model landmarks farther than 2 mm from
+   the model surface (e.g. points its scanner did not see) keep their own position, are carried
+   by the field too, and are matched by structure alone (lam = 0 for them).
+3. Attributes: mu_UV = vertex colour (:func:`facereg.attributes.vertex_colors`, blurred ~1.5 mm),
+   z-scored per channel over each face (``color_normalize``); none when either mesh lacks real
    colour (e.g. the menpo3d template's false colours), then d_A = d_HK. mu_HK =
    :func:`facereg.attributes.hk_attribute` (soft Table I classes) from quadric-fit curvatures over
-   a ball of `curvature_radius_mm`. Both are computed on a crop of each mesh around the
-   landmarks only (cost independent of the extent of the scan).
-3. Candidates (the input graph G_i): :func:`facereg.landmarks.candidates.detect_candidates` on the
-   input's face region (Shi-Tomasi corners on the texture + curvature extrema + a fallback grid).
-4. Greedy assignment: G_d starts as a copy of G_m (pinned landmarks at their pinned positions).
-   Each step evaluates E for every unassigned landmark against the candidates within
-   `gate_radius_mm` of its current G_d position, assigns one pair (``order``), and updates G_d.
-   A candidate serves one landmark (the paper's isomorphism).
-5. Refinement (``refine_radius_mm`` > 0, default 5 mm): each landmark is moved to the input
-   vertex within that radius minimising the same E with its neighbours at their final positions
-   (two sweeps): it removes the quantisation of the candidate set (3 mm spacing) and lets the
-   appearance term settle brows and lip contours (same person, joy: 3.5 -> 2.8 mm mean error).
+   a ball of `curvature_radius_mm`, computed only at the model landmarks and within gate + refine
+   radius of P0 on the input (``vertex_mask``).
+4. Candidates (the input graph G_i): :func:`facereg.landmarks.candidates.detect_candidates` on a
+   sub-mesh within the gate of P0 (Shi-Tomasi corners on the texture + curvature extrema + a
+   fallback grid, 3 mm apart).
+5. Greedy assignment: G_d starts as G_m (pinned landmarks at their pinned positions). Each step
+   evaluates E for every unassigned landmark against the candidates within `gate_radius_mm` of
+   its current G_d position, assigns the globally cheapest pair, and updates G_d. A candidate
+   serves one landmark (the paper's isomorphism).
+6. Refinement (``refine_radius_mm``, 5 mm): each landmark moves to the input vertex within that
+   radius minimising the same E with its neighbours at their final positions (two sweeps).
 
-Choices where the paper is vague (measured on the synthetic database and template -> james,
-bench/landmarks.py; numbers in its results file)
--------------------------------------------------------------------------------------------
-* ``order``: ``"best-first"`` (default; the paper's "select the lowest cost matching": the
-  globally cheapest pair), ``"confident-first"`` (largest gap between a landmark's best candidate
-  and its best candidate more than 5 mm away), ``"fixed"`` (model order). On four synthetic ICT
-  pairs (same person joy/surprise, other people neutral/anger, posed) best-first gave mean
-  errors 2.8/4.4/5.2/4.6 mm against 3.5/6.8/4.9/4.9 mm for confident-first.
+Measurements (bench/landmarks.py; tuned on a synthetic database of seed 1, 4-6 subjects, final
+figures on seed 0 in bench/results/landmarks.json)
+---------------------------------------------------------------------------------------------
+Protocols II + III, 4 subjects of seed 1 (45 pairs), mismatch % / mean error mm:
+
+=====================================================  =========  =======  ==================
+pipeline                                                mismatch   mean     cells below paper
+=====================================================  =========  =======  ==================
+similarity + snap to closest (peer a)                   ~7         ~3.5     --
+rigid G_m + structural matching (previous default)      6.6        3.66     6/13 (seed 0, 3 subj.)
+deformation only, carried landmarks snapped             0.59       1.98     13/13
+deformation + structural matching (default)             0.59       1.99     13/13
+=====================================================  =========  =======  ==================
+
+* Final, seed 0, 10 subjects (123 pairs; bench/results/landmarks.json): ours 1.27 % / 1.97 mm,
+  1.24 s per ~55k-vertex scan, 12/13 cells below the paper (II surprise 10.5 % vs 10 %);
+  deformation only 0.95 % / 1.86 mm, 13/13 (II surprise 7.0 %); snap 7.31 % / 3.53 mm, 6/13;
+  nricp_amberg 10.7 % / 4.79 mm on 4 pairs (ours 3.4 % / 1.79 mm there), 25 s per scan.
+  Worst landmarks: the inner and lower lips with an opened jaw (II, ~5.5 mm) and the jaw
+  contour (III, ~5 mm). Real case template -> james: 7.82 mm mean (median 5.05; rigid pipeline
+  9.04, deformation only 7.27, snap 7.18, nricp 6.98): its errors are dominated by the jaw
+  contour, outer brows and nose tip, where the two files' annotations disagree.
+* The structural stage on top of the deformation is about neutral on these synthetic faces
+  (outer lips and eyes gain 0.1 mm, inner lips lose 0.3 mm); with gate 6 mm and prior 0.1:
+  0.79 % / 2.08 mm; with lam 0.25: 0.71 % / 2.08 mm. It is kept as the paper's method, as what
+  the correction tool's pinned re-matching uses, and for real scans whose colour (brows, lips)
+  disagrees with their shape.
+* Deformation: 2 iterations per stage measured as good as 3 (1.98 vs 2.06 mm) at 2/3 of the
+  cost; two softer final stages (0.3, 0.1) let an opened jaw separate the lips: protocol II
+  surprise + joy, 6 subjects of seed 1, deformation alone 3.66 % / 2.37 mm -> 2.55 % / 2.20 mm
+  (nodes 7 mm apart instead of 10: 5.41 % / 2.66 mm, worse); the input -> model pairs are what lets an opened jaw pull the model's chin (protocol II
+  surprise 16.1 % -> 1.9 % mismatch); using off-surface model landmarks as they are rather than
+  snapping them onto the model took the jaw contour from 6.6 to 3.2 mm mean error.
+* Time, 60k-vertex model and input: ~1.5 s CPU (similarity 0.55 s, deformation 0.35 s,
+  attributes 0.2 s, candidates 0.1 s, matching 0.2 s); 3.96 s before (curvature over whole
+  crops, candidates on the whole crop, exact closest points in every ICP iteration).
+
+Choices where the paper is vague
+--------------------------------
+* ``order``: ``"best-first"`` (default; the paper's "select the lowest cost matching"),
+  ``"confident-first"`` (largest gap between a landmark's best candidate and its best candidate
+  more than 5 mm away), ``"fixed"`` (model order). Measured on the rigid pipeline: best-first
+  gave 2.8/4.4/5.2/4.6 mm on four ICT pairs against 3.5/6.8/4.9/4.9 mm for confident-first.
 * G_d update (``propagate``): assigned points replace model points; unassigned ones follow the
-  assigned displacements by Shepard interpolation with Gaussian weights of
-  `propagate_sigma_mm` plus a weight of 0.05 on "no displacement" (``"shepard"``, default) or stay
-  at their model positions (``"none"``, the literal copy; measured worse on expressions, e.g.
-  joy 3.8 vs 3.5 mm, surprise 6.4 vs 6.8 mm with confident-first).
+  assigned displacements by Shepard interpolation with Gaussian weights of `propagate_sigma_mm`
+  plus a weight of 0.05 on "no displacement" (``"shepard"``, default) or stay at P0 (``"none"``).
 * C_A (``c_a``): ``"auto"``: per attribute, the median distance from the model landmarks'
-  attributes to those of all input candidates, i.e. d = 1 is "as unlike as a random point"; or a
+  attributes to those of all input candidates (d = 1 is "as unlike as a random point"); or a
   number used for both.
-* C_S (``c_s``): ``"edge"``: the model edge's own length (relative length change); or a number in
-  mm.
-* Gating: candidates within `gate_radius_mm` of the landmark's current G_d position (not of the
-  fixed model point: once the mouth corners are assigned, the lip points' gates move with them).
+* C_S (``c_s``): ``"edge"``: the model edge's own length (relative length change); or mm.
+* Gating: candidates within `gate_radius_mm` (4 mm) of the landmark's current G_d position. With
+  the rigid G_m a wide gate (12 mm) was needed and let appearance pull points onto look-alike
+  skin; after the deformation P0 is within ~2 mm of the truth on average, so a tight gate plus
+  the prior (0.3 per 2 mm from P0) keeps the appearance term local: without the prior the
+  structural stage doubled the deformation's error on a same-person pair (1.7 -> 3.2 mm), since
+  eq. 4's angle term is quadratic in a sideways shift and its length term does not see one.
   A landmark with no candidate in its gate takes the closest input surface point to its G_d
-  position, cost of that point.
+  position.
 * Pinned landmarks (``pinned``: Landmarks on the input, a subset by name) keep their positions
-  exactly, start assigned, drive G_d, and with three or more also give the pre-alignment start.
+  exactly, start assigned, anchor the deformation field (30 samples' weight each), drive G_d, and
+  with three or more also give the similarity pre-alignment's start.
 
 Confidence is ``1 - E_best / E_alt`` with E_alt the best cost more than 5 mm from the chosen
 point (1 for pinned landmarks): low values mark ambiguous landmarks for the correction tool.
@@ -76,7 +118,7 @@ from scipy.spatial import cKDTree
 from facereg import geometry
 from facereg.errors import LandmarkFitError
 from facereg.io.landmarks import Landmarks
-from facereg.landmarks.align import Alignment, align_model
+from facereg.landmarks.align import Alignment, align_model, deform_model
 from facereg.landmarks.graph import graph_edges, neighbor_lists
 from facereg.mesh import FaceMesh
 
@@ -84,6 +126,8 @@ ORDERS = ("confident-first", "best-first", "fixed")
 PROPAGATIONS = ("shepard", "none")
 _ALT_DISTANCE_MM = 5.0
 _SHEPARD_PRIOR = 0.05
+_ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
+_PROJECT_MM = 5.0         # deformed landmarks this close to the input are put on its surface
 
 
 class MatchResult(NamedTuple):
@@ -99,6 +143,7 @@ class MatchResult(NamedTuple):
 class _Attributes(NamedTuple):
     color: NDArray | None    # (n, 3) normalised colour per crop vertex, or None
     hk: NDArray              # (n, 2) mu_HK per crop vertex
+    curvatures: object       # the Curvatures behind mu_HK
 
 
 def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[np.int64]]:
@@ -119,22 +164,18 @@ def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[n
 
 
 def _attributes(mesh: FaceMesh, *, curvature_radius_mm: float, use_color: bool, color_space: str,
-                normalize_mask: NDArray, color_normalize: bool) -> tuple[_Attributes, object]:
+                normalize_mask: NDArray, color_normalize: bool, where: NDArray | None = None) -> _Attributes:
+    """mu_UV and mu_HK per vertex of `mesh` (curvature only at the `where` vertices, if given)."""
     from facereg.attributes import hk_attribute, principal_curvatures, vertex_colors
 
-    curvatures = principal_curvatures(mesh.vertices, mesh.faces, radius_mm=curvature_radius_mm)
+    curvatures = principal_curvatures(mesh.vertices, mesh.faces, radius_mm=curvature_radius_mm,
+                                      vertex_mask=where)
     hk = hk_attribute(curvatures.H, curvatures.K)
     color = vertex_colors(mesh, space=color_space) if use_color else None
     if color is not None and color_normalize:
         reference = color[normalize_mask] if normalize_mask.sum() >= 10 else color
         color = (color - reference.mean(axis=0)) / np.maximum(reference.std(axis=0), 1e-3)
-    return _Attributes(color, hk), curvatures
-
-
-def _at_points(values: NDArray | None, mesh: FaceMesh, face_index: NDArray, barycentric: NDArray):
-    if values is None:
-        return None
-    return np.einsum("kj,kjd->kd", barycentric, values[mesh.faces[face_index]])
+    return _Attributes(color, hk, curvatures)
 
 
 def _pinned_index(pinned: Landmarks | None, names: tuple[str, ...]) -> tuple[NDArray, NDArray]:
@@ -156,8 +197,9 @@ class _Costs:
     """Vectorised E (eq. 1) for many (landmark, point) pairs given the current G_d."""
 
     def __init__(self, *, model_positions, neighbors, model_color, model_hk, lam, lam_a, lam_s,
-                 c_uv, c_hk, c_s):
+                 c_uv, c_hk, c_s, prior_weight=0.0, prior_mm=2.0):
         self.p0 = model_positions
+        self.prior_weight, self.prior_mm = prior_weight, prior_mm
         k = len(model_positions)
         degree = max(1, max(len(n) for n in neighbors))
         self.nbr = np.zeros((k, degree), dtype=np.int64)
@@ -193,7 +235,11 @@ class _Costs:
     def total(self, landmark, points, color, hk, deformed) -> tuple[NDArray, NDArray, NDArray]:
         d_a = self.appearance(landmark, color, hk)
         d_s = self.structure(landmark, points, deformed)
-        return self.lam * d_a + (1.0 - self.lam) * d_s, d_a, d_s
+        lam = self.lam[landmark]
+        total = lam * d_a + (1.0 - lam) * d_s
+        if self.prior_weight > 0:
+            total = total + self.prior_weight * np.linalg.norm(points - self.p0[landmark], axis=1) / self.prior_mm
+        return total, d_a, d_s
 
 
 def _propagate(p0: NDArray, assigned: NDArray, positions: NDArray, *, mode: str, sigma_mm: float
@@ -212,13 +258,15 @@ def _propagate(p0: NDArray, assigned: NDArray, positions: NDArray, *, mode: str,
 
 
 def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
-                    pinned: Landmarks | None = None, edges=None, lam: float = 0.25, lam_a: float = 0.5,
+                    pinned: Landmarks | None = None, edges=None, lam: float = 0.5, lam_a: float = 0.5,
                     lam_s: float = 0.5, c_a: str | float = "auto", c_s: str | float = "edge",
-                    gate_radius_mm: float = 12.0, order: str = "best-first",
+                    gate_radius_mm: float = 4.0, order: str = "best-first",
                     propagate: str = "shepard", propagate_sigma_mm: float = 25.0,
                     refine_radius_mm: float = 5.0, curvature_radius_mm: float = 10.0,
                     use_color: bool = True, color_space: str = "rgb", color_normalize: bool = True,
                     candidate_options: dict | None = None, alignment: Alignment | None = None,
+                    deform: bool = True, deform_options: dict | None = None,
+                    prior_weight: float = 0.3, prior_mm: float = 2.0,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
     """Find the model's landmarks on the input scan by structural graph matching (paper III-A).
 
@@ -264,6 +312,14 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         Keyword arguments for :func:`facereg.landmarks.candidates.detect_candidates`.
     alignment : Alignment, optional
         A precomputed pre-alignment (skips :func:`align_model`).
+    deform : bool
+        Run the non-rigid pre-alignment (:func:`facereg.landmarks.align.deform_model`) after the
+        similarity; off, G_m is the similarity-aligned model (the paper's literal pipeline).
+    deform_options : dict, optional
+        Keyword arguments for :func:`facereg.landmarks.align.deform_model`.
+    prior_weight, prior_mm : float
+        Weight of the term ``prior_weight * |x - P0_m| / prior_mm`` added to E: the distance of a
+        point from the landmark's deformed model position (0 = the paper's E alone).
     rng : Generator, int or None
         Seeds the candidate grid.
 
@@ -291,14 +347,18 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     neighbors = neighbor_lists(edges, k)
     pinned_index, pinned_positions = _pinned_index(pinned, names)
 
-    # 1. Pre-alignment.
-    model_closest = model_mesh.closest_points(model_landmarks.positions)
+    # 1. Pre-alignment. Model landmarks off the model's surface (e.g. unseen by a scanner) keep
+    # their own position and are matched by structure alone.
+    model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    model_closest = model_mesh.closest_points(model_positions)
+    on_model = model_closest.distance_mm <= _ON_SURFACE_MM
+    model_points = np.where(on_model[:, None], model_closest.points, model_positions)
     if alignment is None:
-        pairs = (model_closest.points[pinned_index], pinned_positions) if len(pinned_index) >= 3 else None
+        pairs = (model_points[pinned_index], pinned_positions) if len(pinned_index) >= 3 else None
         alignment = align_model(model_mesh, model_landmarks, input_mesh, pinned_pairs=pairs)
     # Work in the model's orientation: the input is turned by the inverse of the alignment's rigid
-    # part (its mm scale kept), so the axis-aligned cells of the curvature sampler and the candidate
-    # grid see the same face whatever the input's pose (exact invariance to a rigid motion).
+    # part (its mm scale kept), so the axis-aligned cells of the samplers see the same face
+    # whatever the input's pose (exact invariance to a rigid motion).
     scale = float(np.cbrt(np.linalg.det(alignment.matrix[:3, :3])))
     rigid = alignment.matrix.copy()
     rigid[:3, :3] /= scale
@@ -306,40 +366,69 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     input_mesh = input_mesh.transformed(to_canonical)
     given_pinned = pinned_positions
     pinned_positions = geometry.transform_points(pinned_positions, to_canonical)
-    p0 = geometry.transform_points(model_closest.points, to_canonical @ alignment.matrix)
+    local_alignment = alignment._replace(matrix=to_canonical @ alignment.matrix)
+    aligned = geometry.transform_points(model_points, local_alignment.matrix)
 
-    # 2. Attributes on crops of both meshes.
-    margin = gate_radius_mm + refine_radius_mm + curvature_radius_mm + 5.0
+    # 2. Non-rigid pre-alignment: the model's face deformed onto the input carries the landmarks.
+    if deform:
+        anchors = (aligned[pinned_index], pinned_positions) if len(pinned_index) else None
+        field = deform_model(model_mesh, model_landmarks, input_mesh, local_alignment, anchors=anchors,
+                             **(deform_options or {}))
+        p0 = field.displace(aligned)
+    else:
+        p0 = aligned
+    p0[pinned_index] = pinned_positions
+
+    # 3. Attributes on crops of both meshes (curvature only near the landmarks).
+    margin = gate_radius_mm + refine_radius_mm + curvature_radius_mm + 2.0
     both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
-    model_near = cKDTree(model_closest.points).query(model_mesh.vertices, distance_upper_bound=margin)[0]
-    model_crop, _ = crop_mesh(model_mesh, np.isfinite(model_near))
-    model_region = cKDTree(model_closest.points).query(model_crop.vertices)[0] <= 15.0
-    model_attr, _ = _attributes(model_crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
-                                color_space=color_space, normalize_mask=model_region,
-                                color_normalize=color_normalize)
-    on_crop = model_crop.closest_points(model_closest.points)
-    model_color = _at_points(model_attr.color, model_crop, on_crop.face_index, on_crop.barycentric)
-    model_hk = _at_points(model_attr.hk, model_crop, on_crop.face_index, on_crop.barycentric)
+    model_tree = cKDTree(model_points[on_model] if on_model.any() else model_points)
+    model_near = model_tree.query(model_mesh.vertices, distance_upper_bound=margin)[0]
+    model_crop, model_crop_index = crop_mesh(model_mesh, np.isfinite(model_near))
+    model_distance = model_tree.query(model_crop.vertices)[0]
+    model_attr = _attributes(model_crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
+                             color_space=color_space, normalize_mask=model_distance <= 15.0,
+                             color_normalize=color_normalize, where=model_distance <= 3.0)
+    # At the landmarks: their model triangle's corners in the crop (off-surface ones: any vertex).
+    to_crop = np.full(model_mesh.vertex_count, -1, dtype=np.int64)
+    to_crop[model_crop_index] = np.arange(len(model_crop_index))
+    corners = to_crop[model_mesh.faces[model_closest.face_index]]
+    corners = np.where(corners >= 0, corners, 0)
+    model_color = (None if model_attr.color is None
+                   else np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.color[corners]))
+    model_hk = np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.hk[corners])
 
-    anchors = np.concatenate([p0, pinned_positions])
-    input_near = cKDTree(anchors).query(input_mesh.vertices, distance_upper_bound=margin)[0]
+    anchor_tree = cKDTree(p0)
+    input_near = anchor_tree.query(input_mesh.vertices, distance_upper_bound=margin)[0]
     if np.isfinite(input_near).sum() < 30:
         raise LandmarkFitError("the model did not align onto the input (no input surface near the "
                                "aligned landmarks): is the input a face scan in mm?",
                                path=input_mesh.name or None)
     crop, crop_to_input = crop_mesh(input_mesh, np.isfinite(input_near))
-    region_distance = cKDTree(anchors).query(crop.vertices)[0]
-    input_attr, curvatures = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
-                                         color_space=color_space, normalize_mask=region_distance <= 15.0,
-                                         color_normalize=color_normalize)
+    # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
+    projected = crop.closest_points(p0)
+    p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
+    p0[pinned_index] = pinned_positions
+    region_distance = cKDTree(p0).query(crop.vertices)[0]
+    input_attr = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
+                             color_space=color_space, normalize_mask=region_distance <= 15.0,
+                             color_normalize=color_normalize,
+                             where=region_distance <= gate_radius_mm + refine_radius_mm + 1.0)
 
-    # 3. Candidates on the input's face region.
-    options = {"vertex_mask": region_distance <= gate_radius_mm + 2.0, "rng": rng}
+    # 4. Candidates on the input's face region near the deformed landmarks (a sub-crop: the
+    # detectors' cost follows its size).
+    gate_crop, gate_to_crop = crop_mesh(crop, region_distance <= gate_radius_mm + 2.0)
+    sub = input_attr.curvatures
+    options = {"vertex_mask": region_distance[gate_to_crop] <= gate_radius_mm + 1.0, "rng": rng,
+               "curvatures": sub._make(getattr(sub, f)[gate_to_crop] for f in sub._fields),
+               "curvature_radius_mm": curvature_radius_mm}
     options.update(candidate_options or {})
-    candidates = detect_candidates(crop, **options)
+    candidates = detect_candidates(gate_crop, **options)
     cand_points = candidates.points
-    cand_color = _at_points(input_attr.color, crop, candidates.face_index, candidates.barycentric)
-    cand_hk = _at_points(input_attr.hk, crop, candidates.face_index, candidates.barycentric)
+    cand_faces = gate_to_crop[gate_crop.faces[candidates.face_index]]     # crop vertex per corner
+    cand_color = (None if input_attr.color is None
+                  else np.einsum("kj,kjd->kd", candidates.barycentric, input_attr.color[cand_faces]))
+    cand_hk = np.einsum("kj,kjd->kd", candidates.barycentric, input_attr.hk[cand_faces])
 
     if c_a == "auto":
         c_uv = (float(np.median(np.linalg.norm(model_color[:, None] - cand_color[None], axis=2)))
@@ -349,7 +438,8 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     else:
         c_uv = c_hk = float(c_a)
     costs = _Costs(model_positions=p0, neighbors=neighbors, model_color=model_color, model_hk=model_hk,
-                   lam=lam, lam_a=lam_a, lam_s=lam_s, c_uv=c_uv, c_hk=c_hk, c_s=c_s)
+                   lam=np.where(on_model, lam, 0.0), lam_a=lam_a, lam_s=lam_s, c_uv=c_uv, c_hk=c_hk, c_s=c_s,
+                   prior_weight=prior_weight, prior_mm=prior_mm)
 
     # 4. Greedy assignment.
     positions = p0.copy()
@@ -467,7 +557,7 @@ def _best_per_landmark(costs: _Costs, free: NDArray, groups, used: NDArray, poin
 def _fill_empty(costs: _Costs, free: NDArray, out: dict, deformed: NDArray) -> dict:
     """All gates empty: every landmark would take its G_d point; structure cost decides order."""
     d_s = costs.structure(free, deformed[free], deformed)
-    out["cost"] = (1.0 - costs.lam) * d_s + costs.lam
+    out["cost"] = (1.0 - costs.lam[free]) * d_s + costs.lam[free]
     out["d_a"], out["d_s"] = np.ones(len(free)), d_s
     out["margin"] = -out["cost"]
     return out
