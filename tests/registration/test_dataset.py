@@ -7,7 +7,7 @@ import pytest
 
 from facereg.errors import DatasetError
 from facereg.io import load_mesh, save_mesh
-from facereg.io.landmarks import write_landmarks
+from facereg.io.landmarks import Landmarks, write_landmarks
 from facereg.registration import load_base, register, subdivide
 from facereg.registration.dataset import open_registered, register_dataset, save_registration, sidecar_path
 from facereg.registration.evaluate import evaluate_registration, reference_points
@@ -95,3 +95,17 @@ def test_open_registered_errors(tmp_path):
         open_registered(tmp_path)
     with pytest.raises(DatasetError, match="no scans found"):
         register_dataset(tmp_path, tmp_path / "out")
+
+
+def test_landmarks_carried_off_the_scan_replace_border_matches():
+    from types import SimpleNamespace
+
+    from facereg.registration.dataset import _visible_or_carried
+
+    mesh = plane_mesh(half_mm=60.0)
+    matched = np.array([[0.0, 0.0, 0.0], [59.0, 0.0, 0.0], [10.0, 5.0, 0.0]])
+    carried = np.array([[0.5, 0.0, 0.0], [75.0, 0.0, -20.0], [10.0, 5.0, 1.5]])   # #1 beyond the border
+    match = SimpleNamespace(landmarks=Landmarks("custom", ("a", "b", "c"), matched), initial_positions=carried)
+    result = _visible_or_carried(match, mesh)
+    assert np.array_equal(result.positions[[0, 2]], matched[[0, 2]])   # seen: the match stays
+    assert np.array_equal(result.positions[1], carried[1])             # unseen: the carried position

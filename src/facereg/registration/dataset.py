@@ -122,7 +122,7 @@ def _register_one(task: dict) -> dict:
 
         model_mesh = load_mesh(Path(task["model_scan"]), unit="mm")
         model_landmarks = read_landmarks(Path(task["model_landmarks"]), unit="mm")
-        landmarks = match_landmarks(model_mesh, model_landmarks, mesh).landmarks
+        landmarks = _visible_or_carried(match_landmarks(model_mesh, model_landmarks, mesh), mesh)
     landmark_time = time.perf_counter() - started
     registration = register(mesh, landmarks, base=task["base"], levels=task["levels"])
     folder = out_dir / subject
@@ -139,6 +139,23 @@ def _register_one(task: dict) -> dict:
             "coverage": registration.coverage, "status_counts": counts,
             "landmark_time_s": round(landmark_time, 3),
             "time_s": round(time.perf_counter() - started, 3)}
+
+
+def _visible_or_carried(match, mesh, *, off_scan_mm: float = 2.0):
+    """The matched landmarks, except those the model's deformation carries off the scan.
+
+    A landmark the scanner did not see (the far jaw contour of a turned head) has no scan point:
+    the matcher still returns the best candidate on the surface, usually on the scan's border. Its
+    carried (deformed model) position is the better estimate; it lies off the scan, so the
+    registration flags it OUTSIDE instead of pinning a border point (which would make the face's
+    side slide between scans).
+    """
+    carried = np.asarray(match.initial_positions, dtype=np.float64)
+    off_scan = mesh.closest_points(carried).distance_mm > off_scan_mm
+    if not off_scan.any():
+        return match.landmarks
+    positions = np.where(off_scan[:, None], carried, match.landmarks.positions)
+    return match.landmarks.with_positions(positions)
 
 
 def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks: str = "truth",
