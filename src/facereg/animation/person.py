@@ -128,7 +128,7 @@ def check_same_topology(meshes: dict[str, FaceMesh]) -> None:
     for name, mesh in items[1:]:
         if mesh.vertex_count != first.vertex_count or mesh.faces.shape != first.faces.shape or \
                 not np.array_equal(mesh.faces, first.faces):
-            raise DatasetError(f"{name} is not in the same registered topology as {name0} "
+            raise DatasetError(f"not in the same registered topology as {name0} "
                                f"({mesh.vertex_count} vs {first.vertex_count} vertices); register both "
                                "with the same base model and levels", path=name)
 
