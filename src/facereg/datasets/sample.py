@@ -55,8 +55,12 @@ def _from_pypi(destination: Path) -> None:
         result = subprocess.run(command, capture_output=True, text=True)
         archives = list(Path(tmp).glob("menpo3d-*.tar.gz"))
         if result.returncode != 0 or not archives:
-            last = (result.stderr or result.stdout).strip().splitlines()[-1:] or ["no output"]
-            raise DatasetError(f"could not download menpo3d=={MENPO3D_VERSION} from PyPI ({last[0]}); "
+            output = (result.stderr or "") + (result.stdout or "")
+            if "bdist_wheel" in output:
+                raise DatasetError("pip needs the 'wheel' package (and numpy) to prepare the menpo3d "
+                                   f"{MENPO3D_VERSION} source package: pip install wheel numpy, then try again")
+            errors = [line.strip() for line in output.splitlines() if "error" in line.lower()] or ["no output"]
+            raise DatasetError(f"could not download menpo3d=={MENPO3D_VERSION} from PyPI ({errors[0]}); "
                                "check the network or set FACEREG_SHARED to a folder with "
                                "data/menpo3d-sample")
         with tarfile.open(archives[0]) as archive:
