@@ -16,6 +16,9 @@ real case template.ply -> james.obj. Writes bench/results/landmarks.json (per-ce
 the paper, per-landmark mean errors, timings) and prints ratios.
 
     PYTHONPATH=src python bench/landmarks.py [DATASET_DIR] [--subjects N] [--nricp-pairs N] [--no-ablation]
+
+Without DATASET_DIR a 10-person database (seed 0, the figures in the README) is made in the cache;
+the matcher's parameters were tuned on another one (seed 1), see facereg/landmarks/match.py.
 """
 
 from __future__ import annotations
@@ -136,12 +139,18 @@ def real_case():
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("dataset", nargs="?", default=str(cache_dir() / "synth"))
+    parser.add_argument("dataset", nargs="?", default=str(cache_dir() / "bench" / "landmarks_synth10"),
+                        help="synthetic database; the default is made when missing (10 people, seed 0)")
     parser.add_argument("--subjects", type=int, default=None)
     parser.add_argument("--nricp-pairs", type=int, default=4, help="nricp is slow: run it on this many pairs")
     parser.add_argument("--no-ablation", action="store_true", help="skip deform_snap on the database")
     parser.add_argument("--rigid-ablation", action="store_true", help="also run ours_rigid on the database (slow)")
     args = parser.parse_args()
+    default = str(cache_dir() / "bench" / "landmarks_synth10")
+    if args.dataset == default and not (Path(default) / "manifest.json").is_file():
+        from facereg.datasets.synth import synthesize_dataset
+
+        synthesize_dataset(default, subjects=10, seed=0, workers=2, progress=True, preview=False)
     report = {"dataset": args.dataset, "subjects": args.subjects}
     if (Path(args.dataset) / "manifest.json").is_file():
         manifest = json.loads((Path(args.dataset) / "manifest.json").read_text(encoding="utf-8"))
