@@ -25,8 +25,8 @@ app.add_typer(data_app, name="data")
 app.add_typer(evaluate_app, name="evaluate")
 app.add_typer(mpeg4_app, name="mpeg4")
 
-err = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)   # no wrapping: output is read by scripts
+err = Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
+out = Console(soft_wrap=True, markup=False, highlight=False)   # plain, unwrapped: read by scripts
 
 UnitOption = Annotated[Optional[str], typer.Option("--unit", help="Unit of the input mesh: m, cm, mm "
                                                    "or um (guessed from its size when omitted).")]
