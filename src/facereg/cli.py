@@ -21,9 +21,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 data_app = typer.Typer(no_args_is_help=True, help="Sample data and the synthetic scan database.")
 evaluate_app = typer.Typer(no_args_is_help=True, help="Measure landmarking, registration, transfer.")
 mpeg4_app = typer.Typer(no_args_is_help=True, help="MPEG-4 parametric animation.")
-app.add_typer(data_app, name="data")
-app.add_typer(evaluate_app, name="evaluate")
-app.add_typer(mpeg4_app, name="mpeg4")
 
 err = Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
 out = Console(soft_wrap=True, markup=False, highlight=False)   # plain, unwrapped: read by scripts
@@ -58,7 +55,7 @@ def main(version: Annotated[bool, typer.Option("--version", callback=_version, i
     """facereg: landmark, register and animate raw textured 3D face scans."""
 
 
-@app.command()
+@app.command(rich_help_panel="1. Scans")
 @user_errors
 def info(mesh: Annotated[Path, typer.Argument(help="Mesh file (.obj, .ply, .stl, .glb).")],
          unit: UnitOption = None) -> None:
@@ -137,7 +134,6 @@ def data_synth(
 # --- commands of later pipeline stages are added below ---------------------------------------------
 
 ict_app = typer.Typer(no_args_is_help=True, help="The ICT-FaceKit face model (facereg.models.ict).")
-app.add_typer(ict_app, name="ict")
 IctSourceOption = Annotated[Optional[Path], typer.Option("--source", help="FaceXModel.tar.xz or an "
                                                          "ICT-FaceKit clone (default: ../shared).")]
 
@@ -190,7 +186,7 @@ def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="O
     out.print(str(out_path), highlight=False)
 
 
-@app.command()
+@app.command(rich_help_panel="1. Scans")
 @user_errors
 def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mesh (.obj, .ply, .stl, .glb). "
                                                       "An animated .glb renders its animation.")],
@@ -246,7 +242,123 @@ def mpeg4_fap_visemes(
     err.print(f"wrote {out_path}: {stream.frame_count} frames at {fps:g} fps", highlight=False)
 
 
-@app.command("animate")
+@app.command("landmark", rich_help_panel="2. Landmarks")
+@user_errors
+def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Scan to landmark (.obj, .ply, .stl, .glb).")],
+                 model: Annotated[Path, typer.Option("--model", help="The hand-landmarked model mesh.")],
+                 model_landmarks: Annotated[Path, typer.Option("--model-landmarks", help="The model's landmarks (.json, .pp, .ljson).")],
+                 out_path: Annotated[Path, typer.Option("-o", "--out", help="Output landmarks: .json (positions, "
+                                                        "costs, confidence), .pp or .ljson (positions).")],
+                 pinned: Annotated[Optional[Path], typer.Option("--pinned", help="Landmarks known on the input, kept "
+                                                                "exactly; the rest are matched around them.")] = None,
+                 unit: UnitOption = None,
+                 model_unit: Annotated[Optional[str], typer.Option(help="Unit of the model mesh (guessed when omitted).")] = None) -> None:
+    """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import check_landmarks_fit, read_landmarks, write_landmarks
+    from facereg.landmarks.match import match_landmarks
+
+    model_mesh = load_mesh(model, unit=model_unit)
+    model_lm = read_landmarks(model_landmarks, unit=model_mesh.source_unit)
+    check_landmarks_fit(model_lm, model_mesh, path=model_landmarks)
+    scan = load_mesh(input_mesh, unit=unit)
+    fixed = read_landmarks(pinned, unit=scan.source_unit) if pinned else None
+    if fixed is not None:
+        check_landmarks_fit(fixed, scan, path=pinned)
+    result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed)
+    write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
+                    mesh_name=input_mesh.name)
+    confidence = result.landmarks.extras["confidence"]
+    err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence "
+              f"(check them with `facereg correct`)", highlight=False)
+
+
+@app.command("correct", rich_help_panel="2. Landmarks")
+@user_errors
+def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")],
+                landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
+                                                               "e.g. the output of `facereg landmark`.")],
+                out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Where Save writes (default: "
+                                                                 "LANDMARKS itself is never overwritten: STEM.corrected.json).")] = None,
+                model: Annotated[Optional[Path], typer.Option(help="Model mesh, to re-run the matching around pinned landmarks.")] = None,
+                model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
+                port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (0 = any free port).")] = 0,
+                open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
+                unit: UnitOption = None) -> None:
+    """Inspect matched landmarks in 3D in the browser, re-mark wrong ones, re-run the matching with them pinned."""
+    import webbrowser
+
+    from facereg.viewer.session import open_session
+    from facereg.viewer.server import serve
+
+    session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
+                           model_landmarks_path=model_landmarks, unit=unit)
+    server = serve(session, port=port)
+    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    err.print(f"correction tool at {url} (Ctrl+C to stop); Save writes {session.out_path}", highlight=False)
+    if open_browser:
+        webbrowser.open(url)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+
+
+@app.command("register", rich_help_panel="3. Registration")
+@user_errors
+def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Raw scan (.obj, .ply, ...).")],
+                 landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Landmarks (.json, .pp, .ljson).")],
+                 out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .obj in the shared topology "
+                                                        "(+ .mtl/.png and a .reg.npz sidecar of vertex flags).")],
+                 levels: Annotated[int, typer.Option(help="Subdivision levels (each splits every triangle in 4).")] = 4,
+                 base: Annotated[Optional[str], typer.Option(help="Base model: ibug68, facereg48 or a base JSON "
+                                                             "(default: by the landmarks' scheme).")] = None,
+                 unit: UnitOption = None) -> None:
+    """Register a scan into the shared topology: base triangulation, subdivision, projection (paper III.B)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import check_landmarks_fit, read_landmarks
+    from facereg.registration import register as register_scan
+    from facereg.registration.dataset import save_registration
+
+    mesh = load_mesh(input_mesh, unit=unit)
+    landmarks = read_landmarks(landmarks_path, unit=mesh.source_unit)
+    check_landmarks_fit(landmarks, mesh, path=landmarks_path)
+    registration = register_scan(mesh, landmarks, base=base, levels=levels)
+    save_registration(out_path, registration, mesh)
+    counts = registration.status_counts()
+    err.print(f"{out_path}: {registration.vertex_count} vertices, coverage {registration.coverage:.1%}, "
+              f"{registration.fold_count} fold-overs, flags {counts}", highlight=False)
+
+
+@app.command("register-dataset", rich_help_panel="3. Registration")
+@user_errors
+def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder (facereg data synth layout).")],
+                         out_dir: Annotated[Path, typer.Option("--out", help="Registered dataset folder to write.")],
+                         landmarks: Annotated[str, typer.Option(help="truth (the landmark files) or auto "
+                                                                "(structural matching from the first neutral).")] = "truth",
+                         levels: Annotated[int, typer.Option(help="Subdivision levels.")] = 4,
+                         base: Annotated[str, typer.Option(help="ibug68, facereg48 or a base JSON.")] = "ibug68",
+                         workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+                         write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True) -> None:
+    """Landmark and register every scan of a dataset into one shared topology, in parallel."""
+    from rich.progress import Progress
+
+    from facereg.registration.dataset import register_dataset
+
+    if landmarks not in ("truth", "auto"):
+        raise FaceRegError(f"unknown --landmarks {landmarks!r}; use truth or auto")
+    with Progress(console=err, transient=True) as bar:
+        task = bar.add_task("Registering", total=None)
+        registered = register_dataset(dataset, out_dir, landmarks=landmarks, base=base, levels=levels,
+                                      workers=workers, write_obj=write_obj,
+                                      progress=lambda done, total: bar.update(task, completed=done, total=total))
+    err.print(f"{out_dir}: {len(registered.subjects)} people x {len(registered.expressions)} expressions",
+              highlight=False)
+
+
+@app.command("animate", rich_help_panel="4. Animation")
 @user_errors
 def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) in the registered dataset.")],
             out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .glb (morph targets + animation).")],
@@ -274,7 +386,7 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
               f"{anim.times_s[-1]:.1f} s", highlight=False)
 
 
-@app.command("transfer")
+@app.command("transfer", rich_help_panel="4. Animation")
 @user_errors
 def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb (one morph target per "
                                                     "expression) or a folder (one OBJ per expression).")],
@@ -307,7 +419,7 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
     err.print(f"{out_path}: {', '.join(anim.target_names)} ({method})", highlight=False)
 
 
-@app.command("caricature")
+@app.command("caricature", rich_help_panel="4. Animation")
 @user_errors
 def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb (morph from the mean "
                                                           "to the caricature) or .obj/.ply (static caricature).")],
@@ -344,58 +456,6 @@ def evaluate_transfer_cmd(dataset: Annotated[Path, typer.Argument(help="Register
     out.print(table, markup=False, highlight=False)
     if out_path is not None:
         atomic_write_text(out_path, table + "\n")
-
-
-@app.command("register")
-@user_errors
-def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Raw scan (.obj, .ply, ...).")],
-                 landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Landmarks (.json, .pp, .ljson).")],
-                 out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .obj in the shared topology "
-                                                        "(+ .mtl/.png and a .reg.npz sidecar of vertex flags).")],
-                 levels: Annotated[int, typer.Option(help="Subdivision levels (each splits every triangle in 4).")] = 4,
-                 base: Annotated[Optional[str], typer.Option(help="Base model: ibug68, facereg48 or a base JSON "
-                                                             "(default: by the landmarks' scheme).")] = None,
-                 unit: UnitOption = None) -> None:
-    """Register a scan into the shared topology: base triangulation, subdivision, projection (paper III.B)."""
-    from facereg.io import load_mesh
-    from facereg.io.landmarks import check_landmarks_fit, read_landmarks
-    from facereg.registration import register as register_scan
-    from facereg.registration.dataset import save_registration
-
-    mesh = load_mesh(input_mesh, unit=unit)
-    landmarks = read_landmarks(landmarks_path, unit=mesh.source_unit)
-    check_landmarks_fit(landmarks, mesh, path=landmarks_path)
-    registration = register_scan(mesh, landmarks, base=base, levels=levels)
-    save_registration(out_path, registration, mesh)
-    counts = registration.status_counts()
-    err.print(f"{out_path}: {registration.vertex_count} vertices, coverage {registration.coverage:.1%}, "
-              f"{registration.fold_count} fold-overs, flags {counts}", highlight=False)
-
-
-@app.command("register-dataset")
-@user_errors
-def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder (facereg data synth layout).")],
-                         out_dir: Annotated[Path, typer.Option("--out", help="Registered dataset folder to write.")],
-                         landmarks: Annotated[str, typer.Option(help="truth (the landmark files) or auto "
-                                                                "(structural matching from the first neutral).")] = "truth",
-                         levels: Annotated[int, typer.Option(help="Subdivision levels.")] = 4,
-                         base: Annotated[str, typer.Option(help="ibug68, facereg48 or a base JSON.")] = "ibug68",
-                         workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-                         write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True) -> None:
-    """Landmark and register every scan of a dataset into one shared topology, in parallel."""
-    from rich.progress import Progress
-
-    from facereg.registration.dataset import register_dataset
-
-    if landmarks not in ("truth", "auto"):
-        raise FaceRegError(f"unknown --landmarks {landmarks!r}; use truth or auto")
-    with Progress(console=err, transient=True) as bar:
-        task = bar.add_task("Registering", total=None)
-        registered = register_dataset(dataset, out_dir, landmarks=landmarks, base=base, levels=levels,
-                                      workers=workers, write_obj=write_obj,
-                                      progress=lambda done, total: bar.update(task, completed=done, total=total))
-    err.print(f"{out_dir}: {len(registered.subjects)} people x {len(registered.expressions)} expressions",
-              highlight=False)
 
 
 @evaluate_app.command("registration")
@@ -508,70 +568,6 @@ def evaluate_mpeg4_cmd(dataset: Annotated[Optional[Path], typer.Argument(help="R
         atomic_write_text(out_path, json.dumps(result, indent=1) + "\n")
 
 
-@app.command("correct")
-@user_errors
-def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")],
-                landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
-                                                               "e.g. the output of `facereg landmark`.")],
-                out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Where Save writes (default: "
-                                                                 "LANDMARKS itself is never overwritten: STEM.corrected.json).")] = None,
-                model: Annotated[Optional[Path], typer.Option(help="Model mesh, to re-run the matching around pinned landmarks.")] = None,
-                model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
-                port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (0 = any free port).")] = 0,
-                open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
-                unit: UnitOption = None) -> None:
-    """Inspect matched landmarks in 3D in the browser, re-mark wrong ones, re-run the matching with them pinned."""
-    import webbrowser
-
-    from facereg.viewer.session import open_session
-    from facereg.viewer.server import serve
-
-    session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
-                           model_landmarks_path=model_landmarks, unit=unit)
-    server = serve(session, port=port)
-    url = f"http://127.0.0.1:{server.server_address[1]}/"
-    err.print(f"correction tool at {url} (Ctrl+C to stop); Save writes {session.out_path}", highlight=False)
-    if open_browser:
-        webbrowser.open(url)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
-
-
-@app.command("landmark")
-@user_errors
-def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Scan to landmark (.obj, .ply, .stl, .glb).")],
-                 model: Annotated[Path, typer.Option("--model", help="The hand-landmarked model mesh.")],
-                 model_landmarks: Annotated[Path, typer.Option("--model-landmarks", help="The model's landmarks (.json, .pp, .ljson).")],
-                 out_path: Annotated[Path, typer.Option("-o", "--out", help="Output landmarks: .json (positions, "
-                                                        "costs, confidence), .pp or .ljson (positions).")],
-                 pinned: Annotated[Optional[Path], typer.Option("--pinned", help="Landmarks known on the input, kept "
-                                                                "exactly; the rest are matched around them.")] = None,
-                 unit: UnitOption = None,
-                 model_unit: Annotated[Optional[str], typer.Option(help="Unit of the model mesh (guessed when omitted).")] = None) -> None:
-    """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
-    from facereg.io import load_mesh
-    from facereg.io.landmarks import check_landmarks_fit, read_landmarks, write_landmarks
-    from facereg.landmarks.match import match_landmarks
-
-    model_mesh = load_mesh(model, unit=model_unit)
-    model_lm = read_landmarks(model_landmarks, unit=model_mesh.source_unit)
-    check_landmarks_fit(model_lm, model_mesh, path=model_landmarks)
-    scan = load_mesh(input_mesh, unit=unit)
-    fixed = read_landmarks(pinned, unit=scan.source_unit) if pinned else None
-    if fixed is not None:
-        check_landmarks_fit(fixed, scan, path=pinned)
-    result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed)
-    write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
-                    mesh_name=input_mesh.name)
-    confidence = result.landmarks.extras["confidence"]
-    err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence "
-              f"(check them with `facereg correct`)", highlight=False)
-
-
 @evaluate_app.command("landmarks")
 @user_errors
 def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthetic scan database folder.")],
@@ -582,3 +578,10 @@ def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthet
 
     table = evaluate_landmarks(dataset, out_dir=out_dir, subjects=subjects)
     out.print(markdown_table(table), markup=False, highlight=False)
+
+
+# Sub-apps last: help panels appear in the order commands are first registered.
+app.add_typer(mpeg4_app, name="mpeg4", rich_help_panel="4. Animation")
+app.add_typer(data_app, name="data", rich_help_panel="5. Data and evaluation")
+app.add_typer(evaluate_app, name="evaluate", rich_help_panel="5. Data and evaluation")
+app.add_typer(ict_app, name="ict", rich_help_panel="5. Data and evaluation")
