@@ -30,3 +30,13 @@ def as_faces(faces: ArrayLike, *, vertex_count: int, name: str = "faces") -> NDA
     if array.size and (array.min() < 0 or array.max() >= vertex_count):
         raise ValueError(f"{name} index out of range [0, {vertex_count})")
     return array
+
+
+def frozen_copy(array: ArrayLike | None, dtype=None) -> NDArray | None:
+    """A read-only C-contiguous copy of `array` (None stays None): never aliases the caller's array,
+    so data derived from it once can never go stale."""
+    if array is None:
+        return None
+    copy = np.array(array, dtype=dtype, order="C")
+    copy.flags.writeable = False
+    return copy

@@ -18,14 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from facereg import geometry
-
-
-def _frozen(array: ArrayLike | None, dtype) -> NDArray | None:
-    if array is None:
-        return None
-    copy = np.array(array, dtype=dtype, order="C")   # copy: never alias the caller's array
-    copy.flags.writeable = False
-    return copy
+from facereg._validate import frozen_copy
 
 
 class ClosestPoints(NamedTuple):
@@ -81,10 +74,10 @@ class FaceMesh:
     texture_name: str | None = field(default=None, repr=False)
 
     def __post_init__(self):
-        vertices = _frozen(self.vertices, np.float64)
+        vertices = frozen_copy(self.vertices, np.float64)
         if vertices.ndim != 2 or vertices.shape[1] != 3:
             raise ValueError(f"vertices must have shape (n, 3), got {vertices.shape}")
-        faces = _frozen(np.asarray(self.faces).reshape(-1, 3), np.int64)
+        faces = frozen_copy(np.asarray(self.faces).reshape(-1, 3), np.int64)
         if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
             raise ValueError(f"faces index out of range [0, {len(vertices)})")
         object.__setattr__(self, "vertices", vertices)
@@ -92,8 +85,8 @@ class FaceMesh:
         if (self.uv is None) != (self.face_uv is None):
             raise ValueError("uv and face_uv must be given together")
         if self.uv is not None:
-            uv = _frozen(self.uv, np.float64)
-            face_uv = _frozen(np.asarray(self.face_uv).reshape(-1, 3), np.int64)
+            uv = frozen_copy(self.uv, np.float64)
+            face_uv = frozen_copy(np.asarray(self.face_uv).reshape(-1, 3), np.int64)
             if face_uv.shape != faces.shape:
                 raise ValueError(f"face_uv must have shape {faces.shape}, got {face_uv.shape}")
             if face_uv.size and (face_uv.min() < 0 or face_uv.max() >= len(uv)):
@@ -101,12 +94,12 @@ class FaceMesh:
             object.__setattr__(self, "uv", uv)
             object.__setattr__(self, "face_uv", face_uv)
         if self.texture is not None:
-            texture = _frozen(self.texture, np.uint8)
+            texture = frozen_copy(self.texture, np.uint8)
             if texture.ndim == 2:
-                texture = _frozen(np.repeat(texture[:, :, None], 3, axis=2), np.uint8)
+                texture = frozen_copy(np.repeat(texture[:, :, None], 3, axis=2), np.uint8)
             object.__setattr__(self, "texture", texture[:, :, :3] if texture.shape[2] > 3 else texture)
         if self.vertex_colors is not None:
-            colors = _frozen(np.asarray(self.vertex_colors)[:, :3], np.uint8)
+            colors = frozen_copy(np.asarray(self.vertex_colors)[:, :3], np.uint8)
             if len(colors) != len(vertices):
                 raise ValueError(f"vertex_colors must have {len(vertices)} rows, got {len(colors)}")
             object.__setattr__(self, "vertex_colors", colors)

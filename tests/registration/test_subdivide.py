@@ -17,14 +17,6 @@ from facereg.schemes import SCHEMES, schematic_ibug68_mm
 LEVELS = 3
 
 
-def schematic_layout(base) -> np.ndarray:
-    """(b, 2) frontal positions of every base point on the schematic face (mm)."""
-    scheme = SCHEMES[base.scheme]
-    flat = schematic_ibug68_mm()[list(scheme.ibug_index)]
-    landmarks = Landmarks.from_scheme(base.scheme, np.column_stack([flat, np.zeros(len(flat))]))
-    return base.point_positions(landmarks)[:, :2]
-
-
 def layout_landmarks(base, to_3d) -> Landmarks:
     """The schematic face's landmarks (frontal, mm) mapped onto a surface."""
     scheme = SCHEMES[base.scheme]
@@ -80,7 +72,7 @@ def test_topology_sizes_and_parameters(scheme):
     _, counts = np.unique(edges, axis=0, return_counts=True)
     assert counts.max() == 2
     # The barycentric parameter of each fine vertex reproduces it on the base layout.
-    layout = np.column_stack([schematic_layout(base), np.zeros(base.point_count)])
+    layout = np.column_stack([base.schematic_layout(), np.zeros(base.point_count)])
     fine = np.einsum("nj,njd->nd", topology.vertex_barycentric,
                      layout[base.triangles[topology.vertex_parent_face]])
     new = np.arange(base.point_count, topology.vertex_count)
@@ -92,7 +84,7 @@ def test_topology_sizes_and_parameters(scheme):
 
 def test_base_models_cover_face_and_never_bridge_the_mouth():
     base = load_base("ibug68")
-    assert np.all(geometry.face_normals(np.column_stack([schematic_layout(base), np.zeros(base.point_count)]),
+    assert np.all(geometry.face_normals(np.column_stack([base.schematic_layout(), np.zeros(base.point_count)]),
                                         base.triangles)[:, 2] > 0)
     inner = {base.point_names.index(f"lip_inner_{i}") for i in range(8)}
     assert not any(set(t) <= inner for t in base.triangles.tolist())
@@ -137,7 +129,7 @@ def test_sphere_registers_on_the_analytic_surface(sphere):
 def test_hole_is_flagged_not_filled():
     base = load_base("ibug68")
     landmarks = layout_landmarks(base, on_plane)
-    cheek = schematic_layout(base)[base.point_names.index("cheek_right")] + np.array([8.0, -12.0])
+    cheek = base.schematic_layout()[base.point_names.index("cheek_right")] + np.array([8.0, -12.0])
     radius = 9.0
     mesh = plane_mesh(hole_center=cheek, hole_radius_mm=radius)
     registration = register(mesh, landmarks, levels=LEVELS)

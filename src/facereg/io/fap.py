@@ -36,6 +36,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from facereg._validate import frozen_copy
 from facereg.errors import InputFileError
 from facereg.io.atomic import atomic_write_text
 
@@ -45,12 +46,6 @@ VISEME_FIELDS = ("select1", "select2", "blend", "viseme_def")
 EXPRESSION_FIELDS = ("select1", "intensity1", "select2", "intensity2", "init_face", "expression_def")
 _HIGH_LEVEL_COUNTS = {0: (4, 1), 1: (6, 1)}
 _VERSION = re.compile(r"\d+(\.\d+)*")
-
-
-def _frozen(array: ArrayLike, dtype) -> NDArray:
-    copy = np.array(array, dtype=dtype, order="C")
-    copy.flags.writeable = False
-    return copy
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,11 +123,11 @@ class FapStream:
         if "\n" in self.name or "\r" in self.name:
             raise ValueError("name must be one line")
         object.__setattr__(self, "frame_rate", float(self.frame_rate))
-        object.__setattr__(self, "values", _frozen(values, np.float64))
-        object.__setattr__(self, "mask", _frozen(mask, bool))
-        object.__setattr__(self, "frame_numbers", _frozen(numbers, np.int64))
-        object.__setattr__(self, "viseme", _frozen(high["viseme"], np.float64))
-        object.__setattr__(self, "expression", _frozen(high["expression"], np.float64))
+        object.__setattr__(self, "values", frozen_copy(values, np.float64))
+        object.__setattr__(self, "mask", frozen_copy(mask, bool))
+        object.__setattr__(self, "frame_numbers", frozen_copy(numbers, np.int64))
+        object.__setattr__(self, "viseme", frozen_copy(high["viseme"], np.float64))
+        object.__setattr__(self, "expression", frozen_copy(high["expression"], np.float64))
 
     @property
     def frame_count(self) -> int:

@@ -77,9 +77,6 @@ class BaseModel:
     regions : tuple of str, (t,)
         Region label per triangle (see :data:`REGIONS`).
     description : str
-    layout : (b, 2) float64 or None
-        Frontal design position of each point on the menpo3d template (x right, y up, mm, origin
-        at the nose tip): for plots, tests and region design.
     """
 
     name: str
@@ -90,7 +87,6 @@ class BaseModel:
     regions: tuple[str, ...]
     description: str = ""
     notes: dict = field(default_factory=dict, repr=False)
-    layout: NDArray[np.float64] | None = field(default=None, repr=False)
 
     def __post_init__(self):
         triangles = np.array(self.triangles, dtype=np.int64).reshape(-1, 3)
@@ -106,10 +102,6 @@ class BaseModel:
                 raise ValueError(f"weights of base point {name!r} sum to {sum(weights.values())}, not 1")
         triangles.flags.writeable = False
         object.__setattr__(self, "triangles", triangles)
-        if self.layout is not None:
-            layout = np.array(self.layout, dtype=np.float64).reshape(b, 2)
-            layout.flags.writeable = False
-            object.__setattr__(self, "layout", layout)
         object.__setattr__(self, "point_names", tuple(self.point_names))
         object.__setattr__(self, "point_weights", tuple(dict(w) for w in self.point_weights))
         object.__setattr__(self, "regions", tuple(self.regions))
@@ -159,6 +151,17 @@ class BaseModel:
         """(t,) True for base triangles whose region is one of `regions`."""
         return np.isin(np.array(self.regions), regions)
 
+    def schematic_layout(self) -> NDArray[np.float64]:
+        """(b, 2) frontal position of every point (mm, x to the subject's left, y up) on the
+        schematic face of :func:`facereg.schemes.schematic_ibug68_mm`: no base triangle folds over
+        it, so it serves as the shared UV layout, for zones, plots and tests."""
+        from facereg.io.landmarks import Landmarks
+        from facereg.schemes import SCHEMES, schematic_ibug68_mm
+
+        flat = schematic_ibug68_mm()[list(SCHEMES[self.scheme].ibug_index)]
+        landmarks = Landmarks.from_scheme(self.scheme, np.column_stack([flat, np.zeros(len(flat))]))
+        return self.point_positions(landmarks)[:, :2]
+
     def to_json(self) -> dict:
         points = []
         for name, weights in zip(self.point_names, self.point_weights):
@@ -169,8 +172,6 @@ class BaseModel:
                 if name in self.notes:
                     entry["note"] = self.notes[name]
                 points.append(entry)
-            if self.layout is not None:
-                points[-1]["layout"] = [float(v) for v in self.layout[len(points) - 1]]
         return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name,
                 "scheme": self.scheme, "description": self.description, "points": points,
                 "triangles": self.triangles.tolist(), "regions": list(self.regions)}
@@ -180,7 +181,7 @@ def _from_json(doc: dict, *, path: Path | None) -> BaseModel:
     try:
         if doc.get("format") != FORMAT_NAME:
             raise KeyError("format")
-        names, weights, notes, layout = [], [], {}, []
+        names, weights, notes = [], [], {}
         for point in doc["points"]:
             names.append(str(point["name"]))
             if "landmark" in point:
@@ -189,13 +190,11 @@ def _from_json(doc: dict, *, path: Path | None) -> BaseModel:
                 weights.append({str(k): float(v) for k, v in point["weights"].items()})
             if "note" in point:
                 notes[names[-1]] = point["note"]
-            layout.append(point.get("layout"))
         triangles = np.asarray(doc["triangles"], dtype=np.int64)
         regions = doc.get("regions") or ["face"] * len(triangles)
         return BaseModel(str(doc.get("name", path.stem if path else "base")), str(doc.get("scheme", "custom")),
                          tuple(names), tuple(weights), triangles, tuple(regions),
-                         str(doc.get("description", "")), notes,
-                         None if any(p is None for p in layout) else np.asarray(layout, dtype=np.float64))
+                         str(doc.get("description", "")), notes)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputFileError(f"not a facereg base model ({exc}); expected format {FORMAT_NAME!r} with "
                              "points, triangles and regions", path=path) from None

@@ -29,22 +29,6 @@ from facereg.registration.subdivide import FALLBACK, PROJECTED
 ZONES = ("centre", "forehead", "cheek_nose", "side", "lips", "eye_right", "eye_left")
 
 
-def design_layout(base) -> NDArray[np.float64]:
-    """(b, 2) frontal design position of each base point (mm, x to the subject's left, y up).
-
-    The base model's own ``layout`` when it has one, else its rules applied to the schematic face
-    of :func:`facereg.schemes.schematic_ibug68_mm` (origin near the nose tip).
-    """
-    if base.layout is not None:
-        return np.asarray(base.layout, dtype=np.float64)
-    from facereg.io.landmarks import Landmarks
-    from facereg.schemes import SCHEMES, schematic_ibug68_mm
-
-    flat = schematic_ibug68_mm()[list(SCHEMES[base.scheme].ibug_index)]
-    landmarks = Landmarks.from_scheme(base.scheme, np.column_stack([flat, np.zeros(len(flat))]))
-    return base.point_positions(landmarks)[:, :2]
-
-
 def vertex_zones(base, topology) -> NDArray[np.str_]:
     """(n,) zone name per fine vertex, from its frontal design position (see :data:`ZONES`).
 
@@ -54,7 +38,7 @@ def vertex_zones(base, topology) -> NDArray[np.str_]:
     12 < |x| <= 50 and -25 < y < 15 (cheeks and nose sides), 'centre' elsewhere (nose ridge,
     brows, chin, around the mouth).
     """
-    layout = design_layout(base)
+    layout = base.schematic_layout()
     xy = np.einsum("nj,njd->nd", topology.vertex_barycentric,
                    layout[base.triangles[topology.vertex_parent_face]])
     region = np.array(base.regions)[topology.vertex_parent_face]

@@ -17,20 +17,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from facereg.io.landmarks import Landmarks
 from facereg.landmarks.candidates import rasterize_triangles
 from facereg.mesh import FaceMesh
-from facereg.schemes import SCHEMES, schematic_ibug68_mm
 
 _MARGIN = 0.02   # fraction of the texture left empty at each side (room for bilinear filtering)
 
 
 def shared_uv(base, topology) -> NDArray[np.float64]:
     """(n, 2) UVs in [0, 1] (v up) of every fine vertex of `topology`, the same for every scan."""
-    flat = schematic_ibug68_mm()[list(SCHEMES[base.scheme].ibug_index)]
-    landmarks = Landmarks.from_scheme(base.scheme, np.column_stack([flat, np.zeros(len(flat))]))
-    layout = base.point_positions(landmarks)[:, :2]
-    corners = layout[base.triangles[topology.vertex_parent_face]]
+    corners = base.schematic_layout()[base.triangles[topology.vertex_parent_face]]
     planar = np.einsum("nj,njd->nd", topology.vertex_barycentric, corners)
     low, high = planar.min(axis=0), planar.max(axis=0)
     scale = (1.0 - 2 * _MARGIN) / float((high - low).max())

@@ -13,7 +13,6 @@ Attributes are interpolated perspective-correctly.
 
 from __future__ import annotations
 
-import io
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -26,7 +25,8 @@ from PIL import Image
 from facereg import geometry
 from facereg._validate import as_faces, as_points
 from facereg.errors import FaceRegError
-from facereg.io.atomic import atomic_output, atomic_write_bytes
+from facereg.io.image import write_png
+from facereg.io.atomic import atomic_output
 
 Progress = Callable[[int, int], None]
 
@@ -368,11 +368,7 @@ def _as_image(image: ArrayLike, name: str = "image") -> NDArray[np.uint8]:
 
 def save_png(path: str | os.PathLike, image: ArrayLike) -> Path:
     """Write an (h, w, 3) uint8 image as PNG, atomically (temporary file beside it, then ``os.replace``)."""
-    path = Path(path)
-    buffer = io.BytesIO()
-    Image.fromarray(_as_image(image)).save(buffer, format="PNG")
-    atomic_write_bytes(path, buffer.getvalue())
-    return path
+    return write_png(Path(path), _as_image(image))
 
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
