@@ -17,7 +17,7 @@ the paper, per-landmark mean errors, timings) and prints ratios.
 
     PYTHONPATH=src python bench/landmarks.py [DATASET_DIR] [--subjects N] [--nricp-pairs N] [--no-ablation]
 
-Without DATASET_DIR a 10-person database (seed 0, the figures in the README) is made in the cache;
+Without DATASET_DIR the paper's 30-person database (210 scans, seed 0, the figures in the README) is made in the cache;
 the matcher's parameters were tuned on another one (seed 1), see facereg/landmarks/match.py.
 """
 
@@ -33,9 +33,9 @@ import numpy as np
 from facereg.geometry import transform_points
 from facereg.io import load_mesh
 from facereg.io.landmarks import read_landmarks
-from facereg.landmarks.align import align_model, deform_model
+from facereg.landmarks.align import align_model, deform_model, landmark_sides
 from facereg.landmarks.evaluate import (PAPER_TABLE_II, PAPER_TABLE_III, cell_statistics, markdown_table,
-                                        run_protocols, summary_table)
+                                        real_case_errors, run_protocols, summary_table)
 from facereg.landmarks.match import crop_mesh, match_landmarks
 from facereg.paths import cache_dir, shared_dir
 
@@ -56,7 +56,9 @@ def deform_snap(model_mesh, model_lm, input_mesh):
     closest = model_mesh.closest_points(model_lm.positions)
     source = np.where((closest.distance_mm <= 2.0)[:, None], closest.points, model_lm.positions)
     field = deform_model(model_mesh, model_lm, input_mesh, alignment)
-    return input_mesh.closest_points(field.displace(transform_points(source, alignment.matrix))).points
+    moved = transform_points(source, alignment.matrix)
+    sides = landmark_sides(model_lm.names, moved, field.seam)
+    return input_mesh.closest_points(field.displace(moved, sides=sides)).points
 
 
 def peer_snap(model_mesh, model_lm, input_mesh):
@@ -123,34 +125,32 @@ def real_case():
     model_lm = read_landmarks(folder / "template.ljson", unit="um")
     scan = load_mesh(folder / "james.obj")
     truth = scan.closest_points(read_landmarks(folder / "james.ljson", unit="mm").positions).points
-    iod = float(np.linalg.norm(truth[36] - truth[45]))
     out = {}
     for name, method in (("ours", ours), ("ours_rigid", ours_rigid), ("deform_snap", deform_snap),
                          ("snap", peer_snap), ("nricp", peer_nricp)):
         start = time.perf_counter()
         found = method(model, model_lm, scan)
         seconds = time.perf_counter() - start
-        errors = np.linalg.norm(found - truth, axis=1)
-        out[name] = {"mean_error_mm": float(errors.mean()), "median_error_mm": float(np.median(errors)),
-                     "mismatch_pct": float(100 * (errors > 0.1 * iod).mean()), "seconds": seconds}
-        print(f"real case template -> james, {name}: {out[name]}")
+        out[name] = {**real_case_errors(found, truth), "seconds": seconds}
+        shown = {k: v for k, v in out[name].items() if k != "per_landmark_error_mm"}
+        print(f"real case template -> james, {name}: {shown}")
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("dataset", nargs="?", default=str(cache_dir() / "bench" / "landmarks_synth10"),
-                        help="synthetic database; the default is made when missing (10 people, seed 0)")
+    parser.add_argument("dataset", nargs="?", default=str(cache_dir() / "bench" / "landmarks_synth30"),
+                        help="synthetic database; the default is made when missing (30 people, seed 0: the paper's 210 scans)")
     parser.add_argument("--subjects", type=int, default=None)
     parser.add_argument("--nricp-pairs", type=int, default=4, help="nricp is slow: run it on this many pairs")
     parser.add_argument("--no-ablation", action="store_true", help="skip deform_snap on the database")
     parser.add_argument("--rigid-ablation", action="store_true", help="also run ours_rigid on the database (slow)")
     args = parser.parse_args()
-    default = str(cache_dir() / "bench" / "landmarks_synth10")
+    default = str(cache_dir() / "bench" / "landmarks_synth30")
     if args.dataset == default and not (Path(default) / "manifest.json").is_file():
         from facereg.datasets.synth import synthesize_dataset
 
-        synthesize_dataset(default, subjects=10, seed=0, workers=2, progress=True, preview=False)
+        synthesize_dataset(default, subjects=30, seed=0, workers=2, progress=True, preview=False)
     report = {"dataset": args.dataset, "subjects": args.subjects}
     if (Path(args.dataset) / "manifest.json").is_file():
         manifest = json.loads((Path(args.dataset) / "manifest.json").read_text(encoding="utf-8"))

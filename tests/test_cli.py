@@ -78,3 +78,26 @@ def test_sample_is_copied_from_shared_into_the_cache(menpo_dir, tmp_path, monkey
     assert result.stdout.strip() == str(folder)
     assert (folder / "james.obj").read_bytes() == (menpo_dir / "james.obj").read_bytes()
     assert (folder / "LICENSE.txt").is_file()
+
+
+def test_landmark_command_template_to_james(menpo_dir, tmp_path):
+    import numpy as np
+
+    from facereg.io.landmarks import read_landmarks
+
+    out = tmp_path / "james.json"
+    args = ["landmark", str(menpo_dir / "james.obj"), "--model", str(menpo_dir / "template.ply"),
+            "--model-landmarks", str(menpo_dir / "template.ljson"), "-o", str(out)]
+    result = runner.invoke(app, args + ["--lam", "0.4"])
+    assert result.exit_code == 0, result.output
+    found = read_landmarks(out)
+    truth = read_landmarks(menpo_dir / "james.ljson", unit="mm")
+    assert found.names == truth.names and len(found.names) == 68
+    inner = np.linalg.norm(found.positions - truth.positions, axis=1)[17:]
+    assert inner.mean() < 6.0          # 4.6 mm measured (bench/landmarks.py, default weights)
+    assert "confidence" in found.extras
+
+    bad = runner.invoke(app, args + ["--appearance", "sift"])
+    assert bad.exit_code == 2
+    assert bad.output.strip().splitlines() == ["error: unknown --appearance 'sift'; use patch or point"]
+    assert runner.invoke(app, args + ["--lam", "1.5"]).exit_code == 2

@@ -252,12 +252,25 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                  pinned: Annotated[Optional[Path], typer.Option("--pinned", help="Landmarks known on the input, kept "
                                                                 "exactly; the rest are matched around them.")] = None,
                  unit: UnitOption = None,
-                 model_unit: Annotated[Optional[str], typer.Option(help="Unit of the model mesh (guessed when omitted).")] = None) -> None:
+                 model_unit: Annotated[Optional[str], typer.Option(help="Unit of the model mesh (guessed when omitted).")] = None,
+                 lam: Annotated[float, typer.Option("--lam", min=0.0, max=1.0, help="Weight of appearance against "
+                                                    "structure, E = lam d_A + (1 - lam) d_S.")] = 0.5,
+                 lam_a: Annotated[float, typer.Option("--lam-a", min=0.0, max=1.0, help="Weight of colour against "
+                                                      "curvature in d_A.")] = 0.5,
+                 lam_s: Annotated[float, typer.Option("--lam-s", min=0.0, max=1.0, help="Weight of edge angle against "
+                                                      "edge length in the structural cost.")] = 0.5,
+                 appearance: Annotated[str, typer.Option(help="Colour compared as texture patches around the points "
+                                                         "(patch) or at the points (point, the paper's).")] = "patch",
+                 deform: Annotated[bool, typer.Option("--deform/--no-deform", help="Bend the model onto the input "
+                                                      "before matching (off: similarity only, the paper's literal "
+                                                      "pipeline).")] = True) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
     from facereg.io import load_mesh
     from facereg.io.landmarks import check_landmarks_fit, read_landmarks, write_landmarks
-    from facereg.landmarks.match import match_landmarks
+    from facereg.landmarks.match import APPEARANCES, match_landmarks
 
+    if appearance not in APPEARANCES:
+        raise FaceRegError(f"unknown --appearance {appearance!r}; use {' or '.join(APPEARANCES)}")
     model_mesh = load_mesh(model, unit=model_unit)
     model_lm = read_landmarks(model_landmarks, unit=model_mesh.source_unit)
     check_landmarks_fit(model_lm, model_mesh, path=model_landmarks)
@@ -265,7 +278,8 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     fixed = read_landmarks(pinned, unit=scan.source_unit) if pinned else None
     if fixed is not None:
         check_landmarks_fit(fixed, scan, path=pinned)
-    result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed)
+    result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
+                             appearance=appearance, deform=deform)
     write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
                     mesh_name=input_mesh.name)
     confidence = result.landmarks.extras["confidence"]
@@ -572,12 +586,30 @@ def evaluate_mpeg4_cmd(dataset: Annotated[Optional[Path], typer.Argument(help="R
 @user_errors
 def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthetic scan database folder.")],
                            out_dir: Annotated[Path, typer.Option("--out", help="Folder for landmarks.md/.json and the error pictures.")] = Path("eval"),
-                           subjects: Annotated[Optional[int], typer.Option(help="Use only the first N subjects.")] = None) -> None:
+                           subjects: Annotated[Optional[int], typer.Option(help="Use only the first N subjects.")] = None,
+                           real_case: Annotated[bool, typer.Option("--real-case/--no-real-case", help="Also landmark "
+                                                                   "james.obj from the menpo3d template and compare "
+                                                                   "with james's own landmarks.")] = True) -> None:
     """The paper's protocols II and III (Tables II and III) on a synthetic database, beside the paper's numbers."""
-    from facereg.landmarks.evaluate import evaluate_landmarks, markdown_table
+    from facereg.landmarks.evaluate import evaluate_landmarks, evaluate_real_case, markdown_table
 
     table = evaluate_landmarks(dataset, out_dir=out_dir, subjects=subjects)
     out.print(markdown_table(table), markup=False, highlight=False)
+    if real_case:
+        from facereg.datasets.sample import load_sample
+
+        try:
+            sample = load_sample()
+        except FaceRegError as exc:   # the synthetic tables stand without it
+            err.print(f"real case skipped: {exc}", markup=False, highlight=False)
+            return
+        report = evaluate_real_case(sample.template, sample.template_landmarks, sample.james,
+                                    sample.james_landmarks, out_dir=out_dir)
+        out.print(f"real case template -> james (james's own landmarks as truth): "
+                  f"{report['mean_error_mm']:.2f} mm mean, {report['mismatch_pct']:.1f} % mismatch; "
+                  f"51 inner points {report['inner51_mean_error_mm']:.2f} mm, "
+                  f"{report['inner51_mismatch_pct']:.1f} %; jaw points {report['jaw_to_contour_mean_mm']:.2f} mm "
+                  f"from the true contour ({out_dir / 'real_case.json'})", markup=False, highlight=False)
 
 
 # Sub-apps last: help panels appear in the order commands are first registered.

@@ -54,7 +54,6 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     from facereg.animation import caricature_animation, mean_onto, reliable_vertices
     from facereg.datasets.sample import load_sample
     from facereg.export import write_glb
-    from facereg.io import save_mesh
     from facereg.io.landmarks import write_landmarks
     from facereg.mesh import mesh_report
     from facereg.registration import register
@@ -82,14 +81,15 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     log.step("2. Structural landmarking: template -> james")
     from facereg.landmarks.match import match_landmarks
 
+    from facereg.landmarks.evaluate import real_case_errors
+
     t0 = time.perf_counter()
     match = match_landmarks(sample.template, sample.template_landmarks, sample.james)
     seconds = time.perf_counter() - t0
     matched = match.landmarks
-    truth = sample.james_landmarks.positions
-    error = np.linalg.norm(matched.positions - truth, axis=1)
+    truth = sample.james.closest_points(sample.james_landmarks.positions).points
+    report = real_case_errors(matched.positions, truth)
     iod = float(np.linalg.norm(truth[36] - truth[45]))
-    mismatch = float((error > 0.1 * iod).mean() * 100)
     write_landmarks(out_dir / "james.matched.json", matched)
     write_landmarks(out_dir / "james.matched.pp", matched, unit="mm", mesh_name="james.obj")
     picture = render_with_points(sample.james.vertices, sample.james.faces,
@@ -97,11 +97,14 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
                                  lines=[(truth, matched.positions, (255, 255, 0))], fit_to=truth, size=640,
                                  uv=sample.james.uv, face_uv=sample.james.face_uv, texture=sample.james.texture)
     save_png(out_dir / "landmarks_template_to_james.png", picture)
-    log.results["landmarks"] = {"mean_error_mm": float(error.mean()), "median_error_mm": float(np.median(error)),
-                                "mismatch_percent": mismatch, "nme": float(error.mean() / iod), "seconds": seconds}
-    log.say(f"68 landmarks found in {seconds:.1f} s: mean error {error.mean():.2f} mm (median "
-            f"{np.median(error):.2f}), NME {error.mean() / iod:.3f}, mismatches (> 0.1 x outer IOD = "
-            f"{0.1 * iod:.1f} mm) {mismatch:.1f} %. Picture: `landmarks_template_to_james.png` "
+    log.results["landmarks"] = {**{k: v for k, v in report.items() if k != "per_landmark_error_mm"},
+                                "seconds": seconds}
+    log.say(f"68 landmarks found in {seconds:.1f} s: mean error {report['mean_error_mm']:.2f} mm (median "
+            f"{report['median_error_mm']:.2f}), NME {report['nme_pct']:.1f} %, mismatches (> 0.1 x outer IOD = "
+            f"{0.1 * iod:.1f} mm) {report['mismatch_pct']:.1f} %; the 51 inner points {report['inner51_mean_error_mm']:.2f} mm "
+            f"({report['inner51_mismatch_pct']:.1f} % mismatches), the jaw points {report['jaw_to_contour_mean_mm']:.1f} mm "
+            "from the polyline of james's own jaw points. "
+            "Picture: `landmarks_template_to_james.png` "
             "(green truth, red matched). Files: `james.matched.json`, `james.matched.pp` (MeshLab).")
 
     # 3. Registration -------------------------------------------------------------------------------

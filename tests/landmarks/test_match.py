@@ -107,6 +107,41 @@ def test_deformation_follows_an_expression_and_carries_landmarks(ict_ready):
     assert error.mean() < 3.0 and field.rms_mm < 1.5
 
 
+def test_deformation_opens_a_closed_model_mouth_onto_a_hanging_jaw(ict_ready):
+    # Surprise drops the jaw ~20 mm: without the lip seam cut and the jaw start the closed model
+    # mouth locks onto the input's upper lip and the lower lip and chin stay behind.
+    from facereg.landmarks.align import align_model, deform_model, landmark_sides
+
+    model, model_lm = ict_face(0)
+    scan, truth = ict_face(0, "surprise", pose=pose_matrix(-15, 8, -4, (20.0, 0.0, 500.0)))
+    fit = align_model(model, model_lm, scan)
+    aligned = transform_points(model_lm.positions, fit.matrix)
+    lower = [8, 55, 56, 57, 58, 59, 65, 66, 67]
+    errors = {}
+    for cut in (False, True):
+        field = deform_model(model, model_lm, scan, fit, cut_lips=cut, open_jaw=cut)
+        moved = field.displace(aligned, sides=landmark_sides(model_lm.names, aligned, field.seam))
+        errors[cut] = _errors(moved, truth.positions)[lower].mean()
+    assert field.jaw_opening_deg >= 5.0
+    assert errors[True] < 1.5 < 3.0 < errors[False]
+    self_fit = deform_model(model, model_lm, model, align_model(model, model_lm, model))
+    assert self_fit.jaw_opening_deg == 0.0
+
+
+def test_lip_seam_sides_and_schemes_without_lips():
+    from facereg.landmarks.align import landmark_sides, lip_seam
+    from facereg.schemes import IBUG68_NAMES, schematic_ibug68_3d_mm
+
+    names = list(IBUG68_NAMES)
+    positions = schematic_ibug68_3d_mm()
+    seam = lip_seam(names, positions)
+    sides = landmark_sides(names, positions, seam)
+    assert (sides[[51, 62]] == 1).all() and (sides[[57, 66, 8]] == -1).all()
+    assert (sides[[30, 27, 36, 45, 48, 54]] >= 0).all() and (sides[[30, 27]] == 1).all()
+    assert sides[0] == 0 and sides[16] == 0     # beyond the mouth corners the field is whole
+    assert lip_seam(names[:48], positions[:48]) is None
+
+
 def test_deformation_anchors_pull_points_to_their_targets(ict_ready):
     from facereg.landmarks.align import align_model, deform_model
 

@@ -32,7 +32,18 @@ Then :func:`deform_model` bends the aligned model face onto the input: an embedd
 field (translations on nodes 10 mm apart, Gaussian weights) fitted by point-to-plane pairs in
 both directions (model samples -> nearest input vertices, input samples -> nearest model samples)
 with a bending penalty on the node graph relaxed from stiff to soft (30, 10, 3, 1, 0.3, 0.1; 2
-iterations each) and sparse solves; ~0.35 s for ~270 nodes and ~1000 samples each way. On synthetic ICT scans
+iterations each) and sparse solves; ~0.35 s for ~270 nodes and ~1000 samples each way.
+The field is cut along the model's lip seam (:func:`lip_seam`: nodes above the line between the
+lips do not move points below it, and the bending term does not tie them across), and starts from
+the jaw rotation (0-20 deg about a hinge ~85 mm behind and ~25 mm above the mouth) that best fits
+the model's lower face to the input (capped nearest-point distances both ways): a closed model
+mouth then follows an input whose jaw hangs open instead of locking its lower lip onto the
+input's upper lip (or teeth). Measured on the tuning database (seed 1, 6 subjects, protocols
+II + III, the deformation's landmarks alone): 0.80 % mismatch / 1.87 mm without the cut and the jaw
+start, 0.37 % / 1.76 mm with them; II surprise (jaw drops of 13-20 mm) 5.1 % -> 0.3 %, inner lips
+2.71 -> 2.04 mm. The translation fitted after each rotation is what makes the jaw start pick the
+right opening when the hinge guess is off: on a person of seed 3 whose jaw drops 26 mm the
+rotation alone chose 0 deg (lower lip 35-40 mm off); with it 7.5 deg (lower lip ~1.5 mm). On synthetic ICT scans
 (4 subjects, protocols II + III) the landmarks it carries have 1.98 mm mean error against ~3.5 mm
 for the similarity alone. Measured on the menpo3d pair (template -> james, 6.8 % size difference) and
 on synthetic scans (yaw +-20 deg, pitch +-10 deg, roll +-6 deg, any translation), see
@@ -118,6 +129,23 @@ def _model_up(names, positions: NDArray) -> NDArray[np.float64] | None:
     if not upper or not lower:
         return None
     return positions[upper].mean(axis=0) - positions[lower].mean(axis=0)
+
+
+def face_frame(names, positions: ArrayLike, vertices: ArrayLike, faces: ArrayLike) -> NDArray[np.float64]:
+    """(3, 3) rotation with columns right, up, forward of a face: forward its area-weighted mean
+    normal (`vertices` (n, 3), `faces` (m, 3)), up from the chin towards the brows (landmarks
+    `names`, `positions` (k, 3); the landmarks' main axis when the names do not tell)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    corner = vertices[faces]
+    weighted = np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]).sum(axis=0)
+    forward = weighted / max(np.linalg.norm(weighted), 1e-12)
+    positions = np.asarray(positions, dtype=np.float64)
+    up = _model_up(names, positions)
+    if up is None:
+        centred = positions - positions.mean(axis=0)
+        up = np.linalg.svd(centred, full_matrices=False)[2][0]
+    return _frame(forward, up)
 
 
 def _matrix(rotation: NDArray, scale: float, translation: NDArray) -> NDArray[np.float64]:
@@ -330,6 +358,94 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
 
 # ----- non-rigid pre-alignment -------------------------------------------------------------------
 
+class LipSeam(NamedTuple):
+    """The line between the lips, across which the deformation field is cut (input frame, mm).
+
+    A point is *above* (+1) or *below* (-1) the seam when it lies between the mouth corners
+    (measured along the corner-to-corner axis) on that side of the seam polyline; beyond the
+    corners it is on neither (0), so the field stays whole around the mouth corners.
+    """
+
+    left: NDArray[np.float64]        # (3,) mouth corner (iBUG 48)
+    axis: NDArray[np.float64]        # (3,) unit vector from the left to the right corner
+    width_mm: float                  # corner-to-corner distance
+    up: NDArray[np.float64]          # (3,) unit vector, perpendicular to `axis`, towards the nose
+    seam_t: NDArray[np.float64]      # (m,) seam points' position along the axis, 0..1, increasing
+    seam_height: NDArray[np.float64]  # (m,) their height along `up` relative to the left corner
+
+    def side(self, points: ArrayLike) -> NDArray[np.int8]:
+        """(p,) +1 above the seam, -1 below, 0 beyond the mouth corners."""
+        offset = np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.left
+        t = offset @ self.axis / self.width_mm
+        height = offset @ self.up - np.interp(t, self.seam_t, self.seam_height)
+        inside = (t > 0.0) & (t < 1.0)
+        return np.where(inside, np.sign(height), 0).astype(np.int8)
+
+    def jaw_weight(self, points: ArrayLike, *, fade_mm: float = 20.0) -> NDArray[np.float64]:
+        """(p,) how much each point moves with the lower jaw: 1 below the seam between the mouth
+        corners, fading to 0 over `fade_mm` beyond them (below the corners' height), 0 above."""
+        offset = np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.left
+        t = offset @ self.axis / self.width_mm
+        height = offset @ self.up - np.interp(np.clip(t, 0.0, 1.0), self.seam_t, self.seam_height)
+        beyond_mm = np.maximum(np.maximum(-t, t - 1.0), 0.0) * self.width_mm
+        return np.where(height < 0.0, np.clip(1.0 - beyond_mm / fade_mm, 0.0, 1.0), 0.0)
+
+
+# Landmark names (iBUG 68) that define the seam and that lie on each lip: the upper and lower
+# inner lip (or, without them, outer lip) points are averaged pairwise into the seam.
+_MOUTH_CORNERS = ("lip_outer_00", "lip_outer_06")
+_SEAM_PAIRS = ((("lip_inner_1", "lip_inner_7"), ("lip_inner_2", "lip_inner_6"), ("lip_inner_3", "lip_inner_5")),
+               (("lip_outer_01", "lip_outer_11"), ("lip_outer_02", "lip_outer_10"), ("lip_outer_03", "lip_outer_09"),
+                ("lip_outer_04", "lip_outer_08"), ("lip_outer_05", "lip_outer_07")))
+_UPPER_LIP = ("lip_outer_01", "lip_outer_02", "lip_outer_03", "lip_outer_04", "lip_outer_05",
+              "lip_inner_1", "lip_inner_2", "lip_inner_3")
+_LOWER_LIP = ("lip_outer_07", "lip_outer_08", "lip_outer_09", "lip_outer_10", "lip_outer_11",
+              "lip_inner_5", "lip_inner_6", "lip_inner_7")
+
+
+def lip_seam(names, positions: ArrayLike) -> LipSeam | None:
+    """The lip seam from landmarks `names` with `positions` (k, 3) mm, or None when the scheme
+    lacks the mouth corners, a lip pair or the nose tip (then the field is not cut)."""
+    index = {name: i for i, name in enumerate(names)}
+    positions = np.asarray(positions, dtype=np.float64)
+    if not all(n in index for n in (*_MOUTH_CORNERS, _NOSE_TIP)):
+        return None
+    pairs = next((p for p in _SEAM_PAIRS if all(a in index and b in index for a, b in p)), None)
+    if pairs is None:
+        return None
+    left, right = positions[index[_MOUTH_CORNERS[0]]], positions[index[_MOUTH_CORNERS[1]]]
+    width = float(np.linalg.norm(right - left))
+    if width < 1e-6:
+        return None
+    axis = (right - left) / width
+    up = positions[index[_NOSE_TIP]] - 0.5 * (left + right)
+    up = up - (up @ axis) * axis
+    if np.linalg.norm(up) < 1e-6:
+        return None
+    up = up / np.linalg.norm(up)
+    middle = np.array([0.5 * (positions[index[a]] + positions[index[b]]) for a, b in pairs])
+    t = np.concatenate([[0.0], (middle - left) @ axis / width, [1.0]])
+    height = np.concatenate([[0.0], (middle - left) @ up, [(right - left) @ up]])
+    order = np.argsort(t)
+    return LipSeam(left, axis, width, up, t[order], height[order])
+
+
+def landmark_sides(names, positions: ArrayLike, seam: LipSeam | None) -> NDArray[np.int8] | None:
+    """(k,) side of each landmark: the lip points by name (a closed mouth puts the upper and lower
+    inner lips on the seam itself), the others by position."""
+    if seam is None:
+        return None
+    sides = seam.side(positions)
+    for i, name in enumerate(names):
+        if name in _UPPER_LIP:
+            sides[i] = 1
+        elif name in _LOWER_LIP:
+            sides[i] = -1
+        elif name in _MOUTH_CORNERS or name in ("lip_inner_0", "lip_inner_4"):
+            sides[i] = 0
+    return sides
+
+
 class Deformation(NamedTuple):
     """A smooth displacement field d(x) = sum_j w_j(x) t_j over embedded nodes (input frame, mm)."""
 
@@ -338,17 +454,28 @@ class Deformation(NamedTuple):
     sigma_mm: float                     # Gaussian width of the node weights
     rms_mm: float                       # RMS point-to-plane residual of the kept model samples at the end
     inlier_fraction: float              # share of model face samples paired with the input at the end
+    seam: LipSeam | None = None         # the field is cut here (nodes above do not move points below)
+    node_sides: NDArray[np.int8] | None = None   # (N,) each node's side of the seam
+    jaw_opening_deg: float = 0.0        # the jaw rotation the fit started from (see deform_model)
 
-    def displace(self, points: ArrayLike) -> NDArray[np.float64]:
-        """Points (k, 3) moved by the field."""
+    def displace(self, points: ArrayLike, *, sides: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Points (k, 3) moved by the field; `sides` (k,) overrides their side of the lip seam
+        (see :func:`landmark_sides`)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        index, weight = _node_weights(self.nodes, points, self.sigma_mm)
+        if self.seam is not None and sides is None:
+            sides = self.seam.side(points)
+        index, weight = _node_weights(self.nodes, points, self.sigma_mm, point_sides=sides,
+                                      node_sides=self.node_sides)
         return points + np.einsum("pk,pkd->pd", weight, self.translations[index])
 
 
-def _node_weights(nodes: NDArray, points: NDArray, sigma: float, k: int = 8
+def _node_weights(nodes: NDArray, points: NDArray, sigma: float, k: int = 8, *,
+                  point_sides: NDArray | None = None, node_sides: NDArray | None = None
                   ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Indices (p, k) of the `k` nearest nodes of each point and their normalised Gaussian weights."""
+    """Indices (p, k) of the `k` nearest nodes of each point and their normalised Gaussian weights.
+
+    With sides (lip seam), nodes on the other side of the seam from a point get no weight (unless
+    all of its nodes are there)."""
     from scipy.spatial import cKDTree
 
     k = int(min(k, len(nodes)))
@@ -356,11 +483,17 @@ def _node_weights(nodes: NDArray, points: NDArray, sigma: float, k: int = 8
     distance, index = distance.reshape(len(points), k), index.reshape(len(points), k)
     # Relative to the nearest node: a point far from every node still gets finite weights.
     weight = np.exp(-0.5 * ((distance ** 2 - distance[:, :1] ** 2) / sigma ** 2))
+    if point_sides is not None and node_sides is not None:
+        across = (np.asarray(point_sides)[:, None] * node_sides[index]) < 0
+        cut = np.where(across, 0.0, weight)
+        whole = cut.sum(axis=1) > 1e-9
+        weight = np.where(whole[:, None], cut, weight)
     return index, weight / weight.sum(axis=1, keepdims=True)
 
 
-def _node_laplacian(nodes: NDArray, k: int = 8):
-    """(N, N) sparse uniform graph Laplacian I - D^-1 A over the symmetrised k-nearest-node graph."""
+def _node_laplacian(nodes: NDArray, k: int = 8, *, node_sides: NDArray | None = None):
+    """(N, N) sparse uniform graph Laplacian I - D^-1 A over the symmetrised k-nearest-node graph
+    (without the edges across the lip seam when `node_sides` are given)."""
     import scipy.sparse
     from scipy.spatial import cKDTree
 
@@ -369,7 +502,12 @@ def _node_laplacian(nodes: NDArray, k: int = 8):
     _, index = cKDTree(nodes).query(nodes, k=k)
     rows = np.repeat(np.arange(n), k - 1)
     adjacency = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, index[:, 1:].ravel())), shape=(n, n)).tocsr()
-    adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64)
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64).tocoo()
+    if node_sides is not None:
+        keep = node_sides[adjacency.row] * node_sides[adjacency.col] >= 0
+        adjacency = scipy.sparse.coo_matrix((adjacency.data[keep], (adjacency.row[keep], adjacency.col[keep])),
+                                            shape=(n, n))
+    adjacency = adjacency.tocsr()
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     return scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
 
@@ -391,12 +529,80 @@ def _field_rows(index: NDArray, weight: NDArray, vectors: NDArray | None, n_node
     return scipy.sparse.csr_matrix((values.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * p, 3 * n_nodes))
 
 
+_JAW_ANGLES_DEG = np.arange(0.0, 22.5, 2.5)
+_JAW_HINGE_MM = (25.0, 85.0)   # the jaw's hinge: above and behind the mouth centre (~condyles)
+
+
+def _jaw_opening(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input_mesh: FaceMesh,
+                 input_samples: NDArray, *, cap_mm: float = 10.0, iterations: int = 4
+                 ) -> tuple[float, NDArray, NDArray, NDArray]:
+    """The jaw motion that best fits the model's lower face to the input: the opening (deg), the
+    hinge point, the axis and a translation (3,) mm.
+
+    Each opening in `_JAW_ANGLES_DEG` rotates the samples below the seam (weighted by
+    :meth:`LipSeam.jaw_weight`) about a hinge behind the mouth; a few trimmed point-to-plane
+    steps then fit a translation of them (the hinge is a guess, and jaws also slide). The score
+    is the capped nearest-point distance both ways (model lower face -> input, input near it ->
+    model). Without it the closed model mouth locks onto the input's upper lip (or teeth) when the
+    input's jaw hangs open.
+    """
+    from scipy.spatial import cKDTree
+
+    # The face's frame at the mouth: across (corner to corner), forward (mean normal) and up.
+    facing = sample_normals.mean(axis=0)
+    facing = facing - (facing @ seam.axis) * seam.axis
+    facing = facing / max(np.linalg.norm(facing), 1e-12)
+    up = np.cross(facing, seam.axis)
+    up = up if up @ seam.up > 0 else -up
+    scale = seam.width_mm / 50.0    # hinge distances are for a 50 mm wide mouth
+    centre = seam.left + 0.5 * seam.width_mm * seam.axis
+    hinge = centre + scale * (_JAW_HINGE_MM[0] * up - _JAW_HINGE_MM[1] * facing)
+    weight = seam.jaw_weight(samples)
+    lower = weight > 0.5
+    none = (0.0, hinge, seam.axis, np.zeros(3))
+    if lower.sum() < 10:
+        return none
+    near_lower = np.isfinite(cKDTree(samples[lower]).query(input_samples, distance_upper_bound=25.0)[0])
+    probe = input_samples[near_lower]
+    # The opening direction: the rotation that moves the lower lip down (away from the nose).
+    axis = seam.axis if np.cross(seam.axis, centre - hinge) @ up < 0 else -seam.axis
+    tree, vertices, normals = input_mesh.kdtree, input_mesh.vertices, input_mesh.vertex_normals
+    limit = 15.0 * scale
+    best, best_score = none, np.inf
+    for angle in _JAW_ANGLES_DEG:
+        turned = _rotate_about(samples, hinge, axis, angle, weight)
+        moving = turned[lower]
+        shift = np.zeros(3)
+        for _ in range(iterations):
+            distance, index = tree.query(moving + shift)
+            residual = np.einsum("ij,ij->i", normals[index], vertices[index] - moving - shift)
+            keep = distance <= np.quantile(distance, 0.8)
+            shift = shift + np.linalg.lstsq(normals[index[keep]], residual[keep], rcond=None)[0]
+            length = np.linalg.norm(shift)
+            if length > limit:
+                shift *= limit / length
+        moved = turned + weight[:, None] * shift
+        forward = np.minimum(tree.query(moved[lower])[0], cap_mm).mean()
+        backward = np.minimum(cKDTree(moved).query(probe)[0], cap_mm).mean() if len(probe) else 0.0
+        if forward + backward < best_score - 1e-9:
+            best, best_score = (float(angle), hinge, axis, shift), forward + backward
+    return best
+
+
+def _rotate_about(points: NDArray, hinge: NDArray, axis: NDArray, angle_deg: float, weight: NDArray) -> NDArray:
+    """`points` (p, 3) rotated by `weight` (p,) x `angle_deg` about the line through `hinge` along `axis`."""
+    if angle_deg == 0.0:
+        return points.copy()
+    turned = Rotation.from_rotvec(np.deg2rad(angle_deg) * axis).apply(points - hinge) + hinge
+    return points + weight[:, None] * (turned - points)
+
+
 def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, alignment: Alignment, *,
                  margin_mm: float = 15.0, sample_spacing_mm: float = 4.0, node_spacing_mm: float = 10.0,
                  stiffness: ArrayLike = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1), iterations_per_stage: int = 2,
                  point_weight: float = 0.1, reverse_weight: float = 1.0,
                  max_distance_mm: ArrayLike = 10.0, anchors: tuple[ArrayLike, ArrayLike] | None = None,
-                 anchor_weight: float = 30.0) -> Deformation:
+                 anchor_weight: float = 30.0, cut_lips: bool = True, open_jaw: bool = True) -> Deformation:
     """Smooth non-rigid fit of the model's face onto the input, after the similarity `alignment`.
 
     An embedded deformation field (Sumner et al. 2007, translations only): nodes one per cell of
@@ -435,6 +641,14 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     anchors : ((p, 3), (p, 3)) float, optional
         Model points (already moved by `alignment`) that must go to given input points (pinned
         landmarks), each weighted like `anchor_weight` samples.
+    cut_lips : bool
+        Cut the field along the model's lip seam (:func:`lip_seam`, iBUG-named lip landmarks):
+        nodes above the seam do not move points below it and the bending term does not tie them,
+        so a closed model mouth can follow an opened one. Ignored when the scheme has no lips.
+    open_jaw : bool
+        With the seam, start from the jaw motion (a rotation of 0-20 deg about a hinge behind the
+        mouth, then a fitted translation) that best fits the model's lower face to the input
+        (:func:`_jaw_opening`).
 
     Returns
     -------
@@ -454,8 +668,12 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
         geometry.transform_vectors(model_mesh.vertex_normals[region[samples_index]], alignment.matrix))
     nodes = samples[_thin(samples, node_spacing_mm)]
     sigma = float(node_spacing_mm)
-    w_index, w_value = _node_weights(nodes, samples, sigma)
-    laplacian = _node_laplacian(nodes)
+    names = tuple(getattr(model_landmarks, "names", ()))
+    seam = lip_seam(names, geometry.transform_points(positions, alignment.matrix)) if cut_lips else None
+    node_sides = None if seam is None else seam.side(nodes)
+    sample_sides = None if seam is None else seam.side(samples)
+    w_index, w_value = _node_weights(nodes, samples, sigma, point_sides=sample_sides, node_sides=node_sides)
+    laplacian = _node_laplacian(nodes, node_sides=node_sides)
     n_nodes = len(nodes)
     bending = scipy.sparse.kron(laplacian.T @ laplacian, scipy.sparse.identity(3)).tocsr()
     regular = 1e-6 * scipy.sparse.identity(3 * n_nodes)
@@ -469,9 +687,18 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     else:
         input_index = np.zeros(0, dtype=np.int64)
     input_samples, input_sample_normals = input_vertices[input_index], input_normals[input_index]
+    jaw_deg = 0.0
+    if seam is not None and open_jaw and reverse_weight > 0:
+        jaw_deg, hinge, jaw_axis, jaw_shift = _jaw_opening(seam, samples, sample_normals, input_mesh,
+                                                           input_samples)
+        node_weight = seam.jaw_weight(nodes)
+        translations = (_rotate_about(nodes, hinge, jaw_axis, jaw_deg, node_weight) - nodes
+                        + node_weight[:, None] * jaw_shift)
     if anchors is not None and len(anchors[0]):
         anchor_source = np.asarray(anchors[0], dtype=np.float64).reshape(-1, 3)
-        anchor_rows = _field_rows(*_node_weights(nodes, anchor_source, sigma), None, n_nodes)
+        anchor_sides = None if seam is None else seam.side(anchor_source)
+        anchor_rows = _field_rows(*_node_weights(nodes, anchor_source, sigma, point_sides=anchor_sides,
+                                                 node_sides=node_sides), None, n_nodes)
         anchor_lhs = anchor_weight * (anchor_rows.T @ anchor_rows)
         anchor_rhs = anchor_weight * (anchor_rows.T @ (np.asarray(anchors[1], dtype=np.float64).reshape(-1, 3)
                                                        - anchor_source).ravel())
@@ -527,4 +754,4 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
             moved = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
             residual = np.einsum("ij,ij->i", normal, moved - target)
     rms = float(np.sqrt(np.mean(residual[keep] ** 2))) if keep.any() else float("nan")
-    return Deformation(nodes, translations, sigma, rms, float(keep.mean()))
+    return Deformation(nodes, translations, sigma, rms, float(keep.mean()), seam, node_sides, jaw_deg)

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from facereg.errors import DatasetError
 from facereg.io import load_mesh
@@ -165,6 +165,16 @@ def markdown_table(table: dict) -> str:
 
 def error_picture(results: list[PairResult], reference: Landmarks, path: Path | str, *, title: str = "") -> Path:
     """PNG of the mean error per landmark (colour and size) on a frontal view of `reference`."""
+    stacked = np.stack([r.errors_mm for r in results])
+    seen = np.isfinite(stacked).sum(axis=0)
+    errors = np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
+    return landmark_error_plot(errors, reference, path, title=title or "mean landmark error")
+
+
+def landmark_error_plot(errors: NDArray, reference: Landmarks, path: Path | str, *, title: str = "",
+                        label: str = "mean error (mm)") -> Path:
+    """PNG of per-landmark `errors` (k,) mm (colour and size) on a frontal view of the iBUG-68
+    `reference` landmarks, with the scheme's graph edges."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -172,9 +182,7 @@ def error_picture(results: list[PairResult], reference: Landmarks, path: Path | 
 
     from facereg.landmarks.graph import graph_edges
 
-    stacked = np.stack([r.errors_mm for r in results])
-    seen = np.isfinite(stacked).sum(axis=0)
-    errors = np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
+    errors = np.asarray(errors, dtype=np.float64)
     points = reference.positions - reference.positions.mean(axis=0)
     # Frontal view: the plane of the landmarks, x from the subject's right eye to the left one.
     right_to_left = points[45] - points[36]
@@ -189,15 +197,75 @@ def error_picture(results: list[PairResult], reference: Landmarks, path: Path | 
         axis.plot(x[[a, b]], y[[a, b]], color="0.8", lw=0.6, zorder=1)
     dots = axis.scatter(x, y, c=errors, s=20 + 12 * np.nan_to_num(errors), cmap="magma_r", zorder=2,
                         vmin=0, vmax=max(5.0, float(np.nanmax(errors))))
-    figure.colorbar(dots, ax=axis, label="mean error (mm)")
+    figure.colorbar(dots, ax=axis, label=label)
     axis.set_aspect("equal")
-    axis.set_title(title or "mean landmark error")
+    axis.set_title(title)
     axis.set_axis_off()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110, bbox_inches="tight")
+    from facereg.io.atomic import atomic_output
+
+    with atomic_output(path) as temporary:
+        figure.savefig(temporary, dpi=110, bbox_inches="tight", format="png")
     plt.close(figure)
     return path
+
+
+#: iBUG-68 indices without the jaw contour (0-16): the 51 inner points of the 300-W convention.
+INNER_51 = np.arange(17, 68)
+
+
+def real_case_errors(found: ArrayLike, truth: ArrayLike) -> dict:
+    """Errors of iBUG-68 landmarks `found` (68, 3) mm on a real scan against its own annotation
+    `truth` (68, 3) mm: all 68 and the 51 inner points (mean, median, mismatch %, NME %), and the
+    jaw contour's distance from the true contour polyline (its points slide along the contour
+    between annotation conventions, so their namesake distance overstates the error)."""
+    found = np.asarray(found, dtype=np.float64).reshape(-1, 3)
+    truth = np.asarray(truth, dtype=np.float64).reshape(-1, 3)
+    if found.shape != (68, 3) or truth.shape != (68, 3):
+        raise ValueError(f"real-case errors need iBUG-68 landmarks, got {len(found)} and {len(truth)}")
+    errors = np.linalg.norm(found - truth, axis=1)
+    iod = float(np.linalg.norm(truth[36] - truth[45]))
+    bad = errors > MISMATCH_FRACTION_OF_IOD * iod
+    steps = [a + np.linspace(0.0, 1.0, max(2, int(np.linalg.norm(b - a) / 0.25) + 1))[:, None] * (b - a)
+             for a, b in zip(truth[:16], truth[1:17])]
+    contour = np.concatenate(steps)
+    to_contour = np.min(np.linalg.norm(found[:17, None] - contour[None], axis=2), axis=1)
+    return {"mean_error_mm": float(errors.mean()), "median_error_mm": float(np.median(errors)),
+            "mismatch_pct": float(100 * bad.mean()), "nme_pct": float(100 * errors.mean() / iod),
+            "inner51_mean_error_mm": float(errors[INNER_51].mean()),
+            "inner51_mismatch_pct": float(100 * bad[INNER_51].mean()),
+            "jaw_to_contour_mean_mm": float(to_contour.mean()),
+            "per_landmark_error_mm": [round(float(e), 2) for e in errors]}
+
+
+def evaluate_real_case(model_mesh, model_landmarks: Landmarks, input_mesh, truth: Landmarks, *,
+                       out_dir: Path | str | None = None, matcher=None) -> dict:
+    """Landmark a real scan from a model and compare with the scan's own annotation (both iBUG-68).
+
+    The truth is put on the input surface first (annotations float a little off it). Writes
+    ``real_case.json`` and ``real_case_errors.png`` in `out_dir` when given; returns
+    :func:`real_case_errors` plus ``seconds``.
+    """
+    from facereg.io.atomic import atomic_write_text
+
+    if matcher is None:
+        from facereg.landmarks.match import match_landmarks
+
+        def matcher(model, model_lm, scan):
+            return match_landmarks(model, model_lm, scan).landmarks.positions
+    on_surface = input_mesh.closest_points(truth.positions).points
+    start = time.perf_counter()
+    found = matcher(model_mesh, model_landmarks, input_mesh)
+    report = {**real_case_errors(found, on_surface), "seconds": time.perf_counter() - start,
+              "model": model_mesh.name, "input": input_mesh.name}
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "real_case.json", json.dumps(report, indent=1) + "\n")
+        landmark_error_plot(np.asarray(report["per_landmark_error_mm"]), truth, out / "real_case_errors.png",
+                            title=f"real case {model_mesh.name} -> {input_mesh.name}: error (mm)", label="error (mm)")
+    return report
 
 
 def evaluate_landmarks(dataset_dir: Path | str, *, out_dir: Path | str, subjects: int | None = None,

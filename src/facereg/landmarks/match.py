@@ -24,10 +24,16 @@ Pipeline
    dense: the graph's edges are then compared against a model already bent onto this face
    (expression and identity), not against a rigid copy. Model landmarks farther than 2 mm from
    the model surface (e.g. points its scanner did not see) keep their own position, are carried
-   by the field too, and are matched by structure alone (lam = 0 for them).
+   by the field too, and are matched by structure alone (lam = 0 for them). The field is cut
+   along the lip seam and starts from the best jaw opening, so a closed model mouth follows an
+   opened one (see :mod:`facereg.landmarks.align`).
 3. Attributes: mu_UV = vertex colour (:func:`facereg.attributes.vertex_colors`, blurred ~1.5 mm),
    z-scored per channel over each face (``color_normalize``); none when either mesh lacks real
-   colour (e.g. the menpo3d template's false colours), then d_A = d_HK. mu_HK =
+   colour (e.g. the menpo3d template's false colours), then d_A = d_HK. d_UV compares either
+   the texture around the two points (``appearance="patch"``, default: normalised
+   cross-correlation of a 10 mm square of the deformed model's texture with the input's, in one
+   frontal view, :mod:`facereg.landmarks.patches`) or the colour at them (``"point"``, the
+   paper's mu_UV). mu_HK =
    :func:`facereg.attributes.hk_attribute` (soft Table I classes) from quadric-fit curvatures over
    a ball of `curvature_radius_mm`, computed only at the model landmarks and within gate + refine
    radius of P0 on the input (``vertex_mask``).
@@ -55,19 +61,30 @@ deformation only, carried landmarks snapped             0.59       1.98     13/1
 deformation + structural matching (default)             0.59       1.99     13/13
 =====================================================  =========  =======  ==================
 
-* Final, seed 0, 10 subjects (123 pairs; bench/results/landmarks.json): ours 1.27 % / 1.97 mm,
-  1.24 s per ~55k-vertex scan, 12/13 cells below the paper (II surprise 10.5 % vs 10 %);
-  deformation only 0.95 % / 1.86 mm, 13/13 (II surprise 7.0 %); snap 7.31 % / 3.53 mm, 6/13;
-  nricp_amberg 10.7 % / 4.79 mm on 4 pairs (ours 3.4 % / 1.79 mm there), 25 s per scan.
-  Worst landmarks: the inner and lower lips with an opened jaw (II, ~5.5 mm) and the jaw
-  contour (III, ~5 mm). Real case template -> james: 7.82 mm mean (median 5.05; rigid pipeline
-  9.04, deformation only 7.27, snap 7.18, nricp 6.98): its errors are dominated by the jaw
-  contour, outer brows and nose tip, where the two files' annotations disagree.
+* Final, seed 0, the paper's 30 subjects (383 pairs; bench/results/landmarks.json): ours
+  0.46 % / 1.80 mm, 1.37 s per ~55k-vertex scan (max 1.87 s), 13/13 cells below the paper
+  (II surprise 0.8 % vs 10 %); deformation only 0.44 % / 1.75 mm, 13/13; snap 7.51 % /
+  3.73 mm, 5/13; nricp_amberg 10.7 % / 4.79 mm on 4 pairs (ours 0.98 % / 1.16 mm there), 24-36 s
+  per scan. Worst landmarks: the jaw contour across people (III, 4.5-5.6 mm) and the nose
+  bridge sides / mouth corners (II, ~3 mm). Before the lip-seam cut and the jaw start (10
+  subjects): 1.27 % / 1.97 mm and II surprise 10.5 %. Real case template -> james (no colour on
+  the template: d_A = d_HK): 8.01 mm mean, 26.5 % mismatch; the 51 inner points 4.81 mm, 5.9 %
+  (deformation only 4.49 mm, 13.7 %; snap 4.16 mm, 11.8 %; nricp 4.03 mm, 9.8 %): fewest
+  mismatches, not the lowest mean; the jaw contour (16-18 mm from its namesakes, 8.6-10 mm from
+  james's contour polyline, for every method), outer brows and nose tip dominate, where the two
+  files' annotations disagree.
 * The structural stage on top of the deformation is about neutral on these synthetic faces
-  (outer lips and eyes gain 0.1 mm, inner lips lose 0.3 mm); with gate 6 mm and prior 0.1:
+  (outer lips and eyes gain 0.1 mm, inner lips lose 0.1-0.3 mm); with gate 6 mm and prior 0.1:
   0.79 % / 2.08 mm; with lam 0.25: 0.71 % / 2.08 mm. It is kept as the paper's method, as what
   the correction tool's pinned re-matching uses, and for real scans whose colour (brows, lips)
   disagrees with their shape.
+* Appearance (seed 1, 6 subjects): ``"point"`` 0.40 % / 1.80 mm, ``"patch"`` 0.40 % / 1.78 mm
+  (brows 2.18 -> 2.12, nose 1.10 -> 1.03 mm); patch with prior 0.1: 0.32 % / 1.77 mm (brows
+  1.92, jaw 2.65 -> 2.80); patch with gate 12 mm, prior 0.05, lam 0.75: 1.12 % / 2.02 mm (outer
+  lips 1.89 -> 1.74 and brows -> 1.99, but jaw 3.68, inner lips 2.80: the untextured points
+  drift). That wide setting is what finds mouth corners the deformation slid 10-14 mm along the
+  lip crease (seed 3, s00 -> s01: 14.1 / 10.8 mm -> 1.3 / 0.2 mm); a per-landmark trust in the
+  texture (wide gate where the patch is distinctive) is the next step, not done.
 * Deformation: 2 iterations per stage measured as good as 3 (1.98 vs 2.06 mm) at 2/3 of the
   cost; two softer final stages (0.3, 0.1) let an opened jaw separate the lips: protocol II
   surprise + joy, 6 subjects of seed 1, deformation alone 3.66 % / 2.37 mm -> 2.55 % / 2.20 mm
@@ -118,12 +135,13 @@ from scipy.spatial import cKDTree
 from facereg import geometry
 from facereg.errors import LandmarkFitError
 from facereg.io.landmarks import Landmarks
-from facereg.landmarks.align import Alignment, align_model, deform_model
+from facereg.landmarks.align import Alignment, align_model, deform_model, landmark_sides
 from facereg.landmarks.graph import graph_edges, neighbor_lists
 from facereg.mesh import FaceMesh
 
 ORDERS = ("confident-first", "best-first", "fixed")
 PROPAGATIONS = ("shepard", "none")
+APPEARANCES = ("patch", "point")
 _ALT_DISTANCE_MM = 5.0
 _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
@@ -197,8 +215,9 @@ class _Costs:
     """Vectorised E (eq. 1) for many (landmark, point) pairs given the current G_d."""
 
     def __init__(self, *, model_positions, neighbors, model_color, model_hk, lam, lam_a, lam_s,
-                 c_uv, c_hk, c_s, prior_weight=0.0, prior_mm=2.0):
+                 c_uv, c_hk, c_s, prior_weight=0.0, prior_mm=2.0, patches=None):
         self.p0 = model_positions
+        self.patches = patches
         self.prior_weight, self.prior_mm = prior_weight, prior_mm
         k = len(model_positions)
         degree = max(1, max(len(n) for n in neighbors))
@@ -213,11 +232,14 @@ class _Costs:
         self.lam, self.lam_a, self.lam_s = lam, lam_a, lam_s
         self.c_uv, self.c_hk, self.c_s = c_uv, c_hk, c_s
 
-    def appearance(self, landmark: NDArray, color: NDArray | None, hk: NDArray) -> NDArray:
+    def appearance(self, landmark: NDArray, points: NDArray, color: NDArray | None, hk: NDArray) -> NDArray:
         d_hk = np.linalg.norm(self.model_hk[landmark] - hk, axis=1) / self.c_hk
-        if color is None or self.model_color is None:
+        if self.patches is not None:
+            d_uv = self.patches.d_uv(landmark, points) / self.c_uv
+        elif color is None or self.model_color is None:
             return d_hk
-        d_uv = np.linalg.norm(self.model_color[landmark] - color, axis=1) / self.c_uv
+        else:
+            d_uv = np.linalg.norm(self.model_color[landmark] - color, axis=1) / self.c_uv
         return self.lam_a * d_uv + (1.0 - self.lam_a) * d_hk
 
     def structure(self, landmark: NDArray, points: NDArray, deformed: NDArray) -> NDArray:
@@ -233,7 +255,7 @@ class _Costs:
         return (cost * mask).sum(axis=1) / np.maximum(mask.sum(axis=1), 1)
 
     def total(self, landmark, points, color, hk, deformed) -> tuple[NDArray, NDArray, NDArray]:
-        d_a = self.appearance(landmark, color, hk)
+        d_a = self.appearance(landmark, points, color, hk)
         d_s = self.structure(landmark, points, deformed)
         lam = self.lam[landmark]
         total = lam * d_a + (1.0 - lam) * d_s
@@ -264,6 +286,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                     propagate: str = "shepard", propagate_sigma_mm: float = 25.0,
                     refine_radius_mm: float = 5.0, curvature_radius_mm: float = 10.0,
                     use_color: bool = True, color_space: str = "rgb", color_normalize: bool = True,
+                    appearance: str = "patch", patch_radius_mm: float = 5.0, patch_mm_per_pixel: float = 0.5,
                     candidate_options: dict | None = None, alignment: Alignment | None = None,
                     deform: bool = True, deform_options: dict | None = None,
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
@@ -284,8 +307,8 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     edges : (e, 2) int or sequence of name pairs, optional
         Model graph G_m (default: :func:`facereg.landmarks.graph.graph_edges`).
     lam, lam_a, lam_s : float in [0, 1]
-        Weights of eqs. 1, 2 and 4 (the paper states lam_a = lam_s = 0.5; lam = 0.25 measured
-        best, see the module docstring).
+        Weights of eqs. 1, 2 and 4 (the paper's 0.5 each; alternatives measured in the module
+        docstring).
     c_a : "auto" or float
         Appearance normalisation C_A (see the module docstring).
     c_s : "edge" or float
@@ -308,6 +331,11 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         Space of mu_UV.
     color_normalize : bool
         z-score colours per face before comparing.
+    appearance : {"patch", "point"}
+        How d_UV compares colour: ``"point"`` the colour at the two points (the paper's mu_UV);
+        ``"patch"`` the texture around them (:mod:`facereg.landmarks.patches`: NCC of a square of
+        side 2 x `patch_radius_mm` in a frontal view of `patch_mm_per_pixel`, the model deformed
+        onto the input). Only with colour on both meshes.
     candidate_options : dict, optional
         Keyword arguments for :func:`facereg.landmarks.candidates.detect_candidates`.
     alignment : Alignment, optional
@@ -337,6 +365,8 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
             raise ValueError(f"{name} must be in [0, 1], got {value}")
     if order not in ORDERS:
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+    if appearance not in APPEARANCES:
+        raise ValueError(f"appearance must be one of {APPEARANCES}, got {appearance!r}")
     if propagate not in PROPAGATIONS:
         raise ValueError(f"propagate must be one of {PROPAGATIONS}, got {propagate!r}")
     names = tuple(model_landmarks.names)
@@ -374,9 +404,11 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         anchors = (aligned[pinned_index], pinned_positions) if len(pinned_index) else None
         field = deform_model(model_mesh, model_landmarks, input_mesh, local_alignment, anchors=anchors,
                              **(deform_options or {}))
-        p0 = field.displace(aligned)
+        p0 = field.displace(aligned, sides=landmark_sides(names, aligned, field.seam))
     else:
-        p0 = aligned
+        field = None
+        p0 = aligned.copy()
+    deformed_model_landmarks = p0.copy()
     p0[pinned_index] = pinned_positions
 
     # 3. Attributes on crops of both meshes (curvature only near the landmarks).
@@ -430,16 +462,26 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                   else np.einsum("kj,kjd->kd", candidates.barycentric, input_attr.color[cand_faces]))
     cand_hk = np.einsum("kj,kjd->kd", candidates.barycentric, input_attr.hk[cand_faces])
 
+    patches = None
+    if appearance == "patch" and model_attr.color is not None and input_attr.color is not None:
+        patches = _texture_patches(model_crop, model_attr.color, input_crop=crop, input_color=input_attr.color,
+                                   alignment=local_alignment, field=field, centres=deformed_model_landmarks,
+                                   names=names, patch_radius_mm=patch_radius_mm,
+                                   search_radius_mm=gate_radius_mm + refine_radius_mm + 2.0,
+                                   mm_per_pixel=patch_mm_per_pixel)
     if c_a == "auto":
-        c_uv = (float(np.median(np.linalg.norm(model_color[:, None] - cand_color[None], axis=2)))
-                if model_color is not None and cand_color is not None and len(cand_points) else 1.0)
+        if patches is not None:   # (1 - NCC) / 2 is 0.5 for unrelated texture: d_UV = 1 there
+            c_uv = 0.5
+        else:
+            c_uv = (float(np.median(np.linalg.norm(model_color[:, None] - cand_color[None], axis=2)))
+                    if model_color is not None and cand_color is not None and len(cand_points) else 1.0)
         c_hk = float(np.median(np.linalg.norm(model_hk[:, None] - cand_hk[None], axis=2))) if len(cand_points) else 1.0
         c_uv, c_hk = max(c_uv, 1e-6), max(c_hk, 1e-6)
     else:
         c_uv = c_hk = float(c_a)
     costs = _Costs(model_positions=p0, neighbors=neighbors, model_color=model_color, model_hk=model_hk,
                    lam=np.where(on_model, lam, 0.0), lam_a=lam_a, lam_s=lam_s, c_uv=c_uv, c_hk=c_hk, c_s=c_s,
-                   prior_weight=prior_weight, prior_mm=prior_mm)
+                   prior_weight=prior_weight, prior_mm=prior_mm, patches=patches)
 
     # 4. Greedy assignment.
     positions = p0.copy()
@@ -509,6 +551,25 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                           {"cost": cost, "d_a": d_a_out, "d_s": d_s_out, "confidence": confidence})
     return MatchResult(landmarks, alignment, p0, greedy_positions, cand_points, edges,
                        np.array(assignment_order, dtype=np.int64))
+
+
+def _texture_patches(model_crop: FaceMesh, model_color: NDArray, *, input_crop: FaceMesh, input_color: NDArray,
+                     alignment: Alignment, field, centres: NDArray, names, patch_radius_mm: float,
+                     search_radius_mm: float, mm_per_pixel: float):
+    """NCC maps of the model's texture around each deformed landmark over the input's texture."""
+    from facereg.landmarks.align import face_frame
+    from facereg.landmarks.patches import frontal_view, patch_maps, render_view
+
+    model_vertices = geometry.transform_points(model_crop.vertices, alignment.matrix)
+    if field is not None:
+        model_vertices = field.displace(model_vertices)
+    rotation = face_frame(names, centres, model_vertices, model_crop.faces)
+    view = frontal_view(centres, rotation, mm_per_pixel=mm_per_pixel,
+                        margin_mm=search_radius_mm + patch_radius_mm + 2.0)
+    model_image, model_seen = render_view(view, model_vertices, model_crop.faces, model_color)
+    input_image, input_seen = render_view(view, input_crop.vertices, input_crop.faces, input_color)
+    return patch_maps(view, model_image, model_seen, input_image, input_seen, centres,
+                      patch_radius_mm=patch_radius_mm, search_radius_mm=search_radius_mm)
 
 
 def _best_per_landmark(costs: _Costs, free: NDArray, groups, used: NDArray, points: NDArray,
