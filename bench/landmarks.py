@@ -35,7 +35,8 @@ from facereg.io import load_mesh
 from facereg.io.landmarks import read_landmarks
 from facereg.landmarks.align import align_model, deform_model, landmark_sides
 from facereg.landmarks.evaluate import (PAPER_TABLE_II, PAPER_TABLE_III, cell_statistics, markdown_table,
-                                        real_case_errors, run_protocols, summary_table)
+                                        per_landmark_mean_errors, real_case_errors, run_protocols,
+                                        summary_table)
 from facereg.landmarks.match import crop_mesh, match_landmarks
 from facereg.paths import cache_dir, shared_dir
 
@@ -108,11 +109,9 @@ def _summary(results):
         out["cells_below_paper"] = f"{sum(beaten)}/{len(beaten)}"
         out["markdown"] = markdown_table(summary_table(results))
         for protocol in ("II", "III"):
-            chosen = [r.errors_mm for r in results if r.protocol == protocol]
+            chosen = [r for r in results if r.protocol == protocol]
             if chosen:
-                stacked = np.stack(chosen)
-                seen = np.isfinite(stacked).sum(axis=0)
-                mean = np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
+                mean = per_landmark_mean_errors(chosen)
                 out[f"per_landmark_mean_error_mm_{protocol}"] = [round(float(v), 2) for v in mean]
     return out
 

@@ -593,8 +593,24 @@ def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthet
     """The paper's protocols II and III (Tables II and III) on a synthetic database, beside the paper's numbers."""
     from facereg.landmarks.evaluate import evaluate_landmarks, evaluate_real_case, markdown_table
 
+    import numpy as np
+
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+    from facereg.render import save_png
+    from facereg.render.sheets import landmark_error_sheet
+
     table = evaluate_landmarks(dataset, out_dir=out_dir, subjects=subjects)
     out.print(markdown_table(table), markup=False, highlight=False)
+    # The per-landmark errors drawn on the model person's face.
+    reference = dataset / table["reference"]
+    face = load_mesh(reference.with_suffix(".obj"), unit="mm")
+    points = read_landmarks(reference.with_suffix(".landmarks.json"), unit="mm").positions
+    errors = {f"protocol {p}: mean error": np.array(e, dtype=float)
+              for p, e in table["per_landmark_mean_error_mm"].items()}
+    save_png(out_dir / "landmark_errors_on_face.png",
+             landmark_error_sheet(face.vertices, face.faces, points, errors, uv=face.uv, face_uv=face.face_uv,
+                                  texture=face.texture))
     if real_case:
         from facereg.datasets.sample import load_sample
 
@@ -605,6 +621,11 @@ def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthet
             return
         report = evaluate_real_case(sample.template, sample.template_landmarks, sample.james,
                                     sample.james_landmarks, out_dir=out_dir)
+        james = sample.james
+        save_png(out_dir / "real_case_on_face.png",
+                 landmark_error_sheet(james.vertices, james.faces, np.array(report["positions_mm"]),
+                                      {"template -> james: error of each found landmark": report["per_landmark_error_mm"]},
+                                      uv=james.uv, face_uv=james.face_uv, texture=james.texture))
         out.print(f"real case template -> james (james's own landmarks as truth): "
                   f"{report['mean_error_mm']:.2f} mm mean, {report['mismatch_pct']:.1f} % mismatch; "
                   f"51 inner points {report['inner51_mean_error_mm']:.2f} mm, "

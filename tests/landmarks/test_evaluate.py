@@ -61,9 +61,12 @@ def test_evaluate_landmarks_writes_both_tables_pictures_and_the_real_case(small_
     mean_error = np.average([c["mean_error_mm"] for c in pairs], weights=weights)
     assert mismatch <= 5.0 and mean_error < 3.0
     assert table["II"]["surprise"]["mismatch_pct"] <= 5.0     # an opened jaw is followed
-    for name in ("landmark_errors_II.png", "landmark_errors_III.png", "real_case_errors.png"):
+    for name in ("landmark_errors_II.png", "landmark_errors_III.png", "real_case_errors.png",
+                 "landmark_errors_on_face.png", "real_case_on_face.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(table["per_landmark_mean_error_mm"]["II"]) == 68 and table["reference"] == "s00/neutral"
     real = json.loads((out / "real_case.json").read_text())
+    assert np.array(real["positions_mm"]).shape == (68, 3)
     assert real["inner51_mean_error_mm"] < 6.0       # 4.6 mm measured
     assert "real case template -> james" in result.stdout
     assert np.isfinite(real["seconds"])

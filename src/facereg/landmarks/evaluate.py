@@ -163,12 +163,17 @@ def markdown_table(table: dict) -> str:
     return "\n".join(lines)
 
 
-def error_picture(results: list[PairResult], reference: Landmarks, path: Path | str, *, title: str = "") -> Path:
-    """PNG of the mean error per landmark (colour and size) on a frontal view of `reference`."""
+def per_landmark_mean_errors(results: list[PairResult]) -> NDArray[np.float64]:
+    """(k,) mean error per landmark (mm) over `results`, nan where it was never visible."""
     stacked = np.stack([r.errors_mm for r in results])
     seen = np.isfinite(stacked).sum(axis=0)
-    errors = np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
-    return landmark_error_plot(errors, reference, path, title=title or "mean landmark error")
+    return np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
+
+
+def error_picture(results: list[PairResult], reference: Landmarks, path: Path | str, *, title: str = "") -> Path:
+    """PNG of the mean error per landmark (colour and size) on a frontal view of `reference`."""
+    return landmark_error_plot(per_landmark_mean_errors(results), reference, path,
+                               title=title or "mean landmark error")
 
 
 def landmark_error_plot(errors: NDArray, reference: Landmarks, path: Path | str, *, title: str = "",
@@ -245,7 +250,7 @@ def evaluate_real_case(model_mesh, model_landmarks: Landmarks, input_mesh, truth
 
     The truth is put on the input surface first (annotations float a little off it). Writes
     ``real_case.json`` and ``real_case_errors.png`` in `out_dir` when given; returns
-    :func:`real_case_errors` plus ``seconds``.
+    :func:`real_case_errors` plus ``seconds`` and the found ``positions_mm`` (68, 3).
     """
     from facereg.io.atomic import atomic_write_text
 
@@ -258,7 +263,8 @@ def evaluate_real_case(model_mesh, model_landmarks: Landmarks, input_mesh, truth
     start = time.perf_counter()
     found = matcher(model_mesh, model_landmarks, input_mesh)
     report = {**real_case_errors(found, on_surface), "seconds": time.perf_counter() - start,
-              "model": model_mesh.name, "input": input_mesh.name}
+              "model": model_mesh.name, "input": input_mesh.name,
+              "positions_mm": np.round(np.asarray(found, dtype=np.float64), 3).tolist()}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -271,7 +277,8 @@ def evaluate_real_case(model_mesh, model_landmarks: Landmarks, input_mesh, truth
 def evaluate_landmarks(dataset_dir: Path | str, *, out_dir: Path | str, subjects: int | None = None,
                        matcher=None, progress=None) -> dict:
     """Run protocols II and III and write ``landmarks.md``, ``landmarks.json`` and
-    ``landmark_errors_II.png`` / ``_III.png`` in `out_dir`; returns the summary table.
+    ``landmark_errors_II.png`` / ``_III.png`` in `out_dir`; returns the summary table (also
+    ``timing_s``, ``per_landmark_mean_error_mm`` per protocol and the ``reference`` model scan).
 
     Parameters
     ----------
@@ -295,6 +302,11 @@ def evaluate_landmarks(dataset_dir: Path | str, *, out_dir: Path | str, subjects
     table = summary_table(results)
     seconds = [r.seconds for r in results]
     table["timing_s"] = {"mean": float(np.mean(seconds)), "max": float(np.max(seconds))}
+    table["per_landmark_mean_error_mm"] = {
+        protocol: [None if not np.isfinite(e) else round(float(e), 2)
+                   for e in per_landmark_mean_errors([r for r in results if r.protocol == protocol])]
+        for protocol in ("II", "III") if any(r.protocol == protocol for r in results)}
+    table["reference"] = results[0].model
     atomic_write_text(out / "landmarks.md", markdown_table(table) + "\n")
     atomic_write_text(out / "landmarks.json", json.dumps(table, indent=1) + "\n")
     first = results[0]

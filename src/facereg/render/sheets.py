@@ -113,6 +113,20 @@ def caricature_sheet(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *,
                          col_labels=labels)
 
 
+def landmark_error_sheet(vertices: ArrayLike, faces: ArrayLike, points: ArrayLike,
+                         errors_by_label: dict[str, ArrayLike], *, size: int = 384, yaw_deg: float = 0.0,
+                         **render_options) -> NDArray[np.uint8]:
+    """One render of the face per entry of `errors_by_label` ({label: (k,) mm}), the landmarks
+    `points` (k, 3) mm drawn coloured and sized by that error (one colour scale for all)."""
+    from facereg.render.overlay import render_landmark_errors
+
+    finite = [np.asarray(e, dtype=np.float64) for e in errors_by_label.values()]
+    vmax = max([5.0] + [float(np.nanmax(e)) for e in finite if np.isfinite(e).any()])
+    row = [render_landmark_errors(vertices, faces, points, errors, vmax_mm=vmax, size=size, yaw_deg=yaw_deg,
+                                  **render_options) for errors in errors_by_label.values()]
+    return contact_sheet([row], col_labels=list(errors_by_label))
+
+
 def animation_video(path: str | os.PathLike, animation: MorphAnimation, *, fps: float = 25.0, size: int = 320,
                     yaw_deg: float = 0.0, progress=None) -> Path:
     """Render a MorphAnimation's weight animation to an .mp4 or .gif (one camera for all frames).
