@@ -84,7 +84,9 @@ deformation + structural matching (default)             0.59       1.99     13/1
   lips 1.89 -> 1.74 and brows -> 1.99, but jaw 3.68, inner lips 2.80: the untextured points
   drift). That wide setting is what finds mouth corners the deformation slid 10-14 mm along the
   lip crease (seed 3, s00 -> s01: 14.1 / 10.8 mm -> 1.3 / 0.2 mm); a per-landmark trust in the
-  texture (wide gate where the patch is distinctive) is the next step, not done.
+  texture (wide gate where the patch is distinctive) is the next step, not done. Without colour
+  (``use_color=False``, d_A = d_HK, as for the menpo3d template): 0.45 % / 1.83 mm (prior 1.0:
+  0.43 % / 1.82 mm) against 0.37 % / 1.76 mm for the deformation's landmarks alone.
 * Deformation: 2 iterations per stage measured as good as 3 (1.98 vs 2.06 mm) at 2/3 of the
   cost; two softer final stages (0.3, 0.1) let an opened jaw separate the lips: protocol II
   surprise + joy, 6 subjects of seed 1, deformation alone 3.66 % / 2.37 mm -> 2.55 % / 2.20 mm
