@@ -102,6 +102,23 @@ def test_quads_and_polygons_are_fan_triangulated_and_negative_indices_resolve(tm
     assert mesh.faces.tolist() == [[0, 1, 2], [0, 2, 3], [3, 2, 4]]
 
 
+def test_negative_uv_indices_after_a_positive_first_face_keep_the_uvs(tmp_path):
+    from facereg.io.obj import read_obj
+
+    head = ("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+            "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n")
+    positive = head + "f 1/1 2/2 3/3\nf 1/2 3/3 4/4\n"
+    negative = head + "f 1/1 2/2 3/3\nf 1/-3 3/-2 4/-1\n"
+    (tmp_path / "pos.obj").write_text(positive)
+    (tmp_path / "neg.obj").write_text(negative)
+    want = read_obj(tmp_path / "pos.obj")
+    got = read_obj(tmp_path / "neg.obj")
+    assert got.get("face_uv") is not None
+    assert got["faces"].tolist() == want["faces"].tolist()
+    assert got["face_uv"].tolist() == want["face_uv"].tolist()
+    assert np.array_equal(got["uv"][got["face_uv"]], want["uv"][want["face_uv"]])
+
+
 @pytest.mark.parametrize("unit,factor", [("m", 1000.0), ("cm", 10.0), ("mm", 1.0), ("um", 1e-3)])
 def test_unit_is_guessed_from_size_and_converted_to_mm(tmp_path, unit, factor):
     mesh = grid_mesh(textured=False)

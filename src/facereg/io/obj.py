@@ -82,7 +82,7 @@ def _parse_faces(face_rows: list[tuple[int, str, int, int]], *, path: Path, vert
         texts = [face_rows[i][1] for i in members]
         first = texts[0].split(" ", 1)[0]
         slashes = first.count("/")
-        fast = "-" not in "".join(texts[:1]) and all(t.count("/") == slashes * corner_count for t in texts)
+        fast = all(t.count("/") == slashes * corner_count for t in texts)
         v_idx = t_idx = None
         if fast:
             try:
@@ -100,7 +100,7 @@ def _parse_faces(face_rows: list[tuple[int, str, int, int]], *, path: Path, vert
                     raise ValueError
             except ValueError:
                 fast = False
-        if not fast or (v_idx is not None and (v_idx < 0).any()):
+        if not fast or (v_idx < 0).any() or (t_idx is not None and (t_idx < 0).any()):
             v_rows, t_rows = [], []
             for i in members:
                 line, text, v_before, t_before = face_rows[i]
