@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +33,8 @@ from facereg.geometry import transform_points
 from facereg.io import load_mesh
 from facereg.io.landmarks import read_landmarks
 from facereg.landmarks.align import align_model, deform_model, landmark_sides
-from facereg.landmarks.evaluate import (PAPER_TABLE_II, PAPER_TABLE_III, cell_statistics, markdown_table,
-                                        per_landmark_mean_errors, real_case_errors, run_protocols,
+from facereg.landmarks.evaluate import (cell_statistics, markdown_table,
+                                        evaluate_real_case, per_landmark_mean_errors, run_protocols,
                                         summary_table)
 from facereg.landmarks.match import crop_mesh, match_landmarks
 from facereg.paths import cache_dir, shared_dir
@@ -94,12 +93,7 @@ def peer_nricp(model_mesh, model_lm, input_mesh, *, target_vertices: int = 3000)
 
 
 def _summary(results):
-    table = {}
-    for protocol, paper in (("II", PAPER_TABLE_II), ("III", PAPER_TABLE_III)):
-        for expression in paper:
-            chosen = [r for r in results if r.protocol == protocol and r.expression == expression]
-            if chosen:
-                table.setdefault(protocol, {})[expression] = {**cell_statistics(chosen), "paper_pct": paper[expression]}
+    table = summary_table(results)
     everything = cell_statistics(results) if results else {}
     out = {"cells": table, "overall": everything,
            "seconds_mean": float(np.mean([r.seconds for r in results])) if results else None,
@@ -107,7 +101,7 @@ def _summary(results):
     if results:
         beaten = [c["mismatch_pct"] < c["paper_pct"] for cells in table.values() for c in cells.values()]
         out["cells_below_paper"] = f"{sum(beaten)}/{len(beaten)}"
-        out["markdown"] = markdown_table(summary_table(results))
+        out["markdown"] = markdown_table(table)
         for protocol in ("II", "III"):
             chosen = [r for r in results if r.protocol == protocol]
             if chosen:
@@ -123,14 +117,12 @@ def real_case():
     model = load_mesh(folder / "template.ply")
     model_lm = read_landmarks(folder / "template.ljson", unit="um")
     scan = load_mesh(folder / "james.obj")
-    truth = scan.closest_points(read_landmarks(folder / "james.ljson", unit="mm").positions).points
+    truth = read_landmarks(folder / "james.ljson", unit="mm")
     out = {}
     for name, method in (("ours", ours), ("ours_rigid", ours_rigid), ("deform_snap", deform_snap),
                          ("snap", peer_snap), ("nricp", peer_nricp)):
-        start = time.perf_counter()
-        found = method(model, model_lm, scan)
-        seconds = time.perf_counter() - start
-        out[name] = {**real_case_errors(found, truth), "seconds": seconds}
+        report = evaluate_real_case(model, model_lm, scan, truth, matcher=method)
+        out[name] = {k: v for k, v in report.items() if k not in ("positions_mm", "model", "input")}
         shown = {k: v for k, v in out[name].items() if k != "per_landmark_error_mm"}
         print(f"real case template -> james, {name}: {shown}")
     return out

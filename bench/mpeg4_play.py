@@ -71,16 +71,18 @@ def main(mp4: bool = True) -> None:
     runs = []
     for path in sorted((SHARED / "mpeg4-fap-samples").glob("*/*.fap")):
         for face_name, face in faces.items():
+            start = time.perf_counter()
+            result = mpeg4_play(path, face=face)
+            play_seconds = round(time.perf_counter() - start, 2)
             for suffix in (".glb", ".mp4") if mp4 else (".glb",):
                 start = time.perf_counter()
-                result = mpeg4_play(path, face=face)
                 written = write_animation(out / f"{face_name}_{path.parent.name}_{path.stem}{suffix}", result,
                                           size=320)
                 runs.append({"file": f"{path.parent.name}/{path.name}", "face": face_name, "output": suffix,
                              "frames": result.frame_count, "targets": len(result.targets),
                              "unsupported": list(result.unsupported),
-                             "bytes": written.stat().st_size,
-                             "seconds": round(time.perf_counter() - start, 2)})
+                             "bytes": written.stat().st_size, "play_seconds": play_seconds,
+                             "seconds": round(time.perf_counter() - start, 2)})   # writing only
                 print(runs[-1], flush=True)
     tables = [evaluate_mpeg4(None), evaluate_mpeg4(registered)]
     for table in tables:

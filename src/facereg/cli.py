@@ -266,18 +266,15 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                                       "pipeline).")] = True) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
     from facereg.io import load_mesh
-    from facereg.io.landmarks import check_landmarks_fit, read_landmarks, write_landmarks
+    from facereg.io.landmarks import read_landmarks_on, write_landmarks
     from facereg.landmarks.match import APPEARANCES, match_landmarks
 
     if appearance not in APPEARANCES:
         raise FaceRegError(f"unknown --appearance {appearance!r}; use {' or '.join(APPEARANCES)}")
     model_mesh = load_mesh(model, unit=model_unit)
-    model_lm = read_landmarks(model_landmarks, unit=model_mesh.source_unit)
-    check_landmarks_fit(model_lm, model_mesh, path=model_landmarks)
+    model_lm = read_landmarks_on(model_landmarks, model_mesh)
     scan = load_mesh(input_mesh, unit=unit)
-    fixed = read_landmarks(pinned, unit=scan.source_unit) if pinned else None
-    if fixed is not None:
-        check_landmarks_fit(fixed, scan, path=pinned)
+    fixed = read_landmarks_on(pinned, scan) if pinned else None
     result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
                              appearance=appearance, deform=deform)
     write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
@@ -332,13 +329,12 @@ def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                  unit: UnitOption = None) -> None:
     """Register a scan into the shared topology: base triangulation, subdivision, projection (paper III.B)."""
     from facereg.io import load_mesh
-    from facereg.io.landmarks import check_landmarks_fit, read_landmarks
+    from facereg.io.landmarks import read_landmarks_on
     from facereg.registration import register as register_scan
     from facereg.registration.dataset import save_registration
 
     mesh = load_mesh(input_mesh, unit=unit)
-    landmarks = read_landmarks(landmarks_path, unit=mesh.source_unit)
-    check_landmarks_fit(landmarks, mesh, path=landmarks_path)
+    landmarks = read_landmarks_on(landmarks_path, mesh)
     registration = register_scan(mesh, landmarks, base=base, levels=levels)
     save_registration(out_path, registration, mesh)
     counts = registration.status_counts()
@@ -595,17 +591,17 @@ def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthet
 
     import numpy as np
 
-    from facereg.io import load_mesh
-    from facereg.io.landmarks import read_landmarks
+    from facereg.datasets.synth import open_dataset
     from facereg.render import save_png
     from facereg.render.sheets import landmark_error_sheet
 
     table = evaluate_landmarks(dataset, out_dir=out_dir, subjects=subjects)
     out.print(markdown_table(table), markup=False, highlight=False)
     # The per-landmark errors drawn on the model person's face.
-    reference = dataset / table["reference"]
-    face = load_mesh(reference.with_suffix(".obj"), unit="mm")
-    points = read_landmarks(reference.with_suffix(".landmarks.json"), unit="mm").positions
+    subject, expression = table["reference"].split("/")
+    database = open_dataset(dataset)
+    face = database.mesh(subject, expression)
+    points = database.landmarks(subject, expression).positions
     errors = {f"protocol {p}: mean error": np.array(e, dtype=float)
               for p, e in table["per_landmark_mean_error_mm"].items()}
     save_png(out_dir / "landmark_errors_on_face.png",

@@ -33,6 +33,11 @@ def face_areas(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     return 0.5 * np.linalg.norm(face_normals_unnormalized(vertices, faces), axis=1)
 
 
+def area_weighted_normal_sum(face_normals: NDArray, face_areas: NDArray) -> NDArray[np.float64]:
+    """(3,) sum of unit face normals (m, 3) weighted by their areas (m,): not normalized."""
+    return (face_normals * face_areas[:, None]).sum(axis=0)
+
+
 def face_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     """(m, 3) unit face normals (zero for degenerate faces)."""
     return normalize_rows(face_normals_unnormalized(vertices, faces))

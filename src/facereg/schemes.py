@@ -39,13 +39,6 @@ SCHEMES: dict[str, Scheme] = {
     "facereg48": Scheme("facereg48", tuple(IBUG68_NAMES[i] for i in FACEREG48_IBUG), FACEREG48_IBUG),
 }
 
-#: Convenient named points (iBUG indices) used across the pipeline.
-IBUG_OUTER_EYE_CORNERS = (36, 45)
-IBUG_MOUTH_CORNERS = (48, 54)
-IBUG_NOSE_TIP = 30
-IBUG_CHIN = 8
-
-
 def get_scheme(name: str) -> Scheme:
     """The scheme called `name` ('ibug68' or 'facereg48'); ValueError otherwise."""
     try:

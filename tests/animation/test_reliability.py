@@ -13,14 +13,7 @@ from facereg.io import save_mesh
 from facereg.mesh import FaceMesh
 from facereg.registration import BASE, FALLBACK, OUTSIDE, PROJECTED
 from facereg.registration.dataset import open_registered, sidecar_path
-
-
-def _grid(n=21, size_mm=100.0):
-    u, v = np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n))
-    vertices = np.stack([u * size_mm, v * size_mm, np.zeros_like(u)], axis=-1).reshape(-1, 3)
-    index = np.arange(n * n).reshape(n, n)
-    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
-    return vertices, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+from helpers import flat_grid
 
 
 def test_flags_to_weights_and_masks():
@@ -32,7 +25,7 @@ def test_flags_to_weights_and_masks():
 
 
 def test_harmonic_fill_reproduces_a_linear_field_and_keeps_known_values():
-    vertices, faces = _grid()
+    vertices, faces = flat_grid(21, 100.0)
     field = vertices @ np.array([[0.1, 0.0, 0.3], [0.02, -0.2, 0.0], [0, 0, 0]]) + [1.0, 2.0, 3.0]
     known = np.linalg.norm(vertices[:, :2] - [10.0, -5.0], axis=1) > 22.0     # an interior hole
     garbage = np.where(known[:, None], field, 1e3)

@@ -13,14 +13,7 @@ from facereg.errors import DatasetError, InputFileError
 from facereg.geometry import transform_points
 from facereg.io import load_mesh, save_mesh
 from facereg.mesh import FaceMesh
-
-
-def _grid(n=15, size_mm=120.0):
-    u, v = np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n))
-    vertices = np.stack([u * size_mm, v * size_mm, np.zeros_like(u)], axis=-1).reshape(-1, 3)
-    index = np.arange(n * n).reshape(n, n)
-    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
-    return vertices, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+from helpers import flat_grid
 
 
 def _expressions(vertices, helpers):
@@ -70,7 +63,7 @@ def test_deformation_transfer_reproduces_a_conformal_affine_map_on_another_shape
 
 
 def test_deformation_transfer_reproduces_any_affine_map_on_a_flat_face():
-    vertices, faces = _grid()
+    vertices, faces = flat_grid(15, 120.0)
     linear = np.array([[1.1, 0.2, 0.0], [-0.1, 0.9, 0.0], [0.3, 0.1, 1.0]])
     target = vertices * [0.8, 1.2, 1.0] + [0.0, 0.0, 0.0]  # stretched in-plane
     gradients = deformation_gradients(vertices, vertices @ linear.T, faces)

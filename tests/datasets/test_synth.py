@@ -70,12 +70,10 @@ def test_visible_landmarks_lie_on_the_scan(dataset):
 
 
 def test_invisible_landmarks_are_hidden_or_off_the_scan(dataset):
-    mesh = dataset.mesh("s00", "neutral")
     landmarks = dataset.landmarks("s00", "neutral")
     sight = landmarks.extras["line_of_sight"].astype(bool)
     assert not np.any(landmarks.extras["visible"].astype(bool) & ~sight)
     assert np.all(landmarks.vertex_index[~landmarks.extras["visible"].astype(bool)] == -1)
-    assert mesh.vertex_count > 0
 
 
 def test_vertex_correspondence_maps_onto_the_ict_instance(dataset, model):

@@ -92,10 +92,11 @@ def test_falloff_is_one_at_the_fp_and_zero_on_the_region_border(ict):
 
 def test_open_jaw_moves_the_chin_down_by_value_times_mns(ict, james):
     for face in (ict, james):
-        motion = _motion(face, 3, 400)[face.fp_vertex["2.1"]]
+        moved = _motion(face, 3, 400)
+        motion = moved[face.fp_vertex["2.1"]]
         assert -motion[1] == pytest.approx(400 * face.fapu.MNS, rel=0.01)
         assert abs(motion[0]) < 1e-6 and -motion[2] < 0.8 * -motion[1]   # down more than back
-        assert np.abs(_motion(face, 3, 400)[face.fp_vertex["8.1"]]).max() < 1e-9   # upper lip stays
+        assert np.abs(moved[face.fp_vertex["8.1"]]).max() < 1e-9   # upper lip stays
 
 
 def test_lip_corner_faps_move_the_left_corner_up_and_outward(ict):
@@ -183,6 +184,7 @@ def test_inner_lip_faps_drive_the_outer_ones_only_when_those_are_not_sent():
 def test_every_region_is_reachable_on_both_faces(ict, james):
     for face in (ict, james):
         basis = build_basis(face)
-        assert basis.unsupported == ()
+        # every target of the default basis moves something
+        assert (np.abs(basis.targets).reshape(len(basis.names), -1).max(axis=1) > 0).all()
         for fp in FP_REGIONS:
             assert face.region_vertex_mask(fp).sum() > 20, fp

@@ -36,11 +36,11 @@ def test_a_sample_fap_file_plays_to_glb_with_the_same_frames(ict, fap_dir, tmp_p
     result = mpeg4_play(path, face=ict)
     stream = read_fap(path)
     assert result.frame_count == stream.frame_count and len(result.targets) > 0
-    assert np.allclose(result.frames(), play(stream, ict))
+    frames = play(stream, ict)
+    assert np.allclose(result.frames(), frames)
     glb = read_glb_morphs(_write(tmp_path / "sad.glb", result))
     assert glb.weights.shape == (stream.frame_count, len(result.targets))
     assert np.allclose(glb.times_s, np.arange(stream.frame_count) / stream.frame_rate, atol=1e-5)
-    frames = play(stream, ict)
     # the GLB's neutral + weights @ targets reproduces the played frames (float32 precision)
     k = int(np.argmax(np.abs(glb.weights).sum(axis=1)))
     from_glb = glb.vertices + np.tensordot(glb.weights[k], glb.displacements, axes=1)

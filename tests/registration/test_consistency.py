@@ -41,7 +41,7 @@ def test_landmarks_beyond_the_scan_border_are_outside_and_move_nothing():
     # Every vertex still on the scan is exactly where it is on the full plane: nothing slid.
     assert np.abs(part.vertices[on] - full.vertices[on]).max() < 1e-6
     assert np.all(part.vertices[on, 0] >= -60.0 - 1e-9)
-    assert not np.any(part.status & FALLBACK & ~np.uint8(8))
+    assert not np.any(part.status & FALLBACK)
 
 
 def test_derived_points_beyond_the_scan_are_outside_not_pulled_to_a_landmark():

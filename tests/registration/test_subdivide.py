@@ -176,4 +176,6 @@ def test_james_registers_on_surface_without_fold_overs(menpo_dir):
     template = load_mesh(menpo_dir / "template.ply")
     other = register(template, read_landmarks(menpo_dir / "template.ljson"), levels=4)
     assert np.array_equal(other.faces, registration.faces)
-    assert FALLBACK != OUTSIDE
+    # A vertex is flagged at most one of FALLBACK and OUTSIDE (module notes: exactly one placement).
+    status = registration.status
+    assert not np.any(((status & FALLBACK) > 0) & ((status & OUTSIDE) > 0))

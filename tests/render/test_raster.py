@@ -54,7 +54,7 @@ def test_auto_fit_keeps_the_sphere_inside_the_image(sphere):
     assert lit.any() and not lit[0].any() and not lit[-1].any() and not lit[:, 0].any() and not lit[:, -1].any()
 
 
-def test_texture_appears_with_u_right_and_v_up(tmp_path):
+def test_texture_appears_with_u_right_and_v_up():
     # Texture quadrants (image rows top first): red top-left, green top-right, blue bottom-left, white bottom-right.
     texture = np.zeros((64, 64, 3), np.uint8)
     texture[:32, :32] = [255, 0, 0]
@@ -63,7 +63,6 @@ def test_texture_appears_with_u_right_and_v_up(tmp_path):
     texture[32:, 32:] = [255, 255, 255]
     vertices, faces, uv = quad()
     image = render_mesh(vertices, faces, uv=uv, texture=texture, size=200, lit=False, background=(0, 0, 0))
-    save_png(tmp_path / "quad.png", image)
     half = 100
     quarter = 50
     assert (image[half - quarter, half - quarter] == [255, 0, 0]).all()        # top-left: v = 1, u = 0

@@ -27,8 +27,8 @@ from facereg.animation.caricature import (Caricature, MeanFace, caricature, cari
                                           mean_face, mean_onto)
 from facereg.animation.evaluate import TransferEvaluation, TransferRecord, evaluate_transfer
 from facereg.animation.interpolate import (Keyframes, MorphAnimation, animate_person, default_sequence,
-                                           displacement_matrices, frames_from_weights, sequence_targets,
-                                           sequence_weights)
+                                           displacement_matrices, frames_from_weights, sample_morph_animation,
+                                           sequence_targets, sequence_weights)
 from facereg.animation.person import (PersonExpressions, PersonMotion, person_from_dataset, person_from_files,
                                       person_motion)
 from facereg.animation.reliability import HarmonicFill, fill_unreliable, reliable_vertices, vertex_weights
@@ -43,7 +43,7 @@ __all__ = [
     "RigidFit", "TransferEvaluation", "TransferRecord", "align_expressions", "animate_person", "caricature",
     "caricature_animation", "default_sequence", "deformation_gradients", "displacement_matrices",
     "evaluate_transfer", "exaggerate", "face_size_ratio", "frames_from_weights", "mean_face", "mean_onto",
-    "neutral_similarity", "robust_rigid_fit", "sequence_targets", "sequence_weights", "stable_mask_from_base",
+    "neutral_similarity", "robust_rigid_fit", "sample_morph_animation", "sequence_targets", "sequence_weights", "stable_mask_from_base",
     "stable_vertex_mask", "transfer_displacements", "transfer_expressions", "transfer_person",
     "write_expression_objs",
 ]

@@ -61,6 +61,7 @@ def mean_face(neutrals: ArrayLike, *, mask: ArrayLike | None = None, allow_scale
     mean = stack[0].copy()
     matrices = np.tile(np.eye(4), (len(stack), 1, 1))
     aligned = stack.copy()
+    size = np.mean([_rms(face) for face in stack]) if allow_scale else None
     for _ in range(max(1, iterations)):
         for i, face in enumerate(stack):
             fit = similarity_align(face, mean, weights=weights, allow_scale=allow_scale)
@@ -68,7 +69,6 @@ def mean_face(neutrals: ArrayLike, *, mask: ArrayLike | None = None, allow_scale
             aligned[i] = transform_points(face, fit.matrix)
         new_mean = aligned.mean(axis=0)
         if allow_scale:
-            size = np.mean([_rms(face) for face in stack])
             centre = new_mean.mean(axis=0)
             new_mean = centre + (new_mean - centre) * (size / max(_rms(new_mean), 1e-300))
         change = float(np.abs(new_mean - mean).max())
@@ -184,5 +184,5 @@ def caricature(registered_dir, person: str, *, factor: float = 1.5,
     animation = caricature_animation(person_mesh.vertices, mean_here, dataset.faces, factor=factor,
                                      duration_s=duration_s, uv=person_mesh.uv, face_uv=person_mesh.face_uv,
                                      texture=person_mesh.texture, name=f"{person}_caricature", reliable=reliable)
-    vertices = exaggerate(person_mesh.vertices, mean_here, factor, faces=dataset.faces, reliable=reliable)
+    vertices = animation.vertices + animation.displacements[0]   # the exaggerated face (weight 1)
     return Caricature(vertices, mean_here, animation, people)

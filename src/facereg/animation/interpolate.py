@@ -182,6 +182,15 @@ def frames_from_weights(neutral: ArrayLike, displacements: ArrayLike, weights: A
     return frames
 
 
+def sample_morph_animation(times_s: ArrayLike, weights: ArrayLike, *, fps: float) -> NDArray[np.float64]:
+    """(k, t) morph weights at `fps` over the animation, linearly interpolated between keyframes
+    (as glTF plays them): keyframe times `times_s` (f,) s and keyframe weights `weights` (f, t)."""
+    times_s, weights = np.asarray(times_s), np.asarray(weights)
+    count = max(2, int(np.floor((times_s[-1] - times_s[0]) * fps)) + 1)
+    frame_times = times_s[0] + np.arange(count) / fps
+    return np.stack([np.interp(frame_times, times_s, weights[:, j]) for j in range(weights.shape[1])], axis=1)
+
+
 def default_sequence(expressions: Sequence[str], *, neutral: str = NEUTRAL) -> list[str]:
     """neutral, e_1, neutral, e_2, ..., neutral: every expression once, from and back to neutral."""
     sequence = [neutral]

@@ -24,6 +24,7 @@ import scipy.sparse.csgraph
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from facereg import geometry
 from facereg._validate import as_faces
 from facereg.registration import FALLBACK, OUTSIDE, PROJECTED
 
@@ -77,13 +78,11 @@ def vertex_weights(*statuses: ArrayLike | None, fallback_weight: float = FALLBAC
 def graph_laplacian(faces: ArrayLike, vertex_count: int) -> scipy.sparse.csr_matrix:
     """(n, n) uniform graph Laplacian ``L = D - A`` of the mesh edges (symmetric, positive semi-definite)."""
     faces = as_faces(faces, vertex_count=vertex_count)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    edges = np.unique(np.sort(edges, axis=1), axis=0)
-    edges = edges[edges[:, 0] != edges[:, 1]]
-    rows = np.concatenate([edges[:, 0], edges[:, 1]])
-    cols = np.concatenate([edges[:, 1], edges[:, 0]])
-    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(vertex_count, vertex_count))
-    adjacency.data[:] = 1.0   # duplicates summed above; an edge is an edge
+    adjacency = geometry.vertex_adjacency(faces, vertex_count)
+    loops = adjacency.diagonal()
+    if loops.any():   # a degenerate face's (i, i) "edge" is no edge
+        adjacency = (adjacency - scipy.sparse.diags(loops)).tocsr()
+        adjacency.eliminate_zeros()
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     return (scipy.sparse.diags(degree) - adjacency).tocsr()
 

@@ -21,6 +21,7 @@ difference between landmarks, lower = steadier): rgb 0.235 / 0.177 / 0.142 and l
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
 from facereg import geometry
@@ -76,16 +77,15 @@ def vertex_colors(mesh: FaceMesh, *, smooth_radius_mm: float = 1.5, space: str =
         Colour space of the result (see the module docstring).
     """
     kind = mesh.color_kind
+    if kind not in ("texture", "vertex") or smooth_radius_mm <= 0:
+        raw = mesh.vertex_rgb                       # read-only cache: hand back a fresh copy
+        return None if raw is None else _to_space(raw.copy(), space)
     if kind == "texture":
         uv = np.nan_to_num(mesh.vertex_uv, nan=0.0)
         texture = smoothed_texture(mesh, smooth_radius_mm=smooth_radius_mm)
         rgb = geometry.sample_texture(texture, uv)
-    elif kind == "vertex":
-        rgb = mesh.vertex_colors.astype(np.float64) / 255.0
-        if smooth_radius_mm > 0:
-            rgb = _ball_average(mesh, rgb, smooth_radius_mm)
     else:
-        return None
+        rgb = _ball_average(mesh, mesh.vertex_rgb, smooth_radius_mm)
     return _to_space(rgb, space)
 
 
@@ -95,14 +95,15 @@ def surface_colors(mesh: FaceMesh, face_index: ArrayLike, barycentric: ArrayLike
     face_index = np.asarray(face_index, dtype=np.int64).ravel()
     barycentric = np.asarray(barycentric, dtype=np.float64).reshape(-1, 3)
     kind = mesh.color_kind
+    if kind not in ("texture", "vertex") or smooth_radius_mm <= 0:
+        rgb = mesh.surface_rgb(face_index, barycentric)
+        return None if rgb is None else _to_space(rgb, space)
     if kind == "texture":
         uv = np.einsum("kj,kjd->kd", barycentric, mesh.uv[mesh.face_uv[face_index]])
         rgb = geometry.sample_texture(smoothed_texture(mesh, smooth_radius_mm=smooth_radius_mm), uv)
-    elif kind == "vertex":
+    else:
         per_vertex = vertex_colors(mesh, smooth_radius_mm=smooth_radius_mm, space="rgb")
         rgb = np.einsum("kj,kjd->kd", barycentric, per_vertex[mesh.faces[face_index]])
-    else:
-        return None
     return _to_space(rgb, space)
 
 
@@ -112,7 +113,6 @@ def _ball_average(mesh: FaceMesh, values: NDArray, radius_mm: float) -> NDArray[
     n = mesh.vertex_count
     rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
     cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
-    sums = np.zeros_like(values)
-    np.add.at(sums, rows, values[cols])
+    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     counts = np.bincount(rows, minlength=n)[:, None]
-    return sums / counts
+    return (adjacency @ np.asarray(values, dtype=np.float64)) / counts

@@ -35,10 +35,14 @@ HYPERBOLIC_CONCAVE = 4   # H > 0, K < 0: saddle valley (sides of the nose, mouth
 PARABOLIC_CONVEX = 5     # one curvature ~ 0, the other < 0: ridge (cylinder seen from outside)
 PARABOLIC_CONCAVE = 6    # one curvature ~ 0, the other > 0: valley
 MINIMAL_SADDLE = 7       # K < 0 with |H| ~ 0: symmetric saddle
-HK_CLASS_NAMES = ("flat", "elliptic convex", "elliptic concave", "hyperbolic convex",
-                  "hyperbolic concave", "parabolic convex", "parabolic concave", "minimal saddle")
 
 DEFAULT_FLAT_THRESHOLD = 1.0 / 200.0   # 1/mm: radius of curvature > 200 mm counts as flat
+
+
+def _principal(H: NDArray, K: NDArray) -> tuple[NDArray, NDArray]:
+    """Principal curvatures k1 >= k2 = H +- sqrt(max(H^2 - K, 0)) from mean and Gaussian curvature."""
+    spread = np.sqrt(np.maximum(H * H - K, 0.0))
+    return H + spread, H - spread
 
 
 class Curvatures(NamedTuple):
@@ -193,8 +197,7 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
     det_first = E * G - F * F
     K = (L * N - M * M) / det_first
     H = (E * N - 2.0 * F * M + G * L) / (2.0 * det_first)
-    spread = np.sqrt(np.maximum(H * H - K, 0.0))
-    k1, k2 = H + spread, H - spread
+    k1, k2 = _principal(H, K)
 
     # Direction of k1 solves (II - k1 I) x = 0; take the better-conditioned row of the 2x2 system.
     row_a = np.stack([M - k1 * F, -(L - k1 * E)], axis=1)
@@ -238,8 +241,7 @@ def hk_classes(H: ArrayLike, K: ArrayLike, *, flat_threshold: float = DEFAULT_FL
     K = np.asarray(K, dtype=np.float64)
     if H.shape != K.shape:
         raise ValueError(f"H and K must have the same shape, got {H.shape} and {K.shape}")
-    spread = np.sqrt(np.maximum(H * H - K, 0.0))
-    k1, k2 = H + spread, H - spread
+    k1, k2 = _principal(H, K)
     t = float(flat_threshold)
     s1 = np.where(k1 > t, 1, np.where(k1 < -t, -1, 0))
     s2 = np.where(k2 > t, 1, np.where(k2 < -t, -1, 0))
@@ -295,8 +297,7 @@ def hk_attribute(H: ArrayLike, K: ArrayLike, *, kind: str = "shape-index",
     if kind == "soft-class":
         return np.stack([_sigmoid(-H * s), _sigmoid(root_k * s)], axis=1)
     if kind == "shape-index":
-        spread = np.sqrt(np.maximum(H * H - K, 0.0))
-        k1, k2 = H + spread, H - spread
+        k1, k2 = _principal(H, K)
         shape_index = (2.0 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
         curvedness = np.sqrt((k1 * k1 + k2 * k2) / 2.0)
         return np.stack([shape_index, np.tanh(curvedness * s)], axis=1)

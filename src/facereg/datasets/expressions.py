@@ -38,7 +38,6 @@ from collections.abc import Mapping
 from types import MappingProxyType
 
 import numpy as np
-from numpy.typing import NDArray
 
 from facereg.models.ict import FACS_TO_SHAPES
 
@@ -105,12 +104,3 @@ def recipe_table() -> list[dict]:
     """The recipe as rows {expression, au, intensity, shapes} (for the manifest and docs)."""
     return [{"expression": e, "au": au, "intensity": level, "shapes": list(au_shapes(au))}
             for e in EXPRESSIONS for au, level in RECIPES[e].items()]
-
-
-def weight_vector(names: tuple[str, ...], weights: Mapping[str, float]) -> NDArray[np.float64]:
-    """(len(names),) vector of `weights` in the order of `names`."""
-    index = {n: i for i, n in enumerate(names)}
-    out = np.zeros(len(names))
-    for name, value in weights.items():
-        out[index[name]] = value
-    return out

@@ -30,8 +30,6 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
 from numpy.typing import NDArray
 
 from facereg import geometry
@@ -125,7 +123,7 @@ def _iris_frames(model, vertices, *, iris_radius_mm: float = 6.0):
 
 
 def shade_hits(target: ScanTarget, albedo, hits, directions: NDArray, *, model, vertices,
-               lights: NDArray, rng: np.random.Generator) -> NDArray[np.float64]:
+               lights: NDArray) -> NDArray[np.float64]:
     """(k, 3) linear RGB of the hit points (0 where no hit)."""
     rgb = np.zeros((len(directions), 3))
     ok = np.flatnonzero(hits.hit)
@@ -275,10 +273,7 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
     keep = edge <= limit
     faces, cell_r, cell_c, kind = faces[keep], cell_r[keep], cell_c[keep], kind[keep]
     if len(faces):
-        edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-        graph = scipy.sparse.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])),
-                                        shape=(len(flat), len(flat)))
-        labels = scipy.sparse.csgraph.connected_components(graph, directed=False)[1]
+        labels = geometry.connected_component_labels(faces, len(flat))
         used = np.zeros(len(flat), bool)
         used[faces.ravel()] = True
         sizes = np.bincount(labels[used], minlength=labels.max() + 1)
@@ -297,7 +292,7 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
     photo_dirs = photo_camera.directions()
     photo_hits = target.mesh.cast_rays(np.zeros_like(photo_dirs), photo_dirs)
     rgb = shade_hits(target, albedo, photo_hits, photo_dirs, model=model, vertices=vertices,
-                     lights=lights, rng=rng)
+                     lights=lights)
     photo = rgb.reshape(photo_camera.height, photo_camera.width, 3).astype(np.float32)
     photo = cv2.GaussianBlur(photo, (0, 0), 0.5 * texture_scale)
     photo += rng.normal(0.0, 0.006, size=photo.shape).astype(np.float32)

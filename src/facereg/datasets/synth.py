@@ -49,8 +49,7 @@ from numpy.typing import NDArray
 
 import facereg
 from facereg.datasets.albedo import face_landmark_uv, paint_albedo
-from facereg.datasets.expressions import (EXPRESSIONS, RECIPES, expression_shape_weights, recipe_table,
-                                          weight_vector)
+from facereg.datasets.expressions import EXPRESSIONS, RECIPES, expression_shape_weights, recipe_table
 from facereg.datasets.scanner import PART_CODES, Camera, part_codes, scan_instance
 from facereg.errors import DatasetError
 from facereg.io import load_mesh, save_mesh
@@ -214,7 +213,7 @@ def _synthesize_scan(out_dir: str, params: SynthParams, subject: int, expression
     rng = np.random.default_rng([params.seed, subject, 1 + EXPRESSIONS.index(expression)])
     shape_weights = expression_shape_weights(expression, rng=rng, variation=params.expression_variation)
     id_weights = identity_weights(params, subject, model.identity_count)
-    ex_weights = weight_vector(model.expression_names, shape_weights)
+    ex_weights = model.expression_weight_vector(shape_weights)
     instance = model.instance(id_weights, ex_weights)
     pose, pose_info = random_pose(params, pivot, rng)
     posed = instance @ pose[:3, :3].T + pose[:3, 3]
@@ -383,10 +382,6 @@ class SynthDataset:
     @property
     def expressions(self) -> tuple[str, ...]:
         return tuple(self.manifest["expressions"])
-
-    @property
-    def parameters(self) -> dict:
-        return self.manifest["parameters"]
 
     def _stem(self, subject: str, expression: str) -> Path:
         if subject not in self.subjects or expression not in self.expressions:

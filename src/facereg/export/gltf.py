@@ -31,6 +31,7 @@ from facereg._validate import as_faces, as_points
 from facereg.errors import InputFileError
 from facereg.geometry import split_uv_seams
 from facereg.io.atomic import atomic_write_bytes
+from facereg.io.image import png_bytes
 
 MM_PER_M = 1000.0
 
@@ -245,9 +246,7 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
             image = np.repeat(image[:, :, None], 3, axis=2)
         if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
             raise ValueError(f"texture must be (h, w, 3) uint8, got {image.shape} {image.dtype}")
-        png = io.BytesIO()
-        Image.fromarray(np.ascontiguousarray(image[:, :, :3])).save(png, format="PNG")
-        gltf.images.append(pygltflib.Image(bufferView=blob.view(png.getvalue()), mimeType="image/png"))
+        gltf.images.append(pygltflib.Image(bufferView=blob.view(png_bytes(image[:, :, :3])), mimeType="image/png"))
         gltf.samplers.append(pygltflib.Sampler(magFilter=pygltflib.LINEAR, minFilter=pygltflib.LINEAR_MIPMAP_LINEAR,
                                                wrapS=pygltflib.CLAMP_TO_EDGE, wrapT=pygltflib.CLAMP_TO_EDGE))
         gltf.textures.append(pygltflib.Texture(sampler=0, source=0))

@@ -7,17 +7,16 @@ facereg's unit (OBJ has no unit field; facereg's readers detect mm from the face
 
 from __future__ import annotations
 
-import io
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
-from PIL import Image
 
 from facereg._validate import as_faces, as_points
 from facereg.io.atomic import atomic_write_bytes
+from facereg.io.image import png_bytes
 from facereg.io.obj import format_faces, format_rows
 
 
@@ -88,9 +87,7 @@ def write_obj_sequence(folder: str | os.PathLike, frames: ArrayLike, faces: Arra
         image = np.asarray(texture)
         if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
             raise ValueError(f"texture must be (h, w, 3) uint8, got {image.shape} {image.dtype}")
-        png = io.BytesIO()
-        Image.fromarray(np.ascontiguousarray(image[:, :, :3])).save(png, format="PNG")
-        atomic_write_bytes(folder / f"{material_name}.png", png.getvalue())
+        atomic_write_bytes(folder / f"{material_name}.png", png_bytes(image[:, :, :3]))
     mtl = f"newmtl {material_name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\n"
     if texture is not None:
         mtl += f"map_Kd {material_name}.png\n"

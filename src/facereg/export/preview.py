@@ -6,18 +6,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
+from facereg.animation import frames_from_weights, sample_morph_animation
 from facereg.errors import FaceRegError
 from facereg.io import load_mesh
 from facereg.render.raster import render_mesh, render_sequence, rich_progress, save_png, turntable, write_video
-
-
-def sample_morph_animation(times_s: np.ndarray, weights: np.ndarray, *, fps: float) -> np.ndarray:
-    """(k, t) morph weights at `fps` over the animation, linearly interpolated between keyframes."""
-    count = max(2, int(np.floor((times_s[-1] - times_s[0]) * fps)) + 1)
-    frame_times = times_s[0] + np.arange(count) / fps
-    return np.stack([np.interp(frame_times, times_s, weights[:, j]) for j in range(weights.shape[1])], axis=1)
 
 
 def render_file(input_path: Path, output: Path, *, yaw_deg: float = 0.0, pitch_deg: float = 0.0,
@@ -49,7 +41,7 @@ def render_file(input_path: Path, output: Path, *, yaw_deg: float = 0.0, pitch_d
     with rich_progress("Rendering", console=console) as progress:
         if animated and not turntable_video:
             weights = sample_morph_animation(morphs.times_s, morphs.weights, fps=fps)
-            frames = vertices[None] + np.einsum("kt,tnd->knd", weights, morphs.displacements)
+            frames = frames_from_weights(vertices, morphs.displacements, weights)
             images = render_sequence(frames, faces, yaw_deg=yaw_deg, pitch_deg=pitch_deg,
                                      progress=progress, **options)
         else:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facereg.errors import InputFileError, MeshQualityError
+from facereg.errors import InputFileError, MeshQualityError, UnitsError
 from facereg.mesh import FaceMesh
 from facereg.units import MM_PER_UNIT, resolve_unit
 from facereg.io.obj import read_obj, write_obj
@@ -92,7 +92,7 @@ def load_mesh(path: Path | str, *, unit: str | None = None, load_texture: bool =
                                path=path)
     try:
         source_unit = resolve_unit(vertices[used], unit, what="mesh")
-    except Exception as exc:
+    except UnitsError as exc:
         exc.path = path
         raise
     arrays["vertices"] = vertices * MM_PER_UNIT[source_unit]

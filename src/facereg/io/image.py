@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +26,15 @@ def read_image(path: Path) -> np.ndarray:
                              f"JPEG file?", path=path) from None
 
 
+def png_bytes(image: np.ndarray) -> bytes:
+    """The PNG encoding of an (h, w, 3|4) uint8 image."""
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
 def write_png(path: Path, image: np.ndarray) -> Path:
     """Write an (h, w, 3|4) uint8 image as PNG atomically."""
     with atomic_output(path, suffix=".png") as tmp:
-        Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(tmp, format="PNG")
+        tmp.write_bytes(png_bytes(image))
     return Path(path)

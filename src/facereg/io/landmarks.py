@@ -358,3 +358,11 @@ def check_landmarks_fit(landmarks: Landmarks, mesh, *, max_median_mm: float = 8.
             f"landmarks are {median:.1f} mm (median) from the surface of {Path(mesh.name).name or 'the mesh'}: "
             "they belong to another mesh, frame or unit (check --unit)", path=path)
     return distance
+
+
+def read_landmarks_on(path: Path | str, mesh) -> Landmarks:
+    """The landmarks in `path` for `mesh`: read in the mesh's source unit, then checked to lie on its
+    surface (:func:`check_landmarks_fit`; LandmarkFitError naming `path` when they do not)."""
+    landmarks = read_landmarks(path, unit=mesh.source_unit)
+    check_landmarks_fit(landmarks, mesh, path=path)
+    return landmarks

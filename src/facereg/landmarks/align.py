@@ -101,10 +101,10 @@ def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
 
 
 def _mean_normal(mesh: FaceMesh, face_mask: NDArray | None = None) -> NDArray[np.float64]:
-    weighted = mesh.face_normals * mesh.face_areas[:, None]
+    normals, areas = mesh.face_normals, mesh.face_areas
     if face_mask is not None:
-        weighted = weighted[face_mask]
-    total = weighted.sum(axis=0)
+        normals, areas = normals[face_mask], areas[face_mask]
+    total = geometry.area_weighted_normal_sum(normals, areas)
     norm = np.linalg.norm(total)
     if norm < 1e-12:
         raise LandmarkFitError("cannot tell which way the face looks (normals cancel out): "
@@ -123,11 +123,14 @@ def _frame(forward: NDArray, up: NDArray) -> NDArray[np.float64]:
     return np.stack([np.cross(up, forward), up, forward], axis=1)
 
 
-def _model_up(names, positions: NDArray) -> NDArray[np.float64] | None:
+def _model_up(names, positions: NDArray) -> NDArray[np.float64]:
+    """Chin-to-brows direction of the landmarks; for a custom scheme (names do not tell) the
+    landmarks' principal axis (its sign is arbitrary)."""
     upper = [i for i, n in enumerate(names) if n.startswith(_UPPER_GROUPS)]
     lower = [i for i, n in enumerate(names) if n.startswith(_LOWER_GROUPS)]
     if not upper or not lower:
-        return None
+        centred = positions - positions.mean(axis=0)
+        return np.linalg.svd(centred, full_matrices=False)[2][0]
     return positions[upper].mean(axis=0) - positions[lower].mean(axis=0)
 
 
@@ -137,15 +140,10 @@ def face_frame(names, positions: ArrayLike, vertices: ArrayLike, faces: ArrayLik
     `names`, `positions` (k, 3); the landmarks' main axis when the names do not tell)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    corner = vertices[faces]
-    weighted = np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]).sum(axis=0)
+    weighted = geometry.face_normals_unnormalized(vertices, faces).sum(axis=0)
     forward = weighted / max(np.linalg.norm(weighted), 1e-12)
     positions = np.asarray(positions, dtype=np.float64)
-    up = _model_up(names, positions)
-    if up is None:
-        centred = positions - positions.mean(axis=0)
-        up = np.linalg.svd(centred, full_matrices=False)[2][0]
-    return _frame(forward, up)
+    return _frame(forward, _model_up(names, positions))
 
 
 def _matrix(rotation: NDArray, scale: float, translation: NDArray) -> NDArray[np.float64]:
@@ -341,10 +339,7 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
         input_tip = _forward_point(input_mesh, input_forward)
         input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM)
     input_tip = _forward_point(input_mesh, input_forward)
-    model_up = _model_up(names, positions)
-    if model_up is None:   # custom scheme: principal axis of the landmarks; rolls fix its sign
-        centred = positions - positions.mean(axis=0)
-        model_up = np.linalg.svd(centred, full_matrices=False)[2][0]
+    model_up = _model_up(names, positions)   # custom scheme: principal axis; rolls fix its sign
     model_frame = _frame(model_forward, model_up)
     input_frame = _frame(input_forward, model_up)
     starts = []
@@ -373,20 +368,23 @@ class LipSeam(NamedTuple):
     seam_t: NDArray[np.float64]      # (m,) seam points' position along the axis, 0..1, increasing
     seam_height: NDArray[np.float64]  # (m,) their height along `up` relative to the left corner
 
-    def side(self, points: ArrayLike) -> NDArray[np.int8]:
-        """(p,) +1 above the seam, -1 below, 0 beyond the mouth corners."""
+    def _coordinates(self, points: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(p,) position along the corner axis (0..1 between the corners) and (p,) height above the
+        seam, mm (beyond the corners: above the nearer corner's seam height)."""
         offset = np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.left
         t = offset @ self.axis / self.width_mm
-        height = offset @ self.up - np.interp(t, self.seam_t, self.seam_height)
+        return t, offset @ self.up - np.interp(np.clip(t, 0.0, 1.0), self.seam_t, self.seam_height)
+
+    def side(self, points: ArrayLike) -> NDArray[np.int8]:
+        """(p,) +1 above the seam, -1 below, 0 beyond the mouth corners."""
+        t, height = self._coordinates(points)
         inside = (t > 0.0) & (t < 1.0)
         return np.where(inside, np.sign(height), 0).astype(np.int8)
 
     def jaw_weight(self, points: ArrayLike, *, fade_mm: float = 20.0) -> NDArray[np.float64]:
         """(p,) how much each point moves with the lower jaw: 1 below the seam between the mouth
         corners, fading to 0 over `fade_mm` beyond them (below the corners' height), 0 above."""
-        offset = np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.left
-        t = offset @ self.axis / self.width_mm
-        height = offset @ self.up - np.interp(np.clip(t, 0.0, 1.0), self.seam_t, self.seam_height)
+        t, height = self._coordinates(points)
         beyond_mm = np.maximum(np.maximum(-t, t - 1.0), 0.0) * self.width_mm
         return np.where(height < 0.0, np.clip(1.0 - beyond_mm / fade_mm, 0.0, 1.0), 0.0)
 

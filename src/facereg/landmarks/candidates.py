@@ -23,12 +23,6 @@ from facereg.attributes.curvature import Curvatures, principal_curvatures
 from facereg.errors import MeshQualityError
 from facereg.mesh import FaceMesh
 
-DETECTORS = ("texture", "render", "curvature", "grid")
-# Priority when the minimum spacing removes one of two close candidates: image corners (the
-# paper's detector, most distinctive) first, then curvature extrema, then the grid that fills gaps.
-_PRIORITY = {"texture": 0, "render": 0, "curvature": 1, "grid": 2}
-
-
 class Candidates(NamedTuple):
     points: NDArray[np.float64]        # (c, 3) surface points, mm
     vertex_index: NDArray[np.int64]    # (c,) nearest vertex of each point's triangle
@@ -48,7 +42,7 @@ class SurfaceLookup(NamedTuple):
 class Rendering(NamedTuple):
     image: NDArray[np.uint8]           # (h, w, 3) RGB, row 0 at the top
     lookup: SurfaceLookup
-    origin: NDArray[np.float64]        # (3,) world point of pixel (0, 0)
+    triangles_xy: NDArray[np.float64]  # (m, 3, 2) each triangle's corners in pixel coordinates
     axes: NDArray[np.float64]          # (3, 3) rows: image x (right), image y (down), view direction
     mm_per_pixel: float
 
@@ -135,19 +129,23 @@ def uv_pixels(uv: NDArray, shape: tuple[int, int]) -> NDArray[np.float64]:
     return np.stack([uv[..., 0] * (width - 1), (1.0 - uv[..., 1]) * (height - 1)], axis=-1)
 
 
-def uv_lookup(mesh: FaceMesh) -> SurfaceLookup:
+def uv_lookup(mesh: FaceMesh, shape: tuple[int, int] | None = None) -> SurfaceLookup:
     """Triangle and barycentric coordinates behind every texture pixel (per-corner UVs, so seams
-    and atlas charts are handled); pixels no triangle covers have face_index -1."""
+    and atlas charts are handled); pixels no triangle covers have face_index -1.
+
+    shape : (height, width), optional
+        Image size (default the texture's; another size for a resized texture).
+    """
     if not mesh.has_texture:
         raise MeshQualityError("the mesh has no texture and UVs: there is no texture image to map")
-    shape = mesh.texture.shape[:2]
+    shape = mesh.texture.shape[:2] if shape is None else shape
     return rasterize_triangles(uv_pixels(mesh.uv[mesh.face_uv], shape), shape)
 
 
 def frontal_direction(mesh: FaceMesh) -> NDArray[np.float64]:
     """Unit direction the scan faces: the area-weighted mean face normal (viewer side of an open
     face scan)."""
-    normal = (mesh.face_normals * mesh.face_areas[:, None]).sum(axis=0)
+    normal = geometry.area_weighted_normal_sum(mesh.face_normals, mesh.face_areas)
     length = np.linalg.norm(normal)
     return normal / length if length > 0 else np.array([0.0, 0.0, 1.0])
 
@@ -175,14 +173,14 @@ def render_orthographic(mesh: FaceMesh, *, view_direction: NDArray | None = None
     mm_per_pixel = max(mm_per_pixel, float(np.sqrt(extent[0] * extent[1] / max_pixels)))
     width, height = (np.ceil(extent / mm_per_pixel).astype(int) + 1).tolist()
     pixel = (local[:, :2] - low) / mm_per_pixel
-    lookup = rasterize_triangles(pixel[mesh.faces], (height, width), depth=local[mesh.faces, 2])
+    triangles_xy = pixel[mesh.faces]
+    lookup = rasterize_triangles(triangles_xy, (height, width), depth=local[mesh.faces, 2])
     covered = lookup.face_index >= 0
     image = np.zeros((height, width, 3), dtype=np.uint8)
     if mesh.has_real_color:
         rgb = mesh.surface_rgb(lookup.face_index[covered], lookup.barycentric[covered].astype(np.float64))
         image[covered] = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
-    origin = low[0] * right + low[1] * -up
-    return Rendering(image, lookup, origin, axes, mm_per_pixel)
+    return Rendering(image, lookup, triangles_xy, axes, mm_per_pixel)
 
 
 # ----- detectors ---------------------------------------------------------------------------
@@ -266,8 +264,8 @@ def _texture_corners(mesh: FaceMesh, *, max_corners, quality_level, min_distance
         size = (max(1, round(texture.shape[1] * scale)), max(1, round(texture.shape[0] * scale)))
         texture = cv2.resize(texture, size, interpolation=cv2.INTER_AREA)
     shape = texture.shape[:2]
+    lookup = uv_lookup(mesh, shape)
     tri_xy = uv_pixels(mesh.uv[mesh.face_uv], shape)
-    lookup = rasterize_triangles(tri_xy, shape)
     pixel_mm = texel / scale if np.isfinite(texel) else 1.0
     xy, score = _shi_tomasi(texture, lookup, max_corners=max_corners, quality_level=quality_level,
                             min_distance_px=min_distance_mm / pixel_mm, block_size=block_size,
@@ -284,9 +282,7 @@ def _render_corners(mesh: FaceMesh, *, max_corners, quality_level, min_distance_
                             min_distance_px=min_distance_mm / rendering.mm_per_pixel,
                             block_size=block_size, border_px=block_size)
     # Back to the surface: the ray through the subpixel corner hits the triangle the z-buffer kept.
-    local = mesh.vertices @ rendering.axes.T
-    tri_xy = ((local[:, :2] - local[:, :2].min(axis=0)) / rendering.mm_per_pixel)[mesh.faces]
-    face_index, bary, found = _locate_subpixel(rendering.lookup, tri_xy, xy)
+    face_index, bary, found = _locate_subpixel(rendering.lookup, rendering.triangles_xy, xy)
     return face_index[found], bary[found], score[found]
 
 

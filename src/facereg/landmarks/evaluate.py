@@ -170,12 +170,6 @@ def per_landmark_mean_errors(results: list[PairResult]) -> NDArray[np.float64]:
     return np.where(seen > 0, np.nansum(stacked, axis=0) / np.maximum(seen, 1), np.nan)
 
 
-def error_picture(results: list[PairResult], reference: Landmarks, path: Path | str, *, title: str = "") -> Path:
-    """PNG of the mean error per landmark (colour and size) on a frontal view of `reference`."""
-    return landmark_error_plot(per_landmark_mean_errors(results), reference, path,
-                               title=title or "mean landmark error")
-
-
 def landmark_error_plot(errors: NDArray, reference: Landmarks, path: Path | str, *, title: str = "",
                         label: str = "mean error (mm)") -> Path:
     """PNG of per-landmark `errors` (k,) mm (colour and size) on a frontal view of the iBUG-68
@@ -302,18 +296,17 @@ def evaluate_landmarks(dataset_dir: Path | str, *, out_dir: Path | str, subjects
     table = summary_table(results)
     seconds = [r.seconds for r in results]
     table["timing_s"] = {"mean": float(np.mean(seconds)), "max": float(np.max(seconds))}
+    means = {protocol: per_landmark_mean_errors([r for r in results if r.protocol == protocol])
+             for protocol in ("II", "III") if any(r.protocol == protocol for r in results)}
     table["per_landmark_mean_error_mm"] = {
-        protocol: [None if not np.isfinite(e) else round(float(e), 2)
-                   for e in per_landmark_mean_errors([r for r in results if r.protocol == protocol])]
-        for protocol in ("II", "III") if any(r.protocol == protocol for r in results)}
+        protocol: [None if not np.isfinite(e) else round(float(e), 2) for e in mean]
+        for protocol, mean in means.items()}
     table["reference"] = results[0].model
     atomic_write_text(out / "landmarks.md", markdown_table(table) + "\n")
     atomic_write_text(out / "landmarks.json", json.dumps(table, indent=1) + "\n")
     first = results[0]
     reference = read_landmarks(Path(dataset_dir) / first.model.split("/")[0] / "neutral.landmarks.json", unit="mm")
-    for protocol in ("II", "III"):
-        chosen = [r for r in results if r.protocol == protocol]
-        if chosen:
-            error_picture(chosen, reference, out / f"landmark_errors_{protocol}.png",
-                          title=f"protocol {protocol}: mean error per landmark (mm)")
+    for protocol, mean in means.items():
+        landmark_error_plot(mean, reference, out / f"landmark_errors_{protocol}.png",
+                            title=f"protocol {protocol}: mean error per landmark (mm)")
     return table

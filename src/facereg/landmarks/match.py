@@ -391,7 +391,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     # Work in the model's orientation: the input is turned by the inverse of the alignment's rigid
     # part (its mm scale kept), so the axis-aligned cells of the samplers see the same face
     # whatever the input's pose (exact invariance to a rigid motion).
-    scale = float(np.cbrt(np.linalg.det(alignment.matrix[:3, :3])))
+    scale = alignment.scale
     rigid = alignment.matrix.copy()
     rigid[:3, :3] /= scale
     to_canonical = np.linalg.inv(rigid)
@@ -419,7 +419,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     model_tree = cKDTree(model_points[on_model] if on_model.any() else model_points)
     model_near = model_tree.query(model_mesh.vertices, distance_upper_bound=margin)[0]
     model_crop, model_crop_index = crop_mesh(model_mesh, np.isfinite(model_near))
-    model_distance = model_tree.query(model_crop.vertices)[0]
+    model_distance = model_near[model_crop_index]   # every crop vertex is within the margin
     model_attr = _attributes(model_crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
                              color_space=color_space, normalize_mask=model_distance <= 15.0,
                              color_normalize=color_normalize, where=model_distance <= 3.0)

@@ -41,6 +41,7 @@ from facereg.errors import InputFileError
 from facereg.io.obj import read_obj
 from facereg.mesh import FaceMesh
 from facereg.paths import cache_dir, shared_dir
+from facereg.schemes import FACEREG48_IBUG
 from facereg.units import MM_PER_UNIT
 
 VERTEX_COUNT = 26719
@@ -113,8 +114,7 @@ JAWLINE_EXTENDED_LEFT = (3041, 3661, 3042, 4390, 3880, 3022, 3085, 2484, 4102, 4
                          3466, 3490, 3493, 3496, 3498)
 #: facereg's default 48-point scheme as iBUG-68 indices: jaw 0,2,..,16; brows 17-26;
 #: nose 27,30,31,33,35; eyes 36-47; outer lips 48-59.
-IBUG48_FROM_IBUG68 = (tuple(range(0, 17, 2)) + tuple(range(17, 27)) + (27, 30, 31, 33, 35)
-                      + tuple(range(36, 48)) + tuple(range(48, 60)))
+IBUG48_FROM_IBUG68 = FACEREG48_IBUG   # the one definition lives in facereg.schemes
 
 #: The README's FACS action unit -> expression shapes table (add the shapes at equal weight).
 #: AU30 (jaw sideways) has a left and a right entry; the README's spelling of each AU is in FACS_NAMES.

@@ -26,8 +26,8 @@ from scipy.optimize import lsq_linear
 from facereg import geometry
 from facereg.errors import FaceRegError, InputFileError
 from facereg.io.fap import FapStream, fap_stream_from_amplitudes, read_fap, write_fap
-from facereg.mpeg4.deform import (ROTATION_FAPS, SURFACE_FAPS, FapBasis, build_basis, effective_faps,
-                                  surface_graph)
+from facereg.mpeg4.deform import (SURFACE_FAPS, FapBasis, basis_for, build_basis, effective_faps,
+                                  surface_graph, used_faps)
 from facereg.mpeg4.face import Mpeg4Face, load_face
 from facereg.mpeg4.recipes import expand_high_level, expression_faps, phonemes_to_fap_stream
 from facereg.mpeg4.tables import FAPS
@@ -48,16 +48,6 @@ def stream_values(stream: FapStream) -> NDArray[np.float64]:
     return effective_faps(values, sent)
 
 
-def _ranges(values: NDArray) -> dict[int, tuple[float, float]]:
-    return {n: (float(values[:, n - 1].min()), float(values[:, n - 1].max())) for n in ROTATION_FAPS}
-
-
-def basis_for(face: Mpeg4Face, values: NDArray) -> FapBasis:
-    """The basis of the FAPs `values` (frames, 68) uses (non-zero somewhere)."""
-    used = [int(n) + 1 for n in np.flatnonzero(np.abs(np.nan_to_num(values)).max(axis=0) > 0)]
-    return build_basis(face, faps=used, value_range=_ranges(values))
-
-
 def play_values(face: Mpeg4Face, values: ArrayLike, *, basis: FapBasis | None = None) -> NDArray[np.float64]:
     """(frames, n, 3) vertices for (frames, 68) FAP values (effective values: see :func:`stream_values`)."""
     values = effective_faps(values)
@@ -67,8 +57,7 @@ def play_values(face: Mpeg4Face, values: ArrayLike, *, basis: FapBasis | None = 
 
 def play(stream: FapStream, face: Mpeg4Face, *, basis: FapBasis | None = None) -> NDArray[np.float64]:
     """(frames, n, 3) vertices of `face` playing a FAP stream."""
-    values = stream_values(stream)
-    return face.vertices[None] + (basis_for(face, values) if basis is None else basis).displacements(values)
+    return play_values(face, stream_values(stream), basis=basis)
 
 
 class Mpeg4Animation(NamedTuple):
@@ -133,7 +122,7 @@ def animation(face: Mpeg4Face, values: NDArray, *, frame_rate: float, name: str 
 
 
 def _unsupported(values: NDArray) -> tuple:
-    used = {int(n) + 1 for n in np.flatnonzero(np.abs(np.nan_to_num(values)).max(axis=0) > 0)}
+    used = set(used_faps(values))
     return tuple(sorted(n for n in used if n not in SURFACE_FAPS and n > 2 and n not in range(4, 14)))
 
 
@@ -146,8 +135,10 @@ def mpeg4_play(fap_path: Path | str, *, face: Mpeg4Face | Path | str) -> Mpeg4An
     stream = read_fap(fap_path)
     face = _face(face)
     values = stream_values(stream)
+    # the effective values differ from the expanded stream only in the lip FAPs (inner -> outer
+    # partner), which are never unsupported: the same set as from expand_high_level(stream)
     return animation(face, values, frame_rate=stream.frame_rate, name=Path(fap_path).stem,
-                     unsupported=_unsupported(expand_high_level(stream, hold=True)))
+                     unsupported=_unsupported(values))
 
 
 def expression_track(name: int | str, *, intensity: float = 1.0, frame_rate: float = 25.0,
@@ -204,8 +195,14 @@ def _linear_jaw(basis: FapBasis) -> tuple[NDArray, NDArray, NDArray]:
     return np.stack(columns, axis=1), np.array(faps), np.array(scale)
 
 
+def fit_basis(neutral_face: Mpeg4Face, *, faps=FIT_FAPS) -> FapBasis:
+    """The FAP basis :func:`fit_faps` fits over (build once per neutral face, pass as ``basis=``)."""
+    return build_basis(neutral_face, faps=faps, graph=surface_graph(neutral_face))
+
+
 def fit_faps(expression_vertices: ArrayLike, neutral_face: Mpeg4Face, *, faps=FIT_FAPS,
-             align: bool = True, vertex_mask: ArrayLike | None = None, name: str = "fit") -> FapFit:
+             align: bool = True, vertex_mask: ArrayLike | None = None, name: str = "fit",
+             basis: FapBasis | None = None) -> FapFit:
     """FAP values that best reproduce an expression of the same face (same vertex order).
 
     Parameters
@@ -221,6 +218,8 @@ def fit_faps(expression_vertices: ArrayLike, neutral_face: Mpeg4Face, *, faps=FI
         vertices); off when both are already in one frame.
     vertex_mask : (n,) bool, optional
         Vertices to fit and measure (default: every vertex).
+    basis : FapBasis, optional
+        A precomputed :func:`fit_basis` of `neutral_face` and `faps` (several expressions of one face).
 
     Returns
     -------
@@ -244,7 +243,7 @@ def fit_faps(expression_vertices: ArrayLike, neutral_face: Mpeg4Face, *, faps=FI
             residual = np.linalg.norm(aligned - face.vertices, axis=1)
             scale = np.median(residual[mask]) * 2.0 + 1e-6
             weights = mask / (1.0 + (residual / scale) ** 2)
-    basis = build_basis(face, faps=faps, graph=surface_graph(face))
+    basis = fit_basis(face, faps=faps) if basis is None else basis
     matrix, fap_numbers, _ = _linear_jaw(basis)
     rows = np.repeat(mask, 3)
     delta = (aligned - face.vertices).reshape(-1)

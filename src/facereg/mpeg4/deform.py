@@ -81,7 +81,6 @@ class SurfaceGraph(NamedTuple):
     adjacency: scipy.sparse.csr_matrix    # (n, n) edge lengths in mm; cut edges removed
     interior: NDArray[np.bool_]           # (n,) vertices inside an eye or mouth opening (no edges)
     interior_of: dict                     # opening name -> (n,) mask
-    cut_edges: int
 
 
 def _crosses(p: NDArray, q: NDArray, a: NDArray, b: NDArray) -> NDArray[np.bool_]:
@@ -148,7 +147,7 @@ def surface_graph(face: Mpeg4Face) -> SurfaceGraph:
     adjacency = scipy.sparse.coo_matrix((np.concatenate([lengths, lengths]),
                                          (np.concatenate([kept[:, 0], kept[:, 1]]),
                                           np.concatenate([kept[:, 1], kept[:, 0]]))), shape=(n, n)).tocsr()
-    return SurfaceGraph(adjacency, interior, interior_of, int((~keep).sum()))
+    return SurfaceGraph(adjacency, interior, interior_of)
 
 
 def _near_contours(face: Mpeg4Face, names: Sequence[str], points: NDArray) -> NDArray[np.bool_]:
@@ -446,6 +445,18 @@ def build_basis(face: Mpeg4Face, *, faps: Sequence[int] | None = None,
                     np.array(linear, dtype=bool), tuple(sorted(set(unsupported))))
 
 
+def used_faps(values: NDArray) -> list[int]:
+    """FAP numbers that (frames, 68) `values` use (non-zero somewhere; NaN counts as 0)."""
+    return [int(n) + 1 for n in np.flatnonzero(np.abs(np.nan_to_num(values)).max(axis=0) > 0)]
+
+
+def basis_for(face: Mpeg4Face, values: NDArray) -> FapBasis:
+    """The basis of the FAPs `values` (frames, 68) uses (non-zero somewhere), the rotation FAPs
+    spanning the range the values reach."""
+    ranges = {n: (float(values[:, n - 1].min()), float(values[:, n - 1].max())) for n in ROTATION_FAPS}
+    return build_basis(face, faps=used_faps(values), value_range=ranges)
+
+
 def deform(face: Mpeg4Face, fap_values: ArrayLike, *, basis: FapBasis | None = None,
            mask: ArrayLike | None = None) -> NDArray[np.float64]:
     """(f, n, 3) vertices of `face` under (f, 68) or (68,) FAP values (FAPU; inner-lip policy applied).
@@ -453,8 +464,5 @@ def deform(face: Mpeg4Face, fap_values: ArrayLike, *, basis: FapBasis | None = N
     Builds the basis for the FAPs in use when none is given.
     """
     values = effective_faps(fap_values, mask)
-    if basis is None:
-        used = [int(n) + 1 for n in np.flatnonzero(np.abs(values).max(axis=0) > 0)]
-        ranges = {n: (float(values[:, n - 1].min()), float(values[:, n - 1].max())) for n in used}
-        basis = build_basis(face, faps=used, value_range=ranges)
+    basis = basis_for(face, values) if basis is None else basis
     return face.vertices[None] + basis.displacements(values)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from facereg.errors import DatasetError
-from facereg.mpeg4.animate import fit_faps
+from facereg.mpeg4.animate import fit_basis, fit_faps
 from facereg.mpeg4.face import face_from_mesh
 
 _PARTS = ("face", "head_neck")
@@ -58,9 +58,9 @@ def _stats(errors: np.ndarray) -> dict:
             "p95_mm": float(np.quantile(errors, 0.95))}
 
 
-def _row(subject: str, expression: str, neutral_face, expression_vertices) -> dict:
+def _row(subject: str, expression: str, neutral_face, expression_vertices, basis=None) -> dict:
     mask = _face_vertex_mask(neutral_face)
-    fit = fit_faps(expression_vertices, neutral_face, vertex_mask=mask)
+    fit = fit_faps(expression_vertices, neutral_face, vertex_mask=mask, basis=basis)
     fitted = np.linalg.norm(fit.fitted - fit.aligned, axis=1)[mask]
     baseline = np.linalg.norm(neutral_face.vertices - fit.aligned, axis=1)[mask]
     used = {int(n) + 1: round(float(v)) for n, v in enumerate(fit.values) if abs(v) >= 0.5}
@@ -110,9 +110,10 @@ def evaluate_mpeg4(dataset: Path | str | None = None, *, subjects: int | None = 
             neutral = data.vertices(subject, "neutral")
             face = face_from_mesh(FaceMesh(neutral, topology.faces), neutral[:68],
                                   face_parent=topology.face_parent)
+            basis = fit_basis(face)
             for expression in wanted:
                 if data.has(subject, expression):
-                    rows.append(_row(subject, expression, face, data.vertices(subject, expression)))
+                    rows.append(_row(subject, expression, face, data.vertices(subject, expression), basis))
     elif dataset is not None:
         # the synth database layout (facereg.datasets.synth, a higher layer, read as files here)
         root = Path(dataset)
@@ -135,8 +136,9 @@ def evaluate_mpeg4(dataset: Path | str | None = None, *, subjects: int | None = 
         for subject in names:
             neutral = truth(subject, "neutral")
             face = face_from_mesh(template.with_vertices(neutral), neutral[landmark_index])
+            basis = fit_basis(face)
             for expression in wanted:
-                rows.append(_row(subject, expression, face, truth(subject, expression)))
+                rows.append(_row(subject, expression, face, truth(subject, expression), basis))
     else:
         generator = np.random.default_rng(rng)
         wanted = [e for e in (expressions or tuple(ICT_EXPRESSIONS)) if e != "neutral"]
@@ -145,11 +147,13 @@ def evaluate_mpeg4(dataset: Path | str | None = None, *, subjects: int | None = 
             identity = model.random_identity_weights(generator)
             neutral = model.instance(identity)[kept]
             face = face_from_mesh(template.with_vertices(neutral), neutral[landmark_index])
+            basis = fit_basis(face)
             for expression in wanted:
                 if expression not in ICT_EXPRESSIONS:
                     raise DatasetError(f"no ICT recipe for {expression!r}; use {', '.join(ICT_EXPRESSIONS)}")
                 weights = ICT_EXPRESSIONS[expression]
-                rows.append(_row(f"ict{index:02d}", expression, face, model.instance(identity, weights)[kept]))
+                rows.append(_row(f"ict{index:02d}", expression, face, model.instance(identity, weights)[kept],
+                                 basis))
     summary = {}
     for expression in dict.fromkeys(row["expression"] for row in rows):
         chosen = [row for row in rows if row["expression"] == expression]

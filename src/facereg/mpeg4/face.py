@@ -49,7 +49,7 @@ from facereg.schemes import schematic_ibug68_3d_mm
 from facereg.errors import InputFileError, LandmarkFitError
 from facereg.mesh import FaceMesh
 from facereg.mpeg4.fapu import Fapu, feature_points_from_ibug68, measure_fapu
-from facereg.mpeg4.tables import FEATURE_POINTS, IBUG68_DERIVED_FP, IBUG68_TO_FP
+from facereg.mpeg4.tables import IBUG68_DERIVED_FP, IBUG68_TO_FP
 from facereg.registration.base import BaseModel, load_base
 from facereg.schemes import IBUG68_NAMES
 
@@ -551,10 +551,3 @@ def load_face(path: Path | str, *, landmarks_path: Path | str | None = None) -> 
     if topology is not None and mesh.vertex_count == topology.vertex_count:
         face_parent = topology.face_parent
     return face_from_mesh(mesh, positions, face_parent=face_parent)
-
-
-def describe_feature_points() -> list[dict]:
-    """One row per located feature point: id, description, rule, region seeds (for docs and reports)."""
-    return [{"fp": fp, "description": FEATURE_POINTS[fp].description, "rule": rule.rule,
-             "snapped": rule.snap, "region": list(FP_REGIONS[fp].seeds) if fp in FP_REGIONS else None}
-            for fp, rule in FP_RULES.items()]

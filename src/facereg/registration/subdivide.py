@@ -285,9 +285,7 @@ class _ScanIndex:
         _, inverse, counts = np.unique(opposite, axis=0, return_inverse=True, return_counts=True)
         self.border = (counts[inverse.ravel()] == 1).reshape(-1, 3)
         # border_vertex[f, k]: corner k of face f lies on a boundary edge of any face.
-        on_boundary = np.zeros(mesh.vertex_count, dtype=bool)
-        on_boundary[opposite[counts[inverse.ravel()] == 1].ravel()] = True
-        self.border_vertex = on_boundary[faces]
+        self.border_vertex = mesh.boundary_vertex_mask[faces]
         self.sign = 1.0
 
     def on_border(self, face: NDArray, barycentric: NDArray, *, tol: float = 1e-6) -> NDArray[np.bool_]:
@@ -481,8 +479,7 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     uv = None
     if mesh.uv is not None:
         uv = np.einsum("kj,kjd->kd", bary, mesh.uv[mesh.face_uv[face]])
-    for array in (vertices, status, face, bary, fold_mask) + ((uv,) if uv is not None else ()):
-        array.flags.writeable = False
+    _freeze(vertices, status, face, bary, fold_mask, *((uv,) if uv is not None else ()))
     return Registration(vertices, topology.faces, uv, status, topology, face, bary,
                         int(fold_mask.sum()), fold_mask, base)
 

@@ -15,15 +15,20 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from facereg.animation import MorphAnimation, exaggerate
+from facereg.animation import MorphAnimation, exaggerate, frames_from_weights, sample_morph_animation
 from facereg.render.raster import contact_sheet, render_sequence, write_video
 
 
-def _options(animation: MorphAnimation, size: int) -> dict:
+def _options(size: int, uv=None, face_uv=None, texture=None) -> dict:
+    """Render options at `size` (antialias 2), textured when both `uv` and `texture` are given."""
     options = dict(size=size, antialias=2)
-    if animation.uv is not None and animation.texture is not None:
-        options.update(uv=animation.uv, face_uv=animation.face_uv, texture=animation.texture)
+    if uv is not None and texture is not None:
+        options.update(uv=uv, face_uv=face_uv, texture=texture)
     return options
+
+
+def _animation_options(animation: MorphAnimation, size: int) -> dict:
+    return _options(size, animation.uv, animation.face_uv, animation.texture)
 
 
 def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int = 256, yaw_deg: float = 20.0,
@@ -47,7 +52,7 @@ def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int 
     for name in names:
         displacement = animation.displacements[animation.target_names.index(name)]
         frames = animation.vertices[None] + weights[:, None, None] * displacement[None]
-        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_options(animation, size)))
+        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_animation_options(animation, size)))
     return contact_sheet(rows, row_labels=names, col_labels=[f"w = {w:.2f}" for w in weights])
 
 
@@ -73,7 +78,7 @@ def transfer_sheet(source: MorphAnimation, transferred: Sequence[MorphAnimation]
     rows = []
     for animation in [source, *transferred]:
         frames = np.stack([animation.vertices] + [animation.target(name) for name in names])
-        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_options(animation, size)))
+        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_animation_options(animation, size)))
     return contact_sheet(rows, row_labels=[f"{source.name} (source)", *labels], col_labels=["neutral", *names])
 
 
@@ -103,9 +108,7 @@ def caricature_sheet(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *,
     person = np.asarray(person, dtype=np.float64)
     mean = np.asarray(mean, dtype=np.float64)
     frames = np.stack([exaggerate(person, mean, f, faces=faces, reliable=reliable) for f in factors])
-    options = dict(size=size, antialias=2)
-    if uv is not None and texture is not None:
-        options.update(uv=uv, face_uv=face_uv, texture=texture)
+    options = _options(size, uv, face_uv, texture)
     views = [yaw_deg] if views is None else list(views)
     rows = [render_sequence(frames, faces, yaw_deg=yaw, **options) for yaw in views]
     labels = ["mean" if f == 0 else "person" if f == 1 else f"x{f:g}" for f in factors]
@@ -137,14 +140,11 @@ def animation_video(path: str | os.PathLike, animation: MorphAnimation, *, fps: 
     if animation.times_s is None or animation.weights is None or not len(animation.target_names):
         frames = animation.vertices[None]
     else:
-        times, keys = animation.times_s, animation.weights
-        count = max(2, int(np.floor((times[-1] - times[0]) * fps)) + 1)
-        at = times[0] + np.arange(count) / fps
-        weights = np.column_stack([np.interp(at, times, keys[:, j]) for j in range(keys.shape[1])])
-        frames = animation.vertices[None] + np.einsum("kt,tnd->knd", weights, animation.displacements)
+        weights = sample_morph_animation(animation.times_s, animation.weights, fps=fps)
+        frames = frames_from_weights(animation.vertices, animation.displacements, weights)
     size = max(16, size // 16 * 16)     # video codecs want sizes divisible by 16
     images = render_sequence(frames, animation.faces, yaw_deg=yaw_deg, progress=progress,
-                             **_options(animation, size))
+                             **_animation_options(animation, size))
     return write_video(path, images, fps=fps)
 
 

@@ -15,7 +15,6 @@ Endpoints (all JSON unless noted), served on 127.0.0.1 only:
 
 from __future__ import annotations
 
-import io
 import json
 import threading
 from dataclasses import replace
@@ -26,10 +25,10 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from PIL import Image
 
 from facereg.errors import FaceRegError
 from facereg.geometry import split_uv_seams
+from facereg.io.image import png_bytes
 from facereg.io.landmarks import Landmarks, write_landmarks
 from facereg.mesh import FaceMesh
 
@@ -95,9 +94,7 @@ class CorrectionSession:
     def texture_png(self) -> bytes | None:
         if self.mesh.texture is None:
             return None
-        buffer = io.BytesIO()
-        Image.fromarray(self.mesh.texture).save(buffer, format="PNG")
-        return buffer.getvalue()
+        return png_bytes(self.mesh.texture)
 
     # -- edits ------------------------------------------------------------------------------------
     def pick(self, origin, direction) -> dict:

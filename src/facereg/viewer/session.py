@@ -9,7 +9,7 @@ import numpy as np
 
 from facereg.errors import InputFileError
 from facereg.io import load_mesh
-from facereg.io.landmarks import Landmarks, check_landmarks_fit, read_landmarks
+from facereg.io.landmarks import Landmarks, read_landmarks_on
 from facereg.landmarks.match import match_landmarks
 from facereg.viewer.server import CorrectionSession
 
@@ -29,8 +29,7 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
     """
     mesh_path, landmarks_path = Path(mesh_path), Path(landmarks_path)
     mesh = load_mesh(mesh_path, unit=unit)
-    landmarks = read_landmarks(landmarks_path, unit=mesh.source_unit)
-    check_landmarks_fit(landmarks, mesh, path=landmarks_path)
+    landmarks = read_landmarks_on(landmarks_path, mesh)
     out_path = Path(out_path) if out_path is not None else corrected_path(landmarks_path)
     if out_path.resolve() == landmarks_path.resolve():
         raise InputFileError("the output would overwrite the input landmarks; pass another -o", path=out_path)
@@ -40,8 +39,7 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
                              path=model_path or model_landmarks_path)
     if model_path is not None:
         model = load_mesh(model_path)
-        model_landmarks = read_landmarks(model_landmarks_path, unit=model.source_unit)
-        check_landmarks_fit(model_landmarks, model, path=model_landmarks_path)
+        model_landmarks = read_landmarks_on(model_landmarks_path, model)
 
         def rematch(current: Landmarks) -> Landmarks:
             pinned = None
