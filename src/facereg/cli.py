@@ -30,7 +30,7 @@ UnitOption = Annotated[Optional[str], typer.Option("--unit", help="Unit of the i
 
 
 def user_errors(function):
-    """Turn FaceRegError into one line on stderr and exit status 2 (no traceback)."""
+    """Turn FaceRegError into one line on stderr and its exit status (2, or 3 for an untrusted result)."""
 
     @functools.wraps(function)
     def wrapper(*args, **kwargs):
@@ -38,7 +38,7 @@ def user_errors(function):
             return function(*args, **kwargs)
         except FaceRegError as exc:
             err.print(f"error: {exc}", soft_wrap=True, markup=False, highlight=False)
-            raise typer.Exit(code=2) from None
+            raise typer.Exit(code=exc.exit_code) from None
 
     return wrapper
 

@@ -1,7 +1,8 @@
 """Exceptions for problems with the user's input.
 
 A :class:`FaceRegError` means "fix your input": the CLI prints its one-line message and exits with
-status 2. Programming errors (wrong shape or dtype passed by code) stay ``ValueError``/``TypeError``.
+its :attr:`FaceRegError.exit_code` (2; 3 for :class:`UntrustedResultError`, a run that finished but whose
+result cannot be trusted and was therefore not written). Programming errors (wrong shape or dtype passed by code) stay ``ValueError``/``TypeError``.
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ from pathlib import Path
 
 class FaceRegError(Exception):
     """Problem with the user's input; the message says what is wrong and what to do."""
+
+    #: Exit status of the CLI for this error.
+    exit_code: int = 2
 
     def __init__(self, message: str, *, path: Path | str | None = None):
         super().__init__(message)
@@ -42,3 +46,12 @@ class LandmarkFitError(FaceRegError):
 
 class DatasetError(FaceRegError):
     """A dataset folder is missing files or is inconsistent."""
+
+
+class UntrustedResultError(FaceRegError):
+    """The computation ran but its result is implausible (e.g. no face found); nothing was written.
+
+    The CLI exits with status 3 and the message says what to do (a hint, the correction tool).
+    """
+
+    exit_code = 3
