@@ -9,11 +9,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
 from numpy.typing import ArrayLike, NDArray
 
 from facereg._validate import as_points
+
+# scipy.sparse (0.15 s) and scipy.sparse.csgraph (0.2 s) are imported inside the functions that
+# need them, so commands that only read a mesh and cast rays never pay for them.
 
 
 def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
@@ -43,8 +44,10 @@ def face_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     return normalize_rows(face_normals_unnormalized(vertices, faces))
 
 
-def vertex_face_incidence(faces: NDArray, vertex_count: int) -> scipy.sparse.csr_matrix:
+def vertex_face_incidence(faces: NDArray, vertex_count: int) -> "scipy.sparse.csr_matrix":
     """(n, m) sparse matrix with a 1 where vertex i is a corner of face j."""
+    import scipy.sparse
+
     m = len(faces)
     return scipy.sparse.csr_matrix(
         (np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))), shape=(vertex_count, m))
@@ -52,44 +55,98 @@ def vertex_face_incidence(faces: NDArray, vertex_count: int) -> scipy.sparse.csr
 
 def vertex_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     """(n, 3) area-weighted unit vertex normals; zero for vertices no face uses."""
-    incidence = vertex_face_incidence(faces, len(vertices))
-    return normalize_rows(incidence @ face_normals_unnormalized(vertices, faces))
+    # Per-coordinate bincount adds each vertex's face vectors in face order, exactly as the
+    # (vertex x face) incidence product did, so the sums are bit-identical and need no scipy.
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    crosses = np.repeat(face_normals_unnormalized(vertices, faces), 3, axis=0)
+    corner = faces.ravel()
+    summed = np.stack([np.bincount(corner, weights=crosses[:, d], minlength=n) for d in range(3)], axis=1)
+    return normalize_rows(summed)
+
+
+def _edge_keys(faces: NDArray) -> tuple[NDArray[np.int64], int]:
+    """(3m,) one int64 key ``low * base + high`` per face edge (ab, bc, ca of each face), and `base`.
+
+    Sorting the keys sorts the undirected edges lexicographically, like ``np.unique(axis=0)`` on
+    the pairs, at the cost of a 1-D integer sort (about 20x faster than the row-wise unique).
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    base = int(faces.max()) + 1 if faces.size else 1
+    first, second = faces, faces[:, [1, 2, 0]]
+    low, high = np.minimum(first, second).ravel(), np.maximum(first, second).ravel()
+    return low * base + high, base
+
+
+def _decode_edges(keys: NDArray[np.int64], base: int) -> NDArray[np.int64]:
+    return np.stack([keys // base, keys % base], axis=1)
+
+
+class EdgeTable(NamedTuple):
+    """Undirected edges of a triangle mesh with the faces that use them."""
+
+    edges: NDArray[np.int64]       # (e, 2) sorted pairs, lexicographic order (as unique_edges)
+    face_edge: NDArray[np.int64]   # (m, 3) edge index of each face's edges ab, bc, ca
+    face_count: NDArray[np.int64]  # (e,) faces using each edge (1 on the mesh boundary)
+
+
+def edge_table(faces: NDArray) -> EdgeTable:
+    """Unique edges, each face's edges as indices into them, and how many faces use each edge.
+
+    One sort serves :func:`unique_edges`, :func:`boundary_edges` and per-face border tests.
+    """
+    keys, base = _edge_keys(faces)
+    unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return EdgeTable(_decode_edges(unique, base), inverse.reshape(-1, 3).astype(np.int64),
+                     counts.astype(np.int64))
 
 
 def unique_edges(faces: NDArray) -> NDArray[np.int64]:
-    """(e, 2) undirected edges (sorted pairs), each once."""
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    return np.unique(edges, axis=0)
+    """(e, 2) undirected edges (sorted pairs, lexicographic order), each once."""
+    keys, base = _edge_keys(faces)
+    return _decode_edges(np.unique(keys), base)
 
 
 def boundary_edges(faces: NDArray) -> NDArray[np.int64]:
-    """(b, 2) undirected edges used by exactly one face."""
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    return unique[counts == 1]
+    """(b, 2) undirected edges used by exactly one face (lexicographic order)."""
+    keys, base = _edge_keys(faces)
+    unique, counts = np.unique(keys, return_counts=True)
+    return _decode_edges(unique[counts == 1], base)
 
 
-def vertex_adjacency(faces: NDArray, vertex_count: int, *, weights: NDArray | None = None
-                     ) -> scipy.sparse.csr_matrix:
-    """(n, n) symmetric sparse adjacency of the mesh edges (weights default to 1)."""
-    edges = unique_edges(faces)
+def vertex_adjacency(faces: NDArray, vertex_count: int, *, weights: NDArray | None = None,
+                     edges: NDArray | None = None) -> "scipy.sparse.csr_matrix":
+    """(n, n) symmetric sparse adjacency of the mesh edges (weights default to 1).
+
+    `edges` : (e, 2), optional, the :func:`unique_edges` of `faces` when the caller has them.
+    """
+    import scipy.sparse
+
+    edges = unique_edges(faces) if edges is None else edges
     data = np.ones(len(edges)) if weights is None else weights
     adjacency = scipy.sparse.coo_matrix((data, (edges[:, 0], edges[:, 1])),
                                         shape=(vertex_count, vertex_count))
     return (adjacency + adjacency.T).tocsr()
 
 
-def edge_length_adjacency(vertices: NDArray, faces: NDArray) -> scipy.sparse.csr_matrix:
+def edge_length_adjacency(vertices: NDArray, faces: NDArray, *, edges: NDArray | None = None
+                          ) -> "scipy.sparse.csr_matrix":
     """(n, n) sparse adjacency whose values are edge lengths in mm (for Dijkstra)."""
-    edges = unique_edges(faces)
+    edges = unique_edges(faces) if edges is None else edges
     lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
     # Coincident vertices would give 0, which scipy reads as "no edge": keep a tiny positive length.
-    return vertex_adjacency(faces, len(vertices), weights=np.maximum(lengths, 1e-9))
+    return vertex_adjacency(faces, len(vertices), weights=np.maximum(lengths, 1e-9), edges=edges)
 
 
-def boundary_loop_count(faces: NDArray, vertex_count: int) -> int:
-    """Number of connected chains of boundary edges (holes plus the outer border)."""
-    edges = boundary_edges(faces)
+def boundary_loop_count(faces: NDArray, vertex_count: int, *, boundary: NDArray | None = None) -> int:
+    """Number of connected chains of boundary edges (holes plus the outer border).
+
+    `boundary` : (b, 2), optional, the :func:`boundary_edges` of `faces` when the caller has them.
+    """
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    edges = boundary_edges(faces) if boundary is None else boundary
     if len(edges) == 0:
         return 0
     graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
@@ -98,10 +155,16 @@ def boundary_loop_count(faces: NDArray, vertex_count: int) -> int:
     return len(np.unique(labels[np.unique(edges)]))
 
 
-def connected_component_labels(faces: NDArray, vertex_count: int) -> NDArray[np.int64]:
-    """(n,) component label per vertex (vertices used by no face get their own label)."""
+def connected_component_labels(faces: NDArray, vertex_count: int, *, edges: NDArray | None = None
+                               ) -> NDArray[np.int64]:
+    """(n,) component label per vertex (vertices used by no face get their own label).
+
+    `edges` : (e, 2), optional, the :func:`unique_edges` of `faces` when the caller has them.
+    """
+    import scipy.sparse.csgraph
+
     _, labels = scipy.sparse.csgraph.connected_components(
-        vertex_adjacency(faces, vertex_count), directed=False)
+        vertex_adjacency(faces, vertex_count, edges=edges), directed=False)
     return labels.astype(np.int64)
 
 
@@ -200,9 +263,13 @@ def sample_texture(texture: NDArray, uv: NDArray) -> NDArray[np.float64]:
     y1 = np.minimum(y0 + 1, height - 1)
     fx = (x - x0)[:, None]
     fy = (y - y0)[:, None]
-    image = texture.reshape(height, width, -1).astype(np.float64) / 255.0
-    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+    image = texture.reshape(height, width, -1)
+
+    def texel(y, x):   # gather first, convert after: the same values without a float copy of the image
+        return image[y, x].astype(np.float64) / 255.0
+
+    top = texel(y0, x0) * (1 - fx) + texel(y0, x1) * fx
+    bottom = texel(y1, x0) * (1 - fx) + texel(y1, x1) * fx
     return top * (1 - fy) + bottom * fy
 
 

@@ -1,8 +1,10 @@
 """FaceMesh: the one mesh type of the pipeline.
 
 Coordinates are millimetres. Source arrays are read-only from construction on, so every derived
-quantity (normals, adjacency, kd-tree, ray index) is computed once and can never go stale; edits
-make a new mesh with :func:`dataclasses.replace` or :meth:`FaceMesh.with_vertices`.
+quantity (normals, edge table, adjacency, kd-tree, AABB tree, ray scene) is computed once per mesh
+and shared by every step that uses the mesh; it can never go stale: edits make a new mesh with
+:func:`dataclasses.replace` or :meth:`FaceMesh.with_vertices`. scipy, libigl and embree are
+imported when a derived quantity first needs them, not with this module.
 """
 
 from __future__ import annotations
@@ -13,9 +15,7 @@ from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from facereg import geometry
 from facereg._validate import frozen_copy
@@ -195,9 +195,23 @@ class FaceMesh:
         return self._freeze(geometry.face_areas(self.vertices, self.faces))
 
     @cached_property
+    def edge_table(self) -> geometry.EdgeTable:
+        """Unique edges, each face's edges (ab, bc, ca) as indices into them, faces per edge."""
+        table = geometry.edge_table(self.faces)
+        for array in table:
+            array.flags.writeable = False
+        return table
+
+    @cached_property
     def edges(self) -> NDArray[np.int64]:
         """(e, 2) unique undirected edges."""
-        return self._freeze(geometry.unique_edges(self.faces))
+        return self.edge_table.edges
+
+    @cached_property
+    def boundary_edges(self) -> NDArray[np.int64]:
+        """(b, 2) edges used by exactly one face (scan borders and holes)."""
+        table = self.edge_table
+        return self._freeze(table.edges[table.face_count == 1])
 
     @cached_property
     def mean_edge_length(self) -> float:
@@ -205,35 +219,35 @@ class FaceMesh:
         return float(np.linalg.norm(self.vertices[e[:, 0]] - self.vertices[e[:, 1]], axis=1).mean())
 
     @cached_property
-    def adjacency(self) -> scipy.sparse.csr_matrix:
+    def adjacency(self) -> "scipy.sparse.csr_matrix":
         """(n, n) edge-length adjacency (mm), for graph distances on the surface."""
-        return geometry.edge_length_adjacency(self.vertices, self.faces)
+        return geometry.edge_length_adjacency(self.vertices, self.faces, edges=self.edges)
 
     @cached_property
     def boundary_vertex_mask(self) -> NDArray[np.bool_]:
         """(n,) True on vertices of boundary edges (scan borders and holes)."""
         mask = np.zeros(self.vertex_count, dtype=bool)
-        mask[geometry.boundary_edges(self.faces).ravel()] = True
+        mask[self.boundary_edges.ravel()] = True
         return self._freeze(mask)
 
     @cached_property
-    def kdtree(self) -> cKDTree:
+    def kdtree(self) -> "scipy.spatial.cKDTree":
         """kd-tree over the vertices."""
+        from scipy.spatial import cKDTree
+
         return cKDTree(self.vertices)
 
     @cached_property
     def trimesh(self):
-        """A trimesh.Trimesh view (no processing: vertex order kept) for rays and proximity."""
+        """A trimesh.Trimesh view (no processing: vertex order kept) for callers that need trimesh."""
         import trimesh
 
         return trimesh.Trimesh(vertices=np.array(self.vertices), faces=np.array(self.faces),
                                process=False, validate=False)
 
     @cached_property
-    def _ray_intersector(self):
-        import trimesh.ray.ray_pyembree as ray_pyembree
-
-        return ray_pyembree.RayMeshIntersector(self.trimesh)
+    def _ray_scene(self) -> "_RayScene":
+        return _RayScene(self.vertices, self.faces)
 
     @cached_property
     def _aabb(self):
@@ -245,7 +259,7 @@ class FaceMesh:
         return tree
 
     def closest_points(self, points: ArrayLike) -> ClosestPoints:
-        """Closest points on the surface to `points` (k, 3) mm (libigl AABB tree)."""
+        """Closest points on the surface to `points` (k, 3) mm (libigl AABB tree, built once)."""
         import igl
 
         query = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
@@ -261,7 +275,7 @@ class FaceMesh:
         return ClosestPoints(closest, np.sqrt(np.asarray(sq).ravel()), face_index, bary)
 
     def cast_rays(self, origins: ArrayLike, directions: ArrayLike) -> RayHits:
-        """First hit of each ray (embree). origins, directions : (k, 3)."""
+        """First hit of each ray (embree, scene built once). origins, directions : (k, 3)."""
         origins = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
         directions = geometry.normalize_rows(np.asarray(directions, dtype=np.float64).reshape(-1, 3))
         k = len(origins)
@@ -269,8 +283,7 @@ class FaceMesh:
         distance = np.full(k, np.inf)
         face_index = np.full(k, -1, dtype=np.int64)
         if k:
-            locations, ray_index, tri_index = self._ray_intersector.intersects_location(
-                origins, directions, multiple_hits=False)
+            locations, ray_index, tri_index = self._ray_scene.first_hits(origins, directions)
             if len(ray_index):
                 points[ray_index] = locations
                 distance[ray_index] = np.einsum("ij,ij->i", locations - origins[ray_index],
@@ -281,6 +294,70 @@ class FaceMesh:
     def barycentric_to_points(self, face_index: NDArray, barycentric: NDArray) -> NDArray[np.float64]:
         """(k, 3) surface points from triangle indices (k,) and barycentric coordinates (k, 3)."""
         return np.einsum("kj,kjd->kd", barycentric, self.vertices[self.faces[face_index]])
+
+
+_TOL_ZERO = float(np.finfo(np.float64).resolution * 100)   # trimesh's tol.zero
+
+
+def _unitize(vectors: NDArray) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """trimesh.util.unitize, operation for operation (same bits): rows below tol.zero -> 0."""
+    norm = np.sqrt(np.dot(vectors * vectors, [1.0] * vectors.shape[1]))
+    valid = norm > _TOL_ZERO
+    norm[valid] **= -1
+    return vectors * norm.reshape((-1, 1)), valid
+
+
+class _RayScene:
+    """First-hit ray casting on embree, built once per mesh.
+
+    This is trimesh's ``RayMeshIntersector.intersects_location(..., multiple_hits=False)``
+    (trimesh 4.x-5.x, embreex backend) written out operation for operation, so hits, triangles and
+    locations are bit-identical to it, without importing trimesh (0.5 s at start-up): the scene
+    is built on vertices shifted to their minimum and scaled to a ~100-unit box in float32, embree
+    reports the triangle, and the hit point is the exact float64 intersection of the ray with
+    that triangle's plane.
+    """
+
+    def __init__(self, vertices: NDArray, faces: NDArray):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        vertices = np.array(vertices, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        referenced = np.zeros(len(vertices), dtype=bool)
+        referenced[faces] = True
+        used = vertices[referenced]
+        diagonal = float((np.ptp(np.array([used.min(axis=0), used.max(axis=0)]), axis=0) ** 2).sum() ** 0.5) \
+            if len(used) else 1.0
+        diagonal = diagonal if diagonal >= _TOL_ZERO else 1.0
+        self.scale = float(100.0 / diagonal)
+        self.origin = vertices.min(axis=0)
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self.scene, vertices=((vertices - self.origin) * self.scale).astype(np.float32),
+                     indices=faces.astype(np.int32))
+        triangles = vertices[faces]
+        self.plane_origins = triangles[:, 0, :]
+        edges = triangles[:, 1:, :] - triangles[:, :2, :]
+        unit, valid = _unitize(np.cross(edges[:, 0], edges[:, 1]))
+        self.plane_normals = np.where(valid[:, None], unit, 0.0)
+
+    def first_hits(self, origins: NDArray, directions: NDArray):
+        """(locations (h, 3), ray index (h,), triangle index (h,)) of the rays that hit."""
+        origins = np.array(origins, dtype=np.float64)
+        directions, _ = _unitize(np.array(directions, dtype=np.float64))
+        query = self.scene.run(((origins - self.origin) * self.scale).astype(np.float32),
+                               directions.astype(np.float32))
+        hit = query != -1
+        rays = np.flatnonzero(hit)
+        tris = np.asarray(query[hit], dtype=np.int64)
+        normals = self.plane_normals[tris]
+        towards = np.dot((self.plane_origins[tris] - origins[rays]) * normals, [1.0] * 3)
+        along = np.dot(directions[rays] * normals, [1.0] * 3)
+        valid = np.abs(along) > 1e-5   # rays (nearly) parallel to the triangle's plane are dropped
+        distance = np.divide(towards[valid], along[valid])
+        locations = directions[rays][valid] * distance.reshape((-1, 1))
+        locations += origins[rays][valid]
+        return locations, rays[valid], tris[valid]
 
 
 class MeshReport(NamedTuple):
@@ -301,17 +378,22 @@ class MeshReport(NamedTuple):
 
 
 def mesh_report(mesh: FaceMesh) -> MeshReport:
-    """Counts, bounding box, colour source and topology checks of `mesh`."""
+    """Counts, bounding box, colour source and topology checks of `mesh`.
+
+    Only what :class:`MeshReport` holds is computed: one sort of the edges serves the boundary
+    loops and the components (no normals, trees or adjacency caches are built).
+    """
     used = np.zeros(mesh.vertex_count, dtype=bool)
     used[mesh.faces.ravel()] = True
-    labels = geometry.connected_component_labels(mesh.faces, mesh.vertex_count)
+    labels = geometry.connected_component_labels(mesh.faces, mesh.vertex_count, edges=mesh.edges)
     texture_size = None if mesh.texture is None else (mesh.texture.shape[1], mesh.texture.shape[0])
     return MeshReport(
         vertex_count=mesh.vertex_count, face_count=mesh.face_count,
         bbox_min_mm=mesh.vertices[used].min(axis=0), bbox_max_mm=mesh.vertices[used].max(axis=0),
         source_unit=mesh.source_unit, color_kind=mesh.color_kind, texture_size=texture_size,
         uv_count=0 if mesh.uv is None else len(mesh.uv),
-        boundary_loops=geometry.boundary_loop_count(mesh.faces, mesh.vertex_count),
+        boundary_loops=geometry.boundary_loop_count(mesh.faces, mesh.vertex_count,
+                                                    boundary=mesh.boundary_edges),
         components=len(np.unique(labels[used])),
         degenerate_faces=int(geometry.degenerate_face_mask(mesh.vertices, mesh.faces).sum()),
         unused_vertices=int((~used).sum()))

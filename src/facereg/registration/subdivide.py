@@ -51,7 +51,6 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse
 from numpy.typing import NDArray
 
 from facereg import geometry
@@ -127,8 +126,38 @@ def _freeze(*arrays):
         array.flags.writeable = False
 
 
+_TOPOLOGY_NAMES = ("faces", "face_parent", "vertex_parent_face", "vertex_barycentric", "base_count",
+                   "vertex_edge", "level_vertex_count", "levels", "base_name")
+
+
 @lru_cache(maxsize=32)
 def _subdivide_cached(triangles_bytes: bytes, base_count: int, levels: int, base_name: str) -> Topology:
+    """The topology from memory, the disk cache (:mod:`~facereg.registration.layout_cache`) or built."""
+    from facereg.registration.layout_cache import cached_layout, layout_key
+
+    t = len(triangles_bytes) // 24
+
+    def consistent(arrays) -> bool:
+        n = len(arrays["vertex_edge"])
+        return (arrays["faces"].shape == (t * 4 ** levels, 3) and int(arrays["levels"]) == levels
+                and int(arrays["base_count"]) == base_count and str(arrays["base_name"]) == base_name
+                and len(arrays["level_vertex_count"]) == levels + 1
+                and int(arrays["level_vertex_count"][-1]) == n
+                and arrays["vertex_barycentric"].shape == (n, 3) and len(arrays["vertex_parent_face"]) == n
+                and len(arrays["face_parent"]) == len(arrays["faces"])
+                and (n == 0 or int(arrays["faces"].max()) < n))
+
+    key = layout_key("topology", triangles_bytes, base_count, levels, base_name)
+    arrays = cached_layout(key, _TOPOLOGY_NAMES,
+                           lambda: _build_topology(triangles_bytes, base_count, levels, base_name).arrays(),
+                           check=consistent)
+    topology = Topology.from_arrays(arrays)
+    _freeze(topology.faces, topology.face_parent, topology.vertex_parent_face, topology.vertex_barycentric,
+            topology.vertex_edge, topology.level_vertex_count)
+    return topology
+
+
+def _build_topology(triangles_bytes: bytes, base_count: int, levels: int, base_name: str) -> Topology:
     faces = np.frombuffer(triangles_bytes, dtype=np.int64).reshape(-1, 3).copy()
     t = len(faces)
     face_parent = np.arange(t, dtype=np.int64)
@@ -281,9 +310,10 @@ class _ScanIndex:
         self.face_normals = mesh.face_normals
         faces = mesh.faces
         # border[f, k]: the edge opposite corner k of face f is a boundary edge (one face only).
-        opposite = np.sort(faces[:, [1, 2, 2, 0, 0, 1]].reshape(-1, 2), axis=1)
-        _, inverse, counts = np.unique(opposite, axis=0, return_inverse=True, return_counts=True)
-        self.border = (counts[inverse.ravel()] == 1).reshape(-1, 3)
+        # The mesh's edge table (shared, built once per mesh) lists each face's edges ab, bc, ca;
+        # the edges opposite corners a, b, c are bc, ca, ab.
+        table = mesh.edge_table
+        self.border = (table.face_count[table.face_edge] == 1)[:, [1, 2, 0]]
         # border_vertex[f, k]: corner k of face f lies on a boundary edge of any face.
         self.border_vertex = mesh.boundary_vertex_mask[faces]
         self.sign = 1.0
@@ -372,7 +402,9 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     status[index] = PROJECTED
 
 
-def _umbrella(faces: NDArray, n: int) -> tuple[scipy.sparse.csr_matrix, NDArray[np.bool_]]:
+def _umbrella(faces: NDArray, n: int) -> tuple["scipy.sparse.csr_matrix", NDArray[np.bool_]]:
+    import scipy.sparse
+
     adjacency = geometry.vertex_adjacency(faces, n)
     adjacency.data[:] = 1.0
     degree = np.asarray(adjacency.sum(axis=1)).ravel()

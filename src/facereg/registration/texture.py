@@ -13,18 +13,21 @@ averaged, compared or swapped between faces.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+from functools import cache
+from pathlib import Path
+
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
-from facereg.landmarks.candidates import rasterize_triangles
 from facereg.mesh import FaceMesh
+from facereg.registration.layout_cache import cached_layout, layout_key
 
 _MARGIN = 0.02   # fraction of the texture left empty at each side (room for bilinear filtering)
 
 
-def shared_uv(base, topology) -> NDArray[np.float64]:
-    """(n, 2) UVs in [0, 1] (v up) of every fine vertex of `topology`, the same for every scan."""
+def _shared_uv(base, topology) -> NDArray[np.float64]:
     corners = base.schematic_layout()[base.triangles[topology.vertex_parent_face]]
     planar = np.einsum("nj,njd->nd", topology.vertex_barycentric, corners)
     low, high = planar.min(axis=0), planar.max(axis=0)
@@ -33,20 +36,64 @@ def shared_uv(base, topology) -> NDArray[np.float64]:
     return planar * scale + centre
 
 
-_RASTER_CACHE: dict = {}
+def shared_uv(base, topology) -> NDArray[np.float64]:
+    """(n, 2) UVs in [0, 1] (v up) of every fine vertex of `topology`, the same for every scan.
+
+    Computed once per (base, levels) and kept in memory and in the layout cache
+    (:mod:`facereg.registration.layout_cache`); the returned array is read-only.
+    """
+    key = layout_key("uv", np.asarray(base.triangles), tuple(map(str, base.point_names)),
+                     repr(base.point_weights), str(base.scheme), np.asarray(topology.vertex_parent_face),
+                     np.asarray(topology.vertex_barycentric))
+    n = len(topology.vertex_parent_face)
+    arrays = cached_layout(key, ("uv",), lambda: {"uv": _shared_uv(base, topology)},
+                           check=lambda a: a["uv"].shape == (n, 2) and a["uv"].dtype == np.float64)
+    return arrays["uv"]
+
+
+@cache
+def _rasterizer_fingerprint() -> str:
+    """Bytes of the module whose rasteriser fills the texel tables: a change there rebuilds them."""
+    spec = importlib.util.find_spec("facereg.landmarks.candidates")
+    try:
+        return hashlib.blake2b(Path(spec.origin).read_bytes(), digest_size=12).hexdigest()
+    except (OSError, TypeError, AttributeError):
+        return "unknown"
+
+
+def _build_raster(uv: NDArray, faces: NDArray, size: int) -> dict:
+    from scipy import ndimage
+
+    from facereg.landmarks.candidates import rasterize_triangles
+
+    pixels = np.column_stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5])
+    lookup = rasterize_triangles(pixels[faces], (size, size))
+    covered = lookup.face_index >= 0
+    # Uncovered texels take the colour of the nearest covered one (computed once, applied per scan).
+    _, (rows, cols) = ndimage.distance_transform_edt(~covered, return_indices=True)
+    return {"covered": covered, "face_index": lookup.face_index[covered],
+            "barycentric": lookup.barycentric[covered], "fill": (rows * size + cols).astype(np.int32).ravel()}
 
 
 def _uv_raster(uv: NDArray, faces: NDArray, size: int):
-    """Covered texels, their triangle and barycentric coordinates; cached, since every scan
-    registered in one topology has the same UVs and faces (the rasterisation is shared)."""
-    key = (hash(np.ascontiguousarray(uv).tobytes()), hash(np.ascontiguousarray(faces).tobytes()), size)
-    if key not in _RASTER_CACHE:
-        pixels = np.column_stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5])
-        lookup = rasterize_triangles(pixels[faces], (size, size))
-        covered = lookup.face_index >= 0
-        _RASTER_CACHE.clear()   # one topology at a time is the common case; keep memory bounded
-        _RASTER_CACHE[key] = (covered, lookup.face_index[covered], lookup.barycentric[covered].astype(np.float64))
-    return _RASTER_CACHE[key]
+    """Covered texels, their triangle and barycentric coordinates, and the nearest covered texel of
+    every texel; computed once per layout (memory and disk), since every scan registered in one
+    topology has the same UVs and faces."""
+    key = layout_key("texels", np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64),
+                     int(size), _rasterizer_fingerprint())
+    m = len(faces)
+
+    def consistent(a) -> bool:
+        k = int(a["covered"].sum())
+        return (a["covered"].shape == (size, size) and a["covered"].dtype == bool
+                and a["face_index"].shape == (k,) and a["barycentric"].shape == (k, 3)
+                and a["fill"].shape == (size * size,)
+                and (k == 0 or (0 <= int(a["face_index"].min()) and int(a["face_index"].max()) < m))
+                and (size == 0 or (0 <= int(a["fill"].min()) and int(a["fill"].max()) < size * size)))
+
+    arrays = cached_layout(key, ("covered", "face_index", "barycentric", "fill"),
+                           lambda: _build_raster(uv, faces, size), check=consistent)
+    return arrays["covered"], arrays["face_index"], arrays["barycentric"].astype(np.float64), arrays["fill"]
 
 
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
@@ -67,14 +114,13 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
     """
     if not scan.has_real_color:
         return None
-    covered, face_index, bary = _uv_raster(uv, faces, size)
+    covered, face_index, bary, fill = _uv_raster(uv, faces, size)
     points = np.einsum("kj,kjd->kd", bary, vertices[faces[face_index]])
     closest = scan.closest_points(points)
     colors = scan.surface_rgb(closest.face_index, closest.barycentric)
-    image = np.zeros((size, size, 3), dtype=np.float64)
-    image[covered] = colors
+    image = np.zeros((size * size, 3), dtype=np.float64)
+    image[covered.ravel()] = colors
     # Fill uncovered texels with the nearest covered colour, so filtering at triangle borders and
     # at the layout's edge never pulls in black.
-    _, (rows, cols) = ndimage.distance_transform_edt(~covered, return_indices=True)
-    image = image[rows, cols]
+    image = image[fill].reshape(size, size, 3)
     return np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
