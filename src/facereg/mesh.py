@@ -397,3 +397,39 @@ def mesh_report(mesh: FaceMesh) -> MeshReport:
         components=len(np.unique(labels[used])),
         degenerate_faces=int(geometry.degenerate_face_mask(mesh.vertices, mesh.faces).sum()),
         unused_vertices=int((~used).sum()))
+
+
+def format_mesh_report(report: MeshReport, *, path, unit_given: bool) -> str:
+    """The text `facereg info` prints for `report` of the mesh file `path` (lines joined by newlines).
+
+    `unit_given` : whether the unit came from the user (else it was guessed from the face's size).
+    """
+    from facereg.units import MM_PER_UNIT
+
+    factor = MM_PER_UNIT[report.source_unit]
+    size = report.bbox_max_mm - report.bbox_min_mm
+    guessed = "given" if unit_given else "guessed"
+    color = {"texture": f"UVs + texture ({report.texture_size[0]}x{report.texture_size[1]} px, "
+                        f"{report.uv_count} UVs)" if report.texture_size else "UVs, no texture",
+             "vertex": "per-vertex RGB colours",
+             "false-colour": "per-vertex false colours (not skin; ignored for appearance)",
+             "none": "none"}[report.color_kind]
+    if report.color_kind == "none" and report.uv_count:
+        color = f"UVs ({report.uv_count}) but no texture image"
+    lines = [
+        f"file:            {path}",
+        f"vertices:        {report.vertex_count}",
+        f"faces:           {report.face_count} triangles",
+        f"unit:            {report.source_unit} ({guessed}); shown below in mm",
+        "bounding box:    min ({:.2f}, {:.2f}, {:.2f})  max ({:.2f}, {:.2f}, {:.2f})".format(
+            *report.bbox_min_mm, *report.bbox_max_mm),
+        "size:            {:.1f} x {:.1f} x {:.1f} mm ({:g} x {:g} x {:g} {})".format(
+            *size, *(round(float(s) / factor, 3) for s in size), report.source_unit),
+        f"colour:          {color}",
+        f"boundary loops:  {report.boundary_loops}",
+        f"components:      {report.components}",
+        f"degenerate faces: {report.degenerate_faces}",
+    ]
+    if report.unused_vertices:
+        lines.append(f"unused vertices: {report.unused_vertices}")
+    return "\n".join(lines)

@@ -57,7 +57,8 @@ def layout_folder() -> Path:
 
 def _read(path: Path, names: tuple[str, ...]) -> dict[str, NDArray] | None:
     try:
-        with np.load(path, allow_pickle=False) as data:
+        # Our own file handle: np.load leaks its handle when the zip directory is unreadable.
+        with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             if set(data.files) != set(names):
                 return None
             return {name: data[name] for name in names}

@@ -25,6 +25,7 @@ from facereg.mesh import FaceMesh
 from facereg.registration.layout_cache import cached_layout, layout_key
 
 _MARGIN = 0.02   # fraction of the texture left empty at each side (room for bilinear filtering)
+_BAKE_CHUNK = 1 << 17   # texels per closest-point query
 
 
 def _shared_uv(base, topology) -> NDArray[np.float64]:
@@ -115,9 +116,14 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
     if not scan.has_real_color:
         return None
     covered, face_index, bary, fill = _uv_raster(uv, faces, size)
-    points = np.einsum("kj,kjd->kd", bary, vertices[faces[face_index]])
-    closest = scan.closest_points(points)
-    colors = scan.surface_rgb(closest.face_index, closest.barycentric)
+    colors = np.empty((len(face_index), 3))
+    # In chunks: every texel is independent, and the closest-point and barycentric temporaries of
+    # a million texels at once would add ~300 MB to the peak.
+    for start in range(0, len(face_index), _BAKE_CHUNK):
+        part = slice(start, start + _BAKE_CHUNK)
+        points = np.einsum("kj,kjd->kd", bary[part], vertices[faces[face_index[part]]])
+        closest = scan.closest_points(points)
+        colors[part] = scan.surface_rgb(closest.face_index, closest.barycentric)
     image = np.zeros((size * size, 3), dtype=np.float64)
     image[covered.ravel()] = colors
     # Fill uncovered texels with the nearest covered colour, so filtering at triangle borders and

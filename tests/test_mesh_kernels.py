@@ -1,0 +1,111 @@
+"""Fast mesh kernels give exactly what the straightforward computations give: edges from one
+integer sort, vertex normals without a sparse matrix, embree rays without trimesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse
+
+from facereg import geometry
+from facereg.mesh import FaceMesh, mesh_report
+from tests.helpers import grid_mesh
+
+
+def _holed_grid():
+    mesh = grid_mesh(30, textured=False)
+    centre = mesh.vertices[mesh.faces].mean(axis=1)
+    keep = np.linalg.norm(centre[:, :2] - [20.0, -10.0], axis=1) > 15.0
+    faces = np.vstack([mesh.faces[keep], [[5, 5, 6]]])   # plus a degenerate face
+    return FaceMesh(mesh.vertices, faces)
+
+
+def _reference_edges(faces):
+    pairs = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    return np.unique(pairs, axis=0, return_inverse=True, return_counts=True)
+
+
+def test_edge_table_matches_rowwise_unique():
+    mesh = _holed_grid()
+    edges, inverse, counts = _reference_edges(mesh.faces)
+    table = geometry.edge_table(mesh.faces)
+    assert np.array_equal(table.edges, edges)
+    assert np.array_equal(table.face_edge, inverse.reshape(-1, 3))
+    assert np.array_equal(table.face_count, counts)
+    assert np.array_equal(geometry.unique_edges(mesh.faces), edges)
+    assert np.array_equal(geometry.boundary_edges(mesh.faces), edges[counts == 1])
+    assert np.array_equal(mesh.boundary_edges, edges[counts == 1])
+    assert np.array_equal(mesh.edges, edges)
+
+
+def test_boundary_loops_and_components_of_a_holed_grid():
+    mesh = _holed_grid()
+    assert geometry.boundary_loop_count(mesh.faces, mesh.vertex_count) == 2   # border + hole
+    report = mesh_report(mesh)
+    assert (report.boundary_loops, report.components, report.degenerate_faces) == (2, 1, 1)
+
+
+def test_vertex_normals_are_the_incidence_product_bit_for_bit():
+    mesh = _holed_grid()
+    m = mesh.face_count
+    incidence = scipy.sparse.csr_matrix((np.ones(3 * m), (mesh.faces.ravel(), np.repeat(np.arange(m), 3))),
+                                        shape=(mesh.vertex_count, m))
+    reference = geometry.normalize_rows(incidence @ geometry.face_normals_unnormalized(mesh.vertices, mesh.faces))
+    assert np.array_equal(geometry.vertex_normals(mesh.vertices, mesh.faces), reference)
+
+
+def test_sample_texture_bit_for_bit_with_float_image():
+    rng = np.random.default_rng(3)
+    texture = rng.integers(0, 256, (17, 23, 3), dtype=np.uint8)
+    uv = rng.uniform(-0.1, 1.1, (500, 2))
+    height, width = texture.shape[:2]
+    x = np.clip(uv[:, 0], 0, 1) * (width - 1)
+    y = (1 - np.clip(uv[:, 1], 0, 1)) * (height - 1)
+    x0 = np.clip(np.floor(x).astype(int), 0, width - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, height - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    image = texture.astype(np.float64) / 255.0
+    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    assert np.array_equal(geometry.sample_texture(texture, uv), top * (1 - fy) + bottom * fy)
+
+
+def test_cast_rays_are_trimesh_embree_bit_for_bit():
+    trimesh = pytest.importorskip("trimesh")
+    ray_pyembree = pytest.importorskip("trimesh.ray.ray_pyembree")
+    mesh = _holed_grid()
+    rng = np.random.default_rng(7)
+    k = 4000
+    origins = mesh.vertices[rng.integers(0, mesh.vertex_count, k)] + rng.normal(scale=5.0, size=(k, 3))
+    directions = geometry.normalize_rows(rng.normal(size=(k, 3)))
+    directions[:5] = [0.0, 0.0, 1.0]
+    reference = ray_pyembree.RayMeshIntersector(trimesh.Trimesh(
+        vertices=np.array(mesh.vertices), faces=np.array(mesh.faces), process=False, validate=False))
+    # cast_rays normalises its directions again (an ulp may change): give trimesh the same ones.
+    locations, ray_index, tri_index = reference.intersects_location(
+        origins, geometry.normalize_rows(directions), multiple_hits=False)
+    hits = mesh.cast_rays(origins, directions)
+    assert len(ray_index) > k // 10
+    expected_face = np.full(k, -1)
+    expected_face[ray_index] = tri_index
+    assert np.array_equal(hits.face_index, expected_face)
+    assert np.array_equal(hits.points[ray_index], locations)
+    assert np.isnan(hits.points[~hits.hit]).all() and np.isinf(hits.distance_mm[~hits.hit]).all()
+
+
+@pytest.mark.parametrize("unit", [None, "mm"])
+def test_format_mesh_report_is_what_facereg_info_prints(tmp_path, unit):
+    from typer.testing import CliRunner
+
+    from facereg.cli import app
+    from facereg.io import load_mesh, save_mesh
+    from facereg.mesh import format_mesh_report
+
+    path = tmp_path / "grid.obj"
+    save_mesh(path, grid_mesh(12))
+    args = ["info", str(path)] + (["--unit", unit] if unit else [])
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    text = format_mesh_report(mesh_report(load_mesh(path, unit=unit)), path=path, unit_given=bool(unit))
+    assert "boundary loops:  1" in text and "UVs + texture" in text
+    assert result.stdout.strip() == text
