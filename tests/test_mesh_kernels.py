@@ -109,3 +109,28 @@ def test_format_mesh_report_is_what_facereg_info_prints(tmp_path, unit):
     text = format_mesh_report(mesh_report(load_mesh(path, unit=unit)), path=path, unit_given=bool(unit))
     assert "boundary loops:  1" in text and "UVs + texture" in text
     assert result.stdout.strip() == text
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_component_labels_are_scipys(seed):
+    import scipy.sparse.csgraph
+
+    rng = np.random.default_rng(seed)
+    n = 3000
+    # Many small components, long chains (slow to flatten) and isolated vertices.
+    chain = rng.permutation(n)[: n // 2]
+    edges = np.concatenate([np.stack([chain[:-1], chain[1:]], 1)[rng.random(len(chain) - 1) > 0.01],
+                            rng.integers(0, n, (n // 3, 2))])
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    count, expected = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    labels = geometry.graph_component_labels(edges, n)
+    assert labels.max() + 1 == count > 10
+    assert np.array_equal(labels, expected)
+
+
+def test_sorted_unique_is_np_unique():
+    rng = np.random.default_rng(1)
+    for values in (rng.integers(0, 50, 1000), rng.integers(-5, 5, (20, 3)), np.zeros(0, np.int64),
+                   rng.normal(size=100).round(1)):
+        assert np.array_equal(geometry.sorted_unique(values), np.unique(values))
+        assert geometry.sorted_unique(values).dtype == np.unique(values).dtype

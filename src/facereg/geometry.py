@@ -78,6 +78,21 @@ def _edge_keys(faces: NDArray) -> tuple[NDArray[np.int64], int]:
     return low * base + high, base
 
 
+def sorted_unique(values: ArrayLike) -> NDArray:
+    """``np.unique(values)`` (sorted distinct values of the flattened array) by one sort.
+
+    numpy 2.3+ answers a plain ``np.unique`` of integers through a hash table that is 20-50x
+    slower than sorting on arrays of 10^5-10^6 integers (1.5 s vs 0.03 s for 570k int64 here).
+    """
+    ordered = np.sort(np.asarray(values).ravel())
+    if ordered.size == 0:
+        return ordered
+    keep = np.empty(ordered.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=keep[1:])
+    return ordered[keep]
+
+
 def _decode_edges(keys: NDArray[np.int64], base: int) -> NDArray[np.int64]:
     return np.stack([keys // base, keys % base], axis=1)
 
@@ -104,7 +119,7 @@ def edge_table(faces: NDArray) -> EdgeTable:
 def unique_edges(faces: NDArray) -> NDArray[np.int64]:
     """(e, 2) undirected edges (sorted pairs, lexicographic order), each once."""
     keys, base = _edge_keys(faces)
-    return _decode_edges(np.unique(keys), base)
+    return _decode_edges(sorted_unique(keys), base)
 
 
 def boundary_edges(faces: NDArray) -> NDArray[np.int64]:
@@ -138,34 +153,54 @@ def edge_length_adjacency(vertices: NDArray, faces: NDArray, *, edges: NDArray |
     return vertex_adjacency(faces, len(vertices), weights=np.maximum(lengths, 1e-9), edges=edges)
 
 
+def graph_component_labels(edges: NDArray, vertex_count: int) -> NDArray[np.int64]:
+    """(n,) connected-component label of each vertex of the graph `edges` (e, 2).
+
+    Labels are numbered by each component's smallest vertex (0 for the component of vertex 0),
+    as ``scipy.sparse.csgraph.connected_components`` numbers them; computed by min-label hooking
+    with pointer jumping in numpy (a few rounds of whole-array operations, no scipy import).
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    root = np.arange(vertex_count, dtype=np.int64)
+    u, v = edges[:, 0], edges[:, 1]
+    while len(u):
+        ru, rv = root[u], root[v]
+        differ = ru != rv
+        if not differ.any():
+            break
+        u, v, ru, rv = u[differ], v[differ], ru[differ], rv[differ]
+        # Hook the larger root under the smaller one; then flatten every chain to its root.
+        np.minimum.at(root, np.maximum(ru, rv), np.minimum(ru, rv))
+        while True:
+            jumped = root[root]
+            if np.array_equal(jumped, root):
+                break
+            root = jumped
+    # Every root is its component's smallest vertex, so ranking the roots numbers components by it.
+    _, labels = np.unique(root, return_inverse=True)
+    return labels.astype(np.int64).ravel()
+
+
 def boundary_loop_count(faces: NDArray, vertex_count: int, *, boundary: NDArray | None = None) -> int:
     """Number of connected chains of boundary edges (holes plus the outer border).
 
     `boundary` : (b, 2), optional, the :func:`boundary_edges` of `faces` when the caller has them.
     """
-    import scipy.sparse
-    import scipy.sparse.csgraph
-
     edges = boundary_edges(faces) if boundary is None else boundary
     if len(edges) == 0:
         return 0
-    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                                    shape=(vertex_count, vertex_count))
-    count, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    return len(np.unique(labels[np.unique(edges)]))
+    labels = graph_component_labels(edges, vertex_count)
+    return len(sorted_unique(labels[sorted_unique(edges)]))
 
 
 def connected_component_labels(faces: NDArray, vertex_count: int, *, edges: NDArray | None = None
                                ) -> NDArray[np.int64]:
-    """(n,) component label per vertex (vertices used by no face get their own label).
+    """(n,) component label per vertex (vertices used by no face get their own label), numbered
+    by each component's smallest vertex.
 
     `edges` : (e, 2), optional, the :func:`unique_edges` of `faces` when the caller has them.
     """
-    import scipy.sparse.csgraph
-
-    _, labels = scipy.sparse.csgraph.connected_components(
-        vertex_adjacency(faces, vertex_count, edges=edges), directed=False)
-    return labels.astype(np.int64)
+    return graph_component_labels(unique_edges(faces) if edges is None else edges, vertex_count)
 
 
 def degenerate_face_mask(vertices: NDArray, faces: NDArray, *, min_area_mm2: float = 1e-10

@@ -394,7 +394,7 @@ def mesh_report(mesh: FaceMesh) -> MeshReport:
         uv_count=0 if mesh.uv is None else len(mesh.uv),
         boundary_loops=geometry.boundary_loop_count(mesh.faces, mesh.vertex_count,
                                                     boundary=mesh.boundary_edges),
-        components=len(np.unique(labels[used])),
+        components=len(geometry.sorted_unique(labels[used])),
         degenerate_faces=int(geometry.degenerate_face_mask(mesh.vertices, mesh.faces).sum()),
         unused_vertices=int((~used).sum()))
 

@@ -186,7 +186,7 @@ def _build_topology(triangles_bytes: bytes, base_count: int, levels: int, base_n
         counts.append(n)
     first = np.full(n, -1, dtype=np.int64)
     _, position = np.unique(faces.ravel(), return_index=True)
-    used = np.unique(faces.ravel())
+    used = geometry.sorted_unique(faces)
     first[used] = position
     vertex_parent_face = np.where(first >= 0, face_parent[np.maximum(first, 0) // 3], -1)
     vertex_barycentric = np.where((first >= 0)[:, None],
