@@ -259,6 +259,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--sizes", default=",".join(SIZES))
     parser.add_argument("--no-cli", action="store_true", help="Only the in-process scaling table.")
+    parser.add_argument("--results", default=str(RESULTS), help="Where to write the JSON.")
     parser.add_argument("--stages-child", help=argparse.SUPPRESS)
     parser.add_argument("--sample", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
@@ -283,9 +284,13 @@ def main() -> None:
         result["peak_rss_240k_mb"] = {"measured": peak, "target": PEAK_TARGET_240K_MB}
     result["load_average_end"] = os.getloadavg()
     print(result["scaling_markdown"])
-    RESULTS.parent.mkdir(exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {RESULTS}")
+    import facereg
+
+    result["facereg_source"] = str(Path(facereg.__file__).parent)
+    results = Path(args.results)
+    results.parent.mkdir(exist_ok=True)
+    results.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {results}")
 
 
 if __name__ == "__main__":
