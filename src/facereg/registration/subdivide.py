@@ -41,7 +41,8 @@ are counted and reported.
 
 The topology (:func:`subdivide`) depends only on the base model and the number of levels, so every
 scan registered with the same base and levels has the same faces array: vertex i is the same facial
-point in all of them.
+point in all of them. It is built once per machine and kept in memory and in the layout cache
+(:mod:`facereg.registration.layout_cache`), like the shared UV layout and its texel tables.
 """
 
 from __future__ import annotations
