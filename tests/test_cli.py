@@ -60,9 +60,16 @@ def test_render_png_and_bad_output(tmp_path):
     from helpers import grid_mesh
 
     save_mesh(tmp_path / "g.obj", grid_mesh())
+    # g.png is the texture of g.obj: rendering over it is refused, the texture left as it was.
+    texture = (tmp_path / "g.png").read_bytes()
     result = runner.invoke(app, ["render", str(tmp_path / "g.obj"), "-o", str(tmp_path / "g.png"), "--size", "64"])
+    assert result.exit_code == 2
+    assert result.stderr == (f"error: {tmp_path / 'g.png'}: is an input of this command or a file an input uses; "
+                             "write the output elsewhere\n")
+    assert (tmp_path / "g.png").read_bytes() == texture
+    result = runner.invoke(app, ["render", str(tmp_path / "g.obj"), "-o", str(tmp_path / "view.png"), "--size", "64"])
     assert result.exit_code == 0, result.output
-    image = np.asarray(Image.open(tmp_path / "g.png"))
+    image = np.asarray(Image.open(tmp_path / "view.png"))
     assert image.shape == (64, 64, 3) and (image != 255).any()
     result = runner.invoke(app, ["render", str(tmp_path / "g.obj"), "-o", str(tmp_path / "g.bmp")])
     assert result.exit_code == 2

@@ -1,46 +1,210 @@
 """The `facereg` command line: each command parses options, calls one library function, reports.
 
-User errors (FaceRegError) print one line ``error: <file>: <what is wrong and what to do>`` to
-stderr and exit with status 2; progress goes to stderr too.
+User errors (FaceRegError, a bad option value, a full disk, too little memory) print one line
+``error: <file or option>: <what is wrong and what to do>`` to stderr and exit with status 2 (3 for
+a result that cannot be trusted); progress goes to stderr too. Every command that writes claims its
+output first (:func:`facereg.io.outputs.claim_output`: never an input, never another kind of
+folder, an existing file only when it is the command's own earlier output or with ``--overwrite``)
+and commits it whole (:func:`facereg.io.outputs.staged_output`).
+
+Start-up is kept short: heavy modules (numpy, scipy, trimesh, cv2, rich) are imported inside the
+commands that need them.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
+import math
+import os
+import signal
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
+import typer.core
+from typer import _click as click   # typer vendors its own click
+from typer._click import exceptions as click_exceptions
+from typer._click.globals import get_current_context
 
 from facereg import __version__
 from facereg.errors import FaceRegError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+
+class _OneLineErrors(typer.core.TyperGroup):
+    """Usage errors (bad or missing option values) as one ``error:`` line, exit status 2; SIGTERM
+    interrupts like Ctrl+C, so temporary outputs are removed and workers stopped."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        previous = None
+        with contextlib.suppress(ValueError):   # not the main thread: leave signals alone
+            previous = signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click_exceptions.NoArgsIsHelpError as exc:
+            click.echo(exc.format_message())
+            result = exc.exit_code
+        except click_exceptions.ClickException as exc:
+            if not standalone_mode:
+                raise
+            click.echo(f"error: {_usage_message(exc)}", err=True)
+            result = exc.exit_code
+        except typer.Abort:
+            result = 130
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+        if not standalone_mode:
+            return result
+        sys.exit(result if isinstance(result, int) else 0)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _usage_message(exc) -> str:
+    message = " ".join(exc.format_message().split()).rstrip(".")
+    ctx = getattr(exc, "ctx", None)
+    see = f"see `{ctx.command_path} --help`" if ctx is not None else "see --help"
+    if isinstance(exc, click_exceptions.MissingParameter):
+        return f"{message[:1].lower()}{message[1:]}; {see}"
+    if isinstance(exc, click_exceptions.BadParameter) and exc.param is not None:
+        name = max(exc.param.opts, key=len) if exc.param.opts else exc.param.human_readable_name
+        message = message.split(": ", 1)[-1] if message.startswith("Invalid value") else message
+        return f"{name}: {message[:1].lower()}{message[1:]}; {see}"
+    return f"{message[:1].lower()}{message[1:]}; {see}"
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, cls=_OneLineErrors,
                   help="Raw textured 3D face scans to animated faces (structural registration).")
 data_app = typer.Typer(no_args_is_help=True, help="Sample data and the synthetic scan database.")
 evaluate_app = typer.Typer(no_args_is_help=True, help="Measure landmarking, registration, transfer.")
 mpeg4_app = typer.Typer(no_args_is_help=True, help="MPEG-4 parametric animation.")
 
-err = Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
-out = Console(soft_wrap=True, markup=False, highlight=False)   # plain, unwrapped: read by scripts
+
+
+class _LazyConsole:
+    """A rich Console made on first use (importing rich costs start-up time)."""
+
+    def __init__(self, **options):
+        self._options = options
+        self._console = None
+
+    @property
+    def console(self):
+        if self._console is None:
+            from rich.console import Console
+
+            self._console = Console(**self._options)
+        return self._console
+
+    def print(self, *args, **kwargs):
+        self.console.print(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.console, name)
+
+
+err = _LazyConsole(stderr=True, soft_wrap=True, markup=False, highlight=False)
+out = _LazyConsole(soft_wrap=True, markup=False, highlight=False)   # plain, unwrapped: read by scripts
 
 UnitOption = Annotated[Optional[str], typer.Option("--unit", help="Unit of the input mesh: m, cm, mm "
                                                    "or um (guessed from its size when omitted).")]
 
 
+#: Errors of the system rather than of the code: the user can act on them (free space, permissions).
+_USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EISDIR,
+                errno.ENOTDIR, errno.ENOENT, errno.ENAMETOOLONG, errno.EFBIG, errno.EMFILE, errno.EEXIST,
+                errno.ENOTEMPTY, errno.ELOOP, errno.EIO}
+
+
+def _say(line: str) -> None:
+    sys.stderr.write(" ".join(line.split()) + "\n")
+    sys.stderr.flush()
+
+
 def user_errors(function):
-    """Turn FaceRegError into one line on stderr and its exit status (2, or 3 for an untrusted result)."""
+    """Turn FaceRegError into one line on stderr and its exit status (2, or 3 for an untrusted result).
+
+    Also one line, exit 2: a non-finite float option, too little memory, a full disk or a permission
+    problem. Other exceptions are bugs and keep their traceback.
+    """
 
     @functools.wraps(function)
     def wrapper(*args, **kwargs):
         try:
+            _check_finite_options(kwargs)
             return function(*args, **kwargs)
         except FaceRegError as exc:
-            err.print(f"error: {exc}", soft_wrap=True, markup=False, highlight=False)
+            _say(f"error: {exc}")
             raise typer.Exit(code=exc.exit_code) from None
+        except MemoryError:
+            _say("error: not enough memory for this input with these options; use smaller values "
+                 "(image --size, --levels, durations, --workers) or a smaller input")
+            raise typer.Exit(code=2) from None
+        except OSError as exc:
+            if exc.errno not in _USER_ERRNOS:
+                raise
+            where = exc.filename or "output"
+            _say(f"error: {where}: {exc.strerror or exc}; check free space and permissions, or choose "
+                 "another path")
+            raise typer.Exit(code=2) from None
 
     return wrapper
+
+
+def _check_finite_options(values: dict) -> None:
+    """NaN and infinity are never meaningful option values (click's ranges let NaN through)."""
+    ctx = get_current_context(silent=True)
+    params = {p.name: p for p in ctx.command.params} if ctx is not None else {}
+    for name, value in values.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            param = params.get(name)
+            flag = max(param.opts, key=len) if param is not None and param.opts else f"--{name.replace('_', '-')}"
+            raise FaceRegError(f"{flag}: must be a finite number, got {value}")
+
+
+def _memory_budget() -> int:
+    """Bytes one command may plan to allocate: a quarter of the physical memory (at most 16 GiB)."""
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        total = 8 << 30
+    return min(total // 4, 16 << 30)
+
+
+def _check_memory(what: str, nbytes: float, hint: str) -> None:
+    budget = _memory_budget()
+    if nbytes > budget:
+        raise FaceRegError(f"{what} would need about {nbytes / 2**30:.1f} GiB (this machine allows "
+                           f"{budget / 2**30:.1f} GiB); {hint}")
+
+
+def _check_suffix(path: Path, allowed: tuple[str, ...], what: str) -> None:
+    if path.suffix.lower() not in allowed:
+        raise FaceRegError(f"unsupported {what} {path.suffix or '(no extension)'!r}; use "
+                           f"{', '.join(allowed[:-1])} or {allowed[-1]}" if len(allowed) > 1 else
+                           f"unsupported {what} {path.suffix or '(no extension)'!r}; use {allowed[0]}", path=path)
+
+
+def _claim(path: Path, command: str, *, inputs=(), datasets=(), folder: bool = False, overwrite: bool = False):
+    from facereg.io.outputs import claim_output
+
+    return claim_output(path, command=command, inputs=inputs, datasets=datasets, folder=folder,
+                        overwrite=overwrite)
+
+
+def _staged(target):
+    from facereg.io.outputs import staged_output
+
+    return staged_output(target)
+
+
+OverwriteOption = Annotated[bool, typer.Option("--overwrite", help="Replace an existing output that this "
+                                               "command did not write (never an input or another kind of folder).")]
 
 
 def _version(value: bool) -> None:
@@ -110,24 +274,29 @@ def data_sample(force: Annotated[bool, typer.Option(help="Fetch again even if ca
 @user_errors
 def data_synth(
         out_dir: Annotated[Path, typer.Option("--out", help="New or empty folder (or an earlier synthetic dataset).")],
-        subjects: Annotated[int, typer.Option(help="Number of people (s00, s01, ...).")] = 30,
-        seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same bytes.")] = 0,
-        width: Annotated[int, typer.Option(help="Range image width in pixels.")] = 300,
-        height: Annotated[int, typer.Option(help="Range image height in pixels (300x360: ~55k vertices).")] = 360,
-        noise: Annotated[float, typer.Option(help="Depth noise along each ray, standard deviation in mm.")] = 0.1,
-        holes: Annotated[float, typer.Option(help="Mean number of random holes per scan.")] = 2.0,
+        subjects: Annotated[int, typer.Option(min=1, max=1000, help="Number of people (s00, s01, ...).")] = 30,
+        seed: Annotated[int, typer.Option(min=0, max=2**63 - 1, help="Random seed; the same seed gives the same bytes.")] = 0,
+        width: Annotated[int, typer.Option(min=16, max=4000, help="Range image width in pixels.")] = 300,
+        height: Annotated[int, typer.Option(min=16, max=4000, help="Range image height in pixels (300x360: ~55k vertices).")] = 360,
+        noise: Annotated[float, typer.Option(min=0.0, max=10.0, help="Depth noise along each ray, standard deviation in mm.")] = 0.1,
+        holes: Annotated[float, typer.Option(min=0.0, max=100.0, help="Mean number of random holes per scan.")] = 2.0,
         expressions: Annotated[Optional[str], typer.Option(
             help="Comma-separated subset of neutral,joy,sadness,surprise,anger,disgust,fear.")] = None,
-        texture_scale: Annotated[int, typer.Option(help="Photo resolution as a multiple of the range image.")] = 2,
-        workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True) -> None:
+        texture_scale: Annotated[int, typer.Option(min=1, max=8, help="Photo resolution as a multiple of the range image.")] = 2,
+        workers: Annotated[int, typer.Option(min=1, max=64, help="Worker processes.")] = 2,
+        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+        overwrite: OverwriteOption = False) -> None:
     """Synthesize raw textured scans of ICT-FaceKit people with exact ground truth (virtual scanner)."""
     from facereg.datasets.synth import EXPRESSIONS, synthesize_dataset
 
     chosen = tuple(e.strip() for e in expressions.split(",") if e.strip()) if expressions else EXPRESSIONS
+    # Per worker: the photo (3 bytes/px) and the range image's arrays (~200 bytes/px).
+    pixels = width * height
+    _check_memory("--width x --height x --texture-scale", workers * pixels * (3 * texture_scale ** 2 + 200),
+                  "use smaller --width/--height/--texture-scale or fewer --workers")
     manifest = synthesize_dataset(out_dir, subjects=subjects, seed=seed, width=width, height=height,
                                   noise_mm=noise, holes=holes, expressions=chosen, texture_scale=texture_scale,
-                                  workers=workers, progress=progress)
+                                  workers=workers, progress=progress, overwrite=overwrite)
     out.print(str(manifest), highlight=False)
 
 
@@ -154,16 +323,19 @@ def ict_info(source: IctSourceOption = None) -> None:
 @user_errors
 def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="Output mesh (.obj, .ply, .glb).")],
                  source: IctSourceOption = None,
-                 seed: Annotated[Optional[int], typer.Option(help="Random N(0,1) identity from this seed; "
+                 seed: Annotated[Optional[int], typer.Option(min=0, max=2**63 - 1, help="Random N(0,1) identity from this seed; "
                                                                   "the generic neutral if unset.")] = None,
                  expression: Annotated[Optional[list[str]], typer.Option(
                      help="NAME=WEIGHT with an ARKit shape name; repeatable.")] = None,
                  parts: Annotated[Optional[str], typer.Option(help="Comma-separated parts or groups "
-                                                                   "(e.g. scan = skin + eyeballs).")] = None) -> None:
+                                                                   "(e.g. scan = skin + eyeballs).")] = None,
+                 overwrite: OverwriteOption = False) -> None:
     """Write one ICT model instance (mm, UVs kept)."""
     from facereg.io import save_mesh
     from facereg.models.ict import load_ict
 
+    _check_suffix(out_path, (".obj", ".ply", ".glb"), "output")
+    target = _claim(out_path, "ict instance", inputs=[source], overwrite=overwrite)
     model = load_ict(source)
     weights = {}
     for item in expression or []:
@@ -171,6 +343,8 @@ def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="O
         try:
             weights[name] = float(value)
         except ValueError:
+            weights[name] = None
+        if weights[name] is not None and not (math.isfinite(weights[name]) and abs(weights[name]) <= 10):
             weights[name] = None
         if name not in model.expression_names or weights[name] is None:
             raise FaceRegError(f"bad --expression {item!r}; use NAME=WEIGHT with NAME one of "
@@ -182,7 +356,9 @@ def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="O
         except ValueError as exc:
             raise FaceRegError(str(exc)) from None
     identity = None if seed is None else model.random_identity_weights(seed)
-    save_mesh(out_path, model.instance_mesh(identity, weights, parts=part_list))
+    mesh = model.instance_mesh(identity, weights, parts=part_list)
+    with _staged(target) as staged:
+        save_mesh(staged, mesh)
     out.print(str(out_path), highlight=False)
 
 
@@ -192,20 +368,28 @@ def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mes
                                                       "An animated .glb renders its animation.")],
            output: Annotated[Path, typer.Option("-o", "--output", help="Output .png (still) or .gif/.mp4 "
                                                 "(turntable, or the animation of an animated .glb).")],
-           yaw: Annotated[float, typer.Option(help="Camera yaw, degrees; + moves the camera toward +x.")] = 0.0,
-           pitch: Annotated[float, typer.Option(help="Camera pitch, degrees; + looks down from above.")] = 0.0,
-           size: Annotated[int, typer.Option(help="Image width and height, pixels.")] = 512,
-           frames: Annotated[int, typer.Option(help="Turntable frames for .gif/.mp4.")] = 36,
-           fps: Annotated[float, typer.Option(help="Video frames per second.")] = 24.0,
+           yaw: Annotated[float, typer.Option(min=-360.0, max=360.0, help="Camera yaw, degrees; + moves the camera toward +x.")] = 0.0,
+           pitch: Annotated[float, typer.Option(min=-90.0, max=90.0, help="Camera pitch, degrees; + looks down from above.")] = 0.0,
+           size: Annotated[int, typer.Option(min=16, max=8192, help="Image width and height, pixels.")] = 512,
+           frames: Annotated[int, typer.Option(min=1, max=3600, help="Turntable frames for .gif/.mp4.")] = 36,
+           fps: Annotated[float, typer.Option(min=0.1, max=240.0, help="Video frames per second.")] = 24.0,
            turntable_video: Annotated[bool, typer.Option("--turntable/--no-turntable",
                                                          help="For an animated .glb: a turntable instead of its animation.")] = False,
-           antialias: Annotated[int, typer.Option(help="Supersampling factor per axis.")] = 2,
-           unit: UnitOption = None) -> None:
+           antialias: Annotated[int, typer.Option(min=1, max=8, help="Supersampling factor per axis.")] = 2,
+           unit: UnitOption = None,
+           overwrite: OverwriteOption = False) -> None:
     """Render a mesh with the CPU renderer: a still, a turntable video, or a GLB's morph animation."""
+    _check_suffix(output, (".png", ".gif", ".mp4"), "output")
+    # The rasteriser keeps ~64 bytes per supersampled pixel; a video keeps its frames (3 bytes/px).
+    video_frames = 0 if output.suffix.lower() == ".png" else frames
+    _check_memory(f"--size {size} with --antialias {antialias}", (size * antialias) ** 2 * 64 +
+                  video_frames * size * size * 3, "use a smaller --size, --antialias or fewer --frames")
+    target = _claim(output, "render", inputs=[input_path], overwrite=overwrite)
     from facereg.export.preview import render_file
 
-    render_file(input_path, output, yaw_deg=yaw, pitch_deg=pitch, size=size, frame_count=frames, fps=fps,
-                turntable_video=turntable_video, antialias=antialias, unit=unit, console=err)
+    with _staged(target) as staged:
+        render_file(input_path, staged, yaw_deg=yaw, pitch_deg=pitch, size=size, frame_count=frames, fps=fps,
+                    turntable_video=turntable_video, antialias=antialias, unit=unit, console=err.console)
     err.print(f"wrote {output}", highlight=False)
 
 
@@ -223,22 +407,26 @@ def mpeg4_info(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", help
 def mpeg4_fap_visemes(
         phonemes: Annotated[str, typer.Argument(help='Phonemes, e.g. "HH AH0 L OW1" or "p:0.08 A::0.25 sil".')],
         out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .fap file.")],
-        fps: Annotated[float, typer.Option(help="Frames per second.")] = 25.0,
-        phoneme_duration: Annotated[float, typer.Option(help="Seconds per phoneme without its own.")] = 0.1,
-        transition: Annotated[float, typer.Option(help="Cross-fade between visemes, seconds.")] = 0.06,
+        fps: Annotated[float, typer.Option(min=1.0, max=240.0, help="Frames per second.")] = 25.0,
+        phoneme_duration: Annotated[float, typer.Option(min=0.01, max=10.0, help="Seconds per phoneme without its own.")] = 0.1,
+        transition: Annotated[float, typer.Option(min=0.0, max=10.0, help="Cross-fade between visemes, seconds.")] = 0.06,
         alphabet: Annotated[str, typer.Option(help="auto, sampa or arpabet.")] = "auto",
-        expand: Annotated[bool, typer.Option(help="Write low-level FAPs instead of FAP 1.")] = False) -> None:
+        expand: Annotated[bool, typer.Option(help="Write low-level FAPs instead of FAP 1.")] = False,
+        overwrite: OverwriteOption = False) -> None:
     """Write a viseme track (FAP 1, or expanded low-level FAPs) for a phoneme string as a .fap file."""
     from facereg.io.fap import fap_stream_from_amplitudes, write_fap
     from facereg.mpeg4.recipes import expand_high_level, phonemes_to_fap_stream
 
     if alphabet not in ("auto", "sampa", "arpabet"):
         raise FaceRegError(f"unknown --alphabet {alphabet!r}; use auto, sampa or arpabet")
+    _check_suffix(out_path, (".fap",), "output")
+    target = _claim(out_path, "mpeg4 fap-visemes", overwrite=overwrite)
     stream = phonemes_to_fap_stream(phonemes, frame_rate=fps, phoneme_duration_s=phoneme_duration,
                                     transition_s=transition, alphabet=alphabet)
     if expand:
         stream = fap_stream_from_amplitudes(expand_high_level(stream), frame_rate=fps, name="visemes")
-    write_fap(out_path, stream)
+    with _staged(target) as staged:
+        write_fap(staged, stream)
     err.print(f"wrote {out_path}: {stream.frame_count} frames at {fps:g} fps", highlight=False)
 
 
@@ -263,7 +451,8 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                                          "(patch) or at the points (point, the paper's).")] = "patch",
                  deform: Annotated[bool, typer.Option("--deform/--no-deform", help="Bend the model onto the input "
                                                       "before matching (off: similarity only, the paper's literal "
-                                                      "pipeline).")] = True) -> None:
+                                                      "pipeline).")] = True,
+                 overwrite: OverwriteOption = False) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
@@ -271,14 +460,17 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
 
     if appearance not in APPEARANCES:
         raise FaceRegError(f"unknown --appearance {appearance!r}; use {' or '.join(APPEARANCES)}")
+    _check_suffix(out_path, (".json", ".pp", ".ljson"), "output")
+    target = _claim(out_path, "landmark", inputs=[input_mesh, model, model_landmarks, pinned], overwrite=overwrite)
     model_mesh = load_mesh(model, unit=model_unit)
     model_lm = read_landmarks_on(model_landmarks, model_mesh)
     scan = load_mesh(input_mesh, unit=unit)
     fixed = read_landmarks_on(pinned, scan) if pinned else None
     result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
                              appearance=appearance, deform=deform)
-    write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
-                    mesh_name=input_mesh.name)
+    with _staged(target) as staged:
+        write_landmarks(staged, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
+                        mesh_name=input_mesh.name)
     confidence = result.landmarks.extras["confidence"]
     err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence "
               f"(check them with `facereg correct`)", highlight=False)
@@ -293,7 +485,7 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
                                                                  "LANDMARKS itself is never overwritten: STEM.corrected.json).")] = None,
                 model: Annotated[Optional[Path], typer.Option(help="Model mesh, to re-run the matching around pinned landmarks.")] = None,
                 model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
-                port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (0 = any free port).")] = 0,
+                port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0 = any free port).")] = 0,
                 open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
                 unit: UnitOption = None) -> None:
     """Inspect matched landmarks in 3D in the browser, re-mark wrong ones, re-run the matching with them pinned."""
@@ -317,17 +509,28 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
         server.server_close()
 
 
+#: Subdivision levels accepted: level 6 already gives ~35k vertices on the iBUG-68 base (4x per level).
+MAX_LEVELS = 6
+
+
+def _base_file(base: Optional[str]) -> Optional[Path]:
+    return Path(base) if base and Path(base).suffix else None
+
+
 @app.command("register", rich_help_panel="3. Registration")
 @user_errors
 def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Raw scan (.obj, .ply, ...).")],
                  landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Landmarks (.json, .pp, .ljson).")],
                  out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .obj in the shared topology "
                                                         "(+ .mtl/.png and a .reg.npz sidecar of vertex flags).")],
-                 levels: Annotated[int, typer.Option(help="Subdivision levels (each splits every triangle in 4).")] = 4,
+                 levels: Annotated[int, typer.Option(min=0, max=MAX_LEVELS, help="Subdivision levels (each splits every triangle in 4).")] = 4,
                  base: Annotated[Optional[str], typer.Option(help="Base model: ibug68, facereg48 or a base JSON "
                                                              "(default: by the landmarks' scheme).")] = None,
-                 unit: UnitOption = None) -> None:
+                 unit: UnitOption = None,
+                 overwrite: OverwriteOption = False) -> None:
     """Register a scan into the shared topology: base triangulation, subdivision, projection (paper III.B)."""
+    _check_suffix(out_path, (".obj", ".ply", ".glb"), "output")
+    target = _claim(out_path, "register", inputs=[input_mesh, landmarks_path, _base_file(base)], overwrite=overwrite)
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on
     from facereg.registration import register as register_scan
@@ -336,7 +539,8 @@ def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     mesh = load_mesh(input_mesh, unit=unit)
     landmarks = read_landmarks_on(landmarks_path, mesh)
     registration = register_scan(mesh, landmarks, base=base, levels=levels)
-    save_registration(out_path, registration, mesh)
+    with _staged(target) as staged:
+        save_registration(staged, registration, mesh)
     counts = registration.status_counts()
     err.print(f"{out_path}: {registration.vertex_count} vertices, coverage {registration.coverage:.1%}, "
               f"{registration.fold_count} fold-overs, flags {counts}", highlight=False)
@@ -348,21 +552,24 @@ def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan fold
                          out_dir: Annotated[Path, typer.Option("--out", help="Registered dataset folder to write.")],
                          landmarks: Annotated[str, typer.Option(help="truth (the landmark files) or auto "
                                                                 "(structural matching from the first neutral).")] = "truth",
-                         levels: Annotated[int, typer.Option(help="Subdivision levels.")] = 4,
+                         levels: Annotated[int, typer.Option(min=0, max=MAX_LEVELS, help="Subdivision levels.")] = 4,
                          base: Annotated[str, typer.Option(help="ibug68, facereg48 or a base JSON.")] = "ibug68",
-                         workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-                         write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True) -> None:
+                         workers: Annotated[int, typer.Option(min=1, max=64, help="Worker processes.")] = 2,
+                         write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True,
+                         overwrite: OverwriteOption = False) -> None:
     """Landmark and register every scan of a dataset into one shared topology, in parallel."""
+    if landmarks not in ("truth", "auto"):
+        raise FaceRegError(f"unknown --landmarks {landmarks!r}; use truth or auto")
+    _claim(out_dir, "register-dataset", datasets=[dataset], inputs=[_base_file(base)], folder=True,
+           overwrite=overwrite)   # fail before any work; register_dataset claims it again
     from rich.progress import Progress
 
     from facereg.registration.dataset import register_dataset
 
-    if landmarks not in ("truth", "auto"):
-        raise FaceRegError(f"unknown --landmarks {landmarks!r}; use truth or auto")
-    with Progress(console=err, transient=True) as bar:
+    with Progress(console=err.console, transient=True) as bar:
         task = bar.add_task("Registering", total=None)
         registered = register_dataset(dataset, out_dir, landmarks=landmarks, base=base, levels=levels,
-                                      workers=workers, write_obj=write_obj,
+                                      workers=workers, write_obj=write_obj, overwrite=overwrite,
                                       progress=lambda done, total: bar.update(task, completed=done, total=total))
     err.print(f"{out_dir}: {len(registered.subjects)} people x {len(registered.expressions)} expressions",
               highlight=False)
@@ -375,23 +582,37 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
             dataset: Annotated[Path, typer.Option(help="Registered-dataset folder.")] = Path("registered"),
             sequence: Annotated[Optional[str], typer.Option(help="Comma-separated keyposes, e.g. "
                       "neutral,joy,neutral,surprise (default: every expression from and back to neutral).")] = None,
-            fps: Annotated[float, typer.Option(help="Samples per second.")] = 30.0,
-            hold: Annotated[float, typer.Option(help="Seconds each keypose is held.")] = 0.5,
-            transition: Annotated[float, typer.Option(help="Seconds of each blend.")] = 0.5,
+            fps: Annotated[float, typer.Option(min=1.0, max=240.0, help="Samples per second.")] = 30.0,
+            hold: Annotated[float, typer.Option(min=0.0, max=600.0, help="Seconds each keypose is held.")] = 0.5,
+            transition: Annotated[float, typer.Option(min=0.0, max=600.0, help="Seconds of each blend.")] = 0.5,
             ease: Annotated[str, typer.Option(help="linear or ease-in-out.")] = "linear",
-            obj_sequence: Annotated[Optional[Path], typer.Option(help="Also write one OBJ per frame here.")] = None) -> None:
+            obj_sequence: Annotated[Optional[Path], typer.Option(help="Also write one OBJ per frame here.")] = None,
+            overwrite: OverwriteOption = False) -> None:
     """Interpolate a person's registered expressions (paper fig. 9) into an animated GLB."""
-    from facereg.animation import animate_person
-    from facereg.export import write_glb, write_obj_sequence
-
     if ease not in ("linear", "ease-in-out"):
         raise FaceRegError(f"unknown --ease {ease!r}; use linear or ease-in-out")
+    _check_suffix(out_path, (".glb",), "output")
+    target = _claim(out_path, "animate", datasets=[dataset], overwrite=overwrite)
+    frames_target = (_claim(obj_sequence, "animate --obj-sequence", datasets=[dataset], folder=True,
+                            overwrite=overwrite) if obj_sequence is not None else None)
+    from facereg.animation import animate_person
+    from facereg.export import write_glb, write_obj_sequence
+    from facereg.registration.dataset import open_registered
+
+    registered = open_registered(dataset)
+    keys = len(sequence.split(",")) if sequence else 2 * len(registered.expressions)
+    samples = (keys * hold + keys * transition) * fps + keys
+    _check_memory(f"--fps {fps:g} with --hold {hold:g} and --transition {transition:g}",
+                  samples * int(registered.manifest.get("vertex_count", 0)) * 3 * 8 * (3 if obj_sequence else 1),
+                  "use shorter --hold/--transition or a lower --fps")
     anim = animate_person(dataset, person, sequence=sequence.split(",") if sequence else None, fps=fps,
                           hold_s=hold, transition_s=transition, ease=ease)
-    info = write_glb(out_path, **anim.glb_arguments())
-    if obj_sequence is not None:
-        write_obj_sequence(obj_sequence, anim.frames(), anim.faces, uv=anim.uv, face_uv=anim.face_uv,
-                           texture=anim.texture)
+    with _staged(target) as staged:
+        info = write_glb(staged, **anim.glb_arguments())
+    if frames_target is not None:
+        with _staged(frames_target) as staged:
+            write_obj_sequence(staged, anim.frames(), anim.faces, uv=anim.uv, face_uv=anim.face_uv,
+                               texture=anim.texture)
     err.print(f"{out_path}: {len(info.target_names)} morph targets, {len(anim.times_s)} keyframes, "
               f"{anim.times_s[-1]:.1f} s", highlight=False)
 
@@ -407,13 +628,19 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
              source_person: Annotated[Optional[str], typer.Option(help="Source person in --dataset.")] = None,
              target_person: Annotated[Optional[str], typer.Option(help="Target person in --dataset.")] = None,
              method: Annotated[str, typer.Option(help="plain, scaled or deformation.")] = "plain",
-             unit: UnitOption = None) -> None:
+             unit: UnitOption = None,
+             overwrite: OverwriteOption = False) -> None:
     """Apply one person's expressions to another registered neutral face (paper fig. 8)."""
     from facereg.animation import METHODS, transfer_expressions, transfer_person, write_expression_objs
     from facereg.export import write_glb
 
     if method not in METHODS:
         raise FaceRegError(f"unknown --method {method!r}; use one of {', '.join(METHODS)}")
+    as_glb = out_path.suffix.lower() == ".glb"
+    if not as_glb and out_path.suffix:
+        raise FaceRegError(f"unsupported output {out_path.suffix!r}; give OUT.glb or a folder", path=out_path)
+    output = _claim(out_path, "transfer", inputs=[*(source or []), source_neutral, target],
+                    datasets=[dataset], folder=not as_glb, overwrite=overwrite)
     if dataset is not None:
         if not (source_person and target_person):
             raise FaceRegError("--dataset needs --source-person and --target-person")
@@ -422,10 +649,11 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
         if source_neutral is None or target is None or not source:
             raise FaceRegError("give --source-neutral, --source (repeatable) and --target, or --dataset")
         anim = transfer_expressions(source_neutral, source, target, method=method, unit=unit)
-    if out_path.suffix.lower() == ".glb":
-        write_glb(out_path, **anim.glb_arguments())
-    else:
-        write_expression_objs(out_path, anim)
+    with _staged(output) as staged:
+        if as_glb:
+            write_glb(staged, **anim.glb_arguments())
+        else:
+            write_expression_objs(staged, anim)
     err.print(f"{out_path}: {', '.join(anim.target_names)} ({method})", highlight=False)
 
 
@@ -435,20 +663,24 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
                                                           "to the caricature) or .obj/.ply (static caricature).")],
                    dataset: Annotated[Path, typer.Option(help="Registered-dataset folder (its mean face).")],
                    person: Annotated[str, typer.Option(help="Person to caricature.")],
-                   factor: Annotated[float, typer.Option(help="0 = mean face, 1 = the person, >1 exaggerates.")] = 1.5,
-                   scale: Annotated[bool, typer.Option(help="Similarity (size-free) mean instead of rigid.")] = False) -> None:
+                   factor: Annotated[float, typer.Option(min=-10.0, max=10.0, help="0 = mean face, 1 = the person, >1 exaggerates.")] = 1.5,
+                   scale: Annotated[bool, typer.Option(help="Similarity (size-free) mean instead of rigid.")] = False,
+                   overwrite: OverwriteOption = False) -> None:
     """Exaggerate a person's difference from the dataset's mean face (paper fig. 10)."""
+    _check_suffix(out_path, (".glb", ".obj", ".ply"), "output")
+    target = _claim(out_path, "caricature", datasets=[dataset], overwrite=overwrite)
     from facereg.animation import caricature
     from facereg.export import write_glb
     from facereg.io import save_mesh
     from facereg.mesh import FaceMesh
 
     result = caricature(dataset, person, factor=factor, allow_scale=scale)
-    if out_path.suffix.lower() == ".glb":
-        write_glb(out_path, **result.animation.glb_arguments())
-    else:
-        a = result.animation
-        save_mesh(out_path, FaceMesh(result.vertices, a.faces, uv=a.uv, face_uv=a.face_uv, texture=a.texture))
+    with _staged(target) as staged:
+        if out_path.suffix.lower() == ".glb":
+            write_glb(staged, **result.animation.glb_arguments())
+        else:
+            a = result.animation
+            save_mesh(staged, FaceMesh(result.vertices, a.faces, uv=a.uv, face_uv=a.face_uv, texture=a.texture))
     err.print(f"{out_path}: caricature of {person} x{factor} against the mean of {len(result.people)} people",
               highlight=False)
 
@@ -456,33 +688,40 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
 @evaluate_app.command("transfer")
 @user_errors
 def evaluate_transfer_cmd(dataset: Annotated[Path, typer.Argument(help="Registered-dataset folder.")],
-                          pairs: Annotated[int, typer.Option(help="Number of person pairs A -> B.")] = 6,
-                          out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the Markdown table here.")] = None) -> None:
+                          pairs: Annotated[int, typer.Option(min=1, max=10000, help="Number of person pairs A -> B.")] = 6,
+                          out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the Markdown table here.")] = None,
+                          overwrite: OverwriteOption = False) -> None:
     """Transfer every expression A -> B and compare with B's registered one (mean / p95 mm)."""
+    target = _claim(out_path, "evaluate transfer", datasets=[dataset], overwrite=overwrite) if out_path else None
     from facereg.animation import evaluate_transfer
     from facereg.io.atomic import atomic_write_text
 
     table = evaluate_transfer(dataset, max_pairs=pairs).markdown()
     out.print(table, markup=False, highlight=False)
-    if out_path is not None:
-        atomic_write_text(out_path, table + "\n")
+    if target is not None:
+        with _staged(target) as staged:
+            atomic_write_text(staged, table + "\n")
 
 
 @evaluate_app.command("registration")
 @user_errors
 def evaluate_registration_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder with ground truth.")],
                               registered: Annotated[Path, typer.Option(help="Its registered dataset folder.")],
-                              out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the report (JSON) here.")] = None) -> None:
+                              out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the report (JSON) here.")] = None,
+                              overwrite: OverwriteOption = False) -> None:
     """Correspondence error against the ground truth (per zone), surface distance, coverage, fold-overs."""
     import json
 
+    target = (_claim(out_path, "evaluate registration", datasets=[dataset, registered], overwrite=overwrite)
+              if out_path else None)
     from facereg.io.atomic import atomic_write_text
     from facereg.registration.evaluate import evaluate_registration, format_registration_report
 
     report = evaluate_registration(dataset, registered)
     out.print(format_registration_report(report), highlight=False, markup=False)
-    if out_path is not None:
-        atomic_write_text(out_path, json.dumps(report, indent=1, default=str) + "\n")
+    if target is not None:
+        with _staged(target) as staged:
+            atomic_write_text(staged, json.dumps(report, indent=1, default=str) + "\n")
 
 
 FaceOption = Annotated[Path, typer.Option("--face", help="Registered OBJ (landmark file or .reg.npz beside it), "
@@ -490,15 +729,32 @@ FaceOption = Annotated[Path, typer.Option("--face", help="Registered OBJ (landma
 LandmarksOption = Annotated[Optional[Path], typer.Option("--landmarks", help="iBUG-68 landmarks of --face.")]
 AnimationOutOption = Annotated[Path, typer.Option("-o", "--out", help="Output .glb (morph targets + animation) "
                                                   "or .mp4/.gif (rendered).")]
-SizeOption = Annotated[int, typer.Option(help="Video frame size in pixels.")]
+SizeOption = Annotated[int, typer.Option(min=16, max=4096, help="Video frame size in pixels.")]
 
 
-def _write_mpeg4(path: Path, animation, *, size: int) -> None:
+def _claim_mpeg4(path: Path, command: str, *, size: int, inputs, overwrite: bool):
+    _check_suffix(path, (".glb", ".mp4", ".gif"), "output")
+    _check_memory(f"--size {size}", (2 * size) ** 2 * 64, "use a smaller --size")
+    return _claim(path, command, inputs=inputs, overwrite=overwrite)
+
+
+def _check_frames(seconds: float, fps: float, what: str) -> None:
+    # The animation keeps every frame's FAP values and, for a video, each rendered frame.
+    if seconds * fps > 36_000:
+        raise FaceRegError(f"{what} gives {seconds * fps:,.0f} frames (at most 36,000, 20 min at 30 fps); "
+                           "use a shorter duration or a lower --fps")
+
+
+def _write_mpeg4(target, animation, *, size: int) -> None:
     from facereg.export.animation import write_mpeg4_animation
     from facereg.render import rich_progress
 
-    with rich_progress("Rendering", console=err) as progress:
-        write_mpeg4_animation(path, animation, size=size, progress=progress)
+    path = target.path
+    frame_bytes = size * size * 3 if path.suffix.lower() != ".glb" else 0
+    _check_memory(f"{animation.frame_count} frames at --size {size}", animation.frame_count * frame_bytes,
+                  "use a shorter animation or a smaller --size")
+    with rich_progress("Rendering", console=err.console) as progress, _staged(target) as staged:
+        write_mpeg4_animation(staged, animation, size=size, progress=progress)
     note = f"; not on a surface face: FAPs {list(animation.unsupported)}" if animation.unsupported else ""
     err.print(f"wrote {path}: {animation.frame_count} frames, {len(animation.targets)} morph targets{note}",
               highlight=False)
@@ -508,14 +764,16 @@ def _write_mpeg4(path: Path, animation, *, size: int) -> None:
 @user_errors
 def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness, anger, fear, disgust or surprise.")],
                          face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
-                         intensity: Annotated[float, typer.Option(help="1 = the full recipe.")] = 1.0,
-                         duration: Annotated[float, typer.Option(help="Seconds, neutral -> expression -> neutral.")] = 2.0,
-                         size: SizeOption = 512) -> None:
+                         intensity: Annotated[float, typer.Option(min=0.0, max=3.0, help="1 = the full recipe.")] = 1.0,
+                         duration: Annotated[float, typer.Option(min=0.1, max=600.0, help="Seconds, neutral -> expression -> neutral.")] = 2.0,
+                         size: SizeOption = 512,
+                         overwrite: OverwriteOption = False) -> None:
     """Show an MPEG-4 expression (FAP 2 recipe) on a face (paper fig. 12-13)."""
+    target = _claim_mpeg4(out_path, "mpeg4 expression", size=size, inputs=[face, landmarks], overwrite=overwrite)
     from facereg.mpeg4.animate import mpeg4_expression
     from facereg.mpeg4.face import load_face
 
-    _write_mpeg4(out_path, mpeg4_expression(load_face(face, landmarks_path=landmarks), name, intensity=intensity,
+    _write_mpeg4(target, mpeg4_expression(load_face(face, landmarks_path=landmarks), name, intensity=intensity,
                                             duration_s=duration), size=size)
 
 
@@ -523,14 +781,16 @@ def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness,
 @user_errors
 def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.g. "h @ l @U" or "HH AH0 L OW1".')],
                       face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
-                      fps: Annotated[float, typer.Option(help="Frames per second.")] = 25.0,
-                      phoneme_duration: Annotated[float, typer.Option(help="Seconds per phoneme.")] = 0.12,
-                      size: SizeOption = 512) -> None:
+                      fps: Annotated[float, typer.Option(min=1.0, max=240.0, help="Frames per second.")] = 25.0,
+                      phoneme_duration: Annotated[float, typer.Option(min=0.01, max=10.0, help="Seconds per phoneme.")] = 0.12,
+                      size: SizeOption = 512,
+                      overwrite: OverwriteOption = False) -> None:
     """Speak a phoneme string with MPEG-4 visemes on a face."""
+    target = _claim_mpeg4(out_path, "mpeg4 visemes", size=size, inputs=[face, landmarks], overwrite=overwrite)
     from facereg.mpeg4.animate import mpeg4_visemes
     from facereg.mpeg4.face import load_face
 
-    _write_mpeg4(out_path, mpeg4_visemes(phonemes, face=load_face(face, landmarks_path=landmarks), frame_rate=fps,
+    _write_mpeg4(target, mpeg4_visemes(phonemes, face=load_face(face, landmarks_path=landmarks), frame_rate=fps,
                                          phoneme_duration_s=phoneme_duration), size=size)
 
 
@@ -538,12 +798,14 @@ def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.
 @user_errors
 def mpeg4_play_cmd(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", help="ASCII MPEG-4 .fap stream.")],
                    face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
-                   size: SizeOption = 512) -> None:
+                   size: SizeOption = 512,
+                   overwrite: OverwriteOption = False) -> None:
     """Play a real .fap stream on a face (GLB or video)."""
+    target = _claim_mpeg4(out_path, "mpeg4 play", size=size, inputs=[fap_file, face, landmarks], overwrite=overwrite)
     from facereg.mpeg4.animate import mpeg4_play
     from facereg.mpeg4.face import load_face
 
-    _write_mpeg4(out_path, mpeg4_play(fap_file, face=load_face(face, landmarks_path=landmarks)), size=size)
+    _write_mpeg4(target, mpeg4_play(fap_file, face=load_face(face, landmarks_path=landmarks)), size=size)
 
 
 @mpeg4_app.command("fit")
@@ -551,11 +813,15 @@ def mpeg4_play_cmd(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", 
 def mpeg4_fit_cmd(expression: Annotated[Path, typer.Argument(metavar="EXPRESSION_REGISTERED",
                                                              help="Registered expression scan (.obj).")],
                   neutral: Annotated[Path, typer.Option("--neutral", help="Registered neutral of the same person.")],
-                  out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .fap file.")]) -> None:
+                  out_path: Annotated[Path, typer.Option("-o", "--out", help="Output .fap file.")],
+                  overwrite: OverwriteOption = False) -> None:
     """The FAP values that best reproduce a registered expression (least squares over the FAP basis)."""
+    _check_suffix(out_path, (".fap",), "output")
+    target = _claim(out_path, "mpeg4 fit", inputs=[expression, neutral], overwrite=overwrite)
     from facereg.mpeg4.animate import mpeg4_fit
 
-    fit = mpeg4_fit(expression, neutral=neutral, out=out_path)
+    with _staged(target) as staged:
+        fit = mpeg4_fit(expression, neutral=neutral, out=staged)
     err.print(f"wrote {out_path}: {int((abs(fit.values) >= 0.5).sum())} FAPs; RMS {fit.rms_mm:.2f} mm "
               f"(no motion {fit.baseline_rms_mm:.2f} mm)", highlight=False)
 
@@ -564,29 +830,39 @@ def mpeg4_fit_cmd(expression: Annotated[Path, typer.Argument(metavar="EXPRESSION
 @user_errors
 def evaluate_mpeg4_cmd(dataset: Annotated[Optional[Path], typer.Argument(help="Registered dataset or synth "
                                                                         "database; omit for ICT instances.")] = None,
-                       subjects: Annotated[Optional[int], typer.Option(help="Only the first N subjects.")] = None,
-                       out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write JSON here.")] = None) -> None:
+                       subjects: Annotated[Optional[int], typer.Option(min=1, max=1000, help="Only the first N subjects.")] = None,
+                       out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write JSON here.")] = None,
+                       overwrite: OverwriteOption = False) -> None:
     """Fit FAPs to every expression against its neutral: RMS / mean / p95 mm against no motion."""
     import json
 
+    target = _claim(out_path, "evaluate mpeg4", datasets=[dataset], overwrite=overwrite) if out_path else None
     from facereg.io.atomic import atomic_write_text
     from facereg.mpeg4.evaluate import evaluate_mpeg4, format_table
 
     result = evaluate_mpeg4(dataset, subjects=subjects)
     out.print(format_table(result), markup=False, highlight=False)
-    if out_path is not None:
-        atomic_write_text(out_path, json.dumps(result, indent=1) + "\n")
+    if target is not None:
+        with _staged(target) as staged:
+            atomic_write_text(staged, json.dumps(result, indent=1) + "\n")
 
 
 @evaluate_app.command("landmarks")
 @user_errors
 def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthetic scan database folder.")],
                            out_dir: Annotated[Path, typer.Option("--out", help="Folder for landmarks.md/.json and the error pictures.")] = Path("eval"),
-                           subjects: Annotated[Optional[int], typer.Option(help="Use only the first N subjects.")] = None,
+                           subjects: Annotated[Optional[int], typer.Option(min=1, max=1000, help="Use only the first N subjects.")] = None,
                            real_case: Annotated[bool, typer.Option("--real-case/--no-real-case", help="Also landmark "
                                                                    "james.obj from the menpo3d template and compare "
-                                                                   "with james's own landmarks.")] = True) -> None:
+                                                                   "with james's own landmarks.")] = True,
+                           overwrite: OverwriteOption = False) -> None:
     """The paper's protocols II and III (Tables II and III) on a synthetic database, beside the paper's numbers."""
+    target = _claim(out_dir, "evaluate landmarks", datasets=[dataset], folder=True, overwrite=overwrite)
+    with _staged(target) as staged:
+        _evaluate_landmarks(dataset, staged, subjects=subjects, real_case=real_case, shown_dir=out_dir)
+
+
+def _evaluate_landmarks(dataset: Path, out_dir: Path, *, subjects, real_case: bool, shown_dir: Path) -> None:
     from facereg.landmarks.evaluate import evaluate_landmarks, evaluate_real_case, markdown_table
 
     import numpy as np
@@ -626,7 +902,7 @@ def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthet
                   f"{report['mean_error_mm']:.2f} mm mean, {report['mismatch_pct']:.1f} % mismatch; "
                   f"51 inner points {report['inner51_mean_error_mm']:.2f} mm, "
                   f"{report['inner51_mismatch_pct']:.1f} %; jaw points {report['jaw_to_contour_mean_mm']:.2f} mm "
-                  f"from the true contour ({out_dir / 'real_case.json'})", markup=False, highlight=False)
+                  f"from the true contour ({shown_dir / 'real_case.json'})", markup=False, highlight=False)
 
 
 # Sub-apps last: help panels appear in the order commands are first registered.

@@ -38,7 +38,6 @@ import io
 import json
 import zipfile
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -53,7 +52,9 @@ from facereg.datasets.expressions import EXPRESSIONS, RECIPES, expression_shape_
 from facereg.datasets.scanner import PART_CODES, Camera, part_codes, scan_instance
 from facereg.errors import DatasetError
 from facereg.io import load_mesh, save_mesh
+from facereg._pool import worker_pool
 from facereg.io.atomic import atomic_output, atomic_write_text
+from facereg.io.outputs import claim_output, staged_output
 from facereg.io.image import write_png
 from facereg.io.landmarks import Landmarks, read_landmarks, write_landmarks
 from facereg.mesh import FaceMesh
@@ -256,7 +257,7 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
                        height: int = 360, noise_mm: float = 0.1, holes: float = 2.0,
                        expressions: Sequence[str] = EXPRESSIONS, texture_scale: int = 2,
                        workers: int = 2, progress: bool = True, preview: bool = True,
-                       **options) -> Path:
+                       overwrite: bool = False, **options) -> Path:
     """Generate a synthetic scan database in `out_dir`; returns the manifest's path.
 
     Parameters
@@ -283,6 +284,10 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
         Show a progress bar (stderr).
     preview : bool
         Write ``preview.png`` (subjects x expressions contact sheet).
+    overwrite : bool
+        As in :func:`facereg.io.outputs.claim_output`; an earlier synthetic dataset in `out_dir` is
+        replaced without it. The folder is written beside `out_dir` and swapped in when complete, so
+        an interrupted run leaves the previous dataset (or none) and a re-run starts afresh.
     **options
         Other :class:`SynthParams` fields (field_mm, distance_mm, yaw_deg, ...).
 
@@ -305,14 +310,20 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
                            f"got {width} x {height}")
     if noise_mm < 0 or holes < 0 or texture_scale < 1 or workers < 1:
         raise DatasetError("noise, holes must be >= 0 and texture scale, workers >= 1")
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
-        raise DatasetError("output folder exists and is not an earlier synthetic dataset; "
-                           "choose a new or empty folder", path=out)
+    target = claim_output(out, command="data synth", folder=True, overwrite=overwrite)
     params = SynthParams(subjects=subjects, seed=seed, expressions=tuple(expressions), width=width,
                          height=height, noise_mm=float(noise_mm), holes=float(holes),
                          texture_scale=int(texture_scale), **options)
     _model()   # fail early (InputFileError) when the ICT model is missing
-    out.mkdir(parents=True, exist_ok=True)
+    with staged_output(target) as stage:
+        manifest_name = _synthesize_into(stage, params, subjects=subjects, seed=seed, workers=workers,
+                                         progress=progress, preview=preview)
+    return out / manifest_name
+
+
+def _synthesize_into(out: Path, params: SynthParams, *, subjects: int, seed: int, workers: int, progress: bool,
+                     preview: bool) -> str:
+    """Write every scan, the preview and the manifest into the (staged) folder `out`."""
     cell = (120, 150)
     tasks = [(s, e) for s in range(subjects) for e in range(len(params.expressions))]
     results: dict[tuple[int, int], dict] = {}
@@ -330,7 +341,7 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
                 bar.advance(job)
         else:
             context = get_context("forkserver")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker) as pool:
+            with worker_pool(workers, mp_context=context, initializer=_init_worker) as pool:
                 futures = {pool.submit(_synthesize_scan, str(out), params, s, e, cell): (s, e) for s, e in tasks}
                 from concurrent.futures import as_completed
 
@@ -364,9 +375,8 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
         "expression_recipes": recipe_table(), "scans": scans,
         "files": files + [f for scan in scans for f in scan["files"]],
     }
-    manifest_path = out / MANIFEST
-    atomic_write_text(manifest_path, json.dumps(manifest, indent=1) + "\n")
-    return manifest_path
+    atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
+    return MANIFEST
 
 
 @dataclass(frozen=True)

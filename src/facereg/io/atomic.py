@@ -12,6 +12,17 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+#: Temporary files and folders start with this and the writing process's id (see `temp_name`).
+TEMP_PREFIX = ".facereg-tmp-"
+
+
+def temp_name(name: str) -> str:
+    """Name of a temporary file or folder for `name`, owned by this process.
+
+    :func:`facereg.io.outputs.clean_stale` removes the ones whose process is gone.
+    """
+    return f"{TEMP_PREFIX}{os.getpid()}-{name}"
+
 
 @contextlib.contextmanager
 def atomic_output(path: Path | str, *, suffix: str | None = None) -> Iterator[Path]:
@@ -22,7 +33,7 @@ def atomic_output(path: Path | str, *, suffix: str | None = None) -> Iterator[Pa
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.",
+    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=temp_name(path.stem) + ".",
                                     suffix=suffix if suffix is not None else path.suffix)
     os.close(fd)
     tmp = Path(tmp_name)

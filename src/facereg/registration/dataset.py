@@ -22,7 +22,6 @@ import io
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -31,8 +30,10 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from facereg._pool import worker_pool
 from facereg.errors import DatasetError
 from facereg.io.atomic import atomic_write_bytes, atomic_write_text
+from facereg.io.outputs import claim_output, staged_output
 from facereg.registration.base import BaseModel, load_base
 from facereg.registration.subdivide import Registration, Topology, register, subdivide
 
@@ -161,7 +162,7 @@ def _visible_or_carried(match, mesh, *, off_scan_mm: float = 2.0):
 def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks: str = "truth",
                      base: "str | Path | BaseModel" = "ibug68", levels: int = 4, workers: int | None = None,
                      write_obj: bool = True, progress: Callable[[int, int], None] | None = None,
-                     model: tuple[str, str] | None = None) -> "RegisteredDataset":
+                     model: tuple[str, str] | None = None, overwrite: bool = False) -> "RegisteredDataset":
     """Landmark (ground truth or automatic) and register every scan of a scan folder.
 
     Parameters
@@ -186,11 +187,20 @@ def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks:
         Called after each scan.
     model : (subject, expression), optional
         Model scan for ``landmarks='auto'``.
+    overwrite : bool
+        As in :func:`facereg.io.outputs.claim_output` (an earlier registered dataset in `out_dir`
+        is replaced without it; the input folder, another kind of folder, never).
+
+    The folder is written beside `out_dir` and swapped in when complete: an interrupted run leaves
+    the previous dataset (or none) and a re-run starts afresh.
     """
     if landmarks not in ("truth", "auto"):
         raise ValueError(f"landmarks must be 'truth' or 'auto', got {landmarks!r}")
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
     scans = list_scans(dataset_dir)
+    target = claim_output(out_dir, command="register-dataset", datasets=[dataset_dir], folder=True,
+                          inputs=[base] if isinstance(base, (str, Path)) and Path(base).suffix else [],
+                          overwrite=overwrite)
     base_model = load_base(base)
     topology = subdivide(base_model, levels)
     model = model or next(((s, e) for s, e in scans if e == "neutral"), scans[0])
@@ -198,9 +208,17 @@ def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks:
         if not _landmark_path(dataset_dir, subject, expression).is_file():
             raise DatasetError(f"missing landmarks {subject}/{expression}.landmarks.json; use "
                                "--landmarks auto or regenerate the dataset", path=dataset_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out_dir / "topology.npz", _npz_bytes(**topology.arrays()))
-    tasks = [{"dataset_dir": str(dataset_dir), "out_dir": str(out_dir), "subject": s, "expression": e,
+    with staged_output(target) as stage:
+        _register_into(stage, dataset_dir, scans, topology=topology, base_model=base_model, levels=levels,
+                       landmarks=landmarks, model=model, workers=workers, write_obj=write_obj, progress=progress)
+    return open_registered(out_dir)
+
+
+def _register_into(stage: Path, dataset_dir: Path, scans, *, topology, base_model, levels, landmarks, model,
+                   workers, write_obj, progress) -> None:
+    stage.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(stage / "topology.npz", _npz_bytes(**topology.arrays()))
+    tasks = [{"dataset_dir": str(dataset_dir), "out_dir": str(stage), "subject": s, "expression": e,
               "landmarks": landmarks, "base": base_model,
               "levels": levels, "write_obj": write_obj, "is_model": (s, e) == tuple(model),
               "model_scan": str(dataset_dir / model[0] / f"{model[1]}.obj"),
@@ -213,7 +231,7 @@ def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks:
             if progress:
                 progress(len(records), len(tasks))
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with worker_pool(workers) as pool:
             for record in pool.map(_register_one, tasks):
                 records.append(record)
                 if progress:
@@ -226,8 +244,7 @@ def register_dataset(dataset_dir: Path | str, out_dir: Path | str, *, landmarks:
                 "subjects": sorted({s for s, _ in scans}),
                 "expressions": sorted({e for _, e in scans}, key=_expression_key),
                 "scans": records}
-    atomic_write_text(out_dir / "manifest.json", json.dumps(manifest, indent=1) + "\n")
-    return open_registered(out_dir)
+    atomic_write_text(stage / "manifest.json", json.dumps(manifest, indent=1) + "\n")
 
 
 # ----- reading a registered dataset -------------------------------------------------------------
@@ -267,7 +284,20 @@ class RegisteredDataset:
         path = self.root / subject / f"{expression}.npy"
         if not path.is_file():
             raise DatasetError(f"no registration for {subject}/{expression}", path=self.root)
-        return np.load(path)
+        try:
+            vertices = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            raise DatasetError(f"cannot read {subject}/{expression}.npy ({exc}); register the dataset again",
+                               path=self.root) from None
+        expected = (int(self.manifest.get("vertex_count", self.topology.vertex_count)), 3)
+        if vertices.shape != expected or vertices.shape[0] != self.topology.vertex_count:
+            raise DatasetError(f"{subject}/{expression}.npy has {vertices.shape} vertices but topology.npz and "
+                               f"manifest.json have {self.topology.vertex_count}: the files are of different runs; "
+                               "register the dataset again", path=self.root)
+        if not np.isfinite(vertices).all():
+            raise DatasetError(f"{subject}/{expression}.npy has NaN or infinite vertices; register the dataset "
+                               "again", path=self.root)
+        return vertices
 
     def sidecar(self, subject: str, expression: str) -> dict:
         """Status flags, scan_face, scan_barycentric, uv, fold_mask of one scan."""

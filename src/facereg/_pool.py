@@ -1,0 +1,58 @@
+"""Worker processes that die with their parent.
+
+A killed parent must not leave 200 MB workers running on: every worker asks the kernel for SIGKILL
+when its parent dies (Linux ``PR_SET_PDEATHSIG``), and on any exception or interruption of the
+parent the pool's pending work is cancelled and its workers are terminated instead of awaited.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from typing import Callable, Iterator
+
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to SIGKILL this process when its parent exits (Linux; no-op elsewhere)."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() == 1:   # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _initialize(initializer: Callable[[], None] | None) -> None:
+    die_with_parent()
+    # Ctrl+C reaches the whole process group; the parent alone decides what happens.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if initializer is not None:
+        initializer()
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int, *, mp_context=None, initializer: Callable[[], None] | None = None
+                ) -> Iterator[ProcessPoolExecutor]:
+    """A ProcessPoolExecutor whose workers die with this process and are killed on an error here."""
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp_context, initializer=_initialize,
+                               initargs=(initializer,))
+    try:
+        yield pool
+    except BaseException:
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            with contextlib.suppress(Exception):
+                process.kill()
+        for process in processes:
+            with contextlib.suppress(Exception):
+                process.join(timeout=5)
+        raise
+    else:
+        pool.shutdown(wait=True)
