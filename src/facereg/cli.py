@@ -566,7 +566,7 @@ def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan fold
 
     from facereg.registration.dataset import register_dataset
 
-    with Progress(console=err.console, transient=True) as bar:
+    with Progress(console=err.console, transient=True, disable=not err.console.is_terminal) as bar:
         task = bar.add_task("Registering", total=None)
         registered = register_dataset(dataset, out_dir, landmarks=landmarks, base=base, levels=levels,
                                       workers=workers, write_obj=write_obj, overwrite=overwrite,

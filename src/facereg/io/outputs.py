@@ -86,8 +86,12 @@ def input_files(paths: Iterable[Path | str | None]) -> list[Path]:
             companion = path.with_name(stem + suffix)
             if companion.exists() and companion not in files:
                 files.append(companion)
-        mtl = path.with_suffix(".mtl")
-        if path.suffix.lower() == ".obj" and mtl.is_file() and mtl.stat().st_size < 1_000_000:
+        if path.suffix.lower() != ".obj":
+            continue
+        for mtl in (path.with_suffix(".mtl"), path.with_name(path.name + ".mtl")):
+            if not mtl.is_file() or mtl.stat().st_size > 1_000_000:
+                continue
+            files.append(mtl)
             for line in mtl.read_text(errors="replace").splitlines():
                 words = line.split()
                 if len(words) >= 2 and words[0].lower().startswith("map_"):

@@ -92,7 +92,7 @@ def list_scans(dataset_dir: Path | str) -> list[tuple[str, str]]:
     """(subject, expression) pairs of a scan folder (``<subject>/<expr>.obj``), in a stable order."""
     root = Path(dataset_dir)
     if not root.is_dir():
-        raise DatasetError("dataset folder not found; give a folder made by `facereg synth`", path=root)
+        raise DatasetError("dataset folder not found; give a folder made by `facereg data synth`", path=root)
     scans = []
     for subject in sorted(p for p in root.iterdir() if p.is_dir()):
         expressions = sorted((p.stem for p in subject.glob("*.obj")), key=_expression_key)
