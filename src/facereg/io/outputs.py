@@ -29,6 +29,7 @@ import os
 import shutil
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -280,6 +281,7 @@ def staged_output(target: OutputTarget) -> Iterator[Path]:
     stage = Path(tempfile.mkdtemp(prefix=temp_name(""), suffix=f"-{target.path.name}", dir=parent))
     try:
         yield stage if target.folder else stage / target.path.name
+        _test_pause()
         if target.folder:
             _commit_folder(target, stage)
         else:
@@ -287,6 +289,15 @@ def staged_output(target: OutputTarget) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+def _test_pause() -> None:
+    """Tests kill a run here: ``FACEREG_TEST_PAUSE_BEFORE_COMMIT=<seconds>`` waits with everything staged."""
+    seconds = os.environ.get("FACEREG_TEST_PAUSE_BEFORE_COMMIT")
+    if seconds:
+        sys.stderr.write("staged, pausing before commit\n")
+        sys.stderr.flush()
+        time.sleep(float(seconds))
 
 
 def _write_marker(folder: Path, marker: dict) -> None:
