@@ -144,3 +144,27 @@ def test_missing_option_and_unknown_command_are_one_line():
     assert result.stderr.startswith("error: missing option '-o' / '--out'; see `") and result.stderr.count("\n") == 1
     result = runner.invoke(app, ["bogus"])
     assert result.exit_code == 2 and result.stderr.startswith("error: no such command 'bogus'")
+
+
+def test_memory_and_disk_errors_are_one_line(tmp_path, monkeypatch):
+    import errno
+
+    import facereg.mpeg4.recipes as recipes
+
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(recipes, "phonemes_to_fap_stream", out_of_memory)
+    result = runner.invoke(app, ["mpeg4", "fap-visemes", "p a", "-o", str(tmp_path / "v.fap")])
+    assert result.exit_code == 2
+    assert result.stderr.startswith("error: not enough memory") and result.stderr.count("\n") == 1
+
+    def disk_full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "v.fap"))
+
+    monkeypatch.setattr(recipes, "phonemes_to_fap_stream", disk_full)
+    result = runner.invoke(app, ["mpeg4", "fap-visemes", "p a", "-o", str(tmp_path / "v.fap")])
+    assert result.exit_code == 2
+    assert result.stderr == (f"error: {tmp_path / 'v.fap'}: No space left on device; check free space and "
+                             "permissions, or choose another path\n")
+    assert os.listdir(tmp_path) == []

@@ -49,6 +49,10 @@ def build_work(root: Path) -> None:
                    check=True, env=env)
     subprocess.run(run + ["register-dataset", str(root / "db"), "--out", str(root / "reg"), "--levels", "2",
                           "--workers", "1"], check=True, env=env)
+    # A registered dataset whose files are of two runs (other --levels): consumers must refuse it.
+    shutil.copytree(root / "reg", root / "reg_mixed")
+    subprocess.run([sys.executable, "-c", "import numpy as np, sys; np.save(sys.argv[1], np.zeros((17, 3)))",
+                    str(root / "reg_mixed" / "s00" / "joy.npy")], check=True, env=env)
     (root / "in").mkdir()
     for name in ("james.obj", "james.obj.mtl", "james.jpg", "james.ljson"):
         shutil.copy(SHARED / "data" / "menpo3d-sample" / name, root / "in" / name)
@@ -209,6 +213,14 @@ def cases(w: Path) -> list[tuple[str, list[str]]]:
     add("mpeg4 play garbage", "mpeg4", "play", w / "in" / "garbage.fap", "--face", face, "-o", f"{o}/m.glb")
     add("mpeg4 fit over neutral", "mpeg4", "fit", f"{reg}/s00/joy.obj", "--neutral", face, "-o", face)
     add("mpeg4 fit -o .txt", "mpeg4", "fit", f"{reg}/s00/joy.obj", "--neutral", face, "-o", f"{o}/f.txt")
+    # files of a scan database
+    add("x render over a scan's texture", "render", f"{db}/s00/neutral.obj", "-o", f"{db}/s00/neutral.png",
+        "--size", "32")
+    add("x register a scan over itself", "register", f"{db}/s00/neutral.obj", f"{db}/s00/neutral.landmarks.json",
+        "-o", f"{db}/s00/neutral.obj", "--levels", "1")
+    add("x animate mixed registrations", "animate", "s00", "--dataset", w / "reg_mixed", "-o", f"{o}/a.glb")
+    add("x caricature mixed registrations", "caricature", "--dataset", w / "reg_mixed", "--person", "s00",
+        "-o", f"{o}/c.obj")
     return c
 
 

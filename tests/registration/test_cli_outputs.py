@@ -140,3 +140,14 @@ def test_landmark_never_writes_over_the_model_landmarks(scan):
                                  "-o", str(landmarks), "--overwrite"])
     assert result.exit_code == 2 and "an input of this command" in result.stderr
     assert landmarks.read_bytes() == before
+
+
+def test_consumers_refuse_registrations_of_two_runs(tmp_path, registered):
+    import numpy as np
+
+    _, reg = registered
+    np.save(reg / "s01" / "neutral.npy", np.zeros((17, 3)))   # as left by a run with other --levels
+    result = runner.invoke(app, ["animate", "s01", "--dataset", str(reg), "-o", str(tmp_path / "a.glb")])
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith(f"error: {reg}: s01/neutral.npy has (17, 3) vertices but topology.npz")
+    assert not (tmp_path / "a.glb").exists()
