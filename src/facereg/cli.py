@@ -738,13 +738,6 @@ def _claim_mpeg4(path: Path, command: str, *, size: int, inputs, overwrite: bool
     return _claim(path, command, inputs=inputs, overwrite=overwrite)
 
 
-def _check_frames(seconds: float, fps: float, what: str) -> None:
-    # The animation keeps every frame's FAP values and, for a video, each rendered frame.
-    if seconds * fps > 36_000:
-        raise FaceRegError(f"{what} gives {seconds * fps:,.0f} frames (at most 36,000, 20 min at 30 fps); "
-                           "use a shorter duration or a lower --fps")
-
-
 def _write_mpeg4(target, animation, *, size: int) -> None:
     from facereg.export.animation import write_mpeg4_animation
     from facereg.render import rich_progress
