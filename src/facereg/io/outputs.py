@@ -211,7 +211,8 @@ def claim_output(path: Path | str, *, command: str, inputs: Iterable[Path | str 
     path = Path(path).expanduser()
     files = tuple(input_files(inputs))
     folders = tuple(Path(d) for d in datasets if d is not None)
-    clean_stale(path.parent if path.parent.exists() else Path("."))
+    if path.parent.is_dir():
+        clean_stale(path.parent)
     for dataset in folders:
         if dataset.exists() and _inside(path, dataset):
             raise OutputError(f"is inside the input folder {dataset}; write the output outside it", path=path)
