@@ -51,8 +51,9 @@ def build_work(root: Path) -> None:
                           "--workers", "1"], check=True, env=env)
     # A registered dataset whose files are of two runs (other --levels): consumers must refuse it.
     shutil.copytree(root / "reg", root / "reg_mixed")
-    subprocess.run([sys.executable, "-c", "import numpy as np, sys; np.save(sys.argv[1], np.zeros((17, 3)))",
-                    str(root / "reg_mixed" / "s00" / "joy.npy")], check=True, env=env)
+    for name in ("s00/joy.npy", "s01/neutral.npy"):   # animate s00 reads the first, caricature the second
+        subprocess.run([sys.executable, "-c", "import numpy as np, sys; np.save(sys.argv[1], np.zeros((17, 3)))",
+                        str(root / "reg_mixed" / name)], check=True, env=env)
     (root / "in").mkdir()
     for name in ("james.obj", "james.obj.mtl", "james.jpg", "james.ljson"):
         shutil.copy(SHARED / "data" / "menpo3d-sample" / name, root / "in" / name)
