@@ -6,13 +6,12 @@ returns new arrays; nothing is modified in place.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 from numpy.typing import ArrayLike, NDArray
-
-if TYPE_CHECKING:   # scipy is imported where it is used: it costs start-up time
-    import scipy.sparse
 
 from facereg._validate import as_points
 
@@ -46,7 +45,6 @@ def face_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
 
 def vertex_face_incidence(faces: NDArray, vertex_count: int) -> scipy.sparse.csr_matrix:
     """(n, m) sparse matrix with a 1 where vertex i is a corner of face j."""
-    import scipy.sparse.csgraph
     m = len(faces)
     return scipy.sparse.csr_matrix(
         (np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))), shape=(vertex_count, m))
@@ -74,7 +72,6 @@ def boundary_edges(faces: NDArray) -> NDArray[np.int64]:
 def vertex_adjacency(faces: NDArray, vertex_count: int, *, weights: NDArray | None = None
                      ) -> scipy.sparse.csr_matrix:
     """(n, n) symmetric sparse adjacency of the mesh edges (weights default to 1)."""
-    import scipy.sparse.csgraph
     edges = unique_edges(faces)
     data = np.ones(len(edges)) if weights is None else weights
     adjacency = scipy.sparse.coo_matrix((data, (edges[:, 0], edges[:, 1])),
@@ -92,7 +89,6 @@ def edge_length_adjacency(vertices: NDArray, faces: NDArray) -> scipy.sparse.csr
 
 def boundary_loop_count(faces: NDArray, vertex_count: int) -> int:
     """Number of connected chains of boundary edges (holes plus the outer border)."""
-    import scipy.sparse.csgraph
     edges = boundary_edges(faces)
     if len(edges) == 0:
         return 0
@@ -104,7 +100,6 @@ def boundary_loop_count(faces: NDArray, vertex_count: int) -> int:
 
 def connected_component_labels(faces: NDArray, vertex_count: int) -> NDArray[np.int64]:
     """(n,) component label per vertex (vertices used by no face get their own label)."""
-    import scipy.sparse.csgraph
     _, labels = scipy.sparse.csgraph.connected_components(
         vertex_adjacency(faces, vertex_count), directed=False)
     return labels.astype(np.int64)

@@ -10,14 +10,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
-
-if TYPE_CHECKING:   # scipy is imported where it is used: it costs start-up time
-    import scipy.sparse
-    from scipy.spatial import cKDTree
+from scipy.spatial import cKDTree
 
 from facereg import geometry
 from facereg._validate import frozen_copy
@@ -221,8 +219,6 @@ class FaceMesh:
     @cached_property
     def kdtree(self) -> cKDTree:
         """kd-tree over the vertices."""
-        from scipy.spatial import cKDTree
-
         return cKDTree(self.vertices)
 
     @cached_property
