@@ -70,3 +70,18 @@ def test_killed_register_dataset_leaves_no_workers_and_reruns(tmp_path):
     wait_until(lambda: "staged" in process.stderr.readline())
     kill(process)
     assert tree(tmp_path / "reg") == previous
+
+
+def test_sigterm_stops_workers_and_removes_the_staged_folder(tmp_path):
+    import signal
+
+    make_plane_dataset(tmp_path / "scans", {f"s{i:02d}": 0.3 * i for i in range(4)})
+    process = start("register-dataset", tmp_path / "scans", "--out", tmp_path / "reg", "--levels", "2",
+                    "--workers", "2")
+    wait_until(lambda: [p for p in tmp_path.glob(".facereg-tmp-*") if any(p.glob("s0*"))])
+    workers = wait_until(lambda: descendants(process.pid))
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=60) == 130
+    process.stderr.close()
+    wait_until(lambda: not any(alive(pid) for pid in workers), timeout=10)
+    assert temporaries(tmp_path) == [] and not (tmp_path / "reg").exists()
