@@ -225,38 +225,10 @@ def info(mesh: Annotated[Path, typer.Argument(help="Mesh file (.obj, .ply, .stl,
          unit: UnitOption = None) -> None:
     """Counts, bounding box and guessed unit, colour source, borders, components, degenerate faces."""
     from facereg.io import load_mesh
-    from facereg.mesh import mesh_report
-    from facereg.units import MM_PER_UNIT
+    from facereg.mesh import format_mesh_report, mesh_report
 
-    loaded = load_mesh(mesh, unit=unit)
-    report = mesh_report(loaded)
-    factor = MM_PER_UNIT[report.source_unit]
-    size = report.bbox_max_mm - report.bbox_min_mm
-    guessed = "given" if unit else "guessed"
-    color = {"texture": f"UVs + texture ({report.texture_size[0]}x{report.texture_size[1]} px, "
-                        f"{report.uv_count} UVs)" if report.texture_size else "UVs, no texture",
-             "vertex": "per-vertex RGB colours",
-             "false-colour": "per-vertex false colours (not skin; ignored for appearance)",
-             "none": "none"}[report.color_kind]
-    if report.color_kind == "none" and report.uv_count:
-        color = f"UVs ({report.uv_count}) but no texture image"
-    lines = [
-        f"file:            {mesh}",
-        f"vertices:        {report.vertex_count}",
-        f"faces:           {report.face_count} triangles",
-        f"unit:            {report.source_unit} ({guessed}); shown below in mm",
-        "bounding box:    min ({:.2f}, {:.2f}, {:.2f})  max ({:.2f}, {:.2f}, {:.2f})".format(
-            *report.bbox_min_mm, *report.bbox_max_mm),
-        "size:            {:.1f} x {:.1f} x {:.1f} mm ({:g} x {:g} x {:g} {})".format(
-            *size, *(round(float(s) / factor, 3) for s in size), report.source_unit),
-        f"colour:          {color}",
-        f"boundary loops:  {report.boundary_loops}",
-        f"components:      {report.components}",
-        f"degenerate faces: {report.degenerate_faces}",
-    ]
-    if report.unused_vertices:
-        lines.append(f"unused vertices: {report.unused_vertices}")
-    out.print("\n".join(lines), highlight=False, markup=False)
+    report = mesh_report(load_mesh(mesh, unit=unit))
+    out.print(format_mesh_report(report, path=mesh, unit_given=bool(unit)), highlight=False, markup=False)
 
 
 @data_app.command("sample")
