@@ -189,9 +189,11 @@ def test_truncated_binary_ply_is_a_clear_error(tmp_path):
     save_mesh(tmp_path / "full.ply", mesh)
     data = (tmp_path / "full.ply").read_bytes()
     (tmp_path / "cut.ply").write_bytes(data[: len(data) // 2])
+    header = data.index(b"end_header\n") + len(b"end_header\n")
     with pytest.raises(InputFileError) as info:
         load_mesh(tmp_path / "cut.ply", unit="mm")
-    assert "the file is corrupt or truncated" in info.value.message
+    assert info.value.message == (f"the PLY header declares 400 vertices and 722 faces but the file ends "
+                                  f"after {len(data) // 2 - header:,} bytes of data (truncated file?)")
 
 
 def test_wrong_unit_given_is_refused(tmp_path):

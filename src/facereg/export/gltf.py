@@ -24,14 +24,13 @@ from typing import NamedTuple
 import numpy as np
 import pygltflib
 from numpy.typing import ArrayLike, NDArray
-from PIL import Image
 
 from facereg import geometry
 from facereg._validate import as_faces, as_points
 from facereg.errors import InputFileError
 from facereg.geometry import split_uv_seams
 from facereg.io.atomic import atomic_write_bytes
-from facereg.io.image import png_bytes
+from facereg.io.image import decode_image, png_bytes
 
 MM_PER_M = 1000.0
 
@@ -285,22 +284,53 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
     return GlbInfo(path, out_vertex_count, len(out_faces), list(targets), source_vertex, len(data))
 
 
-def _read_accessor(gltf: pygltflib.GLTF2, blob: bytes, index: int) -> NDArray:
+class _Malformed(Exception):
+    """A glTF structure that contradicts itself (bad index, size or type); turned into InputFileError."""
+
+
+def _read_accessor(gltf: pygltflib.GLTF2, blob: bytes, index: int, *, count: int | None = None,
+                   width: int | None = None) -> NDArray:
+    """Accessor `index` as an array, checked against the binary chunk before anything is allocated."""
+    if not isinstance(index, int) or not 0 <= index < len(gltf.accessors or []):
+        raise _Malformed(f"accessor {index!r} does not exist")
     accessor = gltf.accessors[index]
-    width = _TYPE_WIDTH[accessor.type]
+    if accessor.type not in _TYPE_WIDTH or accessor.componentType not in _COMPONENT_DTYPES:
+        raise _Malformed(f"accessor {index} has an unknown type {accessor.type!r}/{accessor.componentType!r}")
+    accessor_width = _TYPE_WIDTH[accessor.type]
     dtype = np.dtype(_COMPONENT_DTYPES[accessor.componentType])
+    n = accessor.count
+    if not isinstance(n, int) or n < 0 or (count is not None and n != count) \
+            or (width is not None and accessor_width != width):
+        raise _Malformed(f"accessor {index} holds {n!r} x {accessor.type} values where "
+                         f"{count if count is not None else 'some'} x {width or '?'} are expected")
     if accessor.bufferView is None:       # all zeros by the spec (sparse accessors are not written here)
-        return np.zeros((accessor.count, width), dtype=dtype).squeeze()
-    view = gltf.bufferViews[accessor.bufferView]
-    start = (view.byteOffset or 0) + (accessor.byteOffset or 0)
-    element = width * dtype.itemsize
-    stride = view.byteStride or element
-    raw = np.frombuffer(blob, dtype=np.uint8, count=stride * (accessor.count - 1) + element, offset=start)
-    rows = np.lib.stride_tricks.as_strided(raw, shape=(accessor.count, element), strides=(stride, 1))
-    array = np.ascontiguousarray(rows).view(dtype).reshape(accessor.count, width)
+        if n * accessor_width > len(blob) + 4096:   # no data behind it: bound it by the file size
+            raise _Malformed(f"accessor {index} declares {n} values without data")
+        return np.zeros((n, accessor_width), dtype=dtype).squeeze(axis=1) if accessor_width == 1 \
+            else np.zeros((n, accessor_width), dtype=dtype)
+    views = gltf.bufferViews or []
+    if not isinstance(accessor.bufferView, int) or not 0 <= accessor.bufferView < len(views):
+        raise _Malformed(f"accessor {index} names buffer view {accessor.bufferView!r}, which does not exist")
+    view = views[accessor.bufferView]
+    offsets = (view.byteOffset or 0, accessor.byteOffset or 0, view.byteStride or 0, view.byteLength or 0)
+    if not all(isinstance(x, int) and x >= 0 for x in offsets):
+        raise _Malformed(f"buffer view {accessor.bufferView} has a negative or non-integer offset or size")
+    start = offsets[0] + offsets[1]
+    element = accessor_width * dtype.itemsize
+    stride = offsets[2] or element
+    if n == 0:
+        return np.zeros((0,) if accessor_width == 1 else (0, accessor_width), dtype=dtype)
+    length = stride * (n - 1) + element
+    if stride < element or start + length > len(blob) or offsets[1] + length > offsets[3]:
+        raise _Malformed(f"accessor {index} reaches past the end of its data (truncated file?)")
+    raw = np.frombuffer(blob, dtype=np.uint8, count=length, offset=start)
+    rows = np.lib.stride_tricks.as_strided(raw, shape=(n, element), strides=(stride, 1))
+    array = np.ascontiguousarray(rows).view(dtype).reshape(n, accessor_width)
     if accessor.normalized:
         array = array.astype(np.float64) / np.iinfo(dtype).max
-    return array[:, 0] if width == 1 else array
+    if dtype.kind == "f" and not np.isfinite(array).all():
+        raise _Malformed(f"accessor {index} holds NaN or infinite values")
+    return array[:, 0] if accessor_width == 1 else array
 
 
 def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
@@ -320,7 +350,8 @@ def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
     Raises
     ------
     InputFileError
-        When the file is missing, is not a GLB, or holds no triangle mesh.
+        When the file is missing, is not a GLB, holds no triangle mesh, or is corrupt (an index,
+        size or value that contradicts the rest of the file), with a one-line message.
     """
     path = Path(path)
     try:
@@ -328,30 +359,50 @@ def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
     except FileNotFoundError:
         raise InputFileError("file not found", path=path) from None
     except Exception as exc:   # pygltflib raises bare Exceptions/struct errors on corrupt data
-        raise InputFileError(f"not a readable binary glTF ({exc}); write it with facereg export", path=path) from None
+        raise InputFileError(f"not a readable binary glTF ({str(exc)[:200]}); write it with facereg export",
+                             path=path) from None
+    try:
+        return _glb_morphs(gltf, path)
+    except _Malformed as exc:
+        raise InputFileError(f"corrupt glTF: {exc}; re-export the file", path=path) from None
+    except (AttributeError, IndexError, KeyError, TypeError, ValueError, OverflowError) as exc:
+        # pygltflib does not type-check the JSON chunk: any field may hold any JSON value.
+        raise InputFileError(f"corrupt glTF structure ({exc.__class__.__name__}: {str(exc)[:120]}); "
+                             "re-export the file", path=path) from None
+
+
+def _glb_morphs(gltf: pygltflib.GLTF2, path: Path) -> GlbMorphs:
     if gltf is None or not gltf.meshes or not gltf.meshes[0].primitives:
         raise InputFileError("no mesh in the glTF file", path=path)
     blob = gltf.binary_blob() or b""
     primitive = gltf.meshes[0].primitives[0]
     if primitive.mode not in (None, pygltflib.TRIANGLES) or primitive.indices is None:
         raise InputFileError("first primitive is not an indexed triangle list", path=path)
-    vertices = _read_accessor(gltf, blob, primitive.attributes.POSITION).astype(np.float64) * MM_PER_M
-    faces = _read_accessor(gltf, blob, primitive.indices).astype(np.int64).reshape(-1, 3)
-    normals = (_read_accessor(gltf, blob, primitive.attributes.NORMAL).astype(np.float64)
+    vertices = _read_accessor(gltf, blob, primitive.attributes.POSITION, width=3).astype(np.float64) * MM_PER_M
+    n = len(vertices)
+    indices = _read_accessor(gltf, blob, primitive.indices)
+    if indices.ndim != 1 or len(indices) % 3 or not len(indices) or indices.dtype.kind != "u":
+        raise _Malformed("the triangle indices are not a non-empty list of unsigned integer triples")
+    faces = indices.astype(np.int64).reshape(-1, 3)
+    if not n or faces.max() >= n:
+        raise _Malformed(f"a triangle refers to vertex {int(faces.max())}, but the mesh has {n}")
+    normals = (_read_accessor(gltf, blob, primitive.attributes.NORMAL, count=n, width=3).astype(np.float64)
                if primitive.attributes.NORMAL is not None else None)
     uv = None
     if primitive.attributes.TEXCOORD_0 is not None:
-        texcoord = _read_accessor(gltf, blob, primitive.attributes.TEXCOORD_0).astype(np.float64)
+        texcoord = _read_accessor(gltf, blob, primitive.attributes.TEXCOORD_0, count=n, width=2).astype(np.float64)
         uv = np.column_stack([texcoord[:, 0], 1.0 - texcoord[:, 1]])
     targets = primitive.targets or []
-    displacements = np.zeros((len(targets), len(vertices), 3))
+    if len(targets) * n * 3 * 8 > 8 * 2**30:
+        raise _Malformed(f"{len(targets)} morph targets of {n} vertices do not fit in memory")
+    displacements = np.zeros((len(targets), n, 3))
     for i, target in enumerate(targets):
         position = target.get("POSITION") if isinstance(target, dict) else getattr(target, "POSITION", None)
         if position is not None:
-            displacements[i] = _read_accessor(gltf, blob, position).astype(np.float64) * MM_PER_M
+            displacements[i] = _read_accessor(gltf, blob, position, count=n, width=3).astype(np.float64) * MM_PER_M
     extras = gltf.meshes[0].extras or {}
-    names = list(extras.get("targetNames", []))
-    if len(names) != len(targets):
+    names = list(extras.get("targetNames", [])) if isinstance(extras, dict) else []
+    if len(names) != len(targets) or not all(isinstance(name, str) for name in names):
         names = [f"target_{i}" for i in range(len(targets))]
 
     texture = None
@@ -363,7 +414,7 @@ def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
             view = gltf.bufferViews[image.bufferView]
             start = view.byteOffset or 0
             png = blob[start:start + view.byteLength]
-            texture = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+            texture = decode_image(png, path=path)
 
     times = weights = None
     node_index = next((i for i, node in enumerate(gltf.nodes) if node.mesh == 0), None)
@@ -373,7 +424,10 @@ def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
                 sampler = animation.samplers[channel.sampler]
                 times = _read_accessor(gltf, blob, sampler.input).astype(np.float64).ravel()
                 values = _read_accessor(gltf, blob, sampler.output).astype(np.float64).ravel()
-                weights = values.reshape(-1, len(targets)) if len(targets) else values.reshape(len(times), 0)
+                if len(values) != len(times) * len(targets) or np.any(np.diff(times) < 0):
+                    raise _Malformed(f"the animation has {len(values)} weights for {len(times)} keyframes "
+                                     f"of {len(targets)} morph targets, or its times decrease")
+                weights = values.reshape(len(times), len(targets))
                 break
         if times is not None:
             break

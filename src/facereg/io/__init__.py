@@ -45,6 +45,40 @@ def looks_false_colour(rgb: np.ndarray) -> bool:
     return bool(cold.mean() > 0.20)
 
 
+def _check_arrays(arrays: dict, *, path: Path) -> None:
+    """Shapes, index ranges and finiteness of a reader's arrays, whatever the format said."""
+    vertices, faces = arrays["vertices"], arrays["faces"]
+    if len(vertices) > MAX_VERTICES:
+        raise MeshQualityError(f"{len(vertices):,} vertices is more than facereg handles "
+                               f"({MAX_VERTICES:,}); decimate the scan first", path=path)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 \
+            or len(vertices) == 0 or len(faces) == 0:
+        raise MeshQualityError("no vertices or no triangles: facereg needs a triangle or quad mesh "
+                               "(point clouds are not supported)", path=path)
+    finite = np.isfinite(vertices).all(axis=1)
+    if not finite.all():
+        raise MeshQualityError(f"{int((~finite).sum())} vertices have NaN or infinite coordinates "
+                               f"(first: vertex {int(np.argmin(finite))}); repair or re-export the "
+                               "scan", path=path)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise InputFileError(f"a triangle refers to vertex {int(faces.max()) if faces.max() >= len(vertices) else int(faces.min())} "
+                             f"but the file has {len(vertices)} vertices (corrupt or truncated file?)",
+                             path=path)
+    uv, face_uv = arrays.get("uv"), arrays.get("face_uv")
+    if uv is not None and face_uv is not None:
+        if uv.ndim != 2 or uv.shape[1] != 2 or face_uv.shape != faces.shape or len(uv) == 0 \
+                or face_uv.min() < 0 or face_uv.max() >= len(uv) or not np.isfinite(uv).all():
+            raise InputFileError("texture coordinates are missing, out of range or not finite (corrupt "
+                                 "file?); re-export the scan or pass --no-texture", path=path)
+    colors = arrays.get("vertex_colors")
+    if colors is not None and (colors.ndim != 2 or len(colors) != len(vertices)):
+        raise InputFileError(f"{len(colors)} vertex colours for {len(vertices)} vertices (corrupt "
+                             "file?)", path=path)
+    texture = arrays.get("texture")
+    if texture is not None and (texture.ndim != 3 or texture.shape[2] != 3 or texture.size == 0):
+        raise InputFileError(f"texture image of shape {texture.shape} is not an RGB image", path=path)
+
+
 def load_mesh(path: Path | str, *, unit: str | None = None, load_texture: bool = True,
               false_colour: bool | None = None) -> FaceMesh:
     """Read a mesh file into a FaceMesh in millimetres.
@@ -76,15 +110,8 @@ def load_mesh(path: Path | str, *, unit: str | None = None, load_texture: bool =
     except (InputFileError, MeshQualityError) as exc:
         exc.path = exc.path or path
         raise
+    _check_arrays(arrays, path=path)
     vertices = arrays["vertices"]
-    if len(vertices) > MAX_VERTICES:
-        raise MeshQualityError(f"{len(vertices):,} vertices is more than facereg handles "
-                               f"({MAX_VERTICES:,}); decimate the scan first", path=path)
-    finite = np.isfinite(vertices).all(axis=1)
-    if not finite.all():
-        raise MeshQualityError(f"{int((~finite).sum())} vertices have NaN or infinite coordinates "
-                               f"(first: vertex {int(np.argmin(finite))}); repair or re-export the "
-                               "scan", path=path)
     used = np.unique(arrays["faces"])
     extent = np.ptp(vertices[used], axis=0)
     if np.count_nonzero(extent > 0) < 2:

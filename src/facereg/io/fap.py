@@ -45,6 +45,9 @@ FAP_COUNT = 68
 VISEME_FIELDS = ("select1", "select2", "blend", "viseme_def")
 EXPRESSION_FIELDS = ("select1", "intensity1", "select2", "intensity2", "init_face", "expression_def")
 _HIGH_LEVEL_COUNTS = {0: (4, 1), 1: (6, 1)}
+#: Plausibility bounds of the reader: beyond them a number is a corrupt file, not an animation.
+MAX_FRAME_RATE = 1000.0
+MAX_FAP_VALUE = 1e7      # FAPU; a full turn is 628,319 angle units (1e-5 rad)
 _VERSION = re.compile(r"\d+(\.\d+)*")
 
 
@@ -196,7 +199,9 @@ def _parse_header(number: int, line: str, fail) -> tuple[str, str, float, int]:
     fps = _number(fps_token)
     if fps is None or not np.isfinite(fps) or fps <= 0:
         fail(number, f"frame rate {fps_token!r} is not a positive number")
-    if not count_token.isdigit():
+    if fps > MAX_FRAME_RATE:
+        fail(number, f"frame rate {fps_token!r} is more than {MAX_FRAME_RATE:g} frames per second (corrupt file?)")
+    if not (count_token.isascii() and count_token.isdigit() and len(count_token) < 10):
         fail(number, f"frame count {count_token!r} is not a whole number >= 0")
     # The name is the text between the first and the last two tokens, inner spaces kept (Greta).
     name = line[len(version):].strip()
@@ -229,6 +234,8 @@ def _parse_values(number: int, line: str, mask: NDArray[np.bool_], mask_line: in
         frame_number = int(frame_token)
     except ValueError:
         fail(number, f"frame number {frame_token!r} is not a whole number")
+    if abs(frame_number) >= 2**31:
+        fail(number, f"frame number {frame_token!r} is out of range (corrupt file?)")
     layouts = _value_layouts(mask)
     if len(tokens) not in layouts:
         expected = " or ".join(str(count) for count in sorted(layouts))
@@ -244,6 +251,8 @@ def _parse_values(number: int, line: str, mask: NDArray[np.bool_], mask_line: in
             fail(number, f"value {token!r} of FAP {fap} is not a number")
         if not np.isfinite(value):
             fail(number, f"value {token!r} of FAP {fap} is not finite")
+        if abs(value) > MAX_FAP_VALUE:
+            fail(number, f"value {token!r} of FAP {fap} is beyond +-{MAX_FAP_VALUE:g} FAPU (corrupt file?)")
         numbers.append(value)
     viseme = np.full(4, np.nan)
     expression = np.full(6, np.nan)
@@ -414,8 +423,8 @@ def read_fdp(path: Path | str) -> FdpFile:
         raise InputFileError(f"cannot read: {exc.strerror or exc}", path=path) from None
     try:
         root = ET.fromstring(data)
-    except ET.ParseError as exc:
-        line = exc.position[0] if exc.position else "?"
+    except (ET.ParseError, LookupError, ValueError) as exc:   # LookupError: unknown encoding declared
+        line = exc.position[0] if getattr(exc, "position", None) else "?"
         raise InputFileError(f"line {line}: not valid FDP XML ({exc})", path=path) from None
     if root.tag != "xfdp":
         raise InputFileError(f"root element is <{root.tag}>, expected <xfdp> (an Xface FDP file)", path=path)
@@ -424,14 +433,18 @@ def read_fdp(path: Path | str) -> FdpFile:
         if element is None:
             return np.zeros(len(names))
         try:
-            return np.array([float(element.get(name, 0.0)) for name in names])
+            values = np.array([float(element.get(name, 0.0)) for name in names])
         except ValueError:
             raise InputFileError(f"<{element.tag}> has a non-numeric attribute", path=path) from None
+        if not np.isfinite(values).all():
+            raise InputFileError(f"<{element.tag}> has a NaN or infinite attribute", path=path)
+        return values
 
     head = root.find("head")
     file_element = head.find("file") if head is not None else None
     fapu_element = head.find("fapu") if head is not None else None
-    fapu = {key: float(value) for key, value in (fapu_element.attrib.items() if fapu_element is not None else ())}
+    fapu_names = tuple(fapu_element.attrib) if fapu_element is not None else ()
+    fapu = dict(zip(fapu_names, floats(fapu_element, fapu_names).tolist()))
     entities = tuple(
         FdpEntity(alias=e.get("alias", ""), category=e.get("category", ""),
                   mesh_files=tuple(m.get("file", "") for m in e.findall("mesh")),
@@ -446,7 +459,7 @@ def read_fdp(path: Path | str) -> FdpFile:
                                for i in element.findall("influence"))
             items.append(FdpItem(name=element.get("name", ""), affects=element.get("affects", ""),
                                  index=int(element.get("index")), indices=indices, influences=influences))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise InputFileError(f"<fdp name={element.get('name')!r}> has a missing or non-numeric "
                                  "index, indices or influence", path=path) from None
     return FdpFile(version=file_element.get("version", "") if file_element is not None else "",

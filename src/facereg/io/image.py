@@ -1,9 +1,19 @@
-"""Image files (textures, pictures): read to (h, w, 3) uint8 RGB, write PNG atomically."""
+"""Image files (textures, pictures): read to (h, w, 3) uint8 RGB, write PNG atomically.
+
+Size limit: Pillow's default decompression-bomb limit (:data:`MAX_TEXTURE_PIXELS`, about 89 Mpx, e.g.
+9450 x 9450; an 8k x 8k scan texture passes). A larger image, or one that declares a larger size
+in a small file, is refused with an InputFileError before it is decoded: a 1 MB PNG can declare
+20000 x 20000 pixels and take gigabytes once decoded.
+"""
 
 from __future__ import annotations
 
 import io
+import warnings
+
+from collections import OrderedDict
 from pathlib import Path
+from struct import error as struct_error
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -11,19 +21,55 @@ from PIL import Image, UnidentifiedImageError
 from facereg.errors import InputFileError
 from facereg.io.atomic import atomic_output
 
-# Scan textures are large (8k x 8k is common); the decompression-bomb guard would refuse them.
-Image.MAX_IMAGE_PIXELS = 40000 * 40000
+#: Largest image decoded (pixels): Pillow's default guard, kept on purpose (see the module docstring).
+MAX_TEXTURE_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+
+_CACHE: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_CACHE_ENTRIES = 4
+
+
+def decode_image(data: bytes | Path, *, path: Path | str) -> np.ndarray:
+    """(h, w, 3) uint8 RGB image from encoded bytes (or a file); InputFileError naming `path`."""
+    source = io.BytesIO(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(source) as image:
+                width, height = image.size
+                if width * height > MAX_TEXTURE_PIXELS or width <= 0 or height <= 0:
+                    raise Image.DecompressionBombError(f"{width} x {height} pixels")
+                return np.asarray(image.convert("RGB"), dtype=np.uint8).copy()
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise InputFileError(f"image is too large to decode ({exc}; the limit is "
+                             f"{MAX_TEXTURE_PIXELS:,} pixels): resize the texture", path=path) from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, MemoryError,
+            IndexError, TypeError, struct_error) as exc:
+        raise InputFileError(f"cannot read image ({exc.__class__.__name__}: {exc}); is it a PNG or "
+                             f"JPEG file?", path=path) from None
 
 
 def read_image(path: Path) -> np.ndarray:
-    """(h, w, 3) uint8 RGB image; InputFileError for unreadable or corrupt files."""
+    """(h, w, 3) uint8 RGB image, read-only; InputFileError for unreadable, corrupt or huge files.
+
+    Decoded once per process for a given file version (path, size, modification time): reading the
+    same texture again returns the same array.
+    """
     path = Path(path)
     try:
-        with Image.open(path) as image:
-            return np.asarray(image.convert("RGB"), dtype=np.uint8).copy()
-    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
-        raise InputFileError(f"cannot read image ({exc.__class__.__name__}: {exc}); is it a PNG or "
-                             f"JPEG file?", path=path) from None
+        stat = path.stat()
+    except OSError as exc:
+        raise InputFileError(f"cannot read image: {exc.strerror or exc}", path=path) from None
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    image = _CACHE.get(key)
+    if image is None:
+        image = decode_image(path, path=path)
+        image.flags.writeable = False
+        _CACHE[key] = image
+        while len(_CACHE) > _CACHE_ENTRIES:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return image
 
 
 def png_bytes(image: np.ndarray) -> bytes:

@@ -13,9 +13,10 @@ from facereg.mpeg4.tables import FAPS
 def describe_fap_file(path: Path | str) -> str:
     """Header, frame count and duration, and per FAP sent: unit, frames sent, value range."""
     stream = read_fap(path)
+    numbers = (f", frame numbers {stream.frame_numbers[0]}..{stream.frame_numbers[-1]}"
+               if stream.frame_count else "")
     lines = [f"{path}: version {stream.version}, name {stream.name!r}, {stream.frame_rate:g} fps, "
-             f"{stream.frame_count} frames ({stream.duration_s:.2f} s), frame numbers "
-             f"{stream.frame_numbers[0]}..{stream.frame_numbers[-1]}"]
+             f"{stream.frame_count} frames ({stream.duration_s:.2f} s){numbers}"]
     for column in np.flatnonzero(stream.mask.any(axis=0)):
         fap = FAPS[column + 1]
         sent = stream.values[stream.mask[:, column], column]
