@@ -9,7 +9,8 @@ Handles ``v`` (with optional per-vertex RGB), ``vt``, ``f`` in every index form 
 
 from __future__ import annotations
 
-from collections import defaultdict
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,11 @@ _MAP_OPTIONS_WITH_ARGS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-c
                           "-imfchan": 1, "-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1}
 
 
+_V, _VT, _VN, _F = 1, 2, 3, 4
+_KIND_NAMES = {_V: "vertex", _VT: "texture coordinate", _VN: "normal", _F: "face"}
+_SPACE, _SLASH = 32, 47
+
+
 def _decode(data: bytes) -> str:
     try:
         return data.decode("utf-8")
@@ -29,111 +35,242 @@ def _decode(data: bytes) -> str:
         return data.decode("latin-1")
 
 
-def _floats(rows: list[str], width: int, *, path: Path, what: str, line_numbers: list[int]) -> np.ndarray:
-    """Parse rows of whitespace-separated numbers, keeping the first `width` of each."""
-    if not rows:
-        return np.zeros((0, width))
-    counts = np.fromiter((r.count(" ") for r in rows), dtype=np.int64, count=len(rows))
-    try:
-        if np.all(counts == counts[0]):
-            values = np.array(" ".join(rows).split(), dtype=np.float64)
-            per_row = values.size // len(rows)
-            if per_row < width or values.size != per_row * len(rows):
-                raise ValueError
-            return values.reshape(len(rows), per_row)
-        return np.array([[float(t) for t in r.split()[:width]] for r in rows], dtype=np.float64)
-    except ValueError:
-        for row, line in zip(rows, line_numbers):
-            try:
-                numbers = [float(t) for t in row.split()]
-            except ValueError:
-                numbers = []
-            if len(numbers) < width:
-                raise InputFileError(f"line {line}: cannot read {what} {row.strip()!r} (corrupt or "
-                                     f"truncated file?)", path=path) from None
-        raise InputFileError(f"cannot read the {what} lines (corrupt file?)", path=path) from None
+def _normalise(data: bytes) -> bytes:
+    """One space between tokens, none at line starts or ends, ``\n`` line ends; line numbers kept."""
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    if b"\t" in data or b"\x0b" in data or b"\x0c" in data:
+        data = re.sub(rb"[\t\x0b\x0c]", b" ", data)
+    if b"  " in data:
+        data = re.sub(rb" {2,}", b" ", data)
+    if b"\n " in data or data.startswith(b" "):
+        data = data.replace(b"\n ", b"\n").lstrip(b" ")
+    if b" \n" in data or data.endswith(b" "):
+        data = data.replace(b" \n", b"\n").rstrip(b" ")
+    return data
 
 
-def _parse_face_corners(tokens: list[str], *, path: Path, line: int):
-    """One face line's corners -> (vertex indices, uv indices or None)."""
-    v, t = [], []
-    for token in tokens:
-        parts = token.split("/")
+class _Lines:
+    """The lines of a normalised OBJ buffer as byte ranges, classified by statement (numpy only)."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+        # Padding: a line end after the last line, and bytes to look at past short lines.
+        self.buf = np.frombuffer(data + b"\n\0\0", dtype=np.uint8)
+        ends = np.flatnonzero(self.buf[:len(data) + 1] == 10)
+        self.starts = np.concatenate(([0], ends[:-1] + 1))
+        self.ends = ends                                   # index of each line's "\n"
+        c0, c1, c2 = (self.buf[self.starts + k] for k in range(3))
+        lone = self.ends - self.starts == 1                # "v" or "f" without anything after it
+        self.kind = np.zeros(len(self.starts), dtype=np.int8)
+        self.kind[(c0 == 118) & ((c1 == _SPACE) | lone)] = _V
+        self.kind[(c0 == 118) & (c1 == 116) & ((c2 == _SPACE) | (c2 == 10))] = _VT
+        self.kind[(c0 == 118) & (c1 == 110) & ((c2 == _SPACE) | (c2 == 10))] = _VN
+        self.kind[(c0 == 102) & ((c1 == _SPACE) | lone)] = _F
+
+    def rows(self, kind: int) -> np.ndarray:
+        return np.flatnonzero(self.kind == kind)
+
+    def text(self, row: int) -> str:
+        return _decode(self.data[self.starts[row]:self.ends[row]])
+
+    def block(self, rows: np.ndarray, skip: int) -> tuple[np.ndarray, np.ndarray]:
+        """The bytes of `rows` (each with its line end) and where each row starts in them.
+
+        The first `skip` bytes of every row (the statement keyword) are blanked to spaces.
+        """
+        starts, ends = self.starts[rows], self.ends[rows]
+        lengths = ends - starts + 1
+        offsets = np.cumsum(lengths) - lengths
+        if len(rows) and np.all(starts[1:] == ends[:-1] + 1):     # consecutive lines: one slice
+            block = self.buf[starts[0]:ends[-1] + 1].copy()
+        else:
+            block = self.buf[np.arange(int(lengths.sum())) + np.repeat(starts - offsets, lengths)]
+        for k in range(skip):
+            block[np.minimum(offsets + k, offsets + lengths - 1)] = _SPACE
+        return block, offsets
+
+    def count(self, block: np.ndarray, offsets: np.ndarray, byte: int) -> np.ndarray:
+        """Occurrences of `byte` in each row of `block`."""
+        if not len(offsets):
+            return np.zeros(0, dtype=np.int64)
+        return np.add.reduceat((block == byte).astype(np.int32), offsets)
+
+
+def _parse_numbers(block: np.ndarray) -> np.ndarray | None:
+    """All whitespace-separated numbers of `block` as float64 (C speed), None if any is malformed."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         try:
-            v.append(int(parts[0]))
-            t.append(int(parts[1]) if len(parts) > 1 and parts[1] else 0)
+            return np.fromstring(block.tobytes(), dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+
+
+def _bad_row(lines: _Lines, rows: np.ndarray, width: int, *, what: str, path: Path):
+    """The InputFileError for the first of `rows` that does not hold `width` numbers."""
+    for row in rows:
+        text = lines.text(row).split(" ", 1)[1] if " " in lines.text(row) else ""
+        try:
+            numbers = [float(t) for t in text.split()]
         except ValueError:
-            raise InputFileError(f"line {line}: cannot read face corner {token!r} (corrupt or "
-                                 f"truncated file?)", path=path) from None
-    return v, t
+            numbers = []
+        if len(numbers) < width:
+            return InputFileError(f"line {row + 1}: cannot read {what} {text!r} (corrupt or truncated "
+                                  f"file?)", path=path)
+    return InputFileError(f"cannot read the {what} lines (corrupt file?)", path=path)
 
 
-def _parse_faces(face_rows: list[tuple[int, str, int, int]], *, path: Path, vertex_count: int,
-                 uv_count: int):
-    """Face rows (line number, text, #v so far, #vt so far) -> triangles, uv triangles, line per triangle."""
-    groups: dict[int, list[int]] = defaultdict(list)
-    for i, (_, text, _, _) in enumerate(face_rows):
-        groups[text.count(" ") + 1].append(i)
-    tri_v, tri_t, tri_row = [], [], []
-    for corner_count, members in groups.items():
-        if corner_count < 3:
-            line = face_rows[members[0]][0]
-            raise InputFileError(f"line {line}: a face needs at least 3 corners", path=path)
-        texts = [face_rows[i][1] for i in members]
-        first = texts[0].split(" ", 1)[0]
-        slashes = first.count("/")
-        fast = all(t.count("/") == slashes * corner_count for t in texts)
-        v_idx = t_idx = None
-        if fast:
+def _floats(lines: _Lines, kind: int, width: int, *, path: Path) -> np.ndarray:
+    """The numbers of every `kind` line, (rows, k) with k >= width (k = per-row count when uniform)."""
+    rows = lines.rows(kind)
+    what = _KIND_NAMES[kind]
+    if not len(rows):
+        return np.zeros((0, width))
+    skip = 1 if kind == _V else 2
+    block, offsets = lines.block(rows, skip)
+    per_row = lines.count(block, offsets, _SPACE) - skip     # the keyword's letters are spaces now
+    values = _parse_numbers(block)
+    if values is None or values.size != int(per_row.sum()) or per_row.min() < width:
+        raise _bad_row(lines, rows, width, what=what, path=path)
+    if np.all(per_row == per_row[0]):
+        return values.reshape(len(rows), int(per_row[0]))
+    first = (np.cumsum(per_row) - per_row)[:, None] + np.arange(width)
+    return values[first]
+
+
+def _face_corner_rows(lines: _Lines, rows: np.ndarray, *, path: Path, v_before, t_before):
+    """Per-line parse of faces whose corners mix index forms (``1/1 2 3/3``): (v, t) index lists."""
+    v_rows, t_rows = [], []
+    for row, vb, tb in zip(rows, v_before, t_before):
+        v, t = [], []
+        for token in lines.text(row).split()[1:]:
+            parts = token.split("/")
             try:
-                joined = " ".join(texts)
-                if slashes == 0:
-                    v_idx = np.array(joined.split(), dtype=np.int64).reshape(-1, corner_count)
-                elif "//" in first:
-                    values = np.array(joined.replace("//", " ").split(), dtype=np.int64)
-                    v_idx = values.reshape(-1, corner_count, 2)[:, :, 0]
-                else:
-                    values = np.array(joined.replace("/", " ").split(), dtype=np.int64)
-                    values = values.reshape(-1, corner_count, slashes + 1)
-                    v_idx, t_idx = values[:, :, 0], values[:, :, 1]
-                if v_idx.shape[0] != len(members):
-                    raise ValueError
+                v.append(int(parts[0]))
+                t.append(int(parts[1]) if len(parts) > 1 and parts[1] else 0)
             except ValueError:
-                fast = False
-        if not fast or (v_idx < 0).any() or (t_idx is not None and (t_idx < 0).any()):
-            v_rows, t_rows = [], []
-            for i in members:
-                line, text, v_before, t_before = face_rows[i]
-                v, t = _parse_face_corners(text.split(), path=path, line=line)
-                v_rows.append([x if x > 0 else v_before + x + 1 for x in v])
-                t_rows.append([x if x > 0 else (t_before + x + 1 if x < 0 else 0) for x in t])
-            v_idx = np.array(v_rows, dtype=np.int64)
-            t_idx = np.array(t_rows, dtype=np.int64) if np.any(np.array(t_rows)) else None
+                raise InputFileError(f"line {row + 1}: cannot read face corner {token!r} (corrupt or "
+                                     f"truncated file?)", path=path) from None
+        v_rows.append([x if x > 0 else vb + x + 1 for x in v])
+        t_rows.append([x if x > 0 else (tb + x + 1 if x < 0 else 0) for x in t])
+    return np.array(v_rows, dtype=np.int64), np.array(t_rows, dtype=np.int64)
+
+
+def _bad_corner(lines: _Lines, rows: np.ndarray, *, path: Path) -> InputFileError:
+    for row in rows:
+        for token in lines.text(row).split()[1:]:
+            try:
+                [int(part) for part in token.split("/") if part]
+            except ValueError:
+                return InputFileError(f"line {row + 1}: cannot read face corner {token!r} (corrupt or "
+                                      f"truncated file?)", path=path)
+    return InputFileError(f"line {rows[0] + 1}: cannot read the face lines (corrupt file?)", path=path)
+
+
+def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int):
+    """Every ``f`` line -> triangles (0-based), uv triangles or None; fan-triangulated, file order."""
+    rows = lines.rows(_F)
+    block, offsets = lines.block(rows, 1)
+    corners = lines.count(block, offsets, _SPACE) - 1
+    slashes = lines.count(block, offsets, _SLASH)
+    pair = np.zeros(len(block), dtype=np.int32)
+    pair[:-1] = (block[:-1] == _SLASH) & (block[1:] == _SLASH)
+    doubles = np.add.reduceat(pair, offsets) if len(offsets) else np.zeros(0, np.int64)
+    # Numbers of v and vt lines before each face line: negative indices are relative to them.
+    v_before = np.searchsorted(lines.rows(_V), rows)
+    t_before = np.searchsorted(lines.rows(_VT), rows)
+    block[block == _SLASH] = _SPACE
+    lengths = np.diff(np.append(offsets, len(block)))
+    keys = np.stack([corners, slashes, doubles], axis=1)
+    tri_v, tri_t, tri_row = [], [], []
+    for corner_count, slash_count, double_count in np.unique(keys, axis=0):
+        members = np.flatnonzero((keys == (corner_count, slash_count, double_count)).all(axis=1))
+        if corner_count < 3:
+            raise InputFileError(f"line {rows[members[0]] + 1}: a face needs at least 3 corners", path=path)
+        if slash_count == 0:
+            per_corner, uv_at = 1, None
+        elif slash_count == corner_count and double_count == 0:
+            per_corner, uv_at = 2, 1
+        elif slash_count == 2 * corner_count and double_count == corner_count:
+            per_corner, uv_at = 2, None           # v//vn
+        elif slash_count == 2 * corner_count and double_count == 0:
+            per_corner, uv_at = 3, 1
+        else:
+            per_corner = 0
+        if per_corner:
+            if len(members) == len(rows):
+                part = block
+            else:
+                member = np.zeros(len(rows), dtype=bool)
+                member[members] = True
+                part = block[np.repeat(member, lengths)]
+            values = _parse_numbers(part)
+            if values is None or values.size != len(members) * corner_count * per_corner:
+                raise _bad_corner(lines, rows[members], path=path)
+            if np.any(values != np.round(values)) or np.any(np.abs(values) >= 2**31):
+                raise _bad_corner_range(lines, rows[members], path=path)
+            values = values.astype(np.int64).reshape(len(members), corner_count, per_corner)
+            v_idx = values[:, :, 0]
+            v_idx = np.where(v_idx < 0, v_before[members, None] + v_idx + 1, v_idx)
+            if uv_at is None:
+                t_idx = np.zeros_like(v_idx)
+            else:
+                t_idx = values[:, :, uv_at]
+                t_idx = np.where(t_idx < 0, t_before[members, None] + t_idx + 1, t_idx)
+        else:
+            v_idx, t_idx = _face_corner_rows(lines, rows[members], path=path, v_before=v_before[members],
+                                             t_before=t_before[members])
         # Fan triangulation (0, i, i+1): exact for convex quads, the scanner and ICT case.
         fan = np.array([[0, i, i + 1] for i in range(1, corner_count - 1)])
         tri_v.append(v_idx[:, fan].reshape(-1, 3))
-        tri_t.append(t_idx[:, fan].reshape(-1, 3) if t_idx is not None else
-                     np.zeros((len(members) * len(fan), 3), dtype=np.int64))
-        tri_row.append(np.repeat(np.asarray(members), len(fan)))
+        tri_t.append(t_idx[:, fan].reshape(-1, 3))
+        tri_row.append(np.repeat(members, len(fan)))
     order = np.argsort(np.concatenate(tri_row), kind="stable")   # keep the file's face order
     faces = np.concatenate(tri_v)[order] - 1
     uv_faces = np.concatenate(tri_t)[order] - 1
-    rows = np.concatenate(tri_row)[order]
+    face_rows = rows[np.concatenate(tri_row)[order]]
     bad = (faces < 0) | (faces >= vertex_count)
     if bad.any():
         k = int(np.argmax(bad.any(axis=1)))
-        line = face_rows[rows[k]][0]
-        raise InputFileError(f"line {line}: face refers to vertex {int(faces[k][bad[k]][0]) + 1}, but "
-                             f"the file has {vertex_count} vertices (corrupt or truncated file?)",
+        raise InputFileError(f"line {face_rows[k] + 1}: face refers to vertex {int(faces[k][bad[k]][0]) + 1}, "
+                             f"but the file has {vertex_count} vertices (corrupt or truncated file?)",
                              path=path)
     if uv_count and (uv_faces >= 0).all():
         if (uv_faces >= uv_count).any():
             k = int(np.argmax((uv_faces >= uv_count).any(axis=1)))
-            line = face_rows[rows[k]][0]
-            raise InputFileError(f"line {line}: face refers to texture coordinate "
+            raise InputFileError(f"line {face_rows[k] + 1}: face refers to texture coordinate "
                                  f"{int(uv_faces[k].max()) + 1}, but the file has {uv_count}", path=path)
         return faces, uv_faces
     return faces, None
+
+
+def _bad_corner_range(lines: _Lines, rows: np.ndarray, *, path: Path) -> InputFileError:
+    for row in rows:
+        for token in lines.text(row).split()[1:]:
+            if any(part and (not part.lstrip("-").isdigit() or abs(int(part)) >= 2**31)
+                   for part in token.split("/")):
+                return InputFileError(f"line {row + 1}: face corner {token!r} is not an index "
+                                      f"(corrupt file?)", path=path)
+    return InputFileError(f"line {rows[0] + 1}: a face corner is not an index (corrupt file?)", path=path)
+
+
+def _check_last_line(lines: _Lines, *, ends_with_newline: bool, path: Path) -> None:
+    """A file cut mid-line: its last statement has another shape than the one before it."""
+    if ends_with_newline or not len(lines.kind):
+        return
+    last = len(lines.kind) - 1
+    kind = int(lines.kind[last])
+    if kind == 0:
+        return
+    before = np.flatnonzero(lines.kind[:last] == kind)
+    if not len(before):
+        return
+    previous, text = lines.text(before[-1]), lines.text(last)
+    shape = (text.count(" "), text.count("/"), text.count("//"))
+    if shape != (previous.count(" "), previous.count("/"), previous.count("//")):
+        raise InputFileError(f"line {last + 1}: the last line {text!r} is cut short (the file ends "
+                             "without a line end; truncated file?)", path=path)
 
 
 def _read_mtl_texture(mtl_path: Path, *, obj_path: Path) -> tuple[Path | None, str | None]:
@@ -148,75 +285,50 @@ def _read_mtl_texture(mtl_path: Path, *, obj_path: Path) -> tuple[Path | None, s
             while i < len(rest) and rest[i] in _MAP_OPTIONS_WITH_ARGS:
                 i += 1 + _MAP_OPTIONS_WITH_ARGS[rest[i]]
             name = " ".join(rest[i:]).replace("\\", "/")
+            if not name or "\0" in name:
+                return None, None
             return mtl_path.parent / name, name
     return None, None
-
-
-def _scan_lines(text: str):
-    """Statement lines of an OBJ by kind, with their 1-based line numbers.
-
-    Files written by scanners and tools have one space between tokens and none in front: those take
-    the fast path (prefix tests in comprehensions). Anything else (tabs, runs of spaces, leading
-    blanks) goes through the per-line normalising path.
-    """
-    lines = text.splitlines()
-    regular = "\t" not in text and "  " not in text and "\n " not in text and not text.startswith(" ")
-    if regular:
-        v_lines = [i for i, line in enumerate(lines) if line.startswith("v ")]
-        vt_lines = [i for i, line in enumerate(lines) if line.startswith("vt ")]
-        f_lines = [i for i, line in enumerate(lines) if line.startswith("f ")]
-        v_rows = [lines[i][2:].rstrip() for i in v_lines]
-        vt_rows = [lines[i][3:].rstrip() for i in vt_lines]
-        v_before = np.searchsorted(v_lines, f_lines)
-        t_before = np.searchsorted(vt_lines, f_lines)
-        face_rows = [(i + 1, lines[i][2:].rstrip(), int(a), int(b))
-                     for i, a, b in zip(f_lines, v_before, t_before)]
-        mtllibs = [line[7:].strip() for line in lines if line.startswith("mtllib ")]
-        return v_rows, [i + 1 for i in v_lines], vt_rows, [i + 1 for i in vt_lines], face_rows, mtllibs
-    v_rows, v_lines, vt_rows, vt_lines, face_rows, mtllibs = [], [], [], [], [], []
-    for number, raw in enumerate(lines, start=1):
-        line = raw.strip()
-        if not line or line[0] == "#":
-            continue
-        key, _, rest = line.partition(" ")
-        rest = " ".join(rest.split())
-        if key == "v":
-            v_rows.append(rest)
-            v_lines.append(number)
-        elif key == "vt":
-            vt_rows.append(rest)
-            vt_lines.append(number)
-        elif key == "f":
-            face_rows.append((number, rest, len(v_rows), len(vt_rows)))
-        elif key == "mtllib":
-            mtllibs.append(rest)
-    return v_rows, v_lines, vt_rows, vt_lines, face_rows, mtllibs
 
 
 def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     """Read an OBJ file into FaceMesh keyword arrays (vertices in the file's unit).
 
+    The whole file is parsed with numpy at C speed: lines are split once, classified by their
+    keyword, and the numbers of each kind are parsed in one call; faces are grouped by shape
+    (corner count, index form) and each group is parsed at once. Only faces whose corners mix
+    index forms go through a per-line path.
+
     Returns a dict with ``vertices``, ``faces`` and, when present, ``uv``/``face_uv``,
     ``texture``/``texture_name`` and ``vertex_colors``.
     """
     path = Path(path)
-    text = _decode(path.read_bytes())
-    v_rows, v_lines, vt_rows, vt_lines, face_rows, mtllibs = _scan_lines(text)
-    vertices = _floats(v_rows, 3, path=path, what="vertex", line_numbers=v_lines)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputFileError(f"cannot read: {exc.strerror or exc}", path=path) from None
+    data = _normalise(raw)
+    lines = _Lines(data)
+    _check_last_line(lines, ends_with_newline=raw.endswith((b"\n", b"\r")), path=path)
+    vertices = _floats(lines, _V, 3, path=path)
     out: dict = {}
     if vertices.shape[1] >= 6:
         colors = vertices[:, 3:6]
+        if not np.isfinite(colors).all():
+            raise MeshQualityError("vertex colours contain NaN or infinite values; repair or re-export "
+                                   "the scan", path=path)
         out["vertex_colors"] = np.clip(np.round(colors * (255.0 if colors.max() <= 1.0 else 1.0)),
                                        0, 255).astype(np.uint8)
-    vertices = vertices[:, :3]
-    if len(vertices) == 0 or not face_rows:
+    vertices = np.ascontiguousarray(vertices[:, :3])
+    if len(vertices) == 0 or not np.any(lines.kind == _F):
         raise MeshQualityError("no vertices or no faces: facereg needs a triangle or quad mesh "
                                "(point clouds are not supported)", path=path)
-    uv = _floats(vt_rows, 2, path=path, what="texture coordinate", line_numbers=vt_lines)[:, :2]
-    faces, uv_faces = _parse_faces(face_rows, path=path, vertex_count=len(vertices), uv_count=len(uv))
+    uv = np.ascontiguousarray(_floats(lines, _VT, 2, path=path)[:, :2])
+    faces, uv_faces = _parse_faces(lines, path=path, vertex_count=len(vertices), uv_count=len(uv))
     out.update(vertices=vertices, faces=faces)
     if uv_faces is not None:
         out.update(uv=uv, face_uv=uv_faces)
+    mtllibs = [_decode(m).strip() for m in re.findall(rb"(?m)^mtllib (.+)$", data)]
     if load_texture and mtllibs and uv_faces is not None:
         for lib in mtllibs:
             image_path, name = _read_mtl_texture(path.parent / lib, obj_path=path)
