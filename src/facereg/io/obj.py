@@ -26,6 +26,7 @@ _MAP_OPTIONS_WITH_ARGS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-c
 _V, _VT, _VN, _F = 1, 2, 3, 4
 _KIND_NAMES = {_V: "vertex", _VT: "texture coordinate", _VN: "normal", _F: "face"}
 _SPACE, _SLASH = 32, 47
+_POWERS_OF_TEN = 10.0 ** np.arange(23)
 
 
 def _decode(data: bytes) -> str:
@@ -41,12 +42,13 @@ def _normalise(data: bytes) -> bytes:
         data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
     if b"\t" in data or b"\x0b" in data or b"\x0c" in data:
         data = re.sub(rb"[\t\x0b\x0c]", b" ", data)
-    if b"  " in data:
+    buf = np.frombuffer(data, dtype=np.uint8)
+    space, line_end = buf == _SPACE, buf == 10
+    # Two-byte searches with numpy: bytes.find is slow for needles made of the commonest byte.
+    if len(buf) > 1 and (np.any(space[1:] & (space[:-1] | line_end[:-1])) or space[0]
+                         or np.any(space[:-1] & line_end[1:]) or space[-1]):
         data = re.sub(rb" {2,}", b" ", data)
-    if b"\n " in data or data.startswith(b" "):
-        data = data.replace(b"\n ", b"\n").lstrip(b" ")
-    if b" \n" in data or data.endswith(b" "):
-        data = data.replace(b" \n", b"\n").rstrip(b" ")
+        data = data.replace(b"\n ", b"\n").replace(b" \n", b"\n").strip(b" ")
     return data
 
 
@@ -94,17 +96,54 @@ class _Lines:
         """Occurrences of `byte` in each row of `block`."""
         if not len(offsets):
             return np.zeros(0, dtype=np.int64)
-        return np.add.reduceat((block == byte).astype(np.int32), offsets)
+        return np.add.reduceat(block == byte, offsets, dtype=np.int32)
 
 
-def _parse_numbers(block: np.ndarray) -> np.ndarray | None:
-    """All whitespace-separated numbers of `block` as float64 (C speed), None if any is malformed."""
+def _fromstring(data: bytes, dtype) -> np.ndarray | None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         try:
-            return np.fromstring(block.tobytes(), dtype=np.float64, sep=" ")
+            return np.fromstring(data, dtype=dtype, sep=" ")
         except (ValueError, DeprecationWarning):
             return None
+
+
+def _parse_numbers(block: np.ndarray, *, integers: bool = False) -> np.ndarray | None:
+    """All whitespace-separated numbers of `block` as float64 (int64 with `integers`), None if any
+    is malformed.
+
+    numpy parses integers about 8x faster than floats, so plain decimals (``-12.345``) are parsed
+    as integer mantissas with the point removed and divided by 10**(digits after the point): both
+    are exact doubles (mantissa < 2**53, 10**k for k <= 22), so the correctly rounded quotient is
+    the very double strtod gives. Other forms (exponents, nan, many digits) take np.fromstring.
+    """
+    data = block.tobytes()
+    if integers:
+        return _fromstring(data, np.int64)
+    if b"e" in data or b"E" in data or b"n" in data or b"N" in data:
+        return _fromstring(data, np.float64)
+    separator = (block == _SPACE) | (block == 10)
+    inside = ~separator
+    starts = np.flatnonzero(inside[1:] & separator[:-1]) + 1
+    ends = np.flatnonzero(inside[:-1] & separator[1:]) + 1
+    if len(block) and inside[0]:
+        starts = np.concatenate(([0], starts))
+    if len(block) and inside[-1]:
+        ends = np.append(ends, len(block))
+    dots = np.flatnonzero(block == 46)
+    token_of_dot = np.searchsorted(starts, dots, side="right") - 1
+    if len(starts) != len(ends) or np.any(np.diff(token_of_dot) == 0) or np.any(token_of_dot < 0):
+        return _fromstring(data, np.float64)          # two points in a token: let strtod judge
+    fraction = np.zeros(len(starts), dtype=np.int64)
+    fraction[token_of_dot] = ends[token_of_dot] - dots - 1
+    mantissa = _fromstring(np.delete(block, dots).tobytes() if len(dots) else data, np.int64)
+    if mantissa is None or len(mantissa) != len(starts) or not len(starts) \
+            or fraction.max() > 22 or np.abs(mantissa).max() >= 2**53:
+        return _fromstring(data, np.float64)
+    values = mantissa / _POWERS_OF_TEN[fraction]
+    negative = block[starts] == 45
+    values[negative] = -np.abs(values[negative])      # "-0.000" is -0.0, as strtod reads it
+    return values
 
 
 def _bad_row(lines: _Lines, rows: np.ndarray, width: int, *, what: str, path: Path):
@@ -174,18 +213,26 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
     block, offsets = lines.block(rows, 1)
     corners = lines.count(block, offsets, _SPACE) - 1
     slashes = lines.count(block, offsets, _SLASH)
-    pair = np.zeros(len(block), dtype=np.int32)
-    pair[:-1] = (block[:-1] == _SLASH) & (block[1:] == _SLASH)
-    doubles = np.add.reduceat(pair, offsets) if len(offsets) else np.zeros(0, np.int64)
+    if b"//" in lines.data:
+        pair = np.zeros(len(block), dtype=bool)
+        pair[:-1] = (block[:-1] == _SLASH) & (block[1:] == _SLASH)
+        doubles = np.add.reduceat(pair, offsets, dtype=np.int32)
+    else:
+        doubles = np.zeros(len(offsets), dtype=np.int32)
     # Numbers of v and vt lines before each face line: negative indices are relative to them.
     v_before = np.searchsorted(lines.rows(_V), rows)
     t_before = np.searchsorted(lines.rows(_VT), rows)
     block[block == _SLASH] = _SPACE
     lengths = np.diff(np.append(offsets, len(block)))
-    keys = np.stack([corners, slashes, doubles], axis=1)
+    limit = 2**21 - 1     # wider counts (a corrupt line) fall to the per-line path below
+    keys = (np.minimum(corners, limit).astype(np.int64) << 42) | (np.minimum(slashes, limit).astype(np.int64) << 21) \
+        | np.minimum(doubles, limit)
+    shapes = np.unique(keys)
     tri_v, tri_t, tri_row = [], [], []
-    for corner_count, slash_count, double_count in np.unique(keys, axis=0):
-        members = np.flatnonzero((keys == (corner_count, slash_count, double_count)).all(axis=1))
+    for key in shapes:
+        corner_count, slash_count, double_count = int(key >> 42), int(key >> 21) & (2**21 - 1), \
+            int(key) & (2**21 - 1)
+        members = np.flatnonzero(keys == key) if len(shapes) > 1 else np.arange(len(rows))
         if corner_count < 3:
             raise InputFileError(f"line {rows[members[0]] + 1}: a face needs at least 3 corners", path=path)
         if slash_count == 0:
@@ -205,12 +252,12 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
                 member = np.zeros(len(rows), dtype=bool)
                 member[members] = True
                 part = block[np.repeat(member, lengths)]
-            values = _parse_numbers(part)
+            values = _parse_numbers(part, integers=True)
             if values is None or values.size != len(members) * corner_count * per_corner:
                 raise _bad_corner(lines, rows[members], path=path)
-            if np.any(values != np.round(values)) or np.any(np.abs(values) >= 2**31):
+            if np.any(np.abs(values) >= 2**31):        # also numbers numpy saturated at int64
                 raise _bad_corner_range(lines, rows[members], path=path)
-            values = values.astype(np.int64).reshape(len(members), corner_count, per_corner)
+            values = values.reshape(len(members), corner_count, per_corner)
             v_idx = values[:, :, 0]
             v_idx = np.where(v_idx < 0, v_before[members, None] + v_idx + 1, v_idx)
             if uv_at is None:
@@ -226,10 +273,13 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
         tri_v.append(v_idx[:, fan].reshape(-1, 3))
         tri_t.append(t_idx[:, fan].reshape(-1, 3))
         tri_row.append(np.repeat(members, len(fan)))
-    order = np.argsort(np.concatenate(tri_row), kind="stable")   # keep the file's face order
-    faces = np.concatenate(tri_v)[order] - 1
-    uv_faces = np.concatenate(tri_t)[order] - 1
-    face_rows = rows[np.concatenate(tri_row)[order]]
+    if len(shapes) == 1:
+        faces, uv_faces, face_rows = tri_v[0] - 1, tri_t[0] - 1, rows[tri_row[0]]
+    else:
+        order = np.argsort(np.concatenate(tri_row), kind="stable")   # keep the file's face order
+        faces = np.concatenate(tri_v)[order] - 1
+        uv_faces = np.concatenate(tri_t)[order] - 1
+        face_rows = rows[np.concatenate(tri_row)[order]]
     bad = (faces < 0) | (faces >= vertex_count)
     if bad.any():
         k = int(np.argmax(bad.any(axis=1)))
@@ -291,6 +341,18 @@ def _read_mtl_texture(mtl_path: Path, *, obj_path: Path) -> tuple[Path | None, s
     return None, None
 
 
+def _mtllibs(data: bytes) -> list[str]:
+    """Names on ``mtllib`` lines (bytes.find: a regex over a 30 MB file costs a fifth of a second)."""
+    names, at = [], data.find(b"mtllib ")
+    while at >= 0:
+        end = data.find(b"\n", at)
+        end = len(data) if end < 0 else end
+        if at == 0 or data[at - 1] == 10:
+            names.append(_decode(data[at + 7:end]).strip())
+        at = data.find(b"mtllib ", end)
+    return names
+
+
 def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     """Read an OBJ file into FaceMesh keyword arrays (vertices in the file's unit).
 
@@ -328,7 +390,7 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     out.update(vertices=vertices, faces=faces)
     if uv_faces is not None:
         out.update(uv=uv, face_uv=uv_faces)
-    mtllibs = [_decode(m).strip() for m in re.findall(rb"(?m)^mtllib (.+)$", data)]
+    mtllibs = _mtllibs(data)
     if load_texture and mtllibs and uv_faces is not None:
         for lib in mtllibs:
             image_path, name = _read_mtl_texture(path.parent / lib, obj_path=path)
