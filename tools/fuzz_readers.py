@@ -43,6 +43,7 @@ def main() -> int:
     parser.add_argument("--only", default="", help="comma-separated case names")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--slow", type=float, default=2.0, help="seconds a call may take")
+    parser.add_argument("--show", type=int, default=0, help="print the first N tracebacks of other exceptions")
     parser.add_argument("--memory-gb", type=float, default=2.0,
                         help="address space allowed above the start-up footprint")
     args = parser.parse_args()
@@ -86,6 +87,11 @@ def main() -> int:
                 except Exception as exc:  # noqa: BLE001 - counting every kind is the point
                     counts["other"] += 1
                     others[f"{type(exc).__name__} {_place(exc)}"] += 1
+                    if args.show > 0:
+                        args.show -= 1
+                        traceback.print_exc()
+                        (work.parent / f"fuzz-{name}-{counts['other']}{target.suffix}").write_bytes(
+                            target.read_bytes())
                 elapsed = time.perf_counter() - start
                 slowest = max(slowest, elapsed)
                 counts["slow"] += elapsed > args.slow

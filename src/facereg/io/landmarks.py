@@ -102,6 +102,28 @@ class Landmarks:
         return self.with_positions(transform_points(self.positions, matrix))
 
 
+#: Largest coordinate accepted in a landmark file (in its own unit, 1 km in mm): beyond it a number
+#: is a corrupt file, not a position on a face.
+MAX_COORDINATE = 1e6
+#: Most landmarks a file may hold.
+MAX_LANDMARKS = 100_000
+
+
+def _check_positions(positions: NDArray, *, path: Path) -> None:
+    """Finite, face-plausible coordinates, a sane count: InputFileError naming the first bad one."""
+    if len(positions) > MAX_LANDMARKS:
+        raise InputFileError(f"{len(positions):,} landmarks is more than {MAX_LANDMARKS:,}; is this a "
+                             "landmark file?", path=path)
+    bad = ~np.isfinite(positions).all(axis=1)
+    if bad.any():
+        raise InputFileError(f"landmark {int(np.argmax(bad))} has a NaN or infinite coordinate "
+                             f"{positions[np.argmax(bad)].tolist()}; fix or re-pick it", path=path)
+    far = np.abs(positions).max(axis=1) > MAX_COORDINATE if len(positions) else np.zeros(0, bool)
+    if far.any():
+        raise InputFileError(f"landmark {int(np.argmax(far))} is at {positions[np.argmax(far)].tolist()}, "
+                             f"beyond {MAX_COORDINATE:g} from the origin; fix or re-pick it", path=path)
+
+
 def _scheme_of_names(names: tuple[str, ...]) -> str:
     for scheme in SCHEMES.values():
         if names == scheme.names:
@@ -145,11 +167,25 @@ def _read_json(path: Path, unit: str | None) -> Landmarks:
         positions = np.array([e["position"] for e in entries], dtype=np.float64).reshape(len(entries), 3)
     except (KeyError, TypeError, ValueError):
         raise InputFileError("each landmark needs a name and a position [x, y, z]", path=path) from None
-    if not np.isfinite(positions).all():
-        raise InputFileError("landmark positions contain NaN or infinite values", path=path)
-    positions = positions * MM_PER_UNIT[normalize_unit(data.get("unit", "mm"))]
-    vertex_index = [int(e.get("vertex", -1)) if e.get("vertex") is not None else -1 for e in entries]
-    pinned = [bool(e.get("pinned", False)) for e in entries]
+    if not all(isinstance(e, dict) and isinstance(e.get("position"), list)
+               and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in e["position"])
+               for e in entries):
+        raise InputFileError("each landmark needs a name and a position [x, y, z] of three numbers",
+                             path=path)
+    _check_positions(positions, path=path)
+    unit = data.get("unit", "mm")
+    try:
+        positions = positions * MM_PER_UNIT[normalize_unit(unit)]
+    except (KeyError, ValueError, TypeError, AttributeError):
+        raise InputFileError(f"unknown \"unit\": {unit!r}; use one of {', '.join(MM_PER_UNIT)}",
+                             path=path) from None
+    try:
+        vertex_index = [int(e["vertex"]) if e.get("vertex") is not None else -1 for e in entries]
+        pinned = [bool(e.get("pinned", False)) for e in entries]
+    except (TypeError, ValueError, OverflowError):
+        raise InputFileError("a landmark's \"vertex\" is not a whole number", path=path) from None
+    if any(abs(v) >= 2**62 for v in vertex_index):
+        raise InputFileError("a landmark's \"vertex\" is out of range", path=path)
     extras: dict = {}
     reserved = {"name", "position", "vertex", "pinned"}
     for key in sorted({k for e in entries for k in e} - reserved):
@@ -157,6 +193,8 @@ def _read_json(path: Path, unit: str | None) -> Landmarks:
         if all(isinstance(v, (int, float, bool)) for v in values):
             extras[key] = np.array(values)
     scheme = data.get("scheme") or _scheme_of_names(names)
+    if not isinstance(scheme, str):
+        raise InputFileError(f"\"scheme\" is {scheme!r}, not a name", path=path)
     return Landmarks(scheme, names, positions, vertex_index, pinned, extras)
 
 
@@ -188,7 +226,7 @@ def _write_json(path: Path, landmarks: Landmarks, unit: str) -> None:
 def _read_pp(path: Path, unit: str | None) -> Landmarks:
     try:
         root = ET.fromstring(path.read_bytes())
-    except ET.ParseError as exc:
+    except (ET.ParseError, LookupError, ValueError) as exc:   # LookupError: unknown encoding declared
         raise InputFileError(f"not a valid MeshLab .pp XML file ({exc})", path=path) from None
     points = root.findall(".//point")
     if root.tag != "PickedPoints" or not points:
@@ -197,10 +235,12 @@ def _read_pp(path: Path, unit: str | None) -> Landmarks:
         positions = np.array([[float(p.get(a)) for a in "xyz"] for p in points])
     except (TypeError, ValueError):
         raise InputFileError("a <point> lacks a numeric x, y or z attribute", path=path) from None
+    _check_positions(positions, path=path)
     active = np.array([p.get("active", "1") != "0" for p in points])
     names = tuple(p.get("name", str(i)) for i, p in enumerate(points))
     if all(n.isdigit() for n in names) or len(set(names)) < len(names):
-        order = np.argsort([int(n) for n in names]) if all(n.isdigit() for n in names) else np.arange(len(names))
+        order = (np.argsort([int(n) for n in names], kind="stable")
+                 if all(n.isascii() and n.isdigit() and len(n) < 10 for n in names) else np.arange(len(names)))
         positions, active = positions[order], active[order]
         scheme, names = _names_for_unnamed(len(names), path=path)
     else:
@@ -235,13 +275,15 @@ def _ibug_order_from_labels(labels: list, count: int, *, path: Path) -> NDArray[
     """Point order that lists menpo label groups in iBUG order, or None for non-iBUG labels."""
     if count != 68 or not labels:
         return None
-    masks = {str(item.get("label", "")).lower(): list(item.get("mask", [])) for item in labels}
+    masks = {str(item.get("label", "")).lower(): item.get("mask", []) for item in labels}
     order: list[int] = []
     for aliases, size in _LJSON_GROUPS:
         mask = next((masks[a] for a in aliases if a in masks), None)
-        if mask is None or len(mask) != size:
+        if not isinstance(mask, list) or len(mask) != size:
             return None
-        order += [int(i) for i in mask]
+        if not all(isinstance(i, int) and not isinstance(i, bool) for i in mask):
+            raise InputFileError("LJSON label masks must list point numbers", path=path)
+        order += mask
     if sorted(order) != list(range(68)):
         raise InputFileError("LJSON label masks do not cover the 68 points exactly once", path=path)
     return np.array(order, dtype=np.int64)
@@ -258,13 +300,19 @@ def _read_ljson(path: Path, unit: str | None) -> Landmarks:
             points, labels = group["landmarks"]["points"], group.get("labels", [])
         else:                  # LJSON v1/v2
             points, labels = data["landmarks"]["points"], data.get("labels", [])
+        if not all(isinstance(c, (int, float)) and not isinstance(c, bool) or c is None
+                   for p in points for c in p):
+            raise InputFileError("LJSON points must hold numbers (or null for a missing landmark)",
+                                 path=path)
         positions = np.array([[np.nan if c is None else c for c in p] for p in points], dtype=np.float64)
-    except (KeyError, TypeError, ValueError, StopIteration):
+        labels = labels if isinstance(labels, list) and all(isinstance(x, dict) for x in labels) else []
+    except (KeyError, TypeError, ValueError, StopIteration, AttributeError, IndexError):
         raise InputFileError("not a menpo LJSON landmark file (no groups/landmarks/points)",
                              path=path) from None
     if positions.ndim != 2 or positions.shape[1] != 3 or not len(positions):
         raise InputFileError(f"expected 3-D points, got an array of shape {positions.shape}", path=path)
-    missing = ~np.isfinite(positions).all(axis=1)
+    missing = np.array([any(c is None for c in p) for p in points], dtype=bool)
+    _check_positions(positions[~missing], path=path)
     order = _ibug_order_from_labels(labels, len(positions), path=path)
     if order is not None:
         positions, missing = positions[order], missing[order]
@@ -345,18 +393,27 @@ def write_landmarks(path: Path | str, landmarks: Landmarks, *, unit: str = "mm",
 
 
 def check_landmarks_fit(landmarks: Landmarks, mesh, *, max_median_mm: float = 8.0,
-                        path: Path | str | None = None) -> NDArray[np.float64]:
+                        max_single_mm: float = 50.0, path: Path | str | None = None) -> NDArray[np.float64]:
     """Distances (k,) mm from each landmark to the mesh surface; LandmarkFitError when they do not fit.
 
     Landmarks whose median distance to the surface exceeds `max_median_mm` belong to another mesh,
-    another frame or another unit.
+    another frame or another unit; a single landmark farther than `max_single_mm` (5 cm: off the
+    face, whatever the holes of the scan) is a mistake in the file. Positions must be finite.
     """
-    distance = mesh.closest_points(landmarks.positions).distance_mm
+    positions = landmarks.positions
+    if not len(positions) or not np.isfinite(positions).all():
+        raise LandmarkFitError("landmark positions are missing or not finite; fix or re-pick them", path=path)
+    distance = mesh.closest_points(positions).distance_mm
     median = float(np.median(distance))
     if median > max_median_mm:
         raise LandmarkFitError(
             f"landmarks are {median:.1f} mm (median) from the surface of {Path(mesh.name).name or 'the mesh'}: "
             "they belong to another mesh, frame or unit (check --unit)", path=path)
+    worst = int(np.argmax(distance))
+    if distance[worst] > max_single_mm:
+        raise LandmarkFitError(
+            f"landmark {landmarks.names[worst]!r} is {distance[worst]:.0f} mm from the surface (the others: "
+            f"{median:.1f} mm median); move it onto the face (facereg correct) or fix the file", path=path)
     return distance
 
 
@@ -364,5 +421,11 @@ def read_landmarks_on(path: Path | str, mesh) -> Landmarks:
     """The landmarks in `path` for `mesh`: read in the mesh's source unit, then checked to lie on its
     surface (:func:`check_landmarks_fit`; LandmarkFitError naming `path` when they do not)."""
     landmarks = read_landmarks(path, unit=mesh.source_unit)
+    visible = landmarks.extras.get("visible")
+    if visible is not None and not np.all(visible):
+        missing = np.flatnonzero(~np.asarray(visible, dtype=bool))
+        raise LandmarkFitError(
+            f"{len(missing)} landmarks have no position (null in the file; first: "
+            f"{landmarks.names[missing[0]]!r}); place them with facereg correct", path=path)
     check_landmarks_fit(landmarks, mesh, path=path)
     return landmarks

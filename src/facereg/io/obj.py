@@ -375,7 +375,7 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     vertices = _floats(lines, _V, 3, path=path)
     out: dict = {}
     if vertices.shape[1] >= 6:
-        colors = vertices[:, 3:6]
+        colors = np.clip(vertices[:, 3:6], 0.0, 255.0)     # before scaling: no overflow on 1e308
         if not np.isfinite(colors).all():
             raise MeshQualityError("vertex colours contain NaN or infinite values; repair or re-export "
                                    "the scan", path=path)
