@@ -9,6 +9,7 @@ in a small file, is refused with an InputFileError before it is decoded: a 1 MB 
 from __future__ import annotations
 
 import io
+import re
 import warnings
 
 from collections import OrderedDict
@@ -40,7 +41,10 @@ def decode_image(data: bytes | Path, *, path: Path | str) -> np.ndarray:
                     raise Image.DecompressionBombError(f"{width} x {height} pixels")
                 return np.asarray(image.convert("RGB"), dtype=np.uint8).copy()
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
-        raise InputFileError(f"image is too large to decode ({exc}; the limit is "
+        # Pillow's own refusal (over twice its limit) names only the pixel count.
+        found = re.search(r"\((\d+) pixels\)", str(exc))
+        size = f"{int(found.group(1)):,} pixels" if found else str(exc)
+        raise InputFileError(f"image is too large to decode ({size}; the limit is "
                              f"{MAX_TEXTURE_PIXELS:,} pixels): resize the texture", path=path) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, MemoryError,
             IndexError, TypeError, struct_error) as exc:
