@@ -404,22 +404,102 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     return out
 
 
+_FIXED = re.compile(r"%\.(\d)f")
+
+
+def _fixed_rows(prefix: str, values: np.ndarray, decimals: int, separators: bytes) -> str | None:
+    """Rows ``prefix`` + each value as ``%.<decimals>f`` (``%d`` for integer arrays) + its separator.
+
+    Digits are made with numpy in fixed-width fields that are then compacted: ~10x faster than
+    Python's %-formatting and the same text, because the one step that could differ, rounding
+    value * 10**decimals, is redone by Python's own formatting wherever it is within rounding
+    error of a tie. None when values are not finite or too large (the caller %-formats them).
+    """
+    n, k = values.shape
+    integers = values.dtype.kind in "iu"
+    if integers:
+        if np.abs(values).max(initial=0) >= 2**53:
+            return None
+        digits = np.abs(values).astype(np.int64)
+        negative = values < 0
+    else:
+        if not np.isfinite(values).all():
+            return None
+        scaled = values * 10.0**decimals
+        if np.abs(scaled).max(initial=0.0) >= 2**52:
+            return None
+        digits = np.rint(np.abs(scaled)).astype(np.int64)
+        # Rounding of the scaled value may differ from the exact decimal rounding only near ties.
+        near_tie = np.abs(np.abs(scaled) - np.floor(np.abs(scaled)) - 0.5) < 1e-6
+        for i, j in zip(*np.nonzero(near_tie)):
+            digits[i, j] = int(("%.*f" % (decimals, abs(float(values[i, j])))).replace(".", ""))
+        negative = np.signbit(values)     # "%.6f" % -1e-9 is "-0.000000"
+    if digits.size == 0:
+        return None
+    scale = 10**decimals
+    integer_part, fraction = np.divmod(digits, scale) if decimals else (digits, None)
+    int_digits = len(str(int(integer_part.max())))     # field width from the data: fewer passes
+    if int_digits < 10:
+        integer_part = integer_part.astype(np.int32)
+    fraction_width = decimals + 1 if decimals else 0   # the point and its digits
+    width = 1 + int_digits + fraction_width + 1        # sign, integer digits, fraction, separator
+    fields = np.empty((width, n, k), dtype=np.uint8)   # place-major: each place a contiguous plane
+    if decimals:
+        rest = fraction.astype(np.int32) if decimals < 10 else fraction
+        for place in range(width - 2, width - 2 - decimals, -1):
+            rest, digit = np.divmod(rest, 10)
+            fields[place] = digit
+            fields[place] += 48
+        fields[width - 2 - decimals] = 46
+    length = np.ones(integer_part.shape, dtype=np.int8)     # digits of the integer part
+    for power in range(1, int_digits):
+        length += integer_part >= 10**power
+    rest = integer_part
+    for place in range(int_digits, 0, -1):
+        rest, digit = np.divmod(rest, 10)
+        fields[place] = digit
+        fields[place] += 48
+    fields[0] = 45
+    fields[width - 1] = np.frombuffer(separators, dtype=np.uint8)[None, :]
+    column = np.arange(width)[:, None, None]
+    keep = column >= (int_digits + 1 - length)[None]
+    keep[0] = negative
+    fields = np.moveaxis(fields, 0, 2)
+    keep = np.moveaxis(keep, 0, 2)
+    head = np.frombuffer(prefix.encode(), dtype=np.uint8)
+    rows = np.concatenate([np.broadcast_to(head, (n, len(head))), fields.reshape(n, -1)], axis=1)
+    mask = np.concatenate([np.ones((n, len(head)), dtype=bool), keep.reshape(n, -1)], axis=1)
+    return rows[mask].tobytes().decode("ascii")
+
+
 def format_rows(prefix: str, array: np.ndarray, fmt: str) -> str:
     """OBJ lines ``prefix v1 v2 ...`` for each row of `array`, each value formatted with `fmt`.
 
-    One %-format over the whole array runs in C: ~20x faster than np.savetxt's per-row loop.
+    ``%.<d>f`` and ``%d`` formats are made with numpy (:func:`_fixed_rows`, same text); others,
+    and arrays with NaN or huge values, with one %-format over the whole array (both run in C).
     """
+    array = np.asarray(array)
     if len(array) == 0:
         return ""
+    array = array.reshape(len(array), -1)
+    fixed = _FIXED.fullmatch(fmt)
+    if (fixed or fmt == "%d") and (fmt != "%d" or array.dtype.kind in "iu"):
+        separators = b" " * (array.shape[1] - 1) + b"\n"
+        text = _fixed_rows(prefix + " ", array, int(fixed.group(1)) if fixed else 0, separators)
+        if text is not None:
+            return text
     line = prefix + " " + " ".join([fmt] * array.shape[1]) + "\n"
-    return (line * len(array)) % tuple(np.asarray(array).ravel().tolist())
+    return (line * len(array)) % tuple(array.ravel().tolist())
 
 
 def format_faces(faces: np.ndarray, face_uv: np.ndarray | None) -> str:
     """``f`` lines (1-based) for triangles, with per-corner UV indices when given."""
     if face_uv is None:
         return format_rows("f", faces + 1, "%d")
-    corners = np.stack([faces + 1, face_uv + 1], axis=2).reshape(len(faces), 6)
+    corners = np.stack([faces + 1, face_uv + 1], axis=2).reshape(len(faces), 6).astype(np.int64)
+    text = _fixed_rows("f ", corners, 0, b"/ / /\n")
+    if text is not None:
+        return text
     return ("f %d/%d %d/%d %d/%d\n" * len(faces)) % tuple(corners.ravel().tolist())
 
 
