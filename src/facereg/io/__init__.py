@@ -112,7 +112,8 @@ def load_mesh(path: Path | str, *, unit: str | None = None, load_texture: bool =
         raise
     _check_arrays(arrays, path=path)
     vertices = arrays["vertices"]
-    used = np.unique(arrays["faces"])
+    used = np.zeros(len(vertices), dtype=bool)      # a mask, not np.unique: no sort of 3 x faces
+    used[arrays["faces"].ravel()] = True
     extent = np.ptp(vertices[used], axis=0)
     if np.count_nonzero(extent > 0) < 2:
         raise MeshQualityError("all vertices are (nearly) on one line or point: degenerate mesh",

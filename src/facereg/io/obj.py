@@ -227,7 +227,7 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
     limit = 2**21 - 1     # wider counts (a corrupt line) fall to the per-line path below
     keys = (np.minimum(corners, limit).astype(np.int64) << 42) | (np.minimum(slashes, limit).astype(np.int64) << 21) \
         | np.minimum(doubles, limit)
-    shapes = np.unique(keys)
+    shapes = keys[:1] if len(keys) and np.all(keys == keys[0]) else np.unique(keys)
     tri_v, tri_t, tri_row = [], [], []
     for key in shapes:
         corner_count, slash_count, double_count = int(key >> 42), int(key >> 21) & (2**21 - 1), \
