@@ -139,7 +139,7 @@ def _check_ply_header(path: Path) -> tuple[int, int]:
         if not tokens:
             continue
         if tokens[0] == "element":
-            if len(tokens) != 3 or not tokens[2].isdigit():
+            if len(tokens) != 3 or not (tokens[2].isascii() and tokens[2].isdigit() and len(tokens[2]) < 13):
                 raise InputFileError(f"PLY header line {line.strip()!r} is not 'element <name> <count>' "
                                      "(corrupt header?)", path=path)
             elements.append([tokens[1], int(tokens[2]), 0, 0])
