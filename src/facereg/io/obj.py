@@ -298,7 +298,7 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
 def _bad_corner_range(lines: _Lines, rows: np.ndarray, *, path: Path) -> InputFileError:
     for row in rows:
         for token in lines.text(row).split()[1:]:
-            if any(part and (not part.lstrip("-").isdigit() or abs(int(part)) >= 2**31)
+            if any(part and not (re.fullmatch(r"-?[0-9]{1,10}", part) and abs(int(part)) < 2**31)
                    for part in token.split("/")):
                 return InputFileError(f"line {row + 1}: face corner {token!r} is not an index "
                                       f"(corrupt file?)", path=path)
