@@ -284,6 +284,11 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
     return GlbInfo(path, out_vertex_count, len(out_faces), list(targets), source_vertex, len(data))
 
 
+def _brief(exc: BaseException, size: int) -> str:
+    """An exception's text on one line, at most `size` characters (for a one-line message)."""
+    return " ".join(str(exc).split())[:size]
+
+
 class _Malformed(Exception):
     """A glTF structure that contradicts itself (bad index, size or type); turned into InputFileError."""
 
@@ -359,7 +364,7 @@ def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
     except FileNotFoundError:
         raise InputFileError("file not found", path=path) from None
     except Exception as exc:   # pygltflib raises bare Exceptions/struct errors on corrupt data
-        raise InputFileError(f"not a readable binary glTF ({str(exc)[:200]}); write it with facereg export",
+        raise InputFileError(f"not a readable binary glTF ({_brief(exc, 200)}); write it with facereg export",
                              path=path) from None
     try:
         return _glb_morphs(gltf, path)
@@ -367,7 +372,7 @@ def read_glb_morphs(path: str | os.PathLike) -> GlbMorphs:
         raise InputFileError(f"corrupt glTF: {exc}; re-export the file", path=path) from None
     except (AttributeError, IndexError, KeyError, TypeError, ValueError, OverflowError) as exc:
         # pygltflib does not type-check the JSON chunk: any field may hold any JSON value.
-        raise InputFileError(f"corrupt glTF structure ({exc.__class__.__name__}: {str(exc)[:120]}); "
+        raise InputFileError(f"corrupt glTF structure ({exc.__class__.__name__}: {_brief(exc, 120)}); "
                              "re-export the file", path=path) from None
 
 

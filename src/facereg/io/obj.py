@@ -29,6 +29,11 @@ _SPACE, _SLASH = 32, 47
 _POWERS_OF_TEN = 10.0 ** np.arange(23)
 
 
+def _clip(text: str, size: int = 60) -> str:
+    """`text` shortened for a one-line message (a corrupt file can have megabyte-long lines)."""
+    return text if len(text) <= size else text[:size - 3] + "..."
+
+
 def _decode(data: bytes) -> str:
     try:
         return data.decode("utf-8")
@@ -155,7 +160,7 @@ def _bad_row(lines: _Lines, rows: np.ndarray, width: int, *, what: str, path: Pa
         except ValueError:
             numbers = []
         if len(numbers) < width:
-            return InputFileError(f"line {row + 1}: cannot read {what} {text!r} (corrupt or truncated "
+            return InputFileError(f"line {row + 1}: cannot read {what} {_clip(text)!r} (corrupt or truncated "
                                   f"file?)", path=path)
     return InputFileError(f"cannot read the {what} lines (corrupt file?)", path=path)
 
@@ -189,7 +194,7 @@ def _face_corner_rows(lines: _Lines, rows: np.ndarray, *, path: Path, v_before, 
                 v.append(int(parts[0]))
                 t.append(int(parts[1]) if len(parts) > 1 and parts[1] else 0)
             except ValueError:
-                raise InputFileError(f"line {row + 1}: cannot read face corner {token!r} (corrupt or "
+                raise InputFileError(f"line {row + 1}: cannot read face corner {_clip(token)!r} (corrupt or "
                                      f"truncated file?)", path=path) from None
         v_rows.append([x if x > 0 else vb + x + 1 for x in v])
         t_rows.append([x if x > 0 else (tb + x + 1 if x < 0 else 0) for x in t])
@@ -202,7 +207,7 @@ def _bad_corner(lines: _Lines, rows: np.ndarray, *, path: Path) -> InputFileErro
             try:
                 [int(part) for part in token.split("/") if part]
             except ValueError:
-                return InputFileError(f"line {row + 1}: cannot read face corner {token!r} (corrupt or "
+                return InputFileError(f"line {row + 1}: cannot read face corner {_clip(token)!r} (corrupt or "
                                       f"truncated file?)", path=path)
     return InputFileError(f"line {rows[0] + 1}: cannot read the face lines (corrupt file?)", path=path)
 
@@ -300,7 +305,7 @@ def _bad_corner_range(lines: _Lines, rows: np.ndarray, *, path: Path) -> InputFi
         for token in lines.text(row).split()[1:]:
             if any(part and not (re.fullmatch(r"-?[0-9]{1,10}", part) and abs(int(part)) < 2**31)
                    for part in token.split("/")):
-                return InputFileError(f"line {row + 1}: face corner {token!r} is not an index "
+                return InputFileError(f"line {row + 1}: face corner {_clip(token)!r} is not an index "
                                       f"(corrupt file?)", path=path)
     return InputFileError(f"line {rows[0] + 1}: a face corner is not an index (corrupt file?)", path=path)
 
@@ -319,7 +324,7 @@ def _check_last_line(lines: _Lines, *, ends_with_newline: bool, path: Path) -> N
     previous, text = lines.text(before[-1]), lines.text(last)
     shape = (text.count(" "), text.count("/"), text.count("//"))
     if shape != (previous.count(" "), previous.count("/"), previous.count("//")):
-        raise InputFileError(f"line {last + 1}: the last line {text!r} is cut short (the file ends "
+        raise InputFileError(f"line {last + 1}: the last line {_clip(text)!r} is cut short (the file ends "
                              "without a line end; truncated file?)", path=path)
 
 

@@ -16,6 +16,11 @@ from facereg.io.atomic import atomic_output
 from facereg.io.image import MAX_TEXTURE_PIXELS
 
 
+def _brief(exc: BaseException, size: int) -> str:
+    """An exception's text on one line, at most `size` characters (for a one-line message)."""
+    return " ".join(str(exc).split())[:size]
+
+
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
               "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
               "double": 8, "float64": 8}
@@ -66,7 +71,7 @@ def read_with_trimesh(path: Path, *, load_texture: bool = True) -> dict:
                 loaded = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
     except Exception as exc:  # trimesh raises many kinds on corrupt files
         raise InputFileError(f"cannot read {path.suffix} file ({exc.__class__.__name__}: "
-                             f"{str(exc)[:200]}); the file is corrupt or truncated", path=path) from None
+                             f"{_brief(exc, 200)}); the file is corrupt or truncated", path=path) from None
     finally:
         log.setLevel(level)
     if isinstance(loaded, list):
