@@ -1,10 +1,22 @@
 """Wavefront OBJ (+ MTL + texture image) reader and writer.
 
 Our own reader, not trimesh's, because a registered mesh must come back with its vertices in the
-order they were written: trimesh's OBJ loader splits vertices at UV seams and renumbers them.
-Handles ``v`` (with optional per-vertex RGB), ``vt``, ``f`` in every index form (``v``, ``v/vt``,
-``v//vn``, ``v/vt/vn``, negative indices), quads and polygons (fan-triangulated), ``mtllib`` /
-``usemtl`` / ``map_Kd``.
+order they were written: trimesh's OBJ loader splits vertices at UV seams and renumbers them
+(``maintain_order=True`` keeps the order only when every vertex has one UV). Handles ``v`` (with
+optional per-vertex RGB), ``vt``, ``f`` in every index form (``v``, ``v/vt``, ``v//vn``,
+``v/vt/vn``, negative indices), quads and polygons (fan-triangulated), ``mtllib`` / ``usemtl`` /
+``map_Kd``; tabs, runs of spaces and CR/CRLF line ends.
+
+Speed: the reader works on the whole buffer with numpy (lines split once, classified by keyword,
+each kind's numbers parsed in one call, faces grouped by shape); bench/mesh_io.py measures it at
+2-4x the floor (the bytes read and the ``v`` block parsed by one np.fromstring), 4-6x faster than
+the previous per-line Python parser, 2-3x faster than trimesh's loader, and about 3x faster than
+libigl's C++ ``readOBJ`` (which also refuses files that mix triangles and quads). The writer makes
+its digits with numpy too (:func:`format_rows`), the same text as Python's %-formatting.
+
+Corrupt files: a number that does not parse, a face index out of range and a last line cut short
+(the file ends without a line end and its last statement has another shape than the one before)
+raise InputFileError naming the line.
 """
 
 from __future__ import annotations
