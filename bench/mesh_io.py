@@ -8,6 +8,7 @@ twice the grid's resolution), as the synthetic scanner writes them. Figures, bes
   OBJ parser must do;
 * ``trimesh``: ``trimesh.load(..., process=False, maintain_order=True)``, the peer a user could pick,
   and whether its vertex order and count match ours;
+* ``igl``: libigl's C++ ``readOBJ`` (another peer; it refuses files mixing triangles and quads);
 * ``baseline`` (with --baseline FILE): the read_obj of another version of obj.py, e.g. the previous
   one (``git show <commit>:src/facereg/io/obj.py > /tmp/old_obj.py``);
 * ``write_obj``: facereg.io.obj.write_obj (OBJ text, MTL and the PNG), and the OBJ text alone;
@@ -99,6 +100,9 @@ def main() -> None:
             row["trimesh_s"] = time.perf_counter() - start
             row["trimesh_same_vertices"] = bool(len(loaded.vertices) == len(ours["vertices"]) and np.allclose(
                 loaded.vertices, ours["vertices"]))
+            import igl
+
+            row["igl_s"] = best_of(args.repeat, igl.readOBJ, str(obj))
             if baseline is not None:
                 row["baseline_read_s"] = best_of(args.repeat, baseline.read_obj, obj, load_texture=False)
                 before = baseline.read_obj(obj, load_texture=False)
@@ -117,7 +121,7 @@ def main() -> None:
             print(f"{row['vertices']:>8,} v {row['obj_mb']:5.1f} MB  floor {row['floor_s']:.3f} s  "
                   f"read_obj {row['read_obj_s']:.3f} s ({row['read_obj_s'] / row['floor_s']:.1f}x floor)  "
                   f"load_mesh {row['load_mesh_s']:.3f} s  trimesh {row['trimesh_s']:.3f} s "
-                  f"(same order: {row['trimesh_same_vertices']})"
+                  f"(same order: {row['trimesh_same_vertices']})  igl {row['igl_s']:.3f} s"
                   + (f"  baseline {row['baseline_read_s']:.3f} s ({row['baseline_read_s'] / row['read_obj_s']:.1f}x "
                      f"ours)" if baseline is not None else "")
                   + f"  write_obj {row['write_obj_s']:.3f} s (text {row['format_obj_text_s']:.3f} s)"
