@@ -249,3 +249,35 @@ def test_fap_header_out_of_range_is_refused(tmp_path, line, message):
     with pytest.raises(InputFileError) as info:
         read_fap(tmp_path / "x.fap")
     assert info.value.message == message
+
+
+def _glb_with_json_edit(data: bytes, edit) -> bytes:
+    """`data` (a GLB) with its JSON chunk replaced by edit(json dict)."""
+    length = struct.unpack_from("<I", data, 12)[0]
+    document = edit(json.loads(data[20:20 + length]))
+    text = json.dumps(document).encode()
+    text += b" " * (-len(text) % 4)
+    rest = data[20 + length:]
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + rest
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
+
+
+def test_glb_accessor_declaring_a_billion_vertices_is_refused_before_allocating(tmp_path):
+    from facereg.export.gltf import read_glb_morphs, write_glb
+
+    mesh = grid_mesh()
+    n = mesh.vertex_count
+    write_glb(tmp_path / "a.glb", vertices=mesh.vertices, faces=mesh.faces,
+              morph_targets={"up": np.tile([0.0, 1.0, 0.0], (n, 1))},
+              animation=(np.array([0.0, 1.0]), np.array([[0.0], [1.0]])))
+
+    def declare_billion(document):
+        position = document["meshes"][0]["primitives"][0]["attributes"]["POSITION"]
+        document["accessors"][position]["count"] = 10**9
+        return document
+
+    (tmp_path / "big.glb").write_bytes(_glb_with_json_edit((tmp_path / "a.glb").read_bytes(), declare_billion))
+    raised, peak = _peak_mb(read_glb_morphs, tmp_path / "big.glb")
+    assert isinstance(raised, InputFileError)
+    assert "reaches past the end of its data" in raised.message
+    assert peak < 50
