@@ -192,9 +192,14 @@ def _read_json(path: Path, unit: str | None) -> Landmarks:
         values = [e.get(key) for e in entries]
         if all(isinstance(v, (int, float, bool)) for v in values):
             extras[key] = np.array(values)
+    if len(set(names)) < len(names):
+        duplicate = next(n for n in names if names.count(n) > 1)
+        raise InputFileError(f"landmark name {duplicate!r} appears twice; names must be unique", path=path)
     scheme = data.get("scheme") or _scheme_of_names(names)
     if not isinstance(scheme, str):
         raise InputFileError(f"\"scheme\" is {scheme!r}, not a name", path=path)
+    if scheme in SCHEMES and names != SCHEMES[scheme].names:
+        scheme = _scheme_of_names(names)     # the names decide: a declared scheme they do not match is wrong
     return Landmarks(scheme, names, positions, vertex_index, pinned, extras)
 
 
