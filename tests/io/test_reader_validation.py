@@ -281,3 +281,8 @@ def test_glb_accessor_declaring_a_billion_vertices_is_refused_before_allocating(
     assert isinstance(raised, InputFileError)
     assert "reaches past the end of its data" in raised.message
     assert peak < 50
+
+
+def test_obj_ending_in_a_quad_without_line_end_is_read(tmp_path):
+    (tmp_path / "q.obj").write_text("v 0 0 0\nv 100 0 0\nv 100 100 0\nv 0 100 0\nf 1 2 3\nf 1 2 3 4")
+    assert load_mesh(tmp_path / "q.obj", unit="mm").faces.tolist() == [[0, 1, 2], [0, 1, 2], [0, 2, 3]]

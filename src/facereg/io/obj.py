@@ -15,7 +15,8 @@ libigl's C++ ``readOBJ`` (which also refuses files that mix triangles and quads)
 its digits with numpy too (:func:`format_rows`), the same text as Python's %-formatting.
 
 Corrupt files: a number that does not parse, a face index out of range and a last line cut short
-(the file ends without a line end and its last statement has another shape than the one before)
+(the file ends without a line end and its last statement has fewer tokens or slashes than the one
+before)
 raise InputFileError naming the line.
 """
 
@@ -334,8 +335,9 @@ def _check_last_line(lines: _Lines, *, ends_with_newline: bool, path: Path) -> N
     if not len(before):
         return
     previous, text = lines.text(before[-1]), lines.text(last)
-    shape = (text.count(" "), text.count("/"), text.count("//"))
-    if shape != (previous.count(" "), previous.count("/"), previous.count("//")):
+    # A cut only removes: fewer tokens or slashes than the line before (a quad after triangles is fine).
+    if text.count(" ") < previous.count(" ") or text.count("/") < previous.count("/") \
+            or (text.count("/") == previous.count("/") and text.count("//") != previous.count("//")):
         raise InputFileError(f"line {last + 1}: the last line {_clip(text)!r} is cut short (the file ends "
                              "without a line end; truncated file?)", path=path)
 
