@@ -299,22 +299,21 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
     """Inspect matched landmarks in 3D in the browser, re-mark wrong ones, re-run the matching with them pinned."""
     import webbrowser
 
-    from facereg.viewer.session import open_session
     from facereg.viewer.server import serve
+    from facereg.viewer.session import open_session
+    from facereg.viewer.terminal import serve_until_quit
 
+    if not 0 <= port <= 65535:
+        raise FaceRegError(f"--port {port} is not a port number; use 0 (any free port) to 65535")
     session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
                            model_landmarks_path=model_landmarks, unit=unit)
     server = serve(session, port=port)
-    url = f"http://127.0.0.1:{server.server_address[1]}/"
-    err.print(f"correction tool at {url} (Ctrl+C to stop); Save writes {session.out_path}", highlight=False)
+    # The URL carries the session's secret token: only whoever sees this line can open the page.
+    err.print(f"correction tool at {server.url} (q or the page's Quit to stop); Save writes "
+              f"{session.out_path}", highlight=False, soft_wrap=True)
     if open_browser:
-        webbrowser.open(url)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+        webbrowser.open(server.url)
+    serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))
 
 
 @app.command("register", rich_help_panel="3. Registration")

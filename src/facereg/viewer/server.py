@@ -1,42 +1,100 @@
-"""The correction tool's HTTP server: mesh and landmarks out, picks and re-matching in.
+"""The correction tool's HTTP server: mesh and landmarks out, picks, edits and re-matching in.
 
-Endpoints (all JSON unless noted), served on 127.0.0.1 only:
+Endpoints, served on 127.0.0.1 only, to a client holding the session's token:
 
+``GET /?token=T``         sets the token cookie and redirects to ``/`` (the URL printed at start)
 ``GET /``                 the page (static/index.html, static/viewer.js)
-``GET /api/mesh``         positions (n', 3) mm, normals, uv (n', 2), faces, split at UV seams
-``GET /api/texture.png``  the scan's texture (404 without one)
-``GET /api/landmarks``    names, positions, pinned, confidence
+``GET /api/mesh``         {vertex_count, index_count, has_uv, has_colors, has_texture, name}
+``GET /api/mesh.bin``     little-endian float32 positions (n', 3) mm, normals (n', 3), uv (n', 2) if
+                          has_uv, colours (n', 3) if has_colors, then uint32 faces; split at UV seams
+``GET /api/texture.jpg``  the scan's texture, JPEG-encoded once (404 without one)
+``GET /api/landmarks``    names, positions, pinned, confidence, dirty, can_undo, can_redo
 ``POST /api/pick``        {origin, direction} -> first surface hit {point, vertex} or {hit: false}
+``POST /api/visible``     {eye} -> {visible: [bool]}: landmarks not hidden by the surface from eye
 ``POST /api/move``        {index, point} -> landmark index moves there and is pinned
+``POST /api/accept``      {index} -> pinned where it is
 ``POST /api/unpin``       {index}
 ``POST /api/rematch``     re-run the matcher with the pinned landmarks (when a model is given)
-``POST /api/save``        write the landmark file; returns {path}
+``POST /api/undo``, ``POST /api/redo``   step through the edit history (moves, pins, re-runs)
+``POST /api/save``        write the landmark file given at start; returns {path}
+``POST /api/quit``        {save: bool} -> saves if asked, then stops the server
+
+Security (a page of any other site open in the same browser must not read the scan or write
+files): a random token (URL once, then an HttpOnly SameSite=Strict cookie); Host must name this
+server (DNS rebinding); every POST must come from this origin (CSRF) and be JSON
+(``application/json``, at most :data:`MAX_BODY_BYTES`, finite numbers only); a request must arrive
+within :data:`REQUEST_DEADLINE_S` (a silent client cannot hold a thread); indices are bounds-checked.
 """
 
 from __future__ import annotations
 
+import hmac
+import io
 import json
+import secrets
+import socket
+import sys
 import threading
 from dataclasses import replace
 from http import HTTPStatus
+from http.cookies import CookieError, SimpleCookie
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
 from typing import Callable
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
+from PIL import Image
 
 from facereg.errors import FaceRegError
 from facereg.geometry import split_uv_seams
-from facereg.io.image import png_bytes
 from facereg.io.landmarks import Landmarks, write_landmarks
 from facereg.mesh import FaceMesh
 
 Rematch = Callable[[Landmarks], Landmarks]
 
+#: Largest request body accepted (the biggest real request, a move, is under 200 bytes).
+MAX_BODY_BYTES = 1 << 20
+#: Seconds a client has to send its whole request (headers and body) before it is hung up on.
+REQUEST_DEADLINE_S = 10.0
+#: Seconds a single socket read may wait.
+SOCKET_TIMEOUT_S = 5.0
+#: JPEG quality of the served texture (visually lossless for a landmarking view, 5-10x smaller than PNG).
+TEXTURE_JPEG_QUALITY = 90
+#: Largest accepted coordinate (mm) in a request: far outside any scan, well inside float range.
+MAX_COORDINATE_MM = 1e7
+#: Undo steps kept.
+HISTORY_LIMIT = 200
+
+_CLIENT_GONE = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError, TimeoutError)
+
+
+class RequestError(FaceRegError):
+    """A request the page (or another client) got wrong: answered 400 with the message."""
+
+
+def _as_index(value, count: int) -> int:
+    # bool is an int subclass; true/false are not indices.
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise RequestError(f"index must be an integer, got {json.dumps(value)[:40]}")
+    if not 0 <= value < count:
+        raise RequestError(f"no landmark {value}; there are {count}")
+    return int(value)
+
+
+def _as_vector(value, name: str) -> np.ndarray:
+    if (not isinstance(value, (list, tuple, np.ndarray)) or len(value) != 3
+            or not all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in value)):
+        raise RequestError(f"{name} must be a list of 3 numbers")
+    vector = np.asarray(value, dtype=float)
+    if not np.isfinite(vector).all() or np.abs(vector).max() > MAX_COORDINATE_MM:
+        raise RequestError(f"{name} must be finite and within {MAX_COORDINATE_MM:g} mm")
+    return vector
+
 
 class CorrectionSession:
-    """State of one correction: the scan, its landmarks, and how to re-match and save them.
+    """State of one correction: the scan, its landmarks, the edit history, how to re-match and save.
 
     Parameters
     ----------
@@ -45,7 +103,8 @@ class CorrectionSession:
     landmarks : Landmarks
         Landmarks on `mesh` (e.g. the matcher's output, with a 'confidence' extra).
     out_path : Path
-        Where "Save" writes (.json, .pp or .ljson by extension; .pp/.ljson in the mesh's unit).
+        Where "Save" writes (.json, .pp or .ljson by extension; .pp/.ljson in the mesh's unit). Fixed
+        for the session: no request can name another path.
     rematch : callable, optional
         Takes the current landmarks (pinned flags set) and returns new ones; None disables re-matching.
     """
@@ -53,13 +112,50 @@ class CorrectionSession:
     def __init__(self, mesh: FaceMesh, landmarks: Landmarks, *, out_path: Path,
                  rematch: Rematch | None = None):
         self.mesh = mesh
-        self.landmarks = landmarks
         self.out_path = Path(out_path)
         self.rematch_function = rematch
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()
+        self._history: list[Landmarks] = [landmarks]
+        self._position = 0
+        self._saved: Landmarks | None = None     # the state last written, None before any save
+        self._mesh_header: dict | None = None
+        self._mesh_bytes: bytes | None = None
+        self._texture_jpeg: bytes | None = None
+
+    @property
+    def landmarks(self) -> Landmarks:
+        return self._history[self._position]
+
+    @landmarks.setter
+    def landmarks(self, value: Landmarks) -> None:
+        self._commit(value)
+
+    @property
+    def dirty(self) -> bool:
+        """True when the current landmarks differ from the last saved ones (or from the input, unsaved)."""
+        return self.landmarks is not (self._saved if self._saved is not None else self._history[0])
+
+    def _commit(self, landmarks: Landmarks) -> None:
+        with self.lock:
+            del self._history[self._position + 1:]
+            self._history.append(landmarks)
+            if len(self._history) > HISTORY_LIMIT:
+                del self._history[0]
+            self._position = len(self._history) - 1
 
     # -- data for the page ----------------------------------------------------------------------
-    def mesh_payload(self) -> dict:
+    def prepare(self) -> None:
+        """Encode the mesh and texture for the page once (the server calls this before it listens)."""
+        with self.lock:
+            if self._mesh_bytes is None:
+                self._mesh_header, self._mesh_bytes = self._encode_mesh()
+            if self._texture_jpeg is None and self.mesh.texture is not None:
+                buffer = io.BytesIO()
+                Image.fromarray(np.ascontiguousarray(self.mesh.texture, dtype=np.uint8)).convert("RGB").save(
+                    buffer, format="JPEG", quality=TEXTURE_JPEG_QUALITY)
+                self._texture_jpeg = buffer.getvalue()
+
+    def _encode_mesh(self) -> tuple[dict, bytes]:
         mesh = self.mesh
         if mesh.uv is not None:
             faces, source_vertex, source_uv = split_uv_seams(mesh.faces, mesh.face_uv)
@@ -69,148 +165,410 @@ class CorrectionSession:
         colors = None
         if mesh.texture is None and mesh.vertex_rgb is not None:
             colors = mesh.vertex_rgb[source_vertex]
-        return {
-            "positions": np.round(mesh.vertices[source_vertex], 4).ravel().tolist(),
-            "normals": np.round(mesh.vertex_normals[source_vertex], 4).ravel().tolist(),
-            "uv": None if uv is None else np.round(uv, 6).ravel().tolist(),
-            "colors": None if colors is None else np.round(colors, 3).ravel().tolist(),
-            "faces": faces.ravel().tolist(),
-            "has_texture": mesh.texture is not None,
-            "name": Path(mesh.name).name,
-        }
+        parts = [mesh.vertices[source_vertex], mesh.vertex_normals[source_vertex]]
+        parts += [a for a in (uv, colors) if a is not None]
+        blob = b"".join(np.ascontiguousarray(a, dtype="<f4").tobytes() for a in parts)
+        blob += np.ascontiguousarray(faces, dtype="<u4").tobytes()
+        header = {"vertex_count": int(len(source_vertex)), "index_count": int(faces.size),
+                  "has_uv": uv is not None, "has_colors": colors is not None,
+                  "has_texture": mesh.texture is not None, "name": Path(mesh.name).name}
+        return header, blob
+
+    def mesh_header(self) -> dict:
+        self.prepare()
+        return self._mesh_header
+
+    def mesh_bytes(self) -> bytes:
+        self.prepare()
+        return self._mesh_bytes
+
+    def texture_jpeg(self) -> bytes | None:
+        self.prepare()
+        return self._texture_jpeg
 
     def landmarks_payload(self) -> dict:
-        lm = self.landmarks
-        confidence = lm.extras.get("confidence")
-        return {
-            "names": list(lm.names),
-            "positions": np.round(lm.positions, 4).tolist(),
-            "pinned": lm.pinned.tolist(),
-            "confidence": None if confidence is None else np.round(confidence.astype(float), 3).tolist(),
-            "can_rematch": self.rematch_function is not None,
-            "out_path": str(self.out_path),
-        }
-
-    def texture_png(self) -> bytes | None:
-        if self.mesh.texture is None:
-            return None
-        return png_bytes(self.mesh.texture)
+        with self.lock:
+            lm = self.landmarks
+            confidence = lm.extras.get("confidence")
+            return {
+                "names": list(lm.names),
+                "positions": np.round(lm.positions, 4).tolist(),
+                "pinned": lm.pinned.tolist(),
+                "confidence": None if confidence is None else np.round(confidence.astype(float), 3).tolist(),
+                "can_rematch": self.rematch_function is not None,
+                "rematch_hint": None if self.rematch_function is not None else
+                "re-running needs the model: start with --model and --model-landmarks",
+                "out_path": str(self.out_path),
+                "dirty": self.dirty,
+                "can_undo": self._position > 0,
+                "can_redo": self._position < len(self._history) - 1,
+            }
 
     # -- edits ------------------------------------------------------------------------------------
     def pick(self, origin, direction) -> dict:
-        hits = self.mesh.cast_rays(np.asarray(origin, float)[None], np.asarray(direction, float)[None])
+        origin, direction = _as_vector(origin, "origin"), _as_vector(direction, "direction")
+        if not np.linalg.norm(direction) > 0:
+            raise RequestError("direction must not be zero")
+        hits = self.mesh.cast_rays(origin[None], direction[None])
         if not hits.hit[0]:
             return {"hit": False}
         point = hits.points[0]
         vertex = int(self.mesh.kdtree.query(point)[1])
         return {"hit": True, "point": point.tolist(), "vertex": vertex}
 
-    def move(self, index: int, point) -> dict:
+    def visible(self, eye) -> dict:
+        """Which landmarks a camera at `eye` (mm) sees: nothing of the surface in front of them.
+
+        A landmark counts as seen when the first surface hit on the ray from `eye` towards it is
+        within max(1.5 mm, 2 mean edges) of the landmark (it sits on the surface itself).
+        """
+        eye = _as_vector(eye, "eye")
+        with self.lock:
+            positions = self.landmarks.positions
+        offset = positions - eye
+        distance = np.linalg.norm(offset, axis=1)
+        hits = self.mesh.cast_rays(np.broadcast_to(eye, positions.shape), offset)
+        tolerance = max(1.5, 2.0 * self.mesh.mean_edge_length)
+        seen = ~hits.hit | (hits.distance_mm >= distance - tolerance)
+        return {"visible": seen.tolist()}
+
+    def move(self, index, point) -> dict:
+        point = _as_vector(point, "point")
         with self.lock:
             lm = self.landmarks
-            if not 0 <= index < len(lm):
-                raise FaceRegError(f"no landmark {index}; there are {len(lm)}")
-            closest = self.mesh.closest_points(np.asarray(point, float)[None])
+            index = _as_index(index, len(lm))
+            closest = self.mesh.closest_points(point[None]).points[0]
             positions = lm.positions.copy()
-            positions[index] = closest.points[0]
+            positions[index] = closest
             vertex_index = lm.vertex_index.copy()
-            vertex_index[index] = int(self.mesh.kdtree.query(closest.points[0])[1])
+            vertex_index[index] = int(self.mesh.kdtree.query(closest)[1])
             pinned = lm.pinned.copy()
             pinned[index] = True
-            self.landmarks = replace(lm, positions=positions, vertex_index=vertex_index, pinned=pinned)
-        return self.landmarks_payload()
+            self._commit(replace(lm, positions=positions, vertex_index=vertex_index, pinned=pinned))
+            return self.landmarks_payload()
 
-    def unpin(self, index: int) -> dict:
+    def _set_pinned(self, index, value: bool) -> dict:
         with self.lock:
-            pinned = self.landmarks.pinned.copy()
-            pinned[index] = False
-            self.landmarks = replace(self.landmarks, pinned=pinned)
-        return self.landmarks_payload()
+            lm = self.landmarks
+            index = _as_index(index, len(lm))
+            if lm.pinned[index] != value:
+                pinned = lm.pinned.copy()
+                pinned[index] = value
+                self._commit(replace(lm, pinned=pinned))
+            return self.landmarks_payload()
+
+    def accept(self, index) -> dict:
+        """Pin landmark `index` where it is (the matcher keeps it from now on)."""
+        return self._set_pinned(index, True)
+
+    def unpin(self, index) -> dict:
+        return self._set_pinned(index, False)
 
     def rematch(self) -> dict:
         if self.rematch_function is None:
-            raise FaceRegError("re-matching needs the model mesh and its landmarks (--model, --model-landmarks)")
+            raise RequestError("re-matching needs the model mesh and its landmarks (--model, --model-landmarks)")
         with self.lock:
-            pinned = self.landmarks.pinned.copy()
-            result = self.rematch_function(self.landmarks)
-            # The matcher must keep pinned landmarks; keep the flags so they stay pinned here too.
-            self.landmarks = replace(result, pinned=pinned | result.pinned)
-        return self.landmarks_payload()
+            current = self.landmarks
+            result = self.rematch_function(current)
+            # The matcher must keep pinned landmarks; keep them exactly and keep their flags.
+            positions = np.where(current.pinned[:, None], current.positions, result.positions)
+            vertex_index = np.where(current.pinned, current.vertex_index, result.vertex_index)
+            self._commit(replace(result, positions=positions, vertex_index=vertex_index,
+                                 pinned=current.pinned | result.pinned))
+            return self.landmarks_payload()
+
+    def undo(self) -> dict:
+        with self.lock:
+            if self._position == 0:
+                raise RequestError("nothing to undo")
+            self._position -= 1
+            return self.landmarks_payload()
+
+    def redo(self) -> dict:
+        with self.lock:
+            if self._position >= len(self._history) - 1:
+                raise RequestError("nothing to redo")
+            self._position += 1
+            return self.landmarks_payload()
 
     def save(self) -> dict:
         with self.lock:
             suffix = self.out_path.suffix.lower()
             unit = self.mesh.source_unit if suffix in (".pp", ".ljson") else "mm"
-            write_landmarks(self.out_path, self.landmarks, unit=unit, mesh_name=Path(self.mesh.name).name)
-        return {"path": str(self.out_path)}
+            try:
+                write_landmarks(self.out_path, self.landmarks, unit=unit, mesh_name=Path(self.mesh.name).name)
+            except OSError as exc:
+                raise RequestError(f"{self.out_path}: cannot write ({exc.strerror or exc}); nothing was "
+                                   f"saved") from None
+            self._saved = self.landmarks
+            return {"path": str(self.out_path), **self.landmarks_payload()}
 
 
 def _static(name: str) -> bytes:
     return resources.files("facereg.viewer").joinpath("static", name).read_bytes()
 
 
+def _reject_constant(name: str):
+    raise RequestError(f"{name} is not allowed; send finite numbers")
+
+
+def _security_headers() -> dict[str, str]:
+    return {
+        "Cache-Control": "no-store",
+        "X-Content-Type-Options": "nosniff",
+        "X-Frame-Options": "DENY",
+        "Referrer-Policy": "no-referrer",
+        "Cross-Origin-Resource-Policy": "same-origin",
+        "Content-Security-Policy": "default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+                                   "img-src 'self' blob:; connect-src 'self'; frame-ancestors 'none'; "
+                                   "base-uri 'none'; form-action 'none'",
+    }
+
+
+class _Refused(Exception):
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
 def make_handler(session: CorrectionSession):
-    """A request handler class bound to `session`."""
+    """A request handler class bound to `session` (the server supplies the token and port)."""
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "facereg-correct"
+        sys_version = ""
+        timeout = SOCKET_TIMEOUT_S
+
+        def setup(self):
+            super().setup()
+            # Hang up on a client that has not sent its whole request in time (slow-loris), so it
+            # cannot hold this thread; cancelled once the request is in.
+            self._deadline = threading.Timer(REQUEST_DEADLINE_S, self._hang_up)
+            self._deadline.daemon = True
+            self._deadline.start()
+
+        def _hang_up(self):
+            try:
+                self.connection.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
+        def finish(self):
+            self._deadline.cancel()
+            try:
+                super().finish()
+            except _CLIENT_GONE:
+                pass
+
+        def handle(self):
+            try:
+                super().handle()
+            except _CLIENT_GONE:
+                pass   # the tab was closed mid-transfer: nothing to report
 
         def log_message(self, format, *args):   # keep the terminal quiet; errors are sent as JSON
             return
 
-        def _send(self, status: int, body: bytes, content_type: str) -> None:
+        # -- responses ------------------------------------------------------------------------
+        def _send(self, status: int, body: bytes, content_type: str, headers: dict | None = None) -> None:
             self.send_response(status)
             self.send_header("Content-Type", content_type)
             self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
+            for key, value in {**_security_headers(), **(headers or {})}.items():
+                self.send_header(key, value)
             self.end_headers()
-            self.wfile.write(body)
+            if self.command != "HEAD":
+                self.wfile.write(body)
 
         def _json(self, payload, status: int = 200) -> None:
-            self._send(status, json.dumps(payload).encode(), "application/json")
+            self._send(status, json.dumps(payload, allow_nan=False).encode(), "application/json")
 
-        def do_GET(self):
-            routes = {
-                "/": lambda: self._send(200, _static("index.html"), "text/html; charset=utf-8"),
-                "/viewer.js": lambda: self._send(200, _static("viewer.js"), "text/javascript"),
-                "/api/mesh": lambda: self._json(session.mesh_payload()),
-                "/api/landmarks": lambda: self._json(session.landmarks_payload()),
-            }
-            path = self.path.split("?")[0]
-            if path in routes:
-                routes[path]()
-            elif path == "/api/texture.png":
-                png = session.texture_png()
-                if png is None:
-                    self._json({"error": "this mesh has no texture"}, HTTPStatus.NOT_FOUND)
-                else:
-                    self._send(200, png, "image/png")
-            else:
-                self._json({"error": f"no such page {path}"}, HTTPStatus.NOT_FOUND)
+        # -- checks -----------------------------------------------------------------------------
+        def _check_host(self) -> None:
+            port = self.server.server_address[1]
+            if self.headers.get("Host", "").lower() not in (f"127.0.0.1:{port}", f"localhost:{port}"):
+                raise _Refused(HTTPStatus.MISDIRECTED_REQUEST,
+                               f"this server answers only to 127.0.0.1:{port} and localhost:{port}")
 
-        def do_POST(self):
-            length = int(self.headers.get("Content-Length", 0) or 0)
+        def _cookie_token(self) -> str | None:
             try:
-                body = json.loads(self.rfile.read(length) or b"{}")
-                actions = {
-                    "/api/pick": lambda: session.pick(body["origin"], body["direction"]),
-                    "/api/move": lambda: session.move(int(body["index"]), body["point"]),
-                    "/api/unpin": lambda: session.unpin(int(body["index"])),
-                    "/api/rematch": session.rematch,
-                    "/api/save": session.save,
-                }
-                if self.path not in actions:
-                    self._json({"error": f"no such action {self.path}"}, HTTPStatus.NOT_FOUND)
+                cookie = SimpleCookie(self.headers.get("Cookie", ""))
+            except CookieError:
+                return None
+            morsel = cookie.get(self.server.cookie_name)
+            return None if morsel is None else morsel.value
+
+        def _valid(self, token: str | None) -> bool:
+            return token is not None and hmac.compare_digest(token.encode(), self.server.token.encode())
+
+        def _check_origin(self) -> None:
+            port = self.server.server_address[1]
+            origin = self.headers.get("Origin")
+            if origin is None:
+                if self.headers.get("Sec-Fetch-Site") != "same-origin":
+                    raise _Refused(HTTPStatus.FORBIDDEN, "a POST needs an Origin header of this server")
+            elif origin.lower() not in (f"http://127.0.0.1:{port}", f"http://localhost:{port}"):
+                raise _Refused(HTTPStatus.FORBIDDEN, f"requests from {origin[:80]} are not allowed")
+
+        def _read_json_body(self) -> dict:
+            content_type = self.headers.get("Content-Type", "").split(";")[0].strip().lower()
+            if content_type != "application/json":
+                raise _Refused(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send the request body as application/json")
+            if "chunked" in self.headers.get("Transfer-Encoding", "").lower():
+                raise _Refused(HTTPStatus.LENGTH_REQUIRED, "send a Content-Length, not a chunked body")
+            raw = self.headers.get("Content-Length")
+            if raw is None:
+                raise _Refused(HTTPStatus.LENGTH_REQUIRED, "a POST needs a Content-Length")
+            if not raw.strip().isdigit():
+                raise _Refused(HTTPStatus.BAD_REQUEST, f"bad Content-Length {raw[:40]!r}")
+            length = int(raw)
+            if length > MAX_BODY_BYTES:
+                raise _Refused(HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+                               f"request body of {length} bytes; the limit is {MAX_BODY_BYTES}")
+            body = self.rfile.read(length)
+            if len(body) != length:
+                raise _Refused(HTTPStatus.BAD_REQUEST, "request body shorter than its Content-Length")
+            self._deadline.cancel()
+            try:
+                value = json.loads(body or b"{}", parse_constant=_reject_constant)
+            except RequestError as exc:
+                raise _Refused(HTTPStatus.BAD_REQUEST, str(exc)) from None
+            except (ValueError, RecursionError) as exc:   # JSONDecodeError, bad UTF-8, too deep
+                raise _Refused(HTTPStatus.BAD_REQUEST, f"body is not valid JSON ({exc.__class__.__name__})") from None
+            if not isinstance(value, dict):
+                raise _Refused(HTTPStatus.BAD_REQUEST, "body must be a JSON object")
+            return value
+
+        def _guarded(self, method: str) -> None:
+            try:
+                self._check_host()
+                url = urlsplit(self.path)
+                query = parse_qs(url.query)
+                query_token = query.get("token", [None])[0]
+                if method == "GET" and url.path == "/" and self._valid(query_token):
+                    # First load: trade the URL token for a cookie and drop it from the address bar.
+                    self._send(HTTPStatus.SEE_OTHER, b"", "text/plain", {
+                        "Location": url.path or "/",
+                        "Set-Cookie": f"{self.server.cookie_name}={self.server.token}; Path=/; HttpOnly; "
+                                      f"SameSite=Strict"})
                     return
-                self._json(actions[self.path]())
+                if not (self._valid(self._cookie_token()) or self._valid(query_token)):
+                    raise _Refused(HTTPStatus.FORBIDDEN,
+                                   "missing or wrong token: open the URL that `facereg correct` printed")
+                if method == "GET":
+                    self._deadline.cancel()
+                    self._get(url.path)
+                else:
+                    self._check_origin()
+                    self._post(url.path, self._read_json_body())
+            except _Refused as exc:
+                self.close_connection = True
+                self._json({"error": str(exc)}, exc.status)
             except FaceRegError as exc:
                 self._json({"error": str(exc)}, HTTPStatus.BAD_REQUEST)
-            except (KeyError, ValueError, TypeError, json.JSONDecodeError) as exc:
-                self._json({"error": f"bad request: {exc}"}, HTTPStatus.BAD_REQUEST)
+
+        def do_GET(self):
+            self._guarded("GET")
+
+        def do_HEAD(self):
+            self._guarded("GET")
+
+        def do_POST(self):
+            self._guarded("POST")
+
+        # -- routes -----------------------------------------------------------------------------
+        def _get(self, path: str) -> None:
+            if path == "/":
+                self._send(200, _static("index.html"), "text/html; charset=utf-8")
+            elif path == "/viewer.js":
+                self._send(200, _static("viewer.js"), "text/javascript; charset=utf-8")
+            elif path == "/api/mesh":
+                self._json(session.mesh_header())
+            elif path == "/api/mesh.bin":
+                self._send(200, session.mesh_bytes(), "application/octet-stream")
+            elif path == "/api/landmarks":
+                self._json(session.landmarks_payload())
+            elif path == "/api/texture.jpg":
+                jpeg = session.texture_jpeg()
+                if jpeg is None:
+                    self._json({"error": "this mesh has no texture"}, HTTPStatus.NOT_FOUND)
+                else:
+                    self._send(200, jpeg, "image/jpeg")
+            else:
+                self._json({"error": f"no such page {path[:80]}"}, HTTPStatus.NOT_FOUND)
+
+        def _post(self, path: str, body: dict) -> None:
+            fields = {"/api/pick": ("origin", "direction"), "/api/visible": ("eye",), "/api/move": ("index", "point"),
+                      "/api/accept": ("index",), "/api/unpin": ("index",), "/api/quit": ("save",),
+                      "/api/rematch": (), "/api/undo": (), "/api/redo": (), "/api/save": ()}
+            if path not in fields:
+                raise _Refused(HTTPStatus.NOT_FOUND, f"no such action {path[:80]}")
+            expected = fields[path]
+            if set(body) - set(expected):
+                raise RequestError(f"unexpected fields {sorted(body)[:5]}; {path} takes {list(expected)}")
+            missing = [key for key in expected if key not in body]
+            if missing:
+                raise RequestError(f"{path} needs {', '.join(missing)}")
+            if path == "/api/pick":
+                self._json(session.pick(body["origin"], body["direction"]))
+            elif path == "/api/visible":
+                self._json(session.visible(body["eye"]))
+            elif path == "/api/move":
+                self._json(session.move(body["index"], body["point"]))
+            elif path in ("/api/accept", "/api/unpin"):
+                self._json(getattr(session, path.rsplit("/", 1)[1])(body["index"]))
+            elif path == "/api/quit":
+                if not isinstance(body["save"], bool):
+                    raise RequestError("save must be true or false")
+                saved = session.save()["path"] if body["save"] else None
+                self._json({"stopped": True, "saved": saved, "dirty": session.dirty})
+                self.server.request_stop(saved=saved)
+            else:
+                self._json(getattr(session, path.rsplit("/", 1)[1])())
 
     return Handler
 
 
-def serve(session: CorrectionSession, *, port: int = 0) -> ThreadingHTTPServer:
-    """A server for `session` on 127.0.0.1 (port 0 = any free port); call serve_forever() on it."""
-    return ThreadingHTTPServer(("127.0.0.1", port), make_handler(session))
+class CorrectionServer(ThreadingHTTPServer):
+    """The correction tool's server on 127.0.0.1; `url` (with the token) is what the user opens."""
+
+    daemon_threads = True
+
+    def __init__(self, session: CorrectionSession, *, port: int = 0, token: str | None = None):
+        self.session = session
+        self.token = token or secrets.token_urlsafe(24)
+        self.stopped_by_page = threading.Event()
+        self.saved_on_quit: str | None = None
+        super().__init__(("127.0.0.1", port), make_handler(session))
+        # Cookies ignore ports: one name per port keeps two sessions on the same host apart.
+        self.cookie_name = f"facereg_token_{self.server_address[1]}"
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.server_address[1]}/?token={self.token}"
+
+    def request_stop(self, *, saved: str | None = None) -> None:
+        """Stop serve_forever() from a request thread (it cannot call shutdown() on itself)."""
+        self.saved_on_quit = saved
+        self.stopped_by_page.set()
+        threading.Thread(target=self.shutdown, daemon=True).start()
+
+    def handle_error(self, request, client_address):
+        if isinstance(sys.exc_info()[1], _CLIENT_GONE):
+            return
+        super().handle_error(request, client_address)
+
+
+def serve(session: CorrectionSession, *, port: int = 0, token: str | None = None) -> CorrectionServer:
+    """A server for `session` on 127.0.0.1 (port 0 = any free port); call serve_forever() on it.
+
+    The mesh and texture are encoded before the socket is bound, so the page loads at once.
+    """
+    if not 0 <= port <= 65535:
+        raise FaceRegError(f"--port {port} is not a port number; use 0 (any free port) to 65535")
+    session.prepare()
+    try:
+        return CorrectionServer(session, port=port, token=token)
+    except OSError as exc:
+        raise FaceRegError(f"cannot listen on 127.0.0.1:{port} ({exc.strerror}); pass another --port "
+                           f"or 0") from None

@@ -3,7 +3,7 @@
 
 const $ = (id) => document.getElementById(id);
 const state = { mesh: null, lm: null, selected: -1, yaw: 0, pitch: 0, distance: 1, center: [0, 0, 0],
-                radius: 1, drag: null, gl: null };
+                home: [0, 0, 0], radius: 1, drag: null, gl: null, visible: null, stopped: false };
 
 // ---- small matrix helpers (column-major, as WebGL expects) ----
 function perspective(fovy, aspect, near, far) {
@@ -72,10 +72,13 @@ const MESH_FS = `precision mediump float; varying vec3 vNormal; varying vec2 vUv
 uniform sampler2D tex; uniform int mode;
 void main() { vec3 base = mode == 0 ? texture2D(tex, vec2(vUv.x, 1.0 - vUv.y)).rgb : (mode == 1 ? vColor : vec3(0.78, 0.74, 0.7));
   float light = 0.35 + 0.65 * abs(dot(normalize(vNormal), vView)); gl_FragColor = vec4(base * light, 1.0); }`;
-const POINT_VS = `attribute vec3 position; attribute vec3 color; uniform mat4 mvp; uniform float size; varying vec3 vColor;
+const POINT_VS = `attribute vec3 position; attribute vec4 color; uniform mat4 mvp; uniform float size; varying vec4 vColor;
 void main() { vColor = color; gl_Position = mvp * vec4(position, 1.0); gl_PointSize = size; }`;
-const POINT_FS = `precision mediump float; varying vec3 vColor;
-void main() { vec2 d = gl_PointCoord - 0.5; if (dot(d, d) > 0.25) discard; gl_FragColor = vec4(vColor, 1.0); }`;
+// ring = 0: a filled dot; ring = 1: a ring (the selection marker), dark outline for contrast on any skin.
+const POINT_FS = `precision mediump float; varying vec4 vColor; uniform int ring;
+void main() { float r = length(gl_PointCoord - 0.5); if (r > 0.5) discard;
+  if (ring == 1) { if (r < 0.30) discard; gl_FragColor = r > 0.44 || r < 0.34 ? vec4(0.0, 0.0, 0.0, 1.0) : vColor; }
+  else { gl_FragColor = r > 0.40 ? vec4(0.0, 0.0, 0.0, vColor.a) : vColor; } }`;
 
 function buffer(gl, data, target = gl.ARRAY_BUFFER) {
   const b = gl.createBuffer(); gl.bindBuffer(target, b); gl.bufferData(target, data, gl.STATIC_DRAW); return b;
@@ -89,12 +92,12 @@ function setupGL(mesh, image) {
   state.gl = gl;
   state.meshProgram = program(gl, MESH_VS, MESH_FS);
   state.pointProgram = program(gl, POINT_VS, POINT_FS);
+  const n = mesh.vertex_count;
   state.buffers = {
-    position: buffer(gl, new Float32Array(mesh.positions)),
-    normal: buffer(gl, new Float32Array(mesh.normals)),
-    uv: buffer(gl, new Float32Array(mesh.uv || new Array(mesh.positions.length / 3 * 2).fill(0))),
-    color: buffer(gl, new Float32Array(mesh.colors || new Array(mesh.positions.length).fill(0.7))),
-    index: buffer(gl, new Uint32Array(mesh.faces), gl.ELEMENT_ARRAY_BUFFER),
+    position: buffer(gl, mesh.positions), normal: buffer(gl, mesh.normals),
+    uv: buffer(gl, mesh.uv || new Float32Array(2 * n)),
+    color: buffer(gl, mesh.colors || new Float32Array(3 * n).fill(0.7)),
+    index: buffer(gl, mesh.faces, gl.ELEMENT_ARRAY_BUFFER),
     points: gl.createBuffer(), pointColors: gl.createBuffer(),
   };
   state.mode = image ? 0 : (mesh.colors ? 1 : 2);
@@ -112,12 +115,29 @@ function attribute(gl, prog, name, buf, size) {
   gl.bindBuffer(gl.ARRAY_BUFFER, buf); gl.enableVertexAttribArray(loc); gl.vertexAttribPointer(loc, size, gl.FLOAT, false, 0, 0);
 }
 
+// Confidence runs red (low) -> yellow -> green (high), pinned points are blue; the selection is a
+// magenta ring, a hue none of those uses.
+const SELECTED_COLOR = [1, 0.1, 0.85];
 function landmarkColor(i) {
   const lm = state.lm;
-  if (i === state.selected) return [1, 0.9, 0.1];
   if (lm.pinned[i]) return [0.3, 0.6, 1];
   const c = lm.confidence ? lm.confidence[i] : 1;
   return [Math.min(1, 2 * (1 - c)), Math.min(1, 2 * c), 0.15];
+}
+function isVisible(i) { return !state.visible || state.visible[i] !== false; }
+
+function drawPoints(gl, p, indices, size, alpha, ring) {
+  if (!indices.length) return;
+  const positions = [], colors = [];
+  indices.forEach(i => { positions.push(...state.lm.positions[i]);
+    colors.push(...(ring ? SELECTED_COLOR : landmarkColor(i)), alpha); });
+  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(positions), gl.DYNAMIC_DRAW);
+  attribute(gl, p, "position", state.buffers.points, 3);
+  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(colors), gl.DYNAMIC_DRAW);
+  attribute(gl, p, "color", state.buffers.pointColors, 4);
+  gl.uniform1f(gl.getUniformLocation(p, "size"), size);
+  gl.uniform1i(gl.getUniformLocation(p, "ring"), ring ? 1 : 0);
+  gl.drawArrays(gl.POINTS, 0, indices.length);
 }
 
 function draw() {
@@ -135,18 +155,30 @@ function draw() {
   gl.uniform3fv(gl.getUniformLocation(p, "eye"), new Float32Array(eye()));
   gl.uniform1i(gl.getUniformLocation(p, "mode"), state.mode);
   gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, state.buffers.index);
-  gl.drawElements(gl.TRIANGLES, state.mesh.faces.length, gl.UNSIGNED_INT, 0);
-  // Landmarks on top, so one hidden behind a bump can still be found and moved.
-  gl.disable(gl.DEPTH_TEST);
+  gl.drawElements(gl.TRIANGLES, state.mesh.index_count, gl.UNSIGNED_INT, 0);
+  // Points on top of the mesh; those the surface hides (server-side ray test) are drawn faint.
+  gl.disable(gl.DEPTH_TEST); gl.enable(gl.BLEND); gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
   p = state.pointProgram; gl.useProgram(p);
-  const positions = state.lm.positions.flat(), colors = state.lm.positions.map((_, i) => landmarkColor(i)).flat();
-  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(positions), gl.DYNAMIC_DRAW);
-  attribute(gl, p, "position", state.buffers.points, 3);
-  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(colors), gl.DYNAMIC_DRAW);
-  attribute(gl, p, "color", state.buffers.pointColors, 3);
   gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
-  gl.uniform1f(gl.getUniformLocation(p, "size"), 9 * dpr);
-  gl.drawArrays(gl.POINTS, 0, state.lm.positions.length);
+  const all = state.lm.positions.map((_, i) => i);
+  drawPoints(gl, p, all.filter(i => !isVisible(i)), 7 * dpr, 0.25, false);
+  drawPoints(gl, p, all.filter(i => isVisible(i)), 9 * dpr, 1.0, false);
+  if (state.selected >= 0) drawPoints(gl, p, [state.selected], 24 * dpr, 1.0, true);
+  gl.disable(gl.BLEND);
+  scheduleVisibility();
+}
+
+// Visibility is asked of the server (a ray per landmark) once the camera has stopped moving.
+let visibilityTimer = null, visibilityEye = null;
+function scheduleVisibility() {
+  const e = eye().map(v => Math.round(v * 100) / 100);
+  if (visibilityEye && e.every((v, k) => v === visibilityEye[k])) return;
+  clearTimeout(visibilityTimer);
+  visibilityTimer = setTimeout(() => updateVisibility().catch(() => {}), 120);
+}
+async function updateVisibility() {
+  const e = eye(); const r = await api("/api/visible", { eye: e });
+  visibilityEye = e.map(v => Math.round(v * 100) / 100); state.visible = r.visible; draw();
 }
 
 // ---- panel ----
@@ -154,21 +186,42 @@ function renderList() {
   const lm = state.lm, list = $("list"); list.innerHTML = "";
   lm.names.forEach((name, i) => {
     const row = document.createElement("div"); row.className = "row" + (i === state.selected ? " selected" : "");
+    row.dataset.index = i;
     const c = landmarkColor(i).map(v => Math.round(v * 255));
-    row.innerHTML = `<span class="swatch" style="background: rgb(${c})"></span><span class="name">${i}: ${name}</span>` +
-      `<span class="conf">${lm.confidence ? lm.confidence[i].toFixed(2) : ""}</span><span class="pin">${lm.pinned[i] ? "📌" : ""}</span>`;
+    const swatch = document.createElement("span"); swatch.className = "swatch"; swatch.style.background = `rgb(${c})`;
+    const label = document.createElement("span"); label.className = "name"; label.textContent = `${i}: ${name}`;
+    const conf = document.createElement("span"); conf.className = "conf"; conf.textContent = lm.confidence ? lm.confidence[i].toFixed(2) : "";
+    const pin = document.createElement("span"); pin.className = "pin"; pin.textContent = lm.pinned[i] ? "📌" : "";
+    row.append(swatch, label, conf, pin);
     row.onclick = () => select(i); list.appendChild(row);
   });
   const pinned = lm.pinned.filter(Boolean).length;
-  $("summary").textContent = `${lm.names.length} landmarks, ${pinned} pinned · saves to ${lm.out_path}`;
-  $("rematch").disabled = !lm.can_rematch;
-  $("unpin").disabled = state.selected < 0 || !lm.pinned[state.selected];
+  $("summary").textContent = `${lm.names.length} landmarks, ${pinned} pinned${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}`;
+  $("rematch").disabled = !lm.can_rematch; $("rematch").title = lm.rematch_hint || "Match the unpinned landmarks again around the pinned ones";
+  const sel = state.selected;
+  $("unpin").disabled = sel < 0 || !lm.pinned[sel];
+  $("accept").disabled = sel < 0 || lm.pinned[sel];
+  $("undo").disabled = !lm.can_undo; $("redo").disabled = !lm.can_redo;
+  const row = list.querySelector(".row.selected"); if (row) row.scrollIntoView({ block: "nearest" });
 }
-function select(i) { state.selected = i; renderList(); draw(); status(i >= 0 ? `Selected ${i}: ${state.lm.names[i]} — click the surface to move it` : ""); }
+function select(i, { centre = true } = {}) {
+  state.selected = i;
+  if (i >= 0 && centre) state.center = state.lm.positions[i].slice();   // orbit around the selected point
+  renderList(); draw();
+  status(i >= 0 ? `Selected ${i}: ${state.lm.names[i]} — click the surface to move it, A to accept it where it is` : "");
+}
 function status(text) { $("status").textContent = text; }
 async function api(path, body) {
-  const response = await fetch(path, { method: body === undefined ? "GET" : "POST", body: body === undefined ? undefined : JSON.stringify(body) });
+  const options = body === undefined ? { method: "GET" } :
+    { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) };
+  const response = await fetch(path, options);
   const data = await response.json(); if (!response.ok) throw new Error(data.error || response.statusText); return data;
+}
+function update(lm) { state.lm = lm; state.visible = null; visibilityEye = null; renderList(); draw(); }
+async function edit(path, body, message) {
+  if (state.stopped) return;
+  try { update(await api(path, body)); if (message) status(message()); }
+  catch (err) { status("Error: " + err.message); }
 }
 
 // ---- interaction ----
@@ -178,62 +231,137 @@ function screenToRay(x, y) {
   const inv = invert(state.mvp), near = transform(inv, [nx, ny, -1]), far = transform(inv, [nx, ny, 1]);
   return { origin: near, direction: [far[0] - near[0], far[1] - near[1], far[2] - near[2]] };
 }
+function screenOf(p) {
+  const rect = $("canvas").getBoundingClientRect(), s = transform(state.mvp, p);
+  return [(s[0] + 1) / 2 * rect.width + rect.left, (1 - s[1]) / 2 * rect.height + rect.top];
+}
 function nearestLandmark(x, y) {
-  const canvas = $("canvas"), rect = canvas.getBoundingClientRect(); let best = -1, bestD = 10;
+  let best = -1, bestD = 10;
   state.lm.positions.forEach((p, i) => {
-    const s = transform(state.mvp, p); const sx = (s[0] + 1) / 2 * rect.width + rect.left, sy = (1 - s[1]) / 2 * rect.height + rect.top;
-    const d = Math.hypot(sx - x, sy - y); if (d < bestD) { bestD = d; best = i; }
+    if (!isVisible(i)) return;           // hidden behind the surface: not pickable
+    const [sx, sy] = screenOf(p); const d = Math.hypot(sx - x, sy - y); if (d < bestD) { bestD = d; best = i; }
   });
   return best;
 }
 async function click(x, y) {
+  if (state.stopped) return;
+  if (!state.visible) await updateVisibility();
   const near = nearestLandmark(x, y);
   if (near >= 0 && near !== state.selected) { select(near); return; }
   if (state.selected < 0) { status("Select a landmark first (click it or pick it in the list)"); return; }
   const hit = await api("/api/pick", screenToRay(x, y));
   if (!hit.hit) { status("No surface under the cursor"); return; }
-  state.lm = await api("/api/move", { index: state.selected, point: hit.point });
-  status(`Moved and pinned ${state.selected}: ${state.lm.names[state.selected]}`); renderList(); draw();
+  const i = state.selected;
+  await edit("/api/move", { index: i, point: hit.point }, () => `Moved and pinned ${i}: ${state.lm.names[i]}`);
 }
-function nextLeastConfident() {
-  const lm = state.lm; if (!lm.confidence) return;
-  const order = lm.confidence.map((c, i) => [c, i]).filter(([, i]) => !lm.pinned[i]).sort((a, b) => a[0] - b[0]);
-  if (order.length) select(order[0][1]);
+// N / P: through the unpinned landmarks by ascending confidence (ties by index), wrapping around,
+// so every one is visited once before any repeats.
+function step(direction) {
+  const lm = state.lm, key = i => [lm.confidence ? lm.confidence[i] : 0, i];
+  const order = lm.names.map((_, i) => i).filter(i => !lm.pinned[i] || i === state.selected)
+    .sort((a, b) => key(a)[0] - key(b)[0] || a - b);
+  if (!order.length) { status("Every landmark is pinned"); return; }
+  let at = order.indexOf(state.selected);
+  const next = at < 0 ? (direction > 0 ? order[0] : order[order.length - 1])
+                      : order[(at + direction + order.length) % order.length];
+  select(next);
 }
-function resetView() { state.yaw = 0; state.pitch = 0; state.distance = state.radius * 4.2; draw(); }
+function setView(yaw, pitch) { state.yaw = yaw; state.pitch = pitch; draw(); }
+function resetView() { state.yaw = 0; state.pitch = 0; state.center = state.home.slice(); state.distance = state.radius * 4.2; draw(); }
+function pan(dx, dy) {
+  const m = lookAt(eye(), state.center, [0, 1, 0]); const rect = $("canvas").getBoundingClientRect();
+  const scale = 2 * state.distance * Math.tan(15 * Math.PI / 180) / rect.height;   // mm per pixel at the centre
+  const right = [m[0], m[4], m[8]], up = [m[1], m[5], m[9]];
+  state.center = state.center.map((c, k) => c - (dx * right[k] - dy * up[k]) * scale); draw();
+}
+
+function askQuit() {
+  if (state.stopped) return;
+  if (!state.lm.dirty) { quit(false); return; }
+  $("quit-dialog").hidden = false; $("quit-save").focus();
+}
+async function quit(save) {
+  $("quit-dialog").hidden = true;
+  try {
+    const r = await api("/api/quit", { save });
+    state.stopped = true; state.lm.dirty = false;
+    document.querySelectorAll("button").forEach(b => { b.disabled = true; });
+    status((r.saved ? `Saved ${r.saved}. ` : "") + "The server has stopped; you can close this tab.");
+    window.faceregStopped = r;
+  } catch (err) { status("Error: " + err.message); }
+}
+
+async function loadMesh() {
+  const [header, response] = await Promise.all([api("/api/mesh"), fetch("/api/mesh.bin")]);
+  if (!response.ok) throw new Error("cannot load the mesh: " + response.statusText);
+  const buf = await response.arrayBuffer(), n = header.vertex_count; let offset = 0;
+  const take = (Type, count) => { const a = new Type(buf, offset, count); offset += count * 4; return a; };
+  return { ...header, positions: take(Float32Array, 3 * n), normals: take(Float32Array, 3 * n),
+           uv: header.has_uv ? take(Float32Array, 2 * n) : null, colors: header.has_colors ? take(Float32Array, 3 * n) : null,
+           faces: take(Uint32Array, header.index_count) };
+}
+async function loadTexture() {
+  const image = new Image(); image.src = "/api/texture.jpg"; await image.decode(); return image;
+}
 
 async function main() {
-  const [mesh, lm] = await Promise.all([api("/api/mesh"), api("/api/landmarks")]);
+  const meshPromise = loadMesh(), lmPromise = api("/api/landmarks");
+  const [mesh, lm] = await Promise.all([meshPromise, lmPromise]);
+  const image = mesh.has_texture ? await loadTexture() : null;
   state.mesh = mesh; state.lm = lm; $("title").textContent = mesh.name;
-  let image = null;
-  if (mesh.has_texture) { image = new Image(); image.src = "/api/texture.png"; await image.decode(); }
   const p = mesh.positions; let lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
   for (let i = 0; i < p.length; i += 3) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[i + k]); hi[k] = Math.max(hi[k], p[i + k]); }
   // Centre the view on the landmarks: scans often carry neck and shoulders around the face.
   const c = [0, 0, 0]; lm.positions.forEach(q => { c[0] += q[0]; c[1] += q[1]; c[2] += q[2]; });
-  state.center = c.map(v => v / lm.positions.length);
+  state.home = c.map(v => v / lm.positions.length); state.center = state.home.slice();
   state.radius = Math.max(60, Math.hypot(hi[0] - lo[0], hi[1] - lo[1]) / 4);
   setupGL(mesh, image); resetView(); renderList();
-  status("Ready. Red = low confidence. N jumps to the least confident unpinned landmark.");
+  status("Ready. Red = low confidence, blue = pinned. N / P: next / previous least confident.");
   const canvas = $("canvas");
-  canvas.addEventListener("mousedown", e => { state.drag = { x: e.clientX, y: e.clientY, moved: false }; });
+  canvas.addEventListener("contextmenu", e => e.preventDefault());
+  canvas.addEventListener("mousedown", e => {
+    state.drag = { x: e.clientX, y: e.clientY, moved: false, pan: e.button === 2 || e.shiftKey }; });
   window.addEventListener("mousemove", e => {
     if (!state.drag) return; const dx = e.clientX - state.drag.x, dy = e.clientY - state.drag.y;
     if (Math.abs(dx) + Math.abs(dy) > 3) state.drag.moved = true;
-    if (state.drag.moved) { state.yaw -= dx * 0.01; state.pitch = Math.max(-1.4, Math.min(1.4, state.pitch + dy * 0.01));
-      state.drag.x = e.clientX; state.drag.y = e.clientY; draw(); }
+    if (!state.drag.moved) return;
+    if (state.drag.pan) pan(dx, dy);
+    else { state.yaw -= dx * 0.01; state.pitch = Math.max(-1.4, Math.min(1.4, state.pitch + dy * 0.01)); draw(); }
+    state.drag.x = e.clientX; state.drag.y = e.clientY;
   });
   window.addEventListener("mouseup", e => { const d = state.drag; state.drag = null;
-    if (d && !d.moved) click(e.clientX, e.clientY).catch(err => status("Error: " + err.message)); });
+    if (d && !d.moved && !d.pan && e.button === 0) click(e.clientX, e.clientY).catch(err => status("Error: " + err.message)); });
   canvas.addEventListener("wheel", e => { e.preventDefault(); state.distance *= Math.exp(e.deltaY * 0.001); draw(); }, { passive: false });
-  window.addEventListener("keydown", e => { if (e.key === "n" || e.key === "N") nextLeastConfident(); if (e.key === "Escape") select(-1); });
+  window.addEventListener("keydown", e => {
+    if (e.target.tagName === "INPUT" || !$("quit-dialog").hidden) { if (e.key === "Escape") $("quit-dialog").hidden = true; return; }
+    const k = e.key.toLowerCase();
+    if ((e.ctrlKey || e.metaKey) && k === "z") { e.preventDefault(); edit(e.shiftKey ? "/api/redo" : "/api/undo", {}); return; }
+    if ((e.ctrlKey || e.metaKey) && k === "y") { e.preventDefault(); edit("/api/redo", {}); return; }
+    if (e.ctrlKey || e.metaKey || e.altKey) return;
+    if (k === "n") step(+1); else if (k === "p") step(-1);
+    else if (k === "a") $("accept").click();
+    else if (k === "f") setView(0, 0); else if (k === "l") setView(-Math.PI / 2, 0); else if (k === "r") setView(Math.PI / 2, 0);
+    else if (k === "home") resetView();
+    else if (k === "escape") select(-1, { centre: false });
+  });
   window.addEventListener("resize", draw);
+  window.addEventListener("beforeunload", e => { if (state.lm.dirty && !state.stopped) { e.preventDefault(); e.returnValue = ""; } });
   $("reset").onclick = resetView;
-  $("save").onclick = async () => { try { const r = await api("/api/save", {}); status("Saved " + r.path); } catch (err) { status("Error: " + err.message); } };
-  $("unpin").onclick = async () => { state.lm = await api("/api/unpin", { index: state.selected }); renderList(); draw(); };
+  $("front").onclick = () => setView(0, 0);
+  $("left").onclick = () => setView(-Math.PI / 2, 0);
+  $("right").onclick = () => setView(Math.PI / 2, 0);
+  $("save").onclick = () => edit("/api/save", {}, () => "Saved " + state.lm.out_path);
+  $("unpin").onclick = () => { const i = state.selected; edit("/api/unpin", { index: i }, () => `Unpinned ${i}`); };
+  $("accept").onclick = () => { const i = state.selected; if (i < 0 || state.lm.pinned[i]) return;
+    edit("/api/accept", { index: i }, () => `Accepted ${i}: ${state.lm.names[i]} (pinned where it is)`); };
+  $("undo").onclick = () => edit("/api/undo", {});
+  $("redo").onclick = () => edit("/api/redo", {});
   $("rematch").onclick = async () => { status("Re-running the matching around the pinned landmarks…");
-    try { state.lm = await api("/api/rematch", {}); renderList(); draw(); status("Matching done; pinned landmarks kept."); }
-    catch (err) { status("Error: " + err.message); } };
-  window.faceregReady = true;
+    await edit("/api/rematch", {}, () => "Matching done; pinned landmarks kept."); };
+  $("quit").onclick = askQuit;
+  $("quit-save").onclick = () => quit(true);
+  $("quit-discard").onclick = () => quit(false);
+  $("quit-cancel").onclick = () => { $("quit-dialog").hidden = true; };
+  window.faceregReady = true; document.body.dataset.ready = "1";
 }
 main().catch(err => { status("Error: " + err.message); window.faceregError = err.message; });
