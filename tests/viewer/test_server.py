@@ -3,105 +3,116 @@
 from __future__ import annotations
 
 import json
-import threading
-import urllib.error
-import urllib.request
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from facereg.io.landmarks import Landmarks, read_landmarks
-from facereg.viewer.server import CorrectionSession, serve
+from facereg.viewer.server import CorrectionSession
 from helpers import grid_mesh
 
 
-@pytest.fixture()
-def running(tmp_path):
-    mesh = grid_mesh(n=30)
-    rng = np.random.default_rng(0)
-    index = rng.choice(mesh.vertex_count, 48, replace=False)
-    landmarks = Landmarks.from_scheme("facereg48", mesh.vertices[index], vertex_index=index,
-                                      extras={"confidence": rng.uniform(0, 1, 48)})
-    calls = []
-
-    def rematch(current):
-        calls.append(current.pinned.copy())
-        # A stand-in matcher: moves every unpinned landmark 1 mm along x.
-        moved = np.where(current.pinned[:, None], current.positions, current.positions + [1.0, 0, 0])
-        return replace(current, positions=moved)
-
-    session = CorrectionSession(mesh, landmarks, out_path=tmp_path / "fixed.json", rematch=rematch)
-    server = serve(session)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield f"http://127.0.0.1:{server.server_address[1]}", session, calls
-    server.shutdown()
-    server.server_close()
-
-
-def _get(url):
-    with urllib.request.urlopen(url, timeout=10) as response:
-        return response.status, response.read()
-
-
-def _post(url, body):
-    request = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST")
-    try:
-        with urllib.request.urlopen(request, timeout=10) as response:
-            return response.status, json.loads(response.read())
-    except urllib.error.HTTPError as exc:
-        return exc.code, json.loads(exc.read())
-
-
 def test_page_mesh_and_texture_are_served(running):
-    base, session, _ = running
-    status, page = _get(base + "/")
+    client, session, _ = running
+    status, _, page = client.get("/")
     assert status == 200 and b"viewer.js" in page
-    status, body = _get(base + "/api/mesh")
-    mesh = json.loads(body)
+    _, _, header = client.get("/api/mesh")
+    header = json.loads(header)
+    _, _, blob = client.get("/api/mesh.bin")
+    n, k = header["vertex_count"], header["index_count"]
     # Seams are split for the GPU: more vertices than the mesh, the same triangles.
-    assert len(mesh["faces"]) == 3 * session.mesh.face_count
-    assert len(mesh["positions"]) // 3 > session.mesh.vertex_count
-    assert _get(base + "/api/texture.png")[1][:8] == b"\x89PNG\r\n\x1a\n"
+    assert k == 3 * session.mesh.face_count and n > session.mesh.vertex_count
+    floats = 3 + 3 + 2 * header["has_uv"] + 3 * header["has_colors"]
+    assert len(blob) == 4 * (floats * n + k)
+    positions = np.frombuffer(blob, "<f4", 3 * n).reshape(n, 3)
+    faces = np.frombuffer(blob, "<u4", k, offset=4 * floats * n).reshape(-1, 3)
+    assert faces.max() == n - 1
+    # The triangles are the mesh's, in mm.
+    assert np.allclose(np.sort(positions[faces[0]], axis=0), np.sort(session.mesh.vertices[session.mesh.faces[0]], axis=0),
+                       atol=1e-4)
+    status, headers, jpeg = client.get("/api/texture.jpg")
+    assert status == 200 and headers["Content-Type"] == "image/jpeg" and jpeg[:3] == b"\xff\xd8\xff"
+
+
+def test_texture_is_encoded_once(running, monkeypatch):
+    client, session, _ = running
+    first = client.get("/api/texture.jpg")[2]
+    monkeypatch.setattr("PIL.Image.Image.save", lambda *a, **k: pytest.fail("texture encoded again"))
+    assert client.get("/api/texture.jpg")[2] == first
 
 
 def test_pick_move_pin_rematch_save(running, tmp_path):
-    base, session, calls = running
+    client, session, calls = running
     target = session.mesh.vertices[100]
-    status, hit = _post(base + "/api/pick", {"origin": (target + [0, 0, 200]).tolist(), "direction": [0, 0, -1]})
+    status, hit = client.post("/api/pick", {"origin": (target + [0, 0, 200]).tolist(), "direction": [0, 0, -1]})
     assert status == 200 and hit["hit"]
     assert np.linalg.norm(np.array(hit["point"]) - target) < 1e-6
-    _, moved = _post(base + "/api/move", {"index": 5, "point": hit["point"]})
-    assert moved["pinned"][5] is True and sum(moved["pinned"]) == 1
+    _, moved = client.post("/api/move", {"index": 5, "point": hit["point"]})
+    assert moved["pinned"][5] is True and sum(moved["pinned"]) == 1 and moved["dirty"]
     assert np.allclose(moved["positions"][5], target, atol=1e-4)
-    _, after = _post(base + "/api/rematch", {})
+    _, after = client.post("/api/rematch")
     assert calls and calls[0][5] and calls[0].sum() == 1
     assert np.allclose(after["positions"][5], target, atol=1e-4)          # pinned stays put
     assert not np.allclose(after["positions"][6], moved["positions"][6])  # the rest re-matched
-    _, saved = _post(base + "/api/save", {})
+    _, saved = client.post("/api/save")
+    assert saved["dirty"] is False
     written = read_landmarks(saved["path"])
     assert written.pinned[5] and written.pinned.sum() == 1
     assert np.allclose(written.positions[5], target, atol=1e-4)
+    assert np.allclose(written.positions, after["positions"], atol=1e-4)
+
+
+def test_undo_redo_over_moves_accepts_and_rematches(running, tmp_path):
+    client, session, _ = running
+    start = session.landmarks.positions.copy()
+    assert client.post("/api/undo") == (400, {"error": "nothing to undo"})
+    target = session.mesh.vertices[200].tolist()
+    client.post("/api/move", {"index": 3, "point": target})
+    client.post("/api/accept", {"index": 7})
+    _, rerun = client.post("/api/rematch")
+    assert rerun["can_undo"] and not rerun["can_redo"]
+    _, back = client.post("/api/undo")                       # undo the re-run
+    assert back["pinned"][7] and np.allclose(back["positions"][8], start[8], atol=1e-3)
+    _, back = client.post("/api/undo")                       # undo the accept
+    assert not back["pinned"][7] and back["pinned"][3]
+    _, back = client.post("/api/undo")                       # undo the move
+    assert np.allclose(back["positions"], start, atol=1e-3) and not any(back["pinned"]) and not back["dirty"]
+    _, forward = client.post("/api/redo")
+    assert np.allclose(forward["positions"][3], target, atol=1e-3) and forward["pinned"][3]
+    client.post("/api/save")
+    written = read_landmarks(tmp_path / "fixed.json")
+    assert np.allclose(written.positions[3], target, atol=1e-3) and written.pinned.tolist() == forward["pinned"]
+
+
+def test_visible_hides_points_behind_the_surface(tmp_path):
+    from facereg.mesh import FaceMesh
+
+    sheet = grid_mesh(n=20, textured=False)
+    # Two parallel sheets 50 mm apart; the landmarks sit on the lower one.
+    two = FaceMesh(np.concatenate([sheet.vertices, sheet.vertices + [0, 0, 50]]),
+                   np.concatenate([sheet.faces, sheet.faces + sheet.vertex_count]))
+    index = np.arange(40, 360, 40)
+    landmarks = Landmarks("custom", tuple(f"p{i}" for i in index), sheet.vertices[index], vertex_index=index)
+    session = CorrectionSession(two, landmarks, out_path=tmp_path / "out.json")
+    assert not any(session.visible([0.0, 0.0, 400.0])["visible"])     # the upper sheet hides them
+    assert all(session.visible([0.0, 0.0, -400.0])["visible"])        # nothing between
 
 
 def test_pick_that_misses_and_bad_requests(running):
-    base, _, _ = running
-    _, miss = _post(base + "/api/pick", {"origin": [0, 0, 500], "direction": [0, 0, 1]})
+    client, _, _ = running
+    _, miss = client.post("/api/pick", {"origin": [0, 0, 500], "direction": [0, 0, 1]})
     assert miss == {"hit": False}
-    status, error = _post(base + "/api/move", {"index": 99, "point": [0, 0, 0]})
+    status, error = client.post("/api/move", {"index": 99, "point": [0, 0, 0]})
     assert status == 400 and error["error"] == "no landmark 99; there are 48"
-    status, error = _post(base + "/api/move", {"point": [0, 0, 0]})
-    assert status == 400 and error["error"].startswith("bad request")
+    status, error = client.post("/api/move", {"point": [0, 0, 0]})
+    assert status == 400 and error["error"] == "/api/move needs index"
 
 
 def test_session_from_files_rematches_around_pins(menpo_dir, tmp_path):
     from facereg.viewer.session import open_session
 
-    session = open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson",
+    session = open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=tmp_path / "fixed.json",
                            model_path=menpo_dir / "template.ply", model_landmarks_path=menpo_dir / "template.ljson")
-    assert session.out_path == menpo_dir / "james.corrected.json"
-    session.out_path = tmp_path / "fixed.json"
     truth = session.landmarks.positions.copy()
     session.move(36, truth[36])
     session.move(45, truth[45])
@@ -120,4 +131,15 @@ def test_session_refuses_to_overwrite_its_input(menpo_dir, tmp_path):
 
     with pytest.raises(InputFileError) as info:
         open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=menpo_dir / "james.ljson")
-    assert info.value.message == "the output would overwrite the input landmarks; pass another -o"
+    assert info.value.message == "is the input landmarks, an input: Save must not overwrite it; pass another -o"
+    for option, what in (("model_path", "the model"), ("model_landmarks_path", "the model's landmarks")):
+        with pytest.raises(InputFileError) as info:
+            open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=tmp_path / "m.ljson",
+                         **{"model_path": menpo_dir / "template.ply", "model_landmarks_path": menpo_dir / "template.ljson",
+                            option: tmp_path / "m.ljson"})
+        assert info.value.message == f"is {what}, an input: Save must not overwrite it; pass another -o"
+    (tmp_path / "link.json").symlink_to(menpo_dir / "james.ljson")
+    with pytest.raises(InputFileError, match="is the input landmarks, an input"):
+        open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=tmp_path / "link.json")
+    with pytest.raises(InputFileError, match="Save writes landmarks; give -o a .json, .pp, .ljson name"):
+        open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=menpo_dir / "james.obj")
