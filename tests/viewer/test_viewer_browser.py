@@ -1,4 +1,10 @@
-"""The correction page in a real browser: select a landmark, click the surface, it moves and is pinned."""
+"""The correction page in a real browser (headless Chromium driven by playwright-core).
+
+One scripted review (tests/viewer/browser/review_session.cjs) walks through what a user does: N / P
+through the landmarks, select (ring, centre, list), try to pick a hidden one, move one by clicking,
+accept one, re-run, undo / redo, pan / reset / presets, close with unsaved changes, Quit with Save;
+the tests below assert what the page reported and the file the server saved.
+"""
 
 from __future__ import annotations
 
@@ -7,46 +13,163 @@ import os
 import shutil
 import subprocess
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
-from facereg.io.landmarks import Landmarks
+from facereg.io.landmarks import Landmarks, read_landmarks
+from facereg.mesh import FaceMesh
 from facereg.paths import cache_dir
 from facereg.viewer.server import CorrectionSession, serve
 from helpers import grid_mesh
 
 HERE = Path(__file__).parent
+PLATE_CENTRE = np.array([45.0, 0.0, 40.0])    # a plate hovering in front of landmark 0
 
 
 def _node_modules() -> Path:
     return Path(os.environ.get("FACEREG_NODE_DIR", cache_dir() / "node")) / "node_modules"
 
 
-@pytest.mark.browser
-def test_click_moves_and_pins_the_selected_landmark(tmp_path):
+def _browser_or_skip() -> None:
     chromium = os.environ.get("FACEREG_CHROMIUM", "/usr/bin/chromium")
     if shutil.which("node") is None or not Path(chromium).exists() or not (_node_modules() / "playwright-core").is_dir():
         pytest.skip("needs node, chromium and playwright-core: run tools/install_browser_deps.sh")
-    mesh = grid_mesh(n=40)
-    index = np.random.default_rng(1).choice(mesh.vertex_count, 48, replace=False)
-    landmarks = Landmarks.from_scheme("facereg48", mesh.vertices[index], vertex_index=index)
-    session = CorrectionSession(mesh, landmarks, out_path=tmp_path / "out.json")
+
+
+def _scene() -> tuple[FaceMesh, Landmarks]:
+    """A textured wavy 150 mm sheet plus a 30 mm plate 30 mm in front of it; 48 landmarks on the sheet,
+    landmark 0 right behind the plate, the others away from it."""
+    sheet = grid_mesh(n=40)
+    s = np.linspace(-15, 15, 4)
+    u, v = np.meshgrid(s, s)
+    plate_vertices = np.stack([u.ravel(), v.ravel(), np.zeros(16)], axis=1) + PLATE_CENTRE
+    quads = [(4 * r + c, 4 * r + c + 1, 4 * r + c + 5, 4 * r + c + 4) for r in range(3) for c in range(3)]
+    plate_faces = np.array([f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))]) + sheet.vertex_count
+    mesh = FaceMesh(np.concatenate([sheet.vertices, plate_vertices]), np.concatenate([sheet.faces, plate_faces]),
+                    uv=sheet.uv, face_uv=np.concatenate([sheet.face_uv, np.zeros_like(plate_faces)]),
+                    texture=sheet.texture, name="scene.obj")
+    rng = np.random.default_rng(1)
+    far = np.flatnonzero(np.linalg.norm(sheet.vertices[:, :2] - PLATE_CENTRE[:2], axis=1) > 40)
+    index = np.concatenate([[np.argmin(np.linalg.norm(sheet.vertices[:, :2] - PLATE_CENTRE[:2], axis=1))],
+                            rng.choice(far, 47, replace=False)])
+    confidence = rng.uniform(0, 1, 48).round(3)
+    confidence[[5, 6]] = confidence[7]          # ties are ordered by index
+    landmarks = Landmarks.from_scheme("facereg48", sheet.vertices[index], vertex_index=index,
+                                      extras={"confidence": confidence})
+    return mesh, landmarks
+
+
+@pytest.fixture(scope="module")
+def review(tmp_path_factory):
+    """(page report, saved landmarks, input landmarks, screenshot folder, whether the server stopped)."""
+    _browser_or_skip()
+    tmp = tmp_path_factory.mktemp("review")
+    mesh, landmarks = _scene()
+
+    def rematch(current):   # a stand-in matcher: every unpinned landmark moves 1 mm along x
+        return replace(current, positions=np.where(current.pinned[:, None], current.positions,
+                                                   current.positions + [1.0, 0, 0]))
+
+    session = CorrectionSession(mesh, landmarks, out_path=tmp / "out.json", rematch=rematch)
     server = serve(session)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    thread.start()
     try:
-        url = f"http://127.0.0.1:{server.server_address[1]}/"
-        run = subprocess.run(["node", str(HERE / "browser" / "correct_page.cjs"), url, str(tmp_path / "page.png")],
-                             capture_output=True, text=True, timeout=120,
+        run = subprocess.run(["node", str(HERE / "browser" / "review_session.cjs"), server.url, str(tmp)],
+                             capture_output=True, text=True, timeout=300,
                              env={**os.environ, "NODE_PATH": str(_node_modules())})
+        thread.join(timeout=10)
+        stopped = not thread.is_alive()
     finally:
-        server.shutdown()
+        if thread.is_alive():
+            server.shutdown()
         server.server_close()
-    payload = json.loads(run.stdout.strip().splitlines()[-1])
-    assert payload.get("error") is None, payload
-    assert payload["pinned"][30] and sum(payload["pinned"]) == 1
-    moved = np.array(payload["positions"][30])
-    # The clicked point is on the surface and away from where landmark 30 was.
-    assert session.mesh.closest_points(moved[None]).distance_mm[0] < 1e-3
+    lines = run.stdout.strip().splitlines()
+    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
+    assert report.get("error") is None, report
+    saved = read_landmarks(tmp / "out.json") if (tmp / "out.json").exists() else None
+    return report, saved, landmarks, tmp, stopped
+
+
+def test_first_load_trades_the_token_for_a_cookie(review):
+    report, *_ = review
+    assert "token" not in report["address"] and report["address"].endswith("/")
+
+
+def test_n_goes_through_every_landmark_by_ascending_confidence_and_p_steps_back(review):
+    report, _, landmarks, _, _ = review
+    confidence = landmarks.extras["confidence"]
+    expected = sorted(range(48), key=lambda i: (confidence[i], i))
+    assert report["n_order"] == expected
+    assert report["after_p"] == expected[-2]
+
+
+def test_selected_point_is_ringed_in_its_own_colour_centred_and_listed(review):
+    report, _, _, shots, _ = review
+    before = np.asarray(Image.open(shots / "before_select.png").convert("RGB")).astype(int)
+    after = np.asarray(Image.open(shots / "selected.png").convert("RGB")).astype(int)
+    box = report["canvas"]
+    x0, y0, w, h = (int(round(box[k])) for k in ("x", "y", "width", "height"))
+    region = (slice(y0, y0 + h), slice(x0, x0 + w))
+    b, a = before[region], after[region]
+    # The ring's magenta: strong red and blue, little green (confidence colours have blue 0.15,
+    # pinned blue has red 0.3).
+    ring = (np.abs(a - b).sum(axis=2) > 60) & (a[..., 0] > 200) & (a[..., 1] < 80) & (a[..., 2] > 170)
+    assert ring.sum() > 40
+    ys, xs = np.nonzero(ring)
+    assert abs(xs.mean() - w / 2) < 4 and abs(ys.mean() - h / 2) < 4
+    # Nothing magenta where the ring is not.
+    assert not ((b[..., 0] > 200) & (b[..., 1] < 80) & (b[..., 2] > 170)).any()
+    assert report["row_in_list"] is True
+
+
+def test_hidden_landmark_is_reported_hidden_and_cannot_be_picked(review):
+    report, *_ = review
+    assert report["visible0"] is False
+    assert report["selected_after_click_on_hidden"] == -1
+
+
+def test_pan_reset_and_side_preset(review):
+    report, *_ = review
+    pan = report["pan"]
+    assert np.linalg.norm(np.subtract(pan["after"], pan["home"])) > 5     # moved, not rotated
+    assert pan["yaw"] == 0
+    assert np.allclose(report["after_reset"], pan["home"])
+    assert np.isclose(report["yaw_left"], -np.pi / 2)
+
+
+def test_undo_redo_cover_rerun_and_accept(review):
+    report, _, landmarks, _, _ = review
+    rerun, undone = np.array(report["after_rerun"]), np.array(report["after_undo_rerun"])
+    unpinned = [i for i in range(48) if i not in (10, 30)]
+    assert np.allclose(rerun[unpinned] - undone[unpinned], [1.0, 0, 0], atol=1e-3)
+    assert np.allclose(undone[unpinned], landmarks.positions[unpinned], atol=1e-3)
+    assert [i for i, p in enumerate(report["pinned_after_undo_redo"]) if p] == [10, 30]
+
+
+def test_close_with_unsaved_changes_asks_first(review):
+    report, *_ = review
+    assert report["dirty_before_close"] is True
+    assert report["close_cancelled"] is True
+    assert report["close_cancelled_after_quit"] is False     # saved and stopped: nothing to lose
+
+
+def test_quit_saves_and_stops_the_server_and_the_file_holds_every_edit(review):
+    report, saved, landmarks, _, stopped = review
+    assert report["quit_dialog_shown"] is True
+    assert stopped and report["stopped"]["saved"].endswith("out.json")
+    assert saved is not None
+    assert np.flatnonzero(saved.pinned).tolist() == [10, 30]
+    # 30 moved by the click onto the surface, 10 accepted where it was, the re-run undone for the rest.
+    moved = saved.positions[30]
     assert np.linalg.norm(moved - landmarks.positions[30]) > 1.0
+    assert np.allclose(moved, report["position30_moved"], atol=1e-3)
+    assert np.allclose(saved.positions[10], landmarks.positions[10], atol=1e-3)
+    rest = [i for i in range(48) if i not in (10, 30)]
+    assert np.allclose(saved.positions[rest], landmarks.positions[rest], atol=1e-3)
+    mesh, _ = _scene()
+    assert mesh.closest_points(moved[None]).distance_mm[0] < 1e-3

@@ -20,6 +20,7 @@ const { chromium } = require("playwright-core");
     await page.mouse.click(box.x + box.width / 2 - 40, box.y + box.height / 2);
     await page.waitForFunction(() => state.lm.pinned[30] === true, null, { timeout: 20000 });
     result = await page.evaluate(async () => (await fetch("/api/landmarks")).json());
+    result.url = page.url;
   }
   if (shot) await page.screenshot({ path: shot });
   console.log(JSON.stringify(result));

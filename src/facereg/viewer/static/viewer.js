@@ -207,8 +207,9 @@ function renderList() {
 function select(i, { centre = true } = {}) {
   state.selected = i;
   if (i >= 0 && centre) state.center = state.lm.positions[i].slice();   // orbit around the selected point
-  renderList(); draw();
+  // Status first: its height changes the list's, and the list then scrolls to the row.
   status(i >= 0 ? `Selected ${i}: ${state.lm.names[i]} — click the surface to move it, A to accept it where it is` : "");
+  renderList(); draw();
 }
 function status(text) { $("status").textContent = text; }
 async function api(path, body) {
