@@ -316,6 +316,30 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
     serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))
 
 
+landmarks_app = typer.Typer(no_args_is_help=True, help="Landmark files: convert between .json, .pp and .ljson.")
+
+
+@landmarks_app.command("convert")
+@user_errors
+def landmarks_convert_cmd(in_path: Annotated[Path, typer.Argument(metavar="IN", help="Landmarks (.json, .pp, .ljson).")],
+                          out_path: Annotated[Path, typer.Argument(metavar="OUT", help="Landmarks to write; the "
+                                                                   "format follows the extension.")],
+                          unit: Annotated[Optional[str], typer.Option("--unit", help="Unit of IN's positions when "
+                                                                      ".pp/.ljson (guessed from their spread when "
+                                                                      "omitted).")] = None,
+                          out_unit: Annotated[str, typer.Option(help="Unit to write OUT's positions in (JSON "
+                                                                "records it; .pp/.ljson should match their "
+                                                                "mesh).")] = "mm") -> None:
+    """Convert a landmark file between facereg JSON, MeshLab PickPoints (.pp) and menpo LJSON."""
+    from facereg.io.landmarks import read_landmarks, write_landmarks
+    from facereg.viewer.outputs import check_output_path
+
+    check_output_path(out_path, {"IN": in_path}, option="OUT")
+    landmarks = read_landmarks(in_path, unit=unit)
+    write_landmarks(out_path, landmarks, unit=out_unit)
+    err.print(f"{out_path}: {len(landmarks)} landmarks ({landmarks.scheme})", highlight=False)
+
+
 @app.command("register", rich_help_panel="3. Registration")
 @user_errors
 def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="Raw scan (.obj, .ply, ...).")],
@@ -629,6 +653,7 @@ def evaluate_landmarks_cmd(dataset: Annotated[Path, typer.Argument(help="Synthet
 
 
 # Sub-apps last: help panels appear in the order commands are first registered.
+app.add_typer(landmarks_app, name="landmarks", rich_help_panel="2. Landmarks")
 app.add_typer(mpeg4_app, name="mpeg4", rich_help_panel="4. Animation")
 app.add_typer(data_app, name="data", rich_help_panel="5. Data and evaluation")
 app.add_typer(evaluate_app, name="evaluate", rich_help_panel="5. Data and evaluation")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -131,15 +132,38 @@ def test_session_refuses_to_overwrite_its_input(menpo_dir, tmp_path):
 
     with pytest.raises(InputFileError) as info:
         open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=menpo_dir / "james.ljson")
-    assert info.value.message == "is the input landmarks, an input: Save must not overwrite it; pass another -o"
+    assert info.value.message == "is the input landmarks, an input: it must not be overwritten; pass another -o"
     for option, what in (("model_path", "the model"), ("model_landmarks_path", "the model's landmarks")):
         with pytest.raises(InputFileError) as info:
             open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=tmp_path / "m.ljson",
                          **{"model_path": menpo_dir / "template.ply", "model_landmarks_path": menpo_dir / "template.ljson",
                             option: tmp_path / "m.ljson"})
-        assert info.value.message == f"is {what}, an input: Save must not overwrite it; pass another -o"
+        assert info.value.message == f"is {what}, an input: it must not be overwritten; pass another -o"
     (tmp_path / "link.json").symlink_to(menpo_dir / "james.ljson")
     with pytest.raises(InputFileError, match="is the input landmarks, an input"):
         open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=tmp_path / "link.json")
-    with pytest.raises(InputFileError, match="Save writes landmarks; give -o a .json, .pp, .ljson name"):
+    with pytest.raises(InputFileError, match="not a landmark file name; give -o a .json, .pp, .ljson name"):
         open_session(menpo_dir / "james.obj", menpo_dir / "james.ljson", out_path=menpo_dir / "james.obj")
+
+
+def test_rematch_moves_unpinned_points_only_where_the_cost_is_lower(tmp_path):
+    mesh = grid_mesh(n=20)
+    index = np.arange(0, 400, 50)[:8]
+    old_cost = np.full(8, 1.0)
+    landmarks = Landmarks("custom", tuple(f"p{i}" for i in range(8)), mesh.vertices[index], vertex_index=index,
+                          pinned=[True] + [False] * 7, extras={"cost": old_cost, "confidence": np.full(8, 0.5)})
+    new_cost = np.array([0.0, 0.5, 2.0, 0.5, 2.0, 0.9, 1.0, 3.0])   # better at 1, 3, 5
+
+    def rematch(current):
+        return replace(current, positions=current.positions + [2.0, 0, 0], pinned=current.pinned,
+                       extras={"cost": new_cost, "confidence": np.full(8, 0.9)})
+
+    session = CorrectionSession(mesh, landmarks, out_path=tmp_path / "out.json", rematch=rematch)
+    payload = session.rematch()
+    moved = np.linalg.norm(np.array(payload["positions"]) - landmarks.positions, axis=1) > 1.0
+    assert np.flatnonzero(moved).tolist() == [1, 3, 5]
+    assert payload["rematch"] == {"moved": 3, "kept": 4, "by_cost": True}
+    assert payload["confidence"] == [0.5, 0.9, 0.5, 0.9, 0.5, 0.9, 0.5, 0.5]
+    assert session.landmarks.extras["cost"].tolist() == [1.0, 0.5, 1.0, 0.5, 1.0, 0.9, 1.0, 1.0]
+    session.undo()
+    assert np.array_equal(session.landmarks.positions, landmarks.positions)

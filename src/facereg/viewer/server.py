@@ -265,17 +265,38 @@ class CorrectionSession:
         return self._set_pinned(index, False)
 
     def rematch(self) -> dict:
+        """Match again around the pinned landmarks; an unpinned one moves only where the matcher
+        places it at a lower cost (its ``cost`` extra, eq. 1 plus the prior) than where it is.
+
+        Without a ``cost`` extra on both sides (landmarks read from a .pp file, a matcher that does
+        not report one) every unpinned landmark takes the new position. Pinned ones never move.
+        """
         if self.rematch_function is None:
             raise RequestError("re-matching needs the model mesh and its landmarks (--model, --model-landmarks)")
         with self.lock:
             current = self.landmarks
             result = self.rematch_function(current)
-            # The matcher must keep pinned landmarks; keep them exactly and keep their flags.
-            positions = np.where(current.pinned[:, None], current.positions, result.positions)
-            vertex_index = np.where(current.pinned, current.vertex_index, result.vertex_index)
-            self._commit(replace(result, positions=positions, vertex_index=vertex_index,
-                                 pinned=current.pinned | result.pinned))
-            return self.landmarks_payload()
+            k = len(current)
+            take = ~current.pinned
+            old_cost, new_cost = current.extras.get("cost"), result.extras.get("cost")
+            compared = old_cost is not None and new_cost is not None and old_cost.shape == new_cost.shape == (k,)
+            if compared:
+                take &= new_cost < old_cost
+            extras = {}
+            for key, value in result.extras.items():
+                mine = current.extras.get(key)
+                if mine is not None and mine.shape == value.shape and len(value) == k:
+                    extras[key] = np.where(take.reshape((k,) + (1,) * (value.ndim - 1)), value, mine)
+                else:
+                    extras[key] = value
+            self._commit(replace(result, positions=np.where(take[:, None], result.positions, current.positions),
+                                 vertex_index=np.where(take, result.vertex_index, current.vertex_index),
+                                 pinned=current.pinned.copy(), extras=extras))
+            moved = int((take & (np.linalg.norm(result.positions - current.positions, axis=1) > 1e-6)).sum())
+            payload = self.landmarks_payload()
+            payload["rematch"] = {"moved": moved, "kept": int((~current.pinned).sum()) - moved,
+                                  "by_cost": bool(compared)}
+            return payload
 
     def undo(self) -> dict:
         with self.lock:

@@ -358,7 +358,9 @@ async function main() {
   $("undo").onclick = () => edit("/api/undo", {});
   $("redo").onclick = () => edit("/api/redo", {});
   $("rematch").onclick = async () => { status("Re-running the matching around the pinned landmarks…");
-    await edit("/api/rematch", {}, () => "Matching done; pinned landmarks kept."); };
+    await edit("/api/rematch", {}, () => { const r = state.lm.rematch;
+      return `Matching done: ${r.moved} moved` + (r.by_cost ? `, ${r.kept} kept (not better by the matcher's cost)` : "") +
+             "; pinned landmarks kept."; }); };
   $("quit").onclick = askQuit;
   $("quit-save").onclick = () => quit(true);
   $("quit-discard").onclick = () => quit(false);
