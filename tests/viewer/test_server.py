@@ -40,6 +40,23 @@ def test_texture_is_encoded_once(running, monkeypatch):
     first = client.get("/api/texture.jpg")[2]
     monkeypatch.setattr("PIL.Image.Image.save", lambda *a, **k: pytest.fail("texture encoded again"))
     assert client.get("/api/texture.jpg")[2] == first
+    assert client.get("/api/texture-preview.jpg")[0] == 200
+
+
+def test_texture_is_a_faithful_jpeg_and_the_preview_a_small_one(tmp_path):
+    import io
+
+    from PIL import Image
+
+    mesh = grid_mesh(n=10)
+    texture = np.asarray(Image.fromarray(mesh.texture).resize((2400, 1600), Image.BICUBIC))
+    mesh = replace(mesh, texture=texture)
+    landmarks = Landmarks("custom", ("a",), mesh.vertices[:1])
+    session = CorrectionSession(mesh, landmarks, out_path=tmp_path / "o.json")
+    full = np.asarray(Image.open(io.BytesIO(session.texture_jpeg())), dtype=float)
+    preview = Image.open(io.BytesIO(session.texture_jpeg(preview=True)))
+    assert full.shape == texture.shape and np.abs(full - texture).mean() < 3.0     # grey levels of 255
+    assert preview.size == (1024, 683)
 
 
 def test_pick_move_pin_rematch_save(running, tmp_path):

@@ -124,7 +124,7 @@ def test_selected_point_is_ringed_in_its_own_colour_centred_and_listed(review):
     assert abs(xs.mean() - w / 2) < 4 and abs(ys.mean() - h / 2) < 4
     # Nothing magenta where the ring is not.
     assert not ((b[..., 0] > 200) & (b[..., 1] < 80) & (b[..., 2] > 170)).any()
-    assert report["row_in_list"] is True
+    assert report["row_in_list"] is True, report["row_rect"]
 
 
 def test_hidden_landmark_is_reported_hidden_and_cannot_be_picked(review):

@@ -8,6 +8,7 @@ Endpoints, served on 127.0.0.1 only, to a client holding the session's token:
 ``GET /api/mesh.bin``     little-endian float32 positions (n', 3) mm, normals (n', 3), uv (n', 2) if
                           has_uv, colours (n', 3) if has_colors, then uint32 faces; split at UV seams
 ``GET /api/texture.jpg``  the scan's texture, JPEG-encoded once (404 without one)
+``GET /api/texture-preview.jpg``  the same at most TEXTURE_PREVIEW_PX a side (shown while the full loads)
 ``GET /api/landmarks``    names, positions, pinned, confidence, dirty, can_undo, can_redo
 ``POST /api/pick``        {origin, direction} -> first surface hit {point, vertex} or {hit: false}
 ``POST /api/visible``     {eye} -> {visible: [bool]}: landmarks not hidden by the surface from eye
@@ -62,6 +63,8 @@ REQUEST_DEADLINE_S = 10.0
 SOCKET_TIMEOUT_S = 5.0
 #: JPEG quality of the served texture (visually lossless for a landmarking view, 5-10x smaller than PNG).
 TEXTURE_JPEG_QUALITY = 90
+#: Longest side (px) of the preview texture the page shows first, while the full one loads.
+TEXTURE_PREVIEW_PX = 1024
 #: Largest accepted coordinate (mm) in a request: far outside any scan, well inside float range.
 MAX_COORDINATE_MM = 1e7
 #: Undo steps kept.
@@ -121,6 +124,7 @@ class CorrectionSession:
         self._mesh_header: dict | None = None
         self._mesh_bytes: bytes | None = None
         self._texture_jpeg: bytes | None = None
+        self._texture_preview_jpeg: bytes | None = None
 
     @property
     def landmarks(self) -> Landmarks:
@@ -150,10 +154,11 @@ class CorrectionSession:
             if self._mesh_bytes is None:
                 self._mesh_header, self._mesh_bytes = self._encode_mesh()
             if self._texture_jpeg is None and self.mesh.texture is not None:
-                buffer = io.BytesIO()
-                Image.fromarray(np.ascontiguousarray(self.mesh.texture, dtype=np.uint8)).convert("RGB").save(
-                    buffer, format="JPEG", quality=TEXTURE_JPEG_QUALITY)
-                self._texture_jpeg = buffer.getvalue()
+                image = Image.fromarray(np.ascontiguousarray(self.mesh.texture, dtype=np.uint8)).convert("RGB")
+                self._texture_jpeg = _jpeg(image)
+                preview = image.copy()
+                preview.thumbnail((TEXTURE_PREVIEW_PX, TEXTURE_PREVIEW_PX), Image.BILINEAR)
+                self._texture_preview_jpeg = _jpeg(preview)
 
     def _encode_mesh(self) -> tuple[dict, bytes]:
         mesh = self.mesh
@@ -182,9 +187,10 @@ class CorrectionSession:
         self.prepare()
         return self._mesh_bytes
 
-    def texture_jpeg(self) -> bytes | None:
+    def texture_jpeg(self, *, preview: bool = False) -> bytes | None:
+        """The texture as JPEG (None without one); `preview`: at most TEXTURE_PREVIEW_PX a side."""
         self.prepare()
-        return self._texture_jpeg
+        return self._texture_preview_jpeg if preview else self._texture_jpeg
 
     def landmarks_payload(self) -> dict:
         with self.lock:
@@ -323,6 +329,12 @@ class CorrectionSession:
                                    f"saved") from None
             self._saved = self.landmarks
             return {"path": str(self.out_path), **self.landmarks_payload()}
+
+
+def _jpeg(image: Image.Image) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=TEXTURE_JPEG_QUALITY)
+    return buffer.getvalue()
 
 
 def _static(name: str) -> bytes:
@@ -509,8 +521,8 @@ def make_handler(session: CorrectionSession):
                 self._send(200, session.mesh_bytes(), "application/octet-stream")
             elif path == "/api/landmarks":
                 self._json(session.landmarks_payload())
-            elif path == "/api/texture.jpg":
-                jpeg = session.texture_jpeg()
+            elif path in ("/api/texture.jpg", "/api/texture-preview.jpg"):
+                jpeg = session.texture_jpeg(preview=path == "/api/texture-preview.jpg")
                 if jpeg is None:
                     self._json({"error": "this mesh has no texture"}, HTTPStatus.NOT_FOUND)
                 else:

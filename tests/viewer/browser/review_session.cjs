@@ -43,9 +43,11 @@ const { chromium } = require("playwright-core");
   out.row_in_list = await get(() => {
     const row = document.querySelector(".row.selected").getBoundingClientRect();
     const list = document.getElementById("list").getBoundingClientRect();
-    return row.top >= list.top && row.bottom <= list.bottom;
+    window.faceregRowRect = [row.top, row.bottom, list.top, list.bottom];
+    return row.top >= list.top - 1 && row.bottom <= list.bottom + 1;   // sub-pixel layout
   });
 
+  out.row_rect = await get(() => window.faceregRowRect);
   // Occluded landmark 0 (under the plate): reported hidden and a click on it does not select it.
   await page.keyboard.press("Escape");
   await get(() => { state.center = state.lm.positions[0].slice(); state.visible = null; draw(); });

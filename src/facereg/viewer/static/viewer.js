@@ -101,13 +101,16 @@ function setupGL(mesh, image) {
     points: gl.createBuffer(), pointColors: gl.createBuffer(),
   };
   state.mode = image ? 0 : (mesh.colors ? 1 : 2);
-  if (image) {
-    const tex = gl.createTexture(); gl.bindTexture(gl.TEXTURE_2D, tex);
-    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGB, gl.RGB, gl.UNSIGNED_BYTE, image);
-    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
-    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
-    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
-  }
+  if (image) setTexture(image);
+}
+function setTexture(image) {
+  const gl = state.gl;
+  if (!state.texture) state.texture = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_2D, state.texture);
+  gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGB, gl.RGB, gl.UNSIGNED_BYTE, image);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
 }
 
 function attribute(gl, prog, name, buf, size) {
@@ -301,14 +304,17 @@ async function loadMesh() {
            uv: header.has_uv ? take(Float32Array, 2 * n) : null, colors: header.has_colors ? take(Float32Array, 3 * n) : null,
            faces: take(Uint32Array, header.index_count) };
 }
-async function loadTexture() {
-  const image = new Image(); image.src = "/api/texture.jpg"; await image.decode(); return image;
+async function loadTexture(path) {
+  const image = new Image(); image.src = path; await image.decode(); return image;
 }
 
 async function main() {
+  const t = { start: performance.now() }, mark = name => { t[name] = Math.round(performance.now() - t.start); };
+  window.faceregTimings = t;
   const meshPromise = loadMesh(), lmPromise = api("/api/landmarks");
-  const [mesh, lm] = await Promise.all([meshPromise, lmPromise]);
-  const image = mesh.has_texture ? await loadTexture() : null;
+  const [mesh, lm] = await Promise.all([meshPromise, lmPromise]); mark("mesh");
+  // A small texture first (a 4k one takes a second to decode and upload); the full one follows.
+  const image = mesh.has_texture ? await loadTexture("/api/texture-preview.jpg") : null; mark("texture");
   state.mesh = mesh; state.lm = lm; $("title").textContent = mesh.name;
   const p = mesh.positions; let lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
   for (let i = 0; i < p.length; i += 3) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[i + k]); hi[k] = Math.max(hi[k], p[i + k]); }
@@ -316,7 +322,7 @@ async function main() {
   const c = [0, 0, 0]; lm.positions.forEach(q => { c[0] += q[0]; c[1] += q[1]; c[2] += q[2]; });
   state.home = c.map(v => v / lm.positions.length); state.center = state.home.slice();
   state.radius = Math.max(60, Math.hypot(hi[0] - lo[0], hi[1] - lo[1]) / 4);
-  setupGL(mesh, image); resetView(); renderList();
+  setupGL(mesh, image); mark("gl"); resetView(); mark("draw"); renderList();
   status("Ready. Red = low confidence, blue = pinned. N / P: next / previous least confident.");
   const canvas = $("canvas");
   canvas.addEventListener("contextmenu", e => e.preventDefault());
@@ -366,5 +372,9 @@ async function main() {
   $("quit-discard").onclick = () => quit(false);
   $("quit-cancel").onclick = () => { $("quit-dialog").hidden = true; };
   window.faceregReady = true; document.body.dataset.ready = "1";
+  if (mesh.has_texture) {
+    const full = await loadTexture("/api/texture.jpg");
+    setTexture(full); draw(); mark("full_texture"); document.body.dataset.fullTexture = "1";
+  }
 }
 main().catch(err => { status("Error: " + err.message); window.faceregError = err.message; });
