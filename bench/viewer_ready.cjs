@@ -12,14 +12,25 @@ const readline = require("readline");
   await page.goto("about:blank");
   console.log("browser-up");
   const url = await new Promise(resolve => readline.createInterface({ input: process.stdin }).once("line", resolve));
-  const started = performance.now();
+  const started = performance.now(), startedEpoch = Date.now();
   await page.goto(url);
   await page.waitForFunction(() => document.body.dataset.ready === "1" || window.faceregError, null,
                              { timeout: 60000, polling: 10 });
-  const ready_s = (performance.now() - started) / 1000;
+  const seen_s = (performance.now() - started) / 1000;
   const error = await page.evaluate(() => window.faceregError || null);
   const steps_ms = await page.evaluate(() => window.faceregTimings || null);
-  console.log(JSON.stringify({ ready_s, error, steps_ms }));
+  // When the document's clock started (after the browser set up the page for the new site).
+  const origin_ms = (await page.evaluate(() => performance.timeOrigin)) - startedEpoch;
+  const nav = await page.evaluate(() => { const n = performance.getEntriesByType("navigation")[0];
+    return { redirect_end: Math.round(n.redirectEnd), response_end: Math.round(n.responseEnd),
+             dom_content_loaded: Math.round(n.domContentLoadedEventEnd) }; });
+  // Ready = the page's own clock when it set the marker (polling from here lags behind a busy page).
+  await page.waitForFunction(() => window.faceregTimings && window.faceregTimings.first_frame !== undefined, null,
+                             { timeout: 60000 });
+  const t = await page.evaluate(() => ({ origin: performance.timeOrigin, ...window.faceregTimings }));
+  const ready_s = (t.origin + t.start + t.ready - startedEpoch) / 1000;
+  const first_frame_s = (t.origin + t.start + t.first_frame - startedEpoch) / 1000;
+  console.log(JSON.stringify({ ready_s, first_frame_s, seen_s, error, steps_ms, document_clock_started_ms: Math.round(origin_ms), navigation_ms: nav }));
   await browser.close();
   process.exit(0);
 })().catch(err => { console.log(JSON.stringify({ error: String(err) })); process.exit(1); });

@@ -6,8 +6,10 @@ It is made once in $FACEREG_CACHE/bench/viewer.
 
 Figures, one run:
   - ready_s: headless Chromium (launched beforehand) opens the printed URL; time until the page sets
-    its "ready" marker (mesh, landmarks and texture on the GPU, first frame drawn), measured from the
-    moment the CLI's first line arrives;
+    its "ready" marker (mesh, landmarks and a 1024 px preview texture on the GPU, first draw issued,
+    every control live; the page's own clock), measured from the moment the CLI's first line arrives;
+  - first_frame_s: the same until that first frame is on screen (two animation frames later); with
+    no GPU, Chromium rasterises WebGL in software (SwiftShader), which dominates this figure;
   - texture: bytes and encode time of what the page fetches now (JPEG, encoded once before the
     server listens) against the peer, the previous server's PNG re-encoded on every request;
   - mesh: bytes of the binary mesh payload against the previous JSON payload.
@@ -128,9 +130,11 @@ def main() -> None:
                                                              32 * n).tolist()}))
     runs = [ready_time(obj, landmarks, folder / "out.json", node_modules) for _ in range(args.runs)]
     ready = [r["ready_s"] for r in runs]
+    first_frame = [r["first_frame_s"] for r in runs]
     figures = {
         "scan": {"vertices": mesh.vertex_count, "triangles": mesh.face_count, "texture": list(mesh.texture.shape[:2])},
         "ready_s": {"median": float(np.median(ready)), "runs": ready},
+        "first_frame_s": {"median": float(np.median(first_frame)), "runs": first_frame},
         "runs": runs,
         "prepare_s": prepare_s,
         "texture": {"jpeg_bytes": len(jpeg), "png_bytes": len(png), "png_encode_s_per_request": png_s},
@@ -139,6 +143,8 @@ def main() -> None:
     print(f"scan: {mesh.vertex_count} vertices, {mesh.face_count} triangles, texture {mesh.texture.shape[1]}x{mesh.texture.shape[0]}")
     print(f"page ready after the CLI's first line: median {np.median(ready):.2f} s over {len(ready)} runs "
           f"({', '.join(f'{r:.2f}' for r in ready)})")
+    print(f"first frame on screen (software WebGL, SwiftShader): median {np.median(first_frame):.2f} s "
+          f"({', '.join(f'{r:.2f}' for r in first_frame)})")
     print(f"prepared once before listening: {prepare_s:.2f} s (mesh + JPEG)")
     print(f"texture: JPEG {len(jpeg) / 1e6:.2f} MB once vs PNG {len(png) / 1e6:.2f} MB re-encoded per request "
           f"in {png_s:.2f} s ({len(png) / len(jpeg):.1f}x the bytes)")

@@ -86,7 +86,7 @@ function buffer(gl, data, target = gl.ARRAY_BUFFER) {
 
 function setupGL(mesh, image) {
   const canvas = $("canvas");
-  const gl = canvas.getContext("webgl", { antialias: true, preserveDrawingBuffer: true });
+  const gl = canvas.getContext("webgl", { antialias: true });
   if (!gl) throw new Error("this browser has no WebGL");
   if (!gl.getExtension("OES_element_index_uint")) throw new Error("WebGL lacks 32-bit indices");
   state.gl = gl;
@@ -371,7 +371,9 @@ async function main() {
   $("quit-save").onclick = () => quit(true);
   $("quit-discard").onclick = () => quit(false);
   $("quit-cancel").onclick = () => { $("quit-dialog").hidden = true; };
-  window.faceregReady = true; document.body.dataset.ready = "1";
+  window.faceregReady = true; document.body.dataset.ready = "1"; mark("ready");
+  // The full texture once the first frame is on screen (its upload blocks the page for a moment).
+  await new Promise(resolve => requestAnimationFrame(() => requestAnimationFrame(resolve))); mark("first_frame");
   if (mesh.has_texture) {
     const full = await loadTexture("/api/texture.jpg");
     setTexture(full); draw(); mark("full_texture"); document.body.dataset.fullTexture = "1";
