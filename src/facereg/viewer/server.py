@@ -364,8 +364,12 @@ class _Refused(Exception):
         self.status = status
 
 
-def make_handler(session: CorrectionSession):
-    """A request handler class bound to `session` (the server supplies the token and port)."""
+def make_handler():
+    """The request handler class; it finds the session, token and port on its server.
+
+    (No closure over the session: a class sits in a reference cycle, which would keep the mesh and
+    its native search structures alive until interpreter exit.)
+    """
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "facereg-correct"
@@ -511,6 +515,7 @@ def make_handler(session: CorrectionSession):
 
         # -- routes -----------------------------------------------------------------------------
         def _get(self, path: str) -> None:
+            session = self.server.session
             if path == "/":
                 self._send(200, _static("index.html"), "text/html; charset=utf-8")
             elif path == "/viewer.js":
@@ -531,6 +536,7 @@ def make_handler(session: CorrectionSession):
                 self._json({"error": f"no such page {path[:80]}"}, HTTPStatus.NOT_FOUND)
 
         def _post(self, path: str, body: dict) -> None:
+            session = self.server.session
             fields = {"/api/pick": ("origin", "direction"), "/api/visible": ("eye",), "/api/move": ("index", "point"),
                       "/api/accept": ("index",), "/api/unpin": ("index",), "/api/quit": ("save",),
                       "/api/rematch": (), "/api/undo": (), "/api/redo": (), "/api/save": ()}
@@ -572,7 +578,7 @@ class CorrectionServer(ThreadingHTTPServer):
         self.token = token or secrets.token_urlsafe(24)
         self.stopped_by_page = threading.Event()
         self.saved_on_quit: str | None = None
-        super().__init__(("127.0.0.1", port), make_handler(session))
+        super().__init__(("127.0.0.1", port), make_handler())
         # Cookies ignore ports: one name per port keeps two sessions on the same host apart.
         self.cookie_name = f"facereg_token_{self.server_address[1]}"
 
