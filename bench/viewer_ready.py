@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -105,6 +106,10 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3)
     args = parser.parse_args()
     node_modules = Path(os.environ.get("FACEREG_NODE_DIR", cache_dir() / "node")) / "node_modules"
+    chromium = Path(os.environ.get("FACEREG_CHROMIUM", "/usr/bin/chromium"))
+    if shutil.which("node") is None or not chromium.exists() or not (node_modules / "playwright-core").is_dir():
+        print("viewer_ready: skipped, needs node, chromium and playwright-core (tools/install_browser_deps.sh)")
+        return
     folder = cache_dir() / "bench" / "viewer"
     obj, landmarks = big_scan(folder)
 

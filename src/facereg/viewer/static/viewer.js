@@ -199,7 +199,8 @@ function renderList() {
     row.onclick = () => select(i); list.appendChild(row);
   });
   const pinned = lm.pinned.filter(Boolean).length;
-  $("summary").textContent = `${lm.names.length} landmarks, ${pinned} pinned${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}`;
+  $("summary").textContent = `${lm.names.length} landmarks, ${pinned} pinned${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}` +
+    (lm.can_rematch ? "" : ` · ${lm.rematch_hint}`);
   $("rematch").disabled = !lm.can_rematch; $("rematch").title = lm.rematch_hint || "Match the unpinned landmarks again around the pinned ones";
   const sel = state.selected;
   $("unpin").disabled = sel < 0 || !lm.pinned[sel];
