@@ -316,6 +316,35 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
     serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))
 
 
+@app.command("mark", rich_help_panel="2. Landmarks")
+@user_errors
+def mark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The mesh to mark (e.g. the model).")],
+             out_path: Annotated[Path, typer.Option("-o", "--out", help="Landmarks to write (.json, .pp, .ljson); "
+                                                    "if it exists with the same names, marking continues from it.")],
+             scheme: Annotated[Optional[str], typer.Option(help="Points to mark: ibug68 or facereg48.")] = None,
+             names: Annotated[Optional[Path], typer.Option(help="Points to mark: a JSON list of names, or a "
+                                                           "landmark file whose names are used.")] = None,
+             port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (0 = any free port).")] = 0,
+             open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
+             unit: UnitOption = None) -> None:
+    """Mark landmarks on a mesh from scratch in the browser, one after the other, in the template's order."""
+    import webbrowser
+
+    from facereg.viewer.server import serve
+    from facereg.viewer.session import open_mark_session
+    from facereg.viewer.terminal import serve_until_quit
+
+    if not 0 <= port <= 65535:
+        raise FaceRegError(f"--port {port} is not a port number; use 0 (any free port) to 65535")
+    session = open_mark_session(input_mesh, out_path, scheme=scheme, names_path=names, unit=unit)
+    server = serve(session, port=port)
+    err.print(f"marking tool at {server.url} (q or the page's Quit to stop); Save writes {session.out_path}",
+              highlight=False, soft_wrap=True)
+    if open_browser:
+        webbrowser.open(server.url)
+    serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))
+
+
 landmarks_app = typer.Typer(no_args_is_help=True, help="Landmark files: convert between .json, .pp and .ljson.")
 
 

@@ -28,3 +28,44 @@ def test_bad_port_exits_2(menpo_dir, tmp_path, port):
     result = runner.invoke(app, ["correct", str(menpo_dir / "james.obj"), str(menpo_dir / "james.ljson"),
                                  "-o", str(tmp_path / "o.json"), "--port", port, "--no-browser"])
     assert result.exit_code == 2 and "is not a port number" in result.output
+
+
+def test_mark_templates_from_a_scheme_a_name_list_or_a_landmark_file(menpo_dir, tmp_path):
+    import json
+
+    from facereg.errors import InputFileError
+    from facereg.viewer.session import template_names
+
+    scheme, names = template_names(scheme="facereg48")
+    assert scheme == "facereg48" and len(names) == 48
+    (tmp_path / "names.json").write_text(json.dumps(["nose", "chin"]))
+    assert template_names(names_path=tmp_path / "names.json") == ("custom", ("nose", "chin"))
+    assert len(template_names(names_path=menpo_dir / "james.ljson")[1]) == 68
+    for content, message in (('["a", "a"]', "names must be unique"),
+                             ('[]', "a names file must be a non-empty JSON list of non-empty strings"),
+                             ('[1]', "a names file must be a non-empty JSON list of non-empty strings")):
+        (tmp_path / "bad.json").write_text(content)
+        with pytest.raises(InputFileError) as info:
+            template_names(names_path=tmp_path / "bad.json")
+        assert info.value.message == message
+    with pytest.raises(InputFileError, match="unknown --scheme 'x'; use one of ibug68, facereg48"):
+        template_names(scheme="x")
+
+
+def test_mark_continues_from_an_existing_output_and_refuses_inputs(menpo_dir, tmp_path):
+    from facereg.errors import InputFileError
+    from facereg.io.landmarks import read_landmarks, write_landmarks
+    from facereg.viewer.session import open_mark_session
+
+    fresh = open_mark_session(menpo_dir / "james.obj", tmp_path / "m.json", scheme="ibug68")
+    assert fresh.mode == "mark" and not fresh.placed.any()
+    # An earlier complete annotation with the same names is the starting point.
+    write_landmarks(tmp_path / "m.json", read_landmarks(menpo_dir / "james.ljson", unit="mm"))
+    again = open_mark_session(menpo_dir / "james.obj", tmp_path / "m.json", names_path=menpo_dir / "james.ljson")
+    assert again.placed.all()
+    with pytest.raises(InputFileError, match="already holds other points than the template; pass another -o"):
+        open_mark_session(menpo_dir / "james.obj", tmp_path / "m.json", scheme="facereg48")
+    result = runner.invoke(app, ["mark", str(menpo_dir / "james.obj"), "--names", str(menpo_dir / "james.ljson"),
+                                 "-o", str(menpo_dir / "james.ljson"), "--no-browser"])
+    assert result.exit_code == 2
+    assert "is the names file, an input: it must not be overwritten" in result.output.replace("\n", "")

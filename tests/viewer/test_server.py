@@ -184,3 +184,29 @@ def test_rematch_moves_unpinned_points_only_where_the_cost_is_lower(tmp_path):
     assert session.landmarks.extras["cost"].tolist() == [1.0, 0.5, 1.0, 0.5, 1.0, 0.9, 1.0, 1.0]
     session.undo()
     assert np.array_equal(session.landmarks.positions, landmarks.positions)
+
+
+def test_marking_session_places_without_pinning_and_saves_only_when_complete(tmp_path):
+    from facereg.viewer.server import RequestError
+
+    mesh = grid_mesh(n=20)
+    session = CorrectionSession(mesh, Landmarks("custom", ("a", "b", "c"), np.full((3, 3), np.nan)),
+                                out_path=tmp_path / "m.json", mode="mark")
+    payload = session.landmarks_payload()
+    assert payload["positions"] == [None, None, None] and payload["placed"] == [False] * 3
+    assert json.dumps(payload)         # no NaN in what the page gets
+    assert session.visible([0.0, 0.0, 300.0])["visible"] == [False] * 3
+    with pytest.raises(RequestError, match="b is not placed yet; click the surface to place it"):
+        session.accept(1)
+    session.move(0, mesh.vertices[10])
+    payload = session.move(2, mesh.vertices[30])
+    assert payload["placed"] == [True, False, True] and payload["pinned"] == [False] * 3
+    with pytest.raises(RequestError) as info:
+        session.save()
+    assert str(info.value) == "1 of 3 points are not placed yet (next: b); place them before saving"
+    assert not (tmp_path / "m.json").exists()
+    session.move(1, mesh.vertices[20])
+    session.save()
+    saved = read_landmarks(tmp_path / "m.json")
+    assert saved.names == ("a", "b", "c")
+    assert np.allclose(saved.positions, mesh.vertices[[10, 20, 30]])

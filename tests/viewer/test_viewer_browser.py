@@ -173,3 +173,40 @@ def test_quit_saves_and_stops_the_server_and_the_file_holds_every_edit(review):
     assert np.allclose(saved.positions[rest], landmarks.positions[rest], atol=1e-3)
     mesh, _ = _scene()
     assert mesh.closest_points(moved[None]).distance_mm[0] < 1e-3
+
+
+def test_marking_from_scratch_follows_the_prompts_and_saves_every_point(tmp_path):
+    _browser_or_skip()
+    mesh = grid_mesh(n=40)
+    names = ("nose_tip", "chin", "left_eye", "right_eye", "mouth")
+    landmarks = Landmarks("custom", names, np.full((5, 3), np.nan))
+    session = CorrectionSession(mesh, landmarks, out_path=tmp_path / "marked.pp", mode="mark")
+    server = serve(session)
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    thread.start()
+    try:
+        run = subprocess.run(["node", str(HERE / "browser" / "mark_session.cjs"), server.url],
+                             capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "NODE_PATH": str(_node_modules())})
+    finally:
+        server.shutdown()
+        server.server_close()
+    lines = run.stdout.strip().splitlines()
+    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
+    assert report.get("error") is None, report
+    assert report["selected"] == [0, 1, 2, 3, 4]
+    assert report["prompts"][0] == "Place 1 of 5: nose_tip — click where it goes on the surface"
+    assert report["prompts"][3] == "Place 4 of 5: right_eye — click where it goes on the surface"
+    assert report["after_all"] == f"All 5 points placed: Save writes {tmp_path / 'marked.pp'}"
+    assert report["save_buttons_hidden"] == [True, True, True]
+    assert report["prompt_again"] == "Place 5 of 5: mouth — click where it goes on the surface"
+    assert report["dirty"] is False
+    saved = read_landmarks(tmp_path / "marked.pp", unit="mm")
+    assert saved.names == names and not saved.pinned.any()
+    p = saved.positions
+    assert mesh.closest_points(p).distance_mm.max() < 1e-3                  # on the surface
+    # Where they were clicked: screen right is +x, screen up is +y (front view).
+    assert p[0, 0] < p[2, 0] < p[1, 0] and p[0, 1] > p[2, 1] > p[3, 1]
+    assert abs(p[0, 1] - p[1, 1]) < 1.0
+    # The last one was placed again after the undo, at the second click (60 px right, 100 down).
+    assert p[2, 0] < p[4, 0] < p[1, 0] and p[4, 1] < p[3, 1]

@@ -110,10 +110,16 @@ class CorrectionSession:
         for the session: no request can name another path.
     rematch : callable, optional
         Takes the current landmarks (pinned flags set) and returns new ones; None disables re-matching.
+    mode : {"correct", "mark"}
+        "mark": annotation from scratch (``facereg mark``): landmarks whose position is NaN are not
+        placed yet, placing one does not pin it, and Save refuses until every one is placed.
     """
 
     def __init__(self, mesh: FaceMesh, landmarks: Landmarks, *, out_path: Path,
-                 rematch: Rematch | None = None):
+                 rematch: Rematch | None = None, mode: str = "correct"):
+        if mode not in ("correct", "mark"):
+            raise ValueError(f"mode must be 'correct' or 'mark', got {mode!r}")
+        self.mode = mode
         self.mesh = mesh
         self.out_path = Path(out_path)
         self.rematch_function = rematch
@@ -196,9 +202,13 @@ class CorrectionSession:
         with self.lock:
             lm = self.landmarks
             confidence = lm.extras.get("confidence")
+            placed = self.placed
+            positions = [p if ok else None for p, ok in zip(np.round(lm.positions, 4).tolist(), placed)]
             return {
+                "mode": self.mode,
                 "names": list(lm.names),
-                "positions": np.round(lm.positions, 4).tolist(),
+                "positions": positions,
+                "placed": placed.tolist(),
                 "pinned": lm.pinned.tolist(),
                 "confidence": None if confidence is None else np.round(confidence.astype(float), 3).tolist(),
                 "can_rematch": self.rematch_function is not None,
@@ -209,6 +219,11 @@ class CorrectionSession:
                 "can_undo": self._position > 0,
                 "can_redo": self._position < len(self._history) - 1,
             }
+
+    @property
+    def placed(self) -> np.ndarray:
+        """(k,) bool: landmarks with a position (all of them, except while marking)."""
+        return np.isfinite(self.landmarks.positions).all(axis=1)
 
     # -- edits ------------------------------------------------------------------------------------
     def pick(self, origin, direction) -> dict:
@@ -230,12 +245,13 @@ class CorrectionSession:
         """
         eye = _as_vector(eye, "eye")
         with self.lock:
-            positions = self.landmarks.positions
+            placed = self.placed
+            positions = np.where(placed[:, None], self.landmarks.positions, eye + [0.0, 0.0, 1.0])
         offset = positions - eye
         distance = np.linalg.norm(offset, axis=1)
         hits = self.mesh.cast_rays(np.broadcast_to(eye, positions.shape), offset)
         tolerance = max(1.5, 2.0 * self.mesh.mean_edge_length)
-        seen = ~hits.hit | (hits.distance_mm >= distance - tolerance)
+        seen = placed & (~hits.hit | (hits.distance_mm >= distance - tolerance))
         return {"visible": seen.tolist()}
 
     def move(self, index, point) -> dict:
@@ -249,7 +265,7 @@ class CorrectionSession:
             vertex_index = lm.vertex_index.copy()
             vertex_index[index] = int(self.mesh.kdtree.query(closest)[1])
             pinned = lm.pinned.copy()
-            pinned[index] = True
+            pinned[index] = self.mode == "correct"     # marking places points; pins mean nothing yet
             self._commit(replace(lm, positions=positions, vertex_index=vertex_index, pinned=pinned))
             return self.landmarks_payload()
 
@@ -257,6 +273,8 @@ class CorrectionSession:
         with self.lock:
             lm = self.landmarks
             index = _as_index(index, len(lm))
+            if value and not self.placed[index]:
+                raise RequestError(f"{lm.names[index]} is not placed yet; click the surface to place it")
             if lm.pinned[index] != value:
                 pinned = lm.pinned.copy()
                 pinned[index] = value
@@ -320,6 +338,10 @@ class CorrectionSession:
 
     def save(self) -> dict:
         with self.lock:
+            missing = [name for name, ok in zip(self.landmarks.names, self.placed) if not ok]
+            if missing:
+                raise RequestError(f"{len(missing)} of {len(self.placed)} points are not placed yet (next: "
+                                   f"{missing[0]}); place them before saving")
             suffix = self.out_path.suffix.lower()
             unit = self.mesh.source_unit if suffix in (".pp", ".ljson") else "mm"
             try:

@@ -9,7 +9,7 @@ import numpy as np
 
 from facereg.errors import InputFileError
 from facereg.io import load_mesh
-from facereg.io.landmarks import Landmarks, read_landmarks_on
+from facereg.io.landmarks import Landmarks, read_landmarks, read_landmarks_on
 from facereg.landmarks.match import match_landmarks
 from facereg.viewer.outputs import check_output_path
 from facereg.viewer.server import CorrectionSession
@@ -53,3 +53,59 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
             return replace(reordered, scheme=current.scheme, pinned=reordered.pinned | current.pinned)
 
     return CorrectionSession(mesh, landmarks, out_path=out_path, rematch=rematch)
+
+
+def template_names(*, scheme: str | None = None, names_path: Path | str | None = None) -> tuple[str, tuple[str, ...]]:
+    """(scheme, names) of the points to mark: a scheme ('ibug68', 'facereg48') or a file of names.
+
+    The file is a JSON list of names, or any landmark file (.json, .pp, .ljson) whose names are
+    taken (its positions are ignored).
+    """
+    import json
+
+    from facereg.schemes import SCHEMES
+
+    if (scheme is None) == (names_path is None):
+        raise InputFileError("give either --scheme or --names", path=names_path)
+    if scheme is not None:
+        if scheme not in SCHEMES:
+            raise InputFileError(f"unknown --scheme {scheme!r}; use one of {', '.join(SCHEMES)} or --names FILE")
+        return scheme, SCHEMES[scheme].names
+    names_path = Path(names_path)
+    if names_path.suffix.lower() == ".json" and names_path.is_file():
+        try:
+            data = json.loads(names_path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputFileError(f"not valid JSON ({exc}); give a JSON list of names or a landmark file",
+                                 path=names_path) from None
+        if isinstance(data, list):
+            if not data or not all(isinstance(n, str) and n.strip() for n in data):
+                raise InputFileError("a names file must be a non-empty JSON list of non-empty strings",
+                                     path=names_path)
+            if len(set(data)) != len(data):
+                raise InputFileError("names must be unique", path=names_path)
+            return "custom", tuple(n.strip() for n in data)
+    landmarks = read_landmarks(names_path, unit="mm")     # the unit is irrelevant: only names are used
+    return landmarks.scheme, landmarks.names
+
+
+def open_mark_session(mesh_path: Path | str, out_path: Path | str, *, scheme: str | None = None,
+                      names_path: Path | str | None = None, unit: str | None = None) -> CorrectionSession:
+    """A session to mark the points of a template on a mesh from scratch (what `facereg mark` calls).
+
+    When `out_path` already holds landmarks with the same names on this mesh, they are the starting
+    point (a second run continues the annotation instead of replacing it).
+    """
+    mesh_path, out_path = Path(mesh_path), Path(out_path)
+    check_output_path(out_path, {"the mesh": mesh_path, "the names file": names_path})
+    scheme_name, names = template_names(scheme=scheme, names_path=names_path)
+    mesh = load_mesh(mesh_path, unit=unit)
+    if out_path.exists():
+        landmarks = read_landmarks_on(out_path, mesh)
+        if landmarks.names != names:
+            raise InputFileError("already holds other points than the template; pass another -o",
+                                 path=out_path)
+    else:
+        k = len(names)
+        landmarks = Landmarks(scheme_name, names, np.full((k, 3), np.nan), vertex_index=np.full(k, -1))
+    return CorrectionSession(mesh, landmarks, out_path=out_path, mode="mark")

@@ -123,11 +123,13 @@ function attribute(gl, prog, name, buf, size) {
 const SELECTED_COLOR = [1, 0.1, 0.85];
 function landmarkColor(i) {
   const lm = state.lm;
+  if (!lm.placed[i]) return [0.45, 0.45, 0.45];
   if (lm.pinned[i]) return [0.3, 0.6, 1];
   const c = lm.confidence ? lm.confidence[i] : 1;
   return [Math.min(1, 2 * (1 - c)), Math.min(1, 2 * c), 0.15];
 }
-function isVisible(i) { return !state.visible || state.visible[i] !== false; }
+function isVisible(i) { return state.lm.placed[i] && (!state.visible || state.visible[i] !== false); }
+const marking = () => state.lm.mode === "mark";
 
 function drawPoints(gl, p, indices, size, alpha, ring) {
   if (!indices.length) return;
@@ -163,10 +165,10 @@ function draw() {
   gl.disable(gl.DEPTH_TEST); gl.enable(gl.BLEND); gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
   p = state.pointProgram; gl.useProgram(p);
   gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
-  const all = state.lm.positions.map((_, i) => i);
+  const all = state.lm.positions.map((_, i) => i).filter(i => state.lm.placed[i]);
   drawPoints(gl, p, all.filter(i => !isVisible(i)), 7 * dpr, 0.25, false);
   drawPoints(gl, p, all.filter(i => isVisible(i)), 9 * dpr, 1.0, false);
-  if (state.selected >= 0) drawPoints(gl, p, [state.selected], 24 * dpr, 1.0, true);
+  if (state.selected >= 0 && state.lm.placed[state.selected]) drawPoints(gl, p, [state.selected], 24 * dpr, 1.0, true);
   gl.disable(gl.BLEND);
   scheduleVisibility();
 }
@@ -193,14 +195,19 @@ function renderList() {
     const c = landmarkColor(i).map(v => Math.round(v * 255));
     const swatch = document.createElement("span"); swatch.className = "swatch"; swatch.style.background = `rgb(${c})`;
     const label = document.createElement("span"); label.className = "name"; label.textContent = `${i}: ${name}`;
-    const conf = document.createElement("span"); conf.className = "conf"; conf.textContent = lm.confidence ? lm.confidence[i].toFixed(2) : "";
+    const conf = document.createElement("span"); conf.className = "conf";
+    conf.textContent = !lm.placed[i] ? "not placed" : (lm.confidence ? lm.confidence[i].toFixed(2) : "");
     const pin = document.createElement("span"); pin.className = "pin"; pin.textContent = lm.pinned[i] ? "📌" : "";
     row.append(swatch, label, conf, pin);
     row.onclick = () => select(i); list.appendChild(row);
   });
   const pinned = lm.pinned.filter(Boolean).length;
-  $("summary").textContent = `${lm.names.length} landmarks, ${pinned} pinned${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}` +
-    (lm.can_rematch ? "" : ` · ${lm.rematch_hint}`);
+  const placed = lm.placed.filter(Boolean).length;
+  $("summary").textContent = marking()
+    ? `${placed} of ${lm.names.length} points placed${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}`
+    : `${lm.names.length} landmarks, ${pinned} pinned${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}` +
+      (lm.can_rematch ? "" : ` · ${lm.rematch_hint}`);
+  for (const id of ["accept", "unpin", "rematch"]) $(id).hidden = marking();
   $("rematch").disabled = !lm.can_rematch; $("rematch").title = lm.rematch_hint || "Match the unpinned landmarks again around the pinned ones";
   const sel = state.selected;
   $("unpin").disabled = sel < 0 || !lm.pinned[sel];
@@ -210,10 +217,18 @@ function renderList() {
 }
 function select(i, { centre = true } = {}) {
   state.selected = i;
-  if (i >= 0 && centre) state.center = state.lm.positions[i].slice();   // orbit around the selected point
+  if (i >= 0 && centre && state.lm.placed[i]) state.center = state.lm.positions[i].slice();   // orbit around it
   // Status first: its height changes the list's, and the list then scrolls to the row.
-  status(i >= 0 ? `Selected ${i}: ${state.lm.names[i]} — click the surface to move it, A to accept it where it is` : "");
+  status(i < 0 ? "" : !state.lm.placed[i] ? placePrompt(i)
+    : `Selected ${i}: ${state.lm.names[i]} — click the surface to move it` + (marking() ? "" : ", A to accept it where it is"));
   renderList(); draw();
+}
+function placePrompt(i) { return `Place ${i + 1} of ${state.lm.names.length}: ${state.lm.names[i]} — click where it goes on the surface`; }
+// Marking: the next point not placed yet after i (wrapping), -1 when all are.
+function nextUnplaced(i) {
+  const k = state.lm.names.length;
+  for (let d = 1; d <= k; d++) { const j = (i + d + k) % k; if (!state.lm.placed[j]) return j; }
+  return -1;
 }
 function status(text) { $("status").textContent = text; }
 async function api(path, body) {
@@ -243,7 +258,7 @@ function screenOf(p) {
 function nearestLandmark(x, y) {
   let best = -1, bestD = 10;
   state.lm.positions.forEach((p, i) => {
-    if (!isVisible(i)) return;           // hidden behind the surface: not pickable
+    if (!isVisible(i)) return;           // not placed yet, or           // hidden behind the surface: not pickable
     const [sx, sy] = screenOf(p); const d = Math.hypot(sx - x, sy - y); if (d < bestD) { bestD = d; best = i; }
   });
   return best;
@@ -256,8 +271,14 @@ async function click(x, y) {
   if (state.selected < 0) { status("Select a landmark first (click it or pick it in the list)"); return; }
   const hit = await api("/api/pick", screenToRay(x, y));
   if (!hit.hit) { status("No surface under the cursor"); return; }
-  const i = state.selected;
-  await edit("/api/move", { index: i, point: hit.point }, () => `Moved and pinned ${i}: ${state.lm.names[i]}`);
+  const i = state.selected, wasPlaced = state.lm.placed[i];
+  await edit("/api/move", { index: i, point: hit.point }, () => marking() ? `Placed ${i}: ${state.lm.names[i]}`
+                                                                          : `Moved and pinned ${i}: ${state.lm.names[i]}`);
+  if (marking() && !wasPlaced && state.lm.placed[i]) {      // go on with the next point to place
+    const next = nextUnplaced(i);
+    if (next >= 0) select(next, { centre: false });
+    else { select(-1, { centre: false }); status(`All ${state.lm.names.length} points placed: Save writes ${state.lm.out_path}`); }
+  }
 }
 // N / P: through the unpinned landmarks by ascending confidence (ties by index), wrapping around,
 // so every one is visited once before any repeats.
@@ -320,11 +341,15 @@ async function main() {
   const p = mesh.positions; let lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
   for (let i = 0; i < p.length; i += 3) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[i + k]); hi[k] = Math.max(hi[k], p[i + k]); }
   // Centre the view on the landmarks: scans often carry neck and shoulders around the face.
-  const c = [0, 0, 0]; lm.positions.forEach(q => { c[0] += q[0]; c[1] += q[1]; c[2] += q[2]; });
-  state.home = c.map(v => v / lm.positions.length); state.center = state.home.slice();
+  // (Marking from scratch: the middle of the mesh.)
+  const placedPositions = lm.positions.filter((q, i) => lm.placed[i]);
+  const c = [0, 0, 0]; placedPositions.forEach(q => { c[0] += q[0]; c[1] += q[1]; c[2] += q[2]; });
+  state.home = placedPositions.length ? c.map(v => v / placedPositions.length) : lo.map((v, k) => (v + hi[k]) / 2);
+  state.center = state.home.slice();
   state.radius = Math.max(60, Math.hypot(hi[0] - lo[0], hi[1] - lo[1]) / 4);
   setupGL(mesh, image); mark("gl"); resetView(); mark("draw"); renderList();
   status("Ready. Red = low confidence, blue = pinned. N / P: next / previous least confident.");
+  if (lm.mode === "mark") { document.title = "facereg — mark landmarks"; const first = nextUnplaced(-1); if (first >= 0) select(first, { centre: false }); }
   const canvas = $("canvas");
   canvas.addEventListener("contextmenu", e => e.preventDefault());
   canvas.addEventListener("mousedown", e => {
@@ -360,7 +385,7 @@ async function main() {
   $("right").onclick = () => setView(Math.PI / 2, 0);
   $("save").onclick = () => edit("/api/save", {}, () => "Saved " + state.lm.out_path);
   $("unpin").onclick = () => { const i = state.selected; edit("/api/unpin", { index: i }, () => `Unpinned ${i}`); };
-  $("accept").onclick = () => { const i = state.selected; if (i < 0 || state.lm.pinned[i]) return;
+  $("accept").onclick = () => { const i = state.selected; if (marking() || i < 0 || state.lm.pinned[i]) return;
     edit("/api/accept", { index: i }, () => `Accepted ${i}: ${state.lm.names[i]} (pinned where it is)`); };
   $("undo").onclick = () => edit("/api/undo", {});
   $("redo").onclick = () => edit("/api/redo", {});
