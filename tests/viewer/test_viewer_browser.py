@@ -145,10 +145,29 @@ def test_pan_reset_and_side_preset(review):
 def test_undo_redo_cover_rerun_and_accept(review):
     report, _, landmarks, _, _ = review
     rerun, undone = np.array(report["after_rerun"]), np.array(report["after_undo_rerun"])
-    unpinned = [i for i in range(48) if i not in (10, 30)]
+    unpinned = [i for i in range(48) if i not in (10, 20, 30)]
     assert np.allclose(rerun[unpinned] - undone[unpinned], [1.0, 0, 0], atol=1e-3)
     assert np.allclose(undone[unpinned], landmarks.positions[unpinned], atol=1e-3)
-    assert [i for i, p in enumerate(report["pinned_after_undo_redo"]) if p] == [10, 30]
+    assert [i for i, p in enumerate(report["pinned_after_undo_redo"]) if p] == [10, 20, 30]
+
+
+def test_dragging_the_selected_landmark_moves_it_along_the_surface(review):
+    report, _, landmarks, _, _ = review
+    dragged = np.array(report["position20_dragged"])
+    assert report["drag_preview_shown"] is True and report["drag_rotated"] is False
+    # It lands on the surface point under the cursor where the drag ended (to the pixel the mouse
+    # event rounds to: ~0.2 mm here).
+    assert np.linalg.norm(dragged - report["drag_target"]) < 0.5
+    assert np.linalg.norm(dragged - landmarks.positions[20]) > 3.0
+
+
+def test_view_toggles_names_wireframe_and_texture(review):
+    report, *_ = review
+    assert report["labels"] == report["visible_names"] and len(report["labels"]) > 40
+    assert report["labels_off"] == 0
+    wireframe, edges, indices, checked = report["wireframe"]
+    assert wireframe is True and checked is True and edges == 2 * indices
+    assert report["texture_off"] is False and report["texture_back"] is True
 
 
 def test_close_with_unsaved_changes_asks_first(review):
@@ -163,13 +182,14 @@ def test_quit_saves_and_stops_the_server_and_the_file_holds_every_edit(review):
     assert report["quit_dialog_shown"] is True
     assert stopped and report["stopped"]["saved"].endswith("out.json")
     assert saved is not None
-    assert np.flatnonzero(saved.pinned).tolist() == [10, 30]
+    assert np.flatnonzero(saved.pinned).tolist() == [10, 20, 30]
     # 30 moved by the click onto the surface, 10 accepted where it was, the re-run undone for the rest.
     moved = saved.positions[30]
     assert np.linalg.norm(moved - landmarks.positions[30]) > 1.0
     assert np.allclose(moved, report["position30_moved"], atol=1e-3)
     assert np.allclose(saved.positions[10], landmarks.positions[10], atol=1e-3)
-    rest = [i for i in range(48) if i not in (10, 30)]
+    assert np.allclose(saved.positions[20], report["position20_dragged"], atol=1e-3)
+    rest = [i for i in range(48) if i not in (10, 20, 30)]
     assert np.allclose(saved.positions[rest], landmarks.positions[rest], atol=1e-3)
     mesh, _ = _scene()
     assert mesh.closest_points(moved[None]).distance_mm[0] < 1e-3

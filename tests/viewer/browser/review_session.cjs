@@ -66,6 +66,35 @@ const { chromium } = require("playwright-core");
   await page.waitForFunction(() => state.lm.pinned[30] === true, null, { timeout: 20000 });
   out.position30_moved = await get(() => state.lm.positions[30]);
 
+  // Drag 20 along the surface: press on it (selected, so centred), move, release.
+  await get(() => select(20));
+  await settle();
+  const yaw = await get(() => state.yaw);
+  const at20 = await get(() => screenOf(state.lm.positions[20]));
+  await page.mouse.move(at20[0], at20[1]); await page.mouse.down();
+  await page.mouse.move(at20[0] + 50, at20[1] + 30, { steps: 8 });
+  await page.waitForTimeout(300);
+  out.drag_preview_shown = await get(() => state.preview !== null);
+  await page.mouse.up();
+  await page.waitForFunction(() => state.lm.pinned[20] === true, null, { timeout: 20000 });
+  out.position20_dragged = await get(() => state.lm.positions[20]);
+  out.drag_target = await get(async ([x, y]) => (await api("/api/pick", screenToRay(x, y))).point, [at20[0] + 50, at20[1] + 30]);
+  out.drag_rotated = (await get(() => state.yaw)) !== yaw;
+
+  // View toggles: names, wireframe, texture.
+  await page.keyboard.press("g");
+  out.labels = await get(() => [...document.querySelectorAll("#labels .label")].map(l => l.textContent));
+  out.visible_names = await get(() => state.lm.names.filter((_, i) => isVisible(i)));
+  await page.keyboard.press("g");
+  out.labels_off = await get(() => document.querySelectorAll("#labels .label").length);
+  await page.keyboard.press("w");
+  out.wireframe = await get(() => [state.wireframe, state.edgeCount, state.mesh.index_count, document.getElementById("show-wireframe").checked]);
+  await page.keyboard.press("w");
+  await page.click("#show-texture");
+  out.texture_off = await get(() => state.showTexture);
+  await page.keyboard.press("t");
+  out.texture_back = await get(() => state.showTexture);
+
   // Accept 10 with the A key.
   await get(() => select(10));
   out.position10 = await get(() => state.lm.positions[10]);

@@ -3,7 +3,8 @@
 
 const $ = (id) => document.getElementById(id);
 const state = { mesh: null, lm: null, selected: -1, yaw: 0, pitch: 0, distance: 1, center: [0, 0, 0],
-                home: [0, 0, 0], radius: 1, drag: null, gl: null, visible: null, stopped: false };
+                home: [0, 0, 0], radius: 1, drag: null, gl: null, visible: null, stopped: false,
+                showTexture: true, wireframe: false, labels: false, preview: null };
 
 // ---- small matrix helpers (column-major, as WebGL expects) ----
 function perspective(fovy, aspect, near, far) {
@@ -70,7 +71,8 @@ uniform mat4 mvp; uniform vec3 eye; varying vec3 vNormal; varying vec2 vUv; vary
 void main() { vNormal = normal; vUv = uv; vColor = color; vView = normalize(eye - position); gl_Position = mvp * vec4(position, 1.0); }`;
 const MESH_FS = `precision mediump float; varying vec3 vNormal; varying vec2 vUv; varying vec3 vColor; varying vec3 vView;
 uniform sampler2D tex; uniform int mode;
-void main() { vec3 base = mode == 0 ? texture2D(tex, vec2(vUv.x, 1.0 - vUv.y)).rgb : (mode == 1 ? vColor : vec3(0.78, 0.74, 0.7));
+void main() { if (mode == 3) { gl_FragColor = vec4(0.06, 0.07, 0.09, 1.0); return; }
+  vec3 base = mode == 0 ? texture2D(tex, vec2(vUv.x, 1.0 - vUv.y)).rgb : (mode == 1 ? vColor : vec3(0.78, 0.74, 0.7));
   float light = 0.35 + 0.65 * abs(dot(normalize(vNormal), vView)); gl_FragColor = vec4(base * light, 1.0); }`;
 const POINT_VS = `attribute vec3 position; attribute vec4 color; uniform mat4 mvp; uniform float size; varying vec4 vColor;
 void main() { vColor = color; gl_Position = mvp * vec4(position, 1.0); gl_PointSize = size; }`;
@@ -158,9 +160,23 @@ function draw() {
   attribute(gl, p, "uv", state.buffers.uv, 2); attribute(gl, p, "color", state.buffers.color, 3);
   gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
   gl.uniform3fv(gl.getUniformLocation(p, "eye"), new Float32Array(eye()));
-  gl.uniform1i(gl.getUniformLocation(p, "mode"), state.mode);
+  gl.uniform1i(gl.getUniformLocation(p, "mode"), state.showTexture ? state.mode : 2);
   gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, state.buffers.index);
+  if (state.wireframe) { gl.enable(gl.POLYGON_OFFSET_FILL); gl.polygonOffset(1, 1); }   // lines win the depth test
   gl.drawElements(gl.TRIANGLES, state.mesh.index_count, gl.UNSIGNED_INT, 0);
+  gl.disable(gl.POLYGON_OFFSET_FILL);
+  if (state.wireframe) {
+    if (!state.buffers.edges) {      // built on first use: three lines per triangle
+      const f = state.mesh.faces, e = new Uint32Array(2 * f.length);
+      for (let t = 0; t < f.length; t += 3) {
+        const o = 2 * t; e[o] = f[t]; e[o + 1] = f[t + 1]; e[o + 2] = f[t + 1]; e[o + 3] = f[t + 2]; e[o + 4] = f[t + 2]; e[o + 5] = f[t];
+      }
+      state.buffers.edges = buffer(gl, e, gl.ELEMENT_ARRAY_BUFFER); state.edgeCount = e.length;
+    }
+    gl.uniform1i(gl.getUniformLocation(p, "mode"), 3);
+    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, state.buffers.edges);
+    gl.drawElements(gl.LINES, state.edgeCount, gl.UNSIGNED_INT, 0);
+  }
   // Points on top of the mesh; those the surface hides (server-side ray test) are drawn faint.
   gl.disable(gl.DEPTH_TEST); gl.enable(gl.BLEND); gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
   p = state.pointProgram; gl.useProgram(p);
@@ -169,8 +185,30 @@ function draw() {
   drawPoints(gl, p, all.filter(i => !isVisible(i)), 7 * dpr, 0.25, false);
   drawPoints(gl, p, all.filter(i => isVisible(i)), 9 * dpr, 1.0, false);
   if (state.selected >= 0 && state.lm.placed[state.selected]) drawPoints(gl, p, [state.selected], 24 * dpr, 1.0, true);
+  if (state.preview) {               // where a dragged landmark would go
+    gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(state.preview), gl.DYNAMIC_DRAW);
+    attribute(gl, p, "position", state.buffers.points, 3);
+    gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array([...SELECTED_COLOR, 1]), gl.DYNAMIC_DRAW);
+    attribute(gl, p, "color", state.buffers.pointColors, 4);
+    gl.uniform1f(gl.getUniformLocation(p, "size"), 24 * dpr); gl.uniform1i(gl.getUniformLocation(p, "ring"), 1);
+    gl.drawArrays(gl.POINTS, 0, 1);
+  }
   gl.disable(gl.BLEND);
+  drawLabels();
   scheduleVisibility();
+}
+
+// Names beside the visible landmarks (a toggle), as HTML over the canvas.
+function drawLabels() {
+  const layer = $("labels"); layer.replaceChildren();
+  if (!state.labels) return;
+  const rect = $("canvas").getBoundingClientRect();
+  state.lm.names.forEach((name, i) => {
+    if (!isVisible(i)) return;
+    const [x, y] = screenOf(state.lm.positions[i]);
+    const label = document.createElement("span"); label.className = "label"; label.textContent = name;
+    label.style.left = `${x - rect.left + 7}px`; label.style.top = `${y - rect.top - 7}px`; layer.appendChild(label);
+  });
 }
 
 // Visibility is asked of the server (a ray per landmark) once the camera has stopped moving.
@@ -292,6 +330,19 @@ function step(direction) {
                       : order[(at + direction + order.length) % order.length];
   select(next);
 }
+// Dragging a landmark: one pick in flight at a time shows where it would land; release moves it there.
+let previewBusy = false;
+async function dragPreview(x, y) {
+  if (previewBusy) return; previewBusy = true;
+  try { const hit = await api("/api/pick", screenToRay(x, y)); if (state.drag && hit.hit) { state.preview = hit.point; draw(); } }
+  catch (err) { /* the release reports errors */ } finally { previewBusy = false; }
+}
+async function dragEnd(i, x, y) {
+  state.preview = null;
+  const hit = await api("/api/pick", screenToRay(x, y));
+  if (!hit.hit) { draw(); status("No surface under the cursor: the landmark stays"); return; }
+  await edit("/api/move", { index: i, point: hit.point }, () => `Moved and pinned ${i}: ${state.lm.names[i]}`);
+}
 function setView(yaw, pitch) { state.yaw = yaw; state.pitch = pitch; draw(); }
 function resetView() { state.yaw = 0; state.pitch = 0; state.center = state.home.slice(); state.distance = state.radius * 4.2; draw(); }
 function pan(dx, dy) {
@@ -301,6 +352,10 @@ function pan(dx, dy) {
   state.center = state.center.map((c, k) => c - (dx * right[k] - dy * up[k]) * scale); draw();
 }
 
+function toggle(what) {
+  const key = { texture: "showTexture", wireframe: "wireframe", labels: "labels" }[what];
+  state[key] = !state[key]; $(`show-${what}`).checked = state[key]; draw();
+}
 function askQuit() {
   if (state.stopped) return;
   if (!state.lm.dirty) { quit(false); return; }
@@ -353,16 +408,22 @@ async function main() {
   const canvas = $("canvas");
   canvas.addEventListener("contextmenu", e => e.preventDefault());
   canvas.addEventListener("mousedown", e => {
-    state.drag = { x: e.clientX, y: e.clientY, moved: false, pan: e.button === 2 || e.shiftKey }; });
+    const sel = state.selected;
+    // Pressing on the selected landmark drags it along the surface instead of rotating.
+    const onSelected = e.button === 0 && !e.shiftKey && sel >= 0 && isVisible(sel) &&
+      Math.hypot(...screenOf(state.lm.positions[sel]).map((v, k) => v - [e.clientX, e.clientY][k])) < 10;
+    state.drag = { x: e.clientX, y: e.clientY, moved: false, pan: e.button === 2 || e.shiftKey, landmark: onSelected ? sel : -1 }; });
   window.addEventListener("mousemove", e => {
     if (!state.drag) return; const dx = e.clientX - state.drag.x, dy = e.clientY - state.drag.y;
     if (Math.abs(dx) + Math.abs(dy) > 3) state.drag.moved = true;
     if (!state.drag.moved) return;
+    if (state.drag.landmark >= 0) { dragPreview(e.clientX, e.clientY); return; }
     if (state.drag.pan) pan(dx, dy);
     else { state.yaw -= dx * 0.01; state.pitch = Math.max(-1.4, Math.min(1.4, state.pitch + dy * 0.01)); draw(); }
     state.drag.x = e.clientX; state.drag.y = e.clientY;
   });
   window.addEventListener("mouseup", e => { const d = state.drag; state.drag = null;
+    if (d && d.landmark >= 0 && d.moved) { dragEnd(d.landmark, e.clientX, e.clientY).catch(err => status("Error: " + err.message)); return; }
     if (d && !d.moved && !d.pan && e.button === 0) click(e.clientX, e.clientY).catch(err => status("Error: " + err.message)); });
   canvas.addEventListener("wheel", e => { e.preventDefault(); state.distance *= Math.exp(e.deltaY * 0.001); draw(); }, { passive: false });
   window.addEventListener("keydown", e => {
@@ -375,11 +436,15 @@ async function main() {
     else if (k === "a") $("accept").click();
     else if (k === "f") setView(0, 0); else if (k === "l") setView(-Math.PI / 2, 0); else if (k === "r") setView(Math.PI / 2, 0);
     else if (k === "home") resetView();
+    else if (k === "t") toggle("texture"); else if (k === "w") toggle("wireframe"); else if (k === "g") toggle("labels");
     else if (k === "escape") select(-1, { centre: false });
   });
   window.addEventListener("resize", draw);
   window.addEventListener("beforeunload", e => { if (state.lm.dirty && !state.stopped) { e.preventDefault(); e.returnValue = ""; } });
   $("reset").onclick = resetView;
+  for (const what of ["texture", "wireframe", "labels"]) {
+    $(`show-${what}`).onchange = e => { toggle(what); e.target.blur(); };   // blur: keys go back to the view
+  }
   $("front").onclick = () => setView(0, 0);
   $("left").onclick = () => setView(-Math.PI / 2, 0);
   $("right").onclick = () => setView(Math.PI / 2, 0);
