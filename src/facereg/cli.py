@@ -286,13 +286,16 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
 
 @app.command("correct", rich_help_panel="2. Landmarks")
 @user_errors
-def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")],
-                landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
-                                                               "e.g. the output of `facereg landmark`.")],
+def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")] = None,
+                landmarks_path: Annotated[Optional[Path], typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
+                                                                         "e.g. the output of `facereg landmark`.")] = None,
                 out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Where Save writes (default: "
                                                                  "LANDMARKS itself is never overwritten: STEM.corrected.json).")] = None,
                 model: Annotated[Optional[Path], typer.Option(help="Model mesh, to re-run the matching around pinned landmarks.")] = None,
                 model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
+                batch: Annotated[Optional[Path], typer.Option(help="Review a folder instead: every scan with a landmark "
+                                                              "file beside it, worst first; Save and next writes "
+                                                              "STEM.corrected.json beside each.")] = None,
                 port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (0 = any free port).")] = 0,
                 open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
                 unit: UnitOption = None) -> None:
@@ -305,12 +308,27 @@ def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH",
 
     if not 0 <= port <= 65535:
         raise FaceRegError(f"--port {port} is not a port number; use 0 (any free port) to 65535")
-    session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
-                           model_landmarks_path=model_landmarks, unit=unit)
-    server = serve(session, port=port)
+    queue = None
+    if batch is not None:
+        from facereg.viewer.batch import Batch, find_batch_items
+
+        if input_mesh is not None or out_path is not None:
+            raise FaceRegError("--batch reviews a folder: give no INPUT_MESH, LANDMARKS or -o with it")
+        items = find_batch_items(batch)
+        queue = Batch(items, lambda item: open_session(item.mesh_path, item.landmarks_path, out_path=item.out_path,
+                                                       model_path=model, model_landmarks_path=model_landmarks,
+                                                       unit=unit))
+        session = queue.first()
+    elif input_mesh is None or landmarks_path is None:
+        raise FaceRegError("give INPUT_MESH and LANDMARKS (or --batch FOLDER)")
+    else:
+        session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
+                               model_landmarks_path=model_landmarks, unit=unit)
+    server = serve(session, port=port, batch=queue)
     # The URL carries the session's secret token: only whoever sees this line can open the page.
-    err.print(f"correction tool at {server.url} (q or the page's Quit to stop); Save writes "
-              f"{session.out_path}", highlight=False, soft_wrap=True)
+    what = f"{len(queue.items)} scans, worst first" if queue is not None else f"Save writes {session.out_path}"
+    err.print(f"correction tool at {server.url} (q or the page's Quit to stop); {what}", highlight=False,
+              soft_wrap=True)
     if open_browser:
         webbrowser.open(server.url)
     serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))

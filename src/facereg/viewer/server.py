@@ -19,6 +19,7 @@ Endpoints, served on 127.0.0.1 only, to a client holding the session's token:
 ``POST /api/undo``, ``POST /api/redo``   step through the edit history (moves, pins, re-runs)
 ``POST /api/save``        write the landmark file given at start; returns {path}
 ``POST /api/quit``        {save: bool} -> saves if asked, then stops the server
+``POST /api/next``        {save: bool} (batch review) -> saves if asked, then serves the next scan
 
 Security (a page of any other site open in the same browser must not read the scan or write
 files): a random token (URL once, then an HttpOnly SameSite=Strict cookie); Host must name this
@@ -440,6 +441,8 @@ def make_handler():
                 self.wfile.write(body)
 
         def _json(self, payload, status: int = 200) -> None:
+            if isinstance(payload, dict) and "names" in payload and self.server.batch is not None:
+                payload = {**payload, "batch": self.server.batch.status()}   # every landmarks reply
             self._send(status, json.dumps(payload, allow_nan=False).encode(), "application/json")
 
         # -- checks -----------------------------------------------------------------------------
@@ -560,7 +563,7 @@ def make_handler():
         def _post(self, path: str, body: dict) -> None:
             session = self.server.session
             fields = {"/api/pick": ("origin", "direction"), "/api/visible": ("eye",), "/api/move": ("index", "point"),
-                      "/api/accept": ("index",), "/api/unpin": ("index",), "/api/quit": ("save",),
+                      "/api/accept": ("index",), "/api/unpin": ("index",), "/api/quit": ("save",), "/api/next": ("save",),
                       "/api/rematch": (), "/api/undo": (), "/api/redo": (), "/api/save": ()}
             if path not in fields:
                 raise _Refused(HTTPStatus.NOT_FOUND, f"no such action {path[:80]}")
@@ -578,6 +581,20 @@ def make_handler():
                 self._json(session.move(body["index"], body["point"]))
             elif path in ("/api/accept", "/api/unpin"):
                 self._json(getattr(session, path.rsplit("/", 1)[1])(body["index"]))
+            elif path == "/api/next":
+                if self.server.batch is None:
+                    raise RequestError("not a batch review: there is no next scan")
+                if not isinstance(body["save"], bool):
+                    raise RequestError("save must be true or false")
+                saved = session.save()["path"] if body["save"] else None
+                following = self.server.batch.advance()
+                if following is None:
+                    self._json({"done": True, "saved": saved})
+                    self.server.request_stop(saved=saved)
+                else:
+                    following.prepare()
+                    self.server.session = following
+                    self._json({"done": False, "saved": saved, "batch": self.server.batch.status()})
             elif path == "/api/quit":
                 if not isinstance(body["save"], bool):
                     raise RequestError("save must be true or false")
@@ -595,8 +612,9 @@ class CorrectionServer(ThreadingHTTPServer):
 
     daemon_threads = True
 
-    def __init__(self, session: CorrectionSession, *, port: int = 0, token: str | None = None):
+    def __init__(self, session: CorrectionSession, *, port: int = 0, token: str | None = None, batch=None):
         self.session = session
+        self.batch = batch          # a facereg.viewer.batch.Batch: /api/next moves to its next scan
         self.token = token or secrets.token_urlsafe(24)
         self.stopped_by_page = threading.Event()
         self.saved_on_quit: str | None = None
@@ -620,7 +638,7 @@ class CorrectionServer(ThreadingHTTPServer):
         super().handle_error(request, client_address)
 
 
-def serve(session: CorrectionSession, *, port: int = 0, token: str | None = None) -> CorrectionServer:
+def serve(session: CorrectionSession, *, port: int = 0, token: str | None = None, batch=None) -> CorrectionServer:
     """A server for `session` on 127.0.0.1 (port 0 = any free port); call serve_forever() on it.
 
     The mesh and texture are encoded before the socket is bound, so the page loads at once.
@@ -629,7 +647,7 @@ def serve(session: CorrectionSession, *, port: int = 0, token: str | None = None
         raise FaceRegError(f"--port {port} is not a port number; use 0 (any free port) to 65535")
     session.prepare()
     try:
-        return CorrectionServer(session, port=port, token=token)
+        return CorrectionServer(session, port=port, token=token, batch=batch)
     except OSError as exc:
         raise FaceRegError(f"cannot listen on 127.0.0.1:{port} ({exc.strerror}); pass another --port "
                            f"or 0") from None

@@ -36,13 +36,13 @@ def _read_key(stream: TextIO, single: bool) -> str | None:
 
 
 def _watch(server: CorrectionServer, stream: TextIO, single: bool, say: Callable[[str], None]) -> None:
-    session = server.session
     while True:
         key = _read_key(stream, single)
         if key is None:              # stdin closed: the page's Quit or Ctrl+C still stop the server
             return
         if key != "q":
             continue
+        session = server.session       # now: a batch review moves on from session to session
         if session.dirty:
             say(f"save the changes to {session.out_path}? [y]es / [n]o / [c]ancel ")
             answer = _read_key(stream, single)
@@ -65,7 +65,6 @@ def serve_until_quit(server: CorrectionServer, *, say: Callable[[str], None],
                      stdin: TextIO | None = None) -> None:
     """Serve until `q` in the terminal, the page's Quit or Ctrl+C; report what was saved via `say`."""
     stdin = sys.stdin if stdin is None else stdin
-    session = server.session
     interactive = stdin is not None and not stdin.closed and stdin.isatty()
     with _single_keys(stdin) if interactive else contextlib.nullcontext(False) as single:
         if stdin is not None and not stdin.closed:
@@ -76,6 +75,7 @@ def serve_until_quit(server: CorrectionServer, *, say: Callable[[str], None],
             pass
         finally:
             server.server_close()
+    session = server.session
     if server.saved_on_quit:
         say(f"saved {server.saved_on_quit}")
     elif session.dirty:

@@ -246,6 +246,8 @@ function renderList() {
     : `${lm.names.length} landmarks, ${pinned} pinned${lm.dirty ? " · unsaved changes" : ""} · saves to ${lm.out_path}` +
       (lm.can_rematch ? "" : ` · ${lm.rematch_hint}`);
   for (const id of ["accept", "unpin", "rematch"]) $(id).hidden = marking();
+  $("next").hidden = !lm.batch;
+  if (lm.batch) $("title").textContent = `${lm.batch.name} (scan ${lm.batch.index + 1} of ${lm.batch.count}, worst first)`;
   $("rematch").disabled = !lm.can_rematch; $("rematch").title = lm.rematch_hint || "Match the unpinned landmarks again around the pinned ones";
   const sel = state.selected;
   $("unpin").disabled = sel < 0 || !lm.pinned[sel];
@@ -459,6 +461,16 @@ async function main() {
       return `Matching done: ${r.moved} moved` + (r.by_cost ? `, ${r.kept} kept (not better by the matcher's cost)` : "") +
              "; pinned landmarks kept."; }); };
   $("quit").onclick = askQuit;
+  $("next").onclick = async () => {     // batch review: save this scan, load the next one
+    try {
+      status("Saving and loading the next scan…");
+      const r = await api("/api/next", { save: true });
+      state.stopped = true;
+      if (r.done) { document.querySelectorAll("button").forEach(b => { b.disabled = true; });
+        status(`Saved ${r.saved}. That was the last scan; the server has stopped.`); window.faceregStopped = r; return; }
+      location.reload();
+    } catch (err) { status("Error: " + err.message); }
+  };
   $("quit-save").onclick = () => quit(true);
   $("quit-discard").onclick = () => quit(false);
   $("quit-cancel").onclick = () => { $("quit-dialog").hidden = true; };
