@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import sys
 import threading
 from typing import Callable, TextIO
@@ -76,6 +77,10 @@ def serve_until_quit(server: CorrectionServer, *, say: Callable[[str], None],
         finally:
             server.server_close()
     session = server.session
+    # Free the sessions' meshes now, while the interpreter is whole: their native search structures
+    # complain (nanobind leak reports) when they are still alive at exit.
+    server.session = server.batch = None
+    gc.collect()
     if server.saved_on_quit:
         say(f"saved {server.saved_on_quit}")
     elif session.dirty:
