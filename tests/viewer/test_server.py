@@ -210,3 +210,31 @@ def test_marking_session_places_without_pinning_and_saves_only_when_complete(tmp
     saved = read_landmarks(tmp_path / "m.json")
     assert saved.names == ("a", "b", "c")
     assert np.allclose(saved.positions, mesh.vertices[[10, 20, 30]])
+
+
+def test_marking_edits_the_point_list_undoably(tmp_path):
+    from facereg.viewer.server import RequestError
+
+    mesh = grid_mesh(n=20)
+    session = CorrectionSession(mesh, Landmarks("custom", ("a", "b", "c"), np.full((3, 3), np.nan)),
+                                out_path=tmp_path / "m.json", mode="mark")
+    session.move(1, mesh.vertices[20])
+    assert session.add_point(" d ", 0)["names"] == ["a", "d", "b", "c"]
+    assert session.rename_point(3, "chin")["names"] == ["a", "d", "b", "chin"]
+    payload = session.move_point(2, 0)                     # b, placed, goes first and keeps its position
+    assert payload["names"] == ["b", "a", "d", "chin"] and payload["placed"] == [True, False, False, False]
+    assert session.delete_point(1)["names"] == ["b", "d", "chin"]
+    for bad, message in ((lambda: session.add_point("b", 0), "there is already a point called b"),
+                         (lambda: session.rename_point(0, "x\ny"), "a point name must be 1 to 100 characters on one line"),
+                         (lambda: session.add_point("", 0), "a point name must be 1 to 100 characters on one line"),
+                         (lambda: session.delete_point(3), "no landmark 3; there are 3"),
+                         (lambda: session.move_point(0, -1), "no landmark -1; there are 3")):
+        with pytest.raises(RequestError) as info:
+            bad()
+        assert str(info.value) == message
+    for _ in range(4):
+        session.undo()
+    assert session.landmarks.names == ("a", "b", "c") and session.placed.tolist() == [False, True, False]
+    correcting = CorrectionSession(mesh, Landmarks("custom", ("a",), mesh.vertices[:1]), out_path=tmp_path / "c.json")
+    with pytest.raises(RequestError, match="only while marking"):
+        correcting.add_point("b", 0)

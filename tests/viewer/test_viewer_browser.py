@@ -230,3 +230,30 @@ def test_marking_from_scratch_follows_the_prompts_and_saves_every_point(tmp_path
     assert abs(p[0, 1] - p[1, 1]) < 1.0
     # The last one was placed again after the undo, at the second click (60 px right, 100 down).
     assert p[2, 0] < p[4, 0] < p[1, 0] and p[4, 1] < p[3, 1]
+
+
+def test_marking_adds_reorders_deletes_and_renames_points(tmp_path):
+    _browser_or_skip()
+    mesh = grid_mesh(n=40)
+    session = CorrectionSession(mesh, Landmarks("custom", ("a", "b", "c"), np.full((3, 3), np.nan)),
+                                out_path=tmp_path / "marked.json", mode="mark")
+    server = serve(session)
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    thread.start()
+    try:
+        run = subprocess.run(["node", str(HERE / "browser" / "mark_edit.cjs"), server.url],
+                             capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "NODE_PATH": str(_node_modules())})
+    finally:
+        server.shutdown()
+        server.server_close()
+    lines = run.stdout.strip().splitlines()
+    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
+    assert report.get("error") is None, report
+    assert report["edit_controls_shown"] is True
+    # Names after each step, and the selection following the edited point.
+    assert report["steps"] == [["a,top,b,c", 1], ["a,b,top,c", 2], ["a,b,top", -1], ["a,bee,top", 1]]
+    saved = read_landmarks(tmp_path / "marked.json")
+    assert saved.names == ("a", "bee", "top")
+    assert mesh.closest_points(saved.positions).distance_mm.max() < 1e-3
+    assert saved.positions[0, 0] < saved.positions[1, 0] < saved.positions[2, 0]      # clicked left to right

@@ -18,6 +18,7 @@ Endpoints, served on 127.0.0.1 only, to a client holding the session's token:
 ``POST /api/rematch``     re-run the matcher with the pinned landmarks (when a model is given)
 ``POST /api/undo``, ``POST /api/redo``   step through the edit history (moves, pins, re-runs)
 ``POST /api/save``        write the landmark file given at start; returns {path}
+``POST /api/add``, ``/api/rename``, ``/api/delete``, ``/api/reorder``   the point list, while marking
 ``POST /api/quit``        {save: bool} -> saves if asked, then stops the server
 ``POST /api/next``        {save: bool} (batch review) -> saves if asked, then serves the next scan
 
@@ -323,6 +324,76 @@ class CorrectionSession:
                                   "by_cost": bool(compared)}
             return payload
 
+    # -- the template, while marking -----------------------------------------------------------------
+    def _restructure(self, names: list[str], order: list[int | None]) -> dict:
+        """New point list: names[j] takes the old point order[j] (None: a new, unplaced point)."""
+        lm = self.landmarks
+        k = len(names)
+        positions = np.full((k, 3), np.nan)
+        vertex_index = np.full(k, -1)
+        for j, old in enumerate(order):
+            if old is not None:
+                positions[j], vertex_index[j] = lm.positions[old], lm.vertex_index[old]
+        from facereg.schemes import SCHEMES
+
+        scheme = next((name for name, s in SCHEMES.items() if s.names == tuple(names)), "custom")
+        # Per-point extras (a matcher's costs) do not survive a new point list.
+        self._commit(Landmarks(scheme, tuple(names), positions, vertex_index, np.zeros(k, dtype=bool)))
+        return self.landmarks_payload()
+
+    def _check_marking(self) -> None:
+        if self.mode != "mark":
+            raise RequestError("points can be added, renamed, deleted or reordered only while marking (facereg mark)")
+
+    def _as_name(self, value, *, skip: int | None = None) -> str:
+        if not isinstance(value, str) or not value.strip() or len(value) > 100 or any(c in value for c in "\r\n\t"):
+            raise RequestError("a point name must be 1 to 100 characters on one line")
+        name = value.strip()
+        if any(n == name for i, n in enumerate(self.landmarks.names) if i != skip):
+            raise RequestError(f"there is already a point called {name}")
+        return name
+
+    def add_point(self, name, after) -> dict:
+        """A new unplaced point called `name` after point `after` (-1: first)."""
+        with self.lock:
+            self._check_marking()
+            names = list(self.landmarks.names)
+            if len(names) >= 1000:
+                raise RequestError("at most 1000 points")
+            name = self._as_name(name)
+            after = -1 if after == -1 else _as_index(after, len(names))
+            order: list[int | None] = list(range(len(names)))
+            names.insert(after + 1, name)
+            order.insert(after + 1, None)
+            return self._restructure(names, order)
+
+    def rename_point(self, index, name) -> dict:
+        with self.lock:
+            self._check_marking()
+            index = _as_index(index, len(self.landmarks))
+            names = list(self.landmarks.names)
+            names[index] = self._as_name(name, skip=index)
+            return self._restructure(names, list(range(len(names))))
+
+    def delete_point(self, index) -> dict:
+        with self.lock:
+            self._check_marking()
+            index = _as_index(index, len(self.landmarks))
+            if len(self.landmarks) == 1:
+                raise RequestError("the last point cannot be deleted")
+            order = [i for i in range(len(self.landmarks)) if i != index]
+            return self._restructure([self.landmarks.names[i] for i in order], order)
+
+    def move_point(self, index, to) -> dict:
+        """Reorder: point `index` goes to position `to` in the list."""
+        with self.lock:
+            self._check_marking()
+            k = len(self.landmarks)
+            index, to = _as_index(index, k), _as_index(to, k)
+            order = list(range(k))
+            order.insert(to, order.pop(index))
+            return self._restructure([self.landmarks.names[i] for i in order], order)
+
     def undo(self) -> dict:
         with self.lock:
             if self._position == 0:
@@ -564,6 +635,8 @@ def make_handler():
             session = self.server.session
             fields = {"/api/pick": ("origin", "direction"), "/api/visible": ("eye",), "/api/move": ("index", "point"),
                       "/api/accept": ("index",), "/api/unpin": ("index",), "/api/quit": ("save",), "/api/next": ("save",),
+                      "/api/add": ("name", "after"), "/api/rename": ("index", "name"), "/api/delete": ("index",),
+                      "/api/reorder": ("index", "to"),
                       "/api/rematch": (), "/api/undo": (), "/api/redo": (), "/api/save": ()}
             if path not in fields:
                 raise _Refused(HTTPStatus.NOT_FOUND, f"no such action {path[:80]}")
@@ -581,6 +654,14 @@ def make_handler():
                 self._json(session.move(body["index"], body["point"]))
             elif path in ("/api/accept", "/api/unpin"):
                 self._json(getattr(session, path.rsplit("/", 1)[1])(body["index"]))
+            elif path == "/api/add":
+                self._json(session.add_point(body["name"], body["after"]))
+            elif path == "/api/rename":
+                self._json(session.rename_point(body["index"], body["name"]))
+            elif path == "/api/delete":
+                self._json(session.delete_point(body["index"]))
+            elif path == "/api/reorder":
+                self._json(session.move_point(body["index"], body["to"]))
             elif path == "/api/next":
                 if self.server.batch is None:
                     raise RequestError("not a batch review: there is no next scan")

@@ -247,6 +247,7 @@ function renderList() {
       (lm.can_rematch ? "" : ` · ${lm.rematch_hint}`);
   for (const id of ["accept", "unpin", "rematch"]) $(id).hidden = marking();
   $("next").hidden = !lm.batch;
+  $("edit-points").hidden = !marking();
   if (lm.batch) $("title").textContent = `${lm.batch.name} (scan ${lm.batch.index + 1} of ${lm.batch.count}, worst first)`;
   $("rematch").disabled = !lm.can_rematch; $("rematch").title = lm.rematch_hint || "Match the unpinned landmarks again around the pinned ones";
   const sel = state.selected;
@@ -461,6 +462,21 @@ async function main() {
       return `Matching done: ${r.moved} moved` + (r.by_cost ? `, ${r.kept} kept (not better by the matcher's cost)` : "") +
              "; pinned landmarks kept."; }); };
   $("quit").onclick = askQuit;
+  // Marking: the point list itself (the selection follows the point edited).
+  const pointName = () => $("point-name").value.trim();
+  $("add-point").onclick = async () => {
+    const after = state.selected >= 0 ? state.selected : state.lm.names.length - 1, name = pointName();
+    await edit("/api/add", { name, after }, () => `Added ${name}`);
+    if (state.lm.names[after + 1] === name) { $("point-name").value = ""; select(after + 1, { centre: false }); }
+  };
+  $("rename-point").onclick = async () => { const i = state.selected; if (i < 0) { status("Select the point to rename"); return; }
+    await edit("/api/rename", { index: i, name: pointName() }, () => `Renamed ${i} to ${state.lm.names[i]}`); };
+  $("delete-point").onclick = async () => { const i = state.selected; if (i < 0) { status("Select the point to delete"); return; }
+    const name = state.lm.names[i]; state.selected = -1; await edit("/api/delete", { index: i }, () => `Deleted ${name}`); };
+  const reorder = async d => { const i = state.selected, to = i + d; if (i < 0 || to < 0 || to >= state.lm.names.length) return;
+    await edit("/api/reorder", { index: i, to }); select(to, { centre: false }); };
+  $("point-up").onclick = () => reorder(-1);
+  $("point-down").onclick = () => reorder(+1);
   $("next").onclick = async () => {     // batch review: save this scan, load the next one
     try {
       status("Saving and loading the next scan…");
