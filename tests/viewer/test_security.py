@@ -303,3 +303,16 @@ def test_handle_error_stays_quiet_for_gone_clients_only(running, capfd):
     except RuntimeError:
         client.server.handle_error(None, ("127.0.0.1", 1))
     assert "a real bug" in capfd.readouterr().err
+
+
+def test_a_bug_in_an_action_is_a_500_with_a_message_and_a_traceback_in_the_terminal(running, capfd):
+    client, session, _ = running
+
+    def broken(current):
+        raise ZeroDivisionError("oops")
+
+    session.rematch_function = broken
+    status, body = client.post("/api/rematch")
+    assert status == 500 and body == {"error": "internal error (ZeroDivisionError); see the terminal"}
+    assert "ZeroDivisionError: oops" in capfd.readouterr().err
+    assert client.get("/api/landmarks")[0] == 200          # still serving

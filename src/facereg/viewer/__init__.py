@@ -1,7 +1,10 @@
-"""Semi-automatic landmark correction in the browser (paper section III.A.3).
+"""Landmarks in the browser: semi-automatic correction (paper section III.A.3) and marking from scratch.
 
-``facereg correct`` serves a local page (127.0.0.1 only) that shows a scan with its matched
-landmarks in 3D, coloured by the matcher's confidence. Select a landmark, click where it should be
-on the surface: it moves there and is pinned. "Re-run matching" matches the unpinned landmarks
-again around the pinned ones; "Save" writes the landmark file (atomically).
+``facereg correct`` serves a local page (127.0.0.1 only, a secret token in the printed URL) that
+shows a scan with its matched landmarks in 3D, coloured by the matcher's confidence. Select a
+landmark, click where it should be on the surface (or drag it): it moves there and is pinned;
+accept, undo / redo, "Re-run matching" around the pinned ones (moving a landmark only where the
+matcher's cost is lower), "Save" (atomically, to the one path given at start). ``--batch DIR``
+steps through a folder of scans, worst first. ``facereg mark`` serves the same page to place a
+template's points on a mesh from scratch.
 """

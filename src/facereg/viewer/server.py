@@ -38,6 +38,7 @@ import secrets
 import socket
 import sys
 import threading
+import traceback
 from dataclasses import replace
 from http import HTTPStatus
 from http.cookies import CookieError, SimpleCookie
@@ -599,6 +600,13 @@ def make_handler():
                 self._json({"error": str(exc)}, exc.status)
             except FaceRegError as exc:
                 self._json({"error": str(exc)}, HTTPStatus.BAD_REQUEST)
+            except _CLIENT_GONE:
+                raise
+            except Exception as exc:
+                # A bug: the terminal gets the traceback, the page a message, and the server goes on.
+                traceback.print_exc(file=sys.stderr)
+                self._json({"error": f"internal error ({exc.__class__.__name__}); see the terminal"},
+                           HTTPStatus.INTERNAL_SERVER_ERROR)
 
         def do_GET(self):
             self._guarded("GET")
