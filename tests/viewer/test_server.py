@@ -238,3 +238,17 @@ def test_marking_edits_the_point_list_undoably(tmp_path):
     correcting = CorrectionSession(mesh, Landmarks("custom", ("a",), mesh.vertices[:1]), out_path=tmp_path / "c.json")
     with pytest.raises(RequestError, match="only while marking"):
         correcting.add_point("b", 0)
+
+
+def test_schematic_reference_for_ibug_names_only(tmp_path):
+    from facereg.schemes import SCHEMES, schematic_ibug68_mm
+
+    mesh = grid_mesh(n=10)
+    names = (SCHEMES["ibug68"].names[30], "my_point", SCHEMES["ibug68"].names[8])
+    session = CorrectionSession(mesh, Landmarks("custom", names, mesh.vertices[:3]), out_path=tmp_path / "o.json")
+    schematic = session.landmarks_payload()["schematic"]
+    assert schematic[1] is None
+    assert np.allclose(schematic[0], schematic_ibug68_mm()[30], atol=0.05)
+    assert np.allclose(schematic[2], schematic_ibug68_mm()[8], atol=0.05)
+    other = CorrectionSession(mesh, Landmarks("custom", ("a",), mesh.vertices[:1]), out_path=tmp_path / "o.json")
+    assert other.landmarks_payload()["schematic"] is None

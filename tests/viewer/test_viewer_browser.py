@@ -127,6 +127,16 @@ def test_selected_point_is_ringed_in_its_own_colour_centred_and_listed(review):
     assert report["row_in_list"] is True, report["row_rect"]
 
 
+def test_reference_picture_rings_the_selected_point_on_a_schematic_face(review):
+    from facereg.schemes import SCHEMES, schematic_ibug68_mm
+
+    report, _, landmarks, _, _ = review
+    reference = report["reference"]
+    assert reference["shown"] is True and reference["circles"] == 48
+    ibug = SCHEMES["ibug68"].names.index(landmarks.names[report["selected_last"]])
+    assert np.allclose(reference["selected_at"], schematic_ibug68_mm()[ibug], atol=0.05)
+
+
 def test_hidden_landmark_is_reported_hidden_and_cannot_be_picked(review):
     report, *_ = review
     assert report["visible0"] is False

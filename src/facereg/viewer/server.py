@@ -219,6 +219,7 @@ class CorrectionSession:
                 "re-running needs the model: start with --model and --model-landmarks",
                 "out_path": str(self.out_path),
                 "dirty": self.dirty,
+                "schematic": _schematic(lm.names),
                 "can_undo": self._position > 0,
                 "can_redo": self._position < len(self._history) - 1,
             }
@@ -424,6 +425,18 @@ class CorrectionSession:
                                    f"saved") from None
             self._saved = self.landmarks
             return {"path": str(self.out_path), **self.landmarks_payload()}
+
+
+def _schematic(names) -> list | None:
+    """Where each named point sits on a schematic frontal face ([x, y] mm, x to the subject's left;
+    None for names outside iBUG-68), or None when no name is an iBUG-68 one: the reference picture."""
+    from facereg.schemes import SCHEMES, schematic_ibug68_mm
+
+    ibug = {name: i for i, name in enumerate(SCHEMES["ibug68"].names)}
+    if not any(name in ibug for name in names):
+        return None
+    points = np.round(schematic_ibug68_mm(), 1).tolist()
+    return [points[ibug[name]] if name in ibug else None for name in names]
 
 
 def _jpeg(image: Image.Image) -> bytes:

@@ -48,6 +48,10 @@ const { chromium } = require("playwright-core");
   });
 
   out.row_rect = await get(() => window.faceregRowRect);
+  out.reference = await get(() => { const svg = document.getElementById("reference"), sel = svg.querySelector("circle.selected");
+    return { shown: !svg.hidden, circles: svg.querySelectorAll("circle").length,
+             selected_at: sel && [Number(sel.getAttribute("cx")), -Number(sel.getAttribute("cy"))],
+             expected: state.lm.schematic[state.selected] }; });
   // Occluded landmark 0 (under the plate): reported hidden and a click on it does not select it.
   await page.keyboard.press("Escape");
   await get(() => { state.center = state.lm.positions[0].slice(); state.visible = null; draw(); });

@@ -248,6 +248,7 @@ function renderList() {
   for (const id of ["accept", "unpin", "rematch"]) $(id).hidden = marking();
   $("next").hidden = !lm.batch;
   $("edit-points").hidden = !marking();
+  drawReference();
   if (lm.batch) $("title").textContent = `${lm.batch.name} (scan ${lm.batch.index + 1} of ${lm.batch.count}, worst first)`;
   $("rematch").disabled = !lm.can_rematch; $("rematch").title = lm.rematch_hint || "Match the unpinned landmarks again around the pinned ones";
   const sel = state.selected;
@@ -255,6 +256,21 @@ function renderList() {
   $("accept").disabled = sel < 0 || lm.pinned[sel];
   $("undo").disabled = !lm.can_undo; $("redo").disabled = !lm.can_redo;
   const row = list.querySelector(".row.selected"); if (row) row.scrollIntoView({ block: "nearest" });
+}
+// A small schematic face with the selected point ringed: where it goes (iBUG-68 names only).
+function drawReference() {
+  const svg = $("reference"), pts = state.lm.schematic; svg.hidden = !pts;
+  if (!pts) return;
+  const ns = "http://www.w3.org/2000/svg"; svg.replaceChildren();
+  pts.forEach((p, i) => {
+    if (!p) return;
+    const c = document.createElementNS(ns, "circle");
+    const selected = i === state.selected;
+    c.setAttribute("cx", p[0]); c.setAttribute("cy", -p[1]); c.setAttribute("r", selected ? 5 : 2.2);
+    c.setAttribute("fill", selected ? `rgb(${SELECTED_COLOR.map(v => Math.round(v * 255))})` : (state.lm.placed[i] ? "#9aa3ad" : "#5a6069"));
+    if (selected) c.setAttribute("class", "selected");
+    svg.appendChild(c);
+  });
 }
 function select(i, { centre = true } = {}) {
   state.selected = i;
