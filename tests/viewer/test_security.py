@@ -31,7 +31,7 @@ def test_every_get_without_the_token_is_forbidden(running, path):
     client, _, _ = running
     status, _, body = client.get(path, headers={"Cookie": None})
     assert status == 403
-    assert json.loads(body)["error"] == "missing or wrong token: open the URL that `facereg correct` printed"
+    assert json.loads(body)["error"] == "missing or wrong token: open the URL that `facereg correct` (or `mark`) printed"
     wrong = f"{client.server.cookie_name}={'x' * len(client.server.token)}"
     assert client.get(path, headers={"Cookie": wrong})[0] == 403
     assert client.get(path + "?token=guess", headers={"Cookie": None})[0] == 403

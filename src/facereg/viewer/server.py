@@ -601,7 +601,7 @@ def make_handler():
                     return
                 if not (self._valid(self._cookie_token()) or self._valid(query_token)):
                     raise _Refused(HTTPStatus.FORBIDDEN,
-                                   "missing or wrong token: open the URL that `facereg correct` printed")
+                                   "missing or wrong token: open the URL that `facereg correct` (or `mark`) printed")
                 if method == "GET":
                     self._deadline.cancel()
                     self._get(url.path)
