@@ -450,35 +450,104 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
 
 @app.command("correct", rich_help_panel="2. Landmarks")
 @user_errors
-def correct_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")],
-                landmarks_path: Annotated[Path, typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
-                                                               "e.g. the output of `facereg landmark`.")],
+def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="INPUT_MESH", help="The scan whose landmarks to correct.")] = None,
+                landmarks_path: Annotated[Optional[Path], typer.Argument(metavar="LANDMARKS", help="Its landmarks (.json, .pp, .ljson), "
+                                                                         "e.g. the output of `facereg landmark`.")] = None,
                 out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Where Save writes (default: "
                                                                  "LANDMARKS itself is never overwritten: STEM.corrected.json).")] = None,
                 model: Annotated[Optional[Path], typer.Option(help="Model mesh, to re-run the matching around pinned landmarks.")] = None,
                 model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
+                batch: Annotated[Optional[Path], typer.Option(help="Review a folder instead: every scan with a landmark "
+                                                              "file beside it, worst first; Save and next writes "
+                                                              "STEM.corrected.json beside each.")] = None,
                 port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0 = any free port).")] = 0,
                 open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
                 unit: UnitOption = None) -> None:
     """Inspect matched landmarks in 3D in the browser, re-mark wrong ones, re-run the matching with them pinned."""
     import webbrowser
 
-    from facereg.viewer.session import open_session
     from facereg.viewer.server import serve
+    from facereg.viewer.session import open_session
+    from facereg.viewer.terminal import serve_until_quit
 
-    session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
-                           model_landmarks_path=model_landmarks, unit=unit)
-    server = serve(session, port=port)
-    url = f"http://127.0.0.1:{server.server_address[1]}/"
-    err.print(f"correction tool at {url} (Ctrl+C to stop); Save writes {session.out_path}", highlight=False)
+    queue = None
+    if batch is not None:
+        from facereg.viewer.batch import Batch, find_batch_items
+
+        if input_mesh is not None or out_path is not None:
+            raise FaceRegError("--batch reviews a folder: give no INPUT_MESH, LANDMARKS or -o with it")
+        items = find_batch_items(batch)
+        queue = Batch(items, lambda item: open_session(item.mesh_path, item.landmarks_path, out_path=item.out_path,
+                                                       model_path=model, model_landmarks_path=model_landmarks,
+                                                       unit=unit))
+        session = queue.first()
+    elif input_mesh is None or landmarks_path is None:
+        raise FaceRegError("give INPUT_MESH and LANDMARKS (or --batch FOLDER)")
+    else:
+        session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
+                               model_landmarks_path=model_landmarks, unit=unit)
+    server = serve(session, port=port, batch=queue)
+    # The URL carries the session's secret token: only whoever sees this line can open the page.
+    what = f"{len(queue.items)} scans, worst first" if queue is not None else f"Save writes {session.out_path}"
+    err.print(f"correction tool at {server.url} (q or the page's Quit to stop); {what}", highlight=False,
+              soft_wrap=True)
     if open_browser:
-        webbrowser.open(url)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+        webbrowser.open(server.url)
+    serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))
+
+
+@app.command("mark", rich_help_panel="2. Landmarks")
+@user_errors
+def mark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH", help="The mesh to mark (e.g. the model).")],
+             out_path: Annotated[Path, typer.Option("-o", "--out", help="Landmarks to write (.json, .pp, .ljson); "
+                                                    "if it exists with the same names, marking continues from it.")],
+             scheme: Annotated[Optional[str], typer.Option(help="Points to mark: ibug68 or facereg48.")] = None,
+             names: Annotated[Optional[Path], typer.Option(help="Points to mark: a JSON list of names, or a "
+                                                           "landmark file whose names are used.")] = None,
+             port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0 = any free port).")] = 0,
+             open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
+             unit: UnitOption = None) -> None:
+    """Mark landmarks on a mesh from scratch in the browser, one after the other, in the template's order."""
+    import webbrowser
+
+    from facereg.viewer.server import serve
+    from facereg.viewer.session import open_mark_session
+    from facereg.viewer.terminal import serve_until_quit
+
+    session = open_mark_session(input_mesh, out_path, scheme=scheme, names_path=names, unit=unit)
+    server = serve(session, port=port)
+    err.print(f"marking tool at {server.url} (q or the page's Quit to stop); Save writes {session.out_path}",
+              highlight=False, soft_wrap=True)
+    if open_browser:
+        webbrowser.open(server.url)
+    serve_until_quit(server, say=lambda text: err.print(text, highlight=False, soft_wrap=True))
+
+
+landmarks_app = typer.Typer(no_args_is_help=True, help="Landmark files: convert between .json, .pp and .ljson.")
+
+
+@landmarks_app.command("convert")
+@user_errors
+def landmarks_convert_cmd(in_path: Annotated[Path, typer.Argument(metavar="IN", help="Landmarks (.json, .pp, .ljson).")],
+                          out_path: Annotated[Path, typer.Argument(metavar="OUT", help="Landmarks to write; the "
+                                                                   "format follows the extension.")],
+                          unit: Annotated[Optional[str], typer.Option("--unit", help="Unit of IN's positions when "
+                                                                      ".pp/.ljson (guessed from their spread when "
+                                                                      "omitted).")] = None,
+                          out_unit: Annotated[str, typer.Option(help="Unit to write OUT's positions in (JSON "
+                                                                "records it; .pp/.ljson should match their "
+                                                                "mesh).")] = "mm",
+                          overwrite: OverwriteOption = False) -> None:
+    """Convert a landmark file between facereg JSON, MeshLab PickPoints (.pp) and menpo LJSON."""
+    from facereg.io.landmarks import read_landmarks, write_landmarks
+    from facereg.viewer.outputs import check_output_path
+
+    check_output_path(out_path, {"IN": in_path}, option="OUT")   # a landmark name in an existing folder
+    target = _claim(out_path, "landmarks convert", inputs=[in_path], overwrite=overwrite)
+    landmarks = read_landmarks(in_path, unit=unit)
+    with _staged(target) as staged:
+        write_landmarks(staged, landmarks, unit=out_unit)
+    err.print(f"{out_path}: {len(landmarks)} landmarks ({landmarks.scheme})", highlight=False)
 
 
 #: Subdivision levels accepted: level 6 already gives ~35k vertices on the iBUG-68 base (4x per level).
@@ -871,6 +940,7 @@ def _evaluate_landmarks(dataset: Path, out_dir: Path, *, subjects, real_case: bo
 
 
 # Sub-apps last: help panels appear in the order commands are first registered.
+app.add_typer(landmarks_app, name="landmarks", rich_help_panel="2. Landmarks")
 app.add_typer(mpeg4_app, name="mpeg4", rich_help_panel="4. Animation")
 app.add_typer(data_app, name="data", rich_help_panel="5. Data and evaluation")
 app.add_typer(evaluate_app, name="evaluate", rich_help_panel="5. Data and evaluation")
