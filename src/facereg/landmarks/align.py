@@ -77,6 +77,7 @@ class Alignment(NamedTuple):
     rms_mm: float                 # RMS distance of the kept (trimmed) face samples after the fit
     inlier_fraction: float        # share of face samples within 3 mm of the input surface
     hypothesis: int               # index of the coarse start that won (-1: pinned start)
+    score_mm: float = float("nan")  # mean capped (10 mm) distance of the face samples after the fit
 
 
 def face_region_mask(mesh: FaceMesh, landmark_positions: ArrayLike, *, margin_mm: float = 15.0
@@ -222,11 +223,95 @@ def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDA
     return matrix, float(truncated.mean()), float(np.sqrt(np.mean(kept ** 2)))
 
 
+def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
+                     pinned_pairs: tuple[ArrayLike, ArrayLike] | None = None, margin_mm: float = 15.0,
+                     spacing_mm: float = 4.0, trim: float = 0.7, max_scale_change: float = 0.25,
+                     rolls_deg: ArrayLike = (0.0, 90.0, 180.0, 270.0), coarse_iterations: int = 8,
+                     global_init: bool = True, keep: int = 8, count: int = 4) -> "AlignmentSearch":
+    """The coarse stage of :func:`align_model`: up to `count` distinct rigid starts, best first.
+
+    The starts are the facing-direction starts (:func:`_coarse_starts`) plus, with `global_init`,
+    the nose-tip-candidate starts of :func:`facereg.landmarks.init.global_starts`; all are
+    scored by :func:`facereg.landmarks.init.score_starts`, the best `keep` run the coarse rigid
+    ICP, and the results closer than 10 mm (moved nose tip) and 15 deg are merged. Refine one
+    with :meth:`AlignmentSearch.refine`.
+    """
+    from facereg.landmarks.init import global_starts, score_starts
+
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    region = face_region_mask(model_mesh, positions, margin_mm=margin_mm)
+    if region.sum() < 30:
+        raise LandmarkFitError("fewer than 30 model vertices lie near the model landmarks: do the "
+                               "landmarks belong to this model mesh (unit, frame)?")
+    region_index = np.flatnonzero(region)
+    normals = model_mesh.vertex_normals
+    fine = region_index[_thin(model_mesh.vertices[region_index], spacing_mm)]
+    coarse = region_index[_thin(model_mesh.vertices[region_index], 3.0 * spacing_mm)]
+    bounds = (1.0 / (1.0 + max_scale_change), 1.0 + max_scale_change)
+    search = AlignmentSearch(model_mesh, input_mesh, fine, bounds, trim, [], pinned=False)
+
+    if pinned_pairs is not None and len(pinned_pairs[0]) >= 3:
+        fit = geometry.similarity_align(pinned_pairs[0], pinned_pairs[1], allow_scale=True)
+        scale = float(np.clip(fit.scale, *bounds))
+        search.starts.append((_matrix(fit.rotation, scale, np.asarray(pinned_pairs[1]).mean(axis=0)
+                                      - scale * fit.rotation @ np.asarray(pinned_pairs[0]).mean(axis=0)), 0.0, -1))
+        search.pinned = True
+        return search
+    starts = list(_coarse_starts(model_mesh, model_landmarks, input_mesh, region, rolls_deg))
+    if global_init:
+        starts += list(global_starts(model_mesh, model_landmarks, input_mesh, region))
+    starts = np.asarray(starts)
+    prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts)
+    tip = positions[np.argmin(np.linalg.norm(positions - positions.mean(axis=0), axis=1))]
+    results = []
+    for i in np.argsort(prescore, kind="stable")[:keep]:
+        matrix, score, _ = _icp(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts[i],
+                                iterations=coarse_iterations, trim=trim, scale_bounds=(1.0, 1.0), exact=False)
+        results.append((matrix, score, int(i)))
+    results.sort(key=lambda r: r[1])
+    for matrix, score, i in results:
+        moved_tip = geometry.transform_points(tip[None], matrix)[0]
+        duplicate = False
+        for other, _, _ in search.starts:
+            angle = np.degrees(Rotation.from_matrix(matrix[:3, :3] @ other[:3, :3].T).magnitude())
+            if np.linalg.norm(moved_tip - geometry.transform_points(tip[None], other)[0]) < 10.0 and angle < 15.0:
+                duplicate = True
+                break
+        if not duplicate:
+            search.starts.append((matrix, score, i))
+        if len(search.starts) == count:
+            break
+    return search
+
+
+class AlignmentSearch:
+    """Distinct coarse rigid starts (best first) and the fine refinement of any of them."""
+
+    def __init__(self, model_mesh, input_mesh, fine, bounds, trim, starts, *, pinned):
+        self.model_mesh, self.input_mesh, self.fine = model_mesh, input_mesh, fine
+        self.bounds, self.trim, self.starts, self.pinned = bounds, trim, starts, pinned
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def refine(self, which: int = 0, *, iterations: int = 20, exact: bool = False) -> Alignment:
+        """The similarity ICP from start `which` (see :func:`align_model`)."""
+        model, target = self.model_mesh, self.input_mesh
+        source, source_normals = model.vertices[self.fine], model.vertex_normals[self.fine]
+        start, _, hypothesis = self.starts[which]
+        matrix, score, rms = _icp(source, source_normals, target, start, iterations=iterations, trim=self.trim,
+                                  scale_bounds=self.bounds, exact=exact)
+        moved = geometry.transform_points(source, matrix)
+        inliers = float((_pairs(target, moved, exact)[1] <= 3.0).mean())
+        scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
+        return Alignment(matrix, scale, rms, inliers, -1 if self.pinned else hypothesis, score)
+
+
 def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
                 pinned_pairs: tuple[ArrayLike, ArrayLike] | None = None, margin_mm: float = 15.0,
                 spacing_mm: float = 4.0, trim: float = 0.7, iterations: int = 20,
                 max_scale_change: float = 0.25, rolls_deg: ArrayLike = (0.0, 90.0, 180.0, 270.0),
-                coarse_iterations: int = 8, exact: bool = False) -> Alignment:
+                coarse_iterations: int = 8, exact: bool = False, global_init: bool = True) -> Alignment:
     """Similarity transform taking the model face (and its landmarks) onto the input scan.
 
     Parameters
@@ -243,7 +328,7 @@ def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
     margin_mm : float
         Model vertices within this distance of a landmark make the face region that is fitted.
     spacing_mm : float
-        Sample spacing of the face region for the fine ICP (the coarse stage uses twice this).
+        Sample spacing of the face region for the fine ICP (the coarse stage uses three times this).
     trim : float
         Fraction of the closest pairs kept per ICP iteration.
     iterations : int
@@ -258,53 +343,22 @@ def align_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
         Bound on the relative size difference of the two faces.
     rolls_deg : sequence of float
         Rolls about the facing axis tried as coarse starts.
+    global_init : bool
+        Add the pose- and framing-independent nose-tip starts (:mod:`facereg.landmarks.init`).
 
     Returns
     -------
     Alignment
     """
-    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
-    region = face_region_mask(model_mesh, positions, margin_mm=margin_mm)
-    if region.sum() < 30:
-        raise LandmarkFitError("fewer than 30 model vertices lie near the model landmarks: do the "
-                               "landmarks belong to this model mesh (unit, frame)?")
-    region_index = np.flatnonzero(region)
-    normals = model_mesh.vertex_normals
-    fine = region_index[_thin(model_mesh.vertices[region_index], spacing_mm)]
-    coarse = region_index[_thin(model_mesh.vertices[region_index], 3.0 * spacing_mm)]
-    bounds = (1.0 / (1.0 + max_scale_change), 1.0 + max_scale_change)
-
-    starts: list[NDArray] = []
-    if pinned_pairs is not None and len(pinned_pairs[0]) >= 3:
-        fit = geometry.similarity_align(pinned_pairs[0], pinned_pairs[1], allow_scale=True)
-        scale = float(np.clip(fit.scale, *bounds))
-        starts.append(_matrix(fit.rotation, scale, np.asarray(pinned_pairs[1]).mean(axis=0)
-                              - scale * fit.rotation @ np.asarray(pinned_pairs[0]).mean(axis=0)))
-    else:
-        starts = _coarse_starts(model_mesh, model_landmarks, input_mesh, region, rolls_deg)
-
-    if len(starts) == 1:
-        best_index = [0]
-        coarse_results = [(starts[0], 0.0, 0.0)]
-    else:
-        coarse_results = [_icp(model_mesh.vertices[coarse], normals[coarse], input_mesh, m,
-                               iterations=coarse_iterations, trim=trim, scale_bounds=(1.0, 1.0), exact=False)
-                          for m in starts]
-        scores = np.array([r[1] for r in coarse_results])
-        order = np.argsort(scores)
-        # Refine the runner-up too only when the coarse stage could not separate them.
-        best_index = list(order[:2]) if scores[order[1]] < 1.15 * scores[order[0]] else [order[0]]
-    refined = []
-    for i in best_index:
-        matrix, score, rms = _icp(model_mesh.vertices[fine], normals[fine], input_mesh, coarse_results[i][0],
-                                  iterations=iterations, trim=trim, scale_bounds=bounds, exact=exact)
-        refined.append((score, int(i), matrix, rms))
-    score, winner, matrix, rms = min(refined, key=lambda r: r[0])
-    moved = geometry.transform_points(model_mesh.vertices[fine], matrix)
-    inliers = float((_pairs(input_mesh, moved, exact)[1] <= 3.0).mean())
-    scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
-    return Alignment(matrix, scale, rms, inliers, -1 if pinned_pairs is not None and len(starts) == 1
-                     and len(pinned_pairs[0]) >= 3 else winner)
+    search = align_hypotheses(model_mesh, model_landmarks, input_mesh, pinned_pairs=pinned_pairs,
+                              margin_mm=margin_mm, spacing_mm=spacing_mm, trim=trim,
+                              max_scale_change=max_scale_change, rolls_deg=rolls_deg,
+                              coarse_iterations=coarse_iterations, global_init=global_init, count=2)
+    refined = [search.refine(0, iterations=iterations, exact=exact)]
+    # Refine the runner-up too only when the coarse stage could not separate them.
+    if len(search) > 1 and search.starts[1][1] < 1.15 * search.starts[0][1]:
+        refined.append(search.refine(1, iterations=iterations, exact=exact))
+    return min(refined, key=lambda a: a.score_mm)
 
 
 def _forward_point(mesh: FaceMesh, forward: NDArray) -> NDArray[np.float64]:
@@ -334,10 +388,13 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
     # Facing direction = mean normal of the central face (a ball round the nose tip): the same
     # definition on both meshes, so neck, hair or a missing chin bias neither.
     model_forward = _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM)
-    input_forward = _mean_normal(input_mesh)
-    for _ in range(3):
-        input_tip = _forward_point(input_mesh, input_forward)
-        input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM)
+    try:
+        input_forward = _mean_normal(input_mesh)
+        for _ in range(3):
+            input_tip = _forward_point(input_mesh, input_forward)
+            input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM)
+    except LandmarkFitError:   # a closed head: its normals cancel; the nose-tip starts remain
+        return []
     input_tip = _forward_point(input_mesh, input_forward)
     model_up = _model_up(names, positions)   # custom scheme: principal axis; rolls fix its sign
     model_frame = _frame(model_forward, model_up)

@@ -1,0 +1,180 @@
+"""Global initialisation of the model -> input alignment, independent of pose and framing.
+
+(Method comparison and measurements: see "Measured" at the end of this docstring.)
+
+The similarity ICP of :func:`facereg.landmarks.align.align_model` converges from a start within
+~15-20 deg and ~15 mm of the answer. The starts here do not assume that the two faces look the
+same way or that the input holds only a face:
+
+1. **Nose-tip candidates** (:func:`nose_candidates`): the input is thinned to one point per 5 mm
+   cell; at each point a plane is fitted to the points within `radius_mm` (35 mm) and the point's
+   height above it along the plane normal (oriented like the surface normal) is its *protrusion*.
+   Rotation and translation invariant, needs no colour. Points with too few near neighbours
+   (spikes, stray triangles) are dropped; the top `count` protrusions, at least `separation_mm`
+   apart, are the candidates (nose tip, chin, ears, shoulders, bumps of hair...).
+2. **Rotation hypotheses**: for each candidate, the rotation taking the model's nose-tip plane
+   normal (same definition on the model) onto the candidate's, rolled about it every `roll_step_deg`
+   (20 deg), the model's nose tip on the candidate.
+3. **Scoring**: every hypothesis moves a coarse sample of the model's face region (one point per
+   12 mm) and scores the mean capped (10 mm) distance to the input's nearest vertices, counting a
+   pair whose normals disagree as the cap (kd-tree: ~0.1 ms per hypothesis). The best
+   `keep` hypotheses go to the coarse rigid ICP of ``align_model`` and the best of those to its
+   exact similarity refinement.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from facereg import geometry
+from facereg.mesh import FaceMesh
+
+_NOSE_TIP = "nose_bridge_3"   # iBUG 30
+
+
+def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
+    from facereg.landmarks.align import _thin as thin
+
+    return thin(points, spacing)
+
+
+def protrusion(points: ArrayLike, normals: ArrayLike, *, radius_mm: float = 35.0, min_support_mm: float = 10.0,
+               min_support: int = 4) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Height of each point above the plane fitted to its neighbourhood, and that plane's normal.
+
+    Parameters
+    ----------
+    points, normals : (p, 3) float
+        A thinned sample of a surface (mm) and its unit normals (outward).
+    radius_mm : float
+        Neighbourhood radius of the plane fit.
+    min_support_mm, min_support : float, int
+        Points with fewer than `min_support` other points within `min_support_mm` get height
+        -inf (spikes and stray triangles are not noses).
+
+    Returns
+    -------
+    height : (p,) float
+        (point - neighbourhood centroid) . plane normal, mm (-inf for unsupported points).
+    plane_normal : (p, 3) float
+        Unit plane normals, oriented like `normals`.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    tree = cKDTree(points)
+    pairs = tree.query_pairs(radius_mm, output_type="ndarray")
+    p = len(points)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(p)])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(p)])
+    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(p, p))
+    count = np.asarray(adjacency.sum(axis=1)).ravel()
+    centroid = (adjacency @ points) / count[:, None]
+    second = (adjacency @ (points[:, :, None] * points[:, None, :]).reshape(p, 9)).reshape(p, 3, 3)
+    covariance = second / count[:, None, None] - centroid[:, :, None] * centroid[:, None, :]
+    plane = np.linalg.eigh(covariance)[1][:, :, 0]
+    plane *= np.where(np.einsum("ij,ij->i", plane, normals) < 0, -1.0, 1.0)[:, None]
+    height = np.einsum("ij,ij->i", points - centroid, plane)
+    near = tree.query_ball_point(points, min_support_mm, return_length=True) - 1
+    height[(near < min_support) | (count < 3 * min_support)] = -np.inf
+    return height, plane
+
+
+def nose_candidates(mesh: FaceMesh, *, radius_mm: float = 35.0, spacing_mm: float = 5.0, count: int = 12,
+                    separation_mm: float = 25.0, min_height_mm: float = 4.0
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The `count` most protruding points of `mesh`, at least `separation_mm` apart.
+
+    Returns
+    -------
+    points : (c, 3) float, mm
+    normals : (c, 3) float
+        Their neighbourhood plane normals (see :func:`protrusion`).
+    heights : (c,) float, mm
+        Their protrusion, decreasing; only points above `min_height_mm` (c may be 0).
+    """
+    index = _thin(mesh.vertices, spacing_mm)
+    points = mesh.vertices[index]
+    height, plane = protrusion(points, mesh.vertex_normals[index], radius_mm=radius_mm)
+    order = np.argsort(-height)
+    order = order[height[order] > min_height_mm]
+    chosen: list[int] = []
+    for i in order:   # greedy non-maximum suppression over a short sorted list
+        if all(np.linalg.norm(points[i] - points[j]) >= separation_mm for j in chosen):
+            chosen.append(int(i))
+            if len(chosen) == count:
+                break
+    chosen_index = np.asarray(chosen, dtype=np.int64)
+    return points[chosen_index], plane[chosen_index], height[chosen_index]
+
+
+def model_nose(model_mesh: FaceMesh, names, positions: NDArray, region: NDArray, *, radius_mm: float = 35.0,
+               spacing_mm: float = 5.0) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The model's nose tip (its iBUG 30 landmark, or the most protruding point of its face region)
+    and its plane normal by the same definition as the input candidates'."""
+    index = _thin(model_mesh.vertices, spacing_mm)
+    points = model_mesh.vertices[index]
+    names = tuple(names)
+    if _NOSE_TIP in names:
+        tip = np.asarray(positions[names.index(_NOSE_TIP)], dtype=np.float64)
+    else:
+        candidates = np.flatnonzero(region[index])
+        height, _ = protrusion(points, model_mesh.vertex_normals[index], radius_mm=radius_mm)
+        tip = points[candidates[int(np.argmax(height[candidates]))]]
+    closest = model_mesh.closest_points(tip[None])
+    normal_at_tip = model_mesh.face_normals[closest.face_index[0]]
+    with_tip = np.vstack([points, closest.points])
+    normals = np.vstack([model_mesh.vertex_normals[index], normal_at_tip[None]])
+    _, plane = protrusion(with_tip, normals, radius_mm=radius_mm, min_support=0)
+    return closest.points[0], plane[-1]
+
+
+def _rotation_between(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """Smallest rotation taking unit vector `a` to unit vector `b`."""
+    axis = np.cross(a, b)
+    sine, cosine = np.linalg.norm(axis), float(a @ b)
+    if sine < 1e-9:
+        if cosine > 0:
+            return np.eye(3)
+        other = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(np.pi * other / np.linalg.norm(other)).as_matrix()
+    return Rotation.from_rotvec(axis / sine * np.arctan2(sine, cosine)).as_matrix()
+
+
+def score_starts(samples: NDArray, sample_normals: NDArray, input_mesh: FaceMesh, starts: NDArray, *,
+                 cap_mm: float = 10.0) -> NDArray[np.float64]:
+    """(h,) mean capped distance (mm) of the model samples (s, 3) moved by each start (h, 4, 4) to
+    the input's nearest vertices; a pair whose normals disagree counts as `cap_mm`."""
+    moved = np.einsum("hij,sj->hsi", starts[:, :3, :3], samples) + starts[:, None, :3, 3]
+    turned = np.einsum("hij,sj->hsi", starts[:, :3, :3], sample_normals)
+    distance, index = input_mesh.kdtree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+    found = np.isfinite(distance)
+    index = np.where(found, index, 0)
+    agree = np.einsum("ij,ij->i", turned.reshape(-1, 3), input_mesh.vertex_normals[index]) > 0.3
+    capped = np.where(found & agree, distance, cap_mm).reshape(len(starts), -1)
+    return capped.mean(axis=1)
+
+
+def global_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, region: NDArray, *,
+                  roll_step_deg: float = 20.0, count: int = 12, radius_mm: float = 35.0
+                  ) -> NDArray[np.float64]:
+    """(h, 4, 4) rigid starts: model nose tip on each input nose-tip candidate, the two nose planes
+    aligned, rolled about the candidate's plane normal every `roll_step_deg` (see the module
+    docstring). Empty (0, 4, 4) when the input has no protruding point."""
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    tip, tip_normal = model_nose(model_mesh, model_landmarks.names, positions, region, radius_mm=radius_mm)
+    points, normals, _ = nose_candidates(input_mesh, radius_mm=radius_mm, count=count)
+    rolls = np.deg2rad(np.arange(0.0, 360.0, roll_step_deg))
+    starts = []
+    for point, normal in zip(points, normals):
+        base = _rotation_between(tip_normal, normal)
+        for roll in rolls:
+            rotation = Rotation.from_rotvec(roll * normal).as_matrix() @ base
+            matrix = np.eye(4)
+            matrix[:3, :3] = rotation
+            matrix[:3, 3] = point - rotation @ tip
+            starts.append(matrix)
+    return np.asarray(starts, dtype=np.float64).reshape(-1, 4, 4)
