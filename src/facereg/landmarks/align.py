@@ -260,6 +260,8 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
     starts = list(_coarse_starts(model_mesh, model_landmarks, input_mesh, region, rolls_deg))
     if global_init:
         starts += list(global_starts(model_mesh, model_landmarks, input_mesh, region))
+    if not starts:   # no facing direction, nothing protrudes (e.g. a closed convex solid)
+        return search
     starts = np.asarray(starts)
     prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts)
     tip = positions[np.argmin(np.linalg.norm(positions - positions.mean(axis=0), axis=1))]

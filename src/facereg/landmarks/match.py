@@ -131,11 +131,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from facereg import geometry
-from facereg.errors import LandmarkFitError
+from facereg.errors import LandmarkFitError, UntrustedResultError
 from facereg.io.landmarks import Landmarks
 from facereg.landmarks.align import Alignment, align_model, deform_model, landmark_sides
 from facereg.landmarks.graph import graph_edges, neighbor_lists
@@ -148,6 +148,7 @@ _ALT_DISTANCE_MM = 5.0
 _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
 _PROJECT_MM = 5.0         # deformed landmarks this close to the input are put on its surface
+_BORDER_MM = 2.0          # ... unless their closest input point is a border vertex farther than this
 
 
 class MatchResult(NamedTuple):
@@ -158,6 +159,8 @@ class MatchResult(NamedTuple):
     candidate_points: NDArray[np.float64]    # (c, 3) the input candidates used
     edges: NDArray[np.int64]             # (e, 2) the graph's edges
     order: NDArray[np.int64]             # (k,) landmark indices in assignment order (pinned first)
+    plausibility: object = None          # facereg.landmarks.plausibility.Plausibility of the run
+    tried: int = 1                       # alignment hypotheses tried
 
 
 class _Attributes(NamedTuple):
@@ -281,7 +284,92 @@ def _propagate(p0: NDArray, assigned: NDArray, positions: NDArray, *, mode: str,
     return deformed
 
 
+HINT_NAMES = ("eye_right_3", "eye_left_0", "nose_bridge_3")   # iBUG 39, 42, 30
+UNTRUSTED_ADVICE = ("give the start with --hint 'x,y,z;x,y,z;x,y,z' (right inner eye corner; left inner eye "
+                    "corner; nose tip, mm on the input) or mark the points with `facereg correct`")
+
+
 def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
+                    pinned: Landmarks | None = None, alignment: Alignment | None = None,
+                    hint: ArrayLike | None = None, hypotheses: int = 3, global_init: bool = True,
+                    **options) -> MatchResult:
+    """Find the model's landmarks on the input scan by structural graph matching (paper III-A),
+    checking that the result is a plausible face.
+
+    The pre-alignment's distinct starts (:func:`facereg.landmarks.align.align_hypotheses`) are
+    tried best first: each is refined, matched and checked
+    (:func:`facereg.landmarks.plausibility.check`); the first plausible run is returned, or, when
+    none of `hypotheses` is, the one with the best fit, flagged ``plausibility.plausible = False``
+    (the CLI then exits 3 and writes nothing).
+
+    Parameters
+    ----------
+    model_mesh, model_landmarks, input_mesh, pinned, alignment
+        As for :func:`_match_once` (all its keyword `options` pass through).
+    hint : (3, 3) float, optional
+        Three points on the input, mm: the subject's right inner eye corner, left inner eye
+        corner and nose tip (iBUG 39, 42, 30: :data:`HINT_NAMES`); their similarity fit onto the
+        model's landmarks is the only start (no global search).
+    hypotheses : int
+        Alignment hypotheses tried at most.
+    global_init : bool
+        Add the pose- and framing-independent starts of :mod:`facereg.landmarks.init`.
+
+    Returns
+    -------
+    MatchResult
+        With ``plausibility`` and ``tried``; ``landmarks.extras`` also holds ``visible`` (k,).
+    """
+    from facereg.landmarks.align import align_hypotheses
+    from facereg.landmarks.plausibility import check
+
+    names = tuple(model_landmarks.names)
+    pinned_index, pinned_positions = _pinned_index(pinned, names)
+    model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+
+    def run(fit: Alignment, tried: int) -> MatchResult:
+        result = _match_once(model_mesh, model_landmarks, input_mesh, pinned=pinned, alignment=fit, **options)
+        verdict = check(model_mesh, model_landmarks, input_mesh, fit, result.landmarks.positions)
+        return result._replace(plausibility=verdict, tried=tried)
+
+    if alignment is not None:
+        return run(alignment, 1)
+    pairs = None
+    if hint is not None:
+        missing = [n for n in HINT_NAMES if n not in names]
+        if missing:
+            raise LandmarkFitError(f"--hint needs the model landmarks {', '.join(HINT_NAMES)}; the model lacks "
+                                   f"{', '.join(missing)}")
+        pairs = (model_positions[[names.index(n) for n in HINT_NAMES]],
+                 np.asarray(hint, dtype=np.float64).reshape(3, 3))
+    elif len(pinned_index) >= 3:
+        pairs = (model_positions[pinned_index], pinned_positions)
+    if pairs is not None:
+        return run(align_model(model_mesh, model_landmarks, input_mesh, pinned_pairs=pairs), 1)
+    search = align_hypotheses(model_mesh, model_landmarks, input_mesh, global_init=global_init,
+                              count=max(hypotheses, 2))
+    results = []
+    for which in range(min(hypotheses, len(search))):
+        fit = search.refine(which)
+        # First hypothesis: refine the runner-up too when the coarse stage could not separate them.
+        if which == 0 and len(search) > 1 and search.starts[1][1] < 1.15 * search.starts[0][1]:
+            other = search.refine(1)
+            fit = min((fit, other), key=lambda a: a.score_mm)
+        try:
+            result = run(fit, which + 1)
+        except LandmarkFitError:   # this start put the model where the input has no surface
+            continue
+        if result.plausibility.plausible:
+            return result
+        results.append(result)
+    if not results:
+        raise UntrustedResultError(f"no face found on the scan; {UNTRUSTED_ADVICE}",
+                                   path=input_mesh.name or None)
+    best = max(results, key=lambda r: r.alignment.inlier_fraction)
+    return best._replace(tried=len(results))
+
+
+def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
                     pinned: Landmarks | None = None, edges=None, lam: float = 0.5, lam_a: float = 0.5,
                     lam_s: float = 0.5, c_a: str | float = "auto", c_s: str | float = "edge",
                     gate_radius_mm: float = 4.0, order: str = "best-first",
@@ -293,7 +381,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                     deform: bool = True, deform_options: dict | None = None,
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
-    """Find the model's landmarks on the input scan by structural graph matching (paper III-A).
+    """One matching run (no plausibility check): see :func:`match_landmarks` and the module docstring.
 
     Parameters
     ----------
@@ -441,6 +529,10 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     crop, crop_to_input = crop_mesh(input_mesh, np.isfinite(input_near))
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
     projected = crop.closest_points(p0)
+    # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
+    on_border = input_mesh.boundary_vertex_mask[crop_to_input[crop.kdtree.query(p0)[1]]]
+    visible = (projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
+    visible[pinned_index] = True
     p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
     p0[pinned_index] = pinned_positions
     region_distance = cKDTree(p0).query(crop.vertices)[0]
@@ -538,6 +630,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                     positions[m] = crop.vertices[near[j]]
                     cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
 
+    positions[~visible] = deformed_model_landmarks[~visible]   # not snapped onto a border
     vertex_index = crop_to_input[crop.kdtree.query(positions)[1]]
     if len(pinned_index):
         vertex_index[pinned_index] = input_mesh.kdtree.query(positions[pinned_index])[1]
@@ -550,7 +643,8 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     pinned_flags = np.zeros(k, dtype=bool)
     pinned_flags[pinned_index] = True
     landmarks = Landmarks(model_landmarks.scheme, names, positions, vertex_index, pinned_flags,
-                          {"cost": cost, "d_a": d_a_out, "d_s": d_s_out, "confidence": confidence})
+                          {"cost": cost, "d_a": d_a_out, "d_s": d_s_out, "confidence": confidence,
+                           "visible": visible})
     return MatchResult(landmarks, alignment, p0, greedy_positions, cand_points, edges,
                        np.array(assignment_order, dtype=np.int64))
 

@@ -1,0 +1,135 @@
+"""Does a landmarking run look like it found a face? Scores from the run itself, no statistics data.
+
+Three kinds of evidence, each with a bound a real face meets (thresholds measured, see
+``check``; the module keeps no statistics from any data set):
+
+* **Fit** (:class:`facereg.landmarks.align.Alignment`): after the similarity ICP, the share of
+  the model's face samples within 3 mm of the input (`coverage`) and, of the samples within
+  25 mm of the model's nose tip, the share within 5 mm (`nose_coverage`): a face region laid on
+  a scalp, a shoulder, a sphere or a cube leaves the nose in the air.
+* **Configuration**: the Procrustes distance (similarity, no reflection) of the found landmarks
+  to the model's, relative to the model configuration's RMS radius (`shape_distance`).
+* **Anthropometry** (iBUG-68 names only): biocular width ex-ex (iBUG 36-45) in mm and the
+  ratios en-en / ex-ex (39-42), ch-ch / ex-ex (48-54), n-sn / ex-ex (27-33). The bands are
+  Farkas's adult norms (Farkas 1994, *Anthropometry of the Head and Face*: ex-ex ~88-91 mm, en-en
+  ~32-33 mm, ch-ch ~50-55 mm, n-sn ~51-55 mm, SDs 2-4 mm) widened to about +-5 SD and for
+  expressions (a smile widens the mouth by ~20 mm, a pucker narrows it) and children.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facereg import geometry
+
+# name pairs (iBUG 68) and the accepted band of each measure
+_EXEX = ("eye_right_0", "eye_left_3")          # 36, 45 exocanthion
+_ENEN = ("eye_right_3", "eye_left_0")          # 39, 42 endocanthion
+_CHCH = ("lip_outer_00", "lip_outer_06")       # 48, 54 cheilion
+_NSN = ("nose_bridge_0", "nose_base_2")        # 27, 33 (sellion ~ nasion) - subnasale
+EXEX_MM = (60.0, 125.0)
+RATIO_BANDS = {"en-en/ex-ex": (0.24, 0.50), "ch-ch/ex-ex": (0.30, 1.00), "n-sn/ex-ex": (0.30, 0.90)}
+MIN_COVERAGE = 0.42
+MIN_NOSE_COVERAGE = 0.3
+MAX_SHAPE_DISTANCE = 0.25
+MIN_NOSE_HEIGHT_MM = 6.0
+_NOSE_TIP = "nose_bridge_3"
+
+
+class Plausibility(NamedTuple):
+    plausible: bool
+    coverage: float          # share of model face samples within 3 mm of the input after the similarity
+    nose_coverage: float     # the same for the samples within 25 mm of the model nose tip (nan: no tip)
+    shape_distance: float    # Procrustes distance of the found configuration to the model's (relative)
+    measures: dict           # anthropometric measures (mm or ratios), iBUG-68 only
+    reason: str              # why not plausible ("" when plausible)
+
+
+def shape_distance(found: ArrayLike, model: ArrayLike) -> float:
+    """Procrustes distance (similarity, no reflection) of `found` (k, 3) to `model` (k, 3): RMS
+    residual over the model configuration's RMS radius."""
+    found = np.asarray(found, dtype=np.float64)
+    model = np.asarray(model, dtype=np.float64)
+    fit = geometry.similarity_align(found, model, allow_scale=True)
+    moved = fit.scale * found @ fit.rotation.T + fit.translation
+    radius = np.sqrt(np.mean(np.sum((model - model.mean(axis=0)) ** 2, axis=1)))
+    return float(np.sqrt(np.mean(np.sum((moved - model) ** 2, axis=1))) / max(radius, 1e-9))
+
+
+def anthropometry(names, positions: ArrayLike) -> dict:
+    """The measures of the module docstring that `names` allow (empty for other schemes)."""
+    index = {n: i for i, n in enumerate(names)}
+    positions = np.asarray(positions, dtype=np.float64)
+
+    def length(pair):
+        return float(np.linalg.norm(positions[index[pair[0]]] - positions[index[pair[1]]]))
+
+    if not all(n in index for n in _EXEX):
+        return {}
+    exex = length(_EXEX)
+    out = {"ex-ex_mm": exex}
+    for key, pair in (("en-en/ex-ex", _ENEN), ("ch-ch/ex-ex", _CHCH), ("n-sn/ex-ex", _NSN)):
+        if all(n in index for n in pair):
+            out[key] = length(pair) / max(exex, 1e-9)
+    return out
+
+
+def nose_coverage(model_mesh, model_landmarks, input_mesh, matrix: NDArray, *, radius_mm: float = 12.0,
+                  within_mm: float = 4.0) -> float:
+    """Share of the model vertices within `radius_mm` of its nose tip that lie within `within_mm`
+    of the input's nearest vertex after `matrix` (4, 4); nan without a nose-tip landmark."""
+    names = tuple(model_landmarks.names)
+    if _NOSE_TIP not in names:
+        return float("nan")
+    tip = np.asarray(model_landmarks.positions, dtype=np.float64)[names.index(_NOSE_TIP)]
+    near = np.linalg.norm(model_mesh.vertices - tip, axis=1) <= radius_mm
+    points = model_mesh.vertices[near][:: max(1, int(near.sum()) // 400)]
+    if len(points) == 0:
+        return float("nan")
+    distance = input_mesh.kdtree.query(geometry.transform_points(points, matrix))[0]
+    return float((distance <= within_mm).mean())
+
+
+def nose_height(input_mesh, tip: ArrayLike, *, radius_mm: float = 35.0, near_mm: float = 8.0) -> float:
+    """Protrusion (mm) of the input at the found nose tip `tip` (3,): the largest height of the
+    nose-tip candidates' measure (:func:`facereg.landmarks.init.protrusion`, input thinned to 5 mm)
+    among the sample points within `near_mm` of it (nan: none)."""
+    from facereg.landmarks.init import _thin, protrusion
+
+    tip = np.asarray(tip, dtype=np.float64)
+    index = _thin(input_mesh.vertices, 5.0)
+    points = input_mesh.vertices[index]
+    near = np.linalg.norm(points - tip, axis=1) <= near_mm
+    if not near.any():
+        return float("nan")
+    height, _ = protrusion(points, input_mesh.vertex_normals[index], radius_mm=radius_mm)
+    return float(np.max(height[near]))
+
+
+def check(model_mesh, model_landmarks, input_mesh, alignment, found_positions: ArrayLike) -> Plausibility:
+    """Plausibility of one run: `alignment` (model -> input) and the landmarks it found (k, 3) mm."""
+    names = tuple(model_landmarks.names)
+    found = np.asarray(found_positions, dtype=np.float64)
+    nose = nose_coverage(model_mesh, model_landmarks, input_mesh, alignment.matrix)
+    height = nose_height(input_mesh, found[names.index(_NOSE_TIP)]) if _NOSE_TIP in names else float("nan")
+    distance = shape_distance(found, model_landmarks.positions)
+    measures = anthropometry(names, found)
+    reasons = []
+    if alignment.inlier_fraction < MIN_COVERAGE:
+        reasons.append(f"only {alignment.inlier_fraction:.0%} of the model face lies on the scan")
+    if np.isfinite(nose) and nose < MIN_NOSE_COVERAGE:
+        reasons.append(f"no nose under the model's ({nose:.0%} within 4 mm)")
+    if np.isfinite(height) and height < MIN_NOSE_HEIGHT_MM:
+        reasons.append(f"the nose tip found protrudes {height:.0f} mm")
+    if distance > MAX_SHAPE_DISTANCE:
+        reasons.append(f"landmark configuration {distance:.2f} from the model's (Procrustes)")
+    if "ex-ex_mm" in measures and not EXEX_MM[0] <= measures["ex-ex_mm"] <= EXEX_MM[1]:
+        reasons.append(f"eyes {measures['ex-ex_mm']:.0f} mm apart")
+    for key, (low, high) in RATIO_BANDS.items():
+        if key in measures and not low <= measures[key] <= high:
+            reasons.append(f"{key} = {measures[key]:.2f}")
+    measures["nose_height_mm"] = height
+    return Plausibility(not reasons, float(alignment.inlier_fraction), nose, distance, measures, "; ".join(reasons))
