@@ -263,11 +263,19 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                                          "(patch) or at the points (point, the paper's).")] = "patch",
                  deform: Annotated[bool, typer.Option("--deform/--no-deform", help="Bend the model onto the input "
                                                       "before matching (off: similarity only, the paper's literal "
-                                                      "pipeline).")] = True) -> None:
+                                                      "pipeline).")] = True,
+                 hint: Annotated[Optional[str], typer.Option("--hint", help="Start from three points on the input: "
+                                                             "right inner eye corner, left inner eye corner, nose tip "
+                                                             "(subject's sides), as 'x,y,z;x,y,z;x,y,z' in the input's "
+                                                             "unit or a landmark file holding iBUG 39, 42, 30.")] = None) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
+    import numpy as np
+
+    from facereg.errors import UntrustedResultError
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
-    from facereg.landmarks.match import APPEARANCES, match_landmarks
+    from facereg.landmarks.match import APPEARANCES, HINT_NAMES, UNTRUSTED_ADVICE, match_landmarks
+    from facereg.units import MM_PER_UNIT
 
     if appearance not in APPEARANCES:
         raise FaceRegError(f"unknown --appearance {appearance!r}; use {' or '.join(APPEARANCES)}")
@@ -275,13 +283,41 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     model_lm = read_landmarks_on(model_landmarks, model_mesh)
     scan = load_mesh(input_mesh, unit=unit)
     fixed = read_landmarks_on(pinned, scan) if pinned else None
+    hint_points = None
+    if hint is not None:
+        if Path(hint).suffix.lower() in (".json", ".pp", ".ljson"):
+            given = read_landmarks_on(Path(hint), scan)
+            if not all(n in given.names for n in HINT_NAMES):
+                raise FaceRegError(f"{hint}: --hint needs the landmarks {', '.join(HINT_NAMES)} (iBUG 39, 42, 30)")
+            hint_points = given.subset(HINT_NAMES).positions
+        else:
+            try:
+                hint_points = np.array([[float(v) for v in p.split(",")] for p in hint.split(";")], dtype=np.float64)
+            except ValueError:
+                hint_points = None
+            if hint_points is None or hint_points.shape != (3, 3):
+                raise FaceRegError(f"--hint {hint!r}: give three points 'x,y,z;x,y,z;x,y,z' (right inner eye "
+                                   "corner; left inner eye corner; nose tip) or a landmark file")
+            hint_points = hint_points * MM_PER_UNIT[scan.source_unit]
     result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
-                             appearance=appearance, deform=deform)
-    write_landmarks(out_path, result.landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
+                             appearance=appearance, deform=deform, hint=hint_points)
+    verdict = result.plausibility
+    if not verdict.plausible:
+        raise UntrustedResultError(f"no plausible face found after {result.tried} alignment(s) "
+                                   f"({verdict.reason}); nothing written: {UNTRUSTED_ADVICE}", path=input_mesh)
+    landmarks = result.landmarks
+    landmarks = landmarks.__class__(landmarks.scheme, landmarks.names, landmarks.positions, landmarks.vertex_index,
+                                    landmarks.pinned, {**landmarks.extras,
+                                                       "fit_coverage": np.full(len(landmarks), verdict.coverage),
+                                                       "fit_shape_distance": np.full(len(landmarks),
+                                                                                     verdict.shape_distance)})
+    write_landmarks(out_path, landmarks, unit="mm" if out_path.suffix.lower() == ".json" else scan.source_unit,
                     mesh_name=input_mesh.name)
-    confidence = result.landmarks.extras["confidence"]
-    err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence "
-              f"(check them with `facereg correct`)", highlight=False)
+    confidence = landmarks.extras["confidence"]
+    hidden = int((~landmarks.extras["visible"].astype(bool)).sum())
+    err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence, "
+              f"{hidden} not visible on the scan; fit: {verdict.coverage:.0%} of the model face on the scan, "
+              f"shape distance {verdict.shape_distance:.2f} (check them with `facereg correct`)", highlight=False)
 
 
 @app.command("correct", rich_help_panel="2. Landmarks")

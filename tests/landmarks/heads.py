@@ -13,7 +13,7 @@ from facereg.io.landmarks import Landmarks
 from facereg.mesh import FaceMesh
 from facereg.schemes import IBUG68_NAMES
 
-from .synthetic import ict, pose_matrix
+from synthetic import ict, pose_matrix
 
 
 def ict_head(person: int, expression: str = "neutral", *, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0,

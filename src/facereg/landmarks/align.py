@@ -220,7 +220,8 @@ def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDA
     agree = np.einsum("ij,ij->i", normals, target_normals) > 0.3
     truncated = np.where(agree, np.minimum(distance, cap), cap)
     kept = np.sort(distance[agree])[: max(1, int(trim * agree.sum()))]
-    return matrix, float(truncated.mean()), float(np.sqrt(np.mean(kept ** 2)))
+    rms = float(np.sqrt(np.mean(kept ** 2))) if len(kept) else float(cap)   # no normal agrees: as bad as the cap
+    return matrix, float(truncated.mean()), rms
 
 
 def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, *,
@@ -740,7 +741,7 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     # Input samples: the input thinned like the model, near the aligned model face.
     if reverse_weight > 0:
         near = np.flatnonzero(np.isfinite(cKDTree(samples).query(input_vertices, distance_upper_bound=20.0)[0]))
-        input_index = near[_thin(input_vertices[near], sample_spacing_mm)]
+        input_index = near[_thin(input_vertices[near], sample_spacing_mm)] if len(near) else near
     else:
         input_index = np.zeros(0, dtype=np.int64)
     input_samples, input_sample_normals = input_vertices[input_index], input_normals[input_index]

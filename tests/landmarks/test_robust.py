@@ -1,0 +1,173 @@
+"""Landmarking scans that are not framed like the model: any pose, whole heads, no texture; runs
+that cannot find a face exit 3 and write nothing."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from facereg.cli import app
+from facereg.io import load_mesh, save_mesh
+from facereg.io.landmarks import read_landmarks, write_landmarks
+from facereg.landmarks.match import match_landmarks
+from facereg.mesh import FaceMesh
+
+sys.path.insert(0, str(Path(__file__).parent))
+from heads import ict_head  # noqa: E402
+from synthetic import ict_face, pose_matrix  # noqa: E402
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ict_face(5)
+
+
+@pytest.fixture(scope="module")
+def head():
+    return ict_head(2, "joy", holes=3, rng=1)
+
+
+def test_whole_head_any_pose_lands_where_the_unrotated_run_does(model, head):
+    """60 deg yaw / 30 deg roll between model and input, whole head, no texture: the same points
+    as on the unrotated head (moved with it), within 3 mm on average (measured 0.9 mm mean, 4.0
+    mm max: the candidate sampling cells follow the input's axes), and near the truth."""
+    scan, truth = head
+    plain = match_landmarks(*model, scan)
+    pose = pose_matrix(60.0, 0.0, 30.0, (120.0, -40.0, 300.0))
+    turned = match_landmarks(*model, scan.transformed(pose))
+    moved = plain.landmarks.positions @ pose[:3, :3].T + pose[:3, 3]
+    shift = np.linalg.norm(turned.landmarks.positions - moved, axis=1)
+    assert shift.mean() < 3.0 and np.median(shift) < 3.0 and shift.max() < 6.0, shift
+    assert turned.plausibility.plausible
+    assert np.linalg.norm(plain.landmarks.positions - truth.positions, axis=1).mean() < 6.0
+
+
+@pytest.mark.parametrize("yaw, pitch, roll", [(-70.0, 20.0, -35.0), (45.0, -35.0, 20.0)])
+def test_geometry_only_whole_head_extreme_poses(model, yaw, pitch, roll):
+    """Untextured whole heads at the edge of the pose range: no catastrophic run (mean < 8 mm;
+    the old facing-direction start put these 100-170 mm off, on the scalp)."""
+    scan, truth = ict_head(7, "neutral", yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll, holes=2, rng=3)
+    assert not scan.has_texture
+    result = match_landmarks(*model, scan)
+    assert result.plausibility.plausible
+    assert np.linalg.norm(result.landmarks.positions - truth.positions, axis=1).mean() < 8.0
+
+
+def _non_faces():
+    sphere = trimesh.creation.icosphere(4, radius=90.0)
+    cube = trimesh.creation.box((160.0, 160.0, 160.0)).subdivide().subdivide().subdivide()
+    face, landmarks = ict_face(3)
+    centres = face.vertices[face.faces].mean(axis=1)
+    patch = face.faces[np.linalg.norm(centres - landmarks.positions[30], axis=1) < 15.0]
+    return {"sphere": FaceMesh(vertices=sphere.vertices, faces=sphere.faces),
+            "cube": FaceMesh(vertices=cube.vertices, faces=cube.faces),
+            "patch": FaceMesh(vertices=face.vertices, faces=patch)}
+
+
+@pytest.mark.parametrize("name", ["sphere", "cube", "patch"])
+def test_non_face_exits_3_with_one_line_and_writes_nothing(tmp_path, model, name):
+    mesh = _non_faces()[name]
+    scan_path = tmp_path / f"{name}.ply"
+    save_mesh(scan_path, mesh)
+    model_path, model_lm_path = tmp_path / "model.ply", tmp_path / "model.json"
+    save_mesh(model_path, model[0])
+    write_landmarks(model_lm_path, model[1])
+    out = tmp_path / "out.json"
+    result = runner.invoke(app, ["landmark", str(scan_path), "--model", str(model_path), "--model-landmarks",
+                                 str(model_lm_path), "-o", str(out), "--unit", "mm", "--model-unit", "mm"])
+    assert result.exit_code == 3, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {scan_path}: no ")
+    assert "--hint" in lines[0] and "facereg correct" in lines[0]
+    assert not out.exists()
+
+
+def test_visible_flag_marks_points_over_a_hole(model):
+    """A hole cut around the nose tip: the tip is not visible (and not snapped onto the hole's
+    border); the eyes and mouth corners stay visible; the flag survives the JSON file."""
+    face, truth = ict_face(8)
+    centres = face.vertices[face.faces].mean(axis=1)
+    holed = FaceMesh(vertices=face.vertices, faces=face.faces[np.linalg.norm(centres - truth.positions[30], axis=1) > 9.0],
+                     uv=face.uv, face_uv=face.face_uv[np.linalg.norm(centres - truth.positions[30], axis=1) > 9.0],
+                     texture=face.texture)
+    result = match_landmarks(*model, holed)
+    visible = result.landmarks.extras["visible"]
+    assert not visible[30]
+    assert visible[[36, 39, 42, 45, 48, 54]].all()
+    assert holed.closest_points(result.landmarks.positions[[30]]).distance_mm[0] > 2.0
+    assert np.linalg.norm(result.landmarks.positions[30] - truth.positions[30]) < 6.0
+
+
+def test_visible_flag_round_trips_json(tmp_path, model):
+    result = match_landmarks(*model, ict_face(4)[0])
+    path = write_landmarks(tmp_path / "lm.json", result.landmarks)
+    assert np.array_equal(read_landmarks(path).extras["visible"], result.landmarks.extras["visible"])
+
+
+def test_hint_fixes_the_start(model, head):
+    """Three points (right and left inner eye corner, nose tip) start the alignment."""
+    scan, truth = head
+    pose = pose_matrix(-50.0, 25.0, 30.0, (0.0, 80.0, 0.0))
+    turned = scan.transformed(pose)
+    hint = truth.positions[[39, 42, 30]] @ pose[:3, :3].T + pose[:3, 3] + [[2.0, -1.0, 1.0]]
+    result = match_landmarks(*model, turned, hint=hint)
+    moved = truth.positions @ pose[:3, :3].T + pose[:3, 3]
+    assert result.plausibility.plausible and result.tried == 1
+    assert np.linalg.norm(result.landmarks.positions - moved, axis=1).mean() < 6.0
+
+
+def _meshmonk(shared_dir):
+    folder = shared_dir / "data" / "meshmonk-demoface"
+    if not folder.exists():
+        pytest.skip(f"needs {folder}")
+    return folder
+
+
+def test_meshmonk_demo_face_from_james(shared_dir, menpo_dir):
+    """A real head-and-shoulders capture (spikes, holes, no texture) from james: its five marked
+    points (iBUG 39, 42, 30, 48, 54) within 5 mm mean (measured 2.8-3.5 mm; 78 mm before)."""
+    from facereg.io.landmarks import read_landmarks_on
+
+    folder = _meshmonk(shared_dir)
+    james = load_mesh(menpo_dir / "james.obj")
+    james_lm = read_landmarks_on(menpo_dir / "james.ljson", james)
+    scan = load_mesh(folder / "DemoFace_10K.obj")
+    truth = np.loadtxt(folder / "DemoFaceLandmarks.csv", delimiter=",")
+    for pose in (np.eye(4), pose_matrix(-60.0, 15.0, 30.0, (0.0, 0.0, 100.0))):
+        result = match_landmarks(james, james_lm, scan.transformed(pose))
+        found = result.landmarks.positions[[39, 42, 30, 48, 54]]
+        error = np.linalg.norm(found - (truth @ pose[:3, :3].T + pose[:3, 3]), axis=1)
+        assert result.plausibility.plausible
+        assert error.mean() < 5.0 and error.max() < 8.0, error
+
+
+def test_cli_same_points_in_metres_and_as_ply(tmp_path, model, head):
+    """Re-unit (the same scan written in metres) and re-format (a PLY copy) change nothing."""
+    scan, _ = head
+    model_path, model_lm_path = tmp_path / "model.ply", tmp_path / "model.json"
+    save_mesh(model_path, model[0])
+    write_landmarks(model_lm_path, model[1])
+    obj, ply, metres = tmp_path / "head.obj", tmp_path / "head.ply", tmp_path / "head_m.ply"
+    save_mesh(obj, scan)
+    save_mesh(ply, scan)
+    save_mesh(metres, scan.with_vertices(scan.vertices / 1000.0))
+    found = {}
+    for path, unit in ((obj, "mm"), (ply, "mm"), (metres, "m")):
+        out = tmp_path / f"{path.stem}_{path.suffix[1:]}.json"
+        result = runner.invoke(app, ["landmark", str(path), "--model", str(model_path), "--model-landmarks",
+                                     str(model_lm_path), "-o", str(out), "--unit", unit, "--model-unit", "mm"])
+        assert result.exit_code == 0, result.output
+        assert "not visible" in result.stderr and "of the model face on the scan" in result.stderr
+        data = json.loads(out.read_text())
+        assert all("visible" in entry and "fit_coverage" in entry for entry in data["landmarks"])
+        found[path.name] = read_landmarks(out, unit="mm").positions
+    assert np.abs(found["head.obj"] - found["head.ply"]).max() < 0.5
+    assert np.abs(found["head.obj"] - found["head_m.ply"]).max() < 0.5
