@@ -530,7 +530,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
     projected = crop.closest_points(p0)
     # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
-    on_border = input_mesh.boundary_vertex_mask[crop_to_input[crop.kdtree.query(p0)[1]]]
+    on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
     visible = (projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
     visible[pinned_index] = True
     p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
@@ -647,6 +647,18 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                            "visible": visible})
     return MatchResult(landmarks, alignment, p0, greedy_positions, cand_points, edges,
                        np.array(assignment_order, dtype=np.int64))
+
+
+def _on_border(faces: NDArray, vertices: NDArray) -> NDArray[np.bool_]:
+    """(p,) True where vertex `vertices[i]` lies on a border edge of the triangles `faces` (m, 3).
+
+    Only the triangles around the given vertices are looked at: an edge at a vertex is in one of
+    its triangles, so its count there is its count in the whole mesh."""
+    around = faces[np.isin(faces, vertices).any(axis=1)]
+    edges = np.sort(np.concatenate([around[:, [0, 1]], around[:, [1, 2]], around[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    border = np.unique(unique[count == 1])
+    return np.isin(vertices, border)
 
 
 def _texture_patches(model_crop: FaceMesh, model_color: NDArray, *, input_crop: FaceMesh, input_color: NDArray,
