@@ -259,15 +259,26 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
         search.pinned = True
         return search
     starts = list(_coarse_starts(model_mesh, model_landmarks, input_mesh, region, rolls_deg))
+    group = [-1] * len(starts)
     if global_init:
-        starts += list(global_starts(model_mesh, model_landmarks, input_mesh, region))
+        nose_starts, nose_group = global_starts(model_mesh, model_landmarks, input_mesh, region)
+        starts += list(nose_starts)
+        group += list(nose_group)
     if not starts:   # no facing direction, nothing protrudes (e.g. a closed convex solid)
         return search
-    starts = np.asarray(starts)
+    starts, group = np.asarray(starts), np.asarray(group)
     prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts)
     tip = positions[np.argmin(np.linalg.norm(positions - positions.mean(axis=0), axis=1))]
+    # The best `keep` overall and the best roll of every nose candidate: a start 10 deg off in roll
+    # scores worse before the ICP than a smooth scalp patch does, and wins after it.
+    order = np.argsort(prescore, kind="stable")
+    chosen = list(order[:keep])
+    for g in np.unique(group[group >= 0]):
+        best = order[group[order] == g][0]
+        if best not in chosen:
+            chosen.append(best)
     results = []
-    for i in np.argsort(prescore, kind="stable")[:keep]:
+    for i in chosen:
         matrix, score, _ = _icp(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts[i],
                                 iterations=coarse_iterations, trim=trim, scale_bounds=(1.0, 1.0), exact=False)
         results.append((matrix, score, int(i)))

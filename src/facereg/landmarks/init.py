@@ -160,16 +160,16 @@ def score_starts(samples: NDArray, sample_normals: NDArray, input_mesh: FaceMesh
 
 def global_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, region: NDArray, *,
                   roll_step_deg: float = 20.0, count: int = 12, radius_mm: float = 35.0
-                  ) -> NDArray[np.float64]:
+                  ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """(h, 4, 4) rigid starts: model nose tip on each input nose-tip candidate, the two nose planes
     aligned, rolled about the candidate's plane normal every `roll_step_deg` (see the module
-    docstring). Empty (0, 4, 4) when the input has no protruding point."""
+    docstring), and (h,) the candidate of each. Empty when the input has no protruding point."""
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     tip, tip_normal = model_nose(model_mesh, model_landmarks.names, positions, region, radius_mm=radius_mm)
     points, normals, _ = nose_candidates(input_mesh, radius_mm=radius_mm, count=count)
     rolls = np.deg2rad(np.arange(0.0, 360.0, roll_step_deg))
-    starts = []
-    for point, normal in zip(points, normals):
+    starts, group = [], []
+    for which, (point, normal) in enumerate(zip(points, normals)):
         base = _rotation_between(tip_normal, normal)
         for roll in rolls:
             rotation = Rotation.from_rotvec(roll * normal).as_matrix() @ base
@@ -177,4 +177,5 @@ def global_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, r
             matrix[:3, :3] = rotation
             matrix[:3, 3] = point - rotation @ tip
             starts.append(matrix)
-    return np.asarray(starts, dtype=np.float64).reshape(-1, 4, 4)
+            group.append(which)
+    return np.asarray(starts, dtype=np.float64).reshape(-1, 4, 4), np.asarray(group, dtype=np.int64)

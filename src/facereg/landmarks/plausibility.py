@@ -4,9 +4,10 @@ Three kinds of evidence, each with a bound a real face meets (thresholds measure
 ``check``; the module keeps no statistics from any data set):
 
 * **Fit** (:class:`facereg.landmarks.align.Alignment`): after the similarity ICP, the share of
-  the model's face samples within 3 mm of the input (`coverage`) and, of the samples within
-  25 mm of the model's nose tip, the share within 5 mm (`nose_coverage`): a face region laid on
-  a scalp, a shoulder, a sphere or a cube leaves the nose in the air.
+  the model's face samples within 3 mm of the input (`coverage`) and the median distance of the
+  model's nose (within 12 mm of its tip) to the input (`nose_gap_mm`): a face region laid on a
+  scalp, a shoulder, a sphere or a cube leaves the nose in the air. And the protrusion of the
+  input at the found nose tip (`nose_height_mm`, the measure of :mod:`facereg.landmarks.init`).
 * **Configuration**: the Procrustes distance (similarity, no reflection) of the found landmarks
   to the model's, relative to the model configuration's RMS radius (`shape_distance`).
 * **Anthropometry** (iBUG-68 names only): biocular width ex-ex (iBUG 36-45) in mm and the
@@ -33,7 +34,7 @@ _NSN = ("nose_bridge_0", "nose_base_2")        # 27, 33 (sellion ~ nasion) - sub
 EXEX_MM = (60.0, 125.0)
 RATIO_BANDS = {"en-en/ex-ex": (0.24, 0.50), "ch-ch/ex-ex": (0.30, 1.00), "n-sn/ex-ex": (0.30, 0.90)}
 MIN_COVERAGE = 0.42
-MIN_NOSE_COVERAGE = 0.3
+MAX_NOSE_GAP_MM = 6.0
 MAX_SHAPE_DISTANCE = 0.25
 MIN_NOSE_HEIGHT_MM = 6.0
 _NOSE_TIP = "nose_bridge_3"
@@ -42,7 +43,7 @@ _NOSE_TIP = "nose_bridge_3"
 class Plausibility(NamedTuple):
     plausible: bool
     coverage: float          # share of model face samples within 3 mm of the input after the similarity
-    nose_coverage: float     # the same for the samples within 25 mm of the model nose tip (nan: no tip)
+    nose_gap_mm: float       # median distance of the model's nose (12 mm round its tip) to the input (nan: no tip)
     shape_distance: float    # Procrustes distance of the found configuration to the model's (relative)
     measures: dict           # anthropometric measures (mm or ratios), iBUG-68 only
     reason: str              # why not plausible ("" when plausible)
@@ -77,10 +78,9 @@ def anthropometry(names, positions: ArrayLike) -> dict:
     return out
 
 
-def nose_coverage(model_mesh, model_landmarks, input_mesh, matrix: NDArray, *, radius_mm: float = 12.0,
-                  within_mm: float = 4.0) -> float:
-    """Share of the model vertices within `radius_mm` of its nose tip that lie within `within_mm`
-    of the input's nearest vertex after `matrix` (4, 4); nan without a nose-tip landmark."""
+def nose_gap(model_mesh, model_landmarks, input_mesh, matrix: NDArray, *, radius_mm: float = 12.0) -> float:
+    """Median distance (mm) from the model vertices within `radius_mm` of its nose tip, moved by
+    `matrix` (4, 4), to the input's nearest vertices; nan without a nose-tip landmark."""
     names = tuple(model_landmarks.names)
     if _NOSE_TIP not in names:
         return float("nan")
@@ -89,8 +89,7 @@ def nose_coverage(model_mesh, model_landmarks, input_mesh, matrix: NDArray, *, r
     points = model_mesh.vertices[near][:: max(1, int(near.sum()) // 400)]
     if len(points) == 0:
         return float("nan")
-    distance = input_mesh.kdtree.query(geometry.transform_points(points, matrix))[0]
-    return float((distance <= within_mm).mean())
+    return float(np.median(input_mesh.kdtree.query(geometry.transform_points(points, matrix))[0]))
 
 
 def nose_height(input_mesh, tip: ArrayLike, *, radius_mm: float = 35.0, near_mm: float = 8.0) -> float:
@@ -113,15 +112,15 @@ def check(model_mesh, model_landmarks, input_mesh, alignment, found_positions: A
     """Plausibility of one run: `alignment` (model -> input) and the landmarks it found (k, 3) mm."""
     names = tuple(model_landmarks.names)
     found = np.asarray(found_positions, dtype=np.float64)
-    nose = nose_coverage(model_mesh, model_landmarks, input_mesh, alignment.matrix)
+    nose = nose_gap(model_mesh, model_landmarks, input_mesh, alignment.matrix)
     height = nose_height(input_mesh, found[names.index(_NOSE_TIP)]) if _NOSE_TIP in names else float("nan")
     distance = shape_distance(found, model_landmarks.positions)
     measures = anthropometry(names, found)
     reasons = []
     if alignment.inlier_fraction < MIN_COVERAGE:
         reasons.append(f"only {alignment.inlier_fraction:.0%} of the model face lies on the scan")
-    if np.isfinite(nose) and nose < MIN_NOSE_COVERAGE:
-        reasons.append(f"no nose under the model's ({nose:.0%} within 4 mm)")
+    if np.isfinite(nose) and nose > MAX_NOSE_GAP_MM:
+        reasons.append(f"no nose under the model's (median gap {nose:.0f} mm)")
     if np.isfinite(height) and height < MIN_NOSE_HEIGHT_MM:
         reasons.append(f"the nose tip found protrudes {height:.0f} mm")
     if distance > MAX_SHAPE_DISTANCE:
