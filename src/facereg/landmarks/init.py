@@ -1,7 +1,5 @@
 """Global initialisation of the model -> input alignment, independent of pose and framing.
 
-(Method comparison and measurements: see "Measured" at the end of this docstring.)
-
 The similarity ICP of :func:`facereg.landmarks.align.align_model` converges from a start within
 ~15-20 deg and ~15 mm of the answer. The starts here do not assume that the two faces look the
 same way or that the input holds only a face:
@@ -17,9 +15,36 @@ same way or that the input holds only a face:
    (20 deg), the model's nose tip on the candidate.
 3. **Scoring**: every hypothesis moves a coarse sample of the model's face region (one point per
    12 mm) and scores the mean capped (10 mm) distance to the input's nearest vertices, counting a
-   pair whose normals disagree as the cap (kd-tree: ~0.1 ms per hypothesis). The best
-   `keep` hypotheses go to the coarse rigid ICP of ``align_model`` and the best of those to its
-   exact similarity refinement.
+   pair whose normals disagree as the cap (one kd-tree query for all). The best 8 hypotheses
+   and the best roll of every candidate (a start 10 deg off in roll scores worse than a smooth
+   scalp patch before the ICP, and wins after it) go to the coarse rigid ICP of
+   :func:`facereg.landmarks.align.align_hypotheses`; distinct results are refined best first by
+   its similarity ICP, and :func:`facereg.landmarks.match.match_landmarks` moves to the next one
+   when the run is not a plausible face (:mod:`facereg.landmarks.plausibility`).
+
+The facing-direction starts of :mod:`facereg.landmarks.align` (mean normal, most forward point)
+are kept beside these and compete on the same score: on face-only scans they are as good.
+
+Measured (the same 12 model/input pairs each: ICT people, model = a face-only or a whole-head
+instance, input = whole head and neck with 3 holes, no texture, yaw +-70, pitch +-35, roll +-35
+deg, random translation; catastrophic = mean error > 15 mm; plus james -> the MeshMonk demo face,
+real head-and-shoulders capture, 5 points):
+
+========================================================  ============  =================
+starts                                                    catastrophic  MeshMonk 5 points
+========================================================  ============  =================
+facing direction only (the previous default)              12 / 12       78 mm
+nose candidates x 54 random SO(3) rotations each          4 / 12        3.2 mm
+nose candidates x normal-aligned rolls every 20 deg       0 / 12        2.8-3.5 mm
+========================================================  ============  =================
+
+The nose is the top candidate on james, the menpo template, the MeshMonk face and ICT heads
+(35 mm radius; spikes and stray triangles dropped by the support test); aligning the two nose
+planes leaves one free angle, so 18 rolls cover the rotation group where random rotations need
+hundreds. Not measured: descriptor RANSAC (FPFH would have to be written with numpy or come
+from open3d, a heavy dependency) and a 2-D landmark detector on renders (needs a model from a
+registry and textured renders; geometry-only scans are a target). Cost: candidates ~0.1 s per
+10-60k-vertex scan, scoring ~300 starts and ~20 coarse ICPs ~0.2-0.3 s.
 """
 
 from __future__ import annotations

@@ -14,8 +14,11 @@ paper's values). The bracketed prior is our addition (see "Choices" below).
 
 Pipeline
 --------
-1. Similarity pre-alignment (:func:`facereg.landmarks.align.align_model`): trimmed
-   point-to-plane ICP of the model's face onto the input.
+1. Similarity pre-alignment (:func:`facereg.landmarks.align.align_hypotheses`): starts from
+   the input's nose-tip candidates whatever its pose and framing (:mod:`facereg.landmarks.init`),
+   trimmed point-to-plane ICP of the model's face onto the input. Each run is checked
+   (:mod:`facereg.landmarks.plausibility`); an implausible one moves to the next distinct start
+   (3 at most), and the result says whether any was plausible (the CLI exits 3 when none is).
 2. Non-rigid pre-alignment (:func:`facereg.landmarks.align.deform_model`, ``deform=True``): a
    smooth embedded-deformation field (~270 nodes 10 mm apart, ~1000 samples each way,
    point-to-plane, bending stiffness relaxed 30 -> 0.1 over 6 stages of 2 iterations, sparse
@@ -121,6 +124,10 @@ Choices where the paper is vague
 * Pinned landmarks (``pinned``: Landmarks on the input, a subset by name) keep their positions
   exactly, start assigned, anchor the deformation field (30 samples' weight each), drive G_d, and
   with three or more also give the similarity pre-alignment's start.
+
+A landmark is *visible* when the deformed model puts it within 5 mm of the input surface and its
+closest input vertex is not on a border farther than 2 mm (a hole or the scan's edge): an
+invisible one keeps the deformed model's position (extras ``visible``), not a border point.
 
 Confidence is ``1 - E_best / E_alt`` with E_alt the best cost more than 5 mm from the chosen
 point (1 for pinned landmarks): low values mark ambiguous landmarks for the correction tool.
