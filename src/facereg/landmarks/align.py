@@ -237,7 +237,7 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
     ICP, and the results closer than 10 mm (moved nose tip) and 15 deg are merged. Refine one
     with :meth:`AlignmentSearch.refine`.
     """
-    from facereg.landmarks.init import global_starts, score_starts
+    from facereg.landmarks.init import ScoringTarget, global_starts, score_starts
 
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     region = face_region_mask(model_mesh, positions, margin_mm=margin_mm)
@@ -267,7 +267,8 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
     if not starts:   # no facing direction, nothing protrudes (e.g. a closed convex solid)
         return search
     starts, group = np.asarray(starts), np.asarray(group)
-    prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts)
+    thinned = ScoringTarget(input_mesh)
+    prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], thinned, starts)
     tip = positions[np.argmin(np.linalg.norm(positions - positions.mean(axis=0), axis=1))]
     # The best `keep` overall and the best roll of every nose candidate: a start 10 deg off in roll
     # scores worse before the ICP than a smooth scalp patch does, and wins after it.
@@ -279,7 +280,7 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
             chosen.append(best)
     results = []
     for i in chosen:
-        matrix, score, _ = _icp(model_mesh.vertices[coarse], normals[coarse], input_mesh, starts[i],
+        matrix, score, _ = _icp(model_mesh.vertices[coarse], normals[coarse], thinned, starts[i],
                                 iterations=coarse_iterations, trim=trim, scale_bounds=(1.0, 1.0), exact=False)
         results.append((matrix, score, int(i)))
     results.sort(key=lambda r: r[1])
@@ -382,10 +383,13 @@ def _forward_point(mesh: FaceMesh, forward: NDArray) -> NDArray[np.float64]:
     return np.median(candidates[np.argsort(candidates @ forward)[-5:]], axis=0)
 
 
-def _forward_near(mesh: FaceMesh, centre: NDArray, radius_mm: float) -> NDArray[np.float64]:
-    """Area-weighted mean normal of the faces within `radius_mm` of `centre`."""
-    face_centres = mesh.vertices[mesh.faces].mean(axis=1)
-    near = np.linalg.norm(face_centres - centre, axis=1) <= radius_mm
+def _forward_near(mesh: FaceMesh, centre: NDArray, radius_mm: float, face_centres: NDArray | None = None
+                  ) -> NDArray[np.float64]:
+    """Area-weighted mean normal of the faces within `radius_mm` of `centre` (`face_centres`
+    (m, 3): the faces' centroids, computed when not given)."""
+    if face_centres is None:
+        face_centres = mesh.vertices[mesh.faces].mean(axis=1)
+    near = np.einsum("ij,ij->i", face_centres - centre, face_centres - centre) <= radius_mm ** 2
     return _mean_normal(mesh, near if near.sum() >= 10 else None)
 
 
@@ -404,9 +408,10 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
     model_forward = _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM)
     try:
         input_forward = _mean_normal(input_mesh)
+        centres = input_mesh.vertices[input_mesh.faces].mean(axis=1)
         for _ in range(3):
             input_tip = _forward_point(input_mesh, input_forward)
-            input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM)
+            input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM, centres)
     except LandmarkFitError:   # a closed head: its normals cancel; the nose-tip starts remain
         return []
     input_tip = _forward_point(input_mesh, input_forward)

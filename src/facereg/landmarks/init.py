@@ -169,16 +169,32 @@ def _rotation_between(a: NDArray, b: NDArray) -> NDArray[np.float64]:
     return Rotation.from_rotvec(axis / sine * np.arctan2(sine, cosine)).as_matrix()
 
 
-def score_starts(samples: NDArray, sample_normals: NDArray, input_mesh: FaceMesh, starts: NDArray, *,
-                 cap_mm: float = 10.0) -> NDArray[np.float64]:
+class ScoringTarget:
+    """The input thinned to one vertex per `spacing_mm` cell, with its normals and kd-tree: scoring
+    hundreds of starts and the coarse rigid ICPs against it is ~4x cheaper than against a dense
+    scan; they only have to rank the starts (the fine ICP uses the whole scan)."""
+
+    def __init__(self, mesh: FaceMesh, *, spacing_mm: float = 3.0):
+        index = _thin(mesh.vertices, spacing_mm)
+        self.points, self.normals = mesh.vertices[index], mesh.vertex_normals[index]
+        self.tree = cKDTree(self.points)
+        # the names the coarse ICP of facereg.landmarks.align pairs against (nearest vertices)
+        self.vertices, self.vertex_normals, self.kdtree = self.points, self.normals, self.tree
+
+
+def score_starts(samples: NDArray, sample_normals: NDArray, target: ScoringTarget, starts: NDArray, *,
+                 cap_mm: float = 10.0, max_samples: int = 120) -> NDArray[np.float64]:
     """(h,) mean capped distance (mm) of the model samples (s, 3) moved by each start (h, 4, 4) to
-    the input's nearest vertices; a pair whose normals disagree counts as `cap_mm`."""
+    the nearest points of `target`; a pair whose normals disagree counts as `cap_mm`. At most
+    `max_samples` samples are used (evenly strided)."""
+    stride = max(1, int(np.ceil(len(samples) / max_samples)))
+    samples, sample_normals = samples[::stride], sample_normals[::stride]
     moved = np.einsum("hij,sj->hsi", starts[:, :3, :3], samples) + starts[:, None, :3, 3]
     turned = np.einsum("hij,sj->hsi", starts[:, :3, :3], sample_normals)
-    distance, index = input_mesh.kdtree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+    distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
     found = np.isfinite(distance)
     index = np.where(found, index, 0)
-    agree = np.einsum("ij,ij->i", turned.reshape(-1, 3), input_mesh.vertex_normals[index]) > 0.3
+    agree = np.einsum("ij,ij->i", turned.reshape(-1, 3), target.normals[index]) > 0.3
     capped = np.where(found & agree, distance, cap_mm).reshape(len(starts), -1)
     return capped.mean(axis=1)
 
