@@ -237,7 +237,7 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
     ICP, and the results closer than 10 mm (moved nose tip) and 15 deg are merged. Refine one
     with :meth:`AlignmentSearch.refine`.
     """
-    from facereg.landmarks.init import ScoringTarget, global_starts, score_starts
+    from facereg.landmarks.init import ScoringTarget, batch_rigid_icp, global_starts, score_starts
 
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     region = face_region_mask(model_mesh, positions, margin_mm=margin_mm)
@@ -268,6 +268,7 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
         return search
     starts, group = np.asarray(starts), np.asarray(group)
     thinned = ScoringTarget(input_mesh)
+    starts = batch_rigid_icp(model_mesh.vertices[coarse], normals[coarse], thinned, starts)
     prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], thinned, starts)
     tip = positions[np.argmin(np.linalg.norm(positions - positions.mean(axis=0), axis=1))]
     # The best `keep` overall and the best roll of every nose candidate: a start 10 deg off in roll

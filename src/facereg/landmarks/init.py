@@ -199,6 +199,49 @@ def score_starts(samples: NDArray, sample_normals: NDArray, target: ScoringTarge
     return capped.mean(axis=1)
 
 
+def batch_rigid_icp(samples: NDArray, sample_normals: NDArray, target: ScoringTarget, starts: NDArray, *,
+                    iterations: int = 4, trim: float = 0.7, cap_mm: float = 20.0, max_samples: int = 120
+                    ) -> NDArray[np.float64]:
+    """(h, 4, 4) the starts after `iterations` trimmed point-to-plane rigid ICP steps, all at once.
+
+    One kd-tree query per iteration for every start, then one batched 6 x 6 solve: the few steps
+    that turn a start 10-20 deg off in roll into one the capped score ranks right, at ~1/20 of
+    the cost of a separate ICP per start.
+    """
+    stride = max(1, int(np.ceil(len(samples) / max_samples)))
+    samples, sample_normals = samples[::stride], sample_normals[::stride]
+    matrices = np.array(starts, dtype=np.float64, copy=True)
+    h, s = len(matrices), len(samples)
+    for _ in range(iterations):
+        moved = np.einsum("hij,sj->hsi", matrices[:, :3, :3], samples) + matrices[:, None, :3, 3]
+        turned = np.einsum("hij,sj->hsi", matrices[:, :3, :3], sample_normals)
+        distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+        found = np.isfinite(distance)
+        index = np.where(found, index, 0)
+        normal = target.normals[index].reshape(h, s, 3)
+        closest = target.points[index].reshape(h, s, 3)
+        distance = np.where(found, distance, np.inf).reshape(h, s)
+        usable = found.reshape(h, s) & (np.einsum("hsi,hsi->hs", turned, normal) > 0.3)
+        ranked = np.where(usable, distance, np.inf)
+        count = usable.sum(axis=1)
+        limit = np.take_along_axis(np.sort(ranked, axis=1),
+                                   np.clip((trim * count).astype(np.int64), 0, s - 1)[:, None], axis=1)
+        weight = (usable & (ranked <= limit)).astype(np.float64)
+        centre = moved.mean(axis=1, keepdims=True)
+        design = np.concatenate([np.cross(moved - centre, normal), normal], axis=2)        # (h, s, 6)
+        rhs = -np.einsum("hsi,hsi->hs", moved - closest, normal)
+        lhs = np.einsum("hsa,hs,hsb->hab", design, weight, design) + 1e-6 * np.eye(6)
+        solution = np.linalg.solve(lhs, np.einsum("hsa,hs,hs->ha", design, weight, rhs)[..., None])[..., 0]
+        solution[count < 10] = 0.0
+        rotation = Rotation.from_rotvec(solution[:, :3]).as_matrix()
+        step = np.tile(np.eye(4), (h, 1, 1))
+        step[:, :3, :3] = rotation
+        c = centre[:, 0]
+        step[:, :3, 3] = c + solution[:, 3:] - np.einsum("hij,hj->hi", rotation, c)
+        matrices = step @ matrices
+    return matrices
+
+
 def global_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, region: NDArray, *,
                   roll_step_deg: float = 20.0, count: int = 12, radius_mm: float = 35.0
                   ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
