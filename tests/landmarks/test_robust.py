@@ -37,8 +37,9 @@ def head():
 
 def test_whole_head_any_pose_lands_where_the_unrotated_run_does(model, head):
     """60 deg yaw / 30 deg roll between model and input, whole head, no texture: the same points
-    as on the unrotated head (moved with it), within 3 mm on average (measured 0.5-0.7 mm mean, median
-    0, max 4.0-4.6 mm at two jaw-contour points), and near the truth."""
+    as on the unrotated head (moved with it), within 3 mm on average (measured 1.2-1.4 mm mean, median
+    0-0.4 mm, max 5.3 mm at an inner-lip point: the similarity fits differ by ~1 mm, two nearby
+    optima of the trimmed ICP), and near the truth."""
     scan, truth = head
     plain = match_landmarks(*model, scan)
     pose = pose_matrix(60.0, 0.0, 30.0, (120.0, -40.0, 300.0))
