@@ -38,6 +38,15 @@ nose candidates x 54 random SO(3) rotations each          4 / 12        3.2 mm
 nose candidates x normal-aligned rolls every 20 deg       0 / 12        2.8-3.5 mm
 ========================================================  ============  =================
 
+With these starts and the plausibility loop, a second sweep of 30 such pairs (seed 11): 0
+catastrophic, 30 / 30 plausible, 3.88 mm mean error (worst pair 8.6 mm). On the project's own
+face-only database (seed 1, 4 subjects, protocols II + III, 45 pairs) 0.84 % mismatch / 1.92 mm
+against 0.79 % / 1.93 mm with the facing-direction starts alone. Two faults found on the way and
+fixed: ranking raw starts put a start 10-20 deg off in roll below smooth scalp patches (fixed by
+4 batched ICP steps on every start before ranking, :func:`batch_rigid_icp`, and by keeping the
+best start of every candidate); a candidate's plane normal can differ from the model's by ~25 deg
+(nose shapes), which the rolls plus ICP absorb.
+
 The nose is the top candidate on james, the menpo template, the MeshMonk face and ICT heads
 (35 mm radius; spikes and stray triangles dropped by the support test); aligning the two nose
 planes leaves one free angle, so 18 rolls cover the rotation group where random rotations need
