@@ -1,0 +1,274 @@
+"""Global initialisation of the model -> input alignment, independent of pose and framing.
+
+The similarity ICP of :func:`facereg.landmarks.align.align_model` converges from a start within
+~15-20 deg and ~15 mm of the answer. The starts here do not assume that the two faces look the
+same way or that the input holds only a face:
+
+1. **Nose-tip candidates** (:func:`nose_candidates`): the input is thinned to one point per 5 mm
+   cell; at each point a plane is fitted to the points within `radius_mm` (35 mm) and the point's
+   height above it along the plane normal (oriented like the surface normal) is its *protrusion*.
+   Rotation and translation invariant, needs no colour. Points with too few near neighbours
+   (spikes, stray triangles) are dropped; the top `count` protrusions, at least `separation_mm`
+   apart, are the candidates (nose tip, chin, ears, shoulders, bumps of hair...).
+2. **Rotation hypotheses**: for each candidate, the rotation taking the model's nose-tip plane
+   normal (same definition on the model) onto the candidate's, rolled about it every `roll_step_deg`
+   (20 deg), the model's nose tip on the candidate.
+3. **Scoring**: every hypothesis moves a coarse sample of the model's face region (one point per
+   12 mm) and scores the mean capped (10 mm) distance to the input's nearest vertices, counting a
+   pair whose normals disagree as the cap (one kd-tree query for all). The best 8 hypotheses
+   and the best roll of every candidate (a start 10 deg off in roll scores worse than a smooth
+   scalp patch before the ICP, and wins after it) go to the coarse rigid ICP of
+   :func:`facereg.landmarks.align.align_hypotheses`; distinct results are refined best first by
+   its similarity ICP, and :func:`facereg.landmarks.match.match_landmarks` moves to the next one
+   when the run is not a plausible face (:mod:`facereg.landmarks.plausibility`).
+
+The facing-direction starts of :mod:`facereg.landmarks.align` (mean normal, most forward point)
+are kept beside these and compete on the same score: on face-only scans they are as good.
+
+Measured (the same 12 model/input pairs each: ICT people, model = a face-only or a whole-head
+instance, input = whole head and neck with 3 holes, no texture, yaw +-70, pitch +-35, roll +-35
+deg, random translation; catastrophic = mean error > 15 mm; plus james -> the MeshMonk demo face,
+real head-and-shoulders capture, 5 points):
+
+========================================================  ============  =================
+starts                                                    catastrophic  MeshMonk 5 points
+========================================================  ============  =================
+facing direction only (the previous default)              12 / 12       78 mm
+nose candidates x 54 random SO(3) rotations each          4 / 12        3.2 mm
+nose candidates x normal-aligned rolls every 20 deg       0 / 12        2.8-3.5 mm
+========================================================  ============  =================
+
+With these starts and the plausibility loop, a second sweep of 30 such pairs (seed 11): 0
+catastrophic, 30 / 30 plausible, 3.88 mm mean error (worst pair 8.6 mm). On the project's own
+face-only database (seed 1, 4 subjects, protocols II + III, 45 pairs) 0.84 % mismatch / 1.92 mm
+against 0.79 % / 1.93 mm with the facing-direction starts alone. Two faults found on the way and
+fixed: ranking raw starts put a start 10-20 deg off in roll below smooth scalp patches (fixed by
+4 batched ICP steps on every start before ranking, :func:`batch_rigid_icp`, and by keeping the
+best start of every candidate); a candidate's plane normal can differ from the model's by ~25 deg
+(nose shapes), which the rolls plus ICP absorb.
+
+The nose is the top candidate on james, the menpo template, the MeshMonk face and ICT heads
+(35 mm radius; spikes and stray triangles dropped by the support test); aligning the two nose
+planes leaves one free angle, so 18 rolls cover the rotation group where random rotations need
+hundreds. Not measured: descriptor RANSAC (FPFH would have to be written with numpy or come
+from open3d, a heavy dependency) and a 2-D landmark detector on renders (needs a model from a
+registry and textured renders; geometry-only scans are a target). Cost: candidates ~0.1 s per
+10-60k-vertex scan, scoring ~300 starts and ~20 coarse ICPs ~0.2-0.3 s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from facereg import geometry
+from facereg.mesh import FaceMesh
+
+_NOSE_TIP = "nose_bridge_3"   # iBUG 30
+
+
+def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
+    from facereg.landmarks.align import _thin as thin
+
+    return thin(points, spacing)
+
+
+def protrusion(points: ArrayLike, normals: ArrayLike, *, radius_mm: float = 35.0, min_support_mm: float = 10.0,
+               min_support: int = 4) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Height of each point above the plane fitted to its neighbourhood, and that plane's normal.
+
+    Parameters
+    ----------
+    points, normals : (p, 3) float
+        A thinned sample of a surface (mm) and its unit normals (outward).
+    radius_mm : float
+        Neighbourhood radius of the plane fit.
+    min_support_mm, min_support : float, int
+        Points with fewer than `min_support` other points within `min_support_mm` get height
+        -inf (spikes and stray triangles are not noses).
+
+    Returns
+    -------
+    height : (p,) float
+        (point - neighbourhood centroid) . plane normal, mm (-inf for unsupported points).
+    plane_normal : (p, 3) float
+        Unit plane normals, oriented like `normals`.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    tree = cKDTree(points)
+    pairs = tree.query_pairs(radius_mm, output_type="ndarray")
+    p = len(points)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(p)])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(p)])
+    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(p, p))
+    count = np.asarray(adjacency.sum(axis=1)).ravel()
+    centroid = (adjacency @ points) / count[:, None]
+    second = (adjacency @ (points[:, :, None] * points[:, None, :]).reshape(p, 9)).reshape(p, 3, 3)
+    covariance = second / count[:, None, None] - centroid[:, :, None] * centroid[:, None, :]
+    plane = np.linalg.eigh(covariance)[1][:, :, 0]
+    plane *= np.where(np.einsum("ij,ij->i", plane, normals) < 0, -1.0, 1.0)[:, None]
+    height = np.einsum("ij,ij->i", points - centroid, plane)
+    near = tree.query_ball_point(points, min_support_mm, return_length=True) - 1
+    height[(near < min_support) | (count < 3 * min_support)] = -np.inf
+    return height, plane
+
+
+def nose_candidates(mesh: FaceMesh, *, radius_mm: float = 35.0, spacing_mm: float = 5.0, count: int = 12,
+                    separation_mm: float = 25.0, min_height_mm: float = 4.0
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The `count` most protruding points of `mesh`, at least `separation_mm` apart.
+
+    Returns
+    -------
+    points : (c, 3) float, mm
+    normals : (c, 3) float
+        Their neighbourhood plane normals (see :func:`protrusion`).
+    heights : (c,) float, mm
+        Their protrusion, decreasing; only points above `min_height_mm` (c may be 0).
+    """
+    index = _thin(mesh.vertices, spacing_mm)
+    points = mesh.vertices[index]
+    height, plane = protrusion(points, mesh.vertex_normals[index], radius_mm=radius_mm)
+    order = np.argsort(-height)
+    order = order[height[order] > min_height_mm]
+    chosen: list[int] = []
+    for i in order:   # greedy non-maximum suppression over a short sorted list
+        if all(np.linalg.norm(points[i] - points[j]) >= separation_mm for j in chosen):
+            chosen.append(int(i))
+            if len(chosen) == count:
+                break
+    chosen_index = np.asarray(chosen, dtype=np.int64)
+    return points[chosen_index], plane[chosen_index], height[chosen_index]
+
+
+def model_nose(model_mesh: FaceMesh, names, positions: NDArray, region: NDArray, *, radius_mm: float = 35.0,
+               spacing_mm: float = 5.0) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The model's nose tip (its iBUG 30 landmark, or the most protruding point of its face region)
+    and its plane normal by the same definition as the input candidates'."""
+    index = _thin(model_mesh.vertices, spacing_mm)
+    points = model_mesh.vertices[index]
+    names = tuple(names)
+    if _NOSE_TIP in names:
+        tip = np.asarray(positions[names.index(_NOSE_TIP)], dtype=np.float64)
+    else:
+        candidates = np.flatnonzero(region[index])
+        height, _ = protrusion(points, model_mesh.vertex_normals[index], radius_mm=radius_mm)
+        tip = points[candidates[int(np.argmax(height[candidates]))]]
+    closest = model_mesh.closest_points(tip[None])
+    normal_at_tip = model_mesh.face_normals[closest.face_index[0]]
+    with_tip = np.vstack([points, closest.points])
+    normals = np.vstack([model_mesh.vertex_normals[index], normal_at_tip[None]])
+    _, plane = protrusion(with_tip, normals, radius_mm=radius_mm, min_support=0)
+    return closest.points[0], plane[-1]
+
+
+def _rotation_between(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """Smallest rotation taking unit vector `a` to unit vector `b`."""
+    axis = np.cross(a, b)
+    sine, cosine = np.linalg.norm(axis), float(a @ b)
+    if sine < 1e-9:
+        if cosine > 0:
+            return np.eye(3)
+        other = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(np.pi * other / np.linalg.norm(other)).as_matrix()
+    return Rotation.from_rotvec(axis / sine * np.arctan2(sine, cosine)).as_matrix()
+
+
+class ScoringTarget:
+    """The input thinned to one vertex per `spacing_mm` cell, with its normals and kd-tree: scoring
+    hundreds of starts and the coarse rigid ICPs against it is ~4x cheaper than against a dense
+    scan; they only have to rank the starts (the fine ICP uses the whole scan)."""
+
+    def __init__(self, mesh: FaceMesh, *, spacing_mm: float = 3.0):
+        index = _thin(mesh.vertices, spacing_mm)
+        self.points, self.normals = mesh.vertices[index], mesh.vertex_normals[index]
+        self.tree = cKDTree(self.points)
+        # the names the coarse ICP of facereg.landmarks.align pairs against (nearest vertices)
+        self.vertices, self.vertex_normals, self.kdtree = self.points, self.normals, self.tree
+
+
+def score_starts(samples: NDArray, sample_normals: NDArray, target: ScoringTarget, starts: NDArray, *,
+                 cap_mm: float = 10.0, max_samples: int = 120) -> NDArray[np.float64]:
+    """(h,) mean capped distance (mm) of the model samples (s, 3) moved by each start (h, 4, 4) to
+    the nearest points of `target`; a pair whose normals disagree counts as `cap_mm`. At most
+    `max_samples` samples are used (evenly strided)."""
+    stride = max(1, int(np.ceil(len(samples) / max_samples)))
+    samples, sample_normals = samples[::stride], sample_normals[::stride]
+    moved = np.einsum("hij,sj->hsi", starts[:, :3, :3], samples) + starts[:, None, :3, 3]
+    turned = np.einsum("hij,sj->hsi", starts[:, :3, :3], sample_normals)
+    distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+    found = np.isfinite(distance)
+    index = np.where(found, index, 0)
+    agree = np.einsum("ij,ij->i", turned.reshape(-1, 3), target.normals[index]) > 0.3
+    capped = np.where(found & agree, distance, cap_mm).reshape(len(starts), -1)
+    return capped.mean(axis=1)
+
+
+def batch_rigid_icp(samples: NDArray, sample_normals: NDArray, target: ScoringTarget, starts: NDArray, *,
+                    iterations: int = 4, trim: float = 0.7, cap_mm: float = 20.0, max_samples: int = 120
+                    ) -> NDArray[np.float64]:
+    """(h, 4, 4) the starts after `iterations` trimmed point-to-plane rigid ICP steps, all at once.
+
+    One kd-tree query per iteration for every start, then one batched 6 x 6 solve: the few steps
+    that turn a start 10-20 deg off in roll into one the capped score ranks right, at ~1/20 of
+    the cost of a separate ICP per start.
+    """
+    stride = max(1, int(np.ceil(len(samples) / max_samples)))
+    samples, sample_normals = samples[::stride], sample_normals[::stride]
+    matrices = np.array(starts, dtype=np.float64, copy=True)
+    h, s = len(matrices), len(samples)
+    for _ in range(iterations):
+        moved = np.einsum("hij,sj->hsi", matrices[:, :3, :3], samples) + matrices[:, None, :3, 3]
+        turned = np.einsum("hij,sj->hsi", matrices[:, :3, :3], sample_normals)
+        distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+        found = np.isfinite(distance)
+        index = np.where(found, index, 0)
+        normal = target.normals[index].reshape(h, s, 3)
+        closest = target.points[index].reshape(h, s, 3)
+        distance = np.where(found, distance, np.inf).reshape(h, s)
+        usable = found.reshape(h, s) & (np.einsum("hsi,hsi->hs", turned, normal) > 0.3)
+        ranked = np.where(usable, distance, np.inf)
+        count = usable.sum(axis=1)
+        limit = np.take_along_axis(np.sort(ranked, axis=1),
+                                   np.clip((trim * count).astype(np.int64), 0, s - 1)[:, None], axis=1)
+        weight = (usable & (ranked <= limit)).astype(np.float64)
+        centre = moved.mean(axis=1, keepdims=True)
+        design = np.concatenate([np.cross(moved - centre, normal), normal], axis=2)        # (h, s, 6)
+        rhs = -np.einsum("hsi,hsi->hs", moved - closest, normal)
+        lhs = np.einsum("hsa,hs,hsb->hab", design, weight, design) + 1e-6 * np.eye(6)
+        solution = np.linalg.solve(lhs, np.einsum("hsa,hs,hs->ha", design, weight, rhs)[..., None])[..., 0]
+        solution[count < 10] = 0.0
+        rotation = Rotation.from_rotvec(solution[:, :3]).as_matrix()
+        step = np.tile(np.eye(4), (h, 1, 1))
+        step[:, :3, :3] = rotation
+        c = centre[:, 0]
+        step[:, :3, 3] = c + solution[:, 3:] - np.einsum("hij,hj->hi", rotation, c)
+        matrices = step @ matrices
+    return matrices
+
+
+def global_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, region: NDArray, *,
+                  roll_step_deg: float = 20.0, count: int = 12, radius_mm: float = 35.0
+                  ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """(h, 4, 4) rigid starts: model nose tip on each input nose-tip candidate, the two nose planes
+    aligned, rolled about the candidate's plane normal every `roll_step_deg` (see the module
+    docstring), and (h,) the candidate of each. Empty when the input has no protruding point."""
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    tip, tip_normal = model_nose(model_mesh, model_landmarks.names, positions, region, radius_mm=radius_mm)
+    points, normals, _ = nose_candidates(input_mesh, radius_mm=radius_mm, count=count)
+    rolls = np.deg2rad(np.arange(0.0, 360.0, roll_step_deg))
+    starts, group = [], []
+    for which, (point, normal) in enumerate(zip(points, normals)):
+        base = _rotation_between(tip_normal, normal)
+        for roll in rolls:
+            rotation = Rotation.from_rotvec(roll * normal).as_matrix() @ base
+            matrix = np.eye(4)
+            matrix[:3, :3] = rotation
+            matrix[:3, 3] = point - rotation @ tip
+            starts.append(matrix)
+            group.append(which)
+    return np.asarray(starts, dtype=np.float64).reshape(-1, 4, 4), np.asarray(group, dtype=np.int64)
