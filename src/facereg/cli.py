@@ -120,14 +120,26 @@ def data_synth(
             help="Comma-separated subset of neutral,joy,sadness,surprise,anger,disgust,fear.")] = None,
         texture_scale: Annotated[int, typer.Option(help="Photo resolution as a multiple of the range image.")] = 2,
         workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True) -> None:
+        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+        framing: Annotated[str, typer.Option(help="Comma-separated framings mixed over the scans: face, head "
+                                             "(scalp, hair, ears, neck), shoulders, profile (45-70 deg yaw).")]
+        = "face,head,shoulders,profile",
+        untextured_share: Annotated[float, typer.Option(help="Share of scans written geometry-only.")] = 0.25,
+        pose: Annotated[str, typer.Option(help="Pose ranges: wide (yaw +-35, pitch/roll +-17.5 deg) or narrow "
+                                          "(+-20/10/6: the paper-like database with --framing face "
+                                          "--untextured-share 0).")] = "wide") -> None:
     """Synthesize raw textured scans of ICT-FaceKit people with exact ground truth (virtual scanner)."""
-    from facereg.datasets.synth import EXPRESSIONS, synthesize_dataset
+    from facereg.datasets.synth import EXPRESSIONS, POSE_RANGES, synthesize_dataset
+    from facereg.errors import DatasetError
 
     chosen = tuple(e.strip() for e in expressions.split(",") if e.strip()) if expressions else EXPRESSIONS
+    if pose not in POSE_RANGES:
+        raise DatasetError(f"--pose must be one of {', '.join(POSE_RANGES)}, got {pose!r}")
     manifest = synthesize_dataset(out_dir, subjects=subjects, seed=seed, width=width, height=height,
                                   noise_mm=noise, holes=holes, expressions=chosen, texture_scale=texture_scale,
-                                  workers=workers, progress=progress)
+                                  workers=workers, progress=progress,
+                                  framings=tuple(f.strip() for f in framing.split(",") if f.strip()),
+                                  untextured_share=untextured_share, **POSE_RANGES[pose])
     out.print(str(manifest), highlight=False)
 
 

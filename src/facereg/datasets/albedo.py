@@ -20,6 +20,9 @@ from numpy.typing import NDArray
 _SKIN_TONES = np.array([[0.96, 0.80, 0.70], [0.90, 0.70, 0.57], [0.78, 0.57, 0.43],
                         [0.60, 0.42, 0.30], [0.40, 0.27, 0.19]])
 _HAIR = np.array([[0.05, 0.04, 0.03], [0.20, 0.13, 0.08], [0.38, 0.26, 0.16], [0.55, 0.42, 0.28]])
+#: Clothing colours (linear RGB) for the torso proxy of the head-and-shoulders framing.
+_CLOTH = np.array([[0.10, 0.12, 0.20], [0.55, 0.55, 0.58], [0.80, 0.80, 0.78], [0.35, 0.08, 0.08],
+                   [0.12, 0.25, 0.15], [0.05, 0.05, 0.05], [0.40, 0.50, 0.70]])
 _IRIS = np.array([[0.30, 0.18, 0.08], [0.18, 0.10, 0.05], [0.25, 0.40, 0.60], [0.30, 0.45, 0.30],
                   [0.45, 0.35, 0.18]])
 
@@ -169,3 +172,13 @@ def paint_albedo(model, *, rng: np.random.Generator | int | None = None, size: i
         mouth=np.array([0.30, 0.10, 0.10]),
         skin=tone,
     )
+
+
+def hair_colour(rng: np.random.Generator) -> NDArray[np.float64]:
+    """(3,) linear RGB of a person's scalp hair (the brow palette, a little varied)."""
+    return _HAIR[rng.integers(len(_HAIR))] * rng.uniform(0.8, 1.1)
+
+
+def cloth_colour(rng: np.random.Generator) -> NDArray[np.float64]:
+    """(3,) linear RGB of a person's shirt (torso proxy)."""
+    return np.clip(_CLOTH[rng.integers(len(_CLOTH))] * rng.uniform(0.85, 1.15), 0.0, 1.0)

@@ -22,6 +22,15 @@ What the scanner does (:func:`scan_instance`):
   UV is its pixel centre in that photo.
 * **Ground truth.** Per vertex the model triangle the ray hit and the barycentric coordinates of
   the hit (the noise-free point); the landmarks with a line-of-sight flag and an on-scan flag.
+
+Framings (:data:`FRAMINGS`) widen what a scan holds, as real captures do: ``face`` is the above
+(face region only); ``head`` also returns the head/neck hits (scalp, ears, neck, back of the head
+where visible) under a hair cap (:func:`hair_cap`: the scalp raised 4-14 mm with bumps, hair
+colour); ``shoulders`` adds a clothed torso proxy under the neck (:func:`torso_proxy`: a
+superellipsoid with sloping shoulders and folds) and spikes at the silhouette (boundary vertices
+pushed 5-40 mm along their ray, the thin-triangle artefacts of mixed pixels); ``profile`` is the
+head framing seen from 45-70 degrees yaw (the pose is drawn by :mod:`facereg.datasets.synth`).
+Hits on a proxy (hair, torso) have no ICT triangle: ``vertex_face`` is -1 there.
 """
 
 from __future__ import annotations
@@ -37,8 +46,126 @@ from facereg.mesh import FaceMesh
 
 #: Part codes stored per scan vertex (``vertex_part`` in the ground truth).
 PART_CODES = {"face": 1, "head_neck": 2, "mouth_socket": 3, "gums_tongue": 4, "teeth": 5,
-              "sclera": 6, "iris": 7, "eye_socket": 8}
-_SCANNED = (1, 3, 4, 5, 6, 7)                      # parts that return a point
+              "sclera": 6, "iris": 7, "eye_socket": 8, "hair": 9, "torso": 10}
+_SCANNED = (1, 3, 4, 5, 6, 7)                      # parts that return a point (face framing)
+_SCANNED_HEAD = _SCANNED + (2, 9, 10)              # ... with the head, neck and proxies
+
+
+class Framing(NamedTuple):
+    """What one framing scans: the head/neck, a hair cap, a torso; field of view and spikes."""
+    head: bool               # head/neck hits return points
+    hair: bool               # a hair cap over the scalp
+    torso: bool              # a clothed torso proxy under the neck
+    field_scale: float       # image height covers field_mm x this at the nominal distance
+    centre_mm: float         # the head pivot sits this far above the image centre (camera y)
+    spikes: float            # share of silhouette vertices pushed along their ray
+    profile: bool            # yaw drawn from the profile range
+
+
+#: The framings of :func:`scan_instance` / :func:`facereg.datasets.synth.synthesize_dataset`.
+FRAMINGS = {"face": Framing(False, False, False, 1.0, 0.0, 0.0, False),
+            "head": Framing(True, True, False, 1.4, 0.0, 0.04, False),
+            "shoulders": Framing(True, True, True, 2.1, 70.0, 0.12, False),
+            "profile": Framing(True, True, False, 1.4, 0.0, 0.04, True)}
+
+
+class Proxy(NamedTuple):
+    """A surface the ICT model lacks (hair cap, torso), in the same frame as the instance."""
+    vertices: NDArray[np.float64]   # (m, 3) mm
+    faces: NDArray[np.int64]        # (f, 3)
+    part: int                       # PART_CODES value
+    colour: NDArray[np.float64]     # (m, 3) linear RGB albedo
+
+
+def _fourier_noise(points: NDArray, rng: np.random.Generator, wavelength_mm: float, *,
+                   terms: int = 16) -> NDArray[np.float64]:
+    """(k,) smooth random field of about unit standard deviation, features ~`wavelength_mm`."""
+    directions = geometry.normalize_rows(rng.normal(size=(terms, 3)))
+    frequency = 2 * np.pi / (wavelength_mm * rng.uniform(0.7, 1.4, size=terms))
+    phase = rng.uniform(0, 2 * np.pi, size=terms)
+    return np.sqrt(2.0 / terms) * np.sin(points @ (directions * frequency[:, None]).T + phase).sum(axis=1)
+
+
+def hair_cap(model, vertices: NDArray, codes: NDArray[np.uint8], rng: np.random.Generator, *,
+             colour: NDArray) -> Proxy:
+    """A bumpy hair cap over the scalp of instance `vertices` (26719, 3), **model frame** (y up,
+    z forward, mm).
+
+    The hairline is a tilted plane through the front hairline (40-65 mm above the brows) and the
+    nape (slope 0.8-1.0 in y per z); above it the skin (face and head/neck parts, subdivided
+    twice) is raised along its normal by 4-14 mm (per person) with 1-3 mm bumps of ~12 mm and
+    fine 0.5 mm grain, tapering to 0 over 20 mm at the hairline. Colour: `colour` with strand
+    streaks.
+    """
+    import trimesh
+
+    landmarks = vertices[model.landmark_vertices()]
+    brow = landmarks[[19, 24]].mean(axis=0)
+    slope = rng.uniform(0.8, 1.0)
+    offset = brow[1] + rng.uniform(40.0, 65.0) - slope * brow[2]
+    skin = model.faces[(codes == PART_CODES["face"]) | (codes == PART_CODES["head_neck"])]
+    normals = geometry.vertex_normals(vertices, skin)
+    height = vertices[:, 1] - (slope * vertices[:, 2] + offset)
+    keep = np.all(height[skin] > -2.0, axis=1)
+    faces = skin[keep]
+    used = np.unique(faces)
+    renumber = np.full(len(vertices), -1, np.int64)
+    renumber[used] = np.arange(len(used))
+    points, faces = vertices[used], renumber[faces]
+    attributes = {"normal": normals[used], "height": height[used]}
+    for _ in range(2):
+        points, faces, attributes = trimesh.remesh.subdivide(points, faces, vertex_attributes=attributes)
+    taper = np.clip(attributes["height"] / 20.0, 0.0, 1.0)
+    taper = taper * taper * (3 - 2 * taper)
+    thickness = rng.uniform(4.0, 14.0)
+    lift = taper * np.clip(thickness * (1 + 0.25 * _fourier_noise(points, rng, 60.0))
+                           + rng.uniform(1.0, 3.0) * _fourier_noise(points, rng, 12.0)
+                           + 0.5 * _fourier_noise(points, rng, 3.0, terms=24), 0.0, None)
+    points = points + geometry.normalize_rows(attributes["normal"]) * lift[:, None]
+    streak = 0.75 + 0.25 * np.tanh(_fourier_noise(points * [3.0, 1.0, 1.0], rng, 6.0, terms=24))
+    return Proxy(points, np.asarray(faces, np.int64), PART_CODES["hair"], colour[None] * streak[:, None])
+
+
+def torso_proxy(model, vertices: NDArray, rng: np.random.Generator, *, colour: NDArray,
+                steps: tuple[int, int] = (128, 64)) -> Proxy:
+    """A clothed neck-to-chest proxy under instance `vertices` (26719, 3), **model frame**.
+
+    A superellipsoid (half-widths 170-205 mm across, 95-120 mm deep, 150 mm tall, squarish)
+    whose top sits 20-35 mm above the lower cut of the ICT neck (the neck enters it), with
+    shoulders sloping 45-70 mm down to the sides and 2-4 mm folds; `colour` with a faint weave.
+    """
+    neck = vertices[model.part_vertex_mask("head_neck")]
+    bottom = neck[neck[:, 1] < neck[:, 1].min() + 15.0]
+    centre_x, centre_z = bottom[:, 0].mean(), bottom[:, 2].mean()
+    ax, ay, az = rng.uniform(170.0, 205.0), 150.0, rng.uniform(95.0, 120.0)
+    top = neck[:, 1].min() + rng.uniform(20.0, 35.0)
+    e_vertical, e_horizontal = 0.45, 0.6
+    nu, nv = steps
+    u = np.linspace(0, 2 * np.pi, nu, endpoint=False)
+    v = np.linspace(-np.pi / 2, np.pi / 2, nv)
+    uu, vv = np.meshgrid(u, v)
+
+    def power(x, e):
+        return np.sign(x) * np.abs(x) ** e
+
+    x = ax * power(np.cos(vv), e_vertical) * power(np.cos(uu), e_horizontal)
+    z = az * power(np.cos(vv), e_vertical) * power(np.sin(uu), e_horizontal)
+    y = ay * power(np.sin(vv), e_vertical)
+    y = y - rng.uniform(45.0, 70.0) * (x / ax) ** 2 * np.clip(y / ay + 0.5, 0.0, 1.0)
+    points = np.stack([x + centre_x, y + top - ay, z + centre_z - 10.0], axis=-1).reshape(-1, 3)
+    grid = np.arange(nu * nv).reshape(nv, nu)
+    a, b = grid[:-1], np.roll(grid, -1, axis=1)[:-1]
+    c, d = grid[1:], np.roll(grid, -1, axis=1)[1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([b, d, c], -1).reshape(-1, 3)])
+    normals = geometry.vertex_normals(points, faces)
+    points = points + normals * (rng.uniform(2.0, 4.0) * _fourier_noise(points, rng, 80.0))[:, None]
+    weave = 1.0 + 0.08 * _fourier_noise(points, rng, 25.0)
+    return Proxy(points, faces, PART_CODES["torso"], np.clip(colour[None] * weave[:, None], 0, 1))
+
+
+def transform_proxy(proxy: Proxy, pose: NDArray) -> Proxy:
+    """`proxy` moved by the (4, 4) rigid `pose`."""
+    return proxy._replace(vertices=proxy.vertices @ pose[:3, :3].T + pose[:3, 3])
 _MODEL_PARTS = {1: ("face",), 2: ("head_neck",), 3: ("mouth_socket",), 4: ("gums_tongue",),
                 5: ("teeth",), 6: ("sclera_left", "sclera_right"), 7: ("iris_left", "iris_right"),
                 8: ("eye_sockets",)}
@@ -77,7 +204,8 @@ class ScanTarget(NamedTuple):
     face_index: NDArray[np.int64]       # (t,) model triangle of each target triangle
     face_part: NDArray[np.uint8]        # (t,) part code (PART_CODES)
     face_uv: NDArray[np.float64]        # (t, 3, 2) model UVs of the corners
-    normals: NDArray[np.float64]        # (26719, 3) vertex normals of the instance
+    normals: NDArray[np.float64]        # (26719 + proxy vertices, 3) vertex normals
+    vertex_colour: NDArray[np.float64] | None = None   # (same, 3) albedo of proxy vertices
 
 
 class Scan(NamedTuple):
@@ -101,13 +229,30 @@ def part_codes(model) -> NDArray[np.uint8]:
     return codes
 
 
-def make_target(model, vertices: NDArray, codes: NDArray[np.uint8]) -> ScanTarget:
-    """The ray target for instance `vertices` (26719, 3) already in the camera frame."""
+def make_target(model, vertices: NDArray, codes: NDArray[np.uint8], proxies: tuple[Proxy, ...] = ()
+                ) -> ScanTarget:
+    """The ray target for instance `vertices` (26719, 3) already in the camera frame, plus
+    `proxies` (same frame; their triangles get model triangle -1)."""
     face_index = np.flatnonzero(codes > 0)
     faces = model.faces[face_index]
-    mesh = FaceMesh(vertices=vertices, faces=faces)
     normals = geometry.vertex_normals(vertices, model.faces[codes > 0])
-    return ScanTarget(mesh, face_index, codes[face_index], model.uv[model.face_uv[face_index]], normals)
+    if not proxies:
+        mesh = FaceMesh(vertices=vertices, faces=faces)
+        return ScanTarget(mesh, face_index, codes[face_index], model.uv[model.face_uv[face_index]], normals)
+    all_vertices, all_faces, parts, colours = [vertices], [faces], [codes[face_index]], [np.zeros_like(vertices)]
+    all_normals, start = [normals], len(vertices)
+    for proxy in proxies:
+        all_vertices.append(proxy.vertices)
+        all_faces.append(proxy.faces + start)
+        parts.append(np.full(len(proxy.faces), proxy.part, np.uint8))
+        colours.append(proxy.colour)
+        all_normals.append(geometry.vertex_normals(proxy.vertices, proxy.faces))
+        start += len(proxy.vertices)
+    extra = sum(len(p.faces) for p in proxies)
+    mesh = FaceMesh(vertices=np.concatenate(all_vertices), faces=np.concatenate(all_faces))
+    face_uv = np.concatenate([model.uv[model.face_uv[face_index]], np.zeros((extra, 3, 2))])
+    return ScanTarget(mesh, np.concatenate([face_index, np.full(extra, -1, np.int64)]), np.concatenate(parts),
+                      face_uv, np.concatenate(all_normals), np.concatenate(colours))
 
 
 def _iris_frames(model, vertices, *, iris_radius_mm: float = 6.0):
@@ -140,6 +285,10 @@ def shade_hits(target: ScanTarget, albedo, hits, directions: NDArray, *, model, 
     for code, value in ((2, albedo.skin), (3, albedo.mouth), (4, albedo.gums), (5, albedo.teeth),
                         (6, albedo.sclera), (8, albedo.mouth * 0.5)):
         colour[part == code] = value
+    proxy = (part == PART_CODES["hair"]) | (part == PART_CODES["torso"])
+    if proxy.any():
+        colour[proxy] = np.einsum("kj,kjd->kd", bary[proxy],
+                                  target.vertex_colour[target.mesh.faces[tri[proxy]]])
     eye = np.flatnonzero((part == PART_CODES["iris"]) | (part == PART_CODES["sclera"]))
     if len(eye):
         # the sclera is a closed ball over the iris: paint the iris disc by position on the ball
@@ -205,7 +354,8 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
                   holes: float = 2.0, hole_radius_mm: tuple[float, float] = (2.0, 6.0),
                   texture_scale: int = 2, max_edge_factor: float = 5.0,
                   min_island_fraction: float = 0.003, max_landmark_gap_mm: float = 0.5,
-                  codes: NDArray | None = None) -> Scan:
+                  codes: NDArray | None = None, framing: str = "face", proxies: tuple[Proxy, ...] = (),
+                  spike_mm: tuple[float, float] = (5.0, 40.0)) -> Scan:
     """Scan an ICT instance whose `vertices` (26719, 3) are already in the camera frame (mm).
 
     Parameters
@@ -233,10 +383,20 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
         creases the range grid bridges (closed lips at low resolution) fail the last test.
     codes : (52220,) uint8, optional
         :func:`part_codes` of the model, if already computed.
+    framing : str
+        A :data:`FRAMINGS` key: which parts return points and the share of silhouette spikes
+        (the field of view and the pose are the caller's: camera and `vertices`).
+    proxies : tuple of Proxy
+        Extra surfaces in the camera frame (:func:`hair_cap`, :func:`torso_proxy` moved by
+        :func:`transform_proxy`); they occlude in every framing and return points in those
+        that scan the head.
+    spike_mm : (float, float)
+        Range of the silhouette spikes' push along the ray, mm.
     """
     rng = np.random.default_rng(rng)
     codes = part_codes(model) if codes is None else codes
-    target = make_target(model, vertices, codes)
+    setup = FRAMINGS[framing]
+    target = make_target(model, vertices, codes, tuple(proxies))
     lights = random_lights(rng)
 
     # --- range image
@@ -244,7 +404,7 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
     hits = target.mesh.cast_rays(np.zeros_like(directions), directions)
     part = np.zeros(len(directions), np.uint8)
     part[hits.hit] = target.face_part[hits.face_index[hits.hit]]
-    valid = np.isin(part, _SCANNED)
+    valid = np.isin(part, _SCANNED_HEAD if setup.head else _SCANNED)
     h, w = camera.height, camera.width
     valid = valid.reshape(h, w)
     footprint = 1.0 / camera.focal_px                   # mm per pixel per mm of depth
@@ -285,6 +445,11 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
     renumber = np.cumsum(used) - 1
     faces = renumber[faces]
     pixels = flat[used]
+    if setup.spikes > 0 and len(faces):
+        # mixed pixels at the silhouette: a share of the border vertices slides back along its ray
+        border = np.unique(geometry.boundary_edges(faces))
+        chosen = border[rng.random(len(border)) < setup.spikes]
+        noise[pixels[chosen]] += rng.uniform(*spike_mm, size=len(chosen))
     vertices_out = (directions[pixels] * (hits.distance_mm[pixels] + noise[pixels])[:, None])
 
     # --- photo (texture) from the same camera

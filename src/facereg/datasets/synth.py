@@ -27,6 +27,14 @@ vertex i is ``ict_vertices[faces[vertex_face[i]]]`` weighted by ``vertex_barycen
 ``vertex_noise_mm[i]`` along the camera ray. Subjects are ``s00, s01, ...``; expressions
 neutral, joy, sadness, surprise, anger, disgust, fear.
 
+Framings (``framings``, :data:`facereg.datasets.scanner.FRAMINGS`): face only (the default and the
+paper-like database), whole head with hair cap, scalp, ears and neck, head and shoulders (a
+clothed torso proxy, silhouette spikes), profile (45-70 degrees yaw); scan k of subject s gets
+``framings[(s + k) % len(framings)]``, with a field of view widened per framing (same pixels).
+``untextured_share`` of the scans are written geometry-only (just the ``.obj``: no UVs, no
+photo). A widened database (:data:`WIDE`: all four framings, wide poses, a quarter
+untextured) records ``framing``, ``textured`` and ``focal_px`` per scan in the manifest.
+
 Determinism: every scan draws from its own generator seeded by (seed, subject, expression), so the
 same seed gives the same bytes whatever the number of workers.
 """
@@ -48,9 +56,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 import facereg
-from facereg.datasets.albedo import face_landmark_uv, paint_albedo
+from facereg.datasets.albedo import cloth_colour, face_landmark_uv, hair_colour, paint_albedo
 from facereg.datasets.expressions import EXPRESSIONS, RECIPES, expression_shape_weights, recipe_table
-from facereg.datasets.scanner import PART_CODES, Camera, part_codes, scan_instance
+from facereg.datasets.scanner import (FRAMINGS, PART_CODES, Camera, hair_cap, part_codes, scan_instance,
+                                      torso_proxy, transform_proxy)
 from facereg.errors import DatasetError
 from facereg.io import load_mesh, save_mesh
 from facereg.io.atomic import atomic_output, atomic_write_text
@@ -59,7 +68,7 @@ from facereg.io.landmarks import Landmarks, read_landmarks, write_landmarks
 from facereg.mesh import FaceMesh
 
 GENERATOR = "facereg.datasets.synth"
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 MANIFEST = "manifest.json"
 PREVIEW = "preview.png"
 
@@ -84,6 +93,9 @@ class SynthParams:
     pitch_deg: float = 10.0
     roll_deg: float = 6.0
     shift_mm: float = 10.0           # head position: uniform in +-value (x, y), +-3x along z
+    framings: tuple[str, ...] = ("face",)   # scan k of subject s has framings[(s + k) % len]
+    untextured_share: float = 0.0    # share of scans written geometry-only (no UVs, no photo)
+    profile_yaw_deg: tuple[float, float] = (45.0, 70.0)   # |yaw| of the profile framing
 
     @property
     def focal_px(self) -> float:
@@ -92,6 +104,20 @@ class SynthParams:
     @property
     def camera(self) -> Camera:
         return Camera(self.width, self.height, self.focal_px)
+
+    def framing_camera(self, framing: str) -> Camera:
+        """The camera of one framing: same pixels, a field `FRAMINGS[framing].field_scale` wider."""
+        return Camera(self.width, self.height, self.focal_px / FRAMINGS[framing].field_scale)
+
+
+#: Pose ranges (degrees, uniform in +-value) of ``facereg data synth --pose``: ``narrow`` is the
+#: paper-like database (pairs differ by up to 40 / 20 / 12 degrees), ``wide`` lets model/input
+#: pairs differ by up to 70 yaw, 35 pitch and 35 roll (plus the profile framing's 45-70 yaw).
+POSE_RANGES = {"narrow": {"yaw_deg": 20.0, "pitch_deg": 10.0, "roll_deg": 6.0},
+               "wide": {"yaw_deg": 35.0, "pitch_deg": 17.5, "roll_deg": 17.5}}
+#: What the widened landmark benchmark uses (``facereg data synth`` defaults).
+WIDE = {"framings": ("face", "head", "shoulders", "profile"), "untextured_share": 0.25,
+        **POSE_RANGES["wide"]}
 
 
 def subject_name(index: int) -> str:
@@ -107,13 +133,20 @@ def _rotation(yaw: float, pitch: float, roll: float) -> NDArray[np.float64]:
     return rz @ ry @ rx
 
 
-def random_pose(params: SynthParams, pivot: NDArray, rng: np.random.Generator) -> tuple[NDArray, dict]:
-    """(4, 4) model (mm) -> camera frame: rotate about `pivot`, then place in front of the camera."""
+def random_pose(params: SynthParams, pivot: NDArray, rng: np.random.Generator, *, yaw_deg: float | None = None,
+                centre_mm: float = 0.0) -> tuple[NDArray, dict]:
+    """(4, 4) model (mm) -> camera frame: rotate about `pivot`, then place in front of the camera.
+
+    `yaw_deg` replaces the drawn yaw (profile framing; the draws stay the same); the pivot sits
+    `centre_mm` above the optical axis (room for the shoulders below).
+    """
     angles = {"yaw_deg": rng.uniform(-1, 1) * params.yaw_deg, "pitch_deg": rng.uniform(-1, 1) * params.pitch_deg,
               "roll_deg": rng.uniform(-1, 1) * params.roll_deg}
+    if yaw_deg is not None:
+        angles["yaw_deg"] = yaw_deg
     shift = rng.uniform(-1, 1, size=3) * params.shift_mm * np.array([1.0, 1.0, 3.0])
     rotation = _rotation(angles["yaw_deg"], angles["pitch_deg"], angles["roll_deg"])
-    translation = np.array([0.0, 0.0, -params.distance_mm]) + shift
+    translation = np.array([0.0, centre_mm, -params.distance_mm]) + shift
     pose = np.eye(4)
     pose[:3, :3] = rotation
     pose[:3, 3] = translation - rotation @ pivot
@@ -203,29 +236,56 @@ def _thumbnail(scan, camera: Camera, cell: tuple[int, int]) -> NDArray[np.uint8]
     return np.hstack(out)
 
 
+def scan_framing(params: SynthParams, subject: int, expression_index: int) -> str:
+    """The framing of one scan: ``framings[(subject + expression_index) % len(framings)]``, so
+    every framing meets every other in protocol II and III pairs."""
+    return params.framings[(subject + expression_index) % len(params.framings)]
+
+
 def _synthesize_scan(out_dir: str, params: SynthParams, subject: int, expression_index: int,
                      cell: tuple[int, int]) -> dict:
     """Make, write and summarise one scan (runs in a worker)."""
+    import time
+
+    start = time.perf_counter()
     model = _model()
     codes, _, pivot = _model_tables()
     expression = params.expressions[expression_index]
     name = subject_name(subject)
     rng = np.random.default_rng([params.seed, subject, 1 + EXPRESSIONS.index(expression)])
+    # the framing's own draws come from a second generator, so face-framed scans keep their bytes
+    extra = np.random.default_rng([params.seed, subject, 1 + EXPRESSIONS.index(expression), 101])
+    framing = scan_framing(params, subject, expression_index)
+    setup = FRAMINGS[framing]
+    textured = not (params.untextured_share > 0 and extra.random() < params.untextured_share)
     shape_weights = expression_shape_weights(expression, rng=rng, variation=params.expression_variation)
     id_weights = identity_weights(params, subject, model.identity_count)
     ex_weights = model.expression_weight_vector(shape_weights)
     instance = model.instance(id_weights, ex_weights)
-    pose, pose_info = random_pose(params, pivot, rng)
+    profile_yaw = None
+    if setup.profile:
+        profile_yaw = float(extra.choice([-1.0, 1.0]) * extra.uniform(*params.profile_yaw_deg))
+    pose, pose_info = random_pose(params, pivot, rng, yaw_deg=profile_yaw, centre_mm=setup.centre_mm)
     posed = instance @ pose[:3, :3].T + pose[:3, 3]
-    camera = params.camera
+    proxies = []
+    if setup.hair:
+        person = np.random.default_rng([params.seed, subject, 2000])   # one hair colour per person
+        proxies.append(hair_cap(model, instance, codes, extra, colour=hair_colour(person)))
+    if setup.torso:
+        person = np.random.default_rng([params.seed, subject, 2001])
+        proxies.append(torso_proxy(model, instance, extra, colour=cloth_colour(person)))
+    camera = params.framing_camera(framing)
     scan = scan_instance(model, posed, _albedo(params.seed, subject, params.albedo_size), camera,
                          rng=rng, noise_mm=params.noise_mm, holes=params.holes,
-                         texture_scale=params.texture_scale, codes=codes)
+                         texture_scale=params.texture_scale, codes=codes, framing=framing,
+                         proxies=tuple(transform_proxy(p, pose) for p in proxies))
 
     folder = Path(out_dir) / name
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / expression
-    save_mesh(stem.with_suffix(".obj"), scan.mesh)
+    written = scan.mesh if textured else FaceMesh(vertices=scan.mesh.vertices, faces=scan.mesh.faces,
+                                                   name=scan.mesh.name)
+    save_mesh(stem.with_suffix(".obj"), written)
     landmarks = Landmarks.from_scheme("ibug68", scan.landmark_positions, vertex_index=scan.landmark_vertex,
                                       extras={"visible": scan.landmark_visible,
                                               "line_of_sight": scan.landmark_line_of_sight,
@@ -238,12 +298,17 @@ def _synthesize_scan(out_dir: str, params: SynthParams, subject: int, expression
         "vertex_noise_mm": scan.vertex_noise_mm, "identity_weights": id_weights,
         "expression_weights": ex_weights, "camera": camera.matrix(),
         "landmark_model_vertices": model.landmark_vertices()})
-    files = [f"{name}/{expression}{suffix}" for suffix in (".obj", ".mtl", ".png", ".landmarks.json", ".gt.npz")]
+    suffixes = (".obj", ".mtl", ".png") if textured else (".obj",)
+    files = [f"{name}/{expression}{suffix}" for suffix in (*suffixes, ".landmarks.json", ".gt.npz")]
     summary = {"subject": name, "expression": expression, "vertices": scan.mesh.vertex_count,
                "faces": scan.mesh.face_count, "visible_landmarks": int(scan.landmark_visible.sum()),
                "pose": pose_info, "shape_weights": {k: round(v, 4) for k, v in sorted(shape_weights.items())},
                "files": files}
-    return {"summary": summary, "thumbnail": _thumbnail(scan, camera, cell)}
+    if params.framings != ("face",) or params.untextured_share > 0:
+        # (not in the old database's manifest, which keeps its bytes)
+        summary.update({"framing": framing, "textured": textured, "focal_px": camera.focal_px})
+    return {"summary": summary, "thumbnail": _thumbnail(scan, camera, cell),
+            "seconds": time.perf_counter() - start}
 
 
 def _init_worker() -> None:
@@ -284,7 +349,9 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
     preview : bool
         Write ``preview.png`` (subjects x expressions contact sheet).
     **options
-        Other :class:`SynthParams` fields (field_mm, distance_mm, yaw_deg, ...).
+        Other :class:`SynthParams` fields (field_mm, distance_mm, yaw_deg, ..., framings: some of
+        :data:`facereg.datasets.scanner.FRAMINGS`, untextured_share); :data:`WIDE` holds the
+        widened benchmark database's (``synthesize_dataset(out, **WIDE)``).
 
     Raises
     ------
@@ -305,6 +372,14 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
                            f"got {width} x {height}")
     if noise_mm < 0 or holes < 0 or texture_scale < 1 or workers < 1:
         raise DatasetError("noise, holes must be >= 0 and texture scale, workers >= 1")
+    framings = tuple(options.get("framings", ("face",)))
+    bad = [f for f in framings if f not in FRAMINGS]
+    if bad or not framings:
+        raise DatasetError(f"unknown framings {bad}; use some of {', '.join(FRAMINGS)}")
+    if not 0.0 <= float(options.get("untextured_share", 0.0)) <= 1.0:
+        raise DatasetError(f"untextured share must be between 0 and 1, got {options['untextured_share']}")
+    if "framings" in options:
+        options["framings"] = framings
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
         raise DatasetError("output folder exists and is not an earlier synthetic dataset; "
                            "choose a new or empty folder", path=out)
@@ -359,6 +434,9 @@ def synthesize_dataset(out_dir: Path | str, *, subjects: int = 30, seed: int = 0
                    "texture_width": camera.width * params.texture_scale,
                    "texture_height": camera.height * params.texture_scale,
                    "intrinsics": camera.matrix().tolist()},
+        **({"framings": {f: {"focal_px": params.framing_camera(f).focal_px,
+                             "field_mm": params.field_mm * FRAMINGS[f].field_scale, **FRAMINGS[f]._asdict()}
+                         for f in params.framings}} if params.framings != ("face",) else {}),
         "part_codes": PART_CODES, "landmarks": {"scheme": "ibug68", "file": "<subject>/<expr>.landmarks.json",
                                                 "extras": ["visible", "line_of_sight", "scan_gap_mm"]},
         "expression_recipes": recipe_table(), "scans": scans,
@@ -430,11 +508,14 @@ def open_dataset(root: Path | str) -> SynthDataset:
 def ict_surface_points(ground_truth: dict, faces: NDArray) -> NDArray[np.float64]:
     """(n, 3) noise-free surface point of every scan vertex from the ground truth (scan frame, mm).
 
-    `faces` is ``IctModel.faces``.
+    `faces` is ``IctModel.faces``. Vertices on a proxy (hair cap, torso: ``vertex_face`` -1) are nan.
     """
-    corners = ground_truth["ict_vertices"][faces[ground_truth["vertex_face"]]]
-    return np.einsum("kj,kjd->kd", ground_truth["vertex_barycentric"], corners)
+    vertex_face = ground_truth["vertex_face"]
+    corners = ground_truth["ict_vertices"][faces[np.maximum(vertex_face, 0)]]
+    points = np.einsum("kj,kjd->kd", ground_truth["vertex_barycentric"], corners)
+    points[vertex_face < 0] = np.nan
+    return points
 
 
-__all__ = ["SynthParams", "SynthDataset", "synthesize_dataset", "open_dataset", "ict_surface_points",
+__all__ = ["SynthParams", "WIDE", "POSE_RANGES", "scan_framing", "SynthDataset", "synthesize_dataset", "open_dataset", "ict_surface_points",
            "random_pose", "identity_weights", "EXPRESSIONS"]
