@@ -445,11 +445,13 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
     renumber = np.cumsum(used) - 1
     faces = renumber[faces]
     pixels = flat[used]
+    spiked = np.zeros(h * w, bool)
     if setup.spikes > 0 and len(faces):
         # mixed pixels at the silhouette: a share of the border vertices slides back along its ray
         border = np.unique(geometry.boundary_edges(faces))
         chosen = border[rng.random(len(border)) < setup.spikes]
         noise[pixels[chosen]] += rng.uniform(*spike_mm, size=len(chosen))
+        spiked[pixels[chosen]] = True
     vertices_out = (directions[pixels] * (hits.distance_mm[pixels] + noise[pixels])[:, None])
 
     # --- photo (texture) from the same camera
@@ -496,6 +498,7 @@ def scan_instance(model, vertices: NDArray, albedo, camera: Camera, *,
         normal = np.cross(tri_pts[:, 1] - tri_pts[:, 0], tri_pts[:, 2] - tri_pts[:, 0])
         normal = geometry.normalize_rows(normal)
         gap[sel] = np.abs(np.einsum("ij,ij->i", normal, lm[sel] - tri_pts[:, 0]))
+        gap[sel[spiked[pix].any(axis=1)]] = np.inf      # a spike corner: the scan is not there
     visible = line_of_sight & on_scan & (gap < max_landmark_gap_mm)
     vertex = np.full(len(lm), -1, np.int64)
     if visible.any() and len(vertices_out):

@@ -10,6 +10,17 @@ distance, iBUG 36-45, of the true input landmarks, from the truth: the paper's "
 error in mm and the NME (mean error / outer inter-ocular distance). Landmarks the virtual scanner
 did not see (``visible`` false in the truth file) are left out of every statistic.
 
+Run outcomes: a run is **catastrophic** when its NME exceeds 15 % (mean error over the visible
+landmarks / the true outer-eye-corner distance, iBUG 36-45: about 14 mm for a 93 mm eye span, i.e.
+the landmarks sit on the wrong part of the head, not a little off); **refused** when the landmarker
+raised :class:`facereg.errors.UntrustedResultError` (it said it could not be trusted: honest), and
+**failed** when it raised another :class:`facereg.errors.FaceRegError` or returned no finite
+positions. Mismatch, mean error and NME are over the runs that returned landmarks (catastrophic ones
+included); refused and failed runs are counted apart. On a widened database (framings, untextured
+scans, wide poses: :mod:`facereg.datasets.synth`) :func:`breakdown` splits the figures per input
+framing, per pose-difference bin (the angle of the relative rotation between the model's and the
+input's head poses) and textured vs untextured input.
+
 The database is read through its file layout (``manifest.json``, ``<subject>/<expr>.obj`` and
 ``.landmarks.json``), not through :mod:`facereg.datasets`, which sits above this layer.
 """
@@ -33,6 +44,13 @@ PAPER_TABLE_II = {"joy": 6.0, "sadness": 0.6, "surprise": 10.0, "anger": 3.0, "d
 PAPER_TABLE_III = {"neutral": 3.0, "joy": 4.0, "sadness": 5.0, "surprise": 9.0, "anger": 8.0,
                    "disgust": 7.0, "fear": 9.0}
 MISMATCH_FRACTION_OF_IOD = 0.1
+#: A run whose NME (mean error / outer-eye-corner distance) exceeds this is catastrophic.
+CATASTROPHIC_NME = 0.15
+#: Pose-difference bins (degrees of the model -> input relative rotation).
+POSE_BINS = (0.0, 20.0, 40.0, 70.0, 180.0)
+#: iBUG-68 landmark groups of the per-group real-case figures.
+LANDMARK_GROUPS = {"jaw": np.arange(0, 17), "brows": np.arange(17, 27), "nose": np.arange(27, 36),
+                   "eyes": np.arange(36, 48), "mouth": np.arange(48, 68)}
 
 
 class PairResult(NamedTuple):
@@ -40,9 +58,24 @@ class PairResult(NamedTuple):
     expression: str
     model: str               # "s00/neutral"
     input: str
-    errors_mm: NDArray       # (k,) nan where the truth landmark is not visible
+    errors_mm: NDArray       # (k,) nan where the truth landmark is not visible (all nan unless "ok")
     iod_mm: float
     seconds: float
+    status: str = "ok"       # "ok", "refused" (UntrustedResultError), "failed"
+    model_framing: str = "face"
+    input_framing: str = "face"
+    input_textured: bool = True
+    pose_difference_deg: float = float("nan")
+    message: str = ""
+
+    @property
+    def nme(self) -> float:
+        e = self.errors_mm[np.isfinite(self.errors_mm)]
+        return float(e.mean() / self.iod_mm) if self.status == "ok" and len(e) else float("nan")
+
+    @property
+    def catastrophic(self) -> bool:
+        return self.status == "ok" and self.nme > CATASTROPHIC_NME
 
 
 def _visible(landmarks: Landmarks) -> NDArray[np.bool_]:
@@ -59,25 +92,86 @@ def pair_errors(found: NDArray, truth: Landmarks) -> tuple[NDArray, float]:
 
 
 def cell_statistics(results: list[PairResult]) -> dict:
-    """Mismatch rate (%), mean error (mm) and NME (%) over the pairs of one cell."""
+    """Mismatch rate (%), mean error (mm) and NME (%) over the pairs of one cell that returned
+    landmarks; catastrophic (NME > 15 %), refused and failed runs in % of all the cell's pairs."""
     mismatched, total, error_sum, nme = 0, 0, 0.0, []
+    pairs = len(results)
+    outcome = {"catastrophic_pct": 100.0 * sum(r.catastrophic for r in results) / max(pairs, 1),
+               "refused_pct": 100.0 * sum(r.status == "refused" for r in results) / max(pairs, 1),
+               "failed_pct": 100.0 * sum(r.status == "failed" for r in results) / max(pairs, 1)}
     for r in results:
+        if r.status != "ok":
+            continue
         e = r.errors_mm[np.isfinite(r.errors_mm)]
+        if not len(e):
+            continue
         mismatched += int((e > MISMATCH_FRACTION_OF_IOD * r.iod_mm).sum())
         total += len(e)
         error_sum += float(e.sum())
         nme.append(float(e.mean() / r.iod_mm))
-    return {"pairs": len(results), "mismatch_pct": 100.0 * mismatched / max(total, 1),
-            "mean_error_mm": error_sum / max(total, 1), "nme_pct": 100.0 * float(np.mean(nme)) if nme else float("nan")}
+    return {"pairs": pairs, "mismatch_pct": 100.0 * mismatched / max(total, 1),
+            "mean_error_mm": error_sum / max(total, 1), "nme_pct": 100.0 * float(np.mean(nme)) if nme else float("nan"),
+            **outcome}
 
 
-def _open(dataset_dir: Path) -> tuple[list[str], list[str]]:
+def _bin_label(low: float, high: float) -> str:
+    return f"{low:g}-{high:g} deg"
+
+
+def breakdown(results: list[PairResult]) -> dict:
+    """:func:`cell_statistics` per input framing, per model -> input framing, per pose-difference
+    bin (:data:`POSE_BINS`) and textured vs untextured input (empty groups left out)."""
+    out: dict = {"all": cell_statistics(results)}
+    groups = {"by_input_framing": lambda r: r.input_framing,
+              "by_framing_pair": lambda r: f"{r.model_framing}->{r.input_framing}",
+              "by_pose_difference": lambda r: next((_bin_label(lo, hi) for lo, hi in zip(POSE_BINS, POSE_BINS[1:])
+                                                    if lo <= r.pose_difference_deg < hi), "unknown"),
+              "by_input_texture": lambda r: "textured" if r.input_textured else "untextured"}
+    for name, key in groups.items():
+        keys = sorted({key(r) for r in results}, key=lambda k: (float(k.split("-")[0]) if k[0].isdigit() else 0.0, k))
+        out[name] = {k: cell_statistics([r for r in results if key(r) == k]) for k in keys}
+    return out
+
+
+def breakdown_markdown(table: dict) -> str:
+    """:func:`breakdown` as Markdown tables (runs, catastrophic/refused/failed %, mismatch, mean)."""
+    lines = ["### Outcomes (catastrophic: NME > 15 % of the outer-eye-corner distance, iBUG 36-45)", "",
+             "| group | pairs | catastrophic % | refused % | failed % | mismatch % | mean error mm | NME % |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    def row(label, c):
+        lines.append(f"| {label} | {c['pairs']} | {c['catastrophic_pct']:.1f} | {c['refused_pct']:.1f} | "
+                     f"{c['failed_pct']:.1f} | {c['mismatch_pct']:.1f} | {c['mean_error_mm']:.2f} | {c['nme_pct']:.2f} |")
+
+    row("all", table["all"])
+    for name in ("by_input_framing", "by_pose_difference", "by_input_texture"):
+        for key, cell in table.get(name, {}).items():
+            row(f"{name[3:].replace('_', ' ')}: {key}", cell)
+    return "\n".join(lines) + "\n"
+
+
+def _open(dataset_dir: Path) -> tuple[list[str], list[str], dict]:
     path = dataset_dir / "manifest.json"
     if not path.is_file():
         raise DatasetError("no manifest.json: not a synthetic dataset (make one with facereg data synth)",
                            path=dataset_dir)
     manifest = json.loads(path.read_text(encoding="utf-8"))
-    return list(manifest["subjects"]), list(manifest["expressions"])
+    scans = {f"{s['subject']}/{s['expression']}": s for s in manifest.get("scans", [])}
+    return list(manifest["subjects"]), list(manifest["expressions"]), scans
+
+
+def _pose(dataset_dir: Path, key: tuple[str, str]) -> NDArray | None:
+    path = dataset_dir / key[0] / f"{key[1]}.gt.npz"
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        return data["pose"][:3, :3] if "pose" in data.files else None
+
+
+def rotation_angle_deg(a: NDArray, b: NDArray) -> float:
+    """Angle (degrees) of the rotation taking (3, 3) rotation `a` to `b`."""
+    cosine = (np.trace(b @ a.T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
 def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None = None,
@@ -86,12 +180,16 @@ def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None
     """Run protocols II and III; `matcher(model_mesh, model_lm, input_mesh) -> (k, 3)` positions.
 
     The default matcher is :func:`facereg.landmarks.match.match_landmarks`. `subjects` limits the
-    people used (the first n).
+    people used (the first n). A matcher that raises :class:`facereg.errors.UntrustedResultError`
+    gives a "refused" run, another :class:`facereg.errors.FaceRegError` or no finite position a
+    "failed" one (errors all nan); the pair's framings, input texture and pose difference come from
+    the manifest and the ground truth.
     """
+    from facereg.errors import FaceRegError, UntrustedResultError
     from facereg.landmarks.match import match_landmarks
 
     dataset_dir = Path(dataset_dir)
-    names, expressions = _open(dataset_dir)
+    names, expressions, summaries = _open(dataset_dir)
     names = names[:subjects] if subjects else names
     if matcher is None:
         def matcher(model_mesh, model_lm, input_mesh):
@@ -118,12 +216,26 @@ def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None
     for protocol, expression, model_key, input_key in jobs:
         model_mesh, model_lm = scan(*model_key)
         input_mesh, truth = scan(*input_key)
+        status, message = "ok", ""
         start = time.perf_counter()
-        found = matcher(model_mesh, model_lm, input_mesh)
+        try:
+            found = np.asarray(matcher(model_mesh, model_lm, input_mesh), dtype=np.float64)
+        except UntrustedResultError as exc:
+            status, message, found = "refused", str(exc), np.full(truth.positions.shape, np.nan)
+        except FaceRegError as exc:
+            status, message, found = "failed", str(exc), np.full(truth.positions.shape, np.nan)
         seconds = time.perf_counter() - start
+        if status == "ok" and not np.isfinite(found).any():
+            status = "failed"
         errors, iod = pair_errors(found, truth)
+        model_info = summaries.get("/".join(model_key), {})
+        input_info = summaries.get("/".join(input_key), {})
+        poses = _pose(dataset_dir, model_key), _pose(dataset_dir, input_key)
+        difference = rotation_angle_deg(*poses) if poses[0] is not None and poses[1] is not None else float("nan")
         results.append(PairResult(protocol, expression, "/".join(model_key), "/".join(input_key),
-                                  errors, iod, seconds))
+                                  errors, iod, seconds, status, model_info.get("framing", "face"),
+                                  input_info.get("framing", "face"), bool(input_info.get("textured", True)),
+                                  difference, message))
         if progress is not None:
             progress(results[-1])
     return results
@@ -160,6 +272,8 @@ def markdown_table(table: dict) -> str:
         lines.append("| ours NME % | " + " | ".join(f"{cells[e]['nme_pct']:.2f}" for e in expressions) + " |")
         lines.append("| pairs | " + " | ".join(str(cells[e]['pairs']) for e in expressions) + " |")
         lines.append("")
+    if "outcomes" in table:
+        lines.append(breakdown_markdown(table["outcomes"]))
     return "\n".join(lines)
 
 
@@ -235,7 +349,27 @@ def real_case_errors(found: ArrayLike, truth: ArrayLike) -> dict:
             "inner51_mean_error_mm": float(errors[INNER_51].mean()),
             "inner51_mismatch_pct": float(100 * bad[INNER_51].mean()),
             "jaw_to_contour_mean_mm": float(to_contour.mean()),
+            "group_mean_error_mm": {g: round(float(errors[i].mean()), 3) for g, i in LANDMARK_GROUPS.items()},
             "per_landmark_error_mm": [round(float(e), 2) for e in errors]}
+
+
+#: iBUG-68 indices of the MeshMonk demo face's five points, in its CSV's order (subject's right
+#: inner eye corner, left inner eye corner, nose tip, right and left mouth corners).
+DEMOFACE_IBUG = (39, 42, 30, 48, 54)
+
+
+def five_point_errors(found: ArrayLike, truth: ArrayLike) -> dict:
+    """Errors of iBUG-68 landmarks `found` (68, 3) mm at :data:`DEMOFACE_IBUG` against the demo
+    face's five points `truth` (5, 3) mm: per point, mean, and per group (eyes, nose, mouth)."""
+    found = np.asarray(found, dtype=np.float64).reshape(-1, 3)
+    truth = np.asarray(truth, dtype=np.float64).reshape(-1, 3)
+    if found.shape != (68, 3) or truth.shape != (5, 3):
+        raise ValueError(f"five-point errors need 68 found and 5 true points, got {len(found)} and {len(truth)}")
+    errors = np.linalg.norm(found[list(DEMOFACE_IBUG)] - truth, axis=1)
+    return {"mean_error_mm": float(errors.mean()), "max_error_mm": float(errors.max()),
+            "group_mean_error_mm": {"eyes": float(errors[:2].mean()), "nose": float(errors[2]),
+                                    "mouth": float(errors[3:].mean())},
+            "per_point_error_mm": [round(float(e), 2) for e in errors]}
 
 
 def evaluate_real_case(model_mesh, model_landmarks: Landmarks, input_mesh, truth: Landmarks, *,
@@ -302,6 +436,7 @@ def evaluate_landmarks(dataset_dir: Path | str, *, out_dir: Path | str, subjects
         protocol: [None if not np.isfinite(e) else round(float(e), 2) for e in mean]
         for protocol, mean in means.items()}
     table["reference"] = results[0].model
+    table["outcomes"] = breakdown(results)
     atomic_write_text(out / "landmarks.md", markdown_table(table) + "\n")
     atomic_write_text(out / "landmarks.json", json.dumps(table, indent=1) + "\n")
     first = results[0]
