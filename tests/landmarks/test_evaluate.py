@@ -70,3 +70,62 @@ def test_evaluate_landmarks_writes_both_tables_pictures_and_the_real_case(small_
     assert real["inner51_mean_error_mm"] < 6.0       # 4.6 mm measured
     assert "real case template -> james" in result.stdout
     assert np.isfinite(real["seconds"])
+
+
+@pytest.fixture(scope="module")
+def wide_database(tmp_path_factory, ict_archive):
+    from facereg.datasets.synth import WIDE, synthesize_dataset
+
+    root = tmp_path_factory.mktemp("wide_protocols") / "db"
+    synthesize_dataset(root, subjects=2, seed=3, expressions=("neutral", "joy"), workers=1, progress=False,
+                       preview=False, width=100, height=120, **WIDE)
+    return root
+
+
+def test_outcomes_count_catastrophic_refused_and_failed_runs_apart(wide_database):
+    from pathlib import Path
+
+    from facereg.errors import FaceRegError, UntrustedResultError
+    from facereg.io.landmarks import read_landmarks
+    from facereg.landmarks.evaluate import breakdown, run_protocols
+
+    def matcher(model_mesh, model_lm, input_mesh):
+        model, scan = Path(model_mesh.name), Path(input_mesh.name)
+        truth = read_landmarks(scan.with_name(f"{scan.stem}.landmarks.json"), unit="mm").positions
+        pair = (f"{model.parent.name}/{model.stem}", f"{scan.parent.name}/{scan.stem}")
+        if pair == ("s01/neutral", "s01/joy"):
+            raise UntrustedResultError(f"{scan}: no plausible face")
+        if pair == ("s00/joy", "s01/joy"):
+            raise FaceRegError(f"{scan}: broken")
+        if pair == ("s00/neutral", "s01/neutral"):
+            return truth + [0.0, 40.0, 0.0]            # on the forehead: NME ~ 40 %
+        return truth
+
+    results = run_protocols(wide_database, matcher=matcher)
+    assert [r.status for r in results] == ["ok", "refused", "ok", "failed"]
+    assert [r.catastrophic for r in results] == [False, False, True, False]
+    table = breakdown(results)
+    overall = table["all"]
+    assert overall["pairs"] == 4
+    assert (overall["catastrophic_pct"], overall["refused_pct"], overall["failed_pct"]) == (25.0, 25.0, 25.0)
+    assert 0.0 < overall["mean_error_mm"] < 40.0 and overall["mismatch_pct"] > 0.0
+    # framings cycle (subject + expression index): s00 face, head; s01 head, shoulders
+    assert set(table["by_input_framing"]) == {"head", "shoulders"}
+    assert sum(c["pairs"] for c in table["by_pose_difference"].values()) == 4
+    assert "unknown" not in table["by_pose_difference"]
+    assert set(table["by_input_texture"]) <= {"textured", "untextured"}
+
+
+def test_evaluate_landmarks_on_a_widened_database_reports_catastrophic_runs(wide_database, tmp_path):
+    from facereg.cli import app
+
+    out = tmp_path / "eval"
+    result = runner.invoke(app, ["evaluate", "landmarks", str(wide_database), "--out", str(out), "--no-real-case"])
+    assert result.exit_code == 0, result.output
+    table = json.loads((out / "landmarks.json").read_text())
+    outcomes = table["outcomes"]
+    assert outcomes["all"]["pairs"] == 4
+    for key in ("catastrophic_pct", "refused_pct", "failed_pct", "mismatch_pct", "mean_error_mm"):
+        assert np.isfinite(outcomes["all"][key])
+    assert set(outcomes["by_input_framing"]) == {"head", "shoulders"}
+    assert "catastrophic %" in (out / "landmarks.md").read_text()

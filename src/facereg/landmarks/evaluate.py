@@ -176,14 +176,15 @@ def rotation_angle_deg(a: NDArray, b: NDArray) -> float:
 
 def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None = None,
                   protocols: tuple[str, ...] = ("II", "III"), model_subject: str | None = None,
-                  progress=None) -> list[PairResult]:
+                  progress=None, select=None) -> list[PairResult]:
     """Run protocols II and III; `matcher(model_mesh, model_lm, input_mesh) -> (k, 3)` positions.
 
     The default matcher is :func:`facereg.landmarks.match.match_landmarks`. `subjects` limits the
     people used (the first n). A matcher that raises :class:`facereg.errors.UntrustedResultError`
     gives a "refused" run, another :class:`facereg.errors.FaceRegError` or no finite position a
     "failed" one (errors all nan); the pair's framings, input texture and pose difference come from
-    the manifest and the ground truth.
+    the manifest and the ground truth. `select(index, protocol, model, input) -> bool` keeps a
+    subset of the pairs (index in the full job list; model and input as "s00/neutral").
     """
     from facereg.errors import FaceRegError, UntrustedResultError
     from facereg.landmarks.match import match_landmarks
@@ -212,6 +213,9 @@ def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None
     if "III" in protocols:
         fixed = model_subject or names[0]
         jobs += [("III", e, (fixed, e), (s, e)) for e in expressions for s in names if s != fixed]
+    if select is not None:
+        jobs = [job for index, job in enumerate(jobs)
+                if select(index, job[0], "/".join(job[2]), "/".join(job[3]))]
     results = []
     for protocol, expression, model_key, input_key in jobs:
         model_mesh, model_lm = scan(*model_key)

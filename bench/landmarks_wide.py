@@ -1,0 +1,305 @@
+"""Landmarking on scans like real ones: the widened synthetic database and two real cases, one run.
+
+The widened database (facereg.datasets.synth.WIDE: framings face / head with hair, ears and neck /
+head and shoulders with a clothed torso and silhouette spikes / profile 45-70 deg yaw, per-scan
+poses yaw +-35, pitch +-17.5, roll +-17.5 deg, a quarter of the scans geometry-only, depth noise
+and holes) is run through protocols II and III. Per run: NME = mean error over the visible
+landmarks / the true outer-eye-corner distance (iBUG 36-45); a run is **catastrophic** when NME >
+15 % (silently wrong: the points sit on the wrong part of the head), **refused** when the landmarker
+raised facereg.errors.UntrustedResultError (honest), **failed** on another FaceRegError (or, for a
+peer, its library raising). Reported next to the mismatch rate and the mean error, over all pairs,
+per input framing, per pose-difference bin (angle of the model -> input relative head rotation) and
+textured vs untextured input.
+
+Methods, all measured in this run:
+  ours           facereg.landmarks.match.match_landmarks (whatever it is on this branch)
+  snap           similarity ICP (facereg.landmarks.align.align_model) and snap to the closest input
+                 point (bench/landmarks.py peer_snap), on every pair
+  nricp_amberg,  trimesh.registration non-rigid ICP of the model's face crop (decimated to ~3k
+  nricp_sumner   vertices) from the same similarity start, landmarks carried by barycentric
+                 transfer; slow, so on `--peer-pairs` pairs spread over the job list
+  meshmonk       meshmonk.pyramid_register (rigid + visco-elastic pyramid, its defaults) of the same
+                 crop from the same start, the same transfer; same subset
+
+Real cases: template.ply -> james.obj (menpo3d sample, james's own 68 landmarks) and james.obj ->
+the MeshMonk demo face (head, neck and shoulders in a shirt, geometry only; 5 points = iBUG 39, 42,
+30, 48, 54), errors per landmark group (jaw 0-16, brows 17-26, nose 27-35, eyes 36-47, mouth 48-67).
+
+    PYTHONPATH=src python bench/landmarks_wide.py [DATASET_DIR] [--quick] [--peer-pairs N] [--no-peers]
+
+Without DATASET_DIR the database is made in the cache when missing: 32 people x 7 expressions (409
+pairs: 192 of II, 217 of III), seed 0; ``--quick`` uses 4 people (45 pairs) and 3 peer pairs.
+Writes bench/results/landmarks_wide.json (landmarks_wide_quick.json with --quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from landmarks import peer_snap  # noqa: E402  (bench/landmarks.py)
+
+from facereg.errors import FaceRegError, UntrustedResultError  # noqa: E402
+from facereg.geometry import transform_points  # noqa: E402
+from facereg.io import load_mesh  # noqa: E402
+from facereg.io.landmarks import read_landmarks  # noqa: E402
+from facereg.landmarks.align import align_model  # noqa: E402
+from facereg.landmarks.evaluate import (breakdown, breakdown_markdown, evaluate_real_case,  # noqa: E402
+                                        five_point_errors, run_protocols)
+from facereg.landmarks.match import crop_mesh, match_landmarks  # noqa: E402
+from facereg.paths import cache_dir, shared_dir  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+
+
+class PeerFailed(FaceRegError):
+    """A peer library raised (counted as a failed run)."""
+
+
+def ours(model_mesh, model_lm, input_mesh):
+    return match_landmarks(model_mesh, model_lm, input_mesh).landmarks.positions
+
+
+def _snap(model_mesh, model_lm, input_mesh):
+    return peer_snap(model_mesh, model_lm, input_mesh)
+
+
+def _crop_source(model_mesh, model_lm, input_mesh, target_vertices):
+    """The model's face crop moved by the similarity start, decimated; landmark barycentrics."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    alignment = align_model(model_mesh, model_lm, input_mesh)
+    near = cKDTree(model_lm.positions).query(model_mesh.vertices)[0] <= 15.0
+    crop, _ = crop_mesh(model_mesh, near)
+    source = trimesh.Trimesh(transform_points(crop.vertices, alignment.matrix), crop.faces, process=True)
+    source.update_faces(source.nondegenerate_faces())
+    source.remove_unreferenced_vertices()
+    if len(source.vertices) > target_vertices:
+        try:
+            source = source.simplify_quadric_decimation(face_count=2 * target_vertices)
+        except Exception:   # no decimation backend: keep the full crop
+            pass
+    on = source.nearest.on_surface(transform_points(model_lm.positions, alignment.matrix))
+    bary = trimesh.triangles.points_to_barycentric(source.triangles[on[2]], on[0])
+    return source, on[2], bary
+
+
+def _transfer(input_mesh, fitted_vertices, source, face_index, bary):
+    corners = np.asarray(fitted_vertices)[source.faces[face_index]]
+    return input_mesh.closest_points(np.einsum("kj,kjd->kd", bary, corners)).points
+
+
+def nricp(kind: str, *, target_vertices: int = 3000):
+    def method(model_mesh, model_lm, input_mesh):
+        import trimesh
+        from trimesh.registration import nricp_amberg, nricp_sumner
+
+        source, face_index, bary = _crop_source(model_mesh, model_lm, input_mesh, target_vertices)
+        target = trimesh.Trimesh(input_mesh.vertices, input_mesh.faces, process=False)
+        try:
+            if kind == "amberg":
+                fitted = nricp_amberg(source, target, distance_threshold=10.0)
+            else:
+                fitted = nricp_sumner(source, target, distance_threshold=10.0)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:   # its solver fails on some crops
+            raise PeerFailed(f"nricp_{kind}: {exc}") from None
+        return _transfer(input_mesh, fitted, source, face_index, bary)
+    return method
+
+
+def peer_meshmonk(model_mesh, model_lm, input_mesh, *, target_vertices: int = 3000):
+    import meshmonk
+    import trimesh
+
+    source, face_index, bary = _crop_source(model_mesh, model_lm, input_mesh, target_vertices)
+    target = trimesh.Trimesh(input_mesh.vertices, input_mesh.faces, process=False)
+    try:
+        result = meshmonk.pyramid_register(floating=source, target=target, rigid_params={})
+    except meshmonk.MeshMonkError as exc:
+        raise PeerFailed(f"meshmonk: {exc}") from None
+    return _transfer(input_mesh, np.asarray(result.aligned_features)[:, :3], source, face_index, bary)
+
+
+def meshmonk_status() -> str:
+    try:
+        import meshmonk
+    except ImportError as exc:
+        return f"not installed ({exc}); pip install meshmonk"
+    return f"meshmonk {getattr(meshmonk, '__version__', None) or meshmonk.version()}"
+
+
+def _pair_record(r):
+    return {"protocol": r.protocol, "model": r.model, "input": r.input, "status": r.status,
+            "nme_pct": None if not np.isfinite(r.nme) else round(100 * r.nme, 2),
+            "catastrophic": bool(r.catastrophic), "model_framing": r.model_framing,
+            "input_framing": r.input_framing, "input_textured": r.input_textured,
+            "pose_difference_deg": round(r.pose_difference_deg, 1), "seconds": round(r.seconds, 2),
+            **({"message": r.message} if r.message else {})}
+
+
+def _method_report(results):
+    seconds = [r.seconds for r in results]
+    return {**breakdown(results), "seconds_mean": float(np.mean(seconds)), "seconds_max": float(np.max(seconds)),
+            "pairs_detail": [_pair_record(r) for r in results]}
+
+
+def _guarded(method):
+    """Peers' own exceptions count as failed runs (ours' are not caught: a crash is a bug)."""
+    def run(*args):
+        try:
+            return method(*args)
+        except (FaceRegError, UntrustedResultError):
+            raise
+        except Exception as exc:   # noqa: BLE001  (a peer library's internal error)
+            raise PeerFailed(f"{type(exc).__name__}: {exc}") from None
+    return run
+
+
+def real_cases(methods: dict) -> dict:
+    out = {}
+    sample = shared_dir() / "data" / "menpo3d-sample"
+    demo = shared_dir() / "data" / "meshmonk-demoface"
+    if not sample.is_dir():
+        return {"skipped": f"{sample} missing"}
+    template = load_mesh(sample / "template.ply")
+    template_lm = read_landmarks(sample / "template.ljson", unit="um")
+    james = load_mesh(sample / "james.obj")
+    james_lm = read_landmarks(sample / "james.ljson", unit="mm")
+    demo_mesh = load_mesh(demo / "DemoFace_10K.obj", unit="mm") if demo.is_dir() else None
+    demo_points = np.loadtxt(demo / "DemoFaceLandmarks.csv", delimiter=",") if demo.is_dir() else None
+    james_on = james.closest_points(james_lm.positions).points
+    james_model_lm = dataclasses.replace(james_lm, positions=james_on, vertex_index=None)
+    for name, method in methods.items():
+        entry = {}
+        try:
+            report = evaluate_real_case(template, template_lm, james, james_lm, matcher=method)
+            entry["template_to_james"] = {k: v for k, v in report.items()
+                                          if k not in ("positions_mm", "model", "input", "per_landmark_error_mm")}
+        except UntrustedResultError as exc:
+            entry["template_to_james"] = {"status": "refused", "message": str(exc)}
+        except FaceRegError as exc:
+            entry["template_to_james"] = {"status": "failed", "message": str(exc)}
+        if demo_mesh is not None:
+            start = time.perf_counter()
+            try:
+                found = method(james, james_model_lm, demo_mesh)
+                entry["james_to_demoface"] = {**five_point_errors(found, demo_points),
+                                              "seconds": time.perf_counter() - start}
+            except UntrustedResultError as exc:
+                entry["james_to_demoface"] = {"status": "refused", "message": str(exc)}
+            except FaceRegError as exc:
+                entry["james_to_demoface"] = {"status": "failed", "message": str(exc)}
+        out[name] = entry
+        t = entry.get("template_to_james", {})
+        d = entry.get("james_to_demoface", {})
+        print(f"real cases, {name}: template -> james "
+              + (f"{t['mean_error_mm']:.2f} mm (inner 51 {t['inner51_mean_error_mm']:.2f}), groups "
+                 f"{t['group_mean_error_mm']}" if "mean_error_mm" in t else t.get("status", "?"))
+              + "; james -> demo face "
+              + (f"{d['mean_error_mm']:.1f} mm, groups {d['group_mean_error_mm']}" if "mean_error_mm" in d
+                 else d.get("status", "?")), flush=True)
+    return out
+
+
+def _default_dataset(quick: bool) -> Path:
+    return cache_dir() / "bench" / ("landmarks_wide_quick" if quick else "landmarks_wide32")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("dataset", nargs="?", default=None, help="widened synthetic database (default: made "
+                        "in the cache when missing, 32 people, or 4 with --quick)")
+    parser.add_argument("--quick", action="store_true", help="4 people (45 pairs), 3 peer pairs")
+    parser.add_argument("--subjects", type=int, default=None, help="use only the first N people")
+    parser.add_argument("--peer-pairs", type=int, default=None, help="pairs for nricp / meshmonk (default 24, quick 3)")
+    parser.add_argument("--no-peers", action="store_true", help="skip nricp and meshmonk")
+    parser.add_argument("--no-real", action="store_true", help="skip the real cases")
+    args = parser.parse_args()
+    dataset = Path(args.dataset) if args.dataset else _default_dataset(args.quick)
+    if args.dataset is None and not (dataset / "manifest.json").is_file():
+        from facereg.datasets.synth import WIDE, synthesize_dataset
+
+        synthesize_dataset(dataset, subjects=4 if args.quick else 32, seed=0, workers=1, progress=True,
+                           preview=False, **WIDE)
+    peer_pairs = args.peer_pairs if args.peer_pairs is not None else (3 if args.quick else 24)
+    manifest = json.loads((dataset / "manifest.json").read_text(encoding="utf-8"))
+    report = {"dataset": str(dataset), "seed": manifest.get("seed"), "parameters": manifest.get("parameters"),
+              "catastrophic_definition": "NME > 15 %, NME = mean error over visible landmarks / true outer "
+                                         "eye-corner distance (iBUG 36-45)",
+              "vertices": {f: [int(np.min(v)), int(np.median(v)), int(np.max(v))] for f, v in
+                           _by_framing(manifest).items()}}
+    methods = {"ours": ours, "snap": _guarded(_snap)}
+    for name, method in methods.items():
+        start = time.perf_counter()
+        results = run_protocols(dataset, matcher=method, subjects=args.subjects)
+        report[name] = _method_report(results)
+        a = report[name]["all"]
+        print(f"{name}: {a['pairs']} pairs, catastrophic {a['catastrophic_pct']:.1f} %, refused "
+              f"{a['refused_pct']:.1f} %, failed {a['failed_pct']:.1f} %, mismatch {a['mismatch_pct']:.2f} %, "
+              f"mean {a['mean_error_mm']:.2f} mm, {report[name]['seconds_mean']:.2f} s/pair "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
+        print(breakdown_markdown(report[name]), flush=True)
+    total = report["ours"]["all"]["pairs"]
+    if not args.no_peers and peer_pairs > 0:
+        step = max(1, total // peer_pairs)
+        chosen = {i for i in range(0, total, step)}
+        subset = {"pairs": sorted(chosen)[:peer_pairs]}
+        keep = set(subset["pairs"])
+        peers = {"nricp_amberg": _guarded(nricp("amberg")), "nricp_sumner": _guarded(nricp("sumner"))}
+        status = meshmonk_status()
+        report["meshmonk_status"] = status
+        if status.startswith("meshmonk"):
+            peers["meshmonk"] = _guarded(peer_meshmonk)
+        for name, method in (("ours", ours), ("snap", _guarded(_snap)), *peers.items()):
+            results = run_protocols(dataset, matcher=method, subjects=args.subjects,
+                                    select=lambda index, *_: index in keep)
+            subset[name] = _method_report(results)
+            a = subset[name]["all"]
+            print(f"peer subset ({len(keep)} pairs) {name}: catastrophic {a['catastrophic_pct']:.1f} %, "
+                  f"failed {a['failed_pct']:.1f} %, mismatch {a['mismatch_pct']:.2f} %, mean "
+                  f"{a['mean_error_mm']:.2f} mm, {subset[name]['seconds_mean']:.1f} s/pair", flush=True)
+        report["peer_subset"] = subset
+    ratios = {}
+    o, s = report["ours"]["all"], report["snap"]["all"]
+    ratios["snap/ours mean error"] = s["mean_error_mm"] / max(o["mean_error_mm"], 1e-9)
+    ratios["snap/ours mismatch"] = s["mismatch_pct"] / max(o["mismatch_pct"], 1e-9)
+    ratios["snap - ours catastrophic pct"] = s["catastrophic_pct"] - o["catastrophic_pct"]
+    if "peer_subset" in report:
+        base = report["peer_subset"]["ours"]["all"]
+        for name, entry in report["peer_subset"].items():
+            if name in ("pairs", "ours"):
+                continue
+            ratios[f"{name}/ours mean error (subset)"] = entry["all"]["mean_error_mm"] / max(base["mean_error_mm"], 1e-9)
+            ratios[f"{name} - ours catastrophic pct (subset)"] = entry["all"]["catastrophic_pct"] - base["catastrophic_pct"]
+    report["ratios"] = ratios
+    print("ratios:", json.dumps({k: round(v, 2) for k, v in ratios.items()}), flush=True)
+    if not args.no_real:
+        real = {"ours": ours, "snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
+                "nricp_sumner": _guarded(nricp("sumner"))}
+        if meshmonk_status().startswith("meshmonk"):
+            real["meshmonk"] = _guarded(peer_meshmonk)
+        report["real_cases"] = real_cases(real)
+    path = RESULTS / ("landmarks_wide_quick.json" if args.quick else "landmarks_wide.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+    print(f"wrote {path}")
+
+
+def _by_framing(manifest) -> dict:
+    out: dict = {}
+    for scan in manifest.get("scans", []):
+        out.setdefault(scan.get("framing", "face"), []).append(scan["vertices"])
+    return out
+
+
+if __name__ == "__main__":
+    main()
