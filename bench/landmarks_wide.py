@@ -6,8 +6,9 @@ poses yaw +-35, pitch +-17.5, roll +-17.5 deg, a quarter of the scans geometry-o
 and holes) is run through protocols II and III. Per run: NME = mean error over the visible
 landmarks / the true outer-eye-corner distance (iBUG 36-45); a run is **catastrophic** when NME >
 15 % (silently wrong: the points sit on the wrong part of the head), **refused** when the landmarker
-raised facereg.errors.UntrustedResultError (honest), **failed** on another FaceRegError (or, for a
-peer, its library raising). Reported next to the mismatch rate and the mean error, over all pairs,
+raised facereg.errors.UntrustedResultError (honest), **failed** on another FaceRegError or any
+other exception (then also counted as **crashed**: a bug in the landmarker, or a peer library's
+internal error; the messages are in the JSON). Reported next to the mismatch rate and the mean error, over all pairs,
 per input framing, per pose-difference bin (angle of the model -> input relative head rotation) and
 textured vs untextured input.
 
@@ -148,20 +149,34 @@ def _pair_record(r):
 
 def _method_report(results):
     seconds = [r.seconds for r in results]
+    crashes = [r for r in results if r.message.startswith("crash:")]
     return {**breakdown(results), "seconds_mean": float(np.mean(seconds)), "seconds_max": float(np.max(seconds)),
+            "crashed_pct": 100.0 * len(crashes) / max(len(results), 1),
+            "crash_messages": sorted({r.message[:160] for r in crashes}),
             "pairs_detail": [_pair_record(r) for r in results]}
 
 
 def _guarded(method):
-    """Peers' own exceptions count as failed runs (ours' are not caught: a crash is a bug)."""
+    """Other exceptions than FaceRegError count as failed runs with a "crash:" message (for ours a
+    bug to fix, for a peer its library's internal error), so one pair cannot stop the benchmark."""
     def run(*args):
         try:
             return method(*args)
-        except (FaceRegError, UntrustedResultError):
+        except FaceRegError:
             raise
-        except Exception as exc:   # noqa: BLE001  (a peer library's internal error)
-            raise PeerFailed(f"{type(exc).__name__}: {exc}") from None
+        except Exception as exc:   # noqa: BLE001
+            raise PeerFailed(f"crash: {type(exc).__name__}: {exc}") from None
     return run
+
+
+def _progress(name):
+    count = [0]
+
+    def report(result):
+        count[0] += 1
+        if count[0] % 25 == 0:
+            print(f"  {name}: {count[0]} pairs", flush=True)
+    return report
 
 
 def real_cases(methods: dict) -> dict:
@@ -237,16 +252,18 @@ def main() -> None:
                                          "eye-corner distance (iBUG 36-45)",
               "vertices": {f: [int(np.min(v)), int(np.median(v)), int(np.max(v))] for f, v in
                            _by_framing(manifest).items()}}
-    methods = {"ours": ours, "snap": _guarded(_snap)}
+    methods = {"ours": _guarded(ours), "snap": _guarded(_snap)}
+    full = {}
     for name, method in methods.items():
         start = time.perf_counter()
-        results = run_protocols(dataset, matcher=method, subjects=args.subjects)
+        results = run_protocols(dataset, matcher=method, subjects=args.subjects, progress=_progress(name))
+        full[name] = results
         report[name] = _method_report(results)
         a = report[name]["all"]
         print(f"{name}: {a['pairs']} pairs, catastrophic {a['catastrophic_pct']:.1f} %, refused "
               f"{a['refused_pct']:.1f} %, failed {a['failed_pct']:.1f} %, mismatch {a['mismatch_pct']:.2f} %, "
               f"mean {a['mean_error_mm']:.2f} mm, {report[name]['seconds_mean']:.2f} s/pair "
-              f"({time.perf_counter() - start:.0f} s)", flush=True)
+              f"({time.perf_counter() - start:.0f} s), crashed {report[name]['crashed_pct']:.1f} %", flush=True)
         print(breakdown_markdown(report[name]), flush=True)
     total = report["ours"]["all"]["pairs"]
     if not args.no_peers and peer_pairs > 0:
@@ -259,10 +276,15 @@ def main() -> None:
         report["meshmonk_status"] = status
         if status.startswith("meshmonk"):
             peers["meshmonk"] = _guarded(peer_meshmonk)
-        for name, method in (("ours", ours), ("snap", _guarded(_snap)), *peers.items()):
+        for name in ("ours", "snap"):   # the same runs as above, not run again
+            subset[name] = _method_report([full[name][i] for i in sorted(keep)])
+        for name, method in peers.items():
             results = run_protocols(dataset, matcher=method, subjects=args.subjects,
                                     select=lambda index, *_: index in keep)
             subset[name] = _method_report(results)
+        for name in subset:
+            if name == "pairs":
+                continue
             a = subset[name]["all"]
             print(f"peer subset ({len(keep)} pairs) {name}: catastrophic {a['catastrophic_pct']:.1f} %, "
                   f"failed {a['failed_pct']:.1f} %, mismatch {a['mismatch_pct']:.2f} %, mean "
@@ -283,7 +305,7 @@ def main() -> None:
     report["ratios"] = ratios
     print("ratios:", json.dumps({k: round(v, 2) for k, v in ratios.items()}), flush=True)
     if not args.no_real:
-        real = {"ours": ours, "snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
+        real = {"ours": _guarded(ours), "snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
                 "nricp_sumner": _guarded(nricp("sumner"))}
         if meshmonk_status().startswith("meshmonk"):
             real["meshmonk"] = _guarded(peer_meshmonk)

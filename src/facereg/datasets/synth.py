@@ -517,5 +517,6 @@ def ict_surface_points(ground_truth: dict, faces: NDArray) -> NDArray[np.float64
     return points
 
 
-__all__ = ["SynthParams", "WIDE", "POSE_RANGES", "scan_framing", "SynthDataset", "synthesize_dataset", "open_dataset", "ict_surface_points",
+__all__ = ["SynthParams", "WIDE", "POSE_RANGES", "scan_framing", "SynthDataset", "synthesize_dataset",
+           "open_dataset", "ict_surface_points",
            "random_pose", "identity_weights", "EXPRESSIONS"]

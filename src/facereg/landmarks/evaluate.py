@@ -141,7 +141,8 @@ def breakdown_markdown(table: dict) -> str:
 
     def row(label, c):
         lines.append(f"| {label} | {c['pairs']} | {c['catastrophic_pct']:.1f} | {c['refused_pct']:.1f} | "
-                     f"{c['failed_pct']:.1f} | {c['mismatch_pct']:.1f} | {c['mean_error_mm']:.2f} | {c['nme_pct']:.2f} |")
+                     f"{c['failed_pct']:.1f} | {c['mismatch_pct']:.1f} | {c['mean_error_mm']:.2f} | "
+                     f"{c['nme_pct']:.2f} |")
 
     row("all", table["all"])
     for name in ("by_input_framing", "by_pose_difference", "by_input_texture"):
