@@ -29,7 +29,7 @@ the MeshMonk demo face (head, neck and shoulders in a shirt, geometry only; 5 po
     PYTHONPATH=src python bench/landmarks_wide.py [DATASET_DIR] [--quick] [--peer-pairs N] [--no-peers]
 
 Without DATASET_DIR the database is made in the cache when missing: 32 people x 7 expressions (409
-pairs: 192 of II, 217 of III), seed 0; ``--quick`` uses 4 people (45 pairs) and 3 peer pairs.
+pairs: 192 of II, 217 of III), seed 0; ``--quick`` uses 4 people (45 pairs) and 4 peer pairs (one per input framing).
 Writes bench/results/landmarks_wide.json (landmarks_wide_quick.json with --quick).
 """
 
@@ -233,9 +233,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("dataset", nargs="?", default=None, help="widened synthetic database (default: made "
                         "in the cache when missing, 32 people, or 4 with --quick)")
-    parser.add_argument("--quick", action="store_true", help="4 people (45 pairs), 3 peer pairs")
+    parser.add_argument("--quick", action="store_true", help="4 people (45 pairs), 4 peer pairs")
     parser.add_argument("--subjects", type=int, default=None, help="use only the first N people")
-    parser.add_argument("--peer-pairs", type=int, default=None, help="pairs for nricp / meshmonk (default 24, quick 3)")
+    parser.add_argument("--peer-pairs", type=int, default=None, help="pairs for nricp / meshmonk (default 24, quick 4; spread over the input framings)")
     parser.add_argument("--no-peers", action="store_true", help="skip nricp and meshmonk")
     parser.add_argument("--no-real", action="store_true", help="skip the real cases")
     args = parser.parse_args()
@@ -245,7 +245,7 @@ def main() -> None:
 
         synthesize_dataset(dataset, subjects=4 if args.quick else 32, seed=0, workers=1, progress=True,
                            preview=False, **WIDE)
-    peer_pairs = args.peer_pairs if args.peer_pairs is not None else (3 if args.quick else 24)
+    peer_pairs = args.peer_pairs if args.peer_pairs is not None else (4 if args.quick else 24)
     manifest = json.loads((dataset / "manifest.json").read_text(encoding="utf-8"))
     report = {"dataset": str(dataset), "seed": manifest.get("seed"), "parameters": manifest.get("parameters"),
               "catastrophic_definition": "NME > 15 %, NME = mean error over visible landmarks / true outer "
@@ -267,9 +267,16 @@ def main() -> None:
         print(breakdown_markdown(report[name]), flush=True)
     total = report["ours"]["all"]["pairs"]
     if not args.no_peers and peer_pairs > 0:
-        step = max(1, total // peer_pairs)
-        chosen = {i for i in range(0, total, step)}
-        subset = {"pairs": sorted(chosen)[:peer_pairs]}
+        # spread over the input framings (equal shares), evenly over the job list within each
+        by_framing: dict = {}
+        for index, r in enumerate(full["ours"]):
+            by_framing.setdefault(r.input_framing, []).append(index)
+        share = -(-peer_pairs // len(by_framing))
+        chosen = []
+        for indices in by_framing.values():
+            take = min(share, len(indices))
+            chosen += [indices[int(k)] for k in np.linspace(0, len(indices) - 1, take).round()]
+        subset = {"pairs": sorted(set(chosen))[:peer_pairs]}
         keep = set(subset["pairs"])
         peers = {"nricp_amberg": _guarded(nricp("amberg")), "nricp_sumner": _guarded(nricp("sumner"))}
         status = meshmonk_status()
