@@ -265,7 +265,6 @@ def main() -> None:
               f"mean {a['mean_error_mm']:.2f} mm, {report[name]['seconds_mean']:.2f} s/pair "
               f"({time.perf_counter() - start:.0f} s), crashed {report[name]['crashed_pct']:.1f} %", flush=True)
         print(breakdown_markdown(report[name]), flush=True)
-    total = report["ours"]["all"]["pairs"]
     if not args.no_peers and peer_pairs > 0:
         # spread over the input framings (equal shares), evenly over the job list within each
         by_framing: dict = {}
