@@ -238,6 +238,8 @@ def main() -> None:
     parser.add_argument("--peer-pairs", type=int, default=None, help="pairs for nricp / meshmonk (default 24, quick 4; spread over the input framings)")
     parser.add_argument("--no-peers", action="store_true", help="skip nricp and meshmonk")
     parser.add_argument("--no-real", action="store_true", help="skip the real cases")
+    parser.add_argument("--results", type=Path, default=None, help="JSON to write (default "
+                        "bench/results/landmarks_wide.json, _quick.json with --quick)")
     args = parser.parse_args()
     dataset = Path(args.dataset) if args.dataset else _default_dataset(args.quick)
     if args.dataset is None and not (dataset / "manifest.json").is_file():
@@ -247,7 +249,7 @@ def main() -> None:
                            preview=False, **WIDE)
     peer_pairs = args.peer_pairs if args.peer_pairs is not None else (4 if args.quick else 24)
     manifest = json.loads((dataset / "manifest.json").read_text(encoding="utf-8"))
-    report = {"dataset": str(dataset), "seed": manifest.get("seed"), "parameters": manifest.get("parameters"),
+    report = {"dataset": str(dataset), "subjects": args.subjects, "seed": manifest.get("seed"), "parameters": manifest.get("parameters"),
               "catastrophic_definition": "NME > 15 %, NME = mean error over visible landmarks / true outer "
                                          "eye-corner distance (iBUG 36-45)",
               "vertices": {f: [int(np.min(v)), int(np.median(v)), int(np.max(v))] for f, v in
@@ -316,7 +318,7 @@ def main() -> None:
         if meshmonk_status().startswith("meshmonk"):
             real["meshmonk"] = _guarded(peer_meshmonk)
         report["real_cases"] = real_cases(real)
-    path = RESULTS / ("landmarks_wide_quick.json" if args.quick else "landmarks_wide.json")
+    path = args.results or RESULTS / ("landmarks_wide_quick.json" if args.quick else "landmarks_wide.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     print(f"wrote {path}")
