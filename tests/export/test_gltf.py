@@ -221,3 +221,59 @@ def test_threejs_loads_morphs_and_animation_changes_weights(face, http_root):
     played = np.array([s["time"] for s in samples])
     expected = np.column_stack([np.interp(played, times_s, keys[:, j]) for j in range(keys.shape[1])])
     assert np.allclose(weights, expected, atol=1e-3)
+
+
+# ---- unit normals at degenerate triangles ------------------------------------------------------------
+def _collapsed(face):
+    """The face with a 2-ring patch collapsed to one point (zero-area triangles, as a registration
+    leaves over a scan hole) and one vertex that no triangle uses."""
+    vertices, faces = face["vertices"].copy(), face["faces"]
+    centre = int(np.argmax(vertices[:, 2]))
+    ring = np.unique(faces[np.isin(faces, [centre]).any(axis=1)])
+    ring2 = np.unique(faces[np.isin(faces, ring).any(axis=1)])
+    vertices[ring2] = vertices[centre]
+    vertices = np.vstack([vertices, [[0.0, 0.0, 200.0]]])
+    return vertices, faces, ring2
+
+
+def test_normals_are_unit_at_collapsed_triangles_and_unused_vertices(face, tmp_path):
+    from facereg import geometry
+    from facereg.export.gltf import unit_normals
+
+    vertices, faces, _ = _collapsed(face)
+    zero = np.linalg.norm(geometry.vertex_normals(vertices, faces), axis=1) == 0
+    assert zero.sum() > 50 and zero[-1]                  # what made the validator fail before
+    normals = unit_normals(vertices, faces)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    # the collapsed patch (at the sphere's front pole) takes its neighbours' direction, about +z
+    assert (normals[zero[:-1].nonzero()[0], 2] > 0.9).all()
+    n = len(vertices)
+    lift = np.zeros((n, 3))
+    lift[:, 2] = 0.05 * vertices[:, 1]
+    path = tmp_path / "holes.glb"
+    write_glb(path, vertices=vertices, faces=faces, morph_targets={"lift": lift},
+              animation=([0.0, 1.0], [[0.0], [1.0]]))
+    back = read_glb_morphs(path)
+    assert np.allclose(np.linalg.norm(back.normals, axis=1), 1.0, atol=1e-5)
+    report = validate(path)
+    assert report["errors"] == 0, report["messages"]
+
+
+def test_morph_normals_are_the_deformed_faces_normals(face, tmp_path):
+    from facereg.export.gltf import unit_normals
+
+    import pygltflib
+
+    bend = np.zeros_like(face["vertices"])
+    bend[:, 2] = 0.004 * face["vertices"][:, 0] ** 2
+    path = tmp_path / "bend.glb"
+    info = write_glb(path, vertices=face["vertices"], faces=face["faces"], morph_targets={"bend": bend})
+    gltf = pygltflib.GLTF2().load(str(path))
+    blob = gltf.binary_blob()
+    accessor = gltf.accessors[gltf.meshes[0].primitives[0].targets[0]["NORMAL"]]
+    view = gltf.bufferViews[accessor.bufferView]
+    delta = np.frombuffer(blob[view.byteOffset:view.byteOffset + view.byteLength], np.float32).reshape(-1, 3)
+    back = read_glb_morphs(path)
+    expected = unit_normals(face["vertices"] + bend, face["faces"])[info.source_vertex]
+    assert np.allclose(back.normals + delta, expected, atol=1e-5)
+    assert np.abs(delta).max() > 0.2   # the bend really turns the normals

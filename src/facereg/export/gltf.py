@@ -10,7 +10,9 @@ trimesh cannot write morph targets, so the file is assembled with pygltflib. Con
 * **Seams**: per-corner UVs (`uv` + `face_uv`) are turned into per-vertex ones by splitting every
   vertex that has more than one UV; :class:`GlbInfo.source_vertex` maps written vertices back.
 * **Morph targets**: one per entry of `morph_targets`, named in ``mesh.extras.targetNames`` (read by
-  three.js and Blender); POSITION deltas always, NORMAL deltas unless ``morph_normals=False``.
+  three.js and Blender); POSITION deltas always, NORMAL deltas unless ``morph_normals=False``: the
+  normals are recomputed on each deformed face, so base + delta is the deformed face's normal.
+* **Normals**: unit length everywhere (:func:`unit_normals`), also at degenerate triangles.
 * **Animation**: one LINEAR sampler on the node's morph weights, keyframe times in seconds.
 """
 
@@ -114,6 +116,43 @@ class _Blob:
         return data + b"\x00" * ((-len(data)) % 4)
 
 
+def unit_normals(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
+    """(n, 3) unit vertex normals for every vertex, as glTF requires (ACCESSOR_VECTOR3_NON_UNIT).
+
+    Area-weighted normals where they exist; a vertex whose faces are all degenerate (zero area, e.g.
+    collapsed triangles of a registration over a scan hole) or that no face uses takes the mean
+    normal of its edge neighbours (repeated outward over the mesh), and finally the mean normal of
+    the whole mesh (or +z), so no NORMAL is ever a zero vector.
+    """
+    normals = geometry.vertex_normals(vertices, faces)
+    valid = np.linalg.norm(normals, axis=1) > 0.5
+    if valid.all():
+        return normals
+    n = len(normals)
+    faces = np.asarray(faces, dtype=np.int64)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    for _ in range(64):   # a hole's collapsed patch is a few rings wide
+        missing = ~valid
+        if not missing.any():
+            break
+        from_valid = edges[valid[edges[:, 0]] & missing[edges[:, 1]]]
+        if not len(from_valid):
+            break
+        summed = np.stack([np.bincount(from_valid[:, 1], weights=normals[from_valid[:, 0], d], minlength=n)
+                           for d in range(3)], axis=1)
+        filled = geometry.normalize_rows(summed)
+        newly = missing & (np.linalg.norm(filled, axis=1) > 0.5)
+        normals[newly] = filled[newly]
+        valid |= newly
+    if not valid.all():
+        fallback = geometry.normalize_rows(normals[valid].sum(axis=0, keepdims=True)) if valid.any() else None
+        if fallback is None or np.linalg.norm(fallback) < 0.5:
+            fallback = np.array([[0.0, 0.0, 1.0]])
+        normals[~valid] = fallback
+    return normals
+
+
 def _check_animation(animation, target_count: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     times, weights = animation
     times = np.asarray(times, dtype=np.float64).ravel()
@@ -202,7 +241,7 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
 
     base = vertices[source_vertex]
     # Normals from the unsplit mesh, so split seam vertices keep one shared normal (no lighting crease).
-    base_normals = geometry.vertex_normals(vertices, faces)
+    base_normals = unit_normals(vertices, faces)
     out_vertex_count = len(base)
 
     gltf = pygltflib.GLTF2(asset=pygltflib.Asset(version="2.0", generator="facereg"))
@@ -231,7 +270,7 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
         delta = (displacement[source_vertex] / MM_PER_M).astype(np.float32)
         target.POSITION = blob.accessor(delta, kind="VEC3", target=pygltflib.ARRAY_BUFFER, bounds=True)
         if morph_normals:
-            moved = geometry.vertex_normals(vertices + displacement, faces)
+            moved = unit_normals(vertices + displacement, faces)
             target.NORMAL = blob.accessor((moved - base_normals)[source_vertex].astype(np.float32), kind="VEC3",
                                           target=pygltflib.ARRAY_BUFFER)
         # pygltflib serialises every Attributes field; morph targets may only hold the set ones.
