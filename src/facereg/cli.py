@@ -190,6 +190,11 @@ def _check_suffix(path: Path, allowed: tuple[str, ...], what: str) -> None:
                            f"unsupported {what} {path.suffix or '(no extension)'!r}; use {allowed[0]}", path=path)
 
 
+#: Extensions of files the commands write or read: a folder output named like this is a mistake.
+_FILE_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".png", ".jpg", ".gif", ".mp4", ".json", ".npz",
+                  ".fap", ".mtl")
+
+
 def _claim(path: Path, command: str, *, inputs=(), datasets=(), folder: bool = False, overwrite: bool = False):
     from facereg.io.outputs import claim_output
 
@@ -633,6 +638,9 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
     if ease not in ("linear", "ease-in-out"):
         raise FaceRegError(f"unknown --ease {ease!r}; use linear or ease-in-out")
     _check_suffix(out_path, (".glb",), "output")
+    if obj_sequence is not None and obj_sequence.suffix.lower() in _FILE_SUFFIXES:
+        raise FaceRegError(f"--obj-sequence is a folder (one OBJ per frame), not a {obj_sequence.suffix} "
+                           "file; give a folder name", path=obj_sequence)
     target = _claim(out_path, "animate", datasets=[dataset], overwrite=overwrite)
     frames_target = (_claim(obj_sequence, "animate --obj-sequence", datasets=[dataset], folder=True,
                             overwrite=overwrite) if obj_sequence is not None else None)
@@ -658,11 +666,36 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
               f"{anim.times_s[-1]:.1f} s", highlight=False)
 
 
-@app.command("transfer", rich_help_panel="4. Animation")
+class _MultiValueSource(typer.core.TyperCommand):
+    """``--source A.obj B.obj ...`` (several files after one flag) as well as a repeated ``--source``:
+    the words after a ``--source`` value, up to the next option, are more sources."""
+
+    def parse_args(self, ctx, args):
+        rewritten, after_source = [], False
+        for word in args:
+            if word == "--":
+                after_source = False
+            elif after_source and not word.startswith("-"):
+                rewritten += ["--source", word]
+                continue
+            elif word.startswith("-"):
+                after_source = word == "--source" or word.startswith("--source=")
+                if word == "--source":
+                    rewritten.append(word)
+                    after_source = None   # the next word is the flag's own value
+                    continue
+            elif after_source is None:
+                after_source = True
+            rewritten.append(word)
+        return super().parse_args(ctx, rewritten)
+
+
+@app.command("transfer", rich_help_panel="4. Animation", cls=_MultiValueSource)
 @user_errors
 def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb (one morph target per "
                                                     "expression) or a folder (one OBJ per expression).")],
-             source: Annotated[Optional[list[Path]], typer.Option(help="Registered source expression (.obj); repeatable.")] = None,
+             source: Annotated[Optional[list[Path]], typer.Option(help="Registered source expressions (.obj): "
+                                                                  "--source A_joy.obj A_surprise.obj, or the flag repeated.")] = None,
              source_neutral: Annotated[Optional[Path], typer.Option(help="Registered source neutral (.obj).")] = None,
              target: Annotated[Optional[Path], typer.Option(help="Registered target neutral (.obj).")] = None,
              dataset: Annotated[Optional[Path], typer.Option(help="Registered-dataset folder (with --source-person/--target-person).")] = None,

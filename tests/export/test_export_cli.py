@@ -1,0 +1,97 @@
+"""The export-facing CLI: output extensions, `transfer --source A B`, posing an animated GLB in `render`."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from facereg.cli import app
+from facereg.export import read_glb_morphs, write_glb
+from facereg.io import save_mesh
+from facereg.mesh import FaceMesh
+
+runner = CliRunner()
+
+
+def _grid(k=12, size=100.0):
+    """A face-sized (mm) bumpy grid facing +z: vertices (k*k, 3), faces."""
+    u, v = np.meshgrid(np.linspace(-size / 2, size / 2, k), np.linspace(-size / 2, size / 2, k))
+    z = 30.0 * np.exp(-(u ** 2 + v ** 2) / 2000.0)
+    vertices = np.column_stack([u.ravel(), v.ravel(), z.ravel()])
+    idx = np.arange(k * k).reshape(k, k)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    return vertices, faces
+
+
+@pytest.fixture
+def people(tmp_path):
+    """A source neutral, two source expressions and a target neutral in one topology (OBJ)."""
+    vertices, faces = _grid()
+    joy = vertices + np.column_stack([0.1 * vertices[:, 0], np.zeros(len(vertices)), np.zeros(len(vertices))])
+    surprise = vertices + np.column_stack([np.zeros(len(vertices)), 0.1 * np.maximum(vertices[:, 1], 0),
+                                           np.zeros(len(vertices))])
+    folder = tmp_path / "in"
+    folder.mkdir()
+    paths = {}
+    for name, points in (("A0", vertices), ("A_joy", joy), ("A_surprise", surprise), ("B0", 1.1 * vertices)):
+        paths[name] = folder / f"{name}.obj"
+        save_mesh(paths[name], FaceMesh(points, faces))
+    return paths
+
+
+def _one_error_line(result, text):
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and text in lines[0], result.stderr
+
+
+# ---- output extension must match the format -----------------------------------------------------------
+@pytest.mark.parametrize("argv, text", [
+    (["animate", "s00", "--dataset", "{d}", "-o", "{d}/t.obj"], "unsupported output '.obj'; use .glb"),
+    (["animate", "s00", "--dataset", "{d}", "-o", "{d}/t.glb", "--obj-sequence", "{d}/frames.glb"],
+     "--obj-sequence is a folder"),
+    (["transfer", "--dataset", "{d}", "--source-person", "a", "--target-person", "b", "-o", "{d}/x.obj"],
+     "unsupported output '.obj'; give OUT.glb or a folder"),
+    (["caricature", "--dataset", "{d}", "--person", "a", "-o", "{d}/c.stl"], "unsupported output '.stl'"),
+    (["mpeg4", "expression", "joy", "--face", "{d}/f.obj", "-o", "{d}/e.obj"], "unsupported output '.obj'"),
+    (["mpeg4", "play", "{d}/x.fap", "--face", "{d}/f.obj", "-o", "{d}/p.png"], "unsupported output '.png'"),
+    (["mpeg4", "visemes", "p a", "--face", "{d}/f.obj", "-o", "{d}/v"], "unsupported output '(no extension)'"),
+    (["render", "{d}/m.obj", "-o", "{d}/r.glb"], "unsupported output '.glb'"),
+])
+def test_output_extension_that_does_not_match_the_format_exits_2(tmp_path, argv, text):
+    folder = tmp_path / "work"
+    folder.mkdir()
+    result = runner.invoke(app, [word.format(d=folder) for word in argv])
+    _one_error_line(result, text)
+    assert os.listdir(folder) == []          # no file, no folder named like a file
+
+
+# ---- transfer --source A B -------------------------------------------------------------------------------
+@pytest.mark.parametrize("form", ["several after one flag", "repeated flag", "flag=value then more"])
+def test_transfer_accepts_several_sources_after_one_flag(people, tmp_path, form):
+    p = {k: str(v) for k, v in people.items()}
+    sources = {"several after one flag": ["--source", p["A_joy"], p["A_surprise"]],
+               "repeated flag": ["--source", p["A_joy"], "--source", p["A_surprise"]],
+               "flag=value then more": [f"--source={p['A_joy']}", p["A_surprise"]]}[form]
+    out = tmp_path / "out.glb"
+    result = runner.invoke(app, ["transfer", "--source-neutral", p["A0"], *sources, "--target", p["B0"],
+                                 "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    back = read_glb_morphs(out)
+    assert back.target_names == ["A_joy", "A_surprise"]
+    # plain transfer: B gets A's displacements (x stretch for joy, raised top for surprise)
+    assert np.ptp(back.displacements[0][:, 0]) > 5 and np.abs(back.displacements[0][:, 1]).max() < 1
+    assert back.displacements[1][:, 1].max() > 3
+
+
+def test_transfer_words_after_other_options_stay_extra_arguments(people, tmp_path):
+    p = {k: str(v) for k, v in people.items()}
+    result = runner.invoke(app, ["transfer", "--source-neutral", p["A0"], "--source", p["A_joy"], "--target",
+                                 p["B0"], p["A_surprise"], "-o", str(tmp_path / "out.glb")])
+    _one_error_line(result, "unexpected extra argument")
+    assert not (tmp_path / "out.glb").exists()
