@@ -353,9 +353,18 @@ def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mes
            turntable_video: Annotated[bool, typer.Option("--turntable/--no-turntable",
                                                          help="For an animated .glb: a turntable instead of its animation.")] = False,
            antialias: Annotated[int, typer.Option(min=1, max=8, help="Supersampling factor per axis.")] = 2,
+           time: Annotated[Optional[float], typer.Option("--time", min=0.0, max=1e6, help="Animated .glb: "
+                           "the pose this many seconds into its animation.")] = None,
+           frame: Annotated[Optional[int], typer.Option("--frame", min=0, max=10**7, help="Animated .glb: "
+                            "the pose of this keyframe (from 0).")] = None,
+           weights: Annotated[Optional[str], typer.Option("--weights", help="A .glb with morph targets: "
+                              "the pose of these weights, joy=1,surprise=0.5 or one value per target.")] = None,
            unit: UnitOption = None,
            overwrite: OverwriteOption = False) -> None:
-    """Render a mesh with the CPU renderer: a still, a turntable video, or a GLB's morph animation."""
+    """Render a mesh with the CPU renderer: a still, a turntable video, or a GLB's morph animation.
+
+    --time, --frame or --weights pose an animated GLB: a .png shows that pose (else the rest pose),
+    a .gif/.mp4 a turntable of it."""
     _check_suffix(output, (".png", ".gif", ".mp4"), "output")
     # The rasteriser keeps ~64 bytes per supersampled pixel; a video keeps its frames (3 bytes/px).
     video_frames = 0 if output.suffix.lower() == ".png" else frames
@@ -366,7 +375,8 @@ def render(input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="Mes
 
     with _staged(target) as staged:
         render_file(input_path, staged, yaw_deg=yaw, pitch_deg=pitch, size=size, frame_count=frames, fps=fps,
-                    turntable_video=turntable_video, antialias=antialias, unit=unit, console=err.console)
+                    turntable_video=turntable_video, antialias=antialias, unit=unit, time_s=time,
+                    frame=frame, weights=weights, console=err.console)
     err.print(f"wrote {output}", highlight=False)
 
 

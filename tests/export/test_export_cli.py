@@ -95,3 +95,61 @@ def test_transfer_words_after_other_options_stay_extra_arguments(people, tmp_pat
                                  p["B0"], p["A_surprise"], "-o", str(tmp_path / "out.glb")])
     _one_error_line(result, "unexpected extra argument")
     assert not (tmp_path / "out.glb").exists()
+
+
+# ---- render an animated GLB at a chosen pose ----------------------------------------------------------------
+@pytest.fixture
+def animated_glb(tmp_path):
+    vertices, faces = _grid(k=16)
+    n = len(vertices)
+    open_ = np.column_stack([np.zeros(n), -0.3 * np.maximum(-vertices[:, 1], 0), np.zeros(n)])
+    turn = np.column_stack([np.zeros(n), np.zeros(n), -0.4 * vertices[:, 0]])
+    path = tmp_path / "anim.glb"
+    write_glb(path, vertices=vertices, faces=faces, morph_targets={"open": open_, "turn": turn},
+              animation=([0.0, 1.0, 2.0], [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    return path
+
+
+def _render(glb, out, *options):
+    result = runner.invoke(app, ["render", str(glb), "-o", str(out), "--size", "64", "--antialias", "1",
+                                 "--yaw", "30", *options])
+    assert result.exit_code == 0, result.output
+    from facereg.io.image import read_image
+
+    return read_image(out).astype(int)
+
+
+def test_render_poses_an_animated_glb_by_time_frame_or_weights(animated_glb, tmp_path):
+    rest = _render(animated_glb, tmp_path / "rest.png")
+    by_frame = _render(animated_glb, tmp_path / "f1.png", "--frame", "1")
+    by_time = _render(animated_glb, tmp_path / "t1.png", "--time", "1")
+    by_weights = _render(animated_glb, tmp_path / "w1.png", "--weights", "open=1")
+    by_values = _render(animated_glb, tmp_path / "v1.png", "--weights", "1,0")
+    assert np.abs(by_frame - rest).mean() > 1.0           # the pose shows, not the rest pose
+    assert np.array_equal(by_frame, by_time) and np.array_equal(by_frame, by_weights)
+    assert np.array_equal(by_frame, by_values)
+    # between keyframes: glTF's LINEAR interpolation of the weights
+    assert np.array_equal(_render(animated_glb, tmp_path / "t15.png", "--time", "1.5"),
+                          _render(animated_glb, tmp_path / "w15.png", "--weights", "turn=0.5,open=0.5"))
+    assert np.abs(_render(animated_glb, tmp_path / "f2.png", "--frame", "2") - by_frame).mean() > 1.0
+
+
+@pytest.mark.parametrize("options, text", [
+    (["--frame", "3"], "--frame 3: the animation has 3 keyframes (0 to 2)"),
+    (["--time", "2.5"], "--time 2.5: the animation lasts 2 s"),
+    (["--time", "1", "--frame", "1"], "give one of --time / --frame, not several"),
+    (["--weights", "smile=1"], "--weights: no morph target 'smile'; the file has open, turn"),
+    (["--weights", "1"], "--weights has 1 values for 2 morph targets (open, turn)"),
+    (["--weights", "open=x"], "bad --weights value 'open=x'"),
+])
+def test_render_pose_mistakes_are_one_line(animated_glb, tmp_path, options, text):
+    out = tmp_path / "out"
+    out.mkdir()
+    result = runner.invoke(app, ["render", str(animated_glb), "-o", str(out / "r.png"), "--size", "32", *options])
+    _one_error_line(result, text)
+    assert os.listdir(out) == []
+
+
+def test_render_pose_needs_morph_targets(people, tmp_path):
+    result = runner.invoke(app, ["render", str(people["A0"]), "-o", str(tmp_path / "r.png"), "--frame", "0"])
+    _one_error_line(result, "--frame poses the morph targets of an animated .glb; this input has none")
