@@ -153,3 +153,21 @@ def test_render_pose_mistakes_are_one_line(animated_glb, tmp_path, options, text
 def test_render_pose_needs_morph_targets(people, tmp_path):
     result = runner.invoke(app, ["render", str(people["A0"]), "-o", str(tmp_path / "r.png"), "--frame", "0"])
     _one_error_line(result, "--frame poses the morph targets of an animated .glb; this input has none")
+
+
+# ---- every GLB the mpeg4 writers produce is validator-clean ------------------------------------------------
+@pytest.mark.parametrize("argv", [["mpeg4", "expression", "surprise", "--duration", "0.4"],
+                                  ["mpeg4", "play", "{fap}/vreng/fear.fap"],
+                                  ["mpeg4", "visemes", "p A: m"]])
+def test_mpeg4_glbs_of_james_pass_the_khronos_validator(menpo_dir, fap_dir, tmp_path, argv):
+    from test_gltf import validate
+
+    out = tmp_path / "out.glb"
+    result = runner.invoke(app, [word.format(fap=fap_dir) for word in argv] + [
+        "--face", str(menpo_dir / "james.obj"), "--landmarks", str(menpo_dir / "james.ljson"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    report = validate(out)
+    assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
+    back = read_glb_morphs(out)
+    assert all(name.startswith("FAP_") for name in back.target_names)
+    assert np.abs(back.weights).max() <= 1.0 + 1e-6

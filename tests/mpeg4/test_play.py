@@ -148,3 +148,46 @@ def test_fit_error_table_on_ict_instances(ict_archive):
     for row in result["rows"]:
         assert row["fit"]["rms_mm"] < row["baseline"]["rms_mm"]
     assert "surprise" in format_table(result)
+
+
+def surprise_values(duration_s):
+    from facereg.mpeg4.animate import expression_track
+    from facereg.mpeg4.deform import effective_faps
+
+    return effective_faps(expression_track("surprise", duration_s=duration_s))
+
+
+def test_exported_targets_are_named_and_normalised(ict, fap_dir, tmp_path):
+    import re
+
+    import pygltflib
+
+    from facereg.export.animation import write_mpeg4_animation
+    from facereg.mpeg4.animate import stream_values
+
+    stream = read_fap(fap_dir / "vreng" / "fear.fap")
+    result = mpeg4_play(fap_dir / "vreng" / "fear.fap", face=ict)
+    names = list(result.targets)
+    assert all(re.fullmatch(r"FAP_\d\d_[a-z_]+(_-?\d+_to_-?\d+)?", name) for name in names), names
+    assert np.abs(result.weights).max() <= 1.0 + 1e-9
+    linear = [k for k, name in enumerate(names) if "_to_" not in name and not name.startswith("FAP_03")]
+    # each linear target is the animation's peak of its FAP: |weight| reaches exactly 1
+    assert np.allclose(np.abs(result.weights[:, linear]).max(axis=0), 1.0)
+    path = write_mpeg4_animation(tmp_path / "fear.glb", result)
+    glb = read_glb_morphs(path)
+    assert glb.target_names == names
+    amplitudes = pygltflib.GLTF2().load(str(path)).meshes[0].extras["targetAmplitudes"]
+    # weights turn back into the stream's FAP values through the documented amplitudes
+    values = stream_values(stream)
+    for k in linear:
+        a = amplitudes[names[k]]
+        fap_values = a["from"] + glb.weights[:, k] * (a["to"] - a["from"])
+        assert np.allclose(fap_values, values[:, a["fap"] - 1], atol=1e-3 * abs(a["to"]))
+    # the normalised targets play the same frames as the FAP basis
+    assert np.allclose(result.frames(), play(stream, ict), atol=1e-6)
+    # rotation intervals: weights in [0, 1], one readable name per interval
+    surprise = mpeg4_expression(ict, "surprise", duration_s=0.4)
+    jaw = [k for k, name in enumerate(surprise.targets) if name.startswith("FAP_03_open_jaw")]
+    assert jaw and all(re.fullmatch(r"FAP_03_open_jaw(_\d+_to_\d+)?", list(surprise.targets)[k]) for k in jaw)
+    assert surprise.weights[:, jaw].min() >= 0 and surprise.weights[:, jaw].max() <= 1
+    assert np.allclose(surprise.frames(), play_values(ict, surprise_values(0.4)), atol=1e-6)

@@ -9,15 +9,24 @@ from facereg.export.gltf import write_glb
 from facereg.render.raster import render_sequence, write_video
 
 
+def _amplitude_extras(animation) -> dict:
+    """``mesh.extras.targetAmplitudes``: per morph target, the FAP and its values (FAPU) at weight 0
+    ("from") and weight 1 ("to"), so a player can turn weights back into FAP values."""
+    amplitudes = getattr(animation, "amplitudes", None) or {}
+    return {"targetAmplitudes": {name: {"fap": int(a["fap"]), "from": float(a["from"]), "to": float(a["to"])}
+                                 for name, a in amplitudes.items()}} if amplitudes else {}
+
+
 def write_mpeg4_animation(path: Path | str, animation, *, size: int = 512, progress=None) -> Path:
     """Write a :class:`facereg.mpeg4.animate.Mpeg4Animation` by extension: .glb (one morph target per
-    used FAP, weights animated per frame) or .mp4/.gif (rendered frames)."""
+    used FAP named ``FAP_03_open_jaw``, weights in [-1, 1] animated per frame, amplitudes in
+    ``mesh.extras.targetAmplitudes``) or .mp4/.gif (rendered frames)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".glb":
         write_glb(path, vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets,
                   animation=(animation.times_s, animation.weights), name=animation.name,
-                  animation_name=animation.name, **animation.texture)
+                  animation_name=animation.name, extras=_amplitude_extras(animation), **animation.texture)
     elif suffix in (".mp4", ".gif"):
         frames = render_sequence(animation.frames(), animation.faces, size=size, progress=progress,
                                  **animation.texture)

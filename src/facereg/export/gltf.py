@@ -175,7 +175,8 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
               face_uv: ArrayLike | None = None, texture: ArrayLike | None = None,
               vertex_colors: ArrayLike | None = None, morph_targets: dict[str, ArrayLike] | None = None,
               animation: tuple[ArrayLike, ArrayLike] | None = None, name: str = "face",
-              morph_normals: bool = True, animation_name: str = "expressions") -> GlbInfo:
+              morph_normals: bool = True, animation_name: str = "expressions",
+              extras: dict | None = None) -> GlbInfo:
     """Write a textured face mesh with morph targets and a morph-weight animation as a .glb.
 
     Parameters
@@ -206,6 +207,9 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
         Also store each target's normal deltas, so viewers relight the deformed face.
     animation_name : str
         Name of the animation clip.
+    extras : dict, optional
+        JSON-serialisable application data added to ``mesh.extras`` beside ``targetNames`` (e.g. the
+        MPEG-4 writer's ``targetAmplitudes``).
 
     Returns
     -------
@@ -299,7 +303,9 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
     mesh = pygltflib.Mesh(name=name, primitives=[primitive])
     if targets:
         mesh.weights = [0.0] * len(targets)
-        mesh.extras = {"targetNames": list(targets)}
+        mesh.extras = {**(extras or {}), "targetNames": list(targets)}
+    elif extras:
+        mesh.extras = dict(extras)
     gltf.meshes.append(mesh)
     gltf.nodes.append(pygltflib.Node(name=name, mesh=0))
     gltf.scenes.append(pygltflib.Scene(name=name, nodes=[0]))

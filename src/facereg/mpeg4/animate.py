@@ -7,8 +7,10 @@ Entry points the CLI calls (thin wrappers over :mod:`facereg.mpeg4.deform`):
 * :func:`mpeg4_play` - a .fap file;
 
   each returns an :class:`Mpeg4Animation`: one morph target per used FAP (or per rotation interval),
-  weights = FAP value / 1024 (or the interval's fraction) per frame - a GLB stores exactly this and an
-  MP4 renders :meth:`Mpeg4Animation.frames`. (The GLB/MP4 writers live above this layer: export and
+  normalised for export (:func:`animation`): named ``FAP_03_open_jaw``, each target the displacement
+  at a documented amplitude (``amplitudes``: the FAP value at weight 1, in FAPU: the animation's
+  peak of that FAP), so every weight is in [-1, 1] ([0, 1] for rotation intervals) - a GLB stores exactly this and an MP4 renders
+  :meth:`Mpeg4Animation.frames`. (The GLB/MP4 writers live above this layer: export and
   render may not be imported from mpeg4.)
 * :func:`mpeg4_fit` / :func:`fit_faps` - the FAP values that best reproduce an expression of the same
   face in the same topology (bounded linear least squares over the FAP basis) -> .fap.
@@ -26,7 +28,7 @@ from scipy.optimize import lsq_linear
 from facereg import geometry
 from facereg.errors import FaceRegError, InputFileError
 from facereg.io.fap import FapStream, fap_stream_from_amplitudes, read_fap, write_fap
-from facereg.mpeg4.deform import (SURFACE_FAPS, FapBasis, basis_for, build_basis, effective_faps,
+from facereg.mpeg4.deform import (LINEAR_SCALE, SURFACE_FAPS, FapBasis, basis_for, build_basis, effective_faps,
                                   surface_graph, used_faps)
 from facereg.mpeg4.face import Mpeg4Face, load_face
 from facereg.mpeg4.recipes import expand_high_level, expression_faps, phonemes_to_fap_stream
@@ -80,6 +82,7 @@ class Mpeg4Animation(NamedTuple):
     frame_rate: float
     texture: dict
     unsupported: tuple                    # FAP numbers in the input a surface face cannot show
+    amplitudes: dict = {}                 # name -> {"fap", "from", "to"}: FAP values (FAPU) at weight 0 and 1
 
     @property
     def frame_count(self) -> int:
@@ -100,25 +103,67 @@ def _texture_args(face: Mpeg4Face) -> dict:
     return {}
 
 
+def target_name(fap: int, start: float, stop: float, *, linear: bool, single: bool) -> str:
+    """Readable morph target name: ``FAP_03_open_jaw`` for a linear FAP or a rotation FAP with one
+    interval on its side (``..._neg`` for the negative side), ``FAP_03_open_jaw_150_to_300`` for one
+    interval of several (FAP values in FAPU)."""
+    base = f"FAP_{fap:02d}_{FAPS[fap].name}"
+    if linear or (single and start == 0.0):
+        return base if linear or stop > 0 else f"{base}_neg"
+    return f"{base}_{start:g}_to_{stop:g}"
+
+
+def _amplitude(fap: int, values: NDArray) -> float:
+    """FAP value (FAPU) a linear target shows at weight 1: the animation's peak of that FAP, so every
+    weight is in [-1, 1], and in [0, 1] when the FAP moves one way only (the peak keeps its sign).
+    (The FAP's typical extent, doc 5's slider limits, would put weight 1 at up to 58 mm on james.)"""
+    column = values[:, fap - 1]
+    peak = float(column[np.argmax(np.abs(column))])
+    return peak if (column >= 0).all() or (column <= 0).all() else abs(peak)
+
+
 def animation(face: Mpeg4Face, values: NDArray, *, frame_rate: float, name: str = "mpeg4",
               unsupported: tuple = ()) -> Mpeg4Animation:
-    """The animation of (frames, 68) effective FAP values on `face`: one morph target per used linear
-    FAP (weight = value / 1024) and per rotation interval (weight = the interval's fraction)."""
+    """The animation of (frames, 68) effective FAP values on `face`, normalised for export.
+
+    One morph target per used linear FAP, the displacement at the FAP's peak value in the animation
+    (:func:`_amplitude`; weight = value / peak, in [-1, 1]), and one per rotation interval that
+    the animation reaches (weight = the interval's fraction, in [0, 1]); names from
+    :func:`target_name`, amplitudes in ``Mpeg4Animation.amplitudes``.
+    """
     if not np.isfinite(frame_rate) or frame_rate <= 0:
         raise FaceRegError(f"frame rate must be > 0, got {frame_rate}")
     basis = basis_for(face, values)
     weights = basis.weights(values)
     frames = len(values)
-    if len(basis.names) == 0:   # nothing moves: one zero target keeps the animation valid
+    keep = np.flatnonzero(np.abs(weights).max(axis=0) > 0) if weights.size else np.zeros(0, np.int64)
+    amplitudes: dict = {}
+    if len(keep) == 0:   # nothing moves: one zero target keeps the animation valid
         targets = {"neutral": np.zeros((face.vertex_count, 3))}
         weights = np.zeros((frames, 1))
     else:
-        targets = {target: basis.targets[k] for k, target in enumerate(basis.names)}
+        targets = {}
+        columns = []
+        for k in keep:
+            fap, start, stop, linear = int(basis.fap[k]), float(basis.start[k]), float(basis.stop[k]), bool(basis.linear[k])
+            if linear:
+                amplitude = _amplitude(fap, values)
+                scale = amplitude / LINEAR_SCALE
+                start, stop = 0.0, amplitude
+            else:
+                scale = 1.0
+            same_side = [j for j in range(len(basis.fap)) if basis.fap[j] == fap and not basis.linear[j]
+                         and np.sign(basis.stop[j]) == np.sign(stop)]
+            label = target_name(fap, start, stop, linear=linear, single=len(same_side) <= 1)
+            targets[label] = basis.targets[k] * scale
+            columns.append(weights[:, k] / scale)
+            amplitudes[label] = {"fap": fap, "from": start, "to": stop}
+        weights = np.stack(columns, axis=1)
     times = np.arange(frames) / frame_rate
     if frames == 1:   # a single pose: hold it for one frame so players have a clip
         times, weights = np.array([0.0, 1.0 / frame_rate]), np.repeat(weights, 2, axis=0)
     return Mpeg4Animation(name, face.vertices, face.faces, targets, times, weights, float(frame_rate),
-                          _texture_args(face), tuple(unsupported))
+                          _texture_args(face), tuple(unsupported), amplitudes)
 
 
 def _unsupported(values: NDArray) -> tuple:
