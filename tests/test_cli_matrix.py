@@ -20,7 +20,7 @@ ROOT = typer.main.get_command(app)
 CHOICES = {"--unit": "furlong", "--model-unit": "furlong", "--method": "bogus", "--ease": "bogus",
            "--appearance": "bogus", "--alphabet": "klingon", "--landmarks": "bogus", "--base": "bogus",
            "--expressions": "boredom", "--parts": "bogus", "--sequence": "boredom",
-           "--expression": "bogus=1", "--weights": "bogus=1"}
+           "--expression": "bogus=1", "--weights": "bogus=1", "--frame": "bogus"}
 #: Commands that would start a server or fetch data when given good values (not run here).
 SKIP = {("correct",), ("data", "sample")}
 

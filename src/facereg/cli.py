@@ -208,6 +208,8 @@ def _staged(target):
     return staged_output(target)
 
 
+FrameOption = Annotated[str, typer.Option("--frame", help="Frame of a .glb output: head (y up, looking +z, "
+                                          "origin between the eyes) or scan (the scan's own frame).")]
 OverwriteOption = Annotated[bool, typer.Option("--overwrite", help="Replace an existing output that this "
                                                "command did not write (never an input or another kind of folder).")]
 
@@ -631,6 +633,36 @@ def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan fold
               highlight=False)
 
 
+def _check_frame(frame: str) -> None:
+    from facereg.export.frame import check_frame
+
+    check_frame(frame)
+
+
+def _dataset_base_name(dataset: Path) -> str:
+    from facereg.registration.dataset import open_registered
+
+    return open_registered(dataset).topology.base_name
+
+
+def _in_head_frame(glb_arguments: dict, frame: str, base_name: Optional[str], *, what=None) -> dict:
+    """GLB arguments moved into the head frame (``--frame head``) from the registered face's
+    landmarks (its first base vertices); unchanged for ``--frame scan``, and, with a note, for a face
+    whose landmarks are unknown (no sidecar or topology, or a base that does not start with them)."""
+    from facereg.export.frame import in_frame, registered_head_frame
+
+    if frame == "scan":
+        return glb_arguments
+    try:
+        if base_name is None:
+            raise FaceRegError(f"{what}: no .reg.npz sidecar or topology.npz beside it")
+        matrix = registered_head_frame(glb_arguments["vertices"], base_name)
+    except FaceRegError as exc:
+        _say(f"note: kept the scan's frame ({str(exc).split(';')[0]}); the head frame needs a registered face")
+        return glb_arguments
+    return in_frame(glb_arguments, matrix)
+
+
 @app.command("animate", rich_help_panel="4. Animation")
 @user_errors
 def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) in the registered dataset.")],
@@ -643,11 +675,13 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
             transition: Annotated[float, typer.Option(min=0.0, max=600.0, help="Seconds of each blend.")] = 0.5,
             ease: Annotated[str, typer.Option(help="linear or ease-in-out.")] = "linear",
             obj_sequence: Annotated[Optional[Path], typer.Option(help="Also write one OBJ per frame here.")] = None,
+            frame: FrameOption = "head",
             overwrite: OverwriteOption = False) -> None:
     """Interpolate a person's registered expressions (paper fig. 9) into an animated GLB."""
     if ease not in ("linear", "ease-in-out"):
         raise FaceRegError(f"unknown --ease {ease!r}; use linear or ease-in-out")
     _check_suffix(out_path, (".glb",), "output")
+    _check_frame(frame)
     if obj_sequence is not None and obj_sequence.suffix.lower() in _FILE_SUFFIXES:
         raise FaceRegError(f"--obj-sequence is a folder (one OBJ per frame), not a {obj_sequence.suffix} "
                            "file; give a folder name", path=obj_sequence)
@@ -666,8 +700,9 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
                   "use shorter --hold/--transition or a lower --fps")
     anim = animate_person(dataset, person, sequence=sequence.split(",") if sequence else None, fps=fps,
                           hold_s=hold, transition_s=transition, ease=ease)
+    glb = _in_head_frame(anim.glb_arguments(), frame, registered.topology.base_name)
     with _staged(target) as staged:
-        info = write_glb(staged, **anim.glb_arguments())
+        info = write_glb(staged, **glb)
     if frames_target is not None:
         with _staged(frames_target) as staged:
             write_obj_sequence(staged, anim.frames(), anim.faces, uv=anim.uv, face_uv=anim.face_uv,
@@ -713,6 +748,7 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
              target_person: Annotated[Optional[str], typer.Option(help="Target person in --dataset.")] = None,
              method: Annotated[str, typer.Option(help="plain, scaled or deformation.")] = "plain",
              unit: UnitOption = None,
+             frame: FrameOption = "head",
              overwrite: OverwriteOption = False) -> None:
     """Apply one person's expressions to another registered neutral face (paper fig. 8)."""
     from facereg.animation import METHODS, transfer_expressions, transfer_person, write_expression_objs
@@ -723,19 +759,24 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
     as_glb = out_path.suffix.lower() == ".glb"
     if not as_glb and out_path.suffix:
         raise FaceRegError(f"unsupported output {out_path.suffix!r}; give OUT.glb or a folder", path=out_path)
+    _check_frame(frame)
     output = _claim(out_path, "transfer", inputs=[*(source or []), source_neutral, target],
                     datasets=[dataset], folder=not as_glb, overwrite=overwrite)
     if dataset is not None:
         if not (source_person and target_person):
             raise FaceRegError("--dataset needs --source-person and --target-person")
         anim = transfer_person(dataset, source_person, target_person, method=method)
+        base_name = _dataset_base_name(dataset)
     else:
         if source_neutral is None or target is None or not source:
             raise FaceRegError("give --source-neutral, --source (repeatable) and --target, or --dataset")
         anim = transfer_expressions(source_neutral, source, target, method=method, unit=unit)
+        from facereg.export.frame import registered_base_name
+
+        base_name = registered_base_name(target)
     with _staged(output) as staged:
         if as_glb:
-            write_glb(staged, **anim.glb_arguments())
+            write_glb(staged, **_in_head_frame(anim.glb_arguments(), frame, base_name, what=target))
         else:
             write_expression_objs(staged, anim)
     err.print(f"{out_path}: {', '.join(anim.target_names)} ({method})", highlight=False)
@@ -749,9 +790,11 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
                    person: Annotated[str, typer.Option(help="Person to caricature.")],
                    factor: Annotated[float, typer.Option(min=-10.0, max=10.0, help="0 = mean face, 1 = the person, >1 exaggerates.")] = 1.5,
                    scale: Annotated[bool, typer.Option(help="Similarity (size-free) mean instead of rigid.")] = False,
+                   frame: FrameOption = "head",
                    overwrite: OverwriteOption = False) -> None:
     """Exaggerate a person's difference from the dataset's mean face (paper fig. 10)."""
     _check_suffix(out_path, (".glb", ".obj", ".ply"), "output")
+    _check_frame(frame)
     target = _claim(out_path, "caricature", datasets=[dataset], overwrite=overwrite)
     from facereg.animation import caricature
     from facereg.export import write_glb
@@ -761,7 +804,8 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
     result = caricature(dataset, person, factor=factor, allow_scale=scale)
     with _staged(target) as staged:
         if out_path.suffix.lower() == ".glb":
-            write_glb(staged, **result.animation.glb_arguments())
+            write_glb(staged, **_in_head_frame(result.animation.glb_arguments(), frame,
+                                                _dataset_base_name(dataset)))
         else:
             a = result.animation
             save_mesh(staged, FaceMesh(result.vertices, a.faces, uv=a.uv, face_uv=a.face_uv, texture=a.texture))
@@ -816,13 +860,16 @@ AnimationOutOption = Annotated[Path, typer.Option("-o", "--out", help="Output .g
 SizeOption = Annotated[int, typer.Option(min=16, max=4096, help="Video frame size in pixels.")]
 
 
-def _claim_mpeg4(path: Path, command: str, *, size: int, inputs, overwrite: bool):
+def _claim_mpeg4(path: Path, command: str, *, size: int, inputs, overwrite: bool, frame: str = "head"):
+    from facereg.export.frame import check_frame
+
     _check_suffix(path, (".glb", ".mp4", ".gif"), "output")
+    check_frame(frame)
     _check_memory(f"--size {size}", (2 * size) ** 2 * 64, "use a smaller --size")
     return _claim(path, command, inputs=inputs, overwrite=overwrite)
 
 
-def _write_mpeg4(target, animation, *, size: int) -> None:
+def _write_mpeg4(target, animation, *, size: int, frame: str = "head") -> None:
     from facereg.export.animation import write_mpeg4_animation
     from facereg.render import rich_progress
 
@@ -831,7 +878,7 @@ def _write_mpeg4(target, animation, *, size: int) -> None:
     _check_memory(f"{animation.frame_count} frames at --size {size}", animation.frame_count * frame_bytes,
                   "use a shorter animation or a smaller --size")
     with rich_progress("Rendering", console=err.console) as progress, _staged(target) as staged:
-        write_mpeg4_animation(staged, animation, size=size, progress=progress)
+        write_mpeg4_animation(staged, animation, size=size, progress=progress, frame=frame)
     note = f"; not on a surface face: FAPs {list(animation.unsupported)}" if animation.unsupported else ""
     err.print(f"wrote {path}: {animation.frame_count} frames, {len(animation.targets)} morph targets{note}",
               highlight=False)
@@ -843,15 +890,16 @@ def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness,
                          face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
                          intensity: Annotated[float, typer.Option(min=0.0, max=3.0, help="1 = the full recipe.")] = 1.0,
                          duration: Annotated[float, typer.Option(min=0.1, max=600.0, help="Seconds, neutral -> expression -> neutral.")] = 2.0,
-                         size: SizeOption = 512,
+                         size: SizeOption = 512, frame: FrameOption = "head",
                          overwrite: OverwriteOption = False) -> None:
     """Show an MPEG-4 expression (FAP 2 recipe) on a face (paper fig. 12-13)."""
-    target = _claim_mpeg4(out_path, "mpeg4 expression", size=size, inputs=[face, landmarks], overwrite=overwrite)
+    target = _claim_mpeg4(out_path, "mpeg4 expression", size=size, inputs=[face, landmarks], 
+                          overwrite=overwrite, frame=frame)
     from facereg.mpeg4.animate import mpeg4_expression
     from facereg.mpeg4.face import load_face
 
     _write_mpeg4(target, mpeg4_expression(load_face(face, landmarks_path=landmarks), name, intensity=intensity,
-                                            duration_s=duration), size=size)
+                                            duration_s=duration), size=size, frame=frame)
 
 
 @mpeg4_app.command("visemes")
@@ -860,29 +908,32 @@ def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.
                       face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
                       fps: Annotated[float, typer.Option(min=1.0, max=240.0, help="Frames per second.")] = 25.0,
                       phoneme_duration: Annotated[float, typer.Option(min=0.01, max=10.0, help="Seconds per phoneme.")] = 0.12,
-                      size: SizeOption = 512,
+                      size: SizeOption = 512, frame: FrameOption = "head",
                       overwrite: OverwriteOption = False) -> None:
     """Speak a phoneme string with MPEG-4 visemes on a face."""
-    target = _claim_mpeg4(out_path, "mpeg4 visemes", size=size, inputs=[face, landmarks], overwrite=overwrite)
+    target = _claim_mpeg4(out_path, "mpeg4 visemes", size=size, inputs=[face, landmarks], 
+                          overwrite=overwrite, frame=frame)
     from facereg.mpeg4.animate import mpeg4_visemes
     from facereg.mpeg4.face import load_face
 
     _write_mpeg4(target, mpeg4_visemes(phonemes, face=load_face(face, landmarks_path=landmarks), frame_rate=fps,
-                                         phoneme_duration_s=phoneme_duration), size=size)
+                                         phoneme_duration_s=phoneme_duration), size=size, frame=frame)
 
 
 @mpeg4_app.command("play")
 @user_errors
 def mpeg4_play_cmd(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", help="ASCII MPEG-4 .fap stream.")],
                    face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
-                   size: SizeOption = 512,
+                   size: SizeOption = 512, frame: FrameOption = "head",
                    overwrite: OverwriteOption = False) -> None:
     """Play a real .fap stream on a face (GLB or video)."""
-    target = _claim_mpeg4(out_path, "mpeg4 play", size=size, inputs=[fap_file, face, landmarks], overwrite=overwrite)
+    target = _claim_mpeg4(out_path, "mpeg4 play", size=size, inputs=[fap_file, face, landmarks], 
+                          overwrite=overwrite, frame=frame)
     from facereg.mpeg4.animate import mpeg4_play
     from facereg.mpeg4.face import load_face
 
-    _write_mpeg4(target, mpeg4_play(fap_file, face=load_face(face, landmarks_path=landmarks)), size=size)
+    _write_mpeg4(target, mpeg4_play(fap_file, face=load_face(face, landmarks_path=landmarks)), size=size,
+                 frame=frame)
 
 
 @mpeg4_app.command("fit")

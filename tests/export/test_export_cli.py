@@ -80,7 +80,7 @@ def test_transfer_accepts_several_sources_after_one_flag(people, tmp_path, form)
                "flag=value then more": [f"--source={p['A_joy']}", p["A_surprise"]]}[form]
     out = tmp_path / "out.glb"
     result = runner.invoke(app, ["transfer", "--source-neutral", p["A0"], *sources, "--target", p["B0"],
-                                 "-o", str(out)])
+                                 "-o", str(out), "--frame", "scan"])
     assert result.exit_code == 0, result.output
     back = read_glb_morphs(out)
     assert back.target_names == ["A_joy", "A_surprise"]

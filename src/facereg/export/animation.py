@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from facereg.errors import FaceRegError
+from facereg.export.frame import check_frame, in_frame
 from facereg.export.gltf import write_glb
 from facereg.render.raster import render_sequence, write_video
 
@@ -17,16 +18,23 @@ def _amplitude_extras(animation) -> dict:
                                  for name, a in amplitudes.items()}} if amplitudes else {}
 
 
-def write_mpeg4_animation(path: Path | str, animation, *, size: int = 512, progress=None) -> Path:
+def write_mpeg4_animation(path: Path | str, animation, *, size: int = 512, progress=None,
+                          frame: str = "head") -> Path:
     """Write a :class:`facereg.mpeg4.animate.Mpeg4Animation` by extension: .glb (one morph target per
     used FAP named ``FAP_03_open_jaw``, weights in [-1, 1] animated per frame, amplitudes in
-    ``mesh.extras.targetAmplitudes``) or .mp4/.gif (rendered frames)."""
+    ``mesh.extras.targetAmplitudes``) or .mp4/.gif (rendered frames).
+
+    `frame` "head" writes the GLB in the head frame (+y up, looking +z, origin between the eyes:
+    :mod:`facereg.export.frame`), "scan" in the face's own frame; videos are framed by the renderer."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".glb":
-        write_glb(path, vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets,
-                  animation=(animation.times_s, animation.weights), name=animation.name,
-                  animation_name=animation.name, extras=_amplitude_extras(animation), **animation.texture)
+        check_frame(frame)
+        arguments = dict(vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets)
+        matrix = getattr(animation, "to_head", None) if frame == "head" else None
+        write_glb(path, **in_frame(arguments, matrix), animation=(animation.times_s, animation.weights),
+                  name=animation.name, animation_name=animation.name, extras=_amplitude_extras(animation),
+                  **animation.texture)
     elif suffix in (".mp4", ".gif"):
         frames = render_sequence(animation.frames(), animation.faces, size=size, progress=progress,
                                  **animation.texture)

@@ -83,6 +83,7 @@ class Mpeg4Animation(NamedTuple):
     texture: dict
     unsupported: tuple                    # FAP numbers in the input a surface face cannot show
     amplitudes: dict = {}                 # name -> {"fap", "from", "to"}: FAP values (FAPU) at weight 0 and 1
+    to_head: NDArray | None = None        # (4, 4) rigid face frame -> head (MPEG-4) frame, for exports
 
     @property
     def frame_count(self) -> int:
@@ -163,7 +164,7 @@ def animation(face: Mpeg4Face, values: NDArray, *, frame_rate: float, name: str 
     if frames == 1:   # a single pose: hold it for one frame so players have a clip
         times, weights = np.array([0.0, 1.0 / frame_rate]), np.repeat(weights, 2, axis=0)
     return Mpeg4Animation(name, face.vertices, face.faces, targets, times, weights, float(frame_rate),
-                          _texture_args(face), tuple(unsupported), amplitudes)
+                          _texture_args(face), tuple(unsupported), amplitudes, face.to_mpeg4)
 
 
 def _unsupported(values: NDArray) -> tuple:
