@@ -324,3 +324,12 @@ def test_mirror_faps():
     assert mirrored[6] == 100 and mirrored[5] == 0     # -> stretch_r
     assert mirrored[14] == -40 and mirrored[48] == -500 and mirrored[31] == 70
     assert np.allclose(mirror_faps(mirrored), vector)
+
+
+@pytest.mark.parametrize("text", ["p:1000000000 a", "p:0 a", "p:61 a"])
+def test_a_phoneme_duration_out_of_range_is_refused_before_frames_are_made(text):
+    from facereg.errors import FaceRegError
+    from facereg.mpeg4.recipes import phonemes_to_visemes
+
+    with pytest.raises(FaceRegError, match=r"phoneme 'p' has duration .* it must be > 0 and at most 60 s"):
+        phonemes_to_visemes(text)

@@ -185,6 +185,10 @@ def _phoneme_visemes(phonemes: Sequence[str], alphabet: str) -> list[int]:
     return visemes
 
 
+#: Longest duration one phoneme (or silence) may have: longer is a typo, and would allocate its frames.
+MAX_PHONEME_DURATION_S = 60.0
+
+
 def phonemes_to_visemes(text: str, *, phoneme_duration_s: float = 0.1, alphabet: str = "auto",
                         merge: bool = True) -> list[VisemeEvent]:
     """Viseme sequence with timing for a whitespace-separated phoneme string.
@@ -216,8 +220,9 @@ def phonemes_to_visemes(text: str, *, phoneme_duration_s: float = 0.1, alphabet:
     phonemes = [phoneme for phoneme, _ in tokens]
     durations = [phoneme_duration_s if duration is None else duration for _, duration in tokens]
     for (phoneme, _), duration in zip(tokens, durations):
-        if duration <= 0:
-            raise FaceRegError(f"phoneme {phoneme!r} has duration {duration} s; it must be > 0")
+        if not np.isfinite(duration) or duration <= 0 or duration > MAX_PHONEME_DURATION_S:
+            raise FaceRegError(f"phoneme {phoneme!r} has duration {duration} s; it must be > 0 and at most "
+                               f"{MAX_PHONEME_DURATION_S:g} s")
     events: list[VisemeEvent] = []
     start = 0.0
     for phoneme, viseme, duration in zip(phonemes, _phoneme_visemes(phonemes, alphabet), durations):
