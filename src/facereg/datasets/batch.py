@@ -1,0 +1,508 @@
+"""Batch registration of a folder of real scans on ``dask.distributed``: resumable, one scan at a time.
+
+Input folder, either layout:
+
+* ``DIR/<person>/<expression>.<ext>`` (one subfolder per person), or
+* a flat folder with a ``pattern`` such as ``"{person}_{expression}.obj"``;
+
+``<ext>`` is any mesh format :func:`facereg.io.load_mesh` reads (.obj, .ply, .stl, .glb, .gltf), in
+any unit (guessed per scan, or one ``unit`` for all). Landmarks sit beside each scan, same stem:
+``<stem>.landmarks.json``, ``<stem>.json``, ``<stem>.pp`` or ``<stem>.ljson``; or they are found
+automatically from a hand-landmarked ``model`` scan (:func:`facereg.landmarks.match.match_landmarks`).
+
+Output folder (a registered dataset, readable with
+:func:`facereg.registration.dataset.open_registered`)::
+
+    OUT/manifest.json                      settings + one record per finished scan (ok, failed, refused)
+    OUT/report.json, OUT/report.html       summary and per-scan table, worst scans first
+    OUT/topology.npz                       the shared topology
+    OUT/<person>/<expr>.npy                (n, 3) registered vertices, mm
+    OUT/<person>/<expr>.reg.npz            flags sidecar
+    OUT/<person>/<expr>.obj (+ .mtl/.png)  registered textured mesh (``write_obj``)
+    OUT/<person>/<expr>.landmarks.json     the landmarks used (given or automatic, with confidence)
+
+Each scan is committed on its own: its files are written into a temporary folder, renamed into
+place, then its record is added to ``manifest.json`` (written atomically). A scan counts as done only
+when the manifest lists it, so the manifest is consistent whenever the run stops. A record carries
+the sha256 of the scan's input files and of the parameters; a later run skips the scans whose hash is
+unchanged (``force`` redoes all). Tasks ship file paths, never meshes: workers need to see the same
+file system as the client (one machine, or a cluster on a shared file system).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import io
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from facereg.errors import DatasetError, FaceRegError, UntrustedResultError
+from facereg.io.atomic import TEMP_PREFIX, atomic_write_bytes, atomic_write_text, temp_name
+from facereg.io.outputs import claim_output, clean_stale, folder_kind, input_files, staged_output
+from facereg.registration.dataset import _expression_key
+
+COMMAND = "batch"
+FORMAT_NAME = "facereg.registered"
+FORMAT_VERSION = 1
+RECORD_VERSION = 1
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
+#: Landmark files looked for beside a scan, in this order (same stem).
+LANDMARK_NAMES = ("{stem}.landmarks.json", "{stem}.json", "{stem}.pp", "{stem}.ljson")
+_PATTERN_FIELDS = {"person": r"(?P<person>[^/\\]+?)", "expression": r"(?P<expression>[^/\\]+?)"}
+
+
+# ----- finding the scans ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scan:
+    """One input scan: its person, expression, mesh file and landmark file (None: automatic)."""
+
+    person: str
+    expression: str
+    mesh: Path
+    landmarks: Path | None
+
+    @property
+    def key(self) -> str:
+        return f"{self.person}/{self.expression}"
+
+
+def _landmarks_beside(mesh: Path) -> Path | None:
+    stem = mesh.stem
+    for template in LANDMARK_NAMES:
+        candidate = mesh.with_name(template.format(stem=stem))
+        if candidate.is_file() and candidate != mesh:
+            return candidate
+    return None
+
+
+def _pattern_regex(pattern: str) -> re.Pattern:
+    names = re.findall(r"\{(\w+)\}", pattern)
+    unknown = sorted(set(names) - set(_PATTERN_FIELDS))
+    if unknown or "person" not in names or "expression" not in names:
+        raise DatasetError(f"--pattern {pattern!r}: use {{person}} and {{expression}} (and nothing else in "
+                           "braces), e.g. '{person}_{expression}.obj'")
+    parts = re.split(r"(\{\w+\})", pattern)
+    regex = "".join(_PATTERN_FIELDS[p[1:-1]] if re.fullmatch(r"\{\w+\}", p) else re.escape(p) for p in parts)
+    return re.compile(regex + r"\Z", re.IGNORECASE)
+
+
+def find_scans(input_dir: Path | str, *, pattern: str | None = None) -> list[Scan]:
+    """The scans of `input_dir` (see the module docstring), sorted by person then expression.
+
+    Raises DatasetError for a missing folder, no scans, or two scans of one person and expression.
+    """
+    root = Path(input_dir)
+    if not root.is_dir():
+        raise DatasetError("input folder not found; give a folder of scans", path=root)
+    found: dict[tuple[str, str], Path] = {}
+
+    def add(person: str, expression: str, mesh: Path) -> None:
+        if (person, expression) in found:
+            raise DatasetError(f"two scans for {person}/{expression}: {found[person, expression].name} and "
+                               f"{mesh.name}; keep one", path=mesh.parent)
+        found[person, expression] = mesh
+
+    if pattern:
+        regex = _pattern_regex(pattern)
+        for path in sorted(root.iterdir()):
+            match = regex.match(path.name) if path.is_file() else None
+            if match and path.suffix.lower() in MESH_SUFFIXES:
+                add(match["person"], match["expression"], path)
+        hint = f"no file matches --pattern {pattern!r}"
+    else:
+        for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            for path in sorted(folder.iterdir()):
+                if path.is_file() and path.suffix.lower() in MESH_SUFFIXES:
+                    add(folder.name, path.stem, path)
+        hint = ("no scans found (expected <person>/<expression>.obj|.ply|.stl|.glb, or a flat folder with "
+                "--pattern '{person}_{expression}.obj')")
+    if not found:
+        raise DatasetError(hint, path=root)
+    return [Scan(p, e, mesh, _landmarks_beside(mesh)) for (p, e), mesh in sorted(found.items())]
+
+
+# ----- identity of a scan's work ------------------------------------------------------------------
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def scan_hash(scan: Scan, parameters: dict, model_files: tuple[Path, ...] = ()) -> str:
+    """sha256 of the scan's input files (mesh and the files it uses, landmarks, model) + parameters."""
+    digest = hashlib.sha256(json.dumps(parameters, sort_keys=True).encode())
+    files = input_files([scan.mesh]) + ([scan.landmarks] if scan.landmarks else []) + list(model_files)
+    for path in files:
+        if Path(path).is_file():
+            digest.update(f"\0{Path(path).name}\0{_file_digest(Path(path))}".encode())
+    return digest.hexdigest()
+
+
+# ----- the worker --------------------------------------------------------------------------------
+def process_scan(task: dict) -> dict:
+    """Landmark and register one scan and commit its files into the output folder; return its record.
+
+    Runs on a Dask worker (top-level, takes and returns plain JSON-able dicts of paths and numbers).
+    A FaceRegError becomes a record with ``status`` 'failed' ('refused' for an UntrustedResultError)
+    and its one-line message as ``reason``; any other exception becomes 'error' with its type.
+    """
+    record = {"person": task["person"], "subject": task["person"], "expression": task["expression"],
+              "mesh": task["mesh"], "landmarks_source": task["landmarks"] or "auto", "hash": task["hash"]}
+    started = time.perf_counter()
+    try:
+        record.update(_process(task, started))
+        record["status"] = "ok"
+    except UntrustedResultError as exc:
+        record.update(status="refused", reason=str(exc))
+    except FaceRegError as exc:
+        record.update(status="failed", reason=str(exc))
+    except MemoryError:
+        record.update(status="failed", reason=f"{task['mesh']}: not enough memory on the worker; raise "
+                      "--memory-limit or use fewer --levels")
+    except Exception as exc:   # a bug: recorded so that the others go on, with its type to report it
+        record.update(status="error", reason=f"{task['mesh']}: {type(exc).__name__}: {exc}".splitlines()[0])
+    record["time_s"] = round(time.perf_counter() - started, 3)
+    return record
+
+
+def _process(task: dict, started: float) -> dict:
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks_on, write_landmarks
+    from facereg.registration.dataset import SIDECAR_SUFFIX, _sidecar_bytes, save_registration
+    from facereg.registration.subdivide import register
+
+    mesh_path = Path(task["mesh"])
+    mesh = load_mesh(mesh_path, unit=task["unit"])
+    confidence = None
+    if task["landmarks"]:
+        landmarks = read_landmarks_on(Path(task["landmarks"]), mesh)
+        if "confidence" in landmarks.extras:
+            confidence = np.asarray(landmarks.extras["confidence"], dtype=float)
+    else:
+        from facereg.landmarks.match import match_landmarks
+        from facereg.registration.dataset import _visible_or_carried
+
+        model_mesh = load_mesh(Path(task["model"]), unit=task["model_unit"])
+        model_landmarks = read_landmarks_on(Path(task["model_landmarks"]), model_mesh)
+        match = match_landmarks(model_mesh, model_landmarks, mesh)
+        landmarks = _visible_or_carried(match, mesh)
+        confidence = np.asarray(match.landmarks.extras.get("confidence", []), dtype=float)
+    landmark_time = time.perf_counter() - started
+    registration = register(mesh, landmarks, base=task["base"], levels=task["levels"])
+    register_time = time.perf_counter() - started - landmark_time
+
+    folder = Path(task["out"]) / task["person"]
+    folder.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=temp_name(""), suffix=f"-{task['expression']}", dir=folder))
+    try:
+        stem = task["expression"]
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(registration.vertices, dtype=np.float64))
+        atomic_write_bytes(stage / f"{stem}.npy", buffer.getvalue())
+        if task["write_obj"]:
+            save_registration(stage / f"{stem}.obj", registration, mesh)
+        else:
+            atomic_write_bytes(stage / f"{stem}{SIDECAR_SUFFIX}", _sidecar_bytes(registration))
+        write_landmarks(stage / f"{stem}.landmarks.json", landmarks, unit="mm", mesh_name=mesh_path.name)
+        files = sorted(p.name for p in stage.iterdir() if not p.name.startswith("."))
+        for name in files:
+            os.replace(stage / name, folder / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    result = {"coverage": round(float(registration.coverage), 6), "fold_count": int(registration.fold_count),
+              "status_counts": registration.status_counts(), "unit": mesh.source_unit,
+              "files": [f"{task['person']}/{name}" for name in files],
+              "landmark_time_s": round(landmark_time, 3), "register_time_s": round(register_time, 3)}
+    if confidence is not None and confidence.size:
+        result["landmark_confidence"] = {"min": round(float(confidence.min()), 4),
+                                         "mean": round(float(confidence.mean()), 4),
+                                         "low_count": int((confidence < 0.1).sum())}
+    return result
+
+
+# ----- the run ------------------------------------------------------------------------------------
+@dataclass
+class BatchResult:
+    """What a run did: ``records`` of every scan in the manifest, and the keys done / skipped now."""
+
+    out_dir: Path
+    records: list[dict]
+    done: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    interrupted: bool = False
+
+    @property
+    def failed(self) -> list[dict]:
+        return [r for r in self.records if r["status"] != "ok"]
+
+
+class BatchInterrupted(FaceRegError):
+    """Ctrl+C during a batch: what is finished is kept; the same command resumes."""
+
+    exit_code = 130
+
+
+def _settings(base, levels: int, write_obj: bool) -> dict:
+    name = base if isinstance(base, str) else getattr(base, "name", str(base))
+    return {"base": str(name), "levels": int(levels), "write_obj": bool(write_obj)}
+
+
+def _read_manifest(out_dir: Path) -> dict | None:
+    try:
+        manifest = json.loads((out_dir / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) and manifest.get("format") == FORMAT_NAME else None
+
+
+def _start_folder(out_dir: Path, target, manifest: dict, topology) -> None:
+    """A new (or replaced) output folder holding the topology and an empty manifest, swapped in whole."""
+    from facereg.registration.dataset import _npz_bytes
+
+    with staged_output(target) as stage:
+        stage.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(stage / "topology.npz", _npz_bytes(**topology.arrays()))
+        atomic_write_text(stage / "manifest.json", json.dumps(manifest, indent=1) + "\n")
+
+
+def _write_state(out_dir: Path, manifest: dict, records: dict[str, dict]) -> None:
+    ordered = [records[k] for k in sorted(records)]
+    ok = [r for r in ordered if r["status"] == "ok"]
+    manifest = dict(manifest, scans=ok, failures=[r for r in ordered if r["status"] != "ok"],
+                    subjects=sorted({r["person"] for r in ok}),
+                    expressions=sorted({r["expression"] for r in ok}, key=_expression_key))
+    atomic_write_text(out_dir / "manifest.json", json.dumps(manifest, indent=1) + "\n")
+    report = build_report(manifest, ordered)
+    atomic_write_text(out_dir / "report.json", json.dumps(report, indent=1) + "\n")
+    atomic_write_text(out_dir / "report.html", render_html(report))
+
+
+def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None = None, unit: str | None = None,
+              model: Path | str | None = None, model_landmarks: Path | str | None = None,
+              model_unit: str | None = None, base: str = "ibug68", levels: int = 4, write_obj: bool = True,
+              workers: int = 2, memory_limit: str | None = "2GiB", processes: bool = True,
+              scheduler: str | None = None, force: bool = False,
+              on_record: Callable[[dict, int, int], None] | None = None,
+              on_start: Callable[[int, int], None] | None = None) -> BatchResult:
+    """Landmark and register every scan of `input_dir` into `out_dir` on a Dask cluster.
+
+    Parameters
+    ----------
+    input_dir, out_dir : path
+        Scan folder and output folder (see the module docstring; `out_dir` is never inside `input_dir`).
+    pattern : str, optional
+        Flat-folder file pattern with ``{person}`` and ``{expression}``.
+    unit, model_unit : str, optional
+        Unit of every scan / of the model ('m', 'cm', 'mm', 'um'); guessed per file when omitted.
+    model, model_landmarks : path, optional
+        Hand-landmarked model scan for scans without a landmark file (automatic landmarks).
+    base, levels, write_obj
+        As in :func:`facereg.registration.dataset.register_dataset`.
+    workers, memory_limit, processes : int, str, bool
+        The LocalCluster started when `scheduler` is None (worker processes, memory limit per worker).
+    scheduler : str, optional
+        Address of a running Dask scheduler (``tcp://host:8786``) to use instead.
+    force : bool
+        Redo every scan, even those whose record hash is unchanged.
+    on_record : callable(record, done, total), optional
+        Called in the client after each finished scan (``total`` counts only the scans to do).
+    on_start : callable(to_do, skipped), optional
+        Called once the work is known, before any scan runs.
+
+    Raises
+    ------
+    DatasetError
+        Bad input folder or pattern, a scan without landmarks and no model, a forbidden output.
+    BatchInterrupted
+        KeyboardInterrupt during the run; the finished scans are kept and recorded.
+    """
+    from facereg.registration.base import load_base
+    from facereg.registration.subdivide import subdivide
+
+    input_dir, out_dir = Path(input_dir), Path(out_dir)
+    scans = find_scans(input_dir, pattern=pattern)
+    if (model is None) != (model_landmarks is None):
+        raise DatasetError("give --model and --model-landmarks together")
+    missing = [s for s in scans if s.landmarks is None]
+    if missing and model is None:
+        raise DatasetError(f"{len(missing)} scans have no landmark file beside them (first: {missing[0].mesh}; "
+                           f"looked for {', '.join(n.format(stem=missing[0].mesh.stem) for n in LANDMARK_NAMES)}); "
+                           "add them or give --model and --model-landmarks for automatic landmarks",
+                           path=input_dir)
+    model_files = tuple(input_files([model, model_landmarks])) if model else ()
+    target = claim_output(out_dir, command=COMMAND, datasets=[input_dir], folder=True,
+                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks])
+    base_model = load_base(base)
+    settings = _settings(base_model, levels, write_obj)
+    parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
+    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
+                "source": str(input_dir.resolve()), "pattern": pattern,
+                "landmarks": "auto" if model is not None and missing else "given",
+                "landmark_model": [str(model), str(model_landmarks)] if model else None}
+    previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
+    same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
+    topology = subdivide(base_model, levels)
+    manifest.update(vertex_count=topology.vertex_count, face_count=int(len(topology.faces)))
+    if not same_topology:
+        _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
+        previous = None
+    clean_stale(out_dir)
+    for child in out_dir.iterdir():
+        if child.is_dir() and not child.name.startswith(TEMP_PREFIX):
+            clean_stale(child)
+
+    known = {f"{r['person']}/{r['expression']}": r
+             for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
+    records: dict[str, dict] = {}
+    tasks = []
+    for scan in scans:
+        digest = scan_hash(scan, dict(parameters, landmarks="given" if scan.landmarks else "auto"),
+                           () if scan.landmarks else model_files)
+        old = known.get(scan.key)
+        if not force and old is not None and old.get("hash") == digest and old["status"] == "ok":
+            records[scan.key] = old
+            continue
+        tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
+                      "landmarks": str(scan.landmarks) if scan.landmarks else None, "unit": unit,
+                      "model": str(model) if model else None,
+                      "model_landmarks": str(model_landmarks) if model_landmarks else None,
+                      "model_unit": model_unit, "base": base_model, "levels": int(levels),
+                      "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
+    result = BatchResult(out_dir, [], skipped=sorted(records))
+    _write_state(out_dir, manifest, records)
+    if on_start:
+        on_start(len(tasks), len(records))
+    if tasks:
+        try:
+            _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
+                       processes=processes, scheduler=scheduler, on_record=on_record)
+        except KeyboardInterrupt:
+            result.interrupted = True
+            _write_state(out_dir, manifest, records)
+            raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
+                                   f"({len(records)} recorded); run the same command again to resume",
+                                   path=out_dir) from None
+    result.records = [records[k] for k in sorted(records)]
+    return result
+
+
+def _remove_outputs(out_dir: Path, record: dict | None) -> None:
+    """Drop the files of an earlier success of a scan that now fails (the manifest no longer lists them)."""
+    for name in (record or {}).get("files", []):
+        path = out_dir / name
+        if path.parent.parent == out_dir and path.is_file():
+            path.unlink()
+
+
+def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, memory_limit, processes, scheduler,
+               on_record) -> None:
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=max(1, min(workers, len(tasks))), threads_per_worker=1,
+                               processes=processes, memory_limit=memory_limit or 0,
+                               dashboard_address=None, silence_logs=40)
+        client = Client(cluster, set_as_default=False)
+    else:
+        try:
+            client = Client(scheduler, timeout="10s", set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise DatasetError(f"--scheduler {scheduler}: cannot connect ({exc}); start `dask scheduler` and "
+                               "`dask worker` there, or leave --scheduler out for a local cluster") from None
+    futures = []
+    try:
+        # pure=False: a re-run of the same scan (after --force) is new work, not a cached result
+        futures = [client.submit(process_scan, task, key=f"facereg-scan-{task['hash'][:16]}-{i}", pure=False,
+                                 retries=1) for i, task in enumerate(tasks)]
+        for future in as_completed(futures):
+            try:
+                record = future.result()
+            except Exception as exc:   # the worker died twice on it (killed, out of memory)
+                task = tasks[futures.index(future)]
+                record = {"person": task["person"], "subject": task["person"], "expression": task["expression"],
+                          "mesh": task["mesh"],
+                          "hash": task["hash"], "status": "failed", "time_s": None,
+                          "reason": f"{task['mesh']}: the worker stopped ({type(exc).__name__}); raise "
+                                    "--memory-limit or check the scan"}
+            key = f"{record['person']}/{record['expression']}"
+            if record["status"] != "ok":
+                _remove_outputs(out_dir, records.get(key) or known.get(key))
+            records[key] = record
+            result.done.append(key)
+            _write_state(out_dir, manifest, records)
+            if on_record:
+                on_record(record, len(result.done), len(tasks))
+    finally:
+        for future in futures:
+            future.release()
+        client.close(timeout=2)
+        if cluster is not None:
+            cluster.close(timeout=2)
+
+
+# ----- the report ---------------------------------------------------------------------------------
+_STATUS_RANK = {"error": 0, "failed": 1, "refused": 2, "ok": 3}
+
+
+def _worst_first(record: dict):
+    return (_STATUS_RANK.get(record["status"], 0), record.get("coverage", 0.0), -record.get("fold_count", 0),
+            record["person"], record["expression"])
+
+
+def build_report(manifest: dict, records: list[dict]) -> dict:
+    """Summary of a batch (counts, coverage and time statistics) and its records, worst first."""
+    ok = [r for r in records if r["status"] == "ok"]
+    counts = {s: sum(r["status"] == s for r in records) for s in ("ok", "failed", "refused", "error")}
+
+    def stats(values):
+        values = np.asarray([v for v in values if v is not None], dtype=float)
+        if not values.size:
+            return None
+        return {"min": round(float(values.min()), 4), "median": round(float(np.median(values)), 4),
+                "max": round(float(values.max()), 4)}
+
+    return {"format": "facereg.batch-report", "version": 1, "source": manifest.get("source"),
+            "base": manifest.get("base"), "levels": manifest.get("levels"), "scans": len(records),
+            "counts": counts, "coverage": stats(r.get("coverage") for r in ok),
+            "fold_count": stats(r.get("fold_count") for r in ok),
+            "time_s": stats(r.get("time_s") for r in records),
+            "records": sorted(records, key=_worst_first)}
+
+
+def render_html(report: dict) -> str:
+    """A self-contained HTML page: the summary and the per-scan table, worst scans first."""
+    rows = []
+    for r in report["records"]:
+        conf = r.get("landmark_confidence") or {}
+        cells = [r["person"], r["expression"], r["status"],
+                 f"{r['coverage']:.1%}" if "coverage" in r else "", str(r.get("fold_count", "")),
+                 f"{conf['min']:.2f}" if conf else "", f"{r['time_s']:.1f}" if r.get("time_s") is not None else "",
+                 r.get("reason", "")]
+        klass = "" if r["status"] == "ok" else ' class="bad"'
+        rows.append(f"<tr{klass}>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
+    counts = ", ".join(f"{v} {k}" for k, v in report["counts"].items() if v)
+    return ("<!doctype html><meta charset=utf-8><title>facereg batch report</title>"
+            "<style>body{font:14px sans-serif}td,th{padding:2px 8px;text-align:left}"
+            ".bad{background:#fdd}</style>"
+            f"<h1>facereg batch</h1><p>{html.escape(str(report['source']))}: {report['scans']} scans "
+            f"({html.escape(counts or 'none')}); base {html.escape(str(report['base']))}, "
+            f"levels {report['levels']}</p><table><tr><th>person<th>expression<th>status<th>coverage"
+            "<th>fold-overs<th>min landmark confidence<th>time (s)<th>reason</tr>"
+            + "".join(rows) + "</table>\n")
+
+
+__all__ = ["Scan", "find_scans", "scan_hash", "process_scan", "run_batch", "BatchResult", "BatchInterrupted",
+           "build_report", "render_html"]
