@@ -427,7 +427,7 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
         # pure=False: a re-run of the same scan (after --force) is new work, not a cached result
         futures = [client.submit(process_scan, task, key=f"facereg-scan-{task['hash'][:16]}-{i}", pure=False,
                                  retries=1) for i, task in enumerate(tasks)]
-        for future in as_completed(futures):
+        for future in as_completed(futures, loop=client.loop):
             try:
                 record = future.result()
             except Exception as exc:   # the worker died twice on it (killed, out of memory)

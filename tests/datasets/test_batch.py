@@ -1,0 +1,148 @@
+"""`facereg batch` on a real distributed.LocalCluster: mixed formats and units, a corrupt scan, resume, --force."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+
+from facereg.datasets.batch import find_scans, run_batch  # noqa: E402
+from facereg.errors import DatasetError  # noqa: E402
+from facereg.io import save_mesh  # noqa: E402
+from facereg.io.landmarks import Landmarks, write_landmarks  # noqa: E402
+from facereg.io.outputs import OutputError  # noqa: E402
+from facereg.mesh import FaceMesh  # noqa: E402
+from facereg.registration import load_base  # noqa: E402
+from facereg.registration.dataset import open_registered  # noqa: E402
+from facereg.schemes import SCHEMES, schematic_ibug68_mm  # noqa: E402
+
+LEVELS = 1
+
+
+def plane(half_mm=100.0, step_mm=5.0) -> FaceMesh:
+    ticks = np.arange(-half_mm, half_mm + step_mm / 2, step_mm)
+    x, y = np.meshgrid(ticks, ticks)
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    k = len(ticks)
+    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1))
+    a = (j * k + i).ravel()
+    faces = np.vstack([np.column_stack([a, a + 1, a + k + 1]), np.column_stack([a, a + k + 1, a + k])])
+    return FaceMesh(vertices, faces)
+
+
+def plane_landmarks(shift_mm=0.0) -> Landmarks:
+    scheme = SCHEMES[load_base("ibug68").scheme]
+    flat = schematic_ibug68_mm()[list(scheme.ibug_index)] + [shift_mm, 0.0]
+    return Landmarks.from_scheme("ibug68", np.column_stack([flat, np.zeros(len(flat))]))
+
+
+def make_study(root, *, corrupt=True):
+    """Three people: an OBJ in mm (.landmarks.json), an OBJ in metres (.pp in metres), a PLY (.ljson);
+    with `corrupt`, a fourth scan in the middle is a broken OBJ."""
+    mesh = plane()
+    (root / "anna").mkdir(parents=True)
+    save_mesh(root / "anna" / "neutral.obj", mesh)
+    write_landmarks(root / "anna" / "neutral.landmarks.json", plane_landmarks())
+    (root / "bert").mkdir()
+    save_mesh(root / "bert" / "neutral.obj", mesh.with_vertices(mesh.vertices / 1000.0))
+    write_landmarks(root / "bert" / "neutral.pp", plane_landmarks(1.5), unit="m")
+    if corrupt:
+        (root / "bert" / "smile.obj").write_text("v 1 2\nf 1 2 9\n")
+        write_landmarks(root / "bert" / "smile.landmarks.json", plane_landmarks())
+    (root / "cleo").mkdir()
+    save_mesh(root / "cleo" / "neutral.ply", mesh)
+    write_landmarks(root / "cleo" / "neutral.ljson", plane_landmarks(-2.0))
+
+
+def outputs(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.suffix in (".npy", ".obj", ".json") and p.name not in ("manifest.json", "report.json")
+            and not p.name.startswith(".")}
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("batch")
+    make_study(root / "scans")
+    lines = []
+    result = run_batch(root / "scans", root / "out", levels=LEVELS, workers=2, processes=False,
+                       on_record=lambda record, done, total: lines.append((record["status"], done, total)))
+    return root, result, lines
+
+
+def test_mixed_units_formats_and_a_corrupt_scan(first_run):
+    root, result, lines = first_run
+    assert sorted(s for s, _, _ in lines) == ["failed", "ok", "ok", "ok"] and lines[-1][1:] == (4, 4)
+    by_key = {f"{r['person']}/{r['expression']}": r for r in result.records}
+    assert by_key["bert/smile"]["status"] == "failed"
+    assert by_key["bert/smile"]["reason"].startswith(str(root / "scans" / "bert" / "smile.obj"))
+    assert "\n" not in by_key["bert/smile"]["reason"]
+    assert by_key["bert/neutral"]["unit"] == "m" and by_key["anna/neutral"]["unit"] == "mm"
+    registered = open_registered(root / "out")
+    assert registered.scans == (("anna", "neutral"), ("bert", "neutral"), ("cleo", "neutral"))
+    anna, bert, cleo = (registered.vertices(p, "neutral") for p in ("anna", "bert", "cleo"))
+    # Same plane, landmarks shifted by +1.5 mm (given in metres: files rounded to 1 um) and -2 mm:
+    # every vertex follows.
+    assert np.allclose(bert - anna, [1.5, 0.0, 0.0], atol=1e-3)
+    assert np.allclose(cleo - anna, [-2.0, 0.0, 0.0], atol=1e-6)
+    for person in ("anna", "bert", "cleo"):
+        assert (root / "out" / person / "neutral.landmarks.json").is_file()
+        assert (root / "out" / person / "neutral.reg.npz").is_file()
+    assert not (root / "out" / "bert" / "smile.npy").exists()
+    report = json.loads((root / "out" / "report.json").read_text())
+    assert report["counts"] == {"ok": 3, "failed": 1, "refused": 0, "error": 0}
+    assert report["records"][0]["expression"] == "smile"     # worst first
+    assert "smile" in (root / "out" / "report.html").read_text()
+    manifest = json.loads((root / "out" / "manifest.json").read_text())
+    assert [f["expression"] for f in manifest["failures"]] == ["smile"]
+    assert all(len(r["hash"]) == 64 for r in manifest["scans"])
+
+
+def test_rerun_skips_unchanged_and_redoes_changed_and_force(first_run):
+    root, result, _ = first_run
+    before = outputs(root / "out")
+    second = run_batch(root / "scans", root / "out", levels=LEVELS, workers=1, processes=False)
+    # the failed scan is retried (still failing), the finished ones are skipped, outputs unchanged
+    assert second.skipped == ["anna/neutral", "bert/neutral", "cleo/neutral"] and second.done == ["bert/smile"]
+    assert outputs(root / "out") == before
+    # a changed landmark file changes that scan's hash only
+    write_landmarks(root / "scans" / "cleo" / "neutral.ljson", plane_landmarks(-1.0))
+    third = run_batch(root / "scans", root / "out", levels=LEVELS, workers=1, processes=False)
+    assert sorted(third.done) == ["bert/smile", "cleo/neutral"]
+    cleo = open_registered(root / "out").vertices("cleo", "neutral")
+    assert np.allclose(cleo - open_registered(root / "out").vertices("anna", "neutral"), [-1.0, 0, 0], atol=1e-6)
+    forced = run_batch(root / "scans", root / "out", levels=LEVELS, workers=1, processes=False, force=True)
+    assert forced.skipped == [] and len(forced.done) == 4
+
+
+def test_worker_processes_and_flat_pattern(tmp_path):
+    mesh = plane()
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    for person, shift in (("p1", 0.0), ("p2", 3.0)):
+        save_mesh(flat / f"{person}_neutral.obj", mesh)
+        write_landmarks(flat / f"{person}_neutral.landmarks.json", plane_landmarks(shift))
+    scans = find_scans(flat, pattern="{person}_{expression}.obj")
+    assert [(s.person, s.expression) for s in scans] == [("p1", "neutral"), ("p2", "neutral")]
+    result = run_batch(flat, tmp_path / "out", pattern="{person}_{expression}.obj", levels=LEVELS, workers=2,
+                       processes=True, write_obj=False)
+    assert [r["status"] for r in result.records] == ["ok", "ok"]
+    registered = open_registered(tmp_path / "out")
+    assert np.allclose(registered.vertices("p2", "neutral") - registered.vertices("p1", "neutral"),
+                       [3.0, 0, 0], atol=1e-6)
+
+
+def test_refusals_before_any_work(tmp_path):
+    make_study(tmp_path / "scans", corrupt=False)
+    with pytest.raises(OutputError, match="inside the input folder"):
+        run_batch(tmp_path / "scans", tmp_path / "scans" / "out", levels=LEVELS)
+    (tmp_path / "scans" / "cleo" / "neutral.ljson").unlink()
+    with pytest.raises(DatasetError, match="1 scans have no landmark file beside them .*--model and "
+                                           "--model-landmarks"):
+        run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS)
+    with pytest.raises(DatasetError, match=r"use \{person\} and \{expression\}"):
+        find_scans(tmp_path / "scans", pattern="{name}.obj")
+    assert not (tmp_path / "out").exists()
