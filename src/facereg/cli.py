@@ -616,6 +616,71 @@ def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan fold
               highlight=False)
 
 
+@app.command("batch", rich_help_panel="3. Registration")
+@user_errors
+def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", help="Scans: one subfolder per person "
+                                                        "(<person>/<expression>.obj|.ply|...), or flat with --pattern.")],
+              out_dir: Annotated[Path, typer.Option("--out", help="Output folder (outside INPUT_DIR); an earlier "
+                                                    "batch output there is resumed.")],
+              pattern: Annotated[Optional[str], typer.Option(help="Flat-folder file names, e.g. "
+                                                             "'{person}_{expression}.obj'.")] = None,
+              unit: Annotated[Optional[str], typer.Option("--unit", help="Unit of every scan: m, cm, mm or um "
+                                                          "(guessed per scan when omitted).")] = None,
+              model: Annotated[Optional[Path], typer.Option("--model", help="Hand-landmarked model scan: "
+                                                            "landmarks for scans without a landmark file.")] = None,
+              model_landmarks: Annotated[Optional[Path], typer.Option("--model-landmarks", help="The model's "
+                                                                      "landmarks (.json, .pp, .ljson).")] = None,
+              model_unit: Annotated[Optional[str], typer.Option(help="Unit of the model mesh (guessed when omitted).")] = None,
+              levels: Annotated[int, typer.Option(min=0, max=MAX_LEVELS, help="Subdivision levels.")] = 4,
+              base: Annotated[str, typer.Option(help="ibug68, facereg48 or a base JSON.")] = "ibug68",
+              write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True,
+              workers: Annotated[int, typer.Option(min=1, max=64, help="Worker processes of the local cluster.")] = 2,
+              memory_limit: Annotated[float, typer.Option(min=0.25, max=1024.0, help="Memory limit per local "
+                                                          "worker, GiB.")] = 2.0,
+              scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler "
+                                                               "(tcp://host:8786) instead of a local cluster; "
+                                                               "its workers must see the same files.")] = None,
+              force: Annotated[bool, typer.Option("--force", help="Redo every scan, even unchanged ones.")] = False) -> None:
+    """Landmark and register a folder of scans on Dask: per-scan commits, resumable, a report."""
+    from facereg.datasets.batch import run_batch
+
+    terminal = err.console.is_terminal
+    bar_state = {}
+
+    def started(to_do: int, skipped: int) -> None:
+        _say(f"{out_dir}: {to_do} scans to do, {skipped} unchanged and skipped"
+             + ("" if scheduler else f", on {min(workers, max(to_do, 1))} local workers"))
+        if terminal and to_do:
+            from rich.progress import Progress
+
+            bar_state["bar"] = Progress(console=err.console, transient=True)
+            bar_state["bar"].start()
+            bar_state["task"] = bar_state["bar"].add_task("Registering", total=to_do)
+
+    def finished(record: dict, done: int, total: int) -> None:
+        what = (f"coverage {record['coverage']:.1%}, {record['fold_count']} fold-overs" if record["status"] == "ok"
+                else record.get("reason", ""))
+        line = f"[{done}/{total}] {record['person']}/{record['expression']}: {record['status']} ({what})"
+        if "bar" in bar_state:
+            bar_state["bar"].update(bar_state["task"], completed=done)
+            bar_state["bar"].console.print(line, highlight=False)
+        else:
+            _say(line)
+
+    try:
+        result = run_batch(input_dir, out_dir, pattern=pattern, unit=unit, model=model,
+                           model_landmarks=model_landmarks, model_unit=model_unit, base=base, levels=levels,
+                           write_obj=write_obj, workers=workers, memory_limit=f"{memory_limit}GiB",
+                           scheduler=scheduler, force=force, on_start=started, on_record=finished)
+    finally:
+        if "bar" in bar_state:
+            bar_state["bar"].stop()
+    bad = result.failed
+    _say(f"{out_dir}: {len(result.records) - len(bad)} of {len(result.records)} scans registered"
+         + (f", {len(bad)} failed or refused (see {out_dir / 'report.html'})" if bad else "")
+         + f"; report {out_dir / 'report.json'}")
+
+
 @app.command("animate", rich_help_panel="4. Animation")
 @user_errors
 def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) in the registered dataset.")],

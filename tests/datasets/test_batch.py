@@ -105,13 +105,14 @@ def test_rerun_skips_unchanged_and_redoes_changed_and_force(first_run):
     root, result, _ = first_run
     before = outputs(root / "out")
     second = run_batch(root / "scans", root / "out", levels=LEVELS, workers=1, processes=False)
-    # the failed scan is retried (still failing), the finished ones are skipped, outputs unchanged
-    assert second.skipped == ["anna/neutral", "bert/neutral", "cleo/neutral"] and second.done == ["bert/smile"]
+    # unchanged inputs, unchanged outcome: everything skipped (the corrupt scan too), outputs unchanged
+    assert second.skipped == ["anna/neutral", "bert/neutral", "bert/smile", "cleo/neutral"] and second.done == []
+    assert [r["status"] for r in second.records] == ["ok", "ok", "failed", "ok"]
     assert outputs(root / "out") == before
     # a changed landmark file changes that scan's hash only
     write_landmarks(root / "scans" / "cleo" / "neutral.ljson", plane_landmarks(-1.0))
     third = run_batch(root / "scans", root / "out", levels=LEVELS, workers=1, processes=False)
-    assert sorted(third.done) == ["bert/smile", "cleo/neutral"]
+    assert third.done == ["cleo/neutral"]
     cleo = open_registered(root / "out").vertices("cleo", "neutral")
     assert np.allclose(cleo - open_registered(root / "out").vertices("anna", "neutral"), [-1.0, 0, 0], atol=1e-6)
     forced = run_batch(root / "scans", root / "out", levels=LEVELS, workers=1, processes=False, force=True)

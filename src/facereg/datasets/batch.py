@@ -25,7 +25,8 @@ Each scan is committed on its own: its files are written into a temporary folder
 place, then its record is added to ``manifest.json`` (written atomically). A scan counts as done only
 when the manifest lists it, so the manifest is consistent whenever the run stops. A record carries
 the sha256 of the scan's input files and of the parameters; a later run skips the scans whose hash is
-unchanged (``force`` redoes all). Tasks ship file paths, never meshes: workers need to see the same
+unchanged, including those that failed with a FaceRegError (same inputs, same failure), and redoes
+the others, the scans that hit a bug and those whose worker died (``force`` redoes all). Tasks ship file paths, never meshes: workers need to see the same
 file system as the client (one machine, or a cluster on a shared file system).
 """
 
@@ -161,6 +162,9 @@ def process_scan(task: dict) -> dict:
     record = {"person": task["person"], "subject": task["person"], "expression": task["expression"],
               "mesh": task["mesh"], "landmarks_source": task["landmarks"] or "auto", "hash": task["hash"]}
     started = time.perf_counter()
+    delay = os.environ.get("FACEREG_TEST_BATCH_DELAY")   # tests interrupt a run that is mid-way
+    if delay:
+        time.sleep(float(delay))
     try:
         record.update(_process(task, started))
         record["status"] = "ok"
@@ -331,7 +335,11 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
     from facereg.registration.base import load_base
     from facereg.registration.subdivide import subdivide
 
+    from facereg.units import normalize_unit
+
     input_dir, out_dir = Path(input_dir), Path(out_dir)
+    unit = normalize_unit(unit) if unit else None
+    model_unit = normalize_unit(model_unit) if model_unit else None
     scans = find_scans(input_dir, pattern=pattern)
     if (model is None) != (model_landmarks is None):
         raise DatasetError("give --model and --model-landmarks together")
@@ -371,7 +379,10 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         digest = scan_hash(scan, dict(parameters, landmarks="given" if scan.landmarks else "auto"),
                            () if scan.landmarks else model_files)
         old = known.get(scan.key)
-        if not force and old is not None and old.get("hash") == digest and old["status"] == "ok":
+        # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
+        # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
+        if (not force and old is not None and old.get("hash") == digest and old["status"] != "error"
+                and not old.get("retry")):
             records[scan.key] = old
             continue
         tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
@@ -434,7 +445,7 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
                 task = tasks[futures.index(future)]
                 record = {"person": task["person"], "subject": task["person"], "expression": task["expression"],
                           "mesh": task["mesh"],
-                          "hash": task["hash"], "status": "failed", "time_s": None,
+                          "hash": task["hash"], "status": "failed", "time_s": None, "retry": True,
                           "reason": f"{task['mesh']}: the worker stopped ({type(exc).__name__}); raise "
                                     "--memory-limit or check the scan"}
             key = f"{record['person']}/{record['expression']}"
