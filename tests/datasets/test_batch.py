@@ -147,3 +147,42 @@ def test_refusals_before_any_work(tmp_path):
     with pytest.raises(DatasetError, match=r"use \{person\} and \{expression\}"):
         find_scans(tmp_path / "scans", pattern="{name}.obj")
     assert not (tmp_path / "out").exists()
+
+
+def test_ctrl_c_keeps_finished_scans_and_the_same_command_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from processes import RUNNER, SRC
+
+    make_study(tmp_path / "scans", corrupt=False)
+    argv = ["batch", tmp_path / "scans", "--out", tmp_path / "out", "--levels", LEVELS, "--workers", 1]
+    env = dict(os.environ, PYTHONPATH=SRC, FACEREG_TEST_BATCH_DELAY="1.5")
+    process = subprocess.Popen([sys.executable, "-c", RUNNER, *map(str, argv)], env=env, stderr=subprocess.PIPE,
+                               stdout=subprocess.DEVNULL, text=True)
+    lines = []
+    for line in process.stderr:        # wait for the first finished scan
+        lines.append(line)
+        if line.startswith("[1/3]"):
+            break
+    started = time.monotonic()
+    process.send_signal(signal.SIGINT)
+    rest = process.stderr.read()
+    process.stderr.close()
+    process.wait(timeout=60)
+    stopped_s = time.monotonic() - started
+    assert process.returncode == 130, "".join(lines) + rest
+    assert rest.strip().splitlines()[-1].endswith("run the same command again to resume"), rest
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    finished = [f"{r['person']}/{r['expression']}" for r in manifest["scans"]]
+    assert 1 <= len(finished) < 3 and manifest["failures"] == []
+    assert not [p for p in (tmp_path / "out").rglob(".facereg-tmp-*")]
+    print(f"stopped {stopped_s:.2f} s after SIGINT")
+    resumed = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False)
+    assert resumed.skipped == finished and len(resumed.done) == 3 - len(finished)
+    whole = run_batch(tmp_path / "scans", tmp_path / "whole", levels=LEVELS, workers=1, processes=False)
+    assert [r["status"] for r in whole.records] == ["ok"] * 3
+    assert outputs(tmp_path / "out") == outputs(tmp_path / "whole")

@@ -456,12 +456,45 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
             _write_state(out_dir, manifest, records)
             if on_record:
                 on_record(record, len(result.done), len(tasks))
-    finally:
-        for future in futures:
-            future.release()
-        client.close(timeout=2)
-        if cluster is not None:
-            cluster.close(timeout=2)
+    except BaseException:
+        _stop(client, cluster, futures, quick=True)
+        raise
+    _stop(client, cluster, futures, quick=False)
+
+
+def _stop(client, cluster, futures, *, quick: bool) -> None:
+    """Close the client and the local cluster; on an interruption within ~2 s, killing busy workers."""
+    import contextlib
+    import signal
+
+    pids = []
+    if cluster is not None and processes_of(cluster):
+        pids = processes_of(cluster)
+    if quick:
+        with contextlib.suppress(Exception):
+            client.cancel(futures, force=True)
+    for future in futures:
+        future.release()
+    if quick and cluster is not None:
+        for pid in pids:   # a worker busy in a scan would make the cluster wait for it
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        client.close(timeout=1 if quick else 10)
+    if cluster is not None:
+        with contextlib.suppress(Exception):
+            cluster.close(timeout=1 if quick else 10)
+
+
+def processes_of(cluster) -> list[int]:
+    """Pids of the worker processes of a LocalCluster that this run started (none with processes=False)."""
+    pids = []
+    for worker in getattr(cluster, "workers", {}).values():
+        process = getattr(worker, "process", None)    # a Nanny's WorkerProcess
+        pid = getattr(process, "pid", None)
+        if isinstance(pid, int):
+            pids.append(pid)
+    return pids
 
 
 # ----- the report ---------------------------------------------------------------------------------
