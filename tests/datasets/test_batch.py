@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -125,7 +126,11 @@ def test_worker_processes_and_flat_pattern(tmp_path):
     flat.mkdir()
     for person, shift in (("p1", 0.0), ("p2", 3.0)):
         save_mesh(flat / f"{person}_neutral.obj", mesh)
-        write_landmarks(flat / f"{person}_neutral.landmarks.json", plane_landmarks(shift))
+        landmarks = plane_landmarks(shift)
+        # p2: a scanner's ground truth, one landmark hidden from it but positioned: kept, not refused
+        hidden = np.arange(len(landmarks.names)) == (0 if person == "p2" else -1)
+        landmarks = dataclasses.replace(landmarks, extras={"visible": ~hidden})
+        write_landmarks(flat / f"{person}_neutral.landmarks.json", landmarks)
     scans = find_scans(flat, pattern="{person}_{expression}.obj")
     assert [(s.person, s.expression) for s in scans] == [("p1", "neutral"), ("p2", "neutral")]
     result = run_batch(flat, tmp_path / "out", pattern="{person}_{expression}.obj", levels=LEVELS, workers=2,
@@ -186,3 +191,18 @@ def test_ctrl_c_keeps_finished_scans_and_the_same_command_resumes(tmp_path):
     whole = run_batch(tmp_path / "scans", tmp_path / "whole", levels=LEVELS, workers=1, processes=False)
     assert [r["status"] for r in whole.records] == ["ok"] * 3
     assert outputs(tmp_path / "out") == outputs(tmp_path / "whole")
+
+
+def test_existing_cluster_through_its_scheduler_address(tmp_path, monkeypatch):
+    from distributed import LocalCluster
+
+    import facereg.datasets.batch as batch
+
+    monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "1s")
+    make_study(tmp_path / "scans", corrupt=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        result = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, scheduler=cluster.scheduler_address)
+        assert [r["status"] for r in result.records] == ["ok"] * 3
+        assert len(cluster.scheduler.workers) == 1       # the user's cluster is left running
+    with pytest.raises(DatasetError, match="--scheduler tcp://127.0.0.1:9: cannot connect"):
+        run_batch(tmp_path / "scans", tmp_path / "out2", levels=LEVELS, scheduler="tcp://127.0.0.1:9")

@@ -59,6 +59,8 @@ RECORD_VERSION = 1
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 #: Landmark files looked for beside a scan, in this order (same stem).
 LANDMARK_NAMES = ("{stem}.landmarks.json", "{stem}.json", "{stem}.pp", "{stem}.ljson")
+#: How long to try reaching a --scheduler address.
+CONNECT_TIMEOUT = "10s"
 _PATTERN_FIELDS = {"person": r"(?P<person>[^/\\]+?)", "expression": r"(?P<expression>[^/\\]+?)"}
 
 
@@ -181,6 +183,24 @@ def process_scan(task: dict) -> dict:
     return record
 
 
+def _given_landmarks(path: Path, mesh):
+    """The landmark file of a scan, checked to lie on it (LandmarkFitError naming the file if not).
+
+    Landmarks flagged not visible but with a position (a scanner's ground truth of the hidden jaw
+    side) are kept: the registration flags what falls off the scan OUTSIDE. Only the visible ones
+    must lie on the surface. A landmark without a position is refused (read_landmarks_on's message).
+    """
+    from facereg.io.landmarks import check_landmarks_fit, read_landmarks, read_landmarks_on
+
+    landmarks = read_landmarks(path, unit=mesh.source_unit)
+    visible = landmarks.extras.get("visible")
+    if visible is None or np.all(visible) or not np.isfinite(landmarks.positions).all():
+        return read_landmarks_on(path, mesh)
+    names = [n for n, v in zip(landmarks.names, np.asarray(visible, dtype=bool)) if v]
+    check_landmarks_fit(landmarks.subset(names), mesh, path=path)
+    return landmarks
+
+
 def _process(task: dict, started: float) -> dict:
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
@@ -191,7 +211,7 @@ def _process(task: dict, started: float) -> dict:
     mesh = load_mesh(mesh_path, unit=task["unit"])
     confidence = None
     if task["landmarks"]:
-        landmarks = read_landmarks_on(Path(task["landmarks"]), mesh)
+        landmarks = _given_landmarks(Path(task["landmarks"]), mesh)
         if "confidence" in landmarks.extras:
             confidence = np.asarray(landmarks.extras["confidence"], dtype=float)
     else:
@@ -429,7 +449,7 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
         client = Client(cluster, set_as_default=False)
     else:
         try:
-            client = Client(scheduler, timeout="10s", set_as_default=False)
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT, set_as_default=False)
         except (OSError, TimeoutError) as exc:
             raise DatasetError(f"--scheduler {scheduler}: cannot connect ({exc}); start `dask scheduler` and "
                                "`dask worker` there, or leave --scheduler out for a local cluster") from None

@@ -1,0 +1,92 @@
+"""`facereg batch` throughput on Dask: scans per minute with 1 and 2 local workers, and the engine's
+overhead against calling the same per-scan function directly in one process.
+
+Data: 5 synthetic people x 7 expressions (35 scans, 120 x 140 range images, ground-truth landmarks
+beside each scan), made once in the cache (needs ICT-FaceKit in ../shared). Three runs, each into a
+fresh output folder, levels 4, textured OBJ written:
+
+* ``direct``: :func:`facereg.datasets.batch.process_scan` called for every scan in this process
+  (load, landmarks, registration, files), no Dask, no manifest;
+* ``batch_1_worker`` / ``batch_2_workers``: :func:`facereg.datasets.batch.run_batch` with a
+  LocalCluster of 1 / 2 worker processes, wall time including the cluster's start and stop, the
+  input hashing and the manifest/report written after every scan.
+
+overhead = batch_1_worker / direct - 1 (goal of issue 13: <= 5 %). The machine is shared: figures
+are noisy. Writes bench/results/batch.json.
+
+    PYTHONPATH=src .venv/bin/python bench/batch.py
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from facereg.datasets.batch import find_scans, process_scan, run_batch
+from facereg.paths import cache_dir
+from facereg.registration.base import load_base
+
+LEVELS = 4
+
+
+def dataset() -> Path:
+    root = cache_dir() / "bench" / "synth_batch"
+    if not (root / "manifest.json").is_file():
+        from facereg.datasets.synth import synthesize_dataset
+
+        synthesize_dataset(root, subjects=5, seed=11, width=120, height=140, workers=2, progress=False,
+                           preview=False)
+    return root
+
+
+def direct(root: Path, out: Path) -> float:
+    base = load_base("ibug68")
+    scans = find_scans(root)
+    started = time.perf_counter()
+    for scan in scans:
+        record = process_scan({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
+                               "landmarks": str(scan.landmarks), "unit": None, "model": None,
+                               "model_landmarks": None, "model_unit": None, "base": base, "levels": LEVELS,
+                               "write_obj": True, "out": str(out), "hash": ""})
+        assert record["status"] == "ok", record
+    return time.perf_counter() - started
+
+
+def batch(root: Path, out: Path, workers: int) -> float:
+    started = time.perf_counter()
+    result = run_batch(root, out, levels=LEVELS, workers=workers)
+    elapsed = time.perf_counter() - started
+    assert not result.failed, result.failed[:1]
+    return elapsed
+
+
+def main() -> None:
+    root = dataset()
+    count = len(find_scans(root))
+    work = Path(tempfile.mkdtemp(prefix="facereg-bench-batch-"))
+    try:
+        times = {"direct": direct(root, work / "direct"),
+                 "batch_1_worker": batch(root, work / "b1", 1),
+                 "batch_2_workers": batch(root, work / "b2", 2)}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    figures = {name: {"seconds": round(t, 2), "scans_per_minute": round(60 * count / t, 1)}
+               for name, t in times.items()}
+    figures["overhead_1_worker_vs_direct"] = round(times["batch_1_worker"] / times["direct"] - 1, 4)
+    figures["speedup_2_workers_vs_1"] = round(times["batch_1_worker"] / times["batch_2_workers"], 3)
+    result = {"scans": count, "levels": LEVELS, "scan_size": "120x140 range image", **figures}
+    for name, t in times.items():
+        print(f"{name:16s} {t:7.1f} s  {60 * count / t:6.1f} scans/min")
+    print(f"overhead of the engine (1 worker vs direct): {figures['overhead_1_worker_vs_direct']:+.1%}; "
+          f"2 workers vs 1: x{figures['speedup_2_workers_vs_1']:.2f}")
+    out = Path(__file__).parent / "results" / "batch.json"
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
