@@ -11,8 +11,9 @@ fresh output folder, levels 4, textured OBJ written:
   LocalCluster of 1 / 2 worker processes, wall time including the cluster's start and stop, the
   input hashing and the manifest/report written after every scan.
 
-overhead = batch_1_worker / direct - 1 (goal of issue 13: <= 5 %). The machine is shared: figures
-are noisy. Writes bench/results/batch.json.
+overhead = batch_1_worker / direct - 1 (goal of issue 13: <= 5 %); and, less sensitive to the load
+changing between runs, the share of the 1-worker run's wall time spent outside the scans themselves
+(wall - sum of the per-scan times its records give). The machine is shared: figures are noisy. Writes bench/results/batch.json.
 
     PYTHONPATH=src .venv/bin/python bench/batch.py
 """
@@ -43,25 +44,26 @@ def dataset() -> Path:
     return root
 
 
-def direct(root: Path, out: Path) -> float:
+def direct(root: Path, out: Path) -> tuple[float, float]:
     base = load_base("ibug68")
     scans = find_scans(root)
-    started = time.perf_counter()
+    started, work = time.perf_counter(), 0.0
     for scan in scans:
         record = process_scan({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
                                "landmarks": str(scan.landmarks), "unit": None, "model": None,
                                "model_landmarks": None, "model_unit": None, "base": base, "levels": LEVELS,
                                "write_obj": True, "out": str(out), "hash": ""})
         assert record["status"] == "ok", record
-    return time.perf_counter() - started
+        work += record["time_s"]
+    return time.perf_counter() - started, work
 
 
-def batch(root: Path, out: Path, workers: int) -> float:
+def batch(root: Path, out: Path, workers: int) -> tuple[float, float]:
     started = time.perf_counter()
     result = run_batch(root, out, levels=LEVELS, workers=workers)
     elapsed = time.perf_counter() - started
     assert not result.failed, result.failed[:1]
-    return elapsed
+    return elapsed, sum(r["time_s"] for r in result.records)
 
 
 def main() -> None:
@@ -69,20 +71,26 @@ def main() -> None:
     count = len(find_scans(root))
     work = Path(tempfile.mkdtemp(prefix="facereg-bench-batch-"))
     try:
-        times = {"direct": direct(root, work / "direct"),
-                 "batch_1_worker": batch(root, work / "b1", 1),
-                 "batch_2_workers": batch(root, work / "b2", 2)}
+        runs = {"direct": direct(root, work / "direct"),
+                "batch_1_worker": batch(root, work / "b1", 1),
+                "batch_2_workers": batch(root, work / "b2", 2)}
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    figures = {name: {"seconds": round(t, 2), "scans_per_minute": round(60 * count / t, 1)}
-               for name, t in times.items()}
+    times = {name: wall for name, (wall, _) in runs.items()}
+    figures = {name: {"seconds": round(wall, 2), "scans_per_minute": round(60 * count / wall, 1),
+                      "sum_of_per_scan_seconds": round(scans, 2)} for name, (wall, scans) in runs.items()}
     figures["overhead_1_worker_vs_direct"] = round(times["batch_1_worker"] / times["direct"] - 1, 4)
+    # Less sensitive to the load of other users between runs: the 1-worker wall time against the
+    # time its worker spent in the scans themselves (start-up, scheduling, hashing, manifests).
+    wall, scans = runs["batch_1_worker"]
+    figures["engine_share_of_1_worker_wall"] = round((wall - scans) / wall, 4)
     figures["speedup_2_workers_vs_1"] = round(times["batch_1_worker"] / times["batch_2_workers"], 3)
     result = {"scans": count, "levels": LEVELS, "scan_size": "120x140 range image", **figures}
     for name, t in times.items():
         print(f"{name:16s} {t:7.1f} s  {60 * count / t:6.1f} scans/min")
     print(f"overhead of the engine (1 worker vs direct): {figures['overhead_1_worker_vs_direct']:+.1%}; "
-          f"2 workers vs 1: x{figures['speedup_2_workers_vs_1']:.2f}")
+          f"2 workers vs 1: x{figures['speedup_2_workers_vs_1']:.2f}; time outside the scans in the 1-worker "
+          f"run: {figures['engine_share_of_1_worker_wall']:.1%} of its wall time")
     out = Path(__file__).parent / "results" / "batch.json"
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out}", file=sys.stderr)
