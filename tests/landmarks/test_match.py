@@ -275,3 +275,9 @@ def test_real_case_template_to_james(menpo_dir):
     # Different people, no colour on the template (false colours): curvature and structure only.
     assert errors.mean() < 11.0
     assert np.median(_errors(result.landmarks.positions[36:48], truth[36:48])) < 8.0
+    # The geometry-only prior keeps the inner points where the deformation put them (measured
+    # 4.42 mm over the 51 inner points and 1.91 mm over the eyes; 4.82 / 2.58 mm without it).
+    from facereg.landmarks.evaluate import INNER_51
+
+    assert errors[INNER_51].mean() < 4.6
+    assert errors[36:48].mean() < 2.3

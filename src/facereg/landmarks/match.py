@@ -99,6 +99,36 @@ deformation + structural matching (default)             0.59       1.99     13/1
 * Time, 60k-vertex model and input: ~1.5 s CPU (similarity 0.55 s, deformation 0.35 s,
   attributes 0.2 s, candidates 0.1 s, matching 0.2 s); 3.96 s before (curvature over whole
   crops, candidates on the whole crop, exact closest points in every ICP iteration).
+* Geometry-only pairs (no colour on one side: the menpo3d template, the MeshMonk demo face):
+  d_A is d_HK alone, and a curvature class is shared by a whole crease or ridge, so it slides
+  inner points along it. Those pairs give the inner landmarks (not jaw, not brows) a prior of
+  2.0 (``shape_prior_weight``) instead of 0.3; the jaw and brows keep 0.3 (with 2.0 the real jaw
+  loses 0.5-0.8 mm and the tuning brows 0.1 mm). Measured (seed 1, 3 subjects, 32 pairs,
+  ``use_color=False``): 0.35 % / 1.84 mm -> 0.35 % / 1.82 mm (nose 1.08 -> 1.06, eyes 1.38 ->
+  1.36, mouth 1.63 -> 1.58 mm, jaw 2.99 and brows 2.26 unchanged); template -> james 7.94 /
+  4.82 mm (68 / 51 inner) -> 7.63 / 4.42 mm (eyes 2.58 -> 1.91, nose 4.59 -> 4.20, mouth 3.74
+  -> 3.30 mm; jaw 17.3, brows 9.9, jaw to james's contour 9.7 mm unchanged); james -> MeshMonk
+  demo face unchanged (2.85 mm over its 5 points). 1.0: 7.80 / 4.48 mm on james; 4.0 and 8.0:
+  the same as 2.0 (the deformation's position, to the candidates' 3 mm spacing). Textured pairs
+  are not affected.
+* Tried for the real pairs and not kept (same session, same sets):
+  - Per-landmark texture trust (a distinct NCC peak, >= 0.85 and >= 0.2 above the best match
+    3 mm away, for a template with contrast >= 0.5, joins that landmark's candidates with a
+    10 mm gate and prior 0.05): fires on 2-8 landmarks per pair (eye and mouth corners, nose
+    tip); tuning set 0.41 % / 1.81 mm -> 0.41 % / 1.82 mm (every group within 0.01 mm). No
+    real pair has colour on both sides, so it cannot be checked on a real scan here.
+  - Wider gate with a weaker prior on the geometry-only real pair (gate 8 mm, prior 0.1):
+    8.48 / 5.33 mm; prior 0.1 alone 8.16 / 5.07; lam 0.25: 7.77 / 4.52; curvature radius 6 mm:
+    8.13 / 4.75; no refinement: 8.14 / 5.07 (demo 3.90 mm).
+  - Jaw points slid to the occluding contour of the frontal view (closest input vertex within
+    10-20 mm whose normal faces forward by <= 0.0-0.3): james's jaw 17.3 -> 16.9-17.8 mm, jaw
+    to contour 9.7 -> 8.3-10.3 mm. Not kept: the three annotation sources put the jaw at
+    different heights on the mandible (mean normal . forward at the jaw points: template 0.31,
+    james 0.17, ICT ground truth 0.4-0.8, the chin's normal . up -0.55 / -0.91 / -0.77), so a
+    silhouette rule that moves towards james's convention moves away from ICT's. The jaw and
+    the outer brows of template -> james (points 1-3 and 10-14 19-30 mm off, found 10-23 mm
+    behind and 5-19 mm above james's, point 26 21 mm) are where the two files' conventions
+    differ; snap and NICP peers are as far off there.
 
 Choices where the paper is vague
 --------------------------------
@@ -271,9 +301,23 @@ class _Costs:
         d_s = self.structure(landmark, points, deformed)
         lam = self.lam[landmark]
         total = lam * d_a + (1.0 - lam) * d_s
-        if self.prior_weight > 0:
-            total = total + self.prior_weight * np.linalg.norm(points - self.p0[landmark], axis=1) / self.prior_mm
+        weight = np.broadcast_to(np.asarray(self.prior_weight, dtype=np.float64), (len(self.p0),))[landmark]
+        if (weight > 0).any():
+            total = total + weight * np.linalg.norm(points - self.p0[landmark], axis=1) / self.prior_mm
         return total, d_a, d_s
+
+
+_FREE_PREFIXES = ("jaw_", "brow_")   # outline landmarks: the structure, not the prior, places them
+
+
+def _prior_weights(names, prior_weight: float, shape_prior_weight: float | None) -> NDArray[np.float64]:
+    """(k,) weight of the prior term per landmark: `shape_prior_weight` for the inner landmarks
+    when given (geometry-only pairs), `prior_weight` elsewhere."""
+    weights = np.full(len(names), float(prior_weight))
+    if shape_prior_weight is not None:
+        inner = np.array([not name.startswith(_FREE_PREFIXES) for name in names], dtype=bool)
+        weights[inner] = float(shape_prior_weight)
+    return weights
 
 
 def _propagate(p0: NDArray, assigned: NDArray, positions: NDArray, *, mode: str, sigma_mm: float
@@ -387,6 +431,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     candidate_options: dict | None = None, alignment: Alignment | None = None,
                     deform: bool = True, deform_options: dict | None = None,
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
+                    shape_prior_weight: float | None = 2.0,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
     """One matching run (no plausibility check): see :func:`match_landmarks` and the module docstring.
 
@@ -445,6 +490,11 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     prior_weight, prior_mm : float
         Weight of the term ``prior_weight * |x - P0_m| / prior_mm`` added to E: the distance of a
         point from the landmark's deformed model position (0 = the paper's E alone).
+    shape_prior_weight : float or None
+        The prior's weight for the inner landmarks (not jaw, not brows) when the pair has no
+        colour (d_A = d_HK alone, which is shared by a whole crease or ridge) and P0 comes from the
+        deformation (``deform=True``); None = `prior_weight` everywhere.
+        Measured in the module docstring ("Geometry-only pairs").
     rng : Generator, int or None
         Seeds the candidate grid.
 
@@ -582,7 +632,8 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         c_uv = c_hk = float(c_a)
     costs = _Costs(model_positions=p0, neighbors=neighbors, model_color=model_color, model_hk=model_hk,
                    lam=np.where(on_model, lam, 0.0), lam_a=lam_a, lam_s=lam_s, c_uv=c_uv, c_hk=c_hk, c_s=c_s,
-                   prior_weight=prior_weight, prior_mm=prior_mm, patches=patches)
+                   prior_weight=_prior_weights(names, prior_weight, None if both_color or not deform else shape_prior_weight),
+                   prior_mm=prior_mm, patches=patches)
 
     # 4. Greedy assignment.
     positions = p0.copy()
