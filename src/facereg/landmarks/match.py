@@ -119,7 +119,11 @@ deformation + structural matching (default)             0.59       1.99     13/1
     real pair has colour on both sides, so it cannot be checked on a real scan here.
   - Wider gate with a weaker prior on the geometry-only real pair (gate 8 mm, prior 0.1):
     8.48 / 5.33 mm; prior 0.1 alone 8.16 / 5.07; lam 0.25: 7.77 / 4.52; curvature radius 6 mm:
-    8.13 / 4.75; no refinement: 8.14 / 5.07 (demo 3.90 mm).
+    8.13 / 4.75; no refinement: 8.14 / 5.07 (demo 3.90 mm). With the geometry-only prior in
+    place: gate 5 / 6 / 8 / 10 mm on james 7.66 / 7.48 / 7.69 / 7.85 mm (jaw 17.3 / 16.8 / 17.7
+    / 18.2; not monotonic), gate 6 on the tuning set 0.35 % / 1.83 mm (brows 2.26 -> 2.29):
+    not kept; refinement radius 7 mm 7.67 / 4.37 (jaw 17.6); curvature radius 14 mm 7.74 / 4.47;
+    lam_s 0.25 no change. The demo face's 5 points stay at 2.85 mm in every one of these.
   - Jaw points slid to the occluding contour of the frontal view (closest input vertex within
     10-20 mm whose normal faces forward by <= 0.0-0.3): james's jaw 17.3 -> 16.9-17.8 mm, jaw
     to contour 9.7 -> 8.3-10.3 mm. Not kept: the three annotation sources put the jaw at
