@@ -94,10 +94,13 @@ def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
     origin = points.min(axis=0)
     cells = np.floor((points - origin) / spacing).astype(np.int64)
     offset = np.linalg.norm(points - (origin + (cells + 0.5) * spacing), axis=1)
-    order = np.lexsort((offset, cells[:, 2], cells[:, 1], cells[:, 0]))
-    sorted_cells = cells[order]
+    # One int64 key per cell in the (x, y, z) lexicographic order: a two-key sort instead of four.
+    dims = cells.max(axis=0) + 1 if len(cells) else np.ones(3, dtype=np.int64)
+    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    order = np.lexsort((offset, key))
+    sorted_key = key[order]
     first = np.ones(len(order), dtype=bool)
-    first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
+    first[1:] = sorted_key[1:] != sorted_key[:-1]
     return np.sort(order[first])
 
 
@@ -757,7 +760,10 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     tree = input_mesh.kdtree
     # Input samples: the input thinned like the model, near the aligned model face.
     if reverse_weight > 0:
-        near = np.flatnonzero(np.isfinite(cKDTree(samples).query(input_vertices, distance_upper_bound=20.0)[0]))
+        # Only input vertices in the samples' bounding box + 20 mm can be within 20 mm of one.
+        box = np.flatnonzero(np.all((input_vertices >= samples.min(axis=0) - 20.0)
+                                    & (input_vertices <= samples.max(axis=0) + 20.0), axis=1))
+        near = box[np.isfinite(cKDTree(samples).query(input_vertices[box], distance_upper_bound=20.0)[0])]
         input_index = near[_thin(input_vertices[near], sample_spacing_mm)] if len(near) else near
     else:
         input_index = np.zeros(0, dtype=np.int64)

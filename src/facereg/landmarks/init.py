@@ -160,8 +160,10 @@ def model_nose(model_mesh: FaceMesh, names, positions: NDArray, region: NDArray,
         tip = points[candidates[int(np.argmax(height[candidates]))]]
     closest = model_mesh.closest_points(tip[None])
     normal_at_tip = model_mesh.face_normals[closest.face_index[0]]
-    with_tip = np.vstack([points, closest.points])
-    normals = np.vstack([model_mesh.vertex_normals[index], normal_at_tip[None]])
+    # Only the tip's plane is wanted: it depends on the points within radius_mm of the tip alone.
+    near = np.linalg.norm(points - closest.points[0], axis=1) <= radius_mm + 1.0
+    with_tip = np.vstack([points[near], closest.points])
+    normals = np.vstack([model_mesh.vertex_normals[index[near]], normal_at_tip[None]])
     _, plane = protrusion(with_tip, normals, radius_mm=radius_mm, min_support=0)
     return closest.points[0], plane[-1]
 
