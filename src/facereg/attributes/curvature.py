@@ -183,9 +183,11 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
     coefficients = _weighted_quadric_fit(u, v, w, weight)
     support = valid.sum(axis=1)
 
-    _, nearest = cKDTree(centres).query(vertices)
+    # Evaluated at the wanted vertices only (the others get zero anyway): with a mask around a
+    # few landmarks this is a small share of the mesh.
+    _, nearest = cKDTree(centres).query(vertices[wanted_index])
     t1, t2, frame_normals = t1[nearest], t2[nearest], centre_normals[nearest]
-    local = (vertices - centres[nearest]) / radius_mm
+    local = (vertices[wanted_index] - centres[nearest]) / radius_mm
     u0, v0 = np.einsum("nd,nd->n", local, t1), np.einsum("nd,nd->n", local, t2)
     a, b, c, d, e = coefficients[nearest, :5].T
     # Derivatives of the patch at (u0, v0), back in mm: w_mm = r w(u_mm / r, v_mm / r), so
@@ -213,12 +215,14 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
                                  + param[:, [1]] * (t2 + fy[:, None] * frame_normals))
     d2 = geometry.normalize_rows(np.cross(surface_normal, d1))
 
-    bad = (support[nearest] < 6) | ~wanted | ~np.isfinite(H) | ~np.isfinite(K)
-    for array in (k1, k2, H, K):
+    bad = (support[nearest] < 6) | ~np.isfinite(H) | ~np.isfinite(K)
+    out = []
+    for array in (k1, k2, H, K, d1, d2):
         array[bad] = 0.0
-    d1[bad] = 0.0
-    d2[bad] = 0.0
-    return Curvatures(k1, k2, H, K, d1, d2)
+        full = np.zeros((n,) + array.shape[1:])
+        full[wanted_index] = array
+        out.append(full)
+    return Curvatures(*out)
 
 
 def hk_classes(H: ArrayLike, K: ArrayLike, *, flat_threshold: float = DEFAULT_FLAT_THRESHOLD

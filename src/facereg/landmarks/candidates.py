@@ -289,12 +289,22 @@ def _render_corners(mesh: FaceMesh, *, max_corners, quality_level, min_distance_
 def _ball_extrema(mesh: FaceMesh, values: NDArray, radius_mm: float, candidates: NDArray
                   ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """(n,) masks of vertices that are the maximum / minimum of `values` within `radius_mm`."""
-    k = int(min(64, mesh.vertex_count))
-    distance, neighbor = mesh.kdtree.query(mesh.vertices[candidates], k=k, distance_upper_bound=radius_mm)
-    neighbor = np.where(np.isfinite(distance), neighbor, candidates[:, None])
-    neighbor_values = values[neighbor]
-    mine = values[candidates]
-    return mine >= neighbor_values.max(axis=1), mine <= neighbor_values.min(axis=1)
+    def test(which: NDArray, k: int) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        k = int(min(k, mesh.vertex_count))
+        distance, neighbor = mesh.kdtree.query(mesh.vertices[which], k=k, distance_upper_bound=radius_mm)
+        neighbor = np.where(np.isfinite(distance), neighbor, which[:, None])
+        neighbor_values = values[neighbor]
+        mine = values[which]
+        return mine >= neighbor_values.max(axis=1), mine <= neighbor_values.min(axis=1)
+
+    # The 12 nearest are among the 64 nearest: most vertices fail already on them, and only the
+    # few survivors pay the 64-neighbour query (same answer, ~4x cheaper on dense scans).
+    is_max, is_min = test(candidates, 12)
+    survivors = np.flatnonzero(is_max | is_min)
+    full_max, full_min = test(candidates[survivors], 64)
+    is_max[survivors] &= full_max
+    is_min[survivors] &= full_min
+    return is_max, is_min
 
 
 def _curvature_extrema(mesh: FaceMesh, curvatures: Curvatures, *, radius_mm: float, min_abs_h: float):
