@@ -286,3 +286,15 @@ def test_glb_accessor_declaring_a_billion_vertices_is_refused_before_allocating(
 def test_obj_ending_in_a_quad_without_line_end_is_read(tmp_path):
     (tmp_path / "q.obj").write_text("v 0 0 0\nv 100 0 0\nv 100 100 0\nv 0 100 0\nf 1 2 3\nf 1 2 3 4")
     assert load_mesh(tmp_path / "q.obj", unit="mm").faces.tolist() == [[0, 1, 2], [0, 1, 2], [0, 2, 3]]
+
+
+def test_hidden_landmarks_with_positions_are_kept_on_the_mesh(tmp_path, mesh_and_points):
+    """`visible: false` (the synthetic ground truth's occluded points, `facereg landmark`'s off-scan
+    ones) is a position the scan does not show, not a missing one: `register` must accept it."""
+    mesh, points = mesh_and_points
+    visible = np.array([True, True, False, True, False])
+    landmarks = Landmarks("custom", tuple(f"p{i}" for i in range(5)), points, extras={"visible": visible})
+    write_landmarks(tmp_path / "hidden.json", landmarks, unit="mm")
+    back = read_landmarks_on(tmp_path / "hidden.json", mesh)
+    assert np.allclose(back.positions, points)
+    assert back.extras["visible"].tolist() == visible.tolist()

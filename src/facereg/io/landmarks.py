@@ -331,7 +331,9 @@ def _read_ljson(path: Path, unit: str | None) -> Landmarks:
     if unit is None:
         unit = guess_unit(good) if len(good) >= 3 else None
     positions = _to_mm(positions, unit, path=path)
-    extras = {"visible": ~missing} if missing.any() else {}
+    # "missing" (no position at all) is kept apart from "visible" (a position the scan does not show):
+    # only the first makes the file unusable on a mesh (read_landmarks_on).
+    extras = {"visible": ~missing, "missing": missing} if missing.any() else {}
     return Landmarks(scheme, names, positions, extras=extras)
 
 
@@ -426,9 +428,8 @@ def read_landmarks_on(path: Path | str, mesh) -> Landmarks:
     """The landmarks in `path` for `mesh`: read in the mesh's source unit, then checked to lie on its
     surface (:func:`check_landmarks_fit`; LandmarkFitError naming `path` when they do not)."""
     landmarks = read_landmarks(path, unit=mesh.source_unit)
-    visible = landmarks.extras.get("visible")
-    if visible is not None and not np.all(visible):
-        missing = np.flatnonzero(~np.asarray(visible, dtype=bool))
+    missing = np.flatnonzero(np.asarray(landmarks.extras.get("missing", ()), dtype=bool))
+    if len(missing):
         raise LandmarkFitError(
             f"{len(missing)} landmarks have no position (null in the file; first: "
             f"{landmarks.names[missing[0]]!r}); place them with facereg correct", path=path)
