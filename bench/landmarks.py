@@ -67,10 +67,11 @@ def peer_snap(model_mesh, model_lm, input_mesh):
     return input_mesh.closest_points(moved).points
 
 
-def peer_nricp(model_mesh, model_lm, input_mesh, *, target_vertices: int = 3000):
+def crop_source(model_mesh, model_lm, input_mesh, target_vertices):
+    """The model's face crop moved by the similarity start, decimated; the landmarks' triangles and
+    barycentrics on it (the peers' common starting point)."""
     import trimesh
     from scipy.spatial import cKDTree
-    from trimesh.registration import nricp_amberg
 
     alignment = align_model(model_mesh, model_lm, input_mesh)
     near = cKDTree(model_lm.positions).query(model_mesh.vertices)[0] <= 15.0
@@ -83,13 +84,25 @@ def peer_nricp(model_mesh, model_lm, input_mesh, *, target_vertices: int = 3000)
             source = source.simplify_quadric_decimation(face_count=2 * target_vertices)
         except Exception:   # no decimation backend: keep the full crop
             pass
-    landmarks_on = source.nearest.on_surface(transform_points(model_lm.positions, alignment.matrix))
-    face_index = landmarks_on[2]
-    bary = trimesh.triangles.points_to_barycentric(source.triangles[face_index], landmarks_on[0])
+    on = source.nearest.on_surface(transform_points(model_lm.positions, alignment.matrix))
+    bary = trimesh.triangles.points_to_barycentric(source.triangles[on[2]], on[0])
+    return source, on[2], bary
+
+
+def transfer_landmarks(input_mesh, fitted_vertices, source, face_index, bary):
+    """The landmarks carried by a fitted `source` (same faces), snapped onto the input."""
+    corners = np.asarray(fitted_vertices)[source.faces[face_index]]
+    return input_mesh.closest_points(np.einsum("kj,kjd->kd", bary, corners)).points
+
+
+def peer_nricp(model_mesh, model_lm, input_mesh, *, target_vertices: int = 3000):
+    import trimesh
+    from trimesh.registration import nricp_amberg
+
+    source, face_index, bary = crop_source(model_mesh, model_lm, input_mesh, target_vertices)
     target = trimesh.Trimesh(input_mesh.vertices, input_mesh.faces, process=False)
     fitted = nricp_amberg(source, target, distance_threshold=10.0)
-    corners = fitted[source.faces[face_index]]
-    return input_mesh.closest_points(np.einsum("kj,kjd->kd", bary, corners)).points
+    return transfer_landmarks(input_mesh, fitted, source, face_index, bary)
 
 
 def _summary(results):

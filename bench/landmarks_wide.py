@@ -46,16 +46,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from landmarks import peer_snap  # noqa: E402  (bench/landmarks.py)
+from landmarks import crop_source, peer_snap, transfer_landmarks  # noqa: E402  (bench/landmarks.py)
 
 from facereg.errors import FaceRegError, UntrustedResultError  # noqa: E402
-from facereg.geometry import transform_points  # noqa: E402
 from facereg.io import load_mesh  # noqa: E402
 from facereg.io.landmarks import read_landmarks  # noqa: E402
-from facereg.landmarks.align import align_model  # noqa: E402
 from facereg.landmarks.evaluate import (breakdown, breakdown_markdown, evaluate_real_case,  # noqa: E402
                                         five_point_errors, run_protocols)
-from facereg.landmarks.match import crop_mesh, match_landmarks  # noqa: E402
+from facereg.landmarks.match import match_landmarks  # noqa: E402
 from facereg.paths import cache_dir, shared_dir  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
@@ -73,38 +71,12 @@ def _snap(model_mesh, model_lm, input_mesh):
     return peer_snap(model_mesh, model_lm, input_mesh)
 
 
-def _crop_source(model_mesh, model_lm, input_mesh, target_vertices):
-    """The model's face crop moved by the similarity start, decimated; landmark barycentrics."""
-    import trimesh
-    from scipy.spatial import cKDTree
-
-    alignment = align_model(model_mesh, model_lm, input_mesh)
-    near = cKDTree(model_lm.positions).query(model_mesh.vertices)[0] <= 15.0
-    crop, _ = crop_mesh(model_mesh, near)
-    source = trimesh.Trimesh(transform_points(crop.vertices, alignment.matrix), crop.faces, process=True)
-    source.update_faces(source.nondegenerate_faces())
-    source.remove_unreferenced_vertices()
-    if len(source.vertices) > target_vertices:
-        try:
-            source = source.simplify_quadric_decimation(face_count=2 * target_vertices)
-        except Exception:   # no decimation backend: keep the full crop
-            pass
-    on = source.nearest.on_surface(transform_points(model_lm.positions, alignment.matrix))
-    bary = trimesh.triangles.points_to_barycentric(source.triangles[on[2]], on[0])
-    return source, on[2], bary
-
-
-def _transfer(input_mesh, fitted_vertices, source, face_index, bary):
-    corners = np.asarray(fitted_vertices)[source.faces[face_index]]
-    return input_mesh.closest_points(np.einsum("kj,kjd->kd", bary, corners)).points
-
-
 def nricp(kind: str, *, target_vertices: int = 3000):
     def method(model_mesh, model_lm, input_mesh):
         import trimesh
         from trimesh.registration import nricp_amberg, nricp_sumner
 
-        source, face_index, bary = _crop_source(model_mesh, model_lm, input_mesh, target_vertices)
+        source, face_index, bary = crop_source(model_mesh, model_lm, input_mesh, target_vertices)
         target = trimesh.Trimesh(input_mesh.vertices, input_mesh.faces, process=False)
         try:
             if kind == "amberg":
@@ -113,7 +85,7 @@ def nricp(kind: str, *, target_vertices: int = 3000):
                 fitted = nricp_sumner(source, target, distance_threshold=10.0)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:   # its solver fails on some crops
             raise PeerFailed(f"nricp_{kind}: {exc}") from None
-        return _transfer(input_mesh, fitted, source, face_index, bary)
+        return transfer_landmarks(input_mesh, fitted, source, face_index, bary)
     return method
 
 
@@ -121,13 +93,13 @@ def peer_meshmonk(model_mesh, model_lm, input_mesh, *, target_vertices: int = 30
     import meshmonk
     import trimesh
 
-    source, face_index, bary = _crop_source(model_mesh, model_lm, input_mesh, target_vertices)
+    source, face_index, bary = crop_source(model_mesh, model_lm, input_mesh, target_vertices)
     target = trimesh.Trimesh(input_mesh.vertices, input_mesh.faces, process=False)
     try:
         result = meshmonk.pyramid_register(floating=source, target=target, rigid_params={})
     except meshmonk.MeshMonkError as exc:
         raise PeerFailed(f"meshmonk: {exc}") from None
-    return _transfer(input_mesh, np.asarray(result.aligned_features)[:, :3], source, face_index, bary)
+    return transfer_landmarks(input_mesh, np.asarray(result.aligned_features)[:, :3], source, face_index, bary)
 
 
 def meshmonk_status() -> str:
