@@ -116,17 +116,19 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
     if not scan.has_real_color:
         return None
     covered, face_index, bary, fill = _uv_raster(uv, faces, size)
-    colors = np.empty((len(face_index), 3))
+    colors = np.empty((len(face_index), 3), dtype=np.uint8)
     # In chunks: every texel is independent, and the closest-point and barycentric temporaries of
     # a million texels at once would add ~300 MB to the peak.
     for start in range(0, len(face_index), _BAKE_CHUNK):
         part = slice(start, start + _BAKE_CHUNK)
         points = np.einsum("kj,kjd->kd", bary[part], vertices[faces[face_index[part]]])
         closest = scan.closest_points(points)
-        colors[part] = scan.surface_rgb(closest.face_index, closest.barycentric)
-    image = np.zeros((size * size, 3), dtype=np.float64)
+        rgb = scan.surface_rgb(closest.face_index, closest.barycentric)
+        colors[part] = np.clip(np.round(rgb * 255.0), 0, 255)
+    # Quantised per covered texel before the fill (the fill only copies texels, so the bytes are
+    # those of quantising the filled image), which moves bytes instead of float64 triples.
+    image = np.zeros((size * size, 3), dtype=np.uint8)
     image[covered.ravel()] = colors
     # Fill uncovered texels with the nearest covered colour, so filtering at triangle borders and
     # at the layout's edge never pulls in black.
-    image = image[fill].reshape(size, size, 3)
-    return np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
+    return image[fill].reshape(size, size, 3)
