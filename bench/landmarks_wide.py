@@ -53,7 +53,7 @@ from facereg.io import load_mesh  # noqa: E402
 from facereg.io.landmarks import read_landmarks  # noqa: E402
 from facereg.landmarks.evaluate import (breakdown, breakdown_markdown, evaluate_real_case,  # noqa: E402
                                         five_point_errors, run_protocols)
-from facereg.landmarks.match import match_landmarks  # noqa: E402
+from facereg.landmarks.match import match_landmarks, require_plausible  # noqa: E402
 from facereg.paths import cache_dir, shared_dir  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
@@ -64,7 +64,8 @@ class PeerFailed(FaceRegError):
 
 
 def ours(model_mesh, model_lm, input_mesh):
-    return match_landmarks(model_mesh, model_lm, input_mesh).landmarks.positions
+    # As `facereg landmark` does: an implausible face is refused (exit 3), not returned.
+    return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh)).landmarks.positions
 
 
 def _snap(model_mesh, model_lm, input_mesh):

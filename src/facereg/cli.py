@@ -461,10 +461,9 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
     import numpy as np
 
-    from facereg.errors import UntrustedResultError
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
-    from facereg.landmarks.match import APPEARANCES, HINT_NAMES, UNTRUSTED_ADVICE, match_landmarks
+    from facereg.landmarks.match import APPEARANCES, HINT_NAMES, match_landmarks, require_plausible
     from facereg.units import MM_PER_UNIT
 
     if appearance not in APPEARANCES:
@@ -495,10 +494,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
             hint_points = hint_points * MM_PER_UNIT[scan.source_unit]
     result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
                              appearance=appearance, deform=deform, hint=hint_points)
-    verdict = result.plausibility
-    if not verdict.plausible:
-        raise UntrustedResultError(f"no plausible face found after {result.tried} alignment(s) "
-                                   f"({verdict.reason}); nothing written: {UNTRUSTED_ADVICE}", path=input_mesh)
+    verdict = require_plausible(result, path=input_mesh).plausibility
     landmarks = result.landmarks
     landmarks = landmarks.__class__(landmarks.scheme, landmarks.names, landmarks.positions, landmarks.vertex_index,
                                     landmarks.pinned, {**landmarks.extras,

@@ -344,6 +344,20 @@ UNTRUSTED_ADVICE = ("give the start with --hint 'x,y,z;x,y,z;x,y,z' (right inner
                     "corner; nose tip, mm on the input) or mark the points with `facereg correct`")
 
 
+def require_plausible(result: MatchResult, *, path=None) -> MatchResult:
+    """`result` itself when its face is plausible, else UntrustedResultError (the CLI's exit 3).
+
+    :func:`match_landmarks` returns implausible results flagged (``result.plausibility``) so that
+    evaluations and the correction tool can still look at them; whoever hands landmarks to a user or
+    to a later step calls this first.
+    """
+    verdict = result.plausibility
+    if not verdict.plausible:
+        raise UntrustedResultError(f"no plausible face found after {result.tried} alignment(s) "
+                                   f"({verdict.reason}); nothing written: {UNTRUSTED_ADVICE}", path=path)
+    return result
+
+
 def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
                     pinned: Landmarks | None = None, alignment: Alignment | None = None,
                     hint: ArrayLike | None = None, hypotheses: int = 3, global_init: bool = True,
