@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import hashlib
 import html
-import io
 import json
 import os
 import re
@@ -204,7 +203,7 @@ def _given_landmarks(path: Path, mesh):
 def _process(task: dict, started: float) -> dict:
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
-    from facereg.registration.dataset import SIDECAR_SUFFIX, _sidecar_bytes, save_registration
+    from facereg.registration.dataset import write_registered_scan
     from facereg.registration.subdivide import register
 
     mesh_path = Path(task["mesh"])
@@ -232,13 +231,7 @@ def _process(task: dict, started: float) -> dict:
     stage = Path(tempfile.mkdtemp(prefix=temp_name(""), suffix=f"-{task['expression']}", dir=folder))
     try:
         stem = task["expression"]
-        buffer = io.BytesIO()
-        np.save(buffer, np.asarray(registration.vertices, dtype=np.float64))
-        atomic_write_bytes(stage / f"{stem}.npy", buffer.getvalue())
-        if task["write_obj"]:
-            save_registration(stage / f"{stem}.obj", registration, mesh)
-        else:
-            atomic_write_bytes(stage / f"{stem}{SIDECAR_SUFFIX}", _sidecar_bytes(registration))
+        write_registered_scan(stage, stem, registration, mesh, write_obj=task["write_obj"])
         write_landmarks(stage / f"{stem}.landmarks.json", landmarks, unit="mm", mesh_name=mesh_path.name)
         files = sorted(p.name for p in stage.iterdir() if not p.name.startswith("."))
         for name in files:

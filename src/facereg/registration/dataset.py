@@ -75,6 +75,18 @@ def save_registration(path: Path | str, registration: Registration, scan=None, *
     return written + [side]
 
 
+def write_registered_scan(folder: Path, stem: str, registration: Registration, scan, *, write_obj: bool) -> None:
+    """One scan of a registered dataset in `folder`: ``STEM.npy`` (n, 3) float64 mm vertices, and the
+    textured ``STEM.obj`` (+ .mtl/.png/.reg.npz) or, without `write_obj`, the ``.reg.npz`` sidecar alone."""
+    buffer = io.BytesIO()
+    np.save(buffer, np.asarray(registration.vertices, dtype=np.float64))
+    atomic_write_bytes(folder / f"{stem}.npy", buffer.getvalue())
+    if write_obj:
+        save_registration(folder / f"{stem}.obj", registration, scan)
+    else:
+        atomic_write_bytes(folder / f"{stem}{SIDECAR_SUFFIX}", _sidecar_bytes(registration))
+
+
 def _sidecar_bytes(registration: Registration) -> bytes:
     uv = registration.uv if registration.uv is not None else np.zeros((0, 2))
     return _npz_bytes(status=registration.status, scan_face=registration.scan_face,
@@ -128,13 +140,7 @@ def _register_one(task: dict) -> dict:
     registration = register(mesh, landmarks, base=task["base"], levels=task["levels"])
     folder = out_dir / subject
     folder.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    np.save(buffer, np.asarray(registration.vertices, dtype=np.float64))
-    atomic_write_bytes(folder / f"{expression}.npy", buffer.getvalue())
-    if task["write_obj"]:
-        save_registration(folder / f"{expression}.obj", registration, mesh)
-    else:
-        atomic_write_bytes(folder / f"{expression}{SIDECAR_SUFFIX}", _sidecar_bytes(registration))
+    write_registered_scan(folder, expression, registration, mesh, write_obj=task["write_obj"])
     counts = registration.status_counts()
     return {"subject": subject, "expression": expression, "fold_count": registration.fold_count,
             "coverage": registration.coverage, "status_counts": counts,
