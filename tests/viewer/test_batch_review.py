@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import threading
 
 import numpy as np
 import pytest
@@ -16,7 +12,7 @@ from facereg.viewer.batch import Batch, find_batch_items
 from facereg.viewer.server import serve
 from facereg.viewer.session import open_session
 from helpers import grid_mesh
-from test_viewer_browser import HERE, _browser_or_skip, _node_modules
+from test_viewer_browser import _browser_or_skip, run_page_script
 
 
 def _folder(tmp_path):
@@ -57,22 +53,7 @@ def test_save_and_next_in_the_browser_goes_through_every_scan_then_stops(tmp_pat
     items = find_batch_items(folder)
     batch = Batch(items, lambda item: open_session(item.mesh_path, item.landmarks_path, out_path=item.out_path,
                                                    unit="mm"))
-    server = serve(batch.first(), batch=batch)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    try:
-        run = subprocess.run(["node", str(HERE / "browser" / "batch_session.cjs"), server.url],
-                             capture_output=True, text=True, timeout=300,
-                             env={**os.environ, "NODE_PATH": str(_node_modules())})
-        thread.join(timeout=10)
-        stopped = not thread.is_alive()
-    finally:
-        if thread.is_alive():
-            server.shutdown()
-        server.server_close()
-    lines = run.stdout.strip().splitlines()
-    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
-    assert report.get("error") is None, report
+    report, stopped = run_page_script(serve(batch.first(), batch=batch), "batch_session.cjs", until_quit=True)
     assert report["titles"] == ["b.obj (scan 1 of 3, worst first)", "a.obj (scan 2 of 3, worst first)",
                                 "c.obj (scan 3 of 3, worst first)"]
     assert report["last"].startswith(f"Saved {items[2].out_path}. That was the last scan")

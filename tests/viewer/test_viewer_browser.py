@@ -40,6 +40,29 @@ def _browser_or_skip() -> None:
         pytest.skip("needs node, chromium and playwright-core: run tools/install_browser_deps.sh")
 
 
+def run_page_script(server, script: str, *args: str, until_quit: bool = False) -> tuple[dict, bool]:
+    """Serve `server` in a thread while ``node browser/SCRIPT URL ARGS`` drives the page; the script's
+    last stdout line (JSON) and whether the server stopped by itself (the page's Quit) when
+    `until_quit`. The report must carry no ``error``."""
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    thread.start()
+    try:
+        run = subprocess.run(["node", str(HERE / "browser" / script), server.url, *args],
+                             capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "NODE_PATH": str(_node_modules())})
+        if until_quit:
+            thread.join(timeout=10)
+        stopped = not thread.is_alive()
+    finally:
+        if thread.is_alive():
+            server.shutdown()
+        server.server_close()
+    lines = run.stdout.strip().splitlines()
+    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
+    assert report.get("error") is None, report
+    return report, stopped
+
+
 def _scene() -> tuple[FaceMesh, Landmarks]:
     """A textured wavy 150 mm sheet plus a 30 mm plate 30 mm in front of it; 48 landmarks on the sheet,
     landmark 0 right behind the plate, the others away from it."""
@@ -75,22 +98,7 @@ def review(tmp_path_factory):
                                                    current.positions + [1.0, 0, 0]))
 
     session = CorrectionSession(mesh, landmarks, out_path=tmp / "out.json", rematch=rematch)
-    server = serve(session)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    try:
-        run = subprocess.run(["node", str(HERE / "browser" / "review_session.cjs"), server.url, str(tmp)],
-                             capture_output=True, text=True, timeout=300,
-                             env={**os.environ, "NODE_PATH": str(_node_modules())})
-        thread.join(timeout=10)
-        stopped = not thread.is_alive()
-    finally:
-        if thread.is_alive():
-            server.shutdown()
-        server.server_close()
-    lines = run.stdout.strip().splitlines()
-    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
-    assert report.get("error") is None, report
+    report, stopped = run_page_script(serve(session), "review_session.cjs", str(tmp), until_quit=True)
     saved = read_landmarks(tmp / "out.json") if (tmp / "out.json").exists() else None
     return report, saved, landmarks, tmp, stopped
 
@@ -211,19 +219,7 @@ def test_marking_from_scratch_follows_the_prompts_and_saves_every_point(tmp_path
     names = ("nose_tip", "chin", "left_eye", "right_eye", "mouth")
     landmarks = Landmarks("custom", names, np.full((5, 3), np.nan))
     session = CorrectionSession(mesh, landmarks, out_path=tmp_path / "marked.pp", mode="mark")
-    server = serve(session)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    try:
-        run = subprocess.run(["node", str(HERE / "browser" / "mark_session.cjs"), server.url],
-                             capture_output=True, text=True, timeout=300,
-                             env={**os.environ, "NODE_PATH": str(_node_modules())})
-    finally:
-        server.shutdown()
-        server.server_close()
-    lines = run.stdout.strip().splitlines()
-    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
-    assert report.get("error") is None, report
+    report, _ = run_page_script(serve(session), "mark_session.cjs")
     assert report["selected"] == [0, 1, 2, 3, 4]
     assert report["prompts"][0] == "Place 1 of 5: nose_tip — click where it goes on the surface"
     assert report["prompts"][3] == "Place 4 of 5: right_eye — click where it goes on the surface"
@@ -247,19 +243,7 @@ def test_marking_adds_reorders_deletes_and_renames_points(tmp_path):
     mesh = grid_mesh(n=40)
     session = CorrectionSession(mesh, Landmarks("custom", ("a", "b", "c"), np.full((3, 3), np.nan)),
                                 out_path=tmp_path / "marked.json", mode="mark")
-    server = serve(session)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    try:
-        run = subprocess.run(["node", str(HERE / "browser" / "mark_edit.cjs"), server.url],
-                             capture_output=True, text=True, timeout=300,
-                             env={**os.environ, "NODE_PATH": str(_node_modules())})
-    finally:
-        server.shutdown()
-        server.server_close()
-    lines = run.stdout.strip().splitlines()
-    report = json.loads(lines[-1]) if lines else {"error": run.stderr[-2000:]}
-    assert report.get("error") is None, report
+    report, _ = run_page_script(serve(session), "mark_edit.cjs")
     assert report["edit_controls_shown"] is True
     # Names after each step, and the selection following the edited point.
     assert report["steps"] == [["a,top,b,c", 1], ["a,b,top,c", 2], ["a,b,top", -1], ["a,bee,top", 1]]

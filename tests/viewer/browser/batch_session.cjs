@@ -1,14 +1,9 @@
 // Batch review in headless Chromium: on each scan accept landmark k, then Save and next, to the end.
 // usage: node batch_session.cjs URL   (NODE_PATH must reach playwright-core)
-const { chromium } = require("playwright-core");
+const { openPage } = require("./launch.cjs");
 (async () => {
   const [url] = process.argv.slice(2);
-  const browser = await chromium.launch({
-    executablePath: process.env.FACEREG_CHROMIUM || "/usr/bin/chromium",
-    args: ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
-  });
-  const page = await browser.newPage({ viewport: { width: 1000, height: 700 } });
+  const { browser, page } = await openPage();
   const get = (fn, arg) => page.evaluate(fn, arg);
   const out = { titles: [] };
   await page.goto(url);

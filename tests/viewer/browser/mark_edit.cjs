@@ -1,15 +1,10 @@
 // Edit the point list while marking in headless Chromium: add, reorder, delete, rename, then place
 // every point and Save; print the names seen after each step as one JSON line.
 // usage: node mark_edit.cjs URL   (NODE_PATH must reach playwright-core)
-const { chromium } = require("playwright-core");
+const { openPage } = require("./launch.cjs");
 (async () => {
   const [url] = process.argv.slice(2);
-  const browser = await chromium.launch({
-    executablePath: process.env.FACEREG_CHROMIUM || "/usr/bin/chromium",
-    args: ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
-  });
-  const page = await browser.newPage({ viewport: { width: 1000, height: 700 } });
+  const { browser, page } = await openPage();
   const get = (fn, arg) => page.evaluate(fn, arg);
   const names = () => get(() => state.lm.names.join(","));
   const until = text => page.waitForFunction(t => state.lm.names.join(",") === t, text, { timeout: 20000 });

@@ -1,15 +1,10 @@
 // A scripted review in headless Chromium, as a user would do it, reporting what the page did at each
 // step as one JSON line; tests/viewer/test_viewer_browser.py asserts it and the saved file.
 // usage: node review_session.cjs URL SHOT_DIR   (NODE_PATH must reach playwright-core)
-const { chromium } = require("playwright-core");
+const { openPage } = require("./launch.cjs");
 (async () => {
   const [url, shots] = process.argv.slice(2);
-  const browser = await chromium.launch({
-    executablePath: process.env.FACEREG_CHROMIUM || "/usr/bin/chromium",
-    args: ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
-  });
-  const page = await browser.newPage({ viewport: { width: 1000, height: 700 } });
+  const { browser, page } = await openPage();
   const out = {};
   const get = (fn, arg) => page.evaluate(fn, arg);
   const settle = () => page.waitForFunction(() => state.visible !== null, null, { timeout: 20000 });
