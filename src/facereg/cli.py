@@ -1004,7 +1004,7 @@ def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness,
                          size: SizeOption = 512, frame: FrameOption = "head",
                          overwrite: OverwriteOption = False) -> None:
     """Show an MPEG-4 expression (FAP 2 recipe) on a face (paper fig. 12-13)."""
-    target = _claim_mpeg4(out_path, "mpeg4 expression", size=size, inputs=[face, landmarks], 
+    target = _claim_mpeg4(out_path, "mpeg4 expression", size=size, inputs=[face, landmarks],
                           overwrite=overwrite, frame=frame)
     from facereg.mpeg4.animate import mpeg4_expression
     from facereg.mpeg4.face import load_face
@@ -1022,7 +1022,7 @@ def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.
                       size: SizeOption = 512, frame: FrameOption = "head",
                       overwrite: OverwriteOption = False) -> None:
     """Speak a phoneme string with MPEG-4 visemes on a face."""
-    target = _claim_mpeg4(out_path, "mpeg4 visemes", size=size, inputs=[face, landmarks], 
+    target = _claim_mpeg4(out_path, "mpeg4 visemes", size=size, inputs=[face, landmarks],
                           overwrite=overwrite, frame=frame)
     from facereg.mpeg4.animate import mpeg4_visemes
     from facereg.mpeg4.face import load_face

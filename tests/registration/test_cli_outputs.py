@@ -12,12 +12,8 @@ import pytest
 from typer.testing import CliRunner
 
 from facereg.cli import app
-from facereg.io import save_mesh
-from facereg.io.landmarks import write_landmarks
-from facereg.registration import load_base
 
 from test_dataset import make_plane_dataset  # noqa: E402  (same folder)
-from test_subdivide import layout_landmarks, on_plane, plane_mesh  # noqa: E402
 
 runner = CliRunner()
 
@@ -26,15 +22,6 @@ def tree(root) -> dict[str, str]:
     """Every file below `root` with its SHA-1 (byte-for-byte comparisons)."""
     return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-@pytest.fixture()
-def scan(tmp_path):
-    folder = tmp_path / "in"
-    folder.mkdir()
-    save_mesh(folder / "plane.obj", plane_mesh())
-    write_landmarks(folder / "plane.landmarks.json", layout_landmarks(load_base("ibug68"), on_plane))
-    return folder / "plane.obj", folder / "plane.landmarks.json"
 
 
 @pytest.fixture()

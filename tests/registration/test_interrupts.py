@@ -8,24 +8,10 @@ import time
 
 import pytest
 
-from facereg.io import save_mesh
-from facereg.io.landmarks import write_landmarks
-from facereg.registration import load_base
-
 from test_dataset import make_plane_dataset  # noqa: E402  (same folder)
-from test_subdivide import layout_landmarks, on_plane, plane_mesh  # noqa: E402
 from processes import alive, descendants, kill, run, start, temporaries, tree, wait_until
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="uses /proc and SIGKILL")
-
-
-@pytest.fixture()
-def scan(tmp_path):
-    folder = tmp_path / "in"
-    folder.mkdir()
-    save_mesh(folder / "plane.obj", plane_mesh())
-    write_landmarks(folder / "plane.landmarks.json", layout_landmarks(load_base("ibug68"), on_plane))
-    return folder / "plane.obj", folder / "plane.landmarks.json"
 
 
 def test_killed_register_leaves_the_old_set_and_the_rerun_cleans_up(tmp_path, scan):
