@@ -523,6 +523,8 @@ def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="IN
                 batch: Annotated[Optional[Path], typer.Option(help="Review a folder instead: every scan with a landmark "
                                                               "file beside it, worst first; Save and next writes "
                                                               "STEM.corrected.json beside each.")] = None,
+                preview: Annotated[Optional[Path], typer.Option(help="A registered mesh with morph targets (.glb, e.g. from "
+                                                                "`facereg export`) to show beside the scan, a weight slider per target.")] = None,
                 port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0 = any free port).")] = 0,
                 open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
                 unit: UnitOption = None) -> None:
@@ -537,8 +539,8 @@ def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="IN
     if batch is not None:
         from facereg.viewer.batch import Batch, find_batch_items
 
-        if input_mesh is not None or out_path is not None:
-            raise FaceRegError("--batch reviews a folder: give no INPUT_MESH, LANDMARKS or -o with it")
+        if input_mesh is not None or out_path is not None or preview is not None:
+            raise FaceRegError("--batch reviews a folder: give no INPUT_MESH, LANDMARKS, -o or --preview with it")
         items = find_batch_items(batch)
         queue = Batch(items, lambda item: open_session(item.mesh_path, item.landmarks_path, out_path=item.out_path,
                                                        model_path=model, model_landmarks_path=model_landmarks,
@@ -548,7 +550,7 @@ def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="IN
         raise FaceRegError("give INPUT_MESH and LANDMARKS (or --batch FOLDER)")
     else:
         session = open_session(input_mesh, landmarks_path, out_path=out_path, model_path=model,
-                               model_landmarks_path=model_landmarks, unit=unit)
+                               model_landmarks_path=model_landmarks, unit=unit, preview_path=preview)
     server = serve(session, port=port, batch=queue)
     # The URL carries the session's secret token: only whoever sees this line can open the page.
     what = f"{len(queue.items)} scans, worst first" if queue is not None else f"Save writes {session.out_path}"

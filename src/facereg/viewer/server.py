@@ -10,6 +10,12 @@ Endpoints, served on 127.0.0.1 only, to a client holding the session's token:
 ``GET /api/texture.jpg``  the scan's texture, JPEG-encoded once (404 without one)
 ``GET /api/texture-preview.jpg``  the same at most TEXTURE_PREVIEW_PX a side (shown while the full loads)
 ``GET /api/landmarks``    names, positions, pinned, confidence, dirty, can_undo, can_redo
+``GET /api/model``        (with a model) the same header plus the model's landmarks, all moved onto
+                          the scan by a similarity fit of the landmarks they share (the side view)
+``GET /api/model.bin``, ``GET /api/model-texture.jpg``   its arrays (as mesh.bin) and texture
+``GET /api/preview``      (with a preview GLB) the header plus ``target_names``
+``GET /api/preview.bin``  its arrays (as mesh.bin), then float32 displacements (t, n', 3) mm
+``GET /api/preview-texture.jpg``   its texture
 ``POST /api/pick``        {origin, direction} -> first surface hit {point, vertex} or {hit: false}
 ``POST /api/visible``     {eye} -> {visible: [bool]}: landmarks not hidden by the surface from eye
 ``POST /api/move``        {index, point} -> landmark index moves there and is pinned
@@ -73,6 +79,9 @@ MAX_COORDINATE_MM = 1e7
 #: Undo steps kept.
 HISTORY_LIMIT = 200
 
+_SIDE_ROUTES = {f"/api/{name}{suffix}": (name, part) for name in ("model", "preview")
+                for suffix, part in (("", "header"), (".bin", "arrays"), ("-texture.jpg", "texture"))}
+
 _CLIENT_GONE = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError, TimeoutError)
 
 
@@ -116,10 +125,18 @@ class CorrectionSession:
     mode : {"correct", "mark"}
         "mark": annotation from scratch (``facereg mark``): landmarks whose position is NaN are not
         placed yet, placing one does not pin it, and Save refuses until every one is placed.
+    model : (FaceMesh, Landmarks), optional
+        The model and its landmarks, shown beside the scan (the point with the selected landmark's
+        name highlighted); moved onto the scan by a similarity fit of the shared landmark names.
+    preview : GlbMorphs, optional
+        A registered mesh with morph targets (:func:`facereg.export.gltf.read_glb_morphs`), shown
+        beside the scan with a weight slider per target; `preview_name` is its file name.
     """
 
     def __init__(self, mesh: FaceMesh, landmarks: Landmarks, *, out_path: Path,
-                 rematch: Rematch | None = None, mode: str = "correct"):
+                 rematch: Rematch | None = None, mode: str = "correct",
+                 model: tuple[FaceMesh, Landmarks] | None = None, preview=None,
+                 preview_name: str = "preview.glb"):
         if mode not in ("correct", "mark"):
             raise ValueError(f"mode must be 'correct' or 'mark', got {mode!r}")
         self.mode = mode
@@ -134,6 +151,10 @@ class CorrectionSession:
         self._mesh_bytes: bytes | None = None
         self._texture_jpeg: bytes | None = None
         self._texture_preview_jpeg: bytes | None = None
+        self.model = model
+        self.preview = preview
+        self.preview_name = preview_name
+        self._side: dict[str, tuple[dict, bytes, bytes | None]] = {}   # name -> (header, arrays, JPEG)
 
     @property
     def landmarks(self) -> Landmarks:
@@ -168,25 +189,64 @@ class CorrectionSession:
                 preview = image.copy()
                 preview.thumbnail((TEXTURE_PREVIEW_PX, TEXTURE_PREVIEW_PX), Image.BILINEAR)
                 self._texture_preview_jpeg = _jpeg(preview)
+            if self.model is not None and "model" not in self._side:
+                self._side["model"] = self._encode_model()
+            if self.preview is not None and "preview" not in self._side:
+                self._side["preview"] = self._encode_preview()
 
     def _encode_mesh(self) -> tuple[dict, bytes]:
-        mesh = self.mesh
-        if mesh.uv is not None:
-            faces, source_vertex, source_uv = split_uv_seams(mesh.faces, mesh.face_uv)
-            uv = mesh.uv[source_uv]
-        else:
-            faces, source_vertex, uv = mesh.faces, np.arange(mesh.vertex_count), None
-        colors = None
-        if mesh.texture is None and mesh.vertex_rgb is not None:
-            colors = mesh.vertex_rgb[source_vertex]
-        parts = [mesh.vertices[source_vertex], mesh.vertex_normals[source_vertex]]
-        parts += [a for a in (uv, colors) if a is not None]
+        header, blob = _encode_face_mesh(self.mesh)
+        return {**header, "has_model": self.model is not None, "has_preview": self.preview is not None}, blob
+
+    def _encode_model(self) -> tuple[dict, bytes, bytes | None]:
+        """The model moved onto the scan (similarity fit of the shared landmark names), its landmarks."""
+        from facereg.geometry import similarity_align
+
+        model, model_landmarks = self.model
+        scan_landmarks = self._history[0]
+        common = [name for name in model_landmarks.names if name in scan_landmarks.names]
+        source = model_landmarks.subset(common).positions if common else np.zeros((0, 3))
+        target = scan_landmarks.subset(common).positions if common else np.zeros((0, 3))
+        usable = np.isfinite(source).all(axis=1) & np.isfinite(target).all(axis=1)
+        matrix, rms = np.eye(4), None
+        if usable.sum() >= 3:
+            fit = similarity_align(source[usable], target[usable])
+            matrix, rms = fit.matrix, fit.rms_mm
+        header, blob = _encode_face_mesh(model, matrix=matrix)
+        rotation = matrix[:3, :3] / np.cbrt(np.linalg.det(matrix[:3, :3]))
+        positions = model_landmarks.positions @ matrix[:3, :3].T + matrix[:3, 3]
+        closest = model.closest_points(np.nan_to_num(model_landmarks.positions))
+        normals = model.vertex_normals[model.kdtree.query(closest.points)[1]] @ rotation.T
+        header.update({
+            "landmark_names": list(model_landmarks.names),
+            "landmark_positions": [p if np.isfinite(p).all() else None for p in np.round(positions, 4).tolist()],
+            "landmark_normals": np.round(normals, 4).tolist(),
+            "fit": {"shared_names": int(usable.sum()), "rms_mm": None if rms is None else round(rms, 3),
+                    "scale": round(float(np.cbrt(np.linalg.det(matrix[:3, :3]))), 5)},
+        })
+        return header, blob, _side_jpeg(model.texture)
+
+    def _encode_preview(self) -> tuple[dict, bytes, bytes | None]:
+        """The preview GLB's base mesh (its own vertices: glTF has no seams) and morph displacements."""
+        from facereg.export.gltf import unit_normals
+
+        glb = self.preview
+        normals = glb.normals if glb.normals is not None else unit_normals(glb.vertices, glb.faces)
+        parts = [glb.vertices, normals] + ([glb.uv] if glb.uv is not None else [])
         blob = b"".join(np.ascontiguousarray(a, dtype="<f4").tobytes() for a in parts)
-        blob += np.ascontiguousarray(faces, dtype="<u4").tobytes()
-        header = {"vertex_count": int(len(source_vertex)), "index_count": int(faces.size),
-                  "has_uv": uv is not None, "has_colors": colors is not None,
-                  "has_texture": mesh.texture is not None, "name": Path(mesh.name).name}
-        return header, blob
+        blob += np.ascontiguousarray(glb.faces, dtype="<u4").tobytes()
+        blob += np.ascontiguousarray(glb.displacements, dtype="<f4").tobytes()
+        header = {"vertex_count": int(len(glb.vertices)), "index_count": int(glb.faces.size),
+                  "has_uv": glb.uv is not None, "has_colors": False,
+                  "has_texture": glb.texture is not None and glb.uv is not None,
+                  "name": self.preview_name, "target_names": list(glb.target_names)}
+        return header, blob, _side_jpeg(glb.texture) if header["has_texture"] else None
+
+    def side_view(self, name: str) -> tuple[dict, bytes, bytes | None] | None:
+        """(header, arrays, texture JPEG or None) of the side view `name` ('model', 'preview'), None
+        when the session has none."""
+        self.prepare()
+        return self._side.get(name)
 
     def mesh_header(self) -> dict:
         self.prepare()
@@ -439,6 +499,39 @@ def _schematic(names) -> list | None:
     return [points[ibug[name]] if name in ibug else None for name in names]
 
 
+def _encode_face_mesh(mesh: FaceMesh, *, matrix: np.ndarray | None = None) -> tuple[dict, bytes]:
+    """(header, little-endian arrays) of `mesh` for the page, split at UV seams; `matrix` (4, 4)
+    moves it (a similarity: normals are rotated)."""
+    if mesh.uv is not None and mesh.face_uv is not None:
+        faces, source_vertex, source_uv = split_uv_seams(mesh.faces, mesh.face_uv)
+        uv = mesh.uv[source_uv]
+    else:
+        faces, source_vertex, uv = mesh.faces, np.arange(mesh.vertex_count), None
+    colors = None
+    if mesh.texture is None and mesh.vertex_rgb is not None:
+        colors = mesh.vertex_rgb[source_vertex]
+    vertices, normals = mesh.vertices[source_vertex], mesh.vertex_normals[source_vertex]
+    if matrix is not None:
+        vertices = vertices @ matrix[:3, :3].T + matrix[:3, 3]
+        normals = normals @ (matrix[:3, :3] / np.cbrt(np.linalg.det(matrix[:3, :3]))).T
+    parts = [vertices, normals] + [a for a in (uv, colors) if a is not None]
+    blob = b"".join(np.ascontiguousarray(a, dtype="<f4").tobytes() for a in parts)
+    blob += np.ascontiguousarray(faces, dtype="<u4").tobytes()
+    header = {"vertex_count": int(len(source_vertex)), "index_count": int(faces.size),
+              "has_uv": uv is not None, "has_colors": colors is not None,
+              "has_texture": mesh.texture is not None and uv is not None, "name": Path(mesh.name).name}
+    return header, blob
+
+
+def _side_jpeg(texture: np.ndarray | None) -> bytes | None:
+    """A side view's texture as JPEG, at most 2 x TEXTURE_PREVIEW_PX a side (None without one)."""
+    if texture is None:
+        return None
+    image = Image.fromarray(np.ascontiguousarray(texture, dtype=np.uint8)).convert("RGB")
+    image.thumbnail((2 * TEXTURE_PREVIEW_PX, 2 * TEXTURE_PREVIEW_PX), Image.BILINEAR)
+    return _jpeg(image)
+
+
 def _jpeg(image: Image.Image) -> bytes:
     buffer = io.BytesIO()
     image.save(buffer, format="JPEG", quality=TEXTURE_JPEG_QUALITY)
@@ -649,6 +742,20 @@ def make_handler():
                     self._json({"error": "this mesh has no texture"}, HTTPStatus.NOT_FOUND)
                 else:
                     self._send(200, jpeg, "image/jpeg")
+            elif path in _SIDE_ROUTES:
+                name, part = _SIDE_ROUTES[path]
+                view = session.side_view(name)
+                if view is None or (part == "texture" and view[2] is None):
+                    what = {"model": "no model (start with --model and --model-landmarks)",
+                            "preview": "no preview (start with --preview REG.glb)"}[name]
+                    self._json({"error": f"this session has {what}" if view is None else f"the {name} has no texture"},
+                               HTTPStatus.NOT_FOUND)
+                elif part == "header":
+                    self._json(view[0])
+                elif part == "arrays":
+                    self._send(200, view[1], "application/octet-stream")
+                else:
+                    self._send(200, view[2], "image/jpeg")
             else:
                 self._json({"error": f"no such page {path[:80]}"}, HTTPStatus.NOT_FOUND)
 

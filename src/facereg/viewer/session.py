@@ -22,8 +22,10 @@ def corrected_path(landmarks_path: Path) -> Path:
 
 def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path: Path | str | None = None,
                  model_path: Path | str | None = None, model_landmarks_path: Path | str | None = None,
-                 unit: str | None = None) -> CorrectionSession:
-    """A CorrectionSession for a scan and its landmarks; with a model, "Re-run matching" is enabled.
+                 unit: str | None = None, preview_path: Path | str | None = None) -> CorrectionSession:
+    """A CorrectionSession for a scan and its landmarks; with a model, "Re-run matching" is enabled
+    and the model is shown beside the scan; with `preview_path` (a GLB with morph targets, e.g. the
+    scan's registration exported by ``facereg export``) that mesh is shown beside it with weight sliders.
 
     The re-matching calls :func:`facereg.landmarks.match.match_landmarks` with the pinned landmarks,
     so they keep their positions and the rest are matched around them.
@@ -34,11 +36,19 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
         raise InputFileError("re-matching needs both --model and --model-landmarks",
                              path=model_path or model_landmarks_path)
     inputs = {"the scan": mesh_path, "the input landmarks": landmarks_path, "the model": model_path,
-              "the model's landmarks": model_landmarks_path}
+              "the model's landmarks": model_landmarks_path, "the preview": preview_path}
     check_output_path(out_path, inputs)          # before the slow loading: fail fast
+    preview = None
+    if preview_path is not None:
+        from facereg.export.gltf import read_glb_morphs
+
+        preview_path = Path(preview_path)
+        if preview_path.suffix.lower() != ".glb":
+            raise InputFileError("--preview takes a .glb (e.g. from facereg export)", path=preview_path)
+        preview = read_glb_morphs(preview_path)
     mesh = load_mesh(mesh_path, unit=unit)
     landmarks = read_landmarks_on(landmarks_path, mesh)
-    rematch = None
+    rematch = model = model_landmarks = None
     if model_path is not None:
         model = load_mesh(model_path)
         model_landmarks = read_landmarks_on(model_landmarks_path, model)
@@ -52,7 +62,9 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
             reordered = result.subset(current.names)
             return replace(reordered, scheme=current.scheme, pinned=reordered.pinned | current.pinned)
 
-    return CorrectionSession(mesh, landmarks, out_path=out_path, rematch=rematch)
+    return CorrectionSession(mesh, landmarks, out_path=out_path, rematch=rematch,
+                             model=None if model is None else (model, model_landmarks), preview=preview,
+                             preview_name="preview.glb" if preview_path is None else preview_path.name)
 
 
 def template_names(*, scheme: str | None = None, names_path: Path | str | None = None) -> tuple[str, tuple[str, ...]]:

@@ -4,7 +4,7 @@
 const $ = (id) => document.getElementById(id);
 const state = { mesh: null, lm: null, selected: -1, yaw: 0, pitch: 0, distance: 1, center: [0, 0, 0],
                 home: [0, 0, 0], radius: 1, drag: null, gl: null, visible: null, stopped: false,
-                showTexture: true, wireframe: false, labels: false, preview: null };
+                showTexture: true, wireframe: false, labels: false, preview: null, side: null };
 
 // ---- small matrix helpers (column-major, as WebGL expects) ----
 function perspective(fovy, aspect, near, far) {
@@ -36,10 +36,10 @@ function transform(m, p) {
   return [(m[0]*x + m[4]*y + m[8]*z + m[12]) / w, (m[1]*x + m[5]*y + m[9]*z + m[13]) / w,
           (m[2]*x + m[6]*y + m[10]*z + m[14]) / w];
 }
-function eye() {
-  const cy = Math.cos(state.yaw), sy = Math.sin(state.yaw), cp = Math.cos(state.pitch), sp = Math.sin(state.pitch);
-  return [state.center[0] + state.distance * sy * cp, state.center[1] + state.distance * sp,
-          state.center[2] + state.distance * cy * cp];
+function eye(cam = state) {
+  const cy = Math.cos(cam.yaw), sy = Math.sin(cam.yaw), cp = Math.cos(cam.pitch), sp = Math.sin(cam.pitch);
+  return [cam.center[0] + cam.distance * sy * cp, cam.center[1] + cam.distance * sp,
+          cam.center[2] + cam.distance * cy * cp];
 }
 function lookAt(e, c, up) {
   let z = [e[0]-c[0], e[1]-c[1], e[2]-c[2]]; let l = Math.hypot(...z); z = z.map(v => v / l);
@@ -48,10 +48,12 @@ function lookAt(e, c, up) {
   return [x[0], y[0], z[0], 0, x[1], y[1], z[1], 0, x[2], y[2], z[2], 0,
           -(x[0]*e[0]+x[1]*e[1]+x[2]*e[2]), -(y[0]*e[0]+y[1]*e[1]+y[2]*e[2]), -(z[0]*e[0]+z[1]*e[1]+z[2]*e[2]), 1];
 }
-function viewProjection() {
-  const canvas = $("canvas");
-  const proj = perspective(30 * Math.PI / 180, canvas.width / canvas.height, state.radius * 0.05, state.radius * 20);
-  return multiply(proj, lookAt(eye(), state.center, [0, 1, 0]));
+// 30 degrees across the canvas's narrower side (two views side by side are tall and narrow).
+const HALF_FOV = 15 * Math.PI / 180;
+function viewProjection(cam = state, canvas = $("canvas")) {
+  const aspect = canvas.width / canvas.height, fovy = 2 * Math.atan(Math.tan(HALF_FOV) / Math.min(1, aspect));
+  const proj = perspective(fovy, aspect, state.radius * 0.05, state.radius * 20);
+  return multiply(proj, lookAt(eye(cam), cam.center, [0, 1, 0]));
 }
 
 // ---- WebGL setup ----
@@ -74,41 +76,45 @@ uniform sampler2D tex; uniform int mode;
 void main() { if (mode == 3) { gl_FragColor = vec4(0.06, 0.07, 0.09, 1.0); return; }
   vec3 base = mode == 0 ? texture2D(tex, vec2(vUv.x, 1.0 - vUv.y)).rgb : (mode == 1 ? vColor : vec3(0.78, 0.74, 0.7));
   float light = 0.35 + 0.65 * abs(dot(normalize(vNormal), vView)); gl_FragColor = vec4(base * light, 1.0); }`;
-const POINT_VS = `attribute vec3 position; attribute vec4 color; uniform mat4 mvp; uniform float size; varying vec4 vColor;
-void main() { vColor = color; gl_Position = mvp * vec4(position, 1.0); gl_PointSize = size; }`;
+const POINT_VS = `attribute vec3 position; attribute vec4 color; uniform mat4 mvp; uniform float size; uniform float bias; varying vec4 vColor;
+void main() { vColor = color; gl_Position = mvp * vec4(position, 1.0); gl_Position.z -= bias * gl_Position.w; gl_PointSize = size; }`;
 // ring = 0: a filled dot; ring = 1: a ring (the selection marker), dark outline for contrast on any skin.
 const POINT_FS = `precision mediump float; varying vec4 vColor; uniform int ring;
 void main() { float r = length(gl_PointCoord - 0.5); if (r > 0.5) discard;
   if (ring == 1) { if (r < 0.30) discard; gl_FragColor = r > 0.44 || r < 0.34 ? vec4(0.0, 0.0, 0.0, 1.0) : vColor; }
   else { gl_FragColor = r > 0.40 ? vec4(0.0, 0.0, 0.0, vColor.a) : vColor; } }`;
 
-function buffer(gl, data, target = gl.ARRAY_BUFFER) {
-  const b = gl.createBuffer(); gl.bindBuffer(target, b); gl.bufferData(target, data, gl.STATIC_DRAW); return b;
+function buffer(gl, data, target = gl.ARRAY_BUFFER, usage = gl.STATIC_DRAW) {
+  const b = gl.createBuffer(); gl.bindBuffer(target, b); gl.bufferData(target, data, usage); return b;
 }
 
-function setupGL(mesh, image) {
-  const canvas = $("canvas");
+// One renderer per canvas (its own WebGL context): the main view and the side view.
+function makeRenderer(canvas) {
   const gl = canvas.getContext("webgl", { antialias: true });
   if (!gl) throw new Error("this browser has no WebGL");
   if (!gl.getExtension("OES_element_index_uint")) throw new Error("WebGL lacks 32-bit indices");
-  state.gl = gl;
-  state.meshProgram = program(gl, MESH_VS, MESH_FS);
-  state.pointProgram = program(gl, POINT_VS, POINT_FS);
-  const n = mesh.vertex_count;
-  state.buffers = {
-    position: buffer(gl, mesh.positions), normal: buffer(gl, mesh.normals),
-    uv: buffer(gl, mesh.uv || new Float32Array(2 * n)),
-    color: buffer(gl, mesh.colors || new Float32Array(3 * n).fill(0.7)),
-    index: buffer(gl, mesh.faces, gl.ELEMENT_ARRAY_BUFFER),
-    points: gl.createBuffer(), pointColors: gl.createBuffer(),
-  };
-  state.mode = image ? 0 : (mesh.colors ? 1 : 2);
-  if (image) setTexture(image);
+  return { canvas, gl, meshProgram: program(gl, MESH_VS, MESH_FS), pointProgram: program(gl, POINT_VS, POINT_FS),
+           buffers: { points: gl.createBuffer(), pointColors: gl.createBuffer() }, texture: null, mesh: null };
 }
-function setTexture(image) {
-  const gl = state.gl;
-  if (!state.texture) state.texture = gl.createTexture();
-  gl.bindTexture(gl.TEXTURE_2D, state.texture);
+function uploadMesh(r, mesh, image) {
+  const gl = r.gl, n = mesh.vertex_count, b = r.buffers;
+  for (const key of ["position", "normal", "uv", "color", "index", "edges"]) if (b[key]) { gl.deleteBuffer(b[key]); delete b[key]; }
+  b.position = buffer(gl, mesh.positions, gl.ARRAY_BUFFER, gl.DYNAMIC_DRAW); b.normal = buffer(gl, mesh.normals, gl.ARRAY_BUFFER, gl.DYNAMIC_DRAW);
+  b.uv = buffer(gl, mesh.uv || new Float32Array(2 * n));
+  b.color = buffer(gl, mesh.colors || new Float32Array(3 * n).fill(0.7));
+  b.index = buffer(gl, mesh.faces, gl.ELEMENT_ARRAY_BUFFER);
+  r.mesh = mesh; r.edgeCount = 0;
+  r.mode = image ? 0 : (mesh.colors ? 1 : 2);
+  if (image) setTexture(r, image);
+}
+function setupGL(mesh, image) {
+  const r = makeRenderer($("canvas")); state.main = r; state.gl = r.gl; state.buffers = r.buffers;
+  uploadMesh(r, mesh, image); state.mode = r.mode;
+}
+function setTexture(r, image) {
+  const gl = r.gl;
+  if (!r.texture) r.texture = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_2D, r.texture);
   gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGB, gl.RGB, gl.UNSIGNED_BYTE, image);
   gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
   gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
@@ -133,66 +139,70 @@ function landmarkColor(i) {
 function isVisible(i) { return state.lm.placed[i] && (!state.visible || state.visible[i] !== false); }
 const marking = () => state.lm.mode === "mark";
 
-function drawPoints(gl, p, indices, size, alpha, ring) {
-  if (!indices.length) return;
-  const positions = [], colors = [];
-  indices.forEach(i => { positions.push(...state.lm.positions[i]);
-    colors.push(...(ring ? SELECTED_COLOR : landmarkColor(i)), alpha); });
-  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(positions), gl.DYNAMIC_DRAW);
-  attribute(gl, p, "position", state.buffers.points, 3);
-  gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(colors), gl.DYNAMIC_DRAW);
-  attribute(gl, p, "color", state.buffers.pointColors, 4);
+function pointPass(r, positions, colors, size, ring, bias = 0) {
+  if (!positions.length) return;
+  const gl = r.gl, p = r.pointProgram;
+  gl.bindBuffer(gl.ARRAY_BUFFER, r.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(positions.flat()), gl.DYNAMIC_DRAW);
+  attribute(gl, p, "position", r.buffers.points, 3);
+  gl.bindBuffer(gl.ARRAY_BUFFER, r.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(colors.flat()), gl.DYNAMIC_DRAW);
+  attribute(gl, p, "color", r.buffers.pointColors, 4);
   gl.uniform1f(gl.getUniformLocation(p, "size"), size);
+  gl.uniform1f(gl.getUniformLocation(p, "bias"), bias);
   gl.uniform1i(gl.getUniformLocation(p, "ring"), ring ? 1 : 0);
-  gl.drawArrays(gl.POINTS, 0, indices.length);
+  gl.drawArrays(gl.POINTS, 0, positions.length);
+}
+function drawPoints(r, indices, size, alpha, ring) {
+  pointPass(r, indices.map(i => state.lm.positions[i]), indices.map(i => [...(ring ? SELECTED_COLOR : landmarkColor(i)), alpha]), size, ring);
 }
 
-function draw() {
-  const gl = state.gl, canvas = $("canvas");
-  const dpr = window.devicePixelRatio || 1;
-  const w = Math.round(canvas.clientWidth * dpr), h = Math.round(canvas.clientHeight * dpr);
+// Clear, size the canvas to its box, draw the mesh (and wireframe) of renderer r from camera cam.
+function meshPass(r, cam) {
+  const gl = r.gl, canvas = r.canvas, dpr = window.devicePixelRatio || 1;
+  const w = Math.max(1, Math.round(canvas.clientWidth * dpr)), h = Math.max(1, Math.round(canvas.clientHeight * dpr));
   if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   gl.viewport(0, 0, w, h); gl.clearColor(0.12, 0.13, 0.15, 1); gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
-  const mvp = viewProjection(); state.mvp = mvp;
+  const mvp = viewProjection(cam, canvas); r.mvp = mvp;
   gl.enable(gl.DEPTH_TEST);
-  let p = state.meshProgram; gl.useProgram(p);
-  attribute(gl, p, "position", state.buffers.position, 3); attribute(gl, p, "normal", state.buffers.normal, 3);
-  attribute(gl, p, "uv", state.buffers.uv, 2); attribute(gl, p, "color", state.buffers.color, 3);
+  const p = r.meshProgram; gl.useProgram(p);
+  attribute(gl, p, "position", r.buffers.position, 3); attribute(gl, p, "normal", r.buffers.normal, 3);
+  attribute(gl, p, "uv", r.buffers.uv, 2); attribute(gl, p, "color", r.buffers.color, 3);
   gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
-  gl.uniform3fv(gl.getUniformLocation(p, "eye"), new Float32Array(eye()));
-  gl.uniform1i(gl.getUniformLocation(p, "mode"), state.showTexture ? state.mode : 2);
-  gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, state.buffers.index);
+  gl.uniform3fv(gl.getUniformLocation(p, "eye"), new Float32Array(eye(cam)));
+  gl.uniform1i(gl.getUniformLocation(p, "mode"), state.showTexture ? r.mode : 2);
+  if (r.texture) { gl.activeTexture(gl.TEXTURE0); gl.bindTexture(gl.TEXTURE_2D, r.texture); }
+  gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, r.buffers.index);
   if (state.wireframe) { gl.enable(gl.POLYGON_OFFSET_FILL); gl.polygonOffset(1, 1); }   // lines win the depth test
-  gl.drawElements(gl.TRIANGLES, state.mesh.index_count, gl.UNSIGNED_INT, 0);
+  gl.drawElements(gl.TRIANGLES, r.mesh.index_count, gl.UNSIGNED_INT, 0);
   gl.disable(gl.POLYGON_OFFSET_FILL);
   if (state.wireframe) {
-    if (!state.buffers.edges) {      // built on first use: three lines per triangle
-      const f = state.mesh.faces, e = new Uint32Array(2 * f.length);
+    if (!r.buffers.edges) {      // built on first use: three lines per triangle
+      const f = r.mesh.faces, e = new Uint32Array(2 * f.length);
       for (let t = 0; t < f.length; t += 3) {
         const o = 2 * t; e[o] = f[t]; e[o + 1] = f[t + 1]; e[o + 2] = f[t + 1]; e[o + 3] = f[t + 2]; e[o + 4] = f[t + 2]; e[o + 5] = f[t];
       }
-      state.buffers.edges = buffer(gl, e, gl.ELEMENT_ARRAY_BUFFER); state.edgeCount = e.length;
+      r.buffers.edges = buffer(gl, e, gl.ELEMENT_ARRAY_BUFFER); r.edgeCount = e.length;
     }
     gl.uniform1i(gl.getUniformLocation(p, "mode"), 3);
-    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, state.buffers.edges);
-    gl.drawElements(gl.LINES, state.edgeCount, gl.UNSIGNED_INT, 0);
+    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, r.buffers.edges);
+    gl.drawElements(gl.LINES, r.edgeCount, gl.UNSIGNED_INT, 0);
   }
+  gl.useProgram(r.pointProgram);
+  gl.uniformMatrix4fv(gl.getUniformLocation(r.pointProgram, "mvp"), false, new Float32Array(mvp));
+  return mvp;
+}
+
+// Both views: the main one (the scan and its landmarks) and, when there is one, the side view.
+function draw() { drawMain(); drawSide(); }
+function drawMain() {
+  const r = state.main, gl = r.gl, dpr = window.devicePixelRatio || 1;
+  state.mvp = meshPass(r, state); state.edgeCount = r.edgeCount;
   // Points on top of the mesh; those the surface hides (server-side ray test) are drawn faint.
   gl.disable(gl.DEPTH_TEST); gl.enable(gl.BLEND); gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
-  p = state.pointProgram; gl.useProgram(p);
-  gl.uniformMatrix4fv(gl.getUniformLocation(p, "mvp"), false, new Float32Array(mvp));
   const all = state.lm.positions.map((_, i) => i).filter(i => state.lm.placed[i]);
-  drawPoints(gl, p, all.filter(i => !isVisible(i)), 7 * dpr, 0.25, false);
-  drawPoints(gl, p, all.filter(i => isVisible(i)), 9 * dpr, 1.0, false);
-  if (state.selected >= 0 && state.lm.placed[state.selected]) drawPoints(gl, p, [state.selected], 24 * dpr, 1.0, true);
-  if (state.preview) {               // where a dragged landmark would go
-    gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.points); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(state.preview), gl.DYNAMIC_DRAW);
-    attribute(gl, p, "position", state.buffers.points, 3);
-    gl.bindBuffer(gl.ARRAY_BUFFER, state.buffers.pointColors); gl.bufferData(gl.ARRAY_BUFFER, new Float32Array([...SELECTED_COLOR, 1]), gl.DYNAMIC_DRAW);
-    attribute(gl, p, "color", state.buffers.pointColors, 4);
-    gl.uniform1f(gl.getUniformLocation(p, "size"), 24 * dpr); gl.uniform1i(gl.getUniformLocation(p, "ring"), 1);
-    gl.drawArrays(gl.POINTS, 0, 1);
-  }
+  drawPoints(r, all.filter(i => !isVisible(i)), 7 * dpr, 0.25, false);
+  drawPoints(r, all.filter(i => isVisible(i)), 9 * dpr, 1.0, false);
+  if (state.selected >= 0 && state.lm.placed[state.selected]) drawPoints(r, [state.selected], 24 * dpr, 1.0, true);
+  if (state.preview) pointPass(r, [state.preview], [[...SELECTED_COLOR, 1]], 24 * dpr, true);   // where a dragged landmark would go
   gl.disable(gl.BLEND);
   drawLabels();
   scheduleVisibility();
@@ -222,6 +232,145 @@ function scheduleVisibility() {
 async function updateVisibility() {
   const e = eye(); const r = await api("/api/visible", { eye: e });
   visibilityEye = e.map(v => Math.round(v * 100) / 100); state.visible = r.visible; draw();
+}
+
+// ---- the side view: the model (review) or a registered mesh with morph targets (preview) ----
+// Linked (the default), it shares the main camera's rotation, zoom and panning: the model is moved
+// onto the scan by the server (a similarity fit of the shared landmark names), so the same camera
+// shows the same part of both faces. Unlinked, it keeps a camera of its own.
+function sideCamera() {
+  const s = state.side;
+  if (!s.linked) return s.cam;
+  return { yaw: state.yaw, pitch: state.pitch, distance: state.distance, center: state.center.map((c, k) => c + s.offset[k]) };
+}
+// The model's point with the selected landmark's name (-1: none, or no model shown).
+function modelCorrespondence() {
+  const s = state.side;
+  if (!s || s.kind !== "model" || state.selected < 0) return -1;
+  const m = s.meshes.model, j = m.landmark_names.indexOf(state.lm.names[state.selected]);
+  return j >= 0 && m.landmark_positions[j] ? j : -1;
+}
+function sideFacing(cam, positions, normals) {       // model points facing the camera (the others are behind the head)
+  const e = eye(cam);
+  return positions.map((p, j) => !!p && (!normals || (normals[j][0] * (e[0] - p[0]) + normals[j][1] * (e[1] - p[1]) + normals[j][2] * (e[2] - p[2])) > 0));
+}
+function drawSide() {
+  const s = state.side; if (!s || !s.kind) return;
+  const r = s.renderer, gl = r.gl, dpr = window.devicePixelRatio || 1, cam = sideCamera();
+  s.mvp = meshPass(r, cam); s.highlighted = -1;
+  const layer = $("side-labels"); layer.replaceChildren();
+  if (s.kind !== "model") return;
+  const m = s.meshes.model, points = m.landmark_positions, facing = sideFacing(cam, points, m.landmark_normals);
+  const shown = points.map((_, j) => j).filter(j => facing[j]);
+  // The model's landmarks, hidden by the surface where it is in front of them (a depth test).
+  gl.enable(gl.BLEND); gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
+  pointPass(r, shown.map(j => points[j]), shown.map(() => [0.85, 0.88, 0.92, 1]), 7 * dpr, false, 0.006);
+  gl.disable(gl.DEPTH_TEST);
+  const j = modelCorrespondence();
+  if (j >= 0) { pointPass(r, [points[j]], [[...SELECTED_COLOR, 1]], 24 * dpr, true); s.highlighted = j; }
+  gl.disable(gl.BLEND);
+  if (!state.labels) return;
+  const rect = r.canvas.getBoundingClientRect();
+  shown.forEach(k => {
+    const [x, y] = screenOf(points[k], r);
+    const label = document.createElement("span"); label.className = "label" + (k === j ? " highlighted" : ""); label.textContent = m.landmark_names[k];
+    label.style.left = `${x - rect.left + 7}px`; label.style.top = `${y - rect.top - 7}px`; layer.appendChild(label);
+  });
+}
+async function loadSideMesh(kind) {
+  const [header, response] = await Promise.all([api(`/api/${kind}`), fetch(`/api/${kind}.bin`)]);
+  if (!response.ok) throw new Error(`cannot load the ${kind}: ` + response.statusText);
+  const mesh = parseMesh(header, await response.arrayBuffer());
+  mesh.image = mesh.has_texture ? await loadTexture(`/api/${kind}-texture.jpg`) : null;
+  if (kind === "preview") { mesh.base = mesh.positions.slice(); mesh.baseNormals = mesh.normals.slice(); mesh.weights = mesh.target_names.map(() => 0); }
+  return mesh;
+}
+function showSide(kind) {
+  const s = state.side; s.kind = kind; const mesh = s.meshes[kind];
+  uploadMesh(s.renderer, mesh, mesh.image);
+  // Linked: the same centre as the main view, shifted when this mesh lies elsewhere (a preview in another frame).
+  const p = mesh.positions; const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < p.length; i += 3) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[i + k]); hi[k] = Math.max(hi[k], p[i + k]); }
+  const inside = state.home.every((c, k) => c > lo[k] - 20 && c < hi[k] + 20);
+  s.offset = inside ? [0, 0, 0] : lo.map((v, k) => (v + hi[k]) / 2 - state.home[k]);
+  s.cam = { ...sideCamera(), center: sideCamera().center.slice() };
+  $("side-kind").value = kind; $("morph").hidden = kind !== "preview";
+  $("side-name").textContent = kind === "model" ? `model: ${mesh.name}` + (mesh.fit.rms_mm !== null ? ` (fitted on ${mesh.fit.shared_names} points, ${mesh.fit.rms_mm.toFixed(1)} mm rms)` : " (not fitted: fewer than 3 shared names)")
+                                                : `preview: ${mesh.name}`;
+  if (kind === "preview") { renderMorph(); applyMorph(); }
+  draw();
+}
+function setLinked(linked) {
+  const s = state.side; if (!s) return;
+  if (!linked) s.cam = { ...sideCamera(), center: sideCamera().center.slice() };   // unlinked: starts where it is
+  s.linked = linked; $("link-cameras").checked = linked; draw();
+}
+// Morph preview: positions = base + sum of weight x displacement, normals recomputed.
+function renderMorph() {
+  const m = state.side.meshes.preview, select = $("morph-target");
+  if (select.options.length !== m.target_names.length) {
+    select.replaceChildren(...m.target_names.map((name, t) => new Option(name, String(t))));
+  }
+  const t = Number(select.value || 0); $("morph-weight").value = String(m.weights[t] ?? 0);
+  $("morph-value").textContent = (m.weights[t] ?? 0).toFixed(2);
+}
+function applyMorph() {
+  const m = state.side.meshes.preview, n = m.vertex_count, out = m.positions;
+  out.set(m.base);
+  m.weights.forEach((w, t) => { if (!w) return; const d = m.displacements.subarray(3 * n * t, 3 * n * (t + 1));
+    for (let i = 0; i < 3 * n; i++) out[i] += w * d[i]; });
+  const normals = m.weights.some(w => w) ? vertexNormals(out, m.faces, n) : m.baseNormals;
+  m.normals.set(normals);
+  if (state.side.kind !== "preview") return;
+  const gl = state.side.renderer.gl, b = state.side.renderer.buffers;
+  gl.bindBuffer(gl.ARRAY_BUFFER, b.position); gl.bufferData(gl.ARRAY_BUFFER, out, gl.DYNAMIC_DRAW);
+  gl.bindBuffer(gl.ARRAY_BUFFER, b.normal); gl.bufferData(gl.ARRAY_BUFFER, m.normals, gl.DYNAMIC_DRAW);
+}
+function setMorphWeight(t, w) {
+  const m = state.side.meshes.preview; m.weights[t] = Math.max(0, Math.min(1, w));
+  $("morph-target").value = String(t); renderMorph(); applyMorph(); draw();
+}
+function vertexNormals(p, f, n) {      // area-weighted
+  const out = new Float32Array(3 * n);
+  for (let t = 0; t < f.length; t += 3) {
+    const a = 3 * f[t], b = 3 * f[t + 1], c = 3 * f[t + 2];
+    const ux = p[b] - p[a], uy = p[b + 1] - p[a + 1], uz = p[b + 2] - p[a + 2];
+    const vx = p[c] - p[a], vy = p[c + 1] - p[a + 1], vz = p[c + 2] - p[a + 2];
+    const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    for (const o of [a, b, c]) { out[o] += nx; out[o + 1] += ny; out[o + 2] += nz; }
+  }
+  for (let i = 0; i < 3 * n; i += 3) { const l = Math.hypot(out[i], out[i + 1], out[i + 2]) || 1; out[i] /= l; out[i + 1] /= l; out[i + 2] /= l; }
+  return out;
+}
+async function setupSide(mesh) {
+  const kinds = ["model", "preview"].filter(kind => mesh[`has_${kind}`]);
+  if (!kinds.length) return;
+  $("side").hidden = false; drawMain();          // the main view narrows to half
+  state.side = { kind: null, linked: true, offset: [0, 0, 0], cam: null, meshes: {}, highlighted: -1,
+                 renderer: makeRenderer($("side-canvas")) };
+  $("side-kind").hidden = kinds.length < 2;
+  $("side-kind").replaceChildren(...kinds.map(kind => new Option(kind === "model" ? "model" : "morph preview", kind)));
+  for (const kind of kinds) state.side.meshes[kind] = await loadSideMesh(kind);
+  showSide(kinds[0]);
+  const canvas = $("side-canvas");
+  canvas.addEventListener("contextmenu", e => e.preventDefault());
+  canvas.addEventListener("mousedown", e => { state.sideDrag = { x: e.clientX, y: e.clientY, pan: e.button === 2 || e.shiftKey }; e.preventDefault(); });
+  window.addEventListener("mousemove", e => {
+    const d = state.sideDrag; if (!d) return;
+    const dx = e.clientX - d.x, dy = e.clientY - d.y; d.x = e.clientX; d.y = e.clientY;
+    const s = state.side, cam = s.linked ? state : s.cam;
+    if (d.pan) pan(dx, dy, cam, canvas);
+    else { cam.yaw -= dx * 0.01; cam.pitch = Math.max(-1.4, Math.min(1.4, cam.pitch + dy * 0.01)); draw(); }
+  });
+  window.addEventListener("mouseup", () => { state.sideDrag = null; });
+  canvas.addEventListener("wheel", e => { e.preventDefault(); const cam = state.side.linked ? state : state.side.cam;
+    cam.distance *= Math.exp(e.deltaY * 0.001); draw(); }, { passive: false });
+  $("link-cameras").onchange = e => { setLinked(e.target.checked); e.target.blur(); };
+  $("side-kind").onchange = e => { showSide(e.target.value); e.target.blur(); };
+  $("morph-target").onchange = e => { renderMorph(); e.target.blur(); };
+  $("morph-weight").oninput = e => setMorphWeight(Number($("morph-target").value || 0), Number(e.target.value));
+  $("morph-reset").onclick = () => { state.side.meshes.preview.weights.fill(0); renderMorph(); applyMorph(); draw(); };
+  document.body.dataset.side = "1";
 }
 
 // ---- panel ----
@@ -308,8 +457,8 @@ function screenToRay(x, y) {
   const inv = invert(state.mvp), near = transform(inv, [nx, ny, -1]), far = transform(inv, [nx, ny, 1]);
   return { origin: near, direction: [far[0] - near[0], far[1] - near[1], far[2] - near[2]] };
 }
-function screenOf(p) {
-  const rect = $("canvas").getBoundingClientRect(), s = transform(state.mvp, p);
+function screenOf(p, r = state.main) {
+  const rect = r.canvas.getBoundingClientRect(), s = transform(r === state.main ? state.mvp : state.side.mvp, p);
   return [(s[0] + 1) / 2 * rect.width + rect.left, (1 - s[1]) / 2 * rect.height + rect.top];
 }
 function nearestLandmark(x, y) {
@@ -364,11 +513,11 @@ async function dragEnd(i, x, y) {
 }
 function setView(yaw, pitch) { state.yaw = yaw; state.pitch = pitch; draw(); }
 function resetView() { state.yaw = 0; state.pitch = 0; state.center = state.home.slice(); state.distance = state.radius * 4.2; draw(); }
-function pan(dx, dy) {
-  const m = lookAt(eye(), state.center, [0, 1, 0]); const rect = $("canvas").getBoundingClientRect();
-  const scale = 2 * state.distance * Math.tan(15 * Math.PI / 180) / rect.height;   // mm per pixel at the centre
+function pan(dx, dy, cam = state, canvas = $("canvas")) {
+  const m = lookAt(eye(cam), cam.center, [0, 1, 0]); const rect = canvas.getBoundingClientRect();
+  const scale = 2 * cam.distance * Math.tan(HALF_FOV) / Math.min(rect.width, rect.height);   // mm per pixel at the centre
   const right = [m[0], m[4], m[8]], up = [m[1], m[5], m[9]];
-  state.center = state.center.map((c, k) => c - (dx * right[k] - dy * up[k]) * scale); draw();
+  cam.center = cam.center.map((c, k) => c - (dx * right[k] - dy * up[k]) * scale); draw();
 }
 
 function toggle(what) {
@@ -394,11 +543,17 @@ async function quit(save) {
 async function loadMesh() {
   const [header, response] = await Promise.all([api("/api/mesh"), fetch("/api/mesh.bin")]);
   if (!response.ok) throw new Error("cannot load the mesh: " + response.statusText);
-  const buf = await response.arrayBuffer(), n = header.vertex_count; let offset = 0;
+  return parseMesh(header, await response.arrayBuffer());
+}
+// The server's arrays: positions, normals, [uv], [colours], faces, [morph displacements] (see server.py).
+function parseMesh(header, buf) {
+  const n = header.vertex_count; let offset = 0;
   const take = (Type, count) => { const a = new Type(buf, offset, count); offset += count * 4; return a; };
-  return { ...header, positions: take(Float32Array, 3 * n), normals: take(Float32Array, 3 * n),
-           uv: header.has_uv ? take(Float32Array, 2 * n) : null, colors: header.has_colors ? take(Float32Array, 3 * n) : null,
-           faces: take(Uint32Array, header.index_count) };
+  const mesh = { ...header, positions: take(Float32Array, 3 * n), normals: take(Float32Array, 3 * n),
+                 uv: header.has_uv ? take(Float32Array, 2 * n) : null, colors: header.has_colors ? take(Float32Array, 3 * n) : null,
+                 faces: take(Uint32Array, header.index_count) };
+  if (header.target_names) mesh.displacements = take(Float32Array, 3 * n * header.target_names.length);
+  return mesh;
 }
 async function loadTexture(path) {
   const image = new Image(); image.src = path; await image.decode(); return image;
@@ -456,6 +611,7 @@ async function main() {
     else if (k === "f") setView(0, 0); else if (k === "l") setView(-Math.PI / 2, 0); else if (k === "r") setView(Math.PI / 2, 0);
     else if (k === "home") resetView();
     else if (k === "t") toggle("texture"); else if (k === "w") toggle("wireframe"); else if (k === "g") toggle("labels");
+    else if (k === "k" && state.side) setLinked(!state.side.linked);
     else if (k === "escape") select(-1, { centre: false });
   });
   window.addEventListener("resize", draw);
@@ -511,7 +667,10 @@ async function main() {
   await new Promise(resolve => requestAnimationFrame(() => requestAnimationFrame(resolve))); mark("first_frame");
   if (mesh.has_texture) {
     const full = await loadTexture("/api/texture.jpg");
-    setTexture(full); draw(); mark("full_texture"); document.body.dataset.fullTexture = "1";
+    setTexture(state.main, full); draw(); mark("full_texture"); document.body.dataset.fullTexture = "1";
   }
+  // The model or preview beside the scan, once the scan is fully there.
+  try { await setupSide(mesh); mark("side"); }
+  catch (err) { status("Error loading the side view: " + err.message); window.faceregError = err.message; }
 }
 main().catch(err => { status("Error: " + err.message); window.faceregError = err.message; });
