@@ -27,10 +27,15 @@ const readline = require("readline");
   // Ready = the page's own clock when it set the marker (polling from here lags behind a busy page).
   await page.waitForFunction(() => window.faceregTimings && window.faceregTimings.first_frame !== undefined, null,
                              { timeout: 60000 });
+  // The side view (the model beside the scan, when given) loads after the full texture.
+  await page.waitForFunction(() => window.faceregTimings && window.faceregTimings.side !== undefined || window.faceregError,
+                             null, { timeout: 120000 });
   const t = await page.evaluate(() => ({ origin: performance.timeOrigin, ...window.faceregTimings }));
   const ready_s = (t.origin + t.start + t.ready - startedEpoch) / 1000;
   const first_frame_s = (t.origin + t.start + t.first_frame - startedEpoch) / 1000;
-  console.log(JSON.stringify({ ready_s, first_frame_s, seen_s, error, steps_ms, document_clock_started_ms: Math.round(origin_ms), navigation_ms: nav }));
+  const side_s = (t.origin + t.start + t.side - startedEpoch) / 1000;
+  const side_error = await page.evaluate(() => window.faceregError || null);
+  console.log(JSON.stringify({ ready_s, first_frame_s, side_s, side_error, seen_s, error, steps_ms, document_clock_started_ms: Math.round(origin_ms), navigation_ms: nav }));
   await browser.close();
   process.exit(0);
 })().catch(err => { console.log(JSON.stringify({ error: String(err) })); process.exit(1); });

@@ -10,6 +10,8 @@ Figures, one run:
     every control live; the page's own clock), measured from the moment the CLI's first line arrives;
   - first_frame_s: the same until that first frame is on screen (two animation frames later); with
     no GPU, Chromium rasterises WebGL in software (SwiftShader), which dominates this figure;
+  - with_model: the same with --model template.ply --model-landmarks template.ljson (the review's
+    side view): ready_s (the scan's view usable) and side_s (the model beside it, fitted and drawn);
   - texture: bytes and encode time of what the page fetches now (JPEG, encoded once before the
     server listens) against the peer, the previous server's PNG re-encoded on every request;
   - mesh: bytes of the binary mesh payload against the previous JSON payload.
@@ -73,14 +75,17 @@ def big_scan(folder: Path) -> tuple[Path, Path]:
     return obj, landmarks
 
 
-def ready_time(obj: Path, landmarks: Path, out: Path, node_modules: Path) -> dict:
-    """One start: Chromium up first, then the CLI; seconds from its first line to the page's ready."""
+def ready_time(obj: Path, landmarks: Path, out: Path, node_modules: Path, *, model: bool = False) -> dict:
+    """One start: Chromium up first, then the CLI; seconds from its first line to the page's ready
+    (`model`: with the template as the model, shown beside the scan)."""
     env = {**os.environ, "NODE_PATH": str(node_modules), "PYTHONPATH": str(REPO / "src")}
+    sample = shared_dir() / "data" / "menpo3d-sample"
+    model_options = ["--model", str(sample / "template.ply"), "--model-landmarks", str(sample / "template.ljson")] if model else []
     node = subprocess.Popen(["node", str(HERE / "viewer_ready.cjs")], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True, env=env)
     assert node.stdout.readline().strip() == "browser-up"
     cli = subprocess.Popen([str(Path(sys.executable).with_name("facereg")), "correct", str(obj), str(landmarks), "-o", str(out),
-                            "--no-browser"], stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            "--no-browser", *model_options], stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         started = time.perf_counter()
         line = cli.stderr.readline()
@@ -134,13 +139,18 @@ def main() -> None:
                                       "faces": np.frombuffer(session.mesh_bytes(), "<u4", header["index_count"],
                                                              32 * n).tolist()}))
     runs = [ready_time(obj, landmarks, folder / "out.json", node_modules) for _ in range(args.runs)]
+    model_runs = [ready_time(obj, landmarks, folder / "out.json", node_modules, model=True) for _ in range(args.runs)]
     ready = [r["ready_s"] for r in runs]
     first_frame = [r["first_frame_s"] for r in runs]
+    model_ready = [r["ready_s"] for r in model_runs]
+    model_side = [r["side_s"] for r in model_runs]
     figures = {
         "scan": {"vertices": mesh.vertex_count, "triangles": mesh.face_count, "texture": list(mesh.texture.shape[:2])},
         "ready_s": {"median": float(np.median(ready)), "runs": ready},
         "first_frame_s": {"median": float(np.median(first_frame)), "runs": first_frame},
         "runs": runs,
+        "with_model": {"ready_s": {"median": float(np.median(model_ready)), "runs": model_ready},
+                       "side_s": {"median": float(np.median(model_side)), "runs": model_side}, "runs": model_runs},
         "prepare_s": prepare_s,
         "texture": {"jpeg_bytes": len(jpeg), "png_bytes": len(png), "png_encode_s_per_request": png_s},
         "mesh": {"binary_bytes": len(session.mesh_bytes()), "json_bytes": json_mesh_bytes},
@@ -150,6 +160,9 @@ def main() -> None:
           f"({', '.join(f'{r:.2f}' for r in ready)})")
     print(f"first frame on screen (software WebGL, SwiftShader): median {np.median(first_frame):.2f} s "
           f"({', '.join(f'{r:.2f}' for r in first_frame)})")
+    print(f"with the model beside it (--model): ready median {np.median(model_ready):.2f} s "
+          f"({', '.join(f'{r:.2f}' for r in model_ready)}), model view drawn median {np.median(model_side):.2f} s "
+          f"({', '.join(f'{r:.2f}' for r in model_side)})")
     print(f"prepared once before listening: {prepare_s:.2f} s (mesh + JPEG)")
     print(f"texture: JPEG {len(jpeg) / 1e6:.2f} MB once vs PNG {len(png) / 1e6:.2f} MB re-encoded per request "
           f"in {png_s:.2f} s ({len(png) / len(jpeg):.1f}x the bytes)")

@@ -70,3 +70,17 @@ def test_mark_continues_from_an_existing_output_and_refuses_inputs(menpo_dir, tm
                                  "-o", str(menpo_dir / "james.ljson"), "--no-browser"])
     assert result.exit_code == 2
     assert "is the names file, an input: it must not be overwritten" in result.output.replace("\n", "")
+
+
+def test_preview_is_one_glb_and_not_for_a_batch(tmp_path):
+    from facereg.viewer.demo_scene import write_demo_files
+
+    paths = write_demo_files(tmp_path)
+    result = runner.invoke(app, ["correct", "--batch", str(tmp_path), "--preview", str(paths["preview"]), "--no-browser"])
+    assert result.exit_code == 2
+    assert result.output.replace("\n", "") == ("error: --batch reviews a folder: give no INPUT_MESH, LANDMARKS, -o or "
+                                               "--preview with it")
+    result = runner.invoke(app, ["correct", str(paths["scan"]), str(paths["landmarks"]), "-o", str(tmp_path / "o.json"),
+                                 "--preview", str(paths["model"]), "--no-browser"])
+    assert result.exit_code == 2 and "--preview takes a .glb (e.g. from facereg export)" in result.output.replace("\n", "")
+    assert "correction tool at" not in result.output

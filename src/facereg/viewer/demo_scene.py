@@ -103,7 +103,7 @@ def procedural_face(*, proportions=(1.0, 1.0), depth: float = 1.0, pose_deg=(0.0
     return mesh, Landmarks.from_scheme("ibug68", mesh.closest_points(positions).points, vertex_index=vertex_index)
 
 
-def smile_displacement(mesh: FaceMesh, landmarks: Landmarks, *, amount_mm: float = 8.0) -> np.ndarray:
+def smile_displacement(mesh: FaceMesh, landmarks: Landmarks, *, amount_mm: float = 12.0) -> np.ndarray:
     """(n, 3) mm: mouth corners up and out, cheeks forward: a morph target for the preview."""
     centre = landmarks.positions[[48, 54]].mean(axis=0)      # iBUG 48, 54: the mouth corners
     offset = mesh.vertices - centre
@@ -121,6 +121,10 @@ def _rotation(angles: np.ndarray) -> np.ndarray:
     return z @ y @ x
 
 
+#: The scan's face in :func:`demo_scene`: another person than the model, turned and shifted.
+SCAN_FACE = {"proportions": (1.06, 0.96), "depth": 1.08, "pose_deg": (4.0, -15.0, 2.0), "offset_mm": (25.0, -10.0, 40.0)}
+
+
 def demo_scene(*, n: int = 120, seed: int = 0):
     """(scan, its matched landmarks, model, model landmarks, preview GlbMorphs) of procedural faces.
 
@@ -135,8 +139,7 @@ def demo_scene(*, n: int = 120, seed: int = 0):
 
     rng = np.random.default_rng(seed)
     model, model_landmarks = procedural_face(n=n, name="model.obj")
-    scan, truth = procedural_face(proportions=(1.06, 0.96), depth=1.08, pose_deg=(4.0, -15.0, 2.0),
-                                  offset_mm=(25.0, -10.0, 40.0), n=n, name="scan.obj")
+    scan, truth = procedural_face(**SCAN_FACE, n=n, name="scan.obj")
     offsets = rng.normal(0.0, 0.6, (68, 3))
     wrong = np.array([19, 37, 30, 54, 8])
     offsets[wrong] = rng.normal(0.0, 1.0, (5, 3)) * [6, 6, 1] + [[5, 4, 0], [-4, 5, 0], [0, -7, 0], [6, -4, 0], [0, 7, 0]]

@@ -342,15 +342,20 @@ function vertexNormals(p, f, n) {      // area-weighted
   for (let i = 0; i < 3 * n; i += 3) { const l = Math.hypot(out[i], out[i + 1], out[i + 2]) || 1; out[i] /= l; out[i + 1] /= l; out[i + 2] /= l; }
   return out;
 }
-async function setupSide(mesh) {
+// Fetched and decoded while the main view's full texture loads; on the GPU once that is there.
+function fetchSide(mesh) {
   const kinds = ["model", "preview"].filter(kind => mesh[`has_${kind}`]);
+  return Promise.all(kinds.map(kind => loadSideMesh(kind).then(m => [kind, m])));
+}
+async function setupSide(loading) {
+  const loaded = await loading, kinds = loaded.map(([kind]) => kind);
   if (!kinds.length) return;
   $("side").hidden = false; drawMain();          // the main view narrows to half
   state.side = { kind: null, linked: true, offset: [0, 0, 0], cam: null, meshes: {}, highlighted: -1,
                  renderer: makeRenderer($("side-canvas")) };
   $("side-kind").hidden = kinds.length < 2;
   $("side-kind").replaceChildren(...kinds.map(kind => new Option(kind === "model" ? "model" : "morph preview", kind)));
-  for (const kind of kinds) state.side.meshes[kind] = await loadSideMesh(kind);
+  for (const [kind, m] of loaded) state.side.meshes[kind] = m;
   showSide(kinds[0]);
   const canvas = $("side-canvas");
   canvas.addEventListener("contextmenu", e => e.preventDefault());
@@ -665,12 +670,13 @@ async function main() {
   window.faceregReady = true; document.body.dataset.ready = "1"; mark("ready");
   // The full texture once the first frame is on screen (its upload blocks the page for a moment).
   await new Promise(resolve => requestAnimationFrame(() => requestAnimationFrame(resolve))); mark("first_frame");
+  const side = fetchSide(mesh); side.catch(() => {});     // (its error is reported below)
   if (mesh.has_texture) {
     const full = await loadTexture("/api/texture.jpg");
     setTexture(state.main, full); draw(); mark("full_texture"); document.body.dataset.fullTexture = "1";
   }
   // The model or preview beside the scan, once the scan is fully there.
-  try { await setupSide(mesh); mark("side"); }
+  try { await setupSide(side); mark("side"); }
   catch (err) { status("Error loading the side view: " + err.message); window.faceregError = err.message; }
 }
 main().catch(err => { status("Error: " + err.message); window.faceregError = err.message; });
