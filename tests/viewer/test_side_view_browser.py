@@ -23,7 +23,8 @@ def side(tmp_path_factory):
     scan, landmarks, model, model_landmarks, preview = demo_scene(n=70)
     session = CorrectionSession(scan, landmarks, out_path=tmp / "out.json", model=(model, model_landmarks),
                                 preview=preview, preview_name="scan.glb")
-    report, _ = run_page_script(serve(session), "side_view.cjs", str(tmp))
+    report, stopped = run_page_script(serve(session), "side_view.cjs", str(tmp), until_quit=True)
+    report["server_stopped"] = stopped
     return report, tmp, session, preview
 
 
@@ -127,3 +128,21 @@ def test_accept_unpin_undo_ctrl_y_and_the_save_button(side):
     saved = read_landmarks(shots / "out.json")
     assert np.flatnonzero(saved.pinned).tolist() == [5]
     assert np.allclose(saved.positions, session.landmarks.positions, atol=1e-3)
+
+
+def test_buttons_and_boxes_do_what_their_keys_do(side):
+    report, *_ = side
+    assert np.isclose(report["yaw_right_button"], np.pi / 2)
+    assert report["wireframe_box"] == [True, True, True]          # both views
+    shown, labels, visible = report["labels_box"]
+    assert shown is True and labels == visible > 10          # the right side view: one half of the face
+    assert report["morph_target"] == "0"
+
+
+def test_quit_cancel_keeps_serving_and_quit_without_saving_keeps_the_saved_file(side):
+    report, shots, session, _ = side
+    assert report["quit_dialog"] is True and report["after_cancel"] is True and report["still_serving"] is True
+    assert report["stopped"] == {"stopped": True, "saved": None, "dirty": True} and report["server_stopped"]
+    # Landmark 7 was accepted after the save: the session holds it, the file does not.
+    assert session.landmarks.pinned[7]
+    assert np.flatnonzero(read_landmarks(shots / "out.json").pinned).tolist() == [5]

@@ -32,7 +32,8 @@ def _bumps(x: np.ndarray, y: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """Sum of the feature bumps at (x, y) (mm) for a face `scale` (2,) times the schematic one."""
     z = np.zeros_like(x)
     for (cx, cy), (sx, sy), height in _FEATURES:
-        z += height * np.exp(-(((x - cx * scale[0]) / (sx * scale[0])) ** 2 + ((y - cy * scale[1]) / (sy * scale[1])) ** 2) / 2)
+        u, v = (x - cx * scale[0]) / (sx * scale[0]), (y - cy * scale[1]) / (sy * scale[1])
+        z += height * np.exp(-(u ** 2 + v ** 2) / 2)
     return z
 
 

@@ -108,6 +108,26 @@ const { openPage } = require("./launch.cjs");
   await page.waitForFunction(() => state.lm.dirty === false, null, { timeout: 20000 });
   out.status_after_save = await get(() => document.getElementById("status").textContent);
   out.pinned = await get(() => state.lm.pinned.map((p, i) => p ? i : -1).filter(i => i >= 0));
+
+  // The buttons and boxes the keys above stand for: Right side, wireframe, names, Accept, Undo, Redo.
+  await page.click("#right"); out.yaw_right_button = await get(() => state.yaw);
+  await page.click("#show-wireframe"); out.wireframe_box = await get(() => [state.wireframe, state.edgeCount > 0, state.side.renderer.edgeCount > 0]);
+  await page.click("#show-wireframe");
+  await page.click("#show-labels"); out.labels_box = await get(() => [state.labels, document.querySelectorAll("#labels .label").length,
+                                                                     state.lm.names.filter((_, i) => isVisible(i)).length]);
+  await page.click("#show-labels");
+  await page.selectOption("#morph-target", "0"); out.morph_target = await get(() => document.getElementById("morph-target").value);
+  await get(() => select(7)); await page.click("#accept");
+  await page.waitForFunction(() => state.lm.pinned[7] === true, null, { timeout: 20000 });
+  await page.click("#undo"); await page.waitForFunction(() => state.lm.pinned[7] === false, null, { timeout: 20000 });
+  await page.click("#redo"); await page.waitForFunction(() => state.lm.pinned[7] === true, null, { timeout: 20000 });
+  // Quit with unsaved changes: Cancel keeps the server; then Quit without saving stops it, the file as saved.
+  await page.click("#quit"); out.quit_dialog = await get(() => !document.getElementById("quit-dialog").hidden);
+  await page.click("#quit-cancel"); out.after_cancel = await get(() => document.getElementById("quit-dialog").hidden);
+  out.still_serving = await get(async () => (await api("/api/landmarks")).dirty);
+  await page.click("#quit"); await page.click("#quit-discard");
+  await page.waitForFunction(() => window.faceregStopped, null, { timeout: 20000 });
+  out.stopped = await get(() => window.faceregStopped);
   console.log(JSON.stringify(out));
   await browser.close();
 })().catch(err => { console.log(JSON.stringify({ error: String(err && err.stack || err) })); process.exit(1); });
