@@ -66,6 +66,9 @@ def test_unlinked_side_view_turns_alone_and_relinking_takes_the_main_camera(side
     before, after = report["after_side_wheel"], report["after_unlinked_side_drag"]
     assert after["main"] == before["main"]
     assert abs(after["side"][0] - before["side"][0]) > 0.5
+    # Unlinked, selecting a landmark centres the model view on the model's point of that name.
+    centre, point, model_name, name = report["unlinked_select"]
+    assert model_name == name and np.allclose(centre, point)
     assert report["relinked_checkbox"] is True and report["relinked"]["side"] == report["relinked"]["main"]
 
 

@@ -43,6 +43,10 @@ const { openPage } = require("./launch.cjs");
   out.unlinked_checkbox = await get(() => document.getElementById("link-cameras").checked);
   await drag(side, 100, 0); await frame();
   out.after_unlinked_side_drag = await camera();
+  await get(i => select(i), 8);
+  out.unlinked_select = await get(() => [sideCamera().center, state.side.meshes.model.landmark_positions[state.side.highlighted],
+                                         state.side.meshes.model.landmark_names[state.side.highlighted], state.lm.names[8]]);
+  await get(() => select(-1, { centre: false }));
   await page.click("#link-cameras");
   out.relinked = await camera();
   out.relinked_checkbox = await get(() => document.getElementById("link-cameras").checked);

@@ -429,6 +429,8 @@ function drawReference() {
 function select(i, { centre = true } = {}) {
   state.selected = i;
   if (i >= 0 && centre && state.lm.placed[i]) state.center = state.lm.positions[i].slice();   // orbit around it
+  const j = modelCorrespondence();      // unlinked, the model view centres on its own point
+  if (j >= 0 && centre && !state.side.linked) state.side.cam.center = state.side.meshes.model.landmark_positions[j].slice();
   // Status first: its height changes the list's, and the list then scrolls to the row.
   status(i < 0 ? "" : !state.lm.placed[i] ? placePrompt(i)
     : `Selected ${i}: ${state.lm.names[i]} — click the surface to move it` + (marking() ? "" : ", A to accept it where it is"));
