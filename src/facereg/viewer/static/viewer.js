@@ -389,7 +389,7 @@ function renderList() {
     const label = document.createElement("span"); label.className = "name"; label.textContent = `${i}: ${name}`;
     const conf = document.createElement("span"); conf.className = "conf";
     conf.textContent = !lm.placed[i] ? "not placed" : (lm.confidence ? lm.confidence[i].toFixed(2) : "");
-    const pin = document.createElement("span"); pin.className = "pin"; pin.textContent = lm.pinned[i] ? "📌" : "";
+    const pin = document.createElement("span"); pin.className = "pin"; pin.textContent = lm.pinned[i] ? "pin" : "";   // (text: no emoji font needed)
     row.append(swatch, label, conf, pin);
     row.onclick = () => select(i); list.appendChild(row);
   });
