@@ -1144,6 +1144,91 @@ def _evaluate_landmarks(dataset: Path, out_dir: Path, *, subjects, real_case: bo
                   f"from the true contour ({shown_dir / 'real_case.json'})", markup=False, highlight=False)
 
 
+# --- speech (issue 17 item 3): `facereg speak`, `facereg evaluate lipsync` ------------------------------------
+SpeechFaceOption = Annotated[Path, typer.Option("--face", help="Registered OBJ (MPEG-4 visemes; landmarks or "
+                                                ".reg.npz beside it) or an ARKit rig .glb (facereg rig).")]
+VoiceOption = Annotated[str, typer.Option("--voice", help="espeak-ng voice (espeak-ng --voices): en, en-us, de, ...")]
+RateOption = Annotated[int, typer.Option("--rate", min=80, max=450, help="Speaking rate, words per minute.")]
+SpeechFpsOption = Annotated[float, typer.Option("--fps", min=1.0, max=240.0, help="Frames per second.")]
+
+
+@app.command("speak", rich_help_panel="4. Animation")
+@user_errors
+def speak_cmd(text: Annotated[Optional[str], typer.Argument(metavar="TEXT", help="What to say (espeak-ng); "
+                                                            "omit with --phonemes.")] = None,
+              face: SpeechFaceOption = ..., out_path: Annotated[Path, typer.Option(
+                  "-o", "--out", help="OUT.mp4 (video with the audio track) or OUT.glb (animation, OUT.wav "
+                  "beside it).")] = ...,
+              voice: VoiceOption = "en", rate: RateOption = 160,
+              phonemes: Annotated[Optional[Path], typer.Option("--phonemes", help="Timed phonemes instead of "
+                                                               "TEXT: Praat .TextGrid or aligner .csv/.tsv.")] = None,
+              audio: Annotated[Optional[Path], typer.Option("--audio", help="The WAV the --phonemes were aligned to.")] = None,
+              landmarks: LandmarksOption = None, fps: SpeechFpsOption = 25.0,
+              intensity: Annotated[float, typer.Option(min=0.0, max=2.0, help="Scale of the mouth shapes.")] = 1.0,
+              size: SizeOption = 512, frame: FrameOption = "head", overwrite: OverwriteOption = False) -> None:
+    """Make a face speak: espeak-ng phonemes and audio (or timed phonemes and a WAV) -> visemes with
+    coarticulation -> MP4 with sound, or GLB + WAV."""
+    from facereg.export.frame import check_frame
+
+    _check_suffix(out_path, (".mp4", ".glb"), "output")
+    check_frame(frame)
+    if text is not None and phonemes is not None:
+        raise FaceRegError("give TEXT or --phonemes FILE --audio WAV, not both")
+    if not face.is_file():
+        raise FaceRegError("face not found; give a registered OBJ or a rig .glb", path=face)
+    _check_memory(f"--size {size}", (2 * size) ** 2 * 64, "use a smaller --size")
+    target = _claim(out_path, "speak", inputs=[face, landmarks, phonemes, audio], overwrite=overwrite)
+    from facereg.export.speech import load_speech, speech_for_face, write_speech
+    from facereg.render import rich_progress
+
+    speech = load_speech(text, voice=voice, rate_wpm=rate, phonemes_path=phonemes, audio_path=audio)
+    result = speech_for_face(face, speech, frame_rate=fps, landmarks_path=landmarks, intensity=intensity)
+    frames = result.animation.frame_count
+    if out_path.suffix.lower() == ".mp4":
+        _check_memory(f"{frames} frames at --size {size}", frames * size * size * 3,
+                      "use a shorter text or a smaller --size")
+    with rich_progress("Rendering", console=err.console) as progress, _staged(target) as staged:
+        write_speech(staged, result, speech, size=size, progress=progress, frame=frame)
+    extra = f" and {out_path.with_suffix('.wav')}" if out_path.suffix.lower() == ".glb" else ""
+    err.print(f"wrote {out_path}{extra}: {speech.duration_s:.2f} s, {frames} frames at {fps:g} fps, "
+              f"{len(speech.phonemes)} phonemes, {result.kind} mouth shapes", highlight=False)
+
+
+@evaluate_app.command("lipsync")
+@user_errors
+def evaluate_lipsync_cmd(face: SpeechFaceOption,
+                         text: Annotated[Optional[list[str]], typer.Option("--text", help="A sentence (repeat "
+                                                                           "the option; default three).")] = None,
+                         voice: VoiceOption = "en", rate: RateOption = 160, fps: SpeechFpsOption = 25.0,
+                         landmarks: LandmarksOption = None,
+                         out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write JSON here.")] = None,
+                         overwrite: OverwriteOption = False) -> None:
+    """Lip sync: mouth opening vs audio envelope (correlation) and viseme vs phoneme timing (ms)."""
+    import json
+
+    if not face.is_file():
+        raise FaceRegError("face not found; give a registered OBJ or a rig .glb", path=face)
+    target = _claim(out_path, "evaluate lipsync", inputs=[face, landmarks], overwrite=overwrite) if out_path else None
+    from facereg.export.speech import SENTENCES, evaluate_lipsync
+    from facereg.io.atomic import atomic_write_text
+
+    report = evaluate_lipsync(face, sentences=tuple(text) if text else SENTENCES, voice=voice, rate_wpm=rate,
+                              frame_rate=fps, landmarks_path=landmarks)
+    for row in report["sentences"]:
+        a, b = row["coarticulated"], row["step"]
+        out.print(f"{row['text'][:48]:48s}  r={a['correlation']:.2f} (step {b['correlation']:.2f})  "
+                  f"timing {a['timing_centre_mean_abs_ms']:.0f} ms (step {b['timing_centre_mean_abs_ms']:.0f} ms)",
+                  markup=False, highlight=False)
+    summary = report["summary"]["coarticulated"]
+    out.print(f"mean r = {summary['correlation_mean']:.2f}, min {summary['correlation_min']:.2f} (target >= 0.6); "
+              f"viseme centre error {summary['timing_centre_mean_abs_ms']:.0f} ms, onset "
+              f"{summary['timing_onset_mean_abs_ms']:.0f} ms", markup=False, highlight=False)
+    if target is not None:
+        with _staged(target) as staged:
+            atomic_write_text(staged, json.dumps(report, indent=1) + "\n")
+# --- end of speech ---------------------------------------------------------------------------------------------
+
+
 # Sub-apps last: help panels appear in the order commands are first registered.
 app.add_typer(landmarks_app, name="landmarks", rich_help_panel="2. Landmarks")
 app.add_typer(mpeg4_app, name="mpeg4", rich_help_panel="4. Animation")
