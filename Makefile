@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml
 	# numpy and wheel first: `facereg data sample` may prepare the menpo3d sdist with pip.
 	$(BIN)/pip install --quiet numpy wheel
 	$(BIN)/pip install --quiet -e '.[test]'
+	# espeak-ng (Debian package) for `facereg speak`; everything else works without it.
+	-tools/install_speech_deps.sh
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -355,9 +355,16 @@ def read_phoneme_table(path: Path | str) -> list[TimedPhoneme]:
     def column(names: Sequence[str]) -> int | None:
         return next((header.index(n) for n in names if n in header), None)
 
+    def number(cell: str) -> bool:
+        try:
+            float(cell)
+            return True
+        except ValueError:
+            return False
+
     start, end, duration, phone, kind = column(_START), column(_END), column(_DURATION), column(_PHONE), column(("type", "tier"))
-    if start is None and phone is None:     # no header: start, end, phone
-        start, end, phone, body = 0, 1, 2, rows
+    if len(rows[0]) >= 3 and number(rows[0][0]) and number(rows[0][1]):     # no header: start, end, phone
+        start, end, phone, duration, kind, body = 0, 1, 2, None, None, rows
     else:
         body = rows[1:]
         if start is None or phone is None or (end is None and duration is None):
