@@ -93,7 +93,9 @@ def _arpabet_viseme(symbol: str) -> int | None:
 
 def _guess_alphabet(symbols: Sequence[str]) -> str:
     spoken = [s for s in symbols if s != SILENCE]
-    if spoken and all(s == s.upper() and _arpabet_viseme(s) is not None for s in spoken):
+    # all upper case and mostly ARPAbet: ARPAbet (so a typo is reported as a bad ARPAbet symbol)
+    if spoken and all(s == s.upper() for s in spoken) and \
+            2 * sum(_arpabet_viseme(s) is not None for s in spoken) >= len(spoken):
         return "arpabet"
     if any(not s.isascii() for s in spoken):
         return "ipa"

@@ -1,0 +1,173 @@
+"""`facereg speak`: a rig GLB or a registered face speaking; MP4 with its audio track, GLB + WAV."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from facereg.cli import app
+from facereg.export.gltf import read_glb_morphs, write_glb
+from facereg.export.speech import ffmpeg_exe
+from facereg.io.speech import espeak_available, read_wav, write_wav
+
+runner = CliRunner()
+needs_espeak = pytest.mark.skipif(not espeak_available(),
+                                  reason="needs espeak-ng (Debian package): run tools/install_speech_deps.sh")
+
+PHONES = "start,end,phone\n0.0,0.15,sil\n0.15,0.25,B\n0.25,0.55,AA1\n0.55,0.65,M\n0.65,0.9,UW1\n0.9,1.2,sp\n"
+
+
+def _grid(n=12):
+    """A flat 120 x 120 mm face-sized grid, mouth slit at y = 0."""
+    x, y = np.meshgrid(np.linspace(-60, 60, n), np.linspace(-60, 60, n))
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(n * n)])
+    quads = np.array([[r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c]
+                      for r in range(n - 1) for c in range(n - 1)])
+    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    return vertices, faces
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """A tiny ARKit rig: jawOpen lowers the lower half, mouthLowerDown/UpperUp move the lip rows,
+    mouthPucker pulls to the middle, and an eye shape speech must leave alone."""
+    vertices, faces = _grid()
+    n = len(vertices)
+    y = vertices[:, 1]
+    lower_lip = np.isclose(y, -60 + 120 / 11 * 5)
+    upper_lip = np.isclose(y, -60 + 120 / 11 * 6)
+
+    def move(mask, dy=0.0, dx=0.0):
+        delta = np.zeros((n, 3))
+        delta[mask, 1] = dy
+        delta[mask, 0] = dx
+        return delta
+
+    targets = {"eyeBlink_L": move(y > 40, dy=-3.0), "jawOpen": move(y < 0, dy=-12.0) + move(lower_lip, dy=-3.0),
+               "mouthLowerDown_L": move(lower_lip & (vertices[:, 0] > 0), dy=-4.0),
+               "mouthLowerDown_R": move(lower_lip & (vertices[:, 0] < 0), dy=-4.0),
+               "mouthUpperUp_L": move(upper_lip & (vertices[:, 0] > 0), dy=3.0),
+               "mouthUpperUp_R": move(upper_lip & (vertices[:, 0] < 0), dy=3.0),
+               "mouthPucker": move(np.abs(y) < 15, dx=0.0) + np.column_stack(
+                   [-0.2 * vertices[:, 0] * (np.abs(y) < 15), np.zeros(n), np.zeros(n)])}
+    path = tmp_path_factory.mktemp("rig") / "rig.glb"
+    write_glb(path, vertices=vertices, faces=faces, morph_targets=targets)
+    return path
+
+
+@pytest.fixture(scope="module")
+def aligned(tmp_path_factory):
+    """Hand-written timed phonemes and a WAV of the same length (tones in the vowels)."""
+    folder = tmp_path_factory.mktemp("aligned")
+    rate = 16000
+    t = np.arange(int(1.2 * rate)) / rate
+    loud = ((t > 0.25) & (t < 0.55)) | ((t > 0.65) & (t < 0.9))
+    audio = 0.3 * np.sin(2 * np.pi * 220 * t) * loud
+    write_wav(folder / "take.wav", audio, rate)
+    (folder / "take.csv").write_text(PHONES)
+    return folder
+
+
+def _audio_of(mp4, rate=16000):
+    """The MP4's audio track decoded to mono PCM (what a player hears)."""
+    run = subprocess.run([ffmpeg_exe(), "-v", "error", "-i", str(mp4), "-map", "0:a:0", "-ac", "1", "-ar", str(rate),
+                          "-f", "s16le", "-"], capture_output=True, check=True)
+    return np.frombuffer(run.stdout, "<i2").astype(np.float64) / 32768
+
+
+def _video_frames(mp4):
+    import imageio_ffmpeg
+
+    return imageio_ffmpeg.count_frames_and_secs(str(mp4))
+
+
+def test_glb_from_timed_phonemes_keeps_the_rig_and_writes_the_wav(rig, aligned, tmp_path):
+    out = tmp_path / "bob.glb"
+    result = runner.invoke(app, ["speak", "--face", str(rig), "--phonemes", str(aligned / "take.csv"),
+                                 "--audio", str(aligned / "take.wav"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    glb = read_glb_morphs(out)
+    names = glb.target_names
+    assert names == read_glb_morphs(rig).target_names      # every rig target kept, in order
+    assert glb.times_s[0] == 0 and glb.times_s[-1] >= 1.2 - 1e-6
+    assert np.all(glb.weights[:, names.index("eyeBlink_L")] == 0)
+    jaw = glb.weights[:, names.index("jawOpen")]
+    at = lambda s: jaw[int(round(s * 25))]                 # noqa: E731
+    assert at(0.4) > 0.5 and at(0.6) < 0.5 * at(0.4) and at(0.0) < 0.05     # open on AA, closed on M and at rest
+    pucker = glb.weights[:, names.index("mouthPucker")]
+    assert pucker[int(0.78 * 25)] > 0.5                    # UW rounds the lips
+    wav, rate = read_wav(out.with_suffix(".wav"))
+    assert abs(len(wav) / rate - 1.2) < 1e-3
+
+
+def test_speak_glb_is_validator_clean(rig, aligned, tmp_path):
+    from test_gltf import validate
+
+    out = tmp_path / "bob.glb"
+    result = runner.invoke(app, ["speak", "--face", str(rig), "--phonemes", str(aligned / "take.csv"),
+                                 "--audio", str(aligned / "take.wav"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    report = validate(out)
+    assert report["errors"] == 0 and report["warnings"] == 0, report["messages"][:5]
+
+
+def test_mp4_carries_the_audio_in_sync(rig, aligned, tmp_path):
+    out = tmp_path / "bob.mp4"
+    result = runner.invoke(app, ["speak", "--face", str(rig), "--phonemes", str(aligned / "take.csv"),
+                                 "--audio", str(aligned / "take.wav"), "-o", str(out), "--size", "64"])
+    assert result.exit_code == 0, result.output
+    heard = _audio_of(out)
+    source, _ = read_wav(aligned / "take.wav")
+    assert abs(len(heard) / 16000 - 1.2) < 0.03            # the audio stream lasts as long as the WAV
+    frames, seconds = _video_frames(out)
+    assert frames == 31 and abs(seconds - 1.24) < 0.05     # frames 0 .. 1.2 s at 25 fps
+    # sync: the decoded track lines up with the WAV (AAC priming removed): best lag within 5 ms
+    n = min(len(heard), len(source))
+    lags = np.arange(-160, 161)
+    score = [np.dot(heard[max(0, k):n + min(0, k)], source[max(0, -k):n - max(0, k)]) for k in lags]
+    assert abs(lags[int(np.argmax(score))]) <= 80
+
+
+@needs_espeak
+def test_speak_text_with_espeak_to_mp4(rig, tmp_path):
+    out = tmp_path / "hello.mp4"
+    result = runner.invoke(app, ["speak", "Hello, I am a rig.", "--face", str(rig), "-o", str(out), "--size", "48",
+                                 "--rate", "200"])
+    assert result.exit_code == 0, result.output
+    heard = _audio_of(out)
+    frames, _ = _video_frames(out)
+    assert abs(frames / 25 - len(heard) / 16000) < 0.1     # video and sound of the same length
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--phonemes", "{csv}", "-o", "{out}.glb"], "error: --phonemes needs --audio WAV"),
+    (["--audio", "{wav}", "-o", "{out}.glb"], "error: --audio needs --phonemes FILE"),
+    (["-o", "{out}.gif"], "error: {out}.gif: unsupported output '.gif'; use .mp4 or .glb"),
+    (["hi", "--phonemes", "{csv}", "--audio", "{wav}", "-o", "{out}.glb"], "error: give TEXT or --phonemes"),
+    (["--phonemes", "{bad}", "--audio", "{wav}", "-o", "{out}.glb"], "error: {bad}: unknown arpabet phoneme"),
+    (["--phonemes", "{wav}", "--audio", "{wav}", "-o", "{out}.glb"], "error: {wav}: "),
+])
+def test_bad_input_is_one_line_exit_2(rig, aligned, tmp_path, argv, message):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("start,end,phone\n0,0.1,B\n0.1,0.3,AA1\n0.3,0.4,XX1\n")
+    values = {"csv": aligned / "take.csv", "wav": aligned / "take.wav", "out": tmp_path / "o", "bad": bad}
+    argv = [a.format(**values) for a in argv]
+    result = runner.invoke(app, ["speak", "--face", str(rig), *argv])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(message.format(**values)), lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]
+
+
+def test_a_glb_without_arkit_shapes_is_refused(aligned, tmp_path):
+    vertices, faces = _grid(4)
+    plain = tmp_path / "plain.glb"
+    write_glb(plain, vertices=vertices, faces=faces, morph_targets={"smile": np.ones_like(vertices)})
+    result = runner.invoke(app, ["speak", "--face", str(plain), "--phonemes", str(aligned / "take.csv"),
+                                 "--audio", str(aligned / "take.wav"), "-o", str(tmp_path / "o.glb")])
+    assert result.exit_code == 2
+    assert result.stderr.strip() == (f"error: {plain}: no ARKit jawOpen morph target among 1 targets; give a rig "
+                                     "with ARKit's names (facereg rig) or a registered OBJ")
