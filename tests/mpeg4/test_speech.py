@@ -45,9 +45,10 @@ def test_unknown_phoneme_is_one_line_naming_file_and_time():
     assert "\n" not in str(error.value)
 
 
-def test_coarticulation_is_continuous_and_sums_to_one():
+@pytest.mark.parametrize("group", ["opening", "shape"])
+def test_coarticulation_is_continuous_and_sums_to_one(group):
     fine = np.arange(0.0, 1.0, 0.001)
-    weights = viseme_weights(AMOON, fine)
+    weights = viseme_weights(AMOON, fine, group=group)
     assert np.allclose(weights.sum(axis=1), 1.0)
     # no steps: within 1 ms no viseme weight changes by more than 5 % (a cross-fade without ramp jumps 100 %)
     assert np.abs(np.diff(weights, axis=0)).max() < 0.05
@@ -61,9 +62,10 @@ def test_ramps_overlap_and_lips_close_for_the_bilabial():
     m = AMOON[2]
     centre = int(round((m.start_s + m.end_s) / 2 * 1000))
     assert weights[centre, 1] > 0.85                       # p b m dominate: the lips close
-    # the rounded vowel is anticipated: /uw/ is already rising before its acoustic start,
-    # and more during a weak /t/ than during the strong /m/
-    tune = viseme_weights(ATUNE, fine)
+    # lip rounding (the "shape" group) anticipates the rounded vowel: /uw/ is already rising before
+    # its acoustic start, and more during a weak /t/ than during the strong /m/
+    weights = viseme_weights(AMOON, fine, group="shape")
+    tune = viseme_weights(ATUNE, fine, group="shape")
     t = ATUNE[2]
     t_centre = int(round((t.start_s + t.end_s) / 2 * 1000))
     assert tune[t_centre, 14] > 0.2 and tune[t_centre, 14] > 2 * weights[centre, 14]
@@ -84,13 +86,17 @@ def test_timing_errors_are_small_for_coarticulation_and_measure_a_shift():
     assert np.allclose(late.centre_ms - errors.centre_ms, 50, atol=2)
 
 
-def test_fap_values_follow_the_viseme_recipes():
+def test_fap_values_follow_the_viseme_recipes_per_group():
     weights = np.zeros((2, 15))
     weights[0, 10] = 1.0
     weights[1, 10] = weights[1, 1] = 0.5
     values = viseme_fap_values(weights, intensity=1.0)
     assert values[0, 2] == 600.0                           # A: opens the jaw (FAP 3) by its recipe
     assert values[1, 2] == 300.0
+    rounded = np.zeros((2, 15))
+    rounded[:, 14] = 1.0
+    mixed = viseme_fap_values({"opening": weights, "shape": rounded}, intensity=1.0)
+    assert mixed[0, 2] == 600.0 and mixed[0, 16] == 350.0  # jaw from "opening", protrusion (FAP 17) from "shape"
 
 
 def test_arkit_weights_match_names_in_both_spellings_and_leave_others_at_zero():

@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 from facereg.errors import FaceRegError, InputFileError
 from facereg.io.speech import Speech, read_phonemes, read_wav, synthesize, write_wav
 from facereg.mpeg4 import speech as visemes_mod
-from facereg.mpeg4.speech import (arkit_columns, arkit_weights, audio_envelope, frame_times, lipsync_correlation,
-                                  phoneme_visemes, step_viseme_weights, viseme_timing_errors, viseme_weights)
+from facereg.mpeg4.speech import (arkit_columns, arkit_weights, audio_envelope, frame_times, group_weights,
+                                  lipsync_correlation, phoneme_visemes, step_viseme_weights, viseme_timing_errors,
+                                  viseme_weights)
 
 #: Three sentences for the lip-sync check (open and closed vowels, bilabials, rounding).
 SENTENCES = (
@@ -78,7 +79,7 @@ class RigSpeech(NamedTuple):
 
 class FaceSpeech(NamedTuple):
     animation: object                   # Mpeg4Animation or RigSpeech
-    viseme_weights: NDArray[np.float64]  # (f, 15) at the animation's frame times
+    viseme_weights: dict                 # {"opening", "shape"}: (f, 15) at the animation's frame times
     opening_mm: NDArray[np.float64]     # (f,) mouth opening per frame, mm (0 = neutral)
     kind: str                           # "mpeg4" or "arkit"
     coarticulated: bool = True          # False: the step cross-fade peer
@@ -124,8 +125,7 @@ def speech_for_face(face_path, speech: Speech, *, frame_rate: float = 25.0, land
     times = frame_times(duration, frame_rate)
     alphabet = speech.alphabet
     visemes = phoneme_visemes(speech.phonemes, alphabet=alphabet)
-    blend = viseme_weights if coarticulation else step_viseme_weights
-    weights = blend(speech.phonemes, times, visemes=visemes)
+    weights = group_weights(speech.phonemes, times, visemes=visemes, coarticulation=coarticulation)
     if face_path.suffix.lower() == ".glb":
         rig = _read_rig(face_path)
         morph = arkit_weights(weights, rig.target_names, intensity=intensity, source=str(face_path))

@@ -142,17 +142,32 @@ class Dominance(NamedTuple):
     ramp_s: float         # Gaussian time constant of the fall-off outside the segment's middle
 
 
-#: Dominance per viseme class (our values, in the spirit of Cohen & Massaro's: lip closures and lip-teeth
-#: contacts strong and short, tongue consonants weak so the lips anticipate and keep the vowels).
-DOMINANCE: Mapping[int, Dominance] = {
-    0: Dominance(1.0, 0.060),                                     # silence: the mouth rests
-    1: Dominance(4.0, 0.035), 2: Dominance(3.0, 0.035),           # p b m; f v
-    3: Dominance(0.6, 0.040), 4: Dominance(0.35, 0.040), 5: Dominance(0.3, 0.040),   # th; t d; k g
-    6: Dominance(1.5, 0.045), 7: Dominance(0.8, 0.040), 8: Dominance(0.35, 0.040),   # ch sh; s z; n l
-    9: Dominance(0.9, 0.050),                                     # r
-    10: Dominance(1.0, 0.060), 11: Dominance(1.0, 0.055), 12: Dominance(1.0, 0.055),  # vowels
-    13: Dominance(1.2, 0.060), 14: Dominance(1.4, 0.060),         # rounded vowels spread furthest
+#: Dominance per viseme class and articulatory group (our values, in the spirit of Cohen & Massaro's,
+#: whose dominances are per parameter). "opening" (jaw and lip aperture): lip closures and lip-teeth
+#: contacts strongest, the tongue consonants fairly strong too (the jaw rises for t, s, n); "shape"
+#: (lip width, rounding, protrusion): the tongue consonants weak, so the lips anticipate and keep
+#: the vowels' rounding or spreading.
+DOMINANCE: Mapping[str, Mapping[int, Dominance]] = {
+    "opening": {
+        0: Dominance(1.0, 0.060),                                     # silence: the mouth rests
+        1: Dominance(4.0, 0.035), 2: Dominance(3.0, 0.035),           # p b m; f v
+        3: Dominance(1.0, 0.040), 4: Dominance(1.2, 0.040), 5: Dominance(0.8, 0.040),    # th; t d; k g
+        6: Dominance(1.5, 0.045), 7: Dominance(1.5, 0.040), 8: Dominance(1.0, 0.040),    # ch sh; s z; n l
+        9: Dominance(0.9, 0.050),                                     # r
+        10: Dominance(1.0, 0.060), 11: Dominance(1.0, 0.055), 12: Dominance(1.0, 0.055),  # vowels
+        13: Dominance(1.0, 0.060), 14: Dominance(1.0, 0.060),
+    },
+    "shape": {
+        0: Dominance(1.0, 0.060),
+        1: Dominance(4.0, 0.035), 2: Dominance(3.0, 0.035),
+        3: Dominance(0.6, 0.040), 4: Dominance(0.35, 0.040), 5: Dominance(0.3, 0.040),
+        6: Dominance(1.5, 0.045), 7: Dominance(0.8, 0.040), 8: Dominance(0.35, 0.040),
+        9: Dominance(0.9, 0.050),
+        10: Dominance(1.0, 0.060), 11: Dominance(1.0, 0.055), 12: Dominance(1.0, 0.055),
+        13: Dominance(1.2, 0.060), 14: Dominance(1.4, 0.060),         # rounded vowels spread furthest
+    },
 }
+GROUPS = tuple(DOMINANCE)
 
 #: Anticipation: dominance reaches further ahead of a segment than behind it (lips lead the sound).
 ANTICIPATION = 1.3
@@ -164,8 +179,8 @@ def _segments(phonemes: Sequence[TimedPhoneme]) -> tuple[NDArray, NDArray]:
     return starts, ends
 
 
-def phoneme_dominance(phonemes: Sequence[TimedPhoneme], visemes: ArrayLike, times: ArrayLike
-                      ) -> NDArray[np.float64]:
+def phoneme_dominance(phonemes: Sequence[TimedPhoneme], visemes: ArrayLike, times: ArrayLike, *,
+                      group: str = "opening") -> NDArray[np.float64]:
     """(T, P) log-dominance of each phoneme at each time.
 
     Flat (log alpha) over the segment's middle, the segment minus one ramp time constant at each
@@ -175,8 +190,9 @@ def phoneme_dominance(phonemes: Sequence[TimedPhoneme], visemes: ArrayLike, time
     visemes = np.asarray(visemes, dtype=np.int64)
     times = np.asarray(times, dtype=np.float64)
     starts, ends = _segments(phonemes)
-    strength = np.array([DOMINANCE[v].strength for v in visemes])
-    ramp = np.array([DOMINANCE[v].ramp_s for v in visemes])
+    table = DOMINANCE[group]
+    strength = np.array([table[v].strength for v in visemes])
+    ramp = np.array([table[v].ramp_s for v in visemes])
     half = (ends - starts) / 2
     core = np.maximum(half - ramp, 0.0)           # half-width of the flat middle
     centre = (starts + ends) / 2
@@ -187,14 +203,15 @@ def phoneme_dominance(phonemes: Sequence[TimedPhoneme], visemes: ArrayLike, time
 
 
 def viseme_weights(phonemes: Sequence[TimedPhoneme], times: ArrayLike, *, visemes: ArrayLike | None = None,
-                   alphabet: str = "auto") -> NDArray[np.float64]:
+                   alphabet: str = "auto", group: str = "opening") -> NDArray[np.float64]:
     """(T, 15) viseme weights at `times` (s) with coarticulation; rows sum to 1 (column 0 = rest).
 
     Each phoneme's share of the summed dominances (:func:`phoneme_dominance`), added up per viseme
-    (a softmax over the log-dominances, so far from every phoneme the nearest one still wins).
+    (a softmax over the log-dominances, so far from every phoneme the nearest one still wins), for
+    one articulatory `group` ("opening" or "shape", see :data:`DOMINANCE`).
     """
     visemes = phoneme_visemes(phonemes, alphabet=alphabet) if visemes is None else np.asarray(visemes, np.int64)
-    log_dominance = phoneme_dominance(phonemes, visemes, times)
+    log_dominance = phoneme_dominance(phonemes, visemes, times, group=group)
     log_dominance -= log_dominance.max(axis=1, keepdims=True)
     share = np.exp(log_dominance)
     share /= share.sum(axis=1, keepdims=True)
@@ -204,9 +221,11 @@ def viseme_weights(phonemes: Sequence[TimedPhoneme], times: ArrayLike, *, viseme
 
 
 def step_viseme_weights(phonemes: Sequence[TimedPhoneme], times: ArrayLike, *, visemes: ArrayLike | None = None,
-                        transition_s: float = 0.06, alphabet: str = "auto") -> NDArray[np.float64]:
+                        transition_s: float = 0.06, alphabet: str = "auto", group: str = "opening"
+                        ) -> NDArray[np.float64]:
     """(T, 15) weights of the FAP 1 cross-fade (:func:`facereg.mpeg4.recipes.visemes_to_stream`): at a
-    phoneme's start its viseme ramps in linearly over `transition_s` from the previous one."""
+    phoneme's start its viseme ramps in linearly over `transition_s` from the previous one (the same
+    for every `group`)."""
     visemes = phoneme_visemes(phonemes, alphabet=alphabet) if visemes is None else np.asarray(visemes, np.int64)
     times = np.asarray(times, dtype=np.float64)
     starts, _ = _segments(phonemes)
@@ -234,12 +253,30 @@ def frame_times(duration_s: float, frame_rate: float) -> NDArray[np.float64]:
 SPEECH_INTENSITY = 0.5
 
 _VISEME_FAPS = np.array([[VISEMES[v].faps.get(n, 0.0) for n in range(1, 69)] for v in range(VISEME_COUNT)])
+#: FAPs of the "shape" group (lip width, corners, protrusion); every other viseme FAP is "opening".
+SHAPE_FAPS = (6, 7, 12, 13, 16, 17, 53, 54, 59, 60)
+_SHAPE_COLUMNS = np.isin(np.arange(1, 69), SHAPE_FAPS)
 
 
-def viseme_fap_values(weights: ArrayLike, *, intensity: float = SPEECH_INTENSITY) -> NDArray[np.float64]:
+def viseme_fap_values(weights: ArrayLike | Mapping[str, ArrayLike], *, intensity: float = SPEECH_INTENSITY
+                      ) -> NDArray[np.float64]:
     """(T, 68) low-level FAP values (FAPU) of (T, 15) viseme weights: the weighted viseme recipes,
-    times `intensity`."""
+    times `intensity`. Given ``{"opening": W1, "shape": W2}``, the shape FAPs (:data:`SHAPE_FAPS`)
+    follow W2 and the others W1."""
+    if isinstance(weights, Mapping):
+        opening = np.asarray(weights["opening"], dtype=np.float64) @ _VISEME_FAPS
+        shape = np.asarray(weights["shape"], dtype=np.float64) @ _VISEME_FAPS
+        return intensity * np.where(_SHAPE_COLUMNS[None], shape, opening)
     return intensity * (np.asarray(weights, dtype=np.float64) @ _VISEME_FAPS)
+
+
+def group_weights(phonemes: Sequence[TimedPhoneme], times: ArrayLike, *, visemes: ArrayLike | None = None,
+                  alphabet: str = "auto", coarticulation: bool = True) -> dict[str, NDArray[np.float64]]:
+    """``{"opening": (T, 15), "shape": (T, 15)}`` viseme weights (:func:`viseme_weights`, or the step
+    cross-fade :func:`step_viseme_weights` without `coarticulation`)."""
+    visemes = phoneme_visemes(phonemes, alphabet=alphabet) if visemes is None else np.asarray(visemes, np.int64)
+    blend = viseme_weights if coarticulation else step_viseme_weights
+    return {group: blend(phonemes, times, visemes=visemes, group=group) for group in GROUPS}
 
 
 def speech_animation(face, phonemes: Sequence[TimedPhoneme], *, duration_s: float | None = None,
@@ -256,8 +293,7 @@ def speech_animation(face, phonemes: Sequence[TimedPhoneme], *, duration_s: floa
 
     duration = phonemes[-1].end_s if duration_s is None else duration_s
     times = frame_times(duration, frame_rate)
-    blend = viseme_weights if coarticulation else step_viseme_weights
-    weights = blend(phonemes, times, alphabet=alphabet)
+    weights = group_weights(phonemes, times, alphabet=alphabet, coarticulation=coarticulation)
     values = effective_faps(viseme_fap_values(weights, intensity=SPEECH_INTENSITY * intensity))
     return animation(face, values, frame_rate=frame_rate, name=name)
 
@@ -304,10 +340,16 @@ def arkit_columns(target_names: Sequence[str]) -> dict[str, int]:
     return {shape: index[arkit_key(shape)] for shape in ARKIT_MOUTH_SHAPES if arkit_key(shape) in index}
 
 
-def arkit_weights(weights: ArrayLike, target_names: Sequence[str], *, intensity: float = 1.0,
-                  source: str = "rig") -> NDArray[np.float64]:
+#: ARKit shapes of the "shape" group (lip width, rounding, protrusion); the others are "opening".
+ARKIT_SHAPE_GROUP = ("mouthFunnel", "mouthPucker", "mouthSmile_L", "mouthSmile_R", "mouthStretch_L",
+                     "mouthStretch_R", "mouthShrugUpper", "mouthShrugLower")
+
+
+def arkit_weights(weights: ArrayLike | Mapping[str, ArrayLike], target_names: Sequence[str], *,
+                  intensity: float = 1.0, source: str = "rig") -> NDArray[np.float64]:
     """(T, K) morph weights in [0, 1] of a rig with `target_names` for (T, 15) viseme weights times
-    `intensity` (shapes no recipe uses stay 0)."""
+    `intensity` (shapes no recipe uses stay 0). Given ``{"opening": W1, "shape": W2}``, the shapes
+    of :data:`ARKIT_SHAPE_GROUP` follow W2 and the others W1."""
     columns = arkit_columns(target_names)
     if "jawOpen" not in columns:
         raise FaceRegError(f"{source}: no ARKit jawOpen morph target among {len(target_names)} targets; "
@@ -317,7 +359,14 @@ def arkit_weights(weights: ArrayLike, target_names: Sequence[str], *, intensity:
         for shape, value in shapes.items():
             if shape in columns:
                 recipe[viseme, columns[shape]] = value
-    return np.clip(intensity * (np.asarray(weights, dtype=np.float64) @ recipe), 0.0, 1.0)
+    if isinstance(weights, Mapping):
+        shape_columns = np.zeros(len(target_names), dtype=bool)
+        shape_columns[[columns[n] for n in ARKIT_SHAPE_GROUP if n in columns]] = True
+        mixed = np.where(shape_columns[None], np.asarray(weights["shape"], dtype=np.float64) @ recipe,
+                         np.asarray(weights["opening"], dtype=np.float64) @ recipe)
+    else:
+        mixed = np.asarray(weights, dtype=np.float64) @ recipe
+    return np.clip(intensity * mixed, 0.0, 1.0)
 
 
 # --- lip-sync check ---------------------------------------------------------------------------------------------
