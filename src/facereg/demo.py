@@ -10,7 +10,9 @@ Run as ``python -m facereg.demo --out out/demo``. Steps (each writes into the ou
 5. where the ICT-FaceKit data is present: a small synthetic scan database, its registration,
    interpolation of one person's expressions (GLB + MP4) and transfer of them onto james;
 6. MPEG-4: the six parametric expressions on james, and playback of a real .fap file;
-7. ``README.md`` and ``results.json`` with the figures measured.
+7. where espeak-ng is installed: ``talking_james.mp4``, registered james speaking a sentence with its
+   audio track (``facereg speak``);
+8. ``README.md`` and ``results.json`` with the figures measured.
 """
 
 from __future__ import annotations
@@ -167,6 +169,10 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     log.step("6. MPEG-4 parametric animation on james")
     _mpeg4_steps(out_dir, log, james_reg, sample, size=size)
 
+    # 7. Speech ------------------------------------------------------------------------------------
+    log.step("7. Speech: talking james (espeak-ng)")
+    _speech_step(out_dir, log, size=size)
+
     log.results["total_seconds"] = time.perf_counter() - started
     (out_dir / "results.json").write_text(json.dumps(log.results, indent=1) + "\n")
     readme = out_dir / "README.md"
@@ -245,6 +251,27 @@ def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
                 "played on james.")
     else:
         log.say(f"Skipped .fap playback: {samples} is not there.")
+
+
+TALKING_JAMES_TEXT = "Hello, I am James. I was scanned, registered, and now I can talk."
+
+
+def _speech_step(out_dir, log, *, size):
+    from facereg.export.speech import lipsync_report, speech_for_face, write_speech
+    from facereg.io.speech import ESPEAK_HINT, espeak_available, synthesize
+
+    if not espeak_available():
+        log.say(f"Skipped: espeak-ng is not installed ({ESPEAK_HINT}).")
+        return
+    speech = synthesize(TALKING_JAMES_TEXT)
+    result = speech_for_face(out_dir / "james.registered.obj", speech, frame_rate=25.0)
+    write_speech(out_dir / "talking_james.mp4", result, speech, size=size // 4 * 4)
+    report = lipsync_report(result, speech, frame_rate=25.0)
+    log.results["talking_james"] = report
+    log.say(f"`talking_james.mp4`: registered james says \"{TALKING_JAMES_TEXT}\" ({speech.duration_s:.1f} s, "
+            f"espeak-ng voice en at 160 wpm, audio track in sync); mouth opening vs audio envelope r = "
+            f"{report['correlation']:.2f}, viseme centres {report['timing_centre_mean_abs_ms']:.0f} ms from the "
+            "phoneme centres on average.")
 
 
 def main(argv=None) -> int:
