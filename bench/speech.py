@@ -47,7 +47,9 @@ def ict_rig(path: Path) -> Path:
 
 
 def espeak_checks() -> dict:
-    """Pause RMS against vowel RMS in espeak's own audio, and library audio against the program's."""
+    """Pause RMS against vowel RMS in espeak's own audio, and where the library's audio stops sounding
+    against the program's (the first synthesis of a process is sample-identical to ``espeak-ng -w``;
+    later ones differ by a few samples, espeak keeping its voice source's state between utterances)."""
     rows = []
     for text in SENTENCES:
         speech = synthesize(text)
@@ -64,11 +66,13 @@ def espeak_checks() -> dict:
             wav = Path(folder) / "cli.wav"
             subprocess.run(["espeak-ng", "-v", "en", "-s", "160", "-w", str(wav), text], check=True)
             cli, _ = read_wav(wav)
-        n = len(speech.audio)
+        def sounding_s(x):     # time of the last audible sample (the program pads a final pause)
+            return float(np.flatnonzero(np.abs(x) > 1e-3)[-1] / speech.sample_rate)
+
         rows.append({"text": text, "phonemes": len(speech.phonemes), "duration_s": speech.duration_s,
                      "pause_rms_over_vowel_rms": (float(np.mean(pauses) / np.mean(vowels)) if pauses else None),
-                     "library_equals_program_audio": bool(len(cli) >= n and np.abs(cli[:n] - speech.audio).max() < 1e-4),
-                     "program_trailing_silence_s": (len(cli) - n) / speech.sample_rate})
+                     "library_minus_program_sounding_ms": 1000 * (sounding_s(speech.audio) - sounding_s(cli)),
+                     "program_trailing_silence_s": (len(cli) - len(speech.audio)) / speech.sample_rate})
     return {"sentences": rows}
 
 

@@ -191,7 +191,9 @@ def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160) -> Speech:
     -------
     Speech
         Mono float audio at espeak's rate (22,050 Hz) and phonemes back to back; each starts at the
-        sample espeak reports for it, pauses are ``sil``.
+        sample espeak reports for it, pauses are ``sil``. The first synthesis of a process gives the
+        samples ``espeak-ng -w`` writes; later ones may differ by a few samples (espeak keeps its
+        voice source's state between utterances), their phoneme times always matching their audio.
     """
     if not text or not text.strip():
         raise FaceRegError("no text to speak; give a sentence, or --phonemes FILE --audio WAV")
