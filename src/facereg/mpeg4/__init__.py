@@ -7,6 +7,8 @@ Reference: ``../shared/docs/mpeg4-facial-animation.md``. Frame: +x the face's le
 * :mod:`facereg.mpeg4.fapu` - :func:`measure_fapu` on a neutral face, :class:`Fapu`;
 * :mod:`facereg.mpeg4.recipes` - expressions and visemes as FAP vectors, FAP 1/2 blending,
   phoneme strings to viseme tracks and FAP streams.
+* :mod:`facereg.mpeg4.speech` - timed phonemes (espeak-ng, ARPAbet, IPA, SAMPA) to visemes with
+  coarticulation (dominance blend), FAP values or ARKit mouth-shape weights, lip-sync measures.
 
 .fap files are read and written by :mod:`facereg.io.fap`.
 """
