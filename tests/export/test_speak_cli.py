@@ -171,3 +171,27 @@ def test_a_glb_without_arkit_shapes_is_refused(aligned, tmp_path):
     assert result.exit_code == 2
     assert result.stderr.strip() == (f"error: {plain}: no ARKit jawOpen morph target among 1 targets; give a rig "
                                      "with ARKit's names (facereg rig) or a registered OBJ")
+
+
+def test_registered_face_path_plays_mpeg4_visemes_with_the_wav_beside(menpo_dir, aligned, tmp_path):
+    """A face mesh with its landmarks beside it (james + james.ljson) speaks through the MPEG-4 visemes."""
+    out = tmp_path / "james.glb"
+    result = runner.invoke(app, ["speak", "--face", str(menpo_dir / "james.obj"), "--phonemes",
+                                 str(aligned / "take.csv"), "--audio", str(aligned / "take.wav"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    glb = read_glb_morphs(out)
+    assert out.with_suffix(".wav").is_file()
+    lip = np.abs(glb.weights[:, glb.target_names.index("FAP_52_raise_b_midlip_o")])   # lower lip down / up
+    assert lip[int(0.4 * 25)] > 0.8 and lip[int(0.6 * 25)] < 0.4 * lip[int(0.4 * 25)]   # AA open, M closed
+    jaw = [name for name in glb.target_names if name.startswith("FAP_03_open_jaw")]
+    assert jaw and glb.weights[int(0.4 * 25), glb.target_names.index(jaw[-1])] > 0
+
+
+@needs_espeak
+def test_lipsync_coarticulation_follows_the_audio_better_than_the_step_cross_fade(menpo_dir):
+    from facereg.export.speech import evaluate_lipsync
+
+    report = evaluate_lipsync(menpo_dir / "james.obj")
+    ours, step = report["summary"]["coarticulated"], report["summary"]["step"]
+    assert ours["correlation_mean"] > 0.55 and ours["correlation_mean"] > 1.5 * step["correlation_mean"]
+    assert ours["timing_centre_mean_abs_ms"] < 20 < step["timing_centre_mean_abs_ms"]
