@@ -265,7 +265,7 @@ def _speech_step(out_dir, log, *, size):
         return
     speech = synthesize(TALKING_JAMES_TEXT)
     result = speech_for_face(out_dir / "james.registered.obj", speech, frame_rate=25.0)
-    write_speech(out_dir / "talking_james.mp4", result, speech, size=size // 4 * 4)
+    write_speech(out_dir / "talking_james.mp4", result, speech, size=max(64, size * 2 // 3 // 4 * 4))
     report = lipsync_report(result, speech, frame_rate=25.0)
     log.results["talking_james"] = report
     log.say(f"`talking_james.mp4`: registered james says \"{TALKING_JAMES_TEXT}\" ({speech.duration_s:.1f} s, "
