@@ -47,9 +47,8 @@ def ict_rig(path: Path) -> Path:
 
 
 def espeak_checks() -> dict:
-    """Pause RMS against vowel RMS in espeak's own audio, and where the library's audio stops sounding
-    against the program's (the first synthesis of a process is sample-identical to ``espeak-ng -w``;
-    later ones differ by a few samples, espeak keeping its voice source's state between utterances)."""
+    """Pause RMS against vowel RMS in espeak's own audio, and the library's audio against the program's
+    (``espeak-ng -w``, which pads a final pause), after other sentences were spoken."""
     rows = []
     for text in SENTENCES:
         speech = synthesize(text)
@@ -72,6 +71,8 @@ def espeak_checks() -> dict:
         rows.append({"text": text, "phonemes": len(speech.phonemes), "duration_s": speech.duration_s,
                      "pause_rms_over_vowel_rms": (float(np.mean(pauses) / np.mean(vowels)) if pauses else None),
                      "library_minus_program_sounding_ms": 1000 * (sounding_s(speech.audio) - sounding_s(cli)),
+                     "library_equals_program_audio": bool(len(cli) >= len(speech.audio) and np.array_equal(
+                         np.round(cli[:len(speech.audio)] * 32768), np.round(speech.audio * 32768))),
                      "program_trailing_silence_s": (len(cli) - len(speech.audio)) / speech.sample_rate})
     return {"sentences": rows}
 

@@ -178,3 +178,11 @@ def test_espeak_rate_and_voice_errors():
 
     with pytest.raises(FaceRegError, match="--voice: espeak-ng has no voice 'xx-zz'"):
         synthesize("hello", voice="xx-zz")
+
+
+@needs_espeak
+def test_espeak_gives_the_same_audio_whatever_was_spoken_before():
+    first = synthesize("Please open the window, it is far too warm in here.")
+    synthesize("Something else entirely, with a pause.")
+    again = synthesize("Please open the window, it is far too warm in here.")
+    assert np.array_equal(first.audio, again.audio) and first.phonemes == again.phonemes

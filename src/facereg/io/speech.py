@@ -22,6 +22,8 @@ import csv
 import ctypes
 import ctypes.util
 import io
+import os
+import pickle
 import re
 import threading
 import wave
@@ -191,33 +193,72 @@ def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160) -> Speech:
     -------
     Speech
         Mono float audio at espeak's rate (22,050 Hz) and phonemes back to back; each starts at the
-        sample espeak reports for it, pauses are ``sil``. The first synthesis of a process gives the
-        samples ``espeak-ng -w`` writes; later ones may differ by a few samples (espeak keeps its
-        voice source's state between utterances), their phoneme times always matching their audio.
+        sample espeak reports for it, pauses are ``sil``. The audio is the one ``espeak-ng -w`` writes
+        (without its final pause): every synthesis runs in a forked child that starts espeak afresh,
+        because espeak carries its voice source's state from one utterance to the next (a text
+        spoken after another came out up to 33 ms longer) and cannot be restarted in one process.
     """
     if not text or not text.strip():
         raise FaceRegError("no text to speak; give a sentence, or --phonemes FILE --audio WAV")
     if not 80 <= int(rate_wpm) <= 450:
         raise FaceRegError(f"--rate: {rate_wpm} words per minute is outside 80..450")
+    if espeak_library() is None:
+        _engine()    # raises the one-line "not installed" error
+    if hasattr(os, "fork"):
+        audio16, sample_rate, events = _in_child(text, voice, int(rate_wpm))
+    else:
+        audio16, sample_rate, events = _synthesize_here(text, voice, int(rate_wpm))
+    audio = audio16.astype(np.float32) / 32768.0
+    if len(audio) == 0 or not events:
+        raise FaceRegError(f"espeak-ng produced no speech for {text[:40]!r}")
+    return Speech(audio, sample_rate, _espeak_phonemes(events, len(audio), sample_rate), "espeak")
+
+
+def _synthesize_here(text: str, voice: str, rate_wpm: int) -> tuple[NDArray[np.int16], int, list]:
     with _LOCK:
         state = _engine()
         lib = state["lib"]
         if lib.espeak_SetVoiceByName(voice.encode("utf-8")) != 0:
             raise FaceRegError(f"--voice: espeak-ng has no voice {voice!r}; list them with espeak-ng --voices")
-        lib.espeak_SetParameter(_RATE, int(rate_wpm), 0)
+        lib.espeak_SetParameter(_RATE, rate_wpm, 0)
         state["chunks"].clear()
         state["events"].clear()
         data = text.encode("utf-8") + b"\0"
         buffer = ctypes.create_string_buffer(data, len(data))
         lib.espeak_Synth(buffer, len(data), 0, _POS_CHARACTER, 0, _CHARS_UTF8, None, None)
         lib.espeak_Synchronize()
-        audio = (np.concatenate(state["chunks"]).astype(np.float32) / 32768.0 if state["chunks"]
-                 else np.zeros(0, np.float32))
-        events = list(state["events"])
-        sample_rate = int(state["rate"])
-    if len(audio) == 0 or not events:
-        raise FaceRegError(f"espeak-ng produced no speech for {text[:40]!r}")
-    return Speech(audio, sample_rate, _espeak_phonemes(events, len(audio), sample_rate), "espeak")
+        audio = np.concatenate(state["chunks"]) if state["chunks"] else np.zeros(0, np.int16)
+        return audio.astype(np.int16), int(state["rate"]), list(state["events"])
+
+
+def _in_child(text: str, voice: str, rate_wpm: int) -> tuple[NDArray[np.int16], int, list]:
+    """:func:`_synthesize_here` in a forked child (a fresh espeak each time); errors come back as text."""
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:   # child: synthesize, send the result, leave without running the parent's cleanup
+        status = 0
+        try:
+            os.close(read_end)
+            try:
+                payload = pickle.dumps(("ok", _synthesize_here(text, voice, rate_wpm)))
+            except FaceRegError as exc:
+                payload = pickle.dumps(("error", exc.message))
+            with os.fdopen(write_end, "wb") as pipe:
+                pipe.write(payload)
+        except BaseException:
+            status = 1
+        finally:
+            os._exit(status)
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as pipe:
+        data = pipe.read()
+    os.waitpid(pid, 0)
+    if not data:
+        raise FaceRegError(f"espeak-ng failed on {text[:40]!r}; check it with espeak-ng -w out.wav \"TEXT\"")
+    kind, value = pickle.loads(data)
+    if kind == "error":
+        raise FaceRegError(value)
+    return value
 
 
 def _espeak_phonemes(events: list, sample_count: int, sample_rate: int) -> list[TimedPhoneme]:
