@@ -12,6 +12,7 @@ from facereg.cli import app
 from facereg.export.gltf import read_glb_morphs, write_glb
 from facereg.export.speech import ffmpeg_exe
 from facereg.io.speech import espeak_available, read_wav, write_wav
+from test_gltf import http_root  # noqa: F401  (the three.js page server fixture)
 
 runner = CliRunner()
 needs_espeak = pytest.mark.skipif(not espeak_available(),
@@ -112,6 +113,25 @@ def test_speak_glb_is_validator_clean(rig, aligned, tmp_path):
     assert result.exit_code == 0, result.output
     report = validate(out)
     assert report["errors"] == 0 and report["warnings"] == 0, report["messages"][:5]
+
+
+@pytest.mark.browser
+def test_threejs_plays_the_speech_glb_with_moving_mouth_shapes(rig, aligned, http_root):
+    from test_gltf import CHROMIUM, _node
+
+    base_url, folder = http_root
+    out = folder / "bob.glb"
+    result = runner.invoke(app, ["speak", "--face", str(rig), "--phonemes", str(aligned / "take.csv"),
+                                 "--audio", str(aligned / "take.wav"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    page = _node("run_three.cjs", f"{base_url}/harness/morph_page.html?glb=/data/bob.glb&seconds=1.2",
+                 str(CHROMIUM))[0]
+    assert page["ok"], page["errors"] + page["console"]
+    names = page["morphTargetNames"]
+    assert names == read_glb_morphs(rig).target_names and page["animationCount"] == 1
+    weights = np.array([s["weights"] for s in page["samples"]])
+    assert np.ptp(weights[:, names.index("jawOpen")]) > 0.3            # the jaw moves while it plays
+    assert np.all(weights[:, names.index("eyeBlink_L")] == 0)
 
 
 def test_mp4_carries_the_audio_in_sync(rig, aligned, tmp_path):
