@@ -1178,6 +1178,8 @@ def speak_cmd(text: Annotated[Optional[str], typer.Argument(metavar="TEXT", help
         raise FaceRegError("face not found; give a registered OBJ or a rig .glb", path=face)
     _check_memory(f"--size {size}", (2 * size) ** 2 * 64, "use a smaller --size")
     target = _claim(out_path, "speak", inputs=[face, landmarks, phonemes, audio], overwrite=overwrite)
+    if out_path.suffix.lower() == ".glb":   # the WAV beside it is part of the output: never an input
+        _claim(out_path.with_suffix(".wav"), "speak", inputs=[face, landmarks, phonemes, audio], overwrite=overwrite)
     from facereg.export.speech import load_speech, speech_for_face, write_speech
     from facereg.render import rich_progress
 

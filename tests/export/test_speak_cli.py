@@ -182,6 +182,16 @@ def test_bad_input_is_one_line_exit_2(rig, aligned, tmp_path, argv, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]
 
 
+def test_the_wav_beside_the_glb_never_replaces_the_input_recording(rig, aligned, tmp_path):
+    take = tmp_path / "take.wav"
+    take.write_bytes((aligned / "take.wav").read_bytes())
+    before = take.read_bytes()
+    result = runner.invoke(app, ["speak", "--face", str(rig), "--phonemes", str(aligned / "take.csv"),
+                                 "--audio", str(take), "-o", str(tmp_path / "take.glb")])
+    assert result.exit_code == 2 and result.stderr.startswith(f"error: {take}: is an input of this command")
+    assert take.read_bytes() == before and not (tmp_path / "take.glb").exists()
+
+
 def test_a_glb_without_arkit_shapes_is_refused(aligned, tmp_path):
     vertices, faces = _grid(4)
     plain = tmp_path / "plain.glb"
