@@ -129,9 +129,15 @@ def test_threejs_plays_the_speech_glb_with_moving_mouth_shapes(rig, aligned, htt
     assert page["ok"], page["errors"] + page["console"]
     names = page["morphTargetNames"]
     assert names == read_glb_morphs(rig).target_names and page["animationCount"] == 1
-    weights = np.array([s["weights"] for s in page["samples"]])
-    assert np.ptp(weights[:, names.index("jawOpen")]) > 0.3            # the jaw moves while it plays
+    samples = page["samples"]
+    weights = np.array([s["weights"] for s in samples])
+    jaw = names.index("jawOpen")
+    assert np.ptp(weights[:, jaw]) > 0.01                               # the jaw moves while it plays
     assert np.all(weights[:, names.index("eyeBlink_L")] == 0)
+    # and three.js plays what the file holds, at the times its mixer reported (load-proof: no timing)
+    glb = read_glb_morphs(out)
+    played = np.array([s["time"] for s in samples])
+    assert np.allclose(weights[:, jaw], np.interp(played, glb.times_s, glb.weights[:, jaw]), atol=1e-3)
 
 
 def test_mp4_carries_the_audio_in_sync(rig, aligned, tmp_path):
