@@ -1144,6 +1144,91 @@ def _evaluate_landmarks(dataset: Path, out_dir: Path, *, subjects, real_case: bo
                   f"from the true contour ({shown_dir / 'real_case.json'})", markup=False, highlight=False)
 
 
+# ===== rig / drive / evaluate rig (issue 17: ARKit blendshape rig from one registered neutral) =====
+RigNamesOption = Annotated[str, typer.Option("--names", help="arkit: ARKit's 52 names (split ICT shapes summed, "
+                                             "tongueOut absent); ict: ICT-FaceKit's 53.")]
+
+
+@app.command("rig", rich_help_panel="4. Animation")
+@user_errors
+def rig_cmd(neutral: Annotated[Path, typer.Argument(metavar="NEUTRAL_REGISTERED", help="Registered neutral (.obj "
+                                                    "from facereg register; its .reg.npz sidecar is used).")],
+            out_path: Annotated[Path, typer.Option("-o", "--out", help="RIG.glb (one morph target per shape) or "
+                                                   "a folder (neutral.obj + one OBJ per shape + rig.json).")],
+            names: RigNamesOption = "arkit",
+            unit: UnitOption = None,
+            frame: FrameOption = "head",
+            overwrite: OverwriteOption = False) -> None:
+    """ARKit-ready blendshapes for a registered face: ICT-FaceKit's shapes by deformation transfer."""
+    from facereg.animation.rig import NAME_SETS
+
+    if names not in NAME_SETS:
+        raise FaceRegError(f"unknown --names {names!r}; use arkit or ict")
+    as_glb = out_path.suffix.lower() == ".glb"
+    if not as_glb and out_path.suffix:
+        raise FaceRegError(f"unsupported output {out_path.suffix!r}; give RIG.glb or a folder", path=out_path)
+    _check_frame(frame)
+    output = _claim(out_path, "rig", inputs=[neutral], folder=not as_glb, overwrite=overwrite)
+    from facereg.animation.rig import lid_gaps, rig_from_file, write_rig_objs
+    from facereg.export import write_glb
+
+    rig = rig_from_file(neutral, names=names, unit=unit)
+    with _staged(output) as staged:
+        if as_glb:
+            arguments = _in_head_frame(rig.glb_arguments(), frame, rig.base_name, what=neutral)
+            write_glb(staged, **arguments, extras={"facereg": {"rig": {"names": names, "base": rig.base_name,
+                                                                       "levels": rig.levels, "notes": rig.notes}}})
+        else:
+            write_rig_objs(staged, rig)
+    rest = lid_gaps(rig.neutral, rig.base_name)
+    blink = {side: lid_gaps(rig.neutral + rig.displacement(name), rig.base_name)[side]
+             for side, name in (("right", "eyeBlinkRight" if names == "arkit" else "eyeBlink_R"),
+                                ("left", "eyeBlinkLeft" if names == "arkit" else "eyeBlink_L"))}
+    err.print(f"{out_path}: {len(rig.names)} shapes ({names}) in {rig.seconds:.1f} s; lid gap right "
+              f"{rest['right']:.1f} -> {blink['right']:.1f} mm, left {rest['left']:.1f} -> {blink['left']:.1f} mm "
+              "at eyeBlink = 1", highlight=False)
+    for note in rig.notes:
+        _say(f"note: {note}")
+
+
+@app.command("drive", rich_help_panel="4. Animation")
+@user_errors
+def drive_cmd(rig_path: Annotated[Path, typer.Argument(metavar="RIG.glb", help="A rig GLB (facereg rig) with "
+                                                       "ARKit-named morph targets.")],
+              take: Annotated[Path, typer.Option("--arkit", help="Live Link Face CSV (Timecode, BlendShapeCount, the "
+                                                 "52 columns, HeadYaw...) or a JSON list of {t, weights}.")],
+              out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb (the rig + animation) or "
+                                                     ".mp4/.gif (rendered).")],
+              fps: Annotated[float, typer.Option(min=1.0, max=240.0, help="Frames per second of the output.")] = 30.0,
+              take_fps: Annotated[Optional[float], typer.Option(min=1.0, max=240.0, help="Rate the CSV's timecode "
+                                                                "frames count in (default: guessed, e.g. 60).")] = None,
+              head: Annotated[bool, typer.Option(help="Apply the take's head rotation.")] = True,
+              size: SizeOption = 384,
+              overwrite: OverwriteOption = False) -> None:
+    """Play an ARKit take (Live Link Face CSV or JSON frames) on a rig: animated GLB or video."""
+    from facereg.export.drive import OUTPUT_SUFFIXES, drive, write_driven
+
+    _check_suffix(out_path, OUTPUT_SUFFIXES, "output")
+    _check_memory(f"--size {size}", (2 * size) ** 2 * 64, "use a smaller --size")
+    target = _claim(out_path, "drive", inputs=[rig_path, take], overwrite=overwrite)
+    driven = drive(rig_path, take, fps=fps, take_fps=take_fps, head=head)
+    if out_path.suffix.lower() != ".glb":
+        _check_memory(f"{driven.frame_count} frames at --size {size}", driven.frame_count * size * size * 3,
+                      "use a shorter take, a lower --fps or a smaller --size")
+    from facereg.render import rich_progress
+
+    with rich_progress("Rendering", console=err.console) as progress, _staged(target) as staged:
+        write_driven(staged, driven, size=size, progress=progress)
+    head_note = ", head rotation" if driven.rotations is not None else ""
+    err.print(f"{out_path}: {driven.frame_count} frames at {driven.fps:g} fps, {len(driven.used)} of "
+              f"{len(driven.rig.target_names)} shapes driven{head_note}", highlight=False)
+    if driven.dropped:
+        _say(f"note: the rig has no {', '.join(driven.dropped)}; those weights were dropped")
+
+
+# ===== end of rig / drive block ======================================================================
+
+
 # Sub-apps last: help panels appear in the order commands are first registered.
 app.add_typer(landmarks_app, name="landmarks", rich_help_panel="2. Landmarks")
 app.add_typer(mpeg4_app, name="mpeg4", rich_help_panel="4. Animation")

@@ -580,8 +580,16 @@ def write_rig_objs(folder: str | os.PathLike, rig: Rig) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = list(save_mesh(folder / "neutral.obj", rig.mesh()))
+    shared_png = folder / "neutral.png"
     for name in rig.names:
-        written += save_mesh(folder / f"{name}.obj", rig.mesh(name))
+        files = save_mesh(folder / f"{name}.obj", rig.mesh(name))
+        png, mtl = folder / f"{name}.png", folder / f"{name}.mtl"
+        if shared_png.is_file() and png in files and mtl in files:
+            # one copy of the texture for all shapes: each material points at the neutral's image
+            atomic_write_text(mtl, mtl.read_text().replace(png.name, shared_png.name))
+            png.unlink()
+            files = [f for f in files if f != png]
+        written += files
     atomic_write_text(folder / "rig.json", json.dumps({"format": "facereg.rig", "names": rig.names,
                                                        "base_name": rig.base_name, "levels": rig.levels,
                                                        "notes": rig.notes}, indent=1) + "\n")

@@ -176,7 +176,7 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
               vertex_colors: ArrayLike | None = None, morph_targets: dict[str, ArrayLike] | None = None,
               animation: tuple[ArrayLike, ArrayLike] | None = None, name: str = "face",
               morph_normals: bool = True, animation_name: str = "expressions",
-              extras: dict | None = None) -> GlbInfo:
+              extras: dict | None = None, rotation: tuple[ArrayLike, ArrayLike] | None = None) -> GlbInfo:
     """Write a textured face mesh with morph targets and a morph-weight animation as a .glb.
 
     Parameters
@@ -210,6 +210,9 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
     extras : dict, optional
         JSON-serialisable application data added to ``mesh.extras`` beside ``targetNames`` (e.g. the
         MPEG-4 writer's ``targetAmplitudes``).
+    rotation : (times_s, quaternions), optional
+        A head rotation track: keyframe times (r,) and unit quaternions (r, 4) ``x, y, z, w`` of the
+        node about its origin, LINEAR (glTF slerps), in the same clip as `animation`.
 
     Returns
     -------
@@ -311,15 +314,28 @@ def write_glb(path: str | os.PathLike, *, vertices: ArrayLike, faces: ArrayLike,
     gltf.scenes.append(pygltflib.Scene(name=name, nodes=[0]))
     gltf.scene = 0
 
+    samplers, channels = [], []
     if animation is not None:
         times, weights = _check_animation(animation, len(targets))
         time_accessor = blob.accessor(times, kind="SCALAR", bounds=True)
         weight_accessor = blob.accessor(weights.ravel(), kind="SCALAR")
-        gltf.animations.append(pygltflib.Animation(
-            name=animation_name,
-            samplers=[pygltflib.AnimationSampler(input=time_accessor, output=weight_accessor, interpolation="LINEAR")],
-            channels=[pygltflib.AnimationChannel(sampler=0, target=pygltflib.AnimationChannelTarget(
-                node=0, path="weights"))]))
+        samplers.append(pygltflib.AnimationSampler(input=time_accessor, output=weight_accessor, interpolation="LINEAR"))
+        channels.append(pygltflib.AnimationChannel(sampler=0, target=pygltflib.AnimationChannelTarget(
+            node=0, path="weights")))
+    if rotation is not None:
+        rotation_times = np.asarray(rotation[0], dtype=np.float32).ravel()
+        quaternions = np.asarray(rotation[1], dtype=np.float64).reshape(-1, 4)
+        if len(quaternions) != len(rotation_times) or not len(rotation_times) or \
+                not np.isfinite(quaternions).all() or np.any(np.diff(rotation_times) <= 0):
+            raise ValueError("rotation needs increasing times and one finite quaternion per time")
+        quaternions = quaternions / np.linalg.norm(quaternions, axis=1, keepdims=True)
+        samplers.append(pygltflib.AnimationSampler(
+            input=blob.accessor(rotation_times, kind="SCALAR", bounds=True),
+            output=blob.accessor(quaternions.astype(np.float32), kind="VEC4"), interpolation="LINEAR"))
+        channels.append(pygltflib.AnimationChannel(sampler=len(samplers) - 1, target=pygltflib.AnimationChannelTarget(
+            node=0, path="rotation")))
+    if samplers:
+        gltf.animations.append(pygltflib.Animation(name=animation_name, samplers=samplers, channels=channels))
 
     binary = blob.bytes()
     gltf.buffers.append(pygltflib.Buffer(byteLength=len(binary)))

@@ -148,4 +148,30 @@ def animation_video(path: str | os.PathLike, animation: MorphAnimation, *, fps: 
     return write_video(path, images, fps=fps)
 
 
-__all__ = ["animation_video", "caricature_sheet", "interpolation_sheet", "transfer_sheet"]
+def rig_sheet(neutral: ArrayLike, faces: ArrayLike, names: Sequence[str], displacements: ArrayLike, *,
+              columns: int = 8, size: int = 160, yaw_deg: float = 0.0, uv: ArrayLike | None = None,
+              face_uv: ArrayLike | None = None, texture: ArrayLike | None = None) -> NDArray[np.uint8]:
+    """The neutral and every blendshape at weight 1, one labelled cell each, `columns` per row.
+
+    One camera frames all shapes (so motions compare across cells); ``neutral`` is the first cell.
+    """
+    from PIL import Image, ImageDraw
+
+    from facereg.render.raster import _font
+
+    neutral = np.asarray(neutral, dtype=np.float64)
+    displacements = np.asarray(displacements, dtype=np.float64)
+    frames = np.concatenate([neutral[None], neutral[None] + displacements])
+    images = render_sequence(frames, faces, yaw_deg=yaw_deg, **_options(size, uv, face_uv, texture))
+    labels = ["neutral", *names]
+    font = _font(max(10, size // 12))
+    cells = []
+    for image, label in zip(images, labels):
+        picture = Image.fromarray(image)
+        ImageDraw.Draw(picture).text((4, 2), label, fill=(20, 20, 20), font=font)
+        cells.append(np.asarray(picture))
+    rows = [cells[i:i + columns] for i in range(0, len(cells), columns)]
+    return contact_sheet(rows, padding=4)
+
+
+__all__ = ["animation_video", "caricature_sheet", "interpolation_sheet", "rig_sheet", "transfer_sheet"]
