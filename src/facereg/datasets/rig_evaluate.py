@@ -10,6 +10,8 @@ the registered neutral W0 alone; for shape k the truth is the registered shape s
 * ``transfer_mm``: mean over the shape's region of ``|W0 + D_k - Wk|`` (D_k the rig's shape),
 * ``no_motion_mm``: the same for ``D_k = 0`` (``|W0 - Wk|``), the error of doing nothing,
 * ``ratio``: transfer over no motion (the target is <= 0.5 for every shape),
+* ``lid_gap_mm`` (per person): upper-to-lower lid distance at rest, on the rig at eyeBlink = 1 and
+  on the registered blink scan,
 * ``exact_mm``: mean ``|D_k - T_k|`` against the exact motion T_k of the same surface points
   (ICT's delta at each registered vertex's ICT correspondence, no registration noise).
 
@@ -29,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from facereg.animation.arkit import ARKIT_FROM_ICT, ARKIT_NAMES
-from facereg.animation.rig import build_rig, ict_shapes
+from facereg.animation.rig import build_rig, ict_shapes, lid_gaps
 from facereg.animation.transfer import face_size_ratio, neutral_similarity
 from facereg.io.landmarks import Landmarks
 from facereg.registration import OUTSIDE, register
@@ -178,6 +180,12 @@ def evaluate_rig(*, people: int = 2, seed: int = 0, names: list[str] | None = No
                 if region.any() else 0.0
             row["region_vertices"] = int(region.sum())
             record["shapes"][name] = row
+            if name in ("eyeBlinkLeft", "eyeBlinkRight"):
+                side = "left" if name == "eyeBlinkLeft" else "right"
+                record.setdefault("lid_gap_mm", {})[side] = {
+                    "rest": lid_gaps(reg0.vertices, "ibug68")[side],
+                    "rig_blink": lid_gaps(reg0.vertices + rig.displacement(name), "ibug68")[side],
+                    "scan_blink": lid_gaps(reg_k.vertices, "ibug68")[side]}
             done += 1
             if progress:
                 progress(done, total)
