@@ -1226,6 +1226,47 @@ def drive_cmd(rig_path: Annotated[Path, typer.Argument(metavar="RIG.glb", help="
         _say(f"note: the rig has no {', '.join(driven.dropped)}; those weights were dropped")
 
 
+@evaluate_app.command("rig")
+@user_errors
+def evaluate_rig_cmd(people: Annotated[int, typer.Option(min=1, max=100, help="Synthetic people to scan.")] = 2,
+                     seed: Annotated[int, typer.Option(help="Identity and pose seed.")] = 0,
+                     shapes: Annotated[Optional[str], typer.Option(help="Comma-separated ARKit shapes "
+                                                                   "(default: the 51 ICT has).")] = None,
+                     out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the report "
+                                                                      "(JSON) here.")] = None,
+                     overwrite: OverwriteOption = False) -> None:
+    """Rig synthetic people and compare every shape with its registered scan (vs no motion)."""
+    import json
+
+    from facereg.animation.arkit import ARKIT_FROM_ICT
+
+    names = None
+    if shapes:
+        names = [n.strip() for n in shapes.split(",") if n.strip()]
+        bad = [n for n in names if not ARKIT_FROM_ICT.get(n)]
+        if bad:
+            raise FaceRegError(f"--shapes: {bad[0]!r} is not an ARKit shape ICT-FaceKit has; use names like "
+                               "eyeBlinkLeft,jawOpen")
+    target = _claim(out_path, "evaluate rig", overwrite=overwrite) if out_path else None
+    from rich.progress import Progress
+
+    from facereg.datasets.rig_evaluate import evaluate_rig
+    from facereg.io.atomic import atomic_write_text
+
+    with Progress(console=err.console, transient=True, disable=not err.console.is_terminal) as bar:
+        task = bar.add_task("Scanning and registering", total=None)
+        evaluation = evaluate_rig(people=people, seed=seed, names=names,
+                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+    out.print(evaluation.markdown(), markup=False, highlight=False)
+    summary = evaluation.summary()
+    out.print(f"max rig / no-motion ratio {summary['max_ratio']:.2f} ({summary['worst_shape']}), mean rig error "
+              f"{summary['mean_transfer_mm']:.2f} mm", markup=False, highlight=False)
+    if target is not None:
+        with _staged(target) as staged:
+            atomic_write_text(staged, json.dumps({"summary": summary, "per_shape": evaluation.per_shape(),
+                                                  "per_person": evaluation.people}, indent=1, default=float) + "\n")
+
+
 # ===== end of rig / drive block ======================================================================
 
 

@@ -460,6 +460,22 @@ def _close_lids(displacements: NDArray, neutral: NDArray, faces: NDArray, ict: I
     return out, {int(k): True for k in chosen}
 
 
+def _locality(magnitude: NDArray, faces: NDArray, threshold_mm: float, *, smoothing: int = 3) -> NDArray:
+    """(k, n) weights in [0, 1]: ICT's motion `magnitude` (k, n) over `threshold_mm`, clipped, smoothed
+    by `smoothing` umbrella passes (no seam where the weight starts), 1 wherever ICT moves more."""
+    from facereg.geometry import vertex_adjacency
+
+    adjacency = vertex_adjacency(faces, magnitude.shape[1]).tocsr()
+    adjacency.setdiag(0)
+    adjacency.eliminate_zeros()
+    adjacency.data[:] = 1.0
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    weights = np.clip(magnitude / threshold_mm, 0.0, 1.0).T                      # (n, k)
+    for _ in range(smoothing):
+        weights = np.maximum(weights, (adjacency @ weights) / np.maximum(degree, 1.0)[:, None])
+    return weights.T
+
+
 def _name_rows(names: str, ict_names: Sequence[str]) -> tuple[list[str], NDArray[np.float64], list[str]]:
     """Output names, the (k, 53) matrix summing ICT shapes into them, and notes."""
     column = {n: j for j, n in enumerate(ict_names)}
@@ -484,7 +500,7 @@ def _name_rows(names: str, ict_names: Sequence[str]) -> tuple[list[str], NDArray
 def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", status: ArrayLike | None = None,
               uv: ArrayLike | None = None, face_uv: ArrayLike | None = None, texture: ArrayLike | None = None,
               shapes: IctShapes | None = None, base_name: str | None = None, levels: int | None = None,
-              close_lids: bool = True) -> Rig:
+              close_lids: bool = True, locality_mm: float = 0.1) -> Rig:
     """Carry ICT's expression shapes onto a registered neutral by deformation transfer.
 
     Parameters
@@ -503,6 +519,11 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
         ICT in this topology (default :func:`ict_shapes`, cached).
     base_name, levels : optional
         The topology, when known; found from `faces` otherwise.
+    locality_mm : float
+        Where ICT's (size-scaled) shape moves less than this, the transferred motion fades to zero
+        (:func:`_locality`): the least-squares solve spreads a faint drift over the whole face
+        (0.1-0.2 mm on the far side of a one-sided shape), which a one-sided shape must not have.
+        0 keeps the plain solution.
     close_lids : bool
         Make the lid gap of every shape that opens or closes ICT's eyes follow ICT's gap ratio on
         this face (:func:`_close_lids`): deformation transfer alone leaves a blinking lid a third
@@ -539,6 +560,8 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
     # away from each shape, so local shapes stay local).
     anchor = source_displacements @ rotation.T * fit.scale
     displacements = solver.solve(gradients, anchor, mask=weights)
+    if locality_mm > 0:
+        displacements *= _locality(np.linalg.norm(anchor, axis=2), faces, locality_mm)[:, :, None]
     if close_lids:
         displacements, _ = _close_lids(displacements, neutral, faces, shapes, source_displacements)
     seconds = time.perf_counter() - started
