@@ -163,6 +163,13 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
         _synthetic_steps(out_dir, log, sample, james_reg, registered["james"], subjects=subjects,
                          levels=levels, size=size)
 
+    # 5b. ARKit rig ----------------------------------------------------------------------------------
+    log.step("5b. An ARKit blendshape rig for james (ICT-FaceKit's shapes by deformation transfer)")
+    if have_ict:
+        _rig_steps(out_dir, log, size=size)
+    else:
+        log.say("Skipped: the ICT-FaceKit model is not available.")
+
     # 6. MPEG-4 -------------------------------------------------------------------------------------
     log.step("6. MPEG-4 parametric animation on james")
     _mpeg4_steps(out_dir, log, james_reg, sample, size=size)
@@ -211,6 +218,33 @@ def _synthetic_steps(out_dir, log, sample, james_mesh, james_registration, *, su
     save_png(out_dir / "transfer.png", transfer_sheet(animation, [moved], labels=["james (scaled)"], size=size // 2))
     log.say("`transfer_to_james.glb` (one morph target per expression) and `transfer.png`: "
             f"{source}'s expressions transferred onto james (scaled transfer; unreliable vertices filled).")
+
+
+def _rig_steps(out_dir, log, *, size):
+    """``rig_james.glb`` (51 ARKit morph targets) and ``rig_james_sheet.png`` (the neutral and every shape)."""
+    from facereg.animation.rig import lid_gaps, rig_from_file
+    from facereg.export import write_glb
+    from facereg.export.frame import in_frame, registered_head_frame
+    from facereg.render import save_png
+    from facereg.render.sheets import rig_sheet
+
+    t0 = time.perf_counter()
+    rig = rig_from_file(out_dir / "james.registered.obj")
+    seconds = time.perf_counter() - t0
+    arguments = in_frame(rig.glb_arguments(), registered_head_frame(rig.neutral, rig.base_name))
+    write_glb(out_dir / "rig_james.glb", **arguments)
+    save_png(out_dir / "rig_james_sheet.png",
+             rig_sheet(rig.neutral, rig.faces, rig.names, rig.displacements, size=max(96, size // 3),
+                       uv=rig.uv, face_uv=rig.face_uv, texture=rig.texture))
+    rest = lid_gaps(rig.neutral, rig.base_name)
+    blink = lid_gaps(rig.neutral + rig.displacement("eyeBlinkLeft") + rig.displacement("eyeBlinkRight"),
+                     rig.base_name)
+    log.results["rig"] = {"seconds": seconds, "transfer_seconds": rig.seconds, "shapes": len(rig.names),
+                          "lid_gap_rest_mm": rest, "lid_gap_blink_mm": blink}
+    log.say(f"{len(rig.names)} ARKit shapes in {seconds:.1f} s ({'; '.join(rig.notes)}); lid gap "
+            f"{rest['right']:.1f} / {rest['left']:.1f} mm -> {blink['right']:.1f} / {blink['left']:.1f} mm with both "
+            "eyeBlink at 1. `rig_james.glb` (morph targets named as ARKit's, head frame), "
+            "`rig_james_sheet.png` (the neutral and every shape at weight 1).")
 
 
 def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):

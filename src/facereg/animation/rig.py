@@ -311,9 +311,10 @@ class GradientTransfer:
     ``grad_j(x)`` is the gradient of the piecewise-linear map on target triangle j, ``S_j`` the
     source's deformation gradient and ``P_j`` the projector onto the triangle's plane. The normal
     equations are the cotangent Laplacian of the target (n unknowns instead of Sumner & Popovic's
-    n + m with a fourth vertex per triangle), factorised once; the result is within a few hundredths
-    of a millimetre of :class:`~facereg.animation.transfer.DeformationTransfer`'s and three to five
-    times faster to solve for 53 shapes. Translation per component as there: pinned, then shifted
+    n + m with a fourth vertex per triangle), factorised once. The optimal fourth vertex satisfies
+    the normal part exactly, so the result equals :class:`~facereg.animation.transfer.DeformationTransfer`'s
+    (measured: identical to 1e-9 mm on james); with the triangular solves below it is several times
+    faster for 51 shapes. Translation per component as there: pinned, then shifted
     onto the anchor's mean.
     """
 
@@ -356,8 +357,20 @@ class GradientTransfer:
         self._root_area, self._labels, self._used = root_area, labels, used
         self._matrix_free = matrix[:, self._free].tocsc()
         normal_matrix = (self._matrix_free.T @ self._matrix_free).tocsc()
-        self._solver = scipy.sparse.linalg.splu(normal_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                                options=dict(SymmetricMode=True))
+        factor = scipy.sparse.linalg.splu(normal_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                          options=dict(SymmetricMode=True))
+        # SuperLU's own solve takes many right-hand sides one by one (5-10x slower here than two
+        # sparse triangular solves on all 153 columns at once): keep the factors, A = Pr^T L U Pc^T.
+        self._lower, self._upper = factor.L.tocsr(), factor.U.tocsr()
+        self._perm_r, self._perm_c = factor.perm_r, factor.perm_c
+
+    def _solve_normal(self, rhs: NDArray) -> NDArray[np.float64]:
+        import scipy.sparse.linalg
+
+        permuted = np.empty_like(rhs)
+        permuted[self._perm_r] = rhs
+        lower = scipy.sparse.linalg.spsolve_triangular(self._lower, permuted, lower=True, unit_diagonal=True)
+        return scipy.sparse.linalg.spsolve_triangular(self._upper, lower, lower=False)[self._perm_c]
 
     def solve(self, gradients: ArrayLike, anchor_displacements: ArrayLike, *,
               mask: ArrayLike | None = None) -> NDArray[np.float64]:
@@ -370,7 +383,7 @@ class GradientTransfer:
         rhs = (np.transpose(target, (1, 3, 0, 2)) * self._root_area[:, None, None, None]).reshape(-1, 3 * k)
         positions = np.zeros((n, 3 * k))
         # the pinned vertices sit at 0; the rest follows up to that translation
-        positions[self._free] = self._solver.solve(np.asarray(self._matrix_free.T @ rhs))
+        positions[self._free] = self._solve_normal(np.asarray(self._matrix_free.T @ rhs))
         displacement = positions.reshape(n, k, 3).transpose(1, 0, 2) - self.neutral[None]
         labels, used = self._labels, self._used.astype(np.float64)
         count = int(labels.max()) + 1
