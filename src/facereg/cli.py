@@ -1229,7 +1229,7 @@ def drive_cmd(rig_path: Annotated[Path, typer.Argument(metavar="RIG.glb", help="
 @evaluate_app.command("rig")
 @user_errors
 def evaluate_rig_cmd(people: Annotated[int, typer.Option(min=1, max=100, help="Synthetic people to scan.")] = 2,
-                     seed: Annotated[int, typer.Option(help="Identity and pose seed.")] = 0,
+                     seed: Annotated[int, typer.Option(min=0, max=2**31 - 1, help="Identity and pose seed.")] = 0,
                      shapes: Annotated[Optional[str], typer.Option(help="Comma-separated ARKit shapes "
                                                                    "(default: the 51 ICT has).")] = None,
                      out_path: Annotated[Optional[Path], typer.Option("-o", "--out", help="Also write the report "
