@@ -15,6 +15,7 @@ from facereg.animation.arkit import ARKIT_NAMES, parse_live_link_csv, read_take,
 from facereg.cli import app
 from facereg.errors import InputFileError
 from facereg.export import read_glb_morphs, write_glb
+from tests.export.test_gltf import http_root  # noqa: F401  (fixture)
 from tests.helpers import grid_mesh
 
 # A hand-written Live Link Face take: 4 frames at 60 fps (frame field 00..03), three of the 52 shape
@@ -157,3 +158,20 @@ def test_arkit_names_match_live_link_columns():
     header = ",".join(n[0].upper() + n[1:] for n in ARKIT_NAMES)
     take = parse_live_link_csv(f"Timecode,BlendShapeCount,{header}\n00:00:00:00.000,52,{','.join(['0.5'] * 52)}\n")
     assert take.names == ARKIT_NAMES
+
+
+@pytest.mark.browser
+def test_threejs_plays_a_driven_rig_with_head_rotation(rig_glb, http_root):
+    from tests.export.test_gltf import CHROMIUM, _node
+
+    rig, take = rig_glb
+    base_url, folder = http_root
+    result = CliRunner().invoke(app, ["drive", str(rig), "--arkit", str(take), "-o", str(folder / "driven.glb"),
+                                      "--fps", "30", "--take-fps", "4"])
+    assert result.exit_code == 0, result.output
+    url = f"{base_url}/harness/morph_page.html?glb=/data/driven.glb&seconds=1.2"
+    played = _node("run_three.cjs", url, str(CHROMIUM))[0]
+    assert played["ok"], played["errors"] + played["console"]
+    assert played["morphTargetNames"] == ["eyeBlinkLeft", "jawOpen"] and played["animationCount"] == 1
+    weights = np.array([s["weights"] for s in played["samples"]])
+    assert np.ptp(weights[:, 0]) > 0.2 and np.ptp(weights[:, 1]) > 0.05, "the morph targets must move"
