@@ -14,6 +14,9 @@ pose and one (m, 3) face array; row i of every array is the same facial point.
 * :mod:`~facereg.animation.transfer`: plain, scaled and deformation transfer (Sumner & Popovic 2004).
 * :mod:`~facereg.animation.caricature`: mean face and exaggeration of a person's difference from it.
 * :mod:`~facereg.animation.evaluate`: transfer error against real registered expressions.
+* :mod:`~facereg.animation.rig`: an ARKit blendshape rig for any registered neutral (ICT-FaceKit's
+  shapes by deformation transfer); :mod:`~facereg.animation.arkit`: ARKit's 52 names and takes
+  (Live Link Face CSV, JSON frames).
 
 The high-level functions (:func:`animate_person`, :func:`transfer_expressions`,
 :func:`transfer_person`, :func:`caricature`) return arrays; writing a GLB is the export layer's job
@@ -21,6 +24,7 @@ The high-level functions (:func:`animate_person`, :func:`transfer_expressions`,
 puts ``facereg.export`` above ``facereg.animation``.
 """
 
+from facereg.animation.arkit import ARKIT_NAMES, Take, read_take, resample_take
 from facereg.animation.align import (AlignedExpressions, RigidFit, align_expressions, robust_rigid_fit,
                                      stable_mask_from_base, stable_vertex_mask)
 from facereg.animation.caricature import (Caricature, MeanFace, caricature, caricature_animation, exaggerate,
@@ -32,11 +36,14 @@ from facereg.animation.interpolate import (Keyframes, MorphAnimation, animate_pe
 from facereg.animation.person import (PersonExpressions, PersonMotion, person_from_dataset, person_from_files,
                                       person_motion)
 from facereg.animation.reliability import HarmonicFill, fill_unreliable, reliable_vertices, vertex_weights
+from facereg.animation.rig import Rig, build_rig, ict_shapes, rig_from_file, write_rig_objs
 from facereg.animation.transfer import (METHODS, DeformationTransfer, deformation_gradients, face_size_ratio,
                                         neutral_similarity, transfer_displacements, transfer_expressions,
                                         transfer_motion, transfer_person, write_expression_objs)
 
 __all__ = [
+    "ARKIT_NAMES", "Rig", "Take", "build_rig", "ict_shapes", "read_take", "resample_take", "rig_from_file",
+    "write_rig_objs",
     "AlignedExpressions", "Caricature", "DeformationTransfer", "HarmonicFill", "Keyframes", "METHODS", "MeanFace",
     "MorphAnimation", "PersonExpressions", "PersonMotion", "fill_unreliable", "person_from_dataset",
     "person_from_files", "person_motion", "reliable_vertices", "transfer_motion", "vertex_weights",
