@@ -42,7 +42,9 @@ def main() -> None:
     print(file=sys.stderr)
     print(evaluation.markdown())
     summary = evaluation.summary()
-    print(f"\nrig error / no-motion error: max {summary['max_ratio']:.2f} ({summary['worst_shape']}); "
+    print(f"\nrig error / no-motion error: max {summary['max_ratio']:.2f} ({summary['worst_shape']}), against the "
+          f"exact motion max {summary['max_exact_ratio']:.2f} ({summary['worst_exact_shape']}), mean "
+          f"{summary['mean_exact_mm']:.2f} mm; "
           f"mean rig {summary['mean_transfer_mm']:.2f} mm vs plain {summary['mean_plain_mm']:.2f} mm, "
           f"scaled {summary['mean_scaled_mm']:.2f} mm (rig / plain = "
           f"{summary['mean_transfer_mm'] / summary['mean_plain_mm']:.2f}); rig build "

@@ -14,9 +14,10 @@ artificial model is ICT-FaceKit, whose 53 expression shapes are named after Appl
    solved in least squares on the target (one factorisation for all shapes).
 
 Eye openings. The base triangles inside each eye contour (region ``eye_right``/``eye_left``) lie on
-the eyeball in a scan, but a blinking lid must cover them: the displacements of the vertices inside
-the eye contour are filled harmonically from the contour (the lid margin) in ICT's shapes before the
-transfer, so the opening closes as a membrane with the lids instead of staying on the eyeball.
+the eyeball in a scan, but a blinking lid must cover them. In ICT's shapes that change the lid gap
+(blink, squint, wide, look up/down) the vertices inside the contour take their place in a
+registration of the shape itself (on the closing lid, as in a scan of that expression); in the other
+shapes their displacements are filled harmonically from the contour, so the opening moves with the lids.
 
 Names. ``names="arkit"`` (default) gives ARKit's 52 names in Apple's order
 (:data:`facereg.animation.arkit.ARKIT_NAMES`): ICT's split ``browInnerUp_L/_R`` and
@@ -48,7 +49,9 @@ from facereg.registration import subdivide
 from facereg.registration.base import load_base
 
 NAME_SETS = ("arkit", "ict")
-_RIG_CACHE_FORMAT = 1
+_RIG_CACHE_FORMAT = 2
+#: Relative lid-gap change above which a shape counts as opening or closing the eyes.
+_LID_CHANGE = 0.15
 #: Eye contour base points (iBUG 37/41, 38/40 right eye; 43/47, 44/46 left): upper and lower lid.
 LID_PAIRS = {"right": (("eye_right_1", "eye_right_5"), ("eye_right_2", "eye_right_4")),
              "left": (("eye_left_1", "eye_left_5"), ("eye_left_2", "eye_left_4"))}
@@ -180,6 +183,16 @@ def ict_shapes(*, base: str = "ibug68", levels: int = 4, source: Path | str | No
     filler = HarmonicFill(registration.faces, registration.vertex_count)
     flat = displacements.transpose(1, 0, 2).reshape(registration.vertex_count, -1)
     displacements = filler.fill(flat, ~inside).reshape(registration.vertex_count, len(names), 3).transpose(1, 0, 2)
+    # Shapes that open or close the lids: the eye opening follows the lid surface, found as a scan's
+    # is, by registering the shape itself (its landmarks move with it) and keeping its opening.
+    rest = lid_gaps(registration.vertices, base_name)
+    for j, row in enumerate(rows):
+        moved = np.asarray(model.expression_deltas[row], dtype=np.float64)
+        gaps = lid_gaps(registration.vertices + displacements[j], base_name)
+        if max(abs(gaps[side] / rest[side] - 1.0) for side in rest) > _LID_CHANGE:
+            shape_registration, _ = ict_registration(model, base=base_name, levels=levels,
+                                                     vertices=model.neutral + moved)
+            displacements[j, inside] = shape_registration.vertices[inside] - registration.vertices[inside]
     shapes = IctShapes(np.array(registration.vertices), np.array(registration.faces), tuple(names),
                        displacements.astype(np.float32), np.array(registration.status), base_name, int(levels))
     if cache:
@@ -432,7 +445,7 @@ def lid_contours(base_name: str, levels: int) -> dict[str, tuple[NDArray[np.int6
 
 
 def _close_lids(displacements: NDArray, neutral: NDArray, faces: NDArray, ict: IctShapes,
-                source: NDArray, *, threshold: float = 0.15) -> tuple[NDArray, dict]:
+                source: NDArray, *, threshold: float = _LID_CHANGE) -> tuple[NDArray, dict]:
     """Make each shape's lid gap on the target follow ICT's (upper margin moved, spread smoothly).
 
     For a shape that changes ICT's lid gap by more than `threshold` (relative) at some margin pair,

@@ -13,7 +13,11 @@ the registered neutral W0 alone; for shape k the truth is the registered shape s
 * ``lid_gap_mm`` (per person): upper-to-lower lid distance at rest, on the rig at eyeBlink = 1 and
   on the registered blink scan,
 * ``exact_mm``: mean ``|D_k - T_k|`` against the exact motion T_k of the same surface points
-  (ICT's delta at each registered vertex's ICT correspondence, no registration noise).
+  (ICT's delta at each registered vertex's ICT correspondence, no registration noise), with
+  ``exact_no_motion_mm`` (mean ``|T_k|``) and their ratio. The registered truth Wk - W0 also
+  contains the registration's own sliding: subdivision vertices between base points that an
+  expression moves land on other surface points than in the neutral, which no transfer of surface
+  motion reproduces (the plain peer shows the same floor).
 
 A shape's region is where its exact motion exceeds ``max(0.3 mm, 10 % of its largest)`` and both
 registrations are on the scan (vertices off the scan carry no measurement). The same measures are
@@ -63,26 +67,33 @@ class RigEvaluation:
                float(np.mean([table[n]["no_motion_mm"] for n in self.names])),
                "mean_exact_mm": float(np.mean([table[n]["exact_mm"] for n in self.names])),
                "max_ratio": float(ratio.max()), "worst_shape": self.names[int(ratio.argmax())],
+               "max_exact_ratio": float(max(table[n]["exact_ratio"] for n in self.names)),
+               "worst_exact_shape": max(self.names, key=lambda n: table[n]["exact_ratio"]),
                "shapes_over_half": [n for n, r in zip(self.names, ratio) if r > 0.5],
                "rig_seconds": [p["seconds_rig"] for p in self.people],
                "rig_cpu_seconds": [p["cpu_seconds_rig"] for p in self.people]}
         for peer in PEERS:
             out[f"mean_{peer}_mm"] = float(np.mean([table[n][f"{peer}_mm"] for n in self.names]))
-        out["targets"] = {"every_ratio_le_0.5": bool(ratio.max() <= 0.5), "mean_le_1mm": bool(transfer.mean() <= 1.0)}
+        out["targets"] = {"every_ratio_le_0.5": bool(ratio.max() <= 0.5), "mean_le_1mm": bool(transfer.mean() <= 1.0),
+                          "exact_every_ratio_le_0.5": bool(out["max_exact_ratio"] <= 0.5),
+                          "exact_mean_le_1mm": bool(out["mean_exact_mm"] <= 1.0)}
         return out
 
     def markdown(self) -> str:
         table = self.per_shape()
-        lines = ["| shape | rig (mm) | no motion (mm) | ratio | exact (mm) | plain (mm) | scaled (mm) |",
-                 "|---|---|---|---|---|---|---|"]
+        lines = ["| shape | rig (mm) | no motion (mm) | ratio | plain (mm) | scaled (mm) | exact: rig (mm) | "
+                 "exact: no motion (mm) | exact ratio |",
+                 "|---|---|---|---|---|---|---|---|---|"]
         for name in self.names:
             r = table[name]
             lines.append(f"| {name} | {r['transfer_mm']:.2f} | {r['no_motion_mm']:.2f} | {r['ratio']:.2f} | "
-                         f"{r['exact_mm']:.2f} | {r['plain_mm']:.2f} | {r['scaled_mm']:.2f} |")
+                         f"{r['plain_mm']:.2f} | {r['scaled_mm']:.2f} | {r['exact_mm']:.2f} | "
+                         f"{r['exact_no_motion_mm']:.2f} | {r['exact_ratio']:.2f} |")
         s = self.summary()
+        exact_still = np.mean([table[n]["exact_no_motion_mm"] for n in self.names])
         lines.append(f"| **mean** | **{s['mean_transfer_mm']:.2f}** | {s['mean_no_motion_mm']:.2f} | "
-                     f"max {s['max_ratio']:.2f} | {s['mean_exact_mm']:.2f} | {s['mean_plain_mm']:.2f} | "
-                     f"{s['mean_scaled_mm']:.2f} |")
+                     f"max {s['max_ratio']:.2f} | {s['mean_plain_mm']:.2f} | {s['mean_scaled_mm']:.2f} | "
+                     f"**{s['mean_exact_mm']:.2f}** | {exact_still:.2f} | max {s['max_exact_ratio']:.2f} |")
         return "\n".join(lines)
 
 
@@ -178,6 +189,8 @@ def evaluate_rig(*, people: int = 2, seed: int = 0, names: list[str] | None = No
             row["ratio"] = row["transfer_mm"] / max(row["no_motion_mm"], 1e-9)
             row["exact_mm"] = float(np.linalg.norm(rig.displacement(name) - exact, axis=1)[region].mean()) \
                 if region.any() else 0.0
+            row["exact_no_motion_mm"] = float(magnitude[region].mean()) if region.any() else 0.0
+            row["exact_ratio"] = row["exact_mm"] / max(row["exact_no_motion_mm"], 1e-9)
             row["region_vertices"] = int(region.sum())
             record["shapes"][name] = row
             if name in ("eyeBlinkLeft", "eyeBlinkRight"):
