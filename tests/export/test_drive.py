@@ -62,6 +62,12 @@ def test_json_frames_either_spelling(tmp_path):
     # a rig with ICT's names reads the same weights
     np.testing.assert_allclose(take.weights_for(["jawOpen", "eyeBlink_L", "browDown_L"]),
                                [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    # ICT's halves of a split ARKit shape both take its weight
+    split = read_take(path).weights_for(["browInnerUp_L", "browInnerUp_R"])
+    assert split.shape == (2, 2)
+    path.write_text(json.dumps([{"t": 0.0, "weights": {"browInnerUp": 0.7}}]))
+    np.testing.assert_allclose(read_take(path).weights_for(["browInnerUp_L", "browInnerUp_R", "cheekPuff"]),
+                               [[0.7, 0.7, 0.0]])
 
 
 @pytest.mark.parametrize("text, message", [

@@ -143,6 +143,8 @@ class Take:
         index = {n: i for i, n in enumerate(self.names)}
         for j, name in enumerate(names):
             arkit = canonical_name(name)
+            if arkit is None and name[-2:] in ("_L", "_R") and name[:-2] in ("browInnerUp", "cheekPuff"):
+                arkit = name[:-2]   # an ICT half of a split ARKit shape takes the ARKit weight
             if arkit is not None and arkit in index:
                 out[:, j] = self.weights[:, index[arkit]]
         return out

@@ -106,8 +106,9 @@ def drive(rig_path: str | os.PathLike, take: Take | str | os.PathLike, *, fps: f
         raise FaceRegError(f"--fps: must be positive, got {fps}")
     sampled = resample_take(take, fps)
     weights = sampled.weights_for(rig.target_names)
-    rig_arkit = {canonical_name(n) for n in rig.target_names} - {None}
-    used = [n for n in rig.target_names if canonical_name(n) in set(take.names)]
+    driven_columns = np.abs(weights).max(axis=0) > 0 if len(weights) else np.zeros(len(rig.target_names), bool)
+    rig_arkit = {canonical_name(n) or n[:-2] for n in rig.target_names}
+    used = [n for n, on in zip(rig.target_names, driven_columns) if on or canonical_name(n) in set(take.names)]
     if not used:
         raise InputFileError(f"no blendshape of the take matches a morph target of the rig "
                              f"({', '.join(rig.target_names[:4])}, ...); name them after ARKit", path=rig_path)
