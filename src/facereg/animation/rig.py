@@ -8,10 +8,13 @@ artificial model is ICT-FaceKit, whose 53 expression shapes are named after Appl
 2. Every ICT shape is evaluated at the same surface points (each registered vertex keeps its ICT
    triangle and barycentric coordinates), giving ICT's shapes in the shared topology
    (:func:`ict_shapes`, cached in ``cache_dir()/rig/``: computed once per model, base and level).
-3. Each shape is carried onto the target's registered neutral by deformation transfer
-   (:class:`~facereg.animation.transfer.DeformationTransfer`, Sumner & Popovic 2004): the
-   per-triangle deformation gradients of ICT neutral -> shape, rotated into the target's frame,
-   solved in least squares on the target (one factorisation for all shapes).
+3. Each shape is carried onto the target's registered neutral by deformation transfer (Sumner &
+   Popovic 2004, in the Poisson form of :class:`GradientTransfer`, same result as
+   :class:`~facereg.animation.transfer.DeformationTransfer`): the per-triangle deformation
+   gradients of ICT neutral -> shape, rotated into the target's frame, solved in least squares on
+   the target (one factorisation for all shapes). Where ICT's shape does not move the result fades
+   to zero (``locality_mm``), and the lid gap of every eye-opening or -closing shape is made to
+   follow ICT's (``close_lids``).
 
 Eye openings. The base triangles inside each eye contour (region ``eye_right``/``eye_left``) lie on
 the eyeball in a scan, but a blinking lid must cover them. In ICT's shapes that change the lid gap
