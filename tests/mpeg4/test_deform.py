@@ -77,9 +77,9 @@ def test_falloff_is_one_at_the_fp_and_zero_on_the_region_border(ict):
     graph = surface_graph(ict)
     for fp in ("8.1", "8.3", "4.3", "5.3", "2.1"):
         weights = falloff(ict, fp, graph=graph)
-        # the region: its base triangles plus a 0.1 ES0 neighbourhood of the FP
+        # the region: its base triangles plus a neighbourhood of the FP (RegionSpec.reach x ES0)
         near = np.isfinite(scipy.sparse.csgraph.dijkstra(graph.adjacency, indices=ict.fp_vertex[fp],
-                                                         limit=0.1 * ict.fapu.es0_mm))
+                                                         limit=FP_REGIONS[fp].reach * ict.fapu.es0_mm))
         region = (ict.region_vertex_mask(fp) | near) & ~graph.interior
         assert weights[ict.fp_vertex[fp]] == pytest.approx(1.0)
         assert weights.min() >= 0 and weights.max() <= 1 + 1e-12
@@ -168,8 +168,10 @@ def test_deformation_is_equivariant_under_a_rigid_motion_of_the_face(ict):
     values[[2, 18, 30, 51, 58]] = [300, 500, 200, -300, 150]
     expected = geometry.transform_points(deform(ict, values)[0], matrix)
     error = np.linalg.norm(deform(moved, values)[0] - expected, axis=1)
-    # exact but for float32 ray casting (embree) that can pick a neighbouring vertex for a feature point
-    assert np.mean(error < 1e-6) > 0.9 and error.max() < 1.0
+    # exact but for float32 ray casting / closest points (embree), which can pick a neighbouring vertex
+    # for a feature point and label a few border triangles or seam edges differently; the falloff's
+    # smoothing spreads such a difference over a few mm, at a few hundredths of a weight
+    assert np.mean(error < 1e-6) > 0.75 and np.percentile(error, 99) < 0.1 and error.max() < 1.0
 
 
 def test_inner_lip_faps_drive_the_outer_ones_only_when_those_are_not_sent():

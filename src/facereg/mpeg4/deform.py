@@ -43,6 +43,7 @@ from typing import Mapping, NamedTuple, Sequence
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
+import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from facereg import geometry
@@ -60,6 +61,10 @@ _JAW_BREAKS = (0.0, 150.0, 300.0, 500.0, 750.0, 1080.0)
 _HEAD_STEP_AU = 10000.0        # 0.1 rad per interval: chord error < 0.2 mm at 150 mm from the pivot
 #: Scale of the linear targets: a target is the displacement at this FAP value (weight = value / scale).
 LINEAR_SCALE = 1024.0
+#: Smoothing length of the falloff's distance field (fraction of ES0, about 5 mm on an adult).
+SMOOTHING_ES0 = 0.08
+#: Radius (fraction of ES0) around a feature point where the falloff keeps its unsmoothed distances.
+CORE_ES0 = 0.05
 
 
 def _surface_faps() -> tuple[int, ...]:
@@ -167,10 +172,50 @@ def _near_contours(face: Mpeg4Face, names: Sequence[str], points: NDArray) -> ND
 
 
 def gaussian_falloff(t: ArrayLike, sigma: float) -> NDArray[np.float64]:
-    """Gaussian of t in [0, 1] rescaled to 1 at t = 0 and 0 at t = 1 (0 beyond)."""
+    """Gaussian of t in [0, 1] made 1 at t = 0 and 0 with zero slope at t = 1 (0 beyond).
+
+    ``w = (g(t) - a - b t^2) / (1 - a)`` with ``g = exp(-t^2 / 2 sigma^2)`` and a, b chosen so that
+    w(1) = w'(1) = 0: the Gaussian minus the parabola in t that touches it at the border. Its slope is
+    0 at both ends and it decreases monotonically in between, so a region's weight meets the zero
+    outside it without a kink (a kink is a crease once the weight moves skin 10-20 mm).
+    """
     t = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0)
     floor = np.exp(-0.5 / sigma ** 2)
-    return (np.exp(-0.5 * t ** 2 / sigma ** 2) - floor) / (1.0 - floor)
+    b = -floor / (2.0 * sigma ** 2)
+    a = floor - b
+    weights = (np.exp(-0.5 * t ** 2 / sigma ** 2) - a - b * t ** 2) / (1.0 - a)
+    return np.where(t < 1.0, np.clip(weights, 0.0, 1.0), 0.0)    # exactly 0 on the border
+
+
+def smooth_field(adjacency: scipy.sparse.csr_matrix, values: ArrayLike, fixed: ArrayLike, *,
+                 length_mm: float) -> NDArray[np.float64]:
+    """(n,) `values` smoothed over a mesh edge graph, held at the `fixed` vertices.
+
+    Minimises ``sum_i (x_i - v_i)^2 + length^2 sum_edges ((x_i - x_j) / l_ij)^2`` (one sparse solve):
+    an implicit diffusion over about `length_mm` that rounds the kinks of a geodesic distance field
+    (its ridges where two shortest paths meet) while keeping it where it is fixed.
+
+    Parameters
+    ----------
+    adjacency : (n, n) sparse
+        Edge lengths in mm (e.g. :class:`SurfaceGraph` ``adjacency`` restricted to a region).
+    values : (n,) float
+    fixed : (n,) bool
+    length_mm : float
+    """
+    values = np.asarray(values, dtype=np.float64)
+    fixed = np.asarray(fixed, dtype=bool)
+    free = np.flatnonzero(~fixed)
+    if len(free) == 0 or length_mm <= 0:
+        return values.copy()
+    graph = adjacency.tocsr().copy()
+    graph.data = (length_mm / np.maximum(graph.data, 1e-9)) ** 2
+    laplacian = scipy.sparse.diags(np.asarray(graph.sum(axis=1)).ravel()) - graph
+    system = (scipy.sparse.identity(len(values), format="csr") + laplacian).tocsr()
+    rhs = values[free] - system[free][:, np.flatnonzero(fixed)] @ values[fixed]
+    out = values.copy()
+    out[free] = scipy.sparse.linalg.spsolve(system[free][:, free].tocsc(), rhs)
+    return out
 
 
 def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
@@ -186,9 +231,9 @@ def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
     region = face.region_vertex_mask(fp) & ~graph.interior
     source = face.fp_vertex.get(fp)
     if source is not None and not graph.interior[source]:
-        # the FP and its surroundings (0.1 ES0) always belong to its region, whatever the labels
+        # the FP and its surroundings (spec.reach x ES0) always belong to its region, whatever the labels
         near = scipy.sparse.csgraph.dijkstra(graph.adjacency, directed=False, indices=source,
-                                             limit=0.1 * face.fapu.es0_mm)
+                                             limit=spec.reach * face.fapu.es0_mm)
         region |= np.isfinite(near)
     weights = np.zeros(face.vertex_count)
     index = np.flatnonzero(region)
@@ -213,8 +258,15 @@ def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
         d_b = np.nanmax(np.where(np.isfinite(d_fp), d_fp, np.nan)) - d_fp
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.where(np.isfinite(d_fp), d_fp / (d_fp + d_b), 1.0)
+    t = np.nan_to_num(t, nan=1.0)
     t[local[source]] = 0.0
-    weights[index] = gaussian_falloff(np.nan_to_num(t, nan=1.0), sigma)
+    # the geodesic t has kinks: ridges where shortest paths to two border stretches meet. Smoothed
+    # with the border (and unreachable vertices) held at 1 and the FP's surroundings at their own t
+    # (a cone there is fine: the falloff is flat at t = 0; pinning only the FP vertex would leave a
+    # spike), the weight has no crease and meets 0 at the border with zero slope
+    fixed = border_mask | ~np.isfinite(d_fp) | (d_fp < CORE_ES0 * face.fapu.es0_mm)
+    t = smooth_field(sub, t, fixed, length_mm=SMOOTHING_ES0 * face.fapu.es0_mm)
+    weights[index] = gaussian_falloff(t, sigma)
     return _mouth_interior(face, graph, weights)
 
 
@@ -434,7 +486,8 @@ def build_basis(face: Mpeg4Face, *, faps: Sequence[int] | None = None,
             # squeezing pulls a brow toward the midline: fade to 0 at the midline (the glabella skin
             # between the brows bunches up, it does not slide through to the other side)
             side = vertices[:, 0] if n == 37 else -vertices[:, 0]
-            weights = weights * np.clip(side / (0.15 * face.fapu.es0_mm), 0.0, 1.0)
+            ramp = np.clip(side / (0.15 * face.fapu.es0_mm), 0.0, 1.0)
+            weights = weights * ramp * ramp * (3.0 - 2.0 * ramp)    # smooth-step: no kink at either end
         step = face.fapu.unit(fap.fapu) * LINEAR_SCALE
         direction = np.asarray(fap.direction) @ rotation_inv
         targets.append(weights[:, None] * (step * direction)[None, :])

@@ -143,13 +143,17 @@ FP_RULES: Mapping[str, FpRule] = _build_rules()
 class RegionSpec(NamedTuple):
     """A feature point's region on the base model: triangles within `rings` rings of `seeds`, minus
     those touching `exclude`; `sigma` is the Gaussian width (fraction of the region radius); the
-    contours of the openings in `pin` ("mouth", "eye_left", "eye_right") are held fixed (weight 0)."""
+    contours of the openings in `pin` ("mouth", "eye_left", "eye_right") are held fixed (weight 0);
+    the surface within `reach` x ES0 of the FP (on the cut graph) always belongs to the region, so the
+    weight never drops from 1 to 0 within a few mm where the FP sits near its triangles' edge (a
+    snapped cheek or nose point can be 2 mm from it: a crease)."""
 
     seeds: tuple[str, ...]
     rings: int
     exclude: tuple[str, ...] = ()
     sigma: float = 0.45
     pin: tuple[str, ...] = ()
+    reach: float = 0.1
 
 
 _UPPER_LIP = ("lip_outer_01", "lip_outer_02", "lip_outer_03", "lip_outer_04", "lip_outer_05",
@@ -192,11 +196,11 @@ FP_REGIONS: Mapping[str, RegionSpec] = MappingProxyType({
     "4.6": RegionSpec(("brow_right_0", "brow_right_1"), 1, _NOSE, 0.5, ("eye_right",)),
     "5.1": RegionSpec(("cheek_left_low",), 1, _EYE_LEFT, 0.5, ("mouth",)),
     "5.2": RegionSpec(("cheek_right_low",), 1, _EYE_RIGHT, 0.5, ("mouth",)),
-    "5.3": RegionSpec(("cheek_left",), 1, _LIPS + _BROWS, 0.5, ("eye_left",)),
-    "5.4": RegionSpec(("cheek_right",), 1, _LIPS + _BROWS, 0.5, ("eye_right",)),
-    "9.1": RegionSpec(("nose_base_4", "nose_base_3"), 1, _LIPS + _EYES, 0.5),
-    "9.2": RegionSpec(("nose_base_0", "nose_base_1"), 1, _LIPS + _EYES, 0.5),
-    "9.3": RegionSpec(("nose_bridge_3", "nose_bridge_2"), 1, _LIPS + _EYES, 0.5),
+    "5.3": RegionSpec(("cheek_left",), 1, _LIPS + _BROWS, 0.5, ("eye_left",), 0.25),
+    "5.4": RegionSpec(("cheek_right",), 1, _LIPS + _BROWS, 0.5, ("eye_right",), 0.25),
+    "9.1": RegionSpec(("nose_base_4", "nose_base_3"), 1, _LIPS + _EYES, 0.5, (), 0.2),
+    "9.2": RegionSpec(("nose_base_0", "nose_base_1"), 1, _LIPS + _EYES, 0.5, (), 0.2),
+    "9.3": RegionSpec(("nose_bridge_3", "nose_bridge_2"), 1, _LIPS + _EYES, 0.5, (), 0.2),
     # inner-lip points (on the seam): the same regions as their outer partners
     "2.2": RegionSpec(_UPPER_SEEDS["8.1"], 2, _LOWER_LIP + _EYES + ("nose_bridge_2",), 0.5),
     "2.3": RegionSpec(_LOWER_SEEDS["8.2"], 2, _UPPER_LIP + _NOSE, 0.5),
