@@ -10,8 +10,8 @@ from facereg.errors import FaceRegError, LandmarkFitError
 from facereg.io.fap import FapStream, format_fap, parse_fap_text
 from facereg.mpeg4 import fapu as fapu_module
 from facereg.mpeg4.fapu import Fapu, feature_points_from_ibug68, measure_fapu
-from facereg.mpeg4.recipes import (blend_expressions, blend_visemes, combine_action_units, expand_high_level,
-                                   expression_faps, mirror_faps, phonemes_to_fap_stream, phonemes_to_visemes,
+from facereg.mpeg4.recipes import (EXPRESSION_GAINS, blend_expressions, blend_visemes, combine_action_units,
+                                   expand_high_level, expression_faps, mirror_faps, phonemes_to_fap_stream, phonemes_to_visemes,
                                    viseme_faps, visemes_to_stream)
 from facereg.mpeg4.tables import (AU_LIBRARY, EXPRESSIONS, FAP_BY_NAME, FAP_GROUPS, FAP_MIRROR, FAPS,
                                   FAPU_DEFINITIONS, FEATURE_POINTS, FP_MIRROR, IBUG68_DERIVED_FP, IBUG68_TO_FP,
@@ -210,11 +210,15 @@ def test_fapu_named_fields_are_constructible():
 
 # --- recipes --------------------------------------------------------------------------------------------
 def test_joy_raises_and_stretches_lip_corners_and_lifts_cheeks():
-    joy = expression_faps("joy")
+    joy = expression_faps("joy", calibrated=False)
     assert joy[[11, 12, 58, 59]].tolist() == [156, 130, 300, 300]           # FAPs 12, 13, 59, 60 up
     assert (joy[[5, 6, 52, 53]] > 0).all() and (joy[[40, 41]] == 400).all()
     assert (joy[30:36] == 0).all()                                         # brows relaxed
-    assert np.allclose(expression_faps(1, 0.5), 0.5 * joy)
+    assert np.allclose(expression_faps(1, 0.5, calibrated=False), 0.5 * joy)
+    # calibrated for a surface face: a higher smile, a cheek lift that does not fold the skin
+    calibrated = expression_faps("joy")
+    assert calibrated[59 - 1] == pytest.approx(300 * EXPRESSION_GAINS["joy"][59]) and calibrated[59 - 1] > 300
+    assert 0 < calibrated[41 - 1] < 200 and np.array_equal(calibrated[30:36], joy[30:36])
 
 
 @pytest.mark.parametrize("name, faps", [   # doc 8.3, computed there from Greta's XML files
@@ -225,7 +229,7 @@ def test_joy_raises_and_stretches_lip_corners_and_lifts_cheeks():
     ("surprise", {31: 370, 33: 310, 34: 270, 35: 360, 19: -450, 3: 220, 5: -557, 10: -620, 52: -400, 57: -433}),
 ])
 def test_expressions_match_the_doc(name, faps):
-    vector = expression_faps(name)
+    vector = expression_faps(name, calibrated=False)
     for number, value in faps.items():
         assert vector[number - 1] == pytest.approx(value), number
 

@@ -63,8 +63,6 @@ _HEAD_STEP_AU = 10000.0        # 0.1 rad per interval: chord error < 0.2 mm at 1
 LINEAR_SCALE = 1024.0
 #: Smoothing length of the falloff's distance field (fraction of ES0, about 5 mm on an adult).
 SMOOTHING_ES0 = 0.08
-#: Radius (fraction of ES0) around a feature point where the falloff keeps its unsmoothed distances.
-CORE_ES0 = 0.05
 
 
 def _surface_faps() -> tuple[int, ...]:
@@ -260,11 +258,12 @@ def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
         t = np.where(np.isfinite(d_fp), d_fp / (d_fp + d_b), 1.0)
     t = np.nan_to_num(t, nan=1.0)
     t[local[source]] = 0.0
-    # the geodesic t has kinks: ridges where shortest paths to two border stretches meet. Smoothed
-    # with the border (and unreachable vertices) held at 1 and the FP's surroundings at their own t
-    # (a cone there is fine: the falloff is flat at t = 0; pinning only the FP vertex would leave a
-    # spike), the weight has no crease and meets 0 at the border with zero slope
-    fixed = border_mask | ~np.isfinite(d_fp) | (d_fp < CORE_ES0 * face.fapu.es0_mm)
+    # the geodesic t has kinks: ridges where shortest paths to two border stretches meet (the medial
+    # axis of d_b), each a crease once the weight moves skin 10-20 mm. Smoothed with the FP held at 0
+    # and the border (and unreachable vertices) at 1 it has none; the cone at the FP is absorbed by
+    # the falloff's flat top, and the falloff meets the border with zero slope
+    fixed = border_mask | ~np.isfinite(d_fp)
+    fixed[local[source]] = True
     t = smooth_field(sub, t, fixed, length_mm=SMOOTHING_ES0 * face.fapu.es0_mm)
     weights[index] = gaussian_falloff(t, sigma)
     return _mouth_interior(face, graph, weights)
@@ -486,7 +485,9 @@ def build_basis(face: Mpeg4Face, *, faps: Sequence[int] | None = None,
             # squeezing pulls a brow toward the midline: fade to 0 at the midline (the glabella skin
             # between the brows bunches up, it does not slide through to the other side)
             side = vertices[:, 0] if n == 37 else -vertices[:, 0]
-            ramp = np.clip(side / (0.15 * face.fapu.es0_mm), 0.0, 1.0)
+            # over the FP's own distance from the midline (the FP still moves value x ES), at least 0.1 ES0
+            reach = max(float(side[face.fp_vertex[fp]]) if fp in face.fp_vertex else 0.0, 0.1 * face.fapu.es0_mm)
+            ramp = np.clip(side / reach, 0.0, 1.0)
             weights = weights * ramp * ramp * (3.0 - 2.0 * ramp)    # smooth-step: no kink at either end
         step = face.fapu.unit(fap.fapu) * LINEAR_SCALE
         direction = np.asarray(fap.direction) @ rotation_inv
@@ -519,3 +520,58 @@ def deform(face: Mpeg4Face, fap_values: ArrayLike, *, basis: FapBasis | None = N
     values = effective_faps(fap_values, mask)
     basis = basis_for(face, values) if basis is None else basis
     return face.vertices[None] + basis.displacements(values)
+
+
+class GradientJumps(NamedTuple):
+    """Jumps of a per-vertex field's gradient across the mesh's interior edges (see :func:`gradient_jumps`)."""
+
+    edges: NDArray[np.int64]      # (e, 2) interior edges
+    jump: NDArray[np.float64]     # (e,) |d_1 - d_2|, d_k the derivative across the edge in triangle k (per mm)
+    border: NDArray[np.bool_]     # (e,) edges between a triangle where the field is 0 and one where it is not
+    opening: NDArray[np.bool_]    # (e,) edges of triangles at a cut seam or inside an opening
+
+
+def gradient_jumps(face: Mpeg4Face, field: ArrayLike, *, graph: SurfaceGraph | None = None) -> GradientJumps:
+    """How much a piecewise-linear field (e.g. a FAP weight) kinks across each interior edge of `face`.
+
+    For each edge shared by two triangles the field's derivative perpendicular to the edge is taken
+    inside each triangle (in its own plane, toward the other triangle); the jump is their difference,
+    per mm (0 for a field linear across both). A crease in a deformation is a jump of its weight
+    times the displacement. `border` marks the edges where a region's weight meets the zero outside
+    it; `opening` those of triangles touching the lip seam or an eye fissure (cut on purpose).
+
+    Parameters
+    ----------
+    face : Mpeg4Face
+    field : (n,) float
+    graph : SurfaceGraph, optional
+        A precomputed :func:`surface_graph` (for `opening`).
+    """
+    graph = surface_graph(face) if graph is None else graph
+    field = np.asarray(field, dtype=np.float64)
+    p = face.vertices[face.faces]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm2 = np.einsum("ij,ij->i", normal, normal)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # gradient of corner i's hat function: normal x (opposite edge) / |normal|^2
+        hat = np.stack([np.cross(normal, p[:, (i + 2) % 3] - p[:, (i + 1) % 3]) / norm2[:, None]
+                        for i in range(3)], axis=1)
+        outward = -hat[:, [2, 0, 1]] / np.linalg.norm(hat[:, [2, 0, 1]], axis=2, keepdims=True)
+    gradient = np.einsum("fi,fij->fj", field[face.faces], hat)
+    across = np.einsum("fj,fcj->fc", gradient, outward).ravel()   # slot c: edge (corner c, c + 1)
+    table = geometry.edge_table(face.faces)
+    slots = table.face_edge.ravel()
+    order = np.argsort(slots, kind="stable")
+    first = np.searchsorted(slots[order], np.arange(len(table.edges)))
+    interior = np.flatnonzero(table.face_count == 2)
+    a, b = order[first[interior]], order[first[interior] + 1]
+    jump = np.abs(across[a] + across[b])           # outward in one triangle is inward in the other
+    zero = (field[face.faces] == 0).all(axis=1)
+    edges = table.edges
+    kept = graph.adjacency[edges[:, 0], edges[:, 1]]
+    cut = np.asarray(kept).ravel() == 0
+    at_opening = graph.interior.copy()
+    at_opening[edges[cut].ravel()] = True
+    touches = at_opening[face.faces].any(axis=1)
+    fa, fb = a // 3, b // 3
+    return GradientJumps(edges[interior], np.nan_to_num(jump), zero[fa] ^ zero[fb], touches[fa] | touches[fb])

@@ -15,6 +15,7 @@ All vectors are (68,) FAP values in FAPU, index i = FAP i + 1, with FAPs 1 and 2
 from __future__ import annotations
 
 import re
+from types import MappingProxyType
 from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
@@ -66,8 +67,37 @@ def expression_id(expression: int | str) -> int:
     return int(expression)
 
 
-def expression_faps(name: int | str, intensity: float = 1.0) -> NDArray[np.float64]:
+def _gains(groups: Mapping[tuple[int, ...], float]) -> Mapping[int, float]:
+    return MappingProxyType({fap: gain for faps, gain in groups.items() for fap in faps})
+
+
+_LIP_CORNERS_UP = (12, 13, 59, 60)
+_LIP_CORNERS_OUT = (6, 7, 53, 54)
+_CHEEK_LIFT = (41, 42)
+_BROWS_UP = (31, 32, 33, 34, 35, 36)
+_BROW_SQUEEZE = (37, 38)
+
+#: Expression -> {FAP: gain} applied to Greta's recipe on a surface face (doc 8.1: an expression's
+#: FAP values belong to the face model). Greta's values were tuned on her own mesh; on a scan with the
+#: falloff regions of :mod:`facereg.mpeg4.deform` some fold the skin over (lift_cheek 400 ENS = 19 mm
+#: on james, squeeze_eyebrow 150 ES = 10 mm toward the midline, brows up 18 mm), others read too weakly
+#: (the smile's lip corners, 6 mm). Chosen by looking at the six expressions on james and three
+#: synthetic people (README, MPEG-4 figure) and by counting triangles that flip (tests/mpeg4).
+EXPRESSION_GAINS: Mapping[str, Mapping[int, float]] = MappingProxyType({
+    "joy": _gains({_CHEEK_LIFT: 0.4, _LIP_CORNERS_UP: 2.0, _LIP_CORNERS_OUT: 1.3}),
+    "sadness": _gains({_BROW_SQUEEZE: 0.5, _BROWS_UP: 1.0}),
+    "anger": _gains({_BROW_SQUEEZE: 0.5, (31, 32, 33, 34): 0.6, (57, 58): 0.6, (8, 9): 0.7}),
+    "fear": _gains({_BROW_SQUEEZE: 0.5, _BROWS_UP: 0.7, _CHEEK_LIFT: 0.5}),
+    "disgust": _gains({_CHEEK_LIFT: 0.5}),
+    "surprise": _gains({_BROWS_UP: 0.6, _CHEEK_LIFT: 0.5}),
+})
+
+
+def expression_faps(name: int | str, intensity: float = 1.0, *, calibrated: bool = True) -> NDArray[np.float64]:
     """(68,) FAP values of one of the six expressions (or neutral) at `intensity` (1 = Greta's full AU).
+
+    `calibrated` applies :data:`EXPRESSION_GAINS` (what the CLI, the demo and FAP 2 in a .fap use);
+    False gives Greta's recipe as the doc computes it.
 
     Examples: joy raises and stretches the lip corners (FAPs 12, 13, 59, 60 > 0; 6, 7, 53, 54 > 0) and
     lifts the cheeks (41, 42 > 0); surprise raises the brows (31-36 > 0) and opens the jaw (3 > 0).
@@ -77,7 +107,11 @@ def expression_faps(name: int | str, intensity: float = 1.0) -> NDArray[np.float
     identifier = expression_id(name)
     if identifier == 0:
         return np.zeros(68)
-    return float(intensity) * combine_action_units(EXPRESSIONS[identifier].action_units)
+    values = float(intensity) * combine_action_units(EXPRESSIONS[identifier].action_units)
+    if calibrated:
+        for fap, gain in EXPRESSION_GAINS.get(EXPRESSIONS[identifier].name, {}).items():
+            values[fap - 1] *= gain
+    return values
 
 
 def blend_expressions(select1: int | str, intensity1: float, select2: int | str = 0,
