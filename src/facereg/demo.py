@@ -215,21 +215,24 @@ def _synthetic_steps(out_dir, log, sample, james_mesh, james_registration, *, su
 
 def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
     from facereg.export.animation import write_mpeg4_animation
-    from facereg.mpeg4.animate import expression, mpeg4_expression, mpeg4_play, mpeg4_visemes
+    from facereg.mpeg4.animate import mpeg4_expression, mpeg4_play, mpeg4_visemes
     from facereg.mpeg4.face import load_face
     from facereg.paths import shared_dir
-    from facereg.render import contact_sheet, render_mesh, save_png
+    from facereg.render import save_png
+    from facereg.render.sheets import mpeg4_expression_sheet
 
     face = load_face(out_dir / "james.registered.obj")
-    names = ("neutral", "joy", "sadness", "anger", "fear", "disgust", "surprise")
-    texture = dict(uv=james_mesh.uv, face_uv=james_mesh.face_uv, texture=james_mesh.texture)
-    row = [render_mesh(face.vertices if n == "neutral" else expression(face, n), face.faces, size=size // 2,
-                       **texture) for n in names]
-    save_png(out_dir / "mpeg4_expressions.png", contact_sheet([row], col_labels=list(names)))
+    # james and the registered synthetic people (scans with holes and gaps), when step 5 made them
+    people = {"james": face}
+    for neutral in sorted((out_dir / "synth_registered").glob("s*/neutral.obj"))[:3]:
+        people[neutral.parent.name] = load_face(neutral)
+    save_png(out_dir / "mpeg4_expressions.png", mpeg4_expression_sheet(people, size=size // 2))
+    save_png(out_dir / "mpeg4_expressions_shaded.png", mpeg4_expression_sheet(people, size=size // 2, shaded=True))
     f = face.fapu
     log.say(f"FAPU on registered james (mm): ES0 {f.es0_mm:.1f}, IRISD0 {f.irisd0_mm:.1f}, ENS0 {f.ens0_mm:.1f}, "
-            f"MNS0 {f.mns0_mm:.1f}, MW0 {f.mw0_mm:.1f}. `mpeg4_expressions.png`: the six parametric "
-            "expressions (paper fig. 13).")
+            f"MNS0 {f.mns0_mm:.1f}, MW0 {f.mw0_mm:.1f}. `mpeg4_expressions.png` (textured) and "
+            "`mpeg4_expressions_shaded.png` (shape only): the six parametric expressions (paper fig. 13, "
+            f"calibrated recipes) on {', '.join(people)}.")
     write_mpeg4_animation(out_dir / "mpeg4_joy.glb", mpeg4_expression(face, "joy"))
     speech = mpeg4_visemes("h @ l @U w 3: l d", face=face, frame_rate=25)
     write_mpeg4_animation(out_dir / "mpeg4_hello_world.mp4", speech, size=size // 4 * 4)
@@ -243,6 +246,11 @@ def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
         write_mpeg4_animation(out_dir / "mpeg4_play_surp.mp4", played, size=size // 4 * 4)
         log.say(f"`mpeg4_play_surp.glb` / `.mp4`: the real VREng file surp.fap ({played.frame_count} frames) "
                 "played on james.")
+        for name, person in people.items():
+            if name != "james":   # a registered scan with holes: its GLB must be validator-clean too
+                write_mpeg4_animation(out_dir / f"mpeg4_play_surp_{name}.glb", mpeg4_play(fap, face=person))
+                log.say(f"`mpeg4_play_surp_{name}.glb`: the same file on the registered synthetic scan {name}.")
+                break
     else:
         log.say(f"Skipped .fap playback: {samples} is not there.")
 

@@ -190,4 +190,7 @@ def test_exported_targets_are_named_and_normalised(ict, fap_dir, tmp_path):
     jaw = [k for k, name in enumerate(surprise.targets) if name.startswith("FAP_03_open_jaw")]
     assert jaw and all(re.fullmatch(r"FAP_03_open_jaw(_\d+_to_\d+)?", list(surprise.targets)[k]) for k in jaw)
     assert surprise.weights[:, jaw].min() >= 0 and surprise.weights[:, jaw].max() <= 1
+    # every target is reached: weight 1 is a pose the animation shows, not a 1080-MNS jaw drop
+    assert np.allclose(np.abs(surprise.weights).max(axis=0), 1.0)
+    assert np.allclose(np.abs(result.weights).max(axis=0), 1.0)
     assert np.allclose(surprise.frames(), play_values(ict, surprise_values(0.4)), atol=1e-6)

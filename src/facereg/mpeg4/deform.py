@@ -403,13 +403,18 @@ def effective_faps(fap_values: ArrayLike, mask: ArrayLike | None = None) -> NDAr
 
 
 def _breaks(fap: int, low: float, high: float) -> list[tuple[float, float]]:
+    """Intervals of a rotation FAP's piecewise-linear targets covering [low, high]; the last one on
+    each side ends at the extreme value itself, so an animation reaches weight 1 on every target."""
     if fap == 3:
-        points = [b for b in _JAW_BREAKS if b < max(high, 1.0)] + [max(high, _JAW_BREAKS[-1])]
+        top = max(high, 1.0)
+        points = [b for b in _JAW_BREAKS if b < top] + [top]
         return list(zip(points[:-1], points[1:]))
     intervals = []
     for sign, extent in ((1.0, high), (-1.0, -low)):
-        steps = int(np.ceil(max(extent, 0.0) / _HEAD_STEP_AU))
-        edges = sign * _HEAD_STEP_AU * np.arange(steps + 1)
+        if extent <= 0:
+            continue
+        steps = int(np.ceil(extent / _HEAD_STEP_AU))
+        edges = sign * np.minimum(_HEAD_STEP_AU * np.arange(steps + 1), extent)
         intervals += list(zip(edges[:-1], edges[1:]))
     return intervals
 

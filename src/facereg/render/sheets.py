@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facereg.animation import MorphAnimation, exaggerate, frames_from_weights, sample_morph_animation
-from facereg.render.raster import contact_sheet, render_sequence, write_video
+from facereg.render.raster import contact_sheet, render_mesh, render_sequence, write_video
 
 
 def _options(size: int, uv=None, face_uv=None, texture=None) -> dict:
@@ -114,6 +114,40 @@ def caricature_sheet(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *,
     labels = ["mean" if f == 0 else "person" if f == 1 else f"x{f:g}" for f in factors]
     return contact_sheet(rows, row_labels=[f"yaw {v:g}" for v in views] if len(views) > 1 else None,
                          col_labels=labels)
+
+
+#: The six MPEG-4 expressions (FAP 2), in the standard's order, after the neutral.
+MPEG4_EXPRESSIONS = ("neutral", "joy", "sadness", "anger", "fear", "disgust", "surprise")
+
+
+def mpeg4_expression_sheet(faces, *, expressions: Sequence[str] = MPEG4_EXPRESSIONS, size: int = 256,
+                           intensity: float = 1.0, yaw_deg: float = 0.0, shaded: bool = False) -> NDArray[np.uint8]:
+    """One row per face, one column per MPEG-4 expression (paper fig. 13), each row framed on its face.
+
+    Parameters
+    ----------
+    faces : mapping of str -> :class:`facereg.mpeg4.face.Mpeg4Face`
+        Row label -> face (e.g. registered james and registered synthetic people).
+    expressions : sequence of str
+        Columns ("neutral" or an expression name; calibrated recipes,
+        :data:`facereg.mpeg4.recipes.EXPRESSION_GAINS`).
+    shaded : bool
+        Render without the texture (shape only: creases and folds show best).
+    """
+    from facereg.mpeg4.animate import expression
+    from facereg.render.raster import fit_camera
+
+    rows = []
+    for face in faces.values():
+        landmarks = face.landmarks
+        camera = fit_camera(landmarks + 0.3 * (landmarks - landmarks.mean(axis=0)), yaw_deg=yaw_deg)
+        mesh = face.mesh
+        options = dict(size=size, antialias=2, camera=camera)
+        if not shaded and mesh is not None and mesh.texture is not None and mesh.uv is not None:
+            options.update(uv=mesh.uv, face_uv=mesh.face_uv, texture=mesh.texture)
+        frames = [face.vertices if name == "neutral" else expression(face, name, intensity) for name in expressions]
+        rows.append([render_mesh(frame, face.faces, **options) for frame in frames])
+    return contact_sheet(rows, row_labels=list(faces), col_labels=list(expressions))
 
 
 def landmark_error_sheet(vertices: ArrayLike, faces: ArrayLike, points: ArrayLike,
