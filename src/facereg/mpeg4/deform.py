@@ -9,9 +9,16 @@ For a feature point with region R (a union of base triangles, :data:`~facereg.mp
   never crosses from one lip or eyelid to the other (it can only go round the corners);
 * with d_fp the distance to the feature point and d_b the distance to R's border (R vertices next to
   a vertex outside R; mesh holes and cut seams are not a border), t = d_fp / (d_fp + d_b) is 0 at the
-  feature point and 1 on the border, in any region shape;
-* the weight is a Gaussian of t shifted and rescaled to be exactly 1 at the feature point and 0 on the
-  border: ``w = (exp(-t^2 / 2 s^2) - exp(-1 / 2 s^2)) / (1 - exp(-1 / 2 s^2))``, s per region;
+  feature point and 1 on the border, in any region shape; the surface within ``RegionSpec.reach`` x
+  ES0 of the FP always belongs to R (a snapped cheek or nose FP can sit 2 mm from its triangles' edge);
+* t is smoothed (:func:`smooth_field`, an implicit diffusion over 0.08 ES0 ~ 5 mm, the FP held at 0 and
+  the border at 1): the geodesic t kinks where shortest paths to two stretches of border meet, and
+  every kink of a weight is a crease once it moves skin 10-20 mm;
+* the weight is a Gaussian of t made 1 at the feature point and 0 *with zero slope* on the border,
+  ``w = (g - a - b t^2) / (1 - a)``, ``g = exp(-t^2 / 2 s^2)``, a and b such that w(1) = w'(1) = 0 (s per
+  region): the weight's gradient is continuous across the border (the shifted Gaussian used before
+  stopped there with its full slope: a jump of 3-29 per ES0, the creases of issue 15;
+  :func:`gradient_jumps` measures it);
 * eyelids: a vertex inside an eye opening (eyeball surface on a scan) follows the lid by its height
   between the lower and the upper lid contour (1 at the upper margin for upper-lid FAPs, 0 at the
   lower one), so a closing lid sweeps the opening without folding.
@@ -28,7 +35,8 @@ FAPs (doc section 5; frame +x the face's left, +y up, +z forward)
 * inner-lip FAPs 4-13 (no inner lip on a surface): each drives its outer-lip partner
   (:data:`~facereg.mpeg4.tables.INNER_TO_OUTER_LIP`) in frames where that partner is not sent (Xface's
   rule; Greta suppresses the inner FAP when the outer one is sent); push_b_lip / push_t_lip (16, 17)
-  move the lower / upper lip region forward; squeeze_l/r_eyebrow (37, 38) fade to 0 at the midline;
+  move the lower / upper lip region forward; squeeze_l/r_eyebrow (37, 38) fade to 0 at the midline
+  (a smooth step over the FP's distance from it);
 * not on a surface face (reported, ignored): eyeballs and pupils 23-30, tongue 43-47, ears 65-68.
 
 Vectorised: :func:`build_basis` precomputes one displacement target per linear FAP and a few
