@@ -9,7 +9,8 @@ Run as ``python -m facereg.demo --out out/demo``. Steps (each writes into the ou
 4. caricature of james against the template (a mean face): GLB morph + contact sheet;
 5. where the ICT-FaceKit data is present: a small synthetic scan database, its registration,
    interpolation of one person's expressions (GLB + MP4) and transfer of them onto james;
-6. MPEG-4: the six parametric expressions on james, and playback of a real .fap file;
+6. MPEG-4: the six parametric expressions on james and the registered synthetic people (picture
+   sheets), and playback of a real .fap file on james and on a registered synthetic scan;
 7. ``README.md`` and ``results.json`` with the figures measured.
 """
 

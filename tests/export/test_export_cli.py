@@ -171,3 +171,34 @@ def test_mpeg4_glbs_of_james_pass_the_khronos_validator(menpo_dir, fap_dir, tmp_
     back = read_glb_morphs(out)
     assert all(name.startswith("FAP_") for name in back.target_names)
     assert np.abs(back.weights).max() <= 1.0 + 1e-6
+
+
+def test_mpeg4_glbs_of_a_registered_scan_with_holes_pass_the_khronos_validator(menpo_dir, fap_dir, tmp_path):
+    # issue 15: on a registered scan with holes `mpeg4 play` wrote zero-length NORMALs at degenerate
+    # triangles (ACCESSOR_VECTOR3_NON_UNIT); holes over a cheek, the brow and under the nose
+    from test_gltf import validate
+
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+    from facereg.registration.dataset import save_registration
+    from facereg.registration.subdivide import register
+
+    scan = load_mesh(menpo_dir / "james.obj")
+    landmarks = read_landmarks(menpo_dir / "james.ljson")
+    ibug = landmarks.positions
+    centres = np.stack([0.5 * (ibug[2] + ibug[31]), ibug[19] + 0.3 * (ibug[19] - ibug[37]), ibug[33]])
+    centroids = scan.vertices[scan.faces].mean(axis=1)
+    near = np.linalg.norm(centroids[:, None] - centres[None], axis=2).min(axis=1) < 7.0
+    assert near.sum() > 20
+    holed = FaceMesh(scan.vertices, scan.faces[~near], uv=scan.uv,
+                     face_uv=None if scan.face_uv is None else scan.face_uv[~near], texture=scan.texture)
+    registration = register(holed, landmarks, levels=3)
+    counts = registration.status_counts()
+    assert counts["fallback"] + counts["outside"] > 0  # some vertices fell into the holes
+    save_registration(tmp_path / "holed.obj", registration, holed)
+    for argv in (["mpeg4", "play", str(fap_dir / "vreng" / "surp.fap")], ["mpeg4", "expression", "joy", "--duration", "0.4"]):
+        out = tmp_path / f"{argv[1]}.glb"
+        result = runner.invoke(app, argv + ["--face", str(tmp_path / "holed.obj"), "-o", str(out)])
+        assert result.exit_code == 0, result.output
+        report = validate(out)
+        assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
