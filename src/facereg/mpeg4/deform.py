@@ -270,7 +270,7 @@ def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
     # axis of d_b), each a crease once the weight moves skin 10-20 mm. Smoothed with the FP held at 0
     # and the border (and unreachable vertices) at 1 it has none; the cone at the FP is absorbed by
     # the falloff's flat top, and the falloff meets the border with zero slope
-    fixed = border_mask | ~np.isfinite(d_fp)
+    fixed = border_mask | ~np.isfinite(d_fp) | (t >= 1.0)   # t = 1: the border, or a whole component's far end
     fixed[local[source]] = True
     t = smooth_field(sub, t, fixed, length_mm=SMOOTHING_ES0 * face.fapu.es0_mm)
     weights[index] = gaussian_falloff(t, sigma)
