@@ -9,9 +9,16 @@ For a feature point with region R (a union of base triangles, :data:`~facereg.mp
   never crosses from one lip or eyelid to the other (it can only go round the corners);
 * with d_fp the distance to the feature point and d_b the distance to R's border (R vertices next to
   a vertex outside R; mesh holes and cut seams are not a border), t = d_fp / (d_fp + d_b) is 0 at the
-  feature point and 1 on the border, in any region shape;
-* the weight is a Gaussian of t shifted and rescaled to be exactly 1 at the feature point and 0 on the
-  border: ``w = (exp(-t^2 / 2 s^2) - exp(-1 / 2 s^2)) / (1 - exp(-1 / 2 s^2))``, s per region;
+  feature point and 1 on the border, in any region shape; the surface within ``RegionSpec.reach`` x
+  ES0 of the FP always belongs to R (a snapped cheek or nose FP can sit 2 mm from its triangles' edge);
+* t is smoothed (:func:`smooth_field`, an implicit diffusion over 0.08 ES0 ~ 5 mm, the FP held at 0 and
+  the border at 1): the geodesic t kinks where shortest paths to two stretches of border meet, and
+  every kink of a weight is a crease once it moves skin 10-20 mm;
+* the weight is a Gaussian of t made 1 at the feature point and 0 *with zero slope* on the border,
+  ``w = (g - a - b t^2) / (1 - a)``, ``g = exp(-t^2 / 2 s^2)``, a and b such that w(1) = w'(1) = 0 (s per
+  region): the weight's gradient is continuous across the border (the shifted Gaussian used before
+  stopped there with its full slope: a jump of 3-29 per ES0, the creases of issue 15;
+  :func:`gradient_jumps` measures it);
 * eyelids: a vertex inside an eye opening (eyeball surface on a scan) follows the lid by its height
   between the lower and the upper lid contour (1 at the upper margin for upper-lid FAPs, 0 at the
   lower one), so a closing lid sweeps the opening without folding.
@@ -28,7 +35,8 @@ FAPs (doc section 5; frame +x the face's left, +y up, +z forward)
 * inner-lip FAPs 4-13 (no inner lip on a surface): each drives its outer-lip partner
   (:data:`~facereg.mpeg4.tables.INNER_TO_OUTER_LIP`) in frames where that partner is not sent (Xface's
   rule; Greta suppresses the inner FAP when the outer one is sent); push_b_lip / push_t_lip (16, 17)
-  move the lower / upper lip region forward; squeeze_l/r_eyebrow (37, 38) fade to 0 at the midline;
+  move the lower / upper lip region forward; squeeze_l/r_eyebrow (37, 38) fade to 0 at the midline
+  (a smooth step over the FP's distance from it);
 * not on a surface face (reported, ignored): eyeballs and pupils 23-30, tongue 43-47, ears 65-68.
 
 Vectorised: :func:`build_basis` precomputes one displacement target per linear FAP and a few
@@ -43,6 +51,7 @@ from typing import Mapping, NamedTuple, Sequence
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
+import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from facereg import geometry
@@ -60,6 +69,8 @@ _JAW_BREAKS = (0.0, 150.0, 300.0, 500.0, 750.0, 1080.0)
 _HEAD_STEP_AU = 10000.0        # 0.1 rad per interval: chord error < 0.2 mm at 150 mm from the pivot
 #: Scale of the linear targets: a target is the displacement at this FAP value (weight = value / scale).
 LINEAR_SCALE = 1024.0
+#: Smoothing length of the falloff's distance field (fraction of ES0, about 5 mm on an adult).
+SMOOTHING_ES0 = 0.08
 
 
 def _surface_faps() -> tuple[int, ...]:
@@ -167,10 +178,50 @@ def _near_contours(face: Mpeg4Face, names: Sequence[str], points: NDArray) -> ND
 
 
 def gaussian_falloff(t: ArrayLike, sigma: float) -> NDArray[np.float64]:
-    """Gaussian of t in [0, 1] rescaled to 1 at t = 0 and 0 at t = 1 (0 beyond)."""
+    """Gaussian of t in [0, 1] made 1 at t = 0 and 0 with zero slope at t = 1 (0 beyond).
+
+    ``w = (g(t) - a - b t^2) / (1 - a)`` with ``g = exp(-t^2 / 2 sigma^2)`` and a, b chosen so that
+    w(1) = w'(1) = 0: the Gaussian minus the parabola in t that touches it at the border. Its slope is
+    0 at both ends and it decreases monotonically in between, so a region's weight meets the zero
+    outside it without a kink (a kink is a crease once the weight moves skin 10-20 mm).
+    """
     t = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0)
     floor = np.exp(-0.5 / sigma ** 2)
-    return (np.exp(-0.5 * t ** 2 / sigma ** 2) - floor) / (1.0 - floor)
+    b = -floor / (2.0 * sigma ** 2)
+    a = floor - b
+    weights = (np.exp(-0.5 * t ** 2 / sigma ** 2) - a - b * t ** 2) / (1.0 - a)
+    return np.where(t < 1.0, np.clip(weights, 0.0, 1.0), 0.0)    # exactly 0 on the border
+
+
+def smooth_field(adjacency: scipy.sparse.csr_matrix, values: ArrayLike, fixed: ArrayLike, *,
+                 length_mm: float) -> NDArray[np.float64]:
+    """(n,) `values` smoothed over a mesh edge graph, held at the `fixed` vertices.
+
+    Minimises ``sum_i (x_i - v_i)^2 + length^2 sum_edges ((x_i - x_j) / l_ij)^2`` (one sparse solve):
+    an implicit diffusion over about `length_mm` that rounds the kinks of a geodesic distance field
+    (its ridges where two shortest paths meet) while keeping it where it is fixed.
+
+    Parameters
+    ----------
+    adjacency : (n, n) sparse
+        Edge lengths in mm (e.g. :class:`SurfaceGraph` ``adjacency`` restricted to a region).
+    values : (n,) float
+    fixed : (n,) bool
+    length_mm : float
+    """
+    values = np.asarray(values, dtype=np.float64)
+    fixed = np.asarray(fixed, dtype=bool)
+    free = np.flatnonzero(~fixed)
+    if len(free) == 0 or length_mm <= 0:
+        return values.copy()
+    graph = adjacency.tocsr().copy()
+    graph.data = (length_mm / np.maximum(graph.data, 1e-9)) ** 2
+    laplacian = scipy.sparse.diags(np.asarray(graph.sum(axis=1)).ravel()) - graph
+    system = (scipy.sparse.identity(len(values), format="csr") + laplacian).tocsr()
+    rhs = values[free] - system[free][:, np.flatnonzero(fixed)] @ values[fixed]
+    out = values.copy()
+    out[free] = scipy.sparse.linalg.spsolve(system[free][:, free].tocsc(), rhs)
+    return out
 
 
 def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
@@ -186,9 +237,9 @@ def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
     region = face.region_vertex_mask(fp) & ~graph.interior
     source = face.fp_vertex.get(fp)
     if source is not None and not graph.interior[source]:
-        # the FP and its surroundings (0.1 ES0) always belong to its region, whatever the labels
+        # the FP and its surroundings (spec.reach x ES0) always belong to its region, whatever the labels
         near = scipy.sparse.csgraph.dijkstra(graph.adjacency, directed=False, indices=source,
-                                             limit=0.1 * face.fapu.es0_mm)
+                                             limit=spec.reach * face.fapu.es0_mm)
         region |= np.isfinite(near)
     weights = np.zeros(face.vertex_count)
     index = np.flatnonzero(region)
@@ -213,8 +264,16 @@ def falloff(face: Mpeg4Face, fp: str, *, graph: SurfaceGraph | None = None,
         d_b = np.nanmax(np.where(np.isfinite(d_fp), d_fp, np.nan)) - d_fp
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.where(np.isfinite(d_fp), d_fp / (d_fp + d_b), 1.0)
+    t = np.nan_to_num(t, nan=1.0)
     t[local[source]] = 0.0
-    weights[index] = gaussian_falloff(np.nan_to_num(t, nan=1.0), sigma)
+    # the geodesic t has kinks: ridges where shortest paths to two border stretches meet (the medial
+    # axis of d_b), each a crease once the weight moves skin 10-20 mm. Smoothed with the FP held at 0
+    # and the border (and unreachable vertices) at 1 it has none; the cone at the FP is absorbed by
+    # the falloff's flat top, and the falloff meets the border with zero slope
+    fixed = border_mask | ~np.isfinite(d_fp) | (t >= 1.0)   # t = 1: the border, or a whole component's far end
+    fixed[local[source]] = True
+    t = smooth_field(sub, t, fixed, length_mm=SMOOTHING_ES0 * face.fapu.es0_mm)
+    weights[index] = gaussian_falloff(t, sigma)
     return _mouth_interior(face, graph, weights)
 
 
@@ -352,13 +411,18 @@ def effective_faps(fap_values: ArrayLike, mask: ArrayLike | None = None) -> NDAr
 
 
 def _breaks(fap: int, low: float, high: float) -> list[tuple[float, float]]:
+    """Intervals of a rotation FAP's piecewise-linear targets covering [low, high]; the last one on
+    each side ends at the extreme value itself, so an animation reaches weight 1 on every target."""
     if fap == 3:
-        points = [b for b in _JAW_BREAKS if b < max(high, 1.0)] + [max(high, _JAW_BREAKS[-1])]
+        top = max(high, 1.0)
+        points = [b for b in _JAW_BREAKS if b < top] + [top]
         return list(zip(points[:-1], points[1:]))
     intervals = []
     for sign, extent in ((1.0, high), (-1.0, -low)):
-        steps = int(np.ceil(max(extent, 0.0) / _HEAD_STEP_AU))
-        edges = sign * _HEAD_STEP_AU * np.arange(steps + 1)
+        if extent <= 0:
+            continue
+        steps = int(np.ceil(extent / _HEAD_STEP_AU))
+        edges = sign * np.minimum(_HEAD_STEP_AU * np.arange(steps + 1), extent)
         intervals += list(zip(edges[:-1], edges[1:]))
     return intervals
 
@@ -434,7 +498,10 @@ def build_basis(face: Mpeg4Face, *, faps: Sequence[int] | None = None,
             # squeezing pulls a brow toward the midline: fade to 0 at the midline (the glabella skin
             # between the brows bunches up, it does not slide through to the other side)
             side = vertices[:, 0] if n == 37 else -vertices[:, 0]
-            weights = weights * np.clip(side / (0.15 * face.fapu.es0_mm), 0.0, 1.0)
+            # over the FP's own distance from the midline (the FP still moves value x ES), at least 0.1 ES0
+            reach = max(float(side[face.fp_vertex[fp]]) if fp in face.fp_vertex else 0.0, 0.1 * face.fapu.es0_mm)
+            ramp = np.clip(side / reach, 0.0, 1.0)
+            weights = weights * ramp * ramp * (3.0 - 2.0 * ramp)    # smooth-step: no kink at either end
         step = face.fapu.unit(fap.fapu) * LINEAR_SCALE
         direction = np.asarray(fap.direction) @ rotation_inv
         targets.append(weights[:, None] * (step * direction)[None, :])
@@ -466,3 +533,58 @@ def deform(face: Mpeg4Face, fap_values: ArrayLike, *, basis: FapBasis | None = N
     values = effective_faps(fap_values, mask)
     basis = basis_for(face, values) if basis is None else basis
     return face.vertices[None] + basis.displacements(values)
+
+
+class GradientJumps(NamedTuple):
+    """Jumps of a per-vertex field's gradient across the mesh's interior edges (see :func:`gradient_jumps`)."""
+
+    edges: NDArray[np.int64]      # (e, 2) interior edges
+    jump: NDArray[np.float64]     # (e,) |d_1 - d_2|, d_k the derivative across the edge in triangle k (per mm)
+    border: NDArray[np.bool_]     # (e,) edges between a triangle where the field is 0 and one where it is not
+    opening: NDArray[np.bool_]    # (e,) edges of triangles at a cut seam or inside an opening
+
+
+def gradient_jumps(face: Mpeg4Face, field: ArrayLike, *, graph: SurfaceGraph | None = None) -> GradientJumps:
+    """How much a piecewise-linear field (e.g. a FAP weight) kinks across each interior edge of `face`.
+
+    For each edge shared by two triangles the field's derivative perpendicular to the edge is taken
+    inside each triangle (in its own plane, toward the other triangle); the jump is their difference,
+    per mm (0 for a field linear across both). A crease in a deformation is a jump of its weight
+    times the displacement. `border` marks the edges where a region's weight meets the zero outside
+    it; `opening` those of triangles touching the lip seam or an eye fissure (cut on purpose).
+
+    Parameters
+    ----------
+    face : Mpeg4Face
+    field : (n,) float
+    graph : SurfaceGraph, optional
+        A precomputed :func:`surface_graph` (for `opening`).
+    """
+    graph = surface_graph(face) if graph is None else graph
+    field = np.asarray(field, dtype=np.float64)
+    p = face.vertices[face.faces]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm2 = np.einsum("ij,ij->i", normal, normal)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # gradient of corner i's hat function: normal x (opposite edge) / |normal|^2
+        hat = np.stack([np.cross(normal, p[:, (i + 2) % 3] - p[:, (i + 1) % 3]) / norm2[:, None]
+                        for i in range(3)], axis=1)
+        outward = -hat[:, [2, 0, 1]] / np.linalg.norm(hat[:, [2, 0, 1]], axis=2, keepdims=True)
+    gradient = np.einsum("fi,fij->fj", field[face.faces], hat)
+    across = np.einsum("fj,fcj->fc", gradient, outward).ravel()   # slot c: edge (corner c, c + 1)
+    table = geometry.edge_table(face.faces)
+    slots = table.face_edge.ravel()
+    order = np.argsort(slots, kind="stable")
+    first = np.searchsorted(slots[order], np.arange(len(table.edges)))
+    interior = np.flatnonzero(table.face_count == 2)
+    a, b = order[first[interior]], order[first[interior] + 1]
+    jump = np.abs(across[a] + across[b])           # outward in one triangle is inward in the other
+    zero = (field[face.faces] == 0).all(axis=1)
+    edges = table.edges
+    kept = graph.adjacency[edges[:, 0], edges[:, 1]]
+    cut = np.asarray(kept).ravel() == 0
+    at_opening = graph.interior.copy()
+    at_opening[edges[cut].ravel()] = True
+    touches = at_opening[face.faces].any(axis=1)
+    fa, fb = a // 3, b // 3
+    return GradientJumps(edges[interior], np.nan_to_num(jump), zero[fa] ^ zero[fb], touches[fa] | touches[fb])
