@@ -49,8 +49,14 @@ class _OneLineErrors(typer.core.TyperGroup):
         except click_exceptions.ClickException as exc:
             if not standalone_mode:
                 raise
-            click.echo(f"error: {_usage_message(exc)}", err=True)
+            message = _usage_message(exc)
+            click.echo(f"error: {message}", err=True)
             result = exc.exit_code
+            words = sys.argv[1:] if args is None else list(args)
+            if "--json" in words:     # a script asked for JSON: it gets the error as JSON too
+                ctx = getattr(exc, "ctx", None)
+                name = " ".join(ctx.command_path.split()[1:]) if ctx is not None else ""
+                click.echo(_json_object(name, result, error=message))
         except typer.Abort:
             result = 130
         finally:
@@ -102,6 +108,8 @@ class _LazyConsole:
         return self._console
 
     def print(self, *args, **kwargs):
+        if self._options.get("stderr") and not _script_message(" ".join(str(a) for a in args)):
+            return
         self.console.print(*args, **kwargs)
 
     def __getattr__(self, name):
@@ -122,8 +130,127 @@ _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.ERO
 
 
 def _say(line: str) -> None:
-    sys.stderr.write(" ".join(line.split()) + "\n")
+    line = " ".join(line.split())
+    if not _script_message(line):
+        return
+    sys.stderr.write(line + "\n")
     sys.stderr.flush()
+
+
+# ----- --json and --quiet on every command ----------------------------------------------------------
+# Every command gets both options from `_add_script_options(app)` at the bottom of this module (after
+# the last `add_typer`): nothing to do in a new command. What a command reports as text is collected
+# as it is printed (stderr lines through `err.print` / `_say`: "messages"; stdout: "output"), and a
+# command adds structured results with `report(key=value)`. With --json, stdout is exactly one JSON
+# object: {"command", "ok", "exit_code", ["error"], "messages", ["output"], **report}; with --quiet,
+# stderr carries only the error line (no progress, no summary). See DEVELOPING.md.
+class _Script:
+    """The options and the collected report of the command being run."""
+
+    def __init__(self, command: str, *, as_json: bool, quiet: bool):
+        self.command, self.as_json, self.quiet = command, as_json, quiet
+        self.fields: dict = {}
+        self.messages: list[str] = []
+        self.error: str | None = None
+
+
+_script: Optional[_Script] = None
+
+
+def report(**fields) -> None:
+    """Add structured results (JSON-able values) to the command's ``--json`` object."""
+    if _script is not None:
+        _script.fields.update(fields)
+
+
+def _script_message(line: str) -> bool:
+    """Record a line the command says on stderr; False when --quiet silences it (errors never)."""
+    if _script is None:
+        return True
+    if line.startswith("error: "):
+        _script.error = line[len("error: "):]
+        return True
+    _script.messages.append(line)
+    return not _script.quiet
+
+
+def _json_object(command: str, exit_code: int, *, error=None, messages=(), output="", fields=None) -> str:
+    import json
+
+    result = {"command": command, "ok": exit_code == 0, "exit_code": exit_code}
+    if error is not None:
+        result["error"] = error
+    result["messages"] = list(messages)
+    if output.strip():
+        result["output"] = output.rstrip("\n").splitlines()
+    result.update(fields or {})
+    return json.dumps(result, default=str)
+
+
+def _with_script_options(function):
+    """`function` (a command) with ``--json`` and ``--quiet`` added to its options."""
+    import inspect
+
+    signature = inspect.signature(function, eval_str=True)
+    extra = [inspect.Parameter("script_json", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Annotated[
+                 bool, typer.Option("--json", help="Print one JSON object on stdout with what the command "
+                                    "reports (and any error); nothing else on stdout.")]),
+             inspect.Parameter("script_quiet", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Annotated[
+                 bool, typer.Option("--quiet", help="Say nothing on stderr but an error (no progress, no "
+                                    "summary).")])]
+
+    @functools.wraps(function)
+    def command(*args, script_json: bool = False, script_quiet: bool = False, **kwargs):
+        global _script
+        import io
+
+        ctx = get_current_context(silent=True)
+        name = " ".join(ctx.command_path.split()[1:]) if ctx is not None else function.__name__
+        state = _Script(name, as_json=script_json, quiet=script_quiet)
+        previous, _script = _script, state
+        stdout, captured = sys.stdout, io.StringIO()
+        console_quiet = err.console.quiet if script_quiet else None
+        if script_quiet:
+            err.console.quiet = True      # progress bars too
+        exit_code = 0
+        try:
+            with contextlib.redirect_stdout(captured) if script_json else contextlib.nullcontext():
+                function(*args, **kwargs)
+        except typer.Exit as exc:
+            exit_code = exc.exit_code
+            raise
+        except typer.Abort:
+            exit_code = 130
+            raise
+        except BaseException as exc:      # a bug: its traceback follows on stderr
+            exit_code = 1
+            state.error = state.error or f"{type(exc).__name__}: {exc}".splitlines()[0]
+            raise
+        finally:
+            _script = previous
+            if console_quiet is not None:
+                err.console.quiet = console_quiet
+            if script_json:
+                stdout.write(_json_object(name, exit_code, error=state.error, messages=state.messages,
+                                          output=captured.getvalue(), fields=state.fields) + "\n")
+                stdout.flush()
+
+    params = [p for p in signature.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    command.__signature__ = signature.replace(parameters=params + extra)
+    command.__annotations__ = {**getattr(function, "__annotations__", {}),
+                               **{p.name: p.annotation for p in extra}}
+    command.script_options = True
+    return command
+
+
+def _add_script_options(typer_app: typer.Typer) -> None:
+    """Give every command of `typer_app` and of its sub-apps ``--json`` and ``--quiet`` (once)."""
+    for info in typer_app.registered_commands:
+        if info.callback is not None and not getattr(info.callback, "script_options", False):
+            info.callback = _with_script_options(info.callback)
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _add_script_options(group.typer_instance)
 
 
 def user_errors(function):
@@ -652,7 +779,8 @@ def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
 
 @app.command("register-dataset", rich_help_panel="3. Registration")
 @user_errors
-def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder (facereg data synth layout).")],
+def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan folder (facereg data synth layout, "
+                                                                  "or any folder `facereg batch` reads).")],
                          out_dir: Annotated[Path, typer.Option("--out", help="Registered dataset folder to write.")],
                          landmarks: Annotated[str, typer.Option(help="truth (the landmark files) or auto "
                                                                 "(structural matching from the first neutral).")] = "truth",
@@ -661,22 +789,11 @@ def register_dataset_cmd(dataset: Annotated[Path, typer.Argument(help="Scan fold
                          workers: Annotated[int, typer.Option(min=1, max=64, help="Worker processes.")] = 2,
                          write_obj: Annotated[bool, typer.Option(help="Also write a textured OBJ per scan.")] = True,
                          overwrite: OverwriteOption = False) -> None:
-    """Landmark and register every scan of a dataset into one shared topology, in parallel."""
+    """The same as `facereg batch DATASET --out DIR --landmarks given|auto` (kept for old scripts)."""
     if landmarks not in ("truth", "auto"):
         raise FaceRegError(f"unknown --landmarks {landmarks!r}; use truth or auto")
-    _claim(out_dir, "register-dataset", datasets=[dataset], inputs=[_base_file(base)], folder=True,
-           overwrite=overwrite)   # fail before any work; register_dataset claims it again
-    from rich.progress import Progress
-
-    from facereg.registration.dataset import register_dataset
-
-    with Progress(console=err.console, transient=True, disable=not err.console.is_terminal) as bar:
-        task = bar.add_task("Registering", total=None)
-        registered = register_dataset(dataset, out_dir, landmarks=landmarks, base=base, levels=levels,
-                                      workers=workers, write_obj=write_obj, overwrite=overwrite,
-                                      progress=lambda done, total: bar.update(task, completed=done, total=total))
-    err.print(f"{out_dir}: {len(registered.subjects)} people x {len(registered.expressions)} expressions",
-              highlight=False)
+    _run_batch_command(dataset, out_dir, landmarks="given" if landmarks == "truth" else "auto", levels=levels,
+                       base=base, write_obj=write_obj, workers=workers, overwrite=overwrite)
 
 
 def _check_frame(frame: str) -> None:
@@ -712,7 +829,8 @@ def _in_head_frame(glb_arguments: dict, frame: str, base_name: Optional[str], *,
 @app.command("batch", rich_help_panel="3. Registration")
 @user_errors
 def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", help="Scans: one subfolder per person "
-                                                        "(<person>/<expression>.obj|.ply|...), or flat with --pattern.")],
+                                                        "(<person>/<expression>.obj|.ply|...), flat with --pattern, "
+                                                        "or a CSV manifest.")],
               out_dir: Annotated[Path, typer.Option("--out", help="Output folder (outside INPUT_DIR); an earlier "
                                                     "batch output there is resumed.")],
               pattern: Annotated[Optional[str], typer.Option(help="Flat-folder file names, e.g. "
@@ -733,16 +851,36 @@ def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", hel
               scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler "
                                                                "(tcp://host:8786) instead of a local cluster; "
                                                                "its workers must see the same files.")] = None,
-              force: Annotated[bool, typer.Option("--force", help="Redo every scan, even unchanged ones.")] = False) -> None:
-    """Landmark and register a folder of scans on Dask: per-scan commits, resumable, a report."""
+              force: Annotated[bool, typer.Option("--force", help="Redo every scan, even unchanged ones.")] = False,
+              landmarks: Annotated[str, typer.Option(help="given (each scan's landmark file; automatic for scans "
+                                                     "without one) or auto (automatic for all but the model).")] = "given",
+              overwrite: OverwriteOption = False) -> None:
+    """Landmark and register a folder of scans (or a CSV manifest) on Dask: per-scan commits, resumable, a report.
+
+    Automatic landmarks come from --model/--model-landmarks, by default from the first neutral scan
+    with a landmark file. A CSV manifest has a header row and the columns scan (path relative to the
+    CSV), and optionally person, expression, landmarks, unit."""
+    _run_batch_command(input_dir, out_dir, pattern=pattern, unit=unit, model=model, model_landmarks=model_landmarks,
+                       model_unit=model_unit, levels=levels, base=base, write_obj=write_obj, workers=workers,
+                       memory_limit=f"{memory_limit}GiB", scheduler=scheduler, force=force, landmarks=landmarks,
+                       overwrite=overwrite)
+
+
+def _run_batch_command(input_dir: Path, out_dir: Path, *, workers: int = 2, scheduler: Optional[str] = None,
+                       **options) -> None:
+    """`facereg batch` (and its alias `register-dataset`): progress, one line per scan, the summary."""
     from facereg.datasets.batch import run_batch
 
     terminal = err.console.is_terminal
     bar_state = {}
+    model_said = {}
 
-    def started(to_do: int, skipped: int) -> None:
+    def started(to_do: int, skipped: int, model: Optional[str] = None) -> None:
         _say(f"{out_dir}: {to_do} scans to do, {skipped} unchanged and skipped"
              + ("" if scheduler else f", on {min(workers, max(to_do, 1))} local workers"))
+        if model and to_do:
+            model_said["model"] = model
+            _say(f"automatic landmarks from the model {model}")
         if terminal and to_do:
             from rich.progress import Progress
 
@@ -761,14 +899,17 @@ def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", hel
             _say(line)
 
     try:
-        result = run_batch(input_dir, out_dir, pattern=pattern, unit=unit, model=model,
-                           model_landmarks=model_landmarks, model_unit=model_unit, base=base, levels=levels,
-                           write_obj=write_obj, workers=workers, memory_limit=f"{memory_limit}GiB",
-                           scheduler=scheduler, force=force, on_start=started, on_record=finished)
+        result = run_batch(input_dir, out_dir, workers=workers, scheduler=scheduler, on_start=started,
+                           on_record=finished, **options)
     finally:
         if "bar" in bar_state:
             bar_state["bar"].stop()
     bad = result.failed
+    counts = {s: sum(r["status"] == s for r in result.records) for s in ("ok", "failed", "refused", "error")}
+    report(out=str(out_dir), scans=len(result.records), counts=counts, done=result.done, skipped=result.skipped,
+           model=result.model, report=str(out_dir / "report.json"),
+           failures=[{"scan": f"{r['person']}/{r['expression']}", "status": r["status"], "reason": r.get("reason")}
+                     for r in bad])
     _say(f"{out_dir}: {len(result.records) - len(bad)} of {len(result.records)} scans registered"
          + (f", {len(bad)} failed or refused (see {out_dir / 'report.html'})" if bad else "")
          + f"; report {out_dir / 'report.json'}")
@@ -1150,3 +1291,5 @@ app.add_typer(mpeg4_app, name="mpeg4", rich_help_panel="4. Animation")
 app.add_typer(data_app, name="data", rich_help_panel="5. Data and evaluation")
 app.add_typer(evaluate_app, name="evaluate", rich_help_panel="5. Data and evaluation")
 app.add_typer(ict_app, name="ict", rich_help_panel="5. Data and evaluation")
+# Last: --json and --quiet on every command registered above (keep this the module's last line).
+_add_script_options(app)

@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from facereg.datasets.batch import find_scans, run_batch  # noqa: E402
+from facereg.datasets.batch import default_model, find_scans, run_batch  # noqa: E402
 from facereg.errors import DatasetError  # noqa: E402
 from facereg.io import save_mesh  # noqa: E402
 from facereg.io.landmarks import Landmarks, write_landmarks  # noqa: E402
@@ -146,9 +146,16 @@ def test_refusals_before_any_work(tmp_path):
     with pytest.raises(OutputError, match="inside the input folder"):
         run_batch(tmp_path / "scans", tmp_path / "scans" / "out", levels=LEVELS)
     (tmp_path / "scans" / "cleo" / "neutral.ljson").unlink()
-    with pytest.raises(DatasetError, match="1 scans have no landmark file beside them .*--model and "
+    # a scan without landmarks: automatic from the first neutral with a landmark file
+    assert default_model(find_scans(tmp_path / "scans")).key == "anna/neutral"
+    for path in tmp_path.glob("scans/*/neutral.*"):
+        if path.suffix in (".json", ".pp"):
+            path.unlink()
+    with pytest.raises(DatasetError, match="no scan has a landmark file beside it .*give --model and "
                                            "--model-landmarks"):
         run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS)
+    with pytest.raises(DatasetError, match="unknown --landmarks 'truth'; use given or auto"):
+        run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, landmarks="truth")
     with pytest.raises(DatasetError, match=r"use \{person\} and \{expression\}"):
         find_scans(tmp_path / "scans", pattern="{name}.obj")
     assert not (tmp_path / "out").exists()

@@ -115,7 +115,7 @@ def test_synth_never_replaces_another_kind_of_folder(tmp_path, registered):
     result = runner.invoke(app, ["data", "synth", "--out", str(reg), "--subjects", "1", "--no-progress",
                                  "--overwrite"])
     assert result.exit_code == 2
-    assert result.stderr == (f"error: {reg}: is an output folder of `facereg register-dataset`, not of "
+    assert result.stderr == (f"error: {reg}: is an output folder of `facereg batch`, not of "
                              "`facereg data synth`; give a new or empty folder\n")
     assert tree(reg) == before
 

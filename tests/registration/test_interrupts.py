@@ -1,8 +1,10 @@
-"""SIGKILL in the middle of `register` and `register-dataset`: the old set or the new set, never a mix;
-no worker outlives its parent; the re-run cleans up and gives the bytes of an uninterrupted run."""
+"""SIGKILL in the middle of `register`: the old set or the new set, never a mix; of `register-dataset`
+(`batch`): the scans committed so far; no worker outlives its parent; the re-run cleans up and gives
+the bytes of an uninterrupted run."""
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 
@@ -37,37 +39,49 @@ def test_killed_register_leaves_the_old_set_and_the_rerun_cleans_up(tmp_path, sc
     assert tree(out) == tree(tmp_path / "clean")
 
 
+def _committed(folder) -> list[str]:
+    """The scans the manifest of a batch output lists as done (none while it is not written yet)."""
+    try:
+        return [f"{r['subject']}/{r['expression']}" for r in json.loads((folder / "manifest.json").read_text())["scans"]]
+    except (OSError, ValueError, KeyError):
+        return []
+
+
+def _registered_files(folder) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.suffix in (".npy", ".obj", ".npz") and ".facereg-tmp-" not in str(p)}
+
+
 def test_killed_register_dataset_leaves_no_workers_and_reruns(tmp_path):
+    # register-dataset is `batch`: scans are committed one by one, and a re-run does the rest.
     make_plane_dataset(tmp_path / "scans", {f"s{i:02d}": 0.3 * i for i in range(4)})
     argv = ("register-dataset", tmp_path / "scans", "--out", tmp_path / "reg", "--levels", "2", "--workers", "2")
     process = start(*argv)
-    stage = wait_until(lambda: [p for p in tmp_path.glob(".facereg-tmp-*") if any(p.glob("s0*"))])
-    workers = wait_until(lambda: descendants(process.pid))
+    wait_until(lambda: _committed(tmp_path / "reg"))
+    workers = descendants(process.pid)
     kill(process)
     wait_until(lambda: not any(alive(pid) for pid in workers), timeout=10)
-    assert stage and not (tmp_path / "reg").exists()   # no half dataset in place
+    done = _committed(tmp_path / "reg")
+    assert done and all((tmp_path / "reg" / f"{key}.npy").is_file() for key in done)
     run(*argv)
-    assert temporaries(tmp_path) == []
+    assert temporaries(tmp_path) == [] and len(_committed(tmp_path / "reg")) == 4
     run("register-dataset", tmp_path / "scans", "--out", tmp_path / "clean", "--levels", "2", "--workers", "1")
-    assert tree(tmp_path / "reg", skip_times=True) == tree(tmp_path / "clean", skip_times=True)
-    # Killed just before the swap over the previous dataset: the previous one stays whole.
-    previous = tree(tmp_path / "reg")
-    process = start(*argv[:-4], "--levels", "1", "--workers", "1", pause=60)
-    wait_until(lambda: "staged" in process.stderr.readline())
-    kill(process)
-    assert tree(tmp_path / "reg") == previous
+    assert _registered_files(tmp_path / "reg") == _registered_files(tmp_path / "clean")
 
 
-def test_sigterm_stops_workers_and_removes_the_staged_folder(tmp_path):
+def test_sigterm_stops_workers_and_keeps_the_finished_scans(tmp_path, monkeypatch):
     import signal
 
+    monkeypatch.setenv("FACEREG_TEST_BATCH_DELAY", "2")     # each scan takes 2 s more: stopped mid-way
     make_plane_dataset(tmp_path / "scans", {f"s{i:02d}": 0.3 * i for i in range(4)})
     process = start("register-dataset", tmp_path / "scans", "--out", tmp_path / "reg", "--levels", "2",
                     "--workers", "2")
-    wait_until(lambda: [p for p in tmp_path.glob(".facereg-tmp-*") if any(p.glob("s0*"))])
-    workers = wait_until(lambda: descendants(process.pid))
+    wait_until(lambda: _committed(tmp_path / "reg"))
+    workers = descendants(process.pid)
     process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=60) == 130
+    said = process.stderr.read()
+    assert process.wait(timeout=60) == 130, said
+    assert said.strip().splitlines()[-1].endswith("run the same command again to resume"), said
     process.stderr.close()
     wait_until(lambda: not any(alive(pid) for pid in workers), timeout=10)
-    assert temporaries(tmp_path) == [] and not (tmp_path / "reg").exists()
+    assert temporaries(tmp_path) == [] and _committed(tmp_path / "reg")

@@ -3,12 +3,18 @@
 Input folder, either layout:
 
 * ``DIR/<person>/<expression>.<ext>`` (one subfolder per person), or
-* a flat folder with a ``pattern`` such as ``"{person}_{expression}.obj"``;
+* a flat folder with a ``pattern`` such as ``"{person}_{expression}.obj"``, or
+* a CSV manifest ``study.csv`` with a header row and the columns ``scan`` (mesh path, relative to the
+  CSV's folder), and optionally ``person``, ``expression`` (default: the scan's folder name and stem),
+  ``landmarks`` (landmark file; empty: the file beside the scan, or automatic) and ``unit``
+  (per-scan unit; empty: ``unit`` or guessed);
 
 ``<ext>`` is any mesh format :func:`facereg.io.load_mesh` reads (.obj, .ply, .stl, .glb, .gltf), in
 any unit (guessed per scan, or one ``unit`` for all). Landmarks sit beside each scan, same stem:
 ``<stem>.landmarks.json``, ``<stem>.json``, ``<stem>.pp`` or ``<stem>.ljson``; or they are found
-automatically from a hand-landmarked ``model`` scan (:func:`facereg.landmarks.match.match_landmarks`).
+automatically from a hand-landmarked ``model`` scan (:func:`facereg.landmarks.match.match_landmarks`);
+without a ``model``, the first neutral scan that has a landmark file is the model (``landmarks='auto'``
+matches every other scan from it, even those with a landmark file).
 
 Output folder (a registered dataset, readable with
 :func:`facereg.registration.dataset.open_registered`)::
@@ -72,6 +78,7 @@ class Scan:
     expression: str
     mesh: Path
     landmarks: Path | None
+    unit: str | None = None        # from a CSV manifest's unit column
 
     @property
     def key(self) -> str:
@@ -99,13 +106,18 @@ def _pattern_regex(pattern: str) -> re.Pattern:
 
 
 def find_scans(input_dir: Path | str, *, pattern: str | None = None) -> list[Scan]:
-    """The scans of `input_dir` (see the module docstring), sorted by person then expression.
+    """The scans of `input_dir` (a folder or a CSV manifest, see the module docstring), sorted by person
+    then expression.
 
     Raises DatasetError for a missing folder, no scans, or two scans of one person and expression.
     """
     root = Path(input_dir)
+    if root.is_file() and root.suffix.lower() == ".csv":
+        if pattern:
+            raise DatasetError("--pattern is for a folder of scans; a CSV manifest names each scan", path=root)
+        return _csv_scans(root)
     if not root.is_dir():
-        raise DatasetError("input folder not found; give a folder of scans", path=root)
+        raise DatasetError("input folder not found; give a folder of scans or a CSV manifest", path=root)
     found: dict[tuple[str, str], Path] = {}
 
     def add(person: str, expression: str, mesh: Path) -> None:
@@ -126,11 +138,84 @@ def find_scans(input_dir: Path | str, *, pattern: str | None = None) -> list[Sca
             for path in sorted(folder.iterdir()):
                 if path.is_file() and path.suffix.lower() in MESH_SUFFIXES:
                     add(folder.name, path.stem, path)
-        hint = ("no scans found (expected <person>/<expression>.obj|.ply|.stl|.glb, or a flat folder with "
-                "--pattern '{person}_{expression}.obj')")
+        hint = ("no scans found (expected <person>/<expression>.obj|.ply|.stl|.glb, a flat folder with "
+                "--pattern '{person}_{expression}.obj', or a CSV manifest)")
     if not found:
         raise DatasetError(hint, path=root)
     return [Scan(p, e, mesh, _landmarks_beside(mesh)) for (p, e), mesh in sorted(found.items())]
+
+
+#: Columns of a CSV manifest (``scan`` required).
+CSV_COLUMNS = ("scan", "person", "expression", "landmarks", "unit")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*\Z")
+
+
+def _csv_scans(path: Path) -> list[Scan]:
+    import csv
+
+    from facereg.units import normalize_unit
+
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise DatasetError("not a UTF-8 text file; save the manifest as CSV (UTF-8)", path=path) from None
+    rows = csv.DictReader(text.splitlines())
+    header = [(h or "").strip().lower() for h in (rows.fieldnames or [])]
+    if "scan" not in header:
+        raise DatasetError(f"no 'scan' column in the header row (columns: {', '.join(CSV_COLUMNS)}; "
+                           "scan required)", path=path)
+    unknown = sorted(set(header) - set(CSV_COLUMNS) - {""})
+    if unknown:
+        raise DatasetError(f"unknown column {unknown[0]!r}; use {', '.join(CSV_COLUMNS)}", path=path)
+    found: dict[tuple[str, str], Scan] = {}
+    for number, row in enumerate(rows, start=2):
+        row = {(k or "").strip().lower(): (v or "").strip() for k, v in row.items() if k is not None}
+        if not any(row.values()):
+            continue
+        where = f"{path}:{number}"
+        if not row.get("scan"):
+            raise DatasetError(f"{where}: empty 'scan' cell; give the mesh file")
+        mesh = (path.parent / row["scan"])
+        if not mesh.is_file():
+            raise DatasetError(f"{where}: scan {row['scan']} not found (paths are relative to the CSV's folder)")
+        if mesh.suffix.lower() not in MESH_SUFFIXES:
+            raise DatasetError(f"{where}: {row['scan']} is not a mesh ({', '.join(MESH_SUFFIXES)})")
+        person = row.get("person") or mesh.parent.name
+        expression = row.get("expression") or mesh.stem
+        for column, value in (("person", person), ("expression", expression)):
+            if not _NAME.match(value):
+                raise DatasetError(f"{where}: {column} {value!r} must be a plain name (letters, digits, _ . + -)")
+        landmarks = None
+        if row.get("landmarks"):
+            landmarks = path.parent / row["landmarks"]
+            if not landmarks.is_file():
+                raise DatasetError(f"{where}: landmarks {row['landmarks']} not found")
+        unit = None
+        if row.get("unit"):
+            try:
+                unit = normalize_unit(row["unit"])
+            except FaceRegError as exc:
+                raise DatasetError(f"{where}: {str(exc).split(': ', 1)[-1]}") from None
+        if (person, expression) in found:
+            raise DatasetError(f"{where}: a second scan for {person}/{expression}; keep one")
+        found[person, expression] = Scan(person, expression, mesh, landmarks or _landmarks_beside(mesh), unit)
+    if not found:
+        raise DatasetError("no scan rows below the header", path=path)
+    return [found[k] for k in sorted(found)]
+
+
+def _input_folders(input_dir: Path, scans: list[Scan]) -> list[Path]:
+    """Folders nothing may be written into: the scan folder, or for a CSV the folders of its scans."""
+    if input_dir.is_dir():
+        return [input_dir]
+    return sorted({s.mesh.parent for s in scans} | {s.landmarks.parent for s in scans if s.landmarks})
+
+
+def default_model(scans: list[Scan]) -> Scan | None:
+    """The model of automatic landmarks when none is given: the first neutral scan with a landmark
+    file (else the first scan with one); None if no scan has one."""
+    marked = [s for s in scans if s.landmarks is not None]
+    return next((s for s in marked if s.expression.lower() == "neutral"), marked[0] if marked else None)
 
 
 # ----- identity of a scan's work ------------------------------------------------------------------
@@ -252,13 +337,15 @@ def _process(task: dict, started: float) -> dict:
 # ----- the run ------------------------------------------------------------------------------------
 @dataclass
 class BatchResult:
-    """What a run did: ``records`` of every scan in the manifest, and the keys done / skipped now."""
+    """What a run did: ``records`` of every scan in the manifest, the keys done / skipped now, the model."""
 
     out_dir: Path
     records: list[dict]
     done: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     interrupted: bool = False
+    #: The model of the automatic landmarks ('person/expression' of a scan, or the --model path), if any.
+    model: str | None = None
 
     @property
     def failed(self) -> list[dict]:
@@ -310,21 +397,26 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
               model: Path | str | None = None, model_landmarks: Path | str | None = None,
               model_unit: str | None = None, base: str = "ibug68", levels: int = 4, write_obj: bool = True,
               workers: int = 2, memory_limit: str | None = "2GiB", processes: bool = True,
-              scheduler: str | None = None, force: bool = False,
-              on_record: Callable[[dict, int, int], None] | None = None,
-              on_start: Callable[[int, int], None] | None = None) -> BatchResult:
+              scheduler: str | None = None, force: bool = False, landmarks: str = "given",
+              overwrite: bool = False, on_record: Callable[[dict, int, int], None] | None = None,
+              on_start: Callable[[int, int, "str | None"], None] | None = None) -> BatchResult:
     """Landmark and register every scan of `input_dir` into `out_dir` on a Dask cluster.
 
     Parameters
     ----------
     input_dir, out_dir : path
-        Scan folder and output folder (see the module docstring; `out_dir` is never inside `input_dir`).
+        Scan folder or CSV manifest, and output folder (see the module docstring; `out_dir` is never
+        inside an input folder).
     pattern : str, optional
         Flat-folder file pattern with ``{person}`` and ``{expression}``.
     unit, model_unit : str, optional
         Unit of every scan / of the model ('m', 'cm', 'mm', 'um'); guessed per file when omitted.
     model, model_landmarks : path, optional
-        Hand-landmarked model scan for scans without a landmark file (automatic landmarks).
+        Hand-landmarked model scan for scans without a landmark file (automatic landmarks); default:
+        :func:`default_model` (its landmarks are used as given).
+    landmarks : {'given', 'auto'}
+        'given': each scan's landmark file, automatic for scans without one; 'auto': automatic for
+        every scan but the model.
     base, levels, write_obj
         As in :func:`facereg.registration.dataset.register_dataset`.
     workers, memory_limit, processes : int, str, bool
@@ -333,10 +425,12 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         Address of a running Dask scheduler (``tcp://host:8786``) to use instead.
     force : bool
         Redo every scan, even those whose record hash is unchanged.
+    overwrite : bool
+        As in :func:`facereg.io.outputs.claim_output`.
     on_record : callable(record, done, total), optional
         Called in the client after each finished scan (``total`` counts only the scans to do).
-    on_start : callable(to_do, skipped), optional
-        Called once the work is known, before any scan runs.
+    on_start : callable(to_do, skipped, model), optional
+        Called once the work is known, before any scan runs (`model`: ``BatchResult.model``).
 
     Raises
     ------
@@ -350,28 +444,36 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
 
     from facereg.units import normalize_unit
 
+    if landmarks not in ("given", "auto"):
+        raise DatasetError(f"unknown --landmarks {landmarks!r}; use given or auto")
     input_dir, out_dir = Path(input_dir), Path(out_dir)
     unit = normalize_unit(unit) if unit else None
     model_unit = normalize_unit(model_unit) if model_unit else None
     scans = find_scans(input_dir, pattern=pattern)
     if (model is None) != (model_landmarks is None):
         raise DatasetError("give --model and --model-landmarks together")
-    missing = [s for s in scans if s.landmarks is None]
+    missing = [s for s in scans if s.landmarks is None or landmarks == "auto"]
+    model_scan = None
     if missing and model is None:
-        raise DatasetError(f"{len(missing)} scans have no landmark file beside them (first: {missing[0].mesh}; "
-                           f"looked for {', '.join(n.format(stem=missing[0].mesh.stem) for n in LANDMARK_NAMES)}); "
-                           "add them or give --model and --model-landmarks for automatic landmarks",
-                           path=input_dir)
+        model_scan = default_model(scans)
+        if model_scan is None:
+            first = scans[0].mesh
+            raise DatasetError(f"no scan has a landmark file beside it (first: {first}; looked for "
+                               f"{', '.join(n.format(stem=first.stem) for n in LANDMARK_NAMES)}); add them, "
+                               "or give --model and --model-landmarks for automatic landmarks", path=input_dir)
+        model, model_landmarks, model_unit = model_scan.mesh, model_scan.landmarks, model_scan.unit or unit
+        missing = [s for s in missing if s != model_scan]
     model_files = tuple(input_files([model, model_landmarks])) if model else ()
-    target = claim_output(out_dir, command=COMMAND, datasets=[input_dir], folder=True,
-                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks])
+    target = claim_output(out_dir, command=COMMAND, datasets=_input_folders(input_dir, scans), folder=True,
+                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks]
+                          + ([input_dir] if input_dir.is_file() else []), overwrite=overwrite)
     base_model = load_base(base)
     settings = _settings(base_model, levels, write_obj)
     parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
                 "source": str(input_dir.resolve()), "pattern": pattern,
                 "landmarks": "auto" if model is not None and missing else "given",
-                "landmark_model": [str(model), str(model_landmarks)] if model else None}
+                "landmark_model": [str(model), str(model_landmarks)] if model and missing else None}
     previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
     same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
     topology = subdivide(base_model, levels)
@@ -379,18 +481,17 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
     if not same_topology:
         _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
         previous = None
-    clean_stale(out_dir)
-    for child in out_dir.iterdir():
-        if child.is_dir() and not child.name.startswith(TEMP_PREFIX):
-            clean_stale(child)
+    _clean_folders(out_dir)
 
     known = {f"{r['person']}/{r['expression']}": r
              for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
     records: dict[str, dict] = {}
     tasks = []
+    automatic = set(missing)
     for scan in scans:
-        digest = scan_hash(scan, dict(parameters, landmarks="given" if scan.landmarks else "auto"),
-                           () if scan.landmarks else model_files)
+        given = scan.landmarks if scan not in automatic else None
+        digest = scan_hash(scan, dict(parameters, landmarks="given" if given else "auto",
+                                      scan_unit=scan.unit), () if given else model_files)
         old = known.get(scan.key)
         # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
         # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
@@ -399,15 +500,16 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
             records[scan.key] = old
             continue
         tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
-                      "landmarks": str(scan.landmarks) if scan.landmarks else None, "unit": unit,
+                      "landmarks": str(given) if given else None, "unit": scan.unit or unit,
                       "model": str(model) if model else None,
                       "model_landmarks": str(model_landmarks) if model_landmarks else None,
                       "model_unit": model_unit, "base": base_model, "levels": int(levels),
                       "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
-    result = BatchResult(out_dir, [], skipped=sorted(records))
+    result = BatchResult(out_dir, [], skipped=sorted(records),
+                         model=(model_scan.key if model_scan else str(model)) if missing else None)
     _write_state(out_dir, manifest, records)
     if on_start:
-        on_start(len(tasks), len(records))
+        on_start(len(tasks), len(records), result.model)
     if tasks:
         try:
             _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
@@ -415,11 +517,20 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         except KeyboardInterrupt:
             result.interrupted = True
             _write_state(out_dir, manifest, records)
+            _clean_folders(out_dir)     # the staging folders of the scans the stopped workers were on
             raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
                                    f"({len(records)} recorded); run the same command again to resume",
                                    path=out_dir) from None
     result.records = [records[k] for k in sorted(records)]
     return result
+
+
+def _clean_folders(out_dir: Path) -> None:
+    """Remove the leftovers of killed runs and workers in the output folder and its person folders."""
+    clean_stale(out_dir)
+    for child in out_dir.iterdir():
+        if child.is_dir() and not child.name.startswith(TEMP_PREFIX):
+            clean_stale(child)
 
 
 def _remove_outputs(out_dir: Path, record: dict | None) -> None:
@@ -432,13 +543,15 @@ def _remove_outputs(out_dir: Path, record: dict | None) -> None:
 
 def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, memory_limit, processes, scheduler,
                on_record) -> None:
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, LocalCluster
 
     cluster = None
     if scheduler is None:
         cluster = LocalCluster(n_workers=max(1, min(workers, len(tasks))), threads_per_worker=1,
                                processes=processes, memory_limit=memory_limit or 0,
-                               dashboard_address=None, silence_logs=40)
+                               dashboard_address=None, silence_logs=40,
+                               # no dashboard; its HTTP server on any free port (not a warning about 8787)
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         client = Client(cluster, set_as_default=False)
     else:
         try:
@@ -447,11 +560,12 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
             raise DatasetError(f"--scheduler {scheduler}: cannot connect ({exc}); start `dask scheduler` and "
                                "`dask worker` there, or leave --scheduler out for a local cluster") from None
     futures = []
+    stop = _StopRequest()
     try:
         # pure=False: a re-run of the same scan (after --force) is new work, not a cached result
         futures = [client.submit(process_scan, task, key=f"facereg-scan-{task['hash'][:16]}-{i}", pure=False,
                                  retries=1) for i, task in enumerate(tasks)]
-        for future in as_completed(futures, loop=client.loop):
+        for future in _completed(futures, client, stop):
             try:
                 record = future.result()
             except Exception as exc:   # the worker died twice on it (killed, out of memory)
@@ -472,7 +586,56 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
     except BaseException:
         _stop(client, cluster, futures, quick=True)
         raise
+    finally:
+        stop.restore()
     _stop(client, cluster, futures, quick=False)
+
+
+class _StopRequest:
+    """Ctrl+C and SIGTERM as a request polled by the loop over the results (in the main thread).
+
+    A KeyboardInterrupt raised by a signal handler lands in whatever Python code runs at that moment
+    (a garbage-collector callback of distributed's swallows it); a flag checked between results is
+    reliable.
+    """
+
+    def __init__(self):
+        import signal
+
+        self.requested = False
+        self._previous = {}
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[signum] = signal.signal(signum, self._request)
+            except ValueError:      # not the main thread: leave the signals alone
+                break
+
+    def _request(self, signum, frame) -> None:
+        self.requested = True
+
+    def restore(self) -> None:
+        import signal
+
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
+def _completed(futures, client, stop: _StopRequest, *, poll_s: float = 0.1):
+    """The futures as they finish; KeyboardInterrupt within `poll_s` of a stop request."""
+    from distributed import as_completed
+
+    pending = as_completed(futures, loop=client.loop)
+    while not pending.is_empty():
+        if stop.requested:
+            raise KeyboardInterrupt
+        ready = pending.next_batch(block=False) if pending.has_ready() else []
+        if not ready:
+            time.sleep(poll_s)
+        for future in ready:
+            yield future
+            if stop.requested:
+                raise KeyboardInterrupt
 
 
 def _stop(client, cluster, futures, *, quick: bool) -> None:
@@ -561,5 +724,5 @@ def render_html(report: dict) -> str:
             + "".join(rows) + "</table>\n")
 
 
-__all__ = ["Scan", "find_scans", "scan_hash", "process_scan", "run_batch", "BatchResult", "BatchInterrupted",
+__all__ = ["Scan", "find_scans", "default_model", "scan_hash", "process_scan", "run_batch", "BatchResult", "BatchInterrupted",
            "build_report", "render_html"]
