@@ -141,7 +141,7 @@ def _say(line: str) -> None:
 # Every command gets both options from `_add_script_options(app)` at the bottom of this module (after
 # the last `add_typer`): nothing to do in a new command. What a command reports as text is collected
 # as it is printed (stderr lines through `err.print` / `_say`: "messages"; stdout: "output"), and a
-# command adds structured results with `report(key=value)`. With --json, stdout is exactly one JSON
+# command adds structured results with `report_fields(key=value)`. With --json, stdout is exactly one JSON
 # object: {"command", "ok", "exit_code", ["error"], "messages", ["output"], **report}; with --quiet,
 # stderr carries only the error line (no progress, no summary). See DEVELOPING.md.
 class _Script:
@@ -157,7 +157,7 @@ class _Script:
 _script: Optional[_Script] = None
 
 
-def report(**fields) -> None:
+def report_fields(**fields) -> None:
     """Add structured results (JSON-able values) to the command's ``--json`` object."""
     if _script is not None:
         _script.fields.update(fields)
@@ -184,7 +184,8 @@ def _json_object(command: str, exit_code: int, *, error=None, messages=(), outpu
     if output.strip():
         result["output"] = output.rstrip("\n").splitlines()
     result.update(fields or {})
-    return json.dumps(result, default=str)
+    # numpy arrays and scalars as lists and numbers, anything else (paths) as text
+    return json.dumps(result, default=lambda value: value.tolist() if hasattr(value, "tolist") else str(value))
 
 
 def _with_script_options(function):
@@ -361,8 +362,9 @@ def info(mesh: Annotated[Path, typer.Argument(help="Mesh file (.obj, .ply, .stl,
     from facereg.io import load_mesh
     from facereg.mesh import format_mesh_report, mesh_report
 
-    report = mesh_report(load_mesh(mesh, unit=unit))
-    out.print(format_mesh_report(report, path=mesh, unit_given=bool(unit)), highlight=False, markup=False)
+    summary = mesh_report(load_mesh(mesh, unit=unit))
+    report_fields(mesh=str(mesh), report=summary._asdict())
+    out.print(format_mesh_report(summary, path=mesh, unit_given=bool(unit)), highlight=False, markup=False)
 
 
 @data_app.command("sample")
@@ -773,6 +775,8 @@ def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     with _staged(target) as staged:
         save_registration(staged, registration, mesh)
     counts = registration.status_counts()
+    report_fields(out=str(out_path), vertex_count=int(registration.vertex_count), coverage=float(registration.coverage),
+           fold_count=int(registration.fold_count), flags=counts)
     err.print(f"{out_path}: {registration.vertex_count} vertices, coverage {registration.coverage:.1%}, "
               f"{registration.fold_count} fold-overs, flags {counts}", highlight=False)
 
@@ -906,7 +910,7 @@ def _run_batch_command(input_dir: Path, out_dir: Path, *, workers: int = 2, sche
             bar_state["bar"].stop()
     bad = result.failed
     counts = {s: sum(r["status"] == s for r in result.records) for s in ("ok", "failed", "refused", "error")}
-    report(out=str(out_dir), scans=len(result.records), counts=counts, done=result.done, skipped=result.skipped,
+    report_fields(out=str(out_dir), scans=len(result.records), counts=counts, done=result.done, skipped=result.skipped,
            model=result.model, report=str(out_dir / "report.json"),
            failures=[{"scan": f"{r['person']}/{r['expression']}", "status": r["status"], "reason": r.get("reason")}
                      for r in bad])

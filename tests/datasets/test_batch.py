@@ -213,3 +213,48 @@ def test_existing_cluster_through_its_scheduler_address(tmp_path, monkeypatch):
         assert len(cluster.scheduler.workers) == 1       # the user's cluster is left running
     with pytest.raises(DatasetError, match="--scheduler tcp://127.0.0.1:9: cannot connect"):
         run_batch(tmp_path / "scans", tmp_path / "out2", levels=LEVELS, scheduler="tcp://127.0.0.1:9")
+
+
+def test_csv_manifest_with_units_through_the_cli_json_and_quiet(tmp_path):
+    from typer.testing import CliRunner
+
+    from facereg.cli import app
+
+    make_study(tmp_path / "scans", corrupt=False)
+    # bert's scan in metres, said by the manifest (not guessed), and a landmark file elsewhere
+    (tmp_path / "marks").mkdir()
+    (tmp_path / "scans" / "bert" / "neutral.pp").rename(tmp_path / "marks" / "b.pp")
+    (tmp_path / "study.csv").write_text("scan,person,expression,landmarks,unit\n"
+                                        "scans/anna/neutral.obj,anna,neutral,,\n"
+                                        "scans/bert/neutral.obj,bert,rest,marks/b.pp,m\n"
+                                        "\n"
+                                        "scans/cleo/neutral.ply,,,,mm\n")
+    scans = find_scans(tmp_path / "study.csv")
+    assert [(s.key, s.unit, s.landmarks.name) for s in scans] == [
+        ("anna/neutral", None, "neutral.landmarks.json"), ("bert/rest", "m", "b.pp"),
+        ("cleo/neutral", "mm", "neutral.ljson")]
+    result = CliRunner().invoke(app, ["batch", str(tmp_path / "study.csv"), "--out", str(tmp_path / "out"),
+                                      "--levels", str(LEVELS), "--workers", "1", "--json", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert result.stderr == ""
+    said = json.loads(result.stdout)
+    assert said["ok"] and said["counts"] == {"ok": 3, "failed": 0, "refused": 0, "error": 0}
+    assert said["done"] == ["anna/neutral", "bert/rest", "cleo/neutral"] and said["model"] is None
+    assert said["messages"][-1].endswith("3 of 3 scans registered; report " + str(tmp_path / "out" / "report.json"))
+    registered = open_registered(tmp_path / "out")
+    assert np.allclose(registered.vertices("bert", "rest") - registered.vertices("anna", "neutral"),
+                       [1.5, 0.0, 0.0], atol=1e-3)
+    # mistakes in the manifest name its line
+    (tmp_path / "bad.csv").write_text("scan,unit\nscans/anna/neutral.obj,inch\n")
+    with pytest.raises(DatasetError, match=r"bad.csv:2: unknown unit 'inch'; use one of m, cm, mm, um"):
+        find_scans(tmp_path / "bad.csv")
+    (tmp_path / "bad.csv").write_text("path\nscans/anna/neutral.obj\n")
+    with pytest.raises(DatasetError, match="no 'scan' column in the header row"):
+        find_scans(tmp_path / "bad.csv")
+    (tmp_path / "bad.csv").write_text("scan\nscans/anna/missing.obj\n")
+    failed = CliRunner().invoke(app, ["batch", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "out2"), "--json"])
+    assert failed.exit_code == 2
+    assert json.loads(failed.stdout) == {
+        "command": "batch", "ok": False, "exit_code": 2, "messages": [],
+        "error": f"{tmp_path / 'bad.csv'}:2: scan scans/anna/missing.obj not found (paths are relative to the "
+                 "CSV's folder)"}
