@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from PIL import Image
 
 pytest.importorskip("distributed")
 
@@ -96,7 +97,16 @@ def test_mixed_units_formats_and_a_corrupt_scan(first_run):
     report = json.loads((root / "out" / "report.json").read_text())
     assert report["counts"] == {"ok": 3, "failed": 1, "refused": 0, "error": 0}
     assert report["records"][0]["expression"] == "smile"     # worst first
-    assert "smile" in (root / "out" / "report.html").read_text()
+    page = (root / "out" / "report.html").read_text()
+    assert "smile" in page and page.count("<svg") == 3          # coverage, alignment, time histograms
+    for person in ("anna", "bert", "cleo"):
+        for suffix in (".thumb-scan.png", ".thumb-face.png"):
+            assert f'src="{person}/neutral{suffix}"' in page
+            picture = np.asarray(Image.open(root / "out" / person / f"neutral{suffix}"))
+            assert picture.shape == (160, 160, 3) and (picture != 255).any()   # something drawn
+    # same plane, landmarks moved rigidly: the same alignment score
+    scores = [by_key[f"{p}/neutral"]["alignment_mm"] for p in ("anna", "bert", "cleo")]
+    assert np.allclose(scores, scores[0], atol=1e-3) and scores[0] > 0
     manifest = json.loads((root / "out" / "manifest.json").read_text())
     assert [f["expression"] for f in manifest["failures"]] == ["smile"]
     assert all(len(r["hash"]) == 64 for r in manifest["scans"])
@@ -207,7 +217,8 @@ def test_existing_cluster_through_its_scheduler_address(tmp_path, monkeypatch):
 
     monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "1s")
     make_study(tmp_path / "scans", corrupt=False)
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
         result = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, scheduler=cluster.scheduler_address)
         assert [r["status"] for r in result.records] == ["ok"] * 3
         assert len(cluster.scheduler.workers) == 1       # the user's cluster is left running

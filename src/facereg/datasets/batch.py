@@ -318,6 +318,7 @@ def _process(task: dict, started: float) -> dict:
         stem = task["expression"]
         write_registered_scan(stage, stem, registration, mesh, write_obj=task["write_obj"])
         write_landmarks(stage / f"{stem}.landmarks.json", landmarks, unit="mm", mesh_name=mesh_path.name)
+        _write_thumbnails(stage, stem, mesh, landmarks, registration)
         files = sorted(p.name for p in stage.iterdir() if not p.name.startswith("."))
         for name in files:
             os.replace(stage / name, folder / name)
@@ -327,11 +328,59 @@ def _process(task: dict, started: float) -> dict:
               "status_counts": registration.status_counts(), "unit": mesh.source_unit,
               "files": [f"{task['person']}/{name}" for name in files],
               "landmark_time_s": round(landmark_time, 3), "register_time_s": round(register_time, 3)}
+    alignment = alignment_score(landmarks)
+    if alignment is not None:
+        result["alignment_mm"] = round(alignment, 3)
     if confidence is not None and confidence.size:
         result["landmark_confidence"] = {"min": round(float(confidence.min()), 4),
                                          "mean": round(float(confidence.mean()), 4),
                                          "low_count": int((confidence < 0.1).sum())}
     return result
+
+
+def alignment_score(landmarks) -> float | None:
+    """RMS residual (mm) of the best similarity fit of a schematic face's landmarks
+    (:func:`facereg.schemes.schematic_ibug68_3d_mm`) onto `landmarks`, over the iBUG-68 names they
+    share (at least 6); None otherwise. A few mm for a face; much more for misplaced or swapped
+    landmarks (or an unusual face): the report sorts by it among the successes."""
+    from facereg.geometry import similarity_align
+    from facereg.schemes import get_scheme, schematic_ibug68_3d_mm
+
+    names = get_scheme("ibug68").names
+    index = {name: i for i, name in enumerate(names)}
+    positions = np.asarray(landmarks.positions, dtype=float)
+    pairs = [(index[n], i) for i, n in enumerate(landmarks.names)
+             if n in index and np.isfinite(positions[i]).all()]
+    if len(pairs) < 6:
+        return None
+    reference, ours = (np.array(list(column)) for column in zip(*pairs))
+    return float(similarity_align(schematic_ibug68_3d_mm()[reference], positions[ours]).rms_mm)
+
+
+#: Side of the report's thumbnails, pixels.
+THUMBNAIL_PX = 160
+THUMBNAIL_SUFFIXES = (".thumb-scan.png", ".thumb-face.png")
+
+
+def _write_thumbnails(folder: Path, stem: str, mesh, landmarks, registration) -> None:
+    """``STEM.thumb-scan.png`` (the scan with the landmarks used, red) and ``STEM.thumb-face.png`` (the
+    registered face: grey on the scan, red where no scan is under it), both framed on the landmarks."""
+    from facereg.registration.subdivide import OUTSIDE
+    from facereg.render import save_png
+    from facereg.render.overlay import render_with_points
+
+    points = np.asarray(landmarks.positions, dtype=float)
+    points = points[np.isfinite(points).all(axis=1)]
+    frame = points if len(points) >= 3 else None
+    scan_picture = render_with_points(mesh.vertices, mesh.faces, [(points, (230, 30, 30))], size=THUMBNAIL_PX,
+                                      radius_px=1.5, fit_to=frame, uv=mesh.uv, face_uv=mesh.face_uv,
+                                      texture=mesh.texture)
+    outside = (np.asarray(registration.status) & OUTSIDE) != 0
+    colours = np.where(outside[:, None], [[220, 60, 60]], [[200, 200, 200]]).astype(np.uint8)
+    face_picture = render_with_points(registration.vertices, registration.topology.faces, [], size=THUMBNAIL_PX,
+                                      fit_to=frame, vertex_colors=colours)
+    save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[0]}", scan_picture)
+    save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[1]}", face_picture)
 
 
 # ----- the run ------------------------------------------------------------------------------------
@@ -678,8 +727,9 @@ _STATUS_RANK = {"error": 0, "failed": 1, "refused": 2, "ok": 3}
 
 
 def _worst_first(record: dict):
+    """Failures first, then the successes by coverage (low first), fold-overs and alignment (high first)."""
     return (_STATUS_RANK.get(record["status"], 0), record.get("coverage", 0.0), -record.get("fold_count", 0),
-            record["person"], record["expression"])
+            -(record.get("alignment_mm") or 0.0), record["person"], record["expression"])
 
 
 def build_report(manifest: dict, records: list[dict]) -> dict:
@@ -698,29 +748,78 @@ def build_report(manifest: dict, records: list[dict]) -> dict:
             "base": manifest.get("base"), "levels": manifest.get("levels"), "scans": len(records),
             "counts": counts, "coverage": stats(r.get("coverage") for r in ok),
             "fold_count": stats(r.get("fold_count") for r in ok),
+            "alignment_mm": stats(r.get("alignment_mm") for r in ok),
             "time_s": stats(r.get("time_s") for r in records),
             "records": sorted(records, key=_worst_first)}
 
 
+def _histogram_svg(values, *, title: str, unit: str = "", bins: int = 12, width: int = 260, height: int = 90,
+                   percent: bool = False) -> str:
+    """A small inline SVG histogram of `values` (None and NaN left out)."""
+    values = np.asarray([v for v in values if v is not None], dtype=float)
+    values = values[np.isfinite(values)]
+    head = f"<figure><figcaption>{html.escape(title)} ({len(values)} scans)</figcaption>"
+    if not values.size:
+        return head + "<p>none</p></figure>"
+    low, high = float(values.min()), float(values.max())
+    if high - low < 1e-9:
+        low, high = low - 0.5 * (abs(low) or 1) * 0.01, high + 0.5 * (abs(high) or 1) * 0.01
+    counts, edges = np.histogram(values, bins=bins, range=(low, high))
+    bar_w = width / bins
+    top = max(int(counts.max()), 1)
+    bars = "".join(f'<rect x="{i * bar_w:.1f}" y="{height - 14 - (height - 24) * c / top:.1f}" width="{bar_w - 1:.1f}" '
+                   f'height="{(height - 24) * c / top:.1f}" fill="#4a7ab0"><title>{c} scans in '
+                   f'[{_fmt(edges[i], percent)}, {_fmt(edges[i + 1], percent)}]{unit}</title></rect>'
+                   for i, c in enumerate(counts))
+    labels = (f'<text x="0" y="{height - 2}" font-size="10">{_fmt(low, percent)}{unit}</text>'
+              f'<text x="{width}" y="{height - 2}" font-size="10" text-anchor="end">{_fmt(high, percent)}{unit}</text>'
+              f'<text x="0" y="9" font-size="10">{top}</text>')
+    return (head + f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+            f'viewBox="0 0 {width} {height}">{bars}{labels}</svg></figure>')
+
+
+def _fmt(value: float, percent: bool) -> str:
+    return f"{value:.1%}" if percent else f"{value:.3g}"
+
+
+def _thumbnail(record: dict, suffix: str) -> str:
+    name = next((f for f in record.get("files", []) if f.endswith(suffix)), None)
+    if name is None:
+        return ""
+    return (f'<a href="{html.escape(name)}"><img src="{html.escape(name)}" width="{THUMBNAIL_PX // 2}" '
+            f'height="{THUMBNAIL_PX // 2}" loading="lazy" alt=""></a>')
+
+
 def render_html(report: dict) -> str:
-    """A self-contained HTML page: the summary and the per-scan table, worst scans first."""
+    """A self-contained HTML page beside the scans: the summary, histograms of coverage, alignment
+    score and time, and the per-scan table with thumbnails, worst scans first."""
     rows = []
     for r in report["records"]:
         conf = r.get("landmark_confidence") or {}
-        cells = [r["person"], r["expression"], r["status"],
-                 f"{r['coverage']:.1%}" if "coverage" in r else "", str(r.get("fold_count", "")),
-                 f"{conf['min']:.2f}" if conf else "", f"{r['time_s']:.1f}" if r.get("time_s") is not None else "",
-                 r.get("reason", "")]
+        cells = [html.escape(str(c)) for c in (r["person"], r["expression"], r["status"])]
+        cells += [_thumbnail(r, THUMBNAIL_SUFFIXES[0]), _thumbnail(r, THUMBNAIL_SUFFIXES[1])]
+        cells += [html.escape(str(c)) for c in (
+            f"{r['coverage']:.1%}" if "coverage" in r else "", r.get("fold_count", ""),
+            f"{r['alignment_mm']:.2f}" if r.get("alignment_mm") is not None else "",
+            f"{conf['min']:.2f}" if conf else "", f"{r['time_s']:.1f}" if r.get("time_s") is not None else "",
+            r.get("reason", ""))]
         klass = "" if r["status"] == "ok" else ' class="bad"'
-        rows.append(f"<tr{klass}>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
+        rows.append(f"<tr{klass}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     counts = ", ".join(f"{v} {k}" for k, v in report["counts"].items() if v)
+    ok = [r for r in report["records"] if r["status"] == "ok"]
+    histograms = (_histogram_svg((r.get("coverage") for r in ok), title="coverage", percent=True)
+                  + _histogram_svg((r.get("alignment_mm") for r in ok), title="alignment score: RMS landmark "
+                                   "to registered face", unit=" mm")
+                  + _histogram_svg((r.get("time_s") for r in report["records"]), title="time per scan", unit=" s"))
     return ("<!doctype html><meta charset=utf-8><title>facereg batch report</title>"
-            "<style>body{font:14px sans-serif}td,th{padding:2px 8px;text-align:left}"
-            ".bad{background:#fdd}</style>"
+            "<style>body{font:14px sans-serif}td,th{padding:2px 8px;text-align:left;vertical-align:middle}"
+            ".bad{background:#fdd}figure{display:inline-block;margin:0 24px 12px 0}"
+            "figcaption{font-size:12px}img{border:1px solid #ccc}</style>"
             f"<h1>facereg batch</h1><p>{html.escape(str(report['source']))}: {report['scans']} scans "
             f"({html.escape(counts or 'none')}); base {html.escape(str(report['base']))}, "
-            f"levels {report['levels']}</p><table><tr><th>person<th>expression<th>status<th>coverage"
-            "<th>fold-overs<th>min landmark confidence<th>time (s)<th>reason</tr>"
+            f"levels {report['levels']}</p><div>{histograms}</div>"
+            "<table><tr><th>person<th>expression<th>status<th>scan + landmarks<th>registered (red: no scan)"
+            "<th>coverage<th>fold-overs<th>alignment (mm)<th>min landmark confidence<th>time (s)<th>reason</tr>"
             + "".join(rows) + "</table>\n")
 
 
