@@ -651,7 +651,9 @@ def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="IN
                 model_landmarks: Annotated[Optional[Path], typer.Option(help="The model's landmarks.")] = None,
                 batch: Annotated[Optional[Path], typer.Option(help="Review a folder instead: every scan with a landmark "
                                                               "file beside it, worst first; Save and next writes "
-                                                              "STEM.corrected.json beside each.")] = None,
+                                                              "STEM.corrected.json beside each. A `facereg batch` "
+                                                              "output: its scans worst first, and its next run uses "
+                                                              "the corrections.")] = None,
                 port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0 = any free port).")] = 0,
                 open_browser: Annotated[bool, typer.Option("--browser/--no-browser", help="Open the page in a browser.")] = True,
                 unit: UnitOption = None) -> None:
@@ -671,7 +673,7 @@ def correct_cmd(input_mesh: Annotated[Optional[Path], typer.Argument(metavar="IN
         items = find_batch_items(batch)
         queue = Batch(items, lambda item: open_session(item.mesh_path, item.landmarks_path, out_path=item.out_path,
                                                        model_path=model, model_landmarks_path=model_landmarks,
-                                                       unit=unit))
+                                                       unit=unit or item.unit))
         session = queue.first()
     elif input_mesh is None or landmarks_path is None:
         raise FaceRegError("give INPUT_MESH and LANDMARKS (or --batch FOLDER)")

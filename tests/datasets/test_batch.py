@@ -269,3 +269,29 @@ def test_csv_manifest_with_units_through_the_cli_json_and_quiet(tmp_path):
         "command": "batch", "ok": False, "exit_code": 2, "messages": [],
         "error": f"{tmp_path / 'bad.csv'}:2: scan scans/anna/missing.obj not found (paths are relative to the "
                  "CSV's folder)"}
+
+
+def test_correct_batch_reviews_the_output_worst_first_and_the_next_run_uses_the_corrections(tmp_path):
+    from facereg.viewer.batch import find_batch_items
+
+    make_study(tmp_path / "scans")
+    run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False)
+    items = find_batch_items(tmp_path / "out")
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    ok_order = [f"{r['person']}/{r['expression']}" for r in report["records"] if r["status"] == "ok"]
+    # the broken scan has no landmarks used but its own file: reviewed first, as the report lists it
+    assert [f"{i.mesh_path.parent.name}/{i.mesh_path.stem}" for i in items] == ["bert/smile"] + ok_order
+    assert items[0].landmarks_path == tmp_path / "scans" / "bert" / "smile.landmarks.json"
+    bert = next(i for i in items if i.mesh_path == tmp_path / "scans" / "bert" / "neutral.obj")
+    assert bert.landmarks_path == tmp_path / "out" / "bert" / "neutral.landmarks.json" and bert.unit == "m"
+    assert bert.out_path == tmp_path / "out" / "bert" / "neutral.corrected.json"
+    # a correction saved for cleo: the next run redoes cleo only, with it
+    write_landmarks(tmp_path / "out" / "cleo" / "neutral.corrected.json", plane_landmarks(-3.0))
+    again = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False)
+    assert again.done == ["cleo/neutral"]
+    registered = open_registered(tmp_path / "out")
+    assert np.allclose(registered.vertices("cleo", "neutral") - registered.vertices("anna", "neutral"),
+                       [-3.0, 0, 0], atol=1e-6)
+    # other settings start the folder afresh, keeping the corrections
+    run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS + 1, workers=1, processes=False)
+    assert (tmp_path / "out" / "cleo" / "neutral.corrected.json").is_file()

@@ -26,6 +26,10 @@ Output folder (a registered dataset, readable with
     OUT/<person>/<expr>.reg.npz            flags sidecar
     OUT/<person>/<expr>.obj (+ .mtl/.png)  registered textured mesh (``write_obj``)
     OUT/<person>/<expr>.landmarks.json     the landmarks used (given or automatic, with confidence)
+    OUT/<person>/<expr>.thumb-scan.png     thumbnails for the report: the scan with its landmarks,
+    OUT/<person>/<expr>.thumb-face.png     the registered face (red: no scan under it)
+    OUT/<person>/<expr>.corrected.json     landmarks saved by ``facereg correct --batch OUT``; the next
+                                           run uses them instead of the scan's (and redoes the scan)
 
 Each scan is committed on its own: its files are written into a temporary folder, renamed into
 place, then its record is added to ``manifest.json`` (written atomically). A scan counts as done only
@@ -38,6 +42,7 @@ file system as the client (one machine, or a cluster on a shared file system).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import html
 import json
@@ -64,6 +69,8 @@ RECORD_VERSION = 1
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 #: Landmark files looked for beside a scan, in this order (same stem).
 LANDMARK_NAMES = ("{stem}.landmarks.json", "{stem}.json", "{stem}.pp", "{stem}.ljson")
+#: Landmarks saved by `facereg correct --batch OUT` in OUT/<person>/: used by the next run.
+CORRECTED_SUFFIX = ".corrected.json"
 #: How long to try reaching a --scheduler address.
 CONNECT_TIMEOUT = "10s"
 _PATTERN_FIELDS = {"person": r"(?P<person>[^/\\]+?)", "expression": r"(?P<expression>[^/\\]+?)"}
@@ -421,11 +428,15 @@ def _read_manifest(out_dir: Path) -> dict | None:
 
 
 def _start_folder(out_dir: Path, target, manifest: dict, topology) -> None:
-    """A new (or replaced) output folder holding the topology and an empty manifest, swapped in whole."""
+    """A new (or replaced) output folder holding the topology and an empty manifest, swapped in whole
+    (the landmark corrections saved in the old one are kept)."""
     from facereg.registration.dataset import _npz_bytes
 
     with staged_output(target) as stage:
         stage.mkdir(parents=True, exist_ok=True)
+        for corrected in sorted(out_dir.glob(f"*/*{CORRECTED_SUFFIX}")) if out_dir.is_dir() else []:
+            (stage / corrected.parent.name).mkdir(exist_ok=True)
+            shutil.copy2(corrected, stage / corrected.parent.name / corrected.name)
         atomic_write_bytes(stage / "topology.npz", _npz_bytes(**topology.arrays()))
         atomic_write_text(stage / "manifest.json", json.dumps(manifest, indent=1) + "\n")
 
@@ -539,8 +550,12 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
     automatic = set(missing)
     for scan in scans:
         given = scan.landmarks if scan not in automatic else None
-        digest = scan_hash(scan, dict(parameters, landmarks="given" if given else "auto",
-                                      scan_unit=scan.unit), () if given else model_files)
+        corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
+        if corrected.is_file():      # saved by `facereg correct --batch OUT`: it wins
+            given = corrected
+        digest = scan_hash(dataclasses.replace(scan, landmarks=given),
+                           dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
+                           () if given else model_files)
         old = known.get(scan.key)
         # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
         # skipped too; a bug ('error') or a worker that died ('retry') is tried again.

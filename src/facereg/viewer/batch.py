@@ -1,7 +1,9 @@
-"""Batch review: a folder of scans with their landmark files, corrected one after the other, worst first."""
+"""Batch review: a folder of scans with their landmark files, corrected one after the other, worst first;
+or the output folder of `facereg batch`, in its report's order (worst first)."""
 
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -21,6 +23,7 @@ class BatchItem(NamedTuple):
     landmarks_path: Path
     out_path: Path                 # STEM.corrected.json beside the landmarks
     mean_confidence: float         # NaN when the file carries no confidence
+    unit: str | None = None        # the scan's unit when known (a batch record's)
 
 
 def find_batch_items(folder: Path | str) -> list[BatchItem]:
@@ -32,6 +35,9 @@ def find_batch_items(folder: Path | str) -> list[BatchItem]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputFileError("--batch needs a folder of scans with their landmark files", path=folder)
+    batch_items = _batch_output_items(folder)
+    if batch_items is not None:
+        return batch_items
     items = []
     for mesh_path in sorted(p for p in folder.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file()):
         for pattern in LANDMARK_NAMES:
@@ -55,6 +61,44 @@ def find_batch_items(folder: Path | str) -> list[BatchItem]:
                              "STEM.landmarks.json, .pp or .ljson)", path=folder)
     return sorted(items, key=lambda item: (np.isnan(item.mean_confidence),
                                            np.nan_to_num(item.mean_confidence), str(item.mesh_path)))
+
+
+def _batch_output_items(folder: Path) -> list[BatchItem] | None:
+    """The scans of a `facereg batch` output folder in its report's order (failures, then the lowest
+    coverage and the worst alignment first), with the landmarks each used (``<person>/<expr>.landmarks.json``,
+    else the scan's own landmark file); Save and next writes ``<person>/<expr>.corrected.json`` there,
+    which the next `facereg batch` run into this folder uses as the scan's landmarks. None when `folder`
+    is not a batch output."""
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict) or manifest.get("command") != "batch":
+        return None
+    records = manifest.get("scans", []) + manifest.get("failures", [])
+    try:
+        order = json.loads((folder / "report.json").read_text(encoding="utf-8"))["records"]
+        rank = {(r["person"], r["expression"]): i for i, r in enumerate(order)}
+    except (OSError, ValueError, KeyError, TypeError):
+        rank = {}
+    items = []
+    for record in sorted(records, key=lambda r: rank.get((r.get("person"), r.get("expression")), len(rank))):
+        person, expression, mesh = record.get("person"), record.get("expression"), record.get("mesh")
+        if not (person and expression and mesh) or not Path(mesh).is_file():
+            continue
+        used = folder / person / f"{expression}.landmarks.json"
+        source = record.get("landmarks_source")
+        if not used.is_file():
+            used = Path(source) if source and source != "auto" else None
+        if used is None or not used.is_file():
+            continue
+        confidence = (record.get("landmark_confidence") or {}).get("mean", float("nan"))
+        items.append(BatchItem(Path(mesh), used, folder / person / f"{expression}.corrected.json",
+                               float(confidence), record.get("unit")))
+    if not items:
+        raise InputFileError("a `facereg batch` output with no scan to review (no landmarks used and no "
+                             "input scan found); run the batch first", path=folder)
+    return items
 
 
 class Batch:
