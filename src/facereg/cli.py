@@ -420,6 +420,45 @@ def data_synth(
     out.print(str(manifest), highlight=False)
 
 
+def _fetch_command(name: str, from_path: Optional[Path], mirror: Optional[str], force: bool) -> None:
+    from facereg.datasets.fetch import fetch_data
+
+    from rich.progress import DownloadColumn, Progress, TransferSpeedColumn
+
+    with Progress(*Progress.get_default_columns(), DownloadColumn(), TransferSpeedColumn(), console=err.console,
+                  transient=True, disable=not err.console.is_terminal) as bar:
+        task = bar.add_task(f"Fetching {name}", total=None)
+        folder = fetch_data(name, from_path=from_path, mirror=mirror, force=force,
+                            progress=lambda done, total: bar.update(task, completed=done, total=total))
+    report_fields(folder=str(folder))
+    out.print(str(folder), highlight=False)
+
+
+FetchFromOption = Annotated[Optional[Path], typer.Option("--from", help="Copy the files from this folder "
+                                                         "instead of downloading (same layout; checked).")]
+FetchMirrorOption = Annotated[Optional[str], typer.Option("--mirror", help="Base URL serving the files in the "
+                                                          "cache's layout, instead of the upstream URLs.")]
+FetchForceOption = Annotated[bool, typer.Option("--force", help="Fetch every file again.")]
+
+
+@data_app.command("ict")
+@user_errors
+def data_ict(from_path: FetchFromOption = None, mirror: FetchMirrorOption = None,
+             force: FetchForceOption = False) -> None:
+    """Fetch the ICT-FaceKit face model (github.com/ICT-VGL/ICT-FaceKit, pinned commit, ~400 MB, MIT
+    licence) into the cache; used when ../shared is absent. Resumable; every file checked (sha256)."""
+    _fetch_command("ict", from_path, mirror, force)
+
+
+@data_app.command("fap-samples")
+@user_errors
+def data_fap_samples(from_path: FetchFromOption = None, mirror: FetchMirrorOption = None,
+                     force: FetchForceOption = False) -> None:
+    """Fetch the real MPEG-4 .fap samples (Xface, VREng, Greta; pinned commits) into the cache; used
+    when ../shared is absent. Resumable; every file checked (sha256)."""
+    _fetch_command("fap-samples", from_path, mirror, force)
+
+
 # --- commands of later pipeline stages are added below ---------------------------------------------
 
 ict_app = typer.Typer(no_args_is_help=True, help="The ICT-FaceKit face model (facereg.models.ict).")

@@ -609,13 +609,16 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
                on_record) -> None:
     from distributed import Client, LocalCluster
 
+    import dask
+
     cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=max(1, min(workers, len(tasks))), threads_per_worker=1,
-                               processes=processes, memory_limit=memory_limit or 0,
-                               dashboard_address=None, silence_logs=40,
-                               # no dashboard; its HTTP server on any free port (not a warning about 8787)
-                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        count = max(1, min(workers, len(tasks)))
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ(count)}):
+            cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
+                                   memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
+                                   # no dashboard; its HTTP server on any free port (no warning about 8787)
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         client = Client(cluster, set_as_default=False)
     else:
         try:
@@ -700,6 +703,20 @@ def _completed(futures, client, stop: _StopRequest, *, poll_s: float = 0.1):
             yield future
             if stop.requested:
                 raise KeyboardInterrupt
+
+
+def worker_environ(workers: int) -> dict:
+    """Environment of the local cluster's worker processes (``distributed.nanny.pre-spawn-environ``).
+
+    Dask's defaults make every worker single-threaded in BLAS/OpenMP and set
+    ``MALLOC_TRIM_THRESHOLD_=65536``; the latter also switches off glibc's adaptive mmap threshold, so
+    every large numpy temporary is a fresh mmap (page faults on each use). Measured with
+    bench/batch.py: scans ran ~30 % slower in a worker than in the client. Here the trim setting is
+    left to glibc and the cores are shared out between the workers (variables set by the user win).
+    """
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    return {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads,
+            "OPENBLAS_NUM_THREADS": threads}
 
 
 def _stop(client, cluster, futures, *, quick: bool) -> None:

@@ -606,8 +606,13 @@ def _model(parsed: dict, source: Path) -> IctModel:
 
 
 def default_ict_source() -> Path:
-    """``shared_dir()/data/ict-facekit/FaceXModel.tar.xz`` (see :func:`facereg.paths.shared_dir`)."""
-    return shared_dir() / "data" / "ict-facekit" / "FaceXModel.tar.xz"
+    """``shared_dir()/data/ict-facekit/FaceXModel.tar.xz`` (see :func:`facereg.paths.shared_dir`), or
+    when that is absent and ``facereg data ict`` fetched the model, ``cache_dir()/ict-facekit``."""
+    shared = shared_dir() / "data" / "ict-facekit" / "FaceXModel.tar.xz"
+    fetched = cache_dir() / "ict-facekit"
+    if not shared.is_file() and (fetched / "FaceXModel" / "vertex_indices.json").is_file():
+        return fetched
+    return shared
 
 
 def load_ict(source: Path | str | None = None, *, cache: bool = True,

@@ -1,0 +1,103 @@
+"""`facereg data fap-samples` / `data ict`: pinned files fetched from a local HTTP server on 127.0.0.1
+(serving copies of the shared files from a temporary folder), resumed with a Range request, checked
+by sha256, and a clear offline error naming --from PATH."""
+
+from __future__ import annotations
+
+import http.server
+import shutil
+import threading
+
+import pytest
+from typer.testing import CliRunner
+
+from facereg.cli import app
+from facereg.datasets.fetch import data_set, fetch_data
+from facereg.errors import DatasetError
+
+runner = CliRunner()
+
+
+class _Handler(http.server.SimpleHTTPRequestHandler):
+    """Static files with ``Range: bytes=N-`` support; records the ranges asked for."""
+
+    ranges: list
+
+    def log_message(self, *args):
+        pass
+
+    def do_GET(self):
+        path = self.translate_path(self.path)
+        try:
+            with open(path, "rb") as handle:
+                data = handle.read()
+        except OSError:
+            self.send_error(404)
+            return
+        asked = self.headers.get("Range")
+        start = int(asked.removeprefix("bytes=").rstrip("-")) if asked else 0
+        self.ranges.append((self.path, start))
+        self.send_response(206 if asked else 200)
+        if asked:
+            self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
+        self.send_header("Content-Length", str(len(data) - start))
+        self.end_headers()
+        self.wfile.write(data[start:])
+
+
+@pytest.fixture()
+def server(tmp_path, fap_dir):
+    served = tmp_path / "served"
+    shutil.copytree(fap_dir, served)
+    ranges = []
+    handler = type("Handler", (_Handler,), {"ranges": ranges})
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), lambda *a: handler(*a, directory=str(served)))
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{httpd.server_address[1]}", served, ranges
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+
+
+def test_fetch_resumes_checks_and_copies(tmp_path, server, fap_dir):
+    url, served, ranges = server
+    spec = data_set("fap-samples")
+    assert len(spec.files) == 20 and all(f.url.startswith("https://raw.githubusercontent.com/") for f in spec.files)
+    dest = tmp_path / "dest"
+    # half of one file from an interrupted run: continued from there
+    (dest / "xface").mkdir(parents=True)
+    whole = (fap_dir / "xface" / "joy.fap").read_bytes()
+    (dest / "xface" / "joy.fap.part").write_bytes(whole[:10000])
+    assert fetch_data("fap-samples", dest=dest, mirror=url) == dest
+    for item in spec.files:
+        assert (dest / item.path).read_bytes() == (fap_dir / item.path).read_bytes()
+    assert ("/xface/joy.fap", 10000) in ranges and not list(dest.rglob("*.part"))
+    # complete: nothing fetched again
+    ranges.clear()
+    fetch_data("fap-samples", dest=dest, mirror=url)
+    assert ranges == []
+    # a file that is not the pinned one is refused and not kept
+    (served / "vreng" / "joy.fap").write_bytes(b"2.1 something else\n")
+    with pytest.raises(DatasetError, match=r"vreng/joy.fap from http://127.0.0.1:\d+ is not the pinned file"):
+        fetch_data("fap-samples", dest=tmp_path / "other", mirror=url)
+    assert not (tmp_path / "other" / "vreng" / "joy.fap").exists()
+    # from a local folder, checked the same way
+    fetch_data("fap-samples", dest=tmp_path / "copied", from_path=fap_dir)
+    assert (tmp_path / "copied" / "greta" / "1-Welcome_1.fap").read_bytes() == (
+        fap_dir / "greta" / "1-Welcome_1.fap").read_bytes()
+
+
+@pytest.mark.parametrize("name", ["fap-samples", "ict"])
+def test_offline_names_from_path(name, tmp_path, monkeypatch):
+    import socket
+
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
+    with socket.socket() as probe:         # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    result = runner.invoke(app, ["data", name, "--mirror", f"http://127.0.0.1:{port}"])
+    assert result.exit_code == 2
+    assert result.stderr.count("\n") == 1 and result.stderr.startswith(f"error: http://127.0.0.1:{port}/")
+    assert result.stderr.rstrip().endswith(f"`facereg data {name} --from PATH`")
