@@ -18,7 +18,13 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# Without ../shared, the ICT-FaceKit model and the .fap samples are fetched from upstream into the
+# cache first (pinned, checked, resumable); offline, the demo skips the steps that need them.
 demo: $(STAMP)
+	@if ! $(BIN)/python -c "import sys; from facereg.paths import shared_dir; sys.exit(not (shared_dir() / 'data').is_dir())"; then \
+		$(BIN)/facereg data ict || echo "demo: going on without the ICT-FaceKit model"; \
+		$(BIN)/facereg data fap-samples || echo "demo: going on without the .fap samples"; \
+	fi
 	$(BIN)/python -m facereg.demo --out $(OUT)
 
 test: $(STAMP)

@@ -236,6 +236,10 @@ def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
     log.say("`mpeg4_joy.glb` (joy as FAP morph targets) and `mpeg4_hello_world.mp4` (visemes for "
             "'hello world').")
     samples = shared_dir() / "data" / "mpeg4-fap-samples"
+    if not samples.is_dir():           # fetched by `facereg data fap-samples` (make demo does)
+        from facereg.paths import cache_dir
+
+        samples = cache_dir() / "mpeg4-fap-samples"
     fap = samples / "vreng" / "surp.fap"
     if fap.is_file():
         played = mpeg4_play(fap, face=face)
