@@ -22,7 +22,7 @@ CHOICES = {"--unit": "furlong", "--model-unit": "furlong", "--method": "bogus", 
            "--expressions": "boredom", "--parts": "bogus", "--sequence": "boredom",
            "--expression": "bogus=1", "--weights": "bogus=1", "--frame": "bogus"}
 #: Commands that would start a server or fetch data when given good values (not run here).
-SKIP = {("correct",), ("data", "sample")}
+SKIP = {("correct",), ("data", "sample"), ("data", "ict"), ("data", "fap-samples")}
 
 
 def _commands(group=ROOT, path=()):
