@@ -9,7 +9,10 @@ fresh output folder, levels 4, textured OBJ written:
   (load, landmarks, registration, files), no Dask, no manifest;
 * ``batch_1_worker`` / ``batch_2_workers``: :func:`facereg.datasets.batch.run_batch` with a
   LocalCluster of 1 / 2 worker processes, wall time including the cluster's start and stop, the
-  input hashing and the manifest/report written after every scan.
+  input hashing and the manifest/report written after every scan;
+* ``batch_1_worker_dask_env``: the same 1-worker run with Dask's own worker environment
+  (``MALLOC_TRIM_THRESHOLD_=65536``, one BLAS/OpenMP thread) instead of
+  :func:`facereg.datasets.batch.worker_environ`: where the engine's overhead was.
 
 overhead = batch_1_worker / direct - 1 (goal of issue 13: <= 5 %); and, less sensitive to the load
 changing between runs, the share of the 1-worker run's wall time spent outside the scans themselves
@@ -58,9 +61,20 @@ def direct(root: Path, out: Path) -> tuple[float, float]:
     return time.perf_counter() - started, work
 
 
-def batch(root: Path, out: Path, workers: int) -> tuple[float, float]:
+def dask_environ(workers: int) -> dict:
+    return {"MALLOC_TRIM_THRESHOLD_": 65536, "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
+
+
+def batch(root: Path, out: Path, workers: int, *, environ=None) -> tuple[float, float]:
+    import facereg.datasets.batch as engine
+
+    ours = engine.worker_environ
+    engine.worker_environ = environ or ours
     started = time.perf_counter()
-    result = run_batch(root, out, levels=LEVELS, workers=workers)
+    try:
+        result = run_batch(root, out, levels=LEVELS, workers=workers)
+    finally:
+        engine.worker_environ = ours
     elapsed = time.perf_counter() - started
     assert not result.failed, result.failed[:1]
     return elapsed, sum(r["time_s"] for r in result.records)
@@ -73,22 +87,30 @@ def main() -> None:
     try:
         runs = {"direct": direct(root, work / "direct"),
                 "batch_1_worker": batch(root, work / "b1", 1),
-                "batch_2_workers": batch(root, work / "b2", 2)}
+                "batch_2_workers": batch(root, work / "b2", 2),
+                "batch_1_worker_dask_env": batch(root, work / "b1d", 1, environ=dask_environ)}
     finally:
         shutil.rmtree(work, ignore_errors=True)
     times = {name: wall for name, (wall, _) in runs.items()}
     figures = {name: {"seconds": round(wall, 2), "scans_per_minute": round(60 * count / wall, 1),
                       "sum_of_per_scan_seconds": round(scans, 2)} for name, (wall, scans) in runs.items()}
     figures["overhead_1_worker_vs_direct"] = round(times["batch_1_worker"] / times["direct"] - 1, 4)
+    figures["overhead_1_worker_dask_env_vs_direct"] = round(times["batch_1_worker_dask_env"] / times["direct"] - 1, 4)
     # Less sensitive to the load of other users between runs: the 1-worker wall time against the
     # time its worker spent in the scans themselves (start-up, scheduling, hashing, manifests).
     wall, scans = runs["batch_1_worker"]
     figures["engine_share_of_1_worker_wall"] = round((wall - scans) / wall, 4)
     figures["speedup_2_workers_vs_1"] = round(times["batch_1_worker"] / times["batch_2_workers"], 3)
-    result = {"scans": count, "levels": LEVELS, "scan_size": "120x140 range image", **figures}
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).parent).stdout.strip()
+    result = {"scans": count, "levels": LEVELS, "scan_size": "120x140 range image", "commit": commit,
+              "note": "shared 2-core machine under load from other jobs: figures are noisy", **figures}
     for name, t in times.items():
         print(f"{name:16s} {t:7.1f} s  {60 * count / t:6.1f} scans/min")
-    print(f"overhead of the engine (1 worker vs direct): {figures['overhead_1_worker_vs_direct']:+.1%}; "
+    print(f"overhead of the engine (1 worker vs direct): {figures['overhead_1_worker_vs_direct']:+.1%} "
+          f"(with Dask's worker environment: {figures['overhead_1_worker_dask_env_vs_direct']:+.1%}); "
           f"2 workers vs 1: x{figures['speedup_2_workers_vs_1']:.2f}; time outside the scans in the 1-worker "
           f"run: {figures['engine_share_of_1_worker_wall']:.1%} of its wall time")
     out = Path(__file__).parent / "results" / "batch.json"
