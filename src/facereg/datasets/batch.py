@@ -614,11 +614,21 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
     cluster = None
     if scheduler is None:
         count = max(1, min(workers, len(tasks)))
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ(count)}):
-            cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
-                                   memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
-                                   # no dashboard; its HTTP server on any free port (no warning about 8787)
-                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        environ = worker_environ(count)
+        # The nanny sets these in this process too before spawning; put ours back afterwards.
+        saved = {key: os.environ.get(key) for key in environ}
+        try:
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+                cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
+                                       memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
+                                       # no dashboard; its HTTP server on any free port (no warning about 8787)
+                                       scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        finally:
+            for key, value in saved.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
         client = Client(cluster, set_as_default=False)
     else:
         try:
