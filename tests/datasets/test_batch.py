@@ -103,7 +103,7 @@ def test_mixed_units_formats_and_a_corrupt_scan(first_run):
         for suffix in (".thumb-scan.png", ".thumb-face.png"):
             assert f'src="{person}/neutral{suffix}"' in page
             picture = np.asarray(Image.open(root / "out" / person / f"neutral{suffix}"))
-            assert picture.shape == (160, 160, 3) and (picture != 255).any()   # something drawn
+            assert picture.shape == (128, 128, 3) and (picture != 255).any()   # something drawn
     # same plane, landmarks moved rigidly: the same alignment score
     scores = [by_key[f"{p}/neutral"]["alignment_mm"] for p in ("anna", "bert", "cleo")]
     assert np.allclose(scores, scores[0], atol=1e-3) and scores[0] > 0

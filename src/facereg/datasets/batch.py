@@ -365,7 +365,7 @@ def alignment_score(landmarks) -> float | None:
 
 
 #: Side of the report's thumbnails, pixels.
-THUMBNAIL_PX = 160
+THUMBNAIL_PX = 128
 THUMBNAIL_SUFFIXES = (".thumb-scan.png", ".thumb-face.png")
 
 
@@ -381,11 +381,11 @@ def _write_thumbnails(folder: Path, stem: str, mesh, landmarks, registration) ->
     frame = points if len(points) >= 3 else None
     scan_picture = render_with_points(mesh.vertices, mesh.faces, [(points, (230, 30, 30))], size=THUMBNAIL_PX,
                                       radius_px=1.5, fit_to=frame, uv=mesh.uv, face_uv=mesh.face_uv,
-                                      texture=mesh.texture)
+                                      texture=mesh.texture, smooth=False)   # flat shading: no vertex normals
     outside = (np.asarray(registration.status) & OUTSIDE) != 0
     colours = np.where(outside[:, None], [[220, 60, 60]], [[200, 200, 200]]).astype(np.uint8)
     face_picture = render_with_points(registration.vertices, registration.topology.faces, [], size=THUMBNAIL_PX,
-                                      fit_to=frame, vertex_colors=colours)
+                                      fit_to=frame, vertex_colors=colours, smooth=False)
     save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[0]}", scan_picture)
     save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[1]}", face_picture)
 
