@@ -865,5 +865,5 @@ def render_html(report: dict) -> str:
             + "".join(rows) + "</table>\n")
 
 
-__all__ = ["Scan", "find_scans", "default_model", "scan_hash", "process_scan", "run_batch", "BatchResult", "BatchInterrupted",
-           "build_report", "render_html"]
+__all__ = ["Scan", "find_scans", "default_model", "scan_hash", "process_scan", "run_batch", "BatchResult",
+           "BatchInterrupted", "alignment_score", "worker_environ", "build_report", "render_html"]
