@@ -7,10 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from PIL import Image
 
 pytest.importorskip("distributed")
 
-from facereg.datasets.batch import find_scans, run_batch  # noqa: E402
+from facereg.datasets.batch import default_model, find_scans, run_batch  # noqa: E402
 from facereg.errors import DatasetError  # noqa: E402
 from facereg.io import save_mesh  # noqa: E402
 from facereg.io.landmarks import Landmarks, write_landmarks  # noqa: E402
@@ -96,7 +97,16 @@ def test_mixed_units_formats_and_a_corrupt_scan(first_run):
     report = json.loads((root / "out" / "report.json").read_text())
     assert report["counts"] == {"ok": 3, "failed": 1, "refused": 0, "error": 0}
     assert report["records"][0]["expression"] == "smile"     # worst first
-    assert "smile" in (root / "out" / "report.html").read_text()
+    page = (root / "out" / "report.html").read_text()
+    assert "smile" in page and page.count("<svg") == 3          # coverage, alignment, time histograms
+    for person in ("anna", "bert", "cleo"):
+        for suffix in (".thumb-scan.png", ".thumb-face.png"):
+            assert f'src="{person}/neutral{suffix}"' in page
+            picture = np.asarray(Image.open(root / "out" / person / f"neutral{suffix}"))
+            assert picture.shape == (128, 128, 3) and (picture != 255).any()   # something drawn
+    # same plane, landmarks moved rigidly: the same alignment score
+    scores = [by_key[f"{p}/neutral"]["alignment_mm"] for p in ("anna", "bert", "cleo")]
+    assert np.allclose(scores, scores[0], atol=1e-3) and scores[0] > 0
     manifest = json.loads((root / "out" / "manifest.json").read_text())
     assert [f["expression"] for f in manifest["failures"]] == ["smile"]
     assert all(len(r["hash"]) == 64 for r in manifest["scans"])
@@ -146,9 +156,16 @@ def test_refusals_before_any_work(tmp_path):
     with pytest.raises(OutputError, match="inside the input folder"):
         run_batch(tmp_path / "scans", tmp_path / "scans" / "out", levels=LEVELS)
     (tmp_path / "scans" / "cleo" / "neutral.ljson").unlink()
-    with pytest.raises(DatasetError, match="1 scans have no landmark file beside them .*--model and "
+    # a scan without landmarks: automatic from the first neutral with a landmark file
+    assert default_model(find_scans(tmp_path / "scans")).key == "anna/neutral"
+    for path in tmp_path.glob("scans/*/neutral.*"):
+        if path.suffix in (".json", ".pp"):
+            path.unlink()
+    with pytest.raises(DatasetError, match="no scan has a landmark file beside it .*give --model and "
                                            "--model-landmarks"):
         run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS)
+    with pytest.raises(DatasetError, match="unknown --landmarks 'truth'; use given or auto"):
+        run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, landmarks="truth")
     with pytest.raises(DatasetError, match=r"use \{person\} and \{expression\}"):
         find_scans(tmp_path / "scans", pattern="{name}.obj")
     assert not (tmp_path / "out").exists()
@@ -200,9 +217,81 @@ def test_existing_cluster_through_its_scheduler_address(tmp_path, monkeypatch):
 
     monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "1s")
     make_study(tmp_path / "scans", corrupt=False)
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
         result = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, scheduler=cluster.scheduler_address)
         assert [r["status"] for r in result.records] == ["ok"] * 3
         assert len(cluster.scheduler.workers) == 1       # the user's cluster is left running
     with pytest.raises(DatasetError, match="--scheduler tcp://127.0.0.1:9: cannot connect"):
         run_batch(tmp_path / "scans", tmp_path / "out2", levels=LEVELS, scheduler="tcp://127.0.0.1:9")
+
+
+def test_csv_manifest_with_units_through_the_cli_json_and_quiet(tmp_path):
+    from typer.testing import CliRunner
+
+    from facereg.cli import app
+
+    make_study(tmp_path / "scans", corrupt=False)
+    # bert's scan in metres, said by the manifest (not guessed), and a landmark file elsewhere
+    (tmp_path / "marks").mkdir()
+    (tmp_path / "scans" / "bert" / "neutral.pp").rename(tmp_path / "marks" / "b.pp")
+    (tmp_path / "study.csv").write_text("scan,person,expression,landmarks,unit\n"
+                                        "scans/anna/neutral.obj,anna,neutral,,\n"
+                                        "scans/bert/neutral.obj,bert,rest,marks/b.pp,m\n"
+                                        "\n"
+                                        "scans/cleo/neutral.ply,,,,mm\n")
+    scans = find_scans(tmp_path / "study.csv")
+    assert [(s.key, s.unit, s.landmarks.name) for s in scans] == [
+        ("anna/neutral", None, "neutral.landmarks.json"), ("bert/rest", "m", "b.pp"),
+        ("cleo/neutral", "mm", "neutral.ljson")]
+    result = CliRunner().invoke(app, ["batch", str(tmp_path / "study.csv"), "--out", str(tmp_path / "out"),
+                                      "--levels", str(LEVELS), "--workers", "1", "--json", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert result.stderr == ""
+    said = json.loads(result.stdout)
+    assert said["ok"] and said["counts"] == {"ok": 3, "failed": 0, "refused": 0, "error": 0}
+    assert said["done"] == ["anna/neutral", "bert/rest", "cleo/neutral"] and said["model"] is None
+    assert said["messages"][-1].endswith("3 of 3 scans registered; report " + str(tmp_path / "out" / "report.json"))
+    registered = open_registered(tmp_path / "out")
+    assert np.allclose(registered.vertices("bert", "rest") - registered.vertices("anna", "neutral"),
+                       [1.5, 0.0, 0.0], atol=1e-3)
+    # mistakes in the manifest name its line
+    (tmp_path / "bad.csv").write_text("scan,unit\nscans/anna/neutral.obj,inch\n")
+    with pytest.raises(DatasetError, match=r"bad.csv:2: unknown unit 'inch'; use one of m, cm, mm, um"):
+        find_scans(tmp_path / "bad.csv")
+    (tmp_path / "bad.csv").write_text("path\nscans/anna/neutral.obj\n")
+    with pytest.raises(DatasetError, match="no 'scan' column in the header row"):
+        find_scans(tmp_path / "bad.csv")
+    (tmp_path / "bad.csv").write_text("scan\nscans/anna/missing.obj\n")
+    failed = CliRunner().invoke(app, ["batch", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "out2"), "--json"])
+    assert failed.exit_code == 2
+    assert json.loads(failed.stdout) == {
+        "command": "batch", "ok": False, "exit_code": 2, "messages": [],
+        "error": f"{tmp_path / 'bad.csv'}:2: scan scans/anna/missing.obj not found (paths are relative to the "
+                 "CSV's folder)"}
+
+
+def test_correct_batch_reviews_the_output_worst_first_and_the_next_run_uses_the_corrections(tmp_path):
+    from facereg.viewer.batch import find_batch_items
+
+    make_study(tmp_path / "scans")
+    run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False)
+    items = find_batch_items(tmp_path / "out")
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    ok_order = [f"{r['person']}/{r['expression']}" for r in report["records"] if r["status"] == "ok"]
+    # the broken scan has no landmarks used but its own file: reviewed first, as the report lists it
+    assert [f"{i.mesh_path.parent.name}/{i.mesh_path.stem}" for i in items] == ["bert/smile"] + ok_order
+    assert items[0].landmarks_path == tmp_path / "scans" / "bert" / "smile.landmarks.json"
+    bert = next(i for i in items if i.mesh_path == tmp_path / "scans" / "bert" / "neutral.obj")
+    assert bert.landmarks_path == tmp_path / "out" / "bert" / "neutral.landmarks.json" and bert.unit == "m"
+    assert bert.out_path == tmp_path / "out" / "bert" / "neutral.corrected.json"
+    # a correction saved for cleo: the next run redoes cleo only, with it
+    write_landmarks(tmp_path / "out" / "cleo" / "neutral.corrected.json", plane_landmarks(-3.0))
+    again = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False)
+    assert again.done == ["cleo/neutral"]
+    registered = open_registered(tmp_path / "out")
+    assert np.allclose(registered.vertices("cleo", "neutral") - registered.vertices("anna", "neutral"),
+                       [-3.0, 0, 0], atol=1e-6)
+    # other settings start the folder afresh, keeping the corrections
+    run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS + 1, workers=1, processes=False)
+    assert (tmp_path / "out" / "cleo" / "neutral.corrected.json").is_file()

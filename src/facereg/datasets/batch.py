@@ -3,12 +3,18 @@
 Input folder, either layout:
 
 * ``DIR/<person>/<expression>.<ext>`` (one subfolder per person), or
-* a flat folder with a ``pattern`` such as ``"{person}_{expression}.obj"``;
+* a flat folder with a ``pattern`` such as ``"{person}_{expression}.obj"``, or
+* a CSV manifest ``study.csv`` with a header row and the columns ``scan`` (mesh path, relative to the
+  CSV's folder), and optionally ``person``, ``expression`` (default: the scan's folder name and stem),
+  ``landmarks`` (landmark file; empty: the file beside the scan, or automatic) and ``unit``
+  (per-scan unit; empty: ``unit`` or guessed);
 
 ``<ext>`` is any mesh format :func:`facereg.io.load_mesh` reads (.obj, .ply, .stl, .glb, .gltf), in
 any unit (guessed per scan, or one ``unit`` for all). Landmarks sit beside each scan, same stem:
 ``<stem>.landmarks.json``, ``<stem>.json``, ``<stem>.pp`` or ``<stem>.ljson``; or they are found
-automatically from a hand-landmarked ``model`` scan (:func:`facereg.landmarks.match.match_landmarks`).
+automatically from a hand-landmarked ``model`` scan (:func:`facereg.landmarks.match.match_landmarks`);
+without a ``model``, the first neutral scan that has a landmark file is the model (``landmarks='auto'``
+matches every other scan from it, even those with a landmark file).
 
 Output folder (a registered dataset, readable with
 :func:`facereg.registration.dataset.open_registered`)::
@@ -20,6 +26,10 @@ Output folder (a registered dataset, readable with
     OUT/<person>/<expr>.reg.npz            flags sidecar
     OUT/<person>/<expr>.obj (+ .mtl/.png)  registered textured mesh (``write_obj``)
     OUT/<person>/<expr>.landmarks.json     the landmarks used (given or automatic, with confidence)
+    OUT/<person>/<expr>.thumb-scan.png     thumbnails for the report: the scan with its landmarks,
+    OUT/<person>/<expr>.thumb-face.png     the registered face (red: no scan under it)
+    OUT/<person>/<expr>.corrected.json     landmarks saved by ``facereg correct --batch OUT``; the next
+                                           run uses them instead of the scan's (and redoes the scan)
 
 Each scan is committed on its own: its files are written into a temporary folder, renamed into
 place, then its record is added to ``manifest.json`` (written atomically). A scan counts as done only
@@ -32,6 +42,7 @@ file system as the client (one machine, or a cluster on a shared file system).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import html
 import json
@@ -58,6 +69,8 @@ RECORD_VERSION = 1
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 #: Landmark files looked for beside a scan, in this order (same stem).
 LANDMARK_NAMES = ("{stem}.landmarks.json", "{stem}.json", "{stem}.pp", "{stem}.ljson")
+#: Landmarks saved by `facereg correct --batch OUT` in OUT/<person>/: used by the next run.
+CORRECTED_SUFFIX = ".corrected.json"
 #: How long to try reaching a --scheduler address.
 CONNECT_TIMEOUT = "10s"
 _PATTERN_FIELDS = {"person": r"(?P<person>[^/\\]+?)", "expression": r"(?P<expression>[^/\\]+?)"}
@@ -72,6 +85,7 @@ class Scan:
     expression: str
     mesh: Path
     landmarks: Path | None
+    unit: str | None = None        # from a CSV manifest's unit column
 
     @property
     def key(self) -> str:
@@ -99,13 +113,18 @@ def _pattern_regex(pattern: str) -> re.Pattern:
 
 
 def find_scans(input_dir: Path | str, *, pattern: str | None = None) -> list[Scan]:
-    """The scans of `input_dir` (see the module docstring), sorted by person then expression.
+    """The scans of `input_dir` (a folder or a CSV manifest, see the module docstring), sorted by person
+    then expression.
 
     Raises DatasetError for a missing folder, no scans, or two scans of one person and expression.
     """
     root = Path(input_dir)
+    if root.is_file() and root.suffix.lower() == ".csv":
+        if pattern:
+            raise DatasetError("--pattern is for a folder of scans; a CSV manifest names each scan", path=root)
+        return _csv_scans(root)
     if not root.is_dir():
-        raise DatasetError("input folder not found; give a folder of scans", path=root)
+        raise DatasetError("input folder not found; give a folder of scans or a CSV manifest", path=root)
     found: dict[tuple[str, str], Path] = {}
 
     def add(person: str, expression: str, mesh: Path) -> None:
@@ -126,11 +145,84 @@ def find_scans(input_dir: Path | str, *, pattern: str | None = None) -> list[Sca
             for path in sorted(folder.iterdir()):
                 if path.is_file() and path.suffix.lower() in MESH_SUFFIXES:
                     add(folder.name, path.stem, path)
-        hint = ("no scans found (expected <person>/<expression>.obj|.ply|.stl|.glb, or a flat folder with "
-                "--pattern '{person}_{expression}.obj')")
+        hint = ("no scans found (expected <person>/<expression>.obj|.ply|.stl|.glb, a flat folder with "
+                "--pattern '{person}_{expression}.obj', or a CSV manifest)")
     if not found:
         raise DatasetError(hint, path=root)
     return [Scan(p, e, mesh, _landmarks_beside(mesh)) for (p, e), mesh in sorted(found.items())]
+
+
+#: Columns of a CSV manifest (``scan`` required).
+CSV_COLUMNS = ("scan", "person", "expression", "landmarks", "unit")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*\Z")
+
+
+def _csv_scans(path: Path) -> list[Scan]:
+    import csv
+
+    from facereg.units import normalize_unit
+
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise DatasetError("not a UTF-8 text file; save the manifest as CSV (UTF-8)", path=path) from None
+    rows = csv.DictReader(text.splitlines())
+    header = [(h or "").strip().lower() for h in (rows.fieldnames or [])]
+    if "scan" not in header:
+        raise DatasetError(f"no 'scan' column in the header row (columns: {', '.join(CSV_COLUMNS)}; "
+                           "scan required)", path=path)
+    unknown = sorted(set(header) - set(CSV_COLUMNS) - {""})
+    if unknown:
+        raise DatasetError(f"unknown column {unknown[0]!r}; use {', '.join(CSV_COLUMNS)}", path=path)
+    found: dict[tuple[str, str], Scan] = {}
+    for number, row in enumerate(rows, start=2):
+        row = {(k or "").strip().lower(): (v or "").strip() for k, v in row.items() if k is not None}
+        if not any(row.values()):
+            continue
+        where = f"{path}:{number}"
+        if not row.get("scan"):
+            raise DatasetError(f"{where}: empty 'scan' cell; give the mesh file")
+        mesh = (path.parent / row["scan"])
+        if not mesh.is_file():
+            raise DatasetError(f"{where}: scan {row['scan']} not found (paths are relative to the CSV's folder)")
+        if mesh.suffix.lower() not in MESH_SUFFIXES:
+            raise DatasetError(f"{where}: {row['scan']} is not a mesh ({', '.join(MESH_SUFFIXES)})")
+        person = row.get("person") or mesh.parent.name
+        expression = row.get("expression") or mesh.stem
+        for column, value in (("person", person), ("expression", expression)):
+            if not _NAME.match(value):
+                raise DatasetError(f"{where}: {column} {value!r} must be a plain name (letters, digits, _ . + -)")
+        landmarks = None
+        if row.get("landmarks"):
+            landmarks = path.parent / row["landmarks"]
+            if not landmarks.is_file():
+                raise DatasetError(f"{where}: landmarks {row['landmarks']} not found")
+        unit = None
+        if row.get("unit"):
+            try:
+                unit = normalize_unit(row["unit"])
+            except FaceRegError as exc:
+                raise DatasetError(f"{where}: {str(exc).split(': ', 1)[-1]}") from None
+        if (person, expression) in found:
+            raise DatasetError(f"{where}: a second scan for {person}/{expression}; keep one")
+        found[person, expression] = Scan(person, expression, mesh, landmarks or _landmarks_beside(mesh), unit)
+    if not found:
+        raise DatasetError("no scan rows below the header", path=path)
+    return [found[k] for k in sorted(found)]
+
+
+def _input_folders(input_dir: Path, scans: list[Scan]) -> list[Path]:
+    """Folders nothing may be written into: the scan folder, or for a CSV the folders of its scans."""
+    if input_dir.is_dir():
+        return [input_dir]
+    return sorted({s.mesh.parent for s in scans} | {s.landmarks.parent for s in scans if s.landmarks})
+
+
+def default_model(scans: list[Scan]) -> Scan | None:
+    """The model of automatic landmarks when none is given: the first neutral scan with a landmark
+    file (else the first scan with one); None if no scan has one."""
+    marked = [s for s in scans if s.landmarks is not None]
+    return next((s for s in marked if s.expression.lower() == "neutral"), marked[0] if marked else None)
 
 
 # ----- identity of a scan's work ------------------------------------------------------------------
@@ -233,6 +325,7 @@ def _process(task: dict, started: float) -> dict:
         stem = task["expression"]
         write_registered_scan(stage, stem, registration, mesh, write_obj=task["write_obj"])
         write_landmarks(stage / f"{stem}.landmarks.json", landmarks, unit="mm", mesh_name=mesh_path.name)
+        _write_thumbnails(stage, stem, mesh, landmarks, registration)
         files = sorted(p.name for p in stage.iterdir() if not p.name.startswith("."))
         for name in files:
             os.replace(stage / name, folder / name)
@@ -242,6 +335,9 @@ def _process(task: dict, started: float) -> dict:
               "status_counts": registration.status_counts(), "unit": mesh.source_unit,
               "files": [f"{task['person']}/{name}" for name in files],
               "landmark_time_s": round(landmark_time, 3), "register_time_s": round(register_time, 3)}
+    alignment = alignment_score(landmarks)
+    if alignment is not None:
+        result["alignment_mm"] = round(alignment, 3)
     if confidence is not None and confidence.size:
         result["landmark_confidence"] = {"min": round(float(confidence.min()), 4),
                                          "mean": round(float(confidence.mean()), 4),
@@ -249,16 +345,63 @@ def _process(task: dict, started: float) -> dict:
     return result
 
 
+def alignment_score(landmarks) -> float | None:
+    """RMS residual (mm) of the best similarity fit of a schematic face's landmarks
+    (:func:`facereg.schemes.schematic_ibug68_3d_mm`) onto `landmarks`, over the iBUG-68 names they
+    share (at least 6); None otherwise. A few mm for a face; much more for misplaced or swapped
+    landmarks (or an unusual face): the report sorts by it among the successes."""
+    from facereg.geometry import similarity_align
+    from facereg.schemes import get_scheme, schematic_ibug68_3d_mm
+
+    names = get_scheme("ibug68").names
+    index = {name: i for i, name in enumerate(names)}
+    positions = np.asarray(landmarks.positions, dtype=float)
+    pairs = [(index[n], i) for i, n in enumerate(landmarks.names)
+             if n in index and np.isfinite(positions[i]).all()]
+    if len(pairs) < 6:
+        return None
+    reference, ours = (np.array(list(column)) for column in zip(*pairs))
+    return float(similarity_align(schematic_ibug68_3d_mm()[reference], positions[ours]).rms_mm)
+
+
+#: Side of the report's thumbnails, pixels.
+THUMBNAIL_PX = 128
+THUMBNAIL_SUFFIXES = (".thumb-scan.png", ".thumb-face.png")
+
+
+def _write_thumbnails(folder: Path, stem: str, mesh, landmarks, registration) -> None:
+    """``STEM.thumb-scan.png`` (the scan with the landmarks used, red) and ``STEM.thumb-face.png`` (the
+    registered face: grey on the scan, red where no scan is under it), both framed on the landmarks."""
+    from facereg.registration.subdivide import OUTSIDE
+    from facereg.render import save_png
+    from facereg.render.overlay import render_with_points
+
+    points = np.asarray(landmarks.positions, dtype=float)
+    points = points[np.isfinite(points).all(axis=1)]
+    frame = points if len(points) >= 3 else None
+    scan_picture = render_with_points(mesh.vertices, mesh.faces, [(points, (230, 30, 30))], size=THUMBNAIL_PX,
+                                      radius_px=1.5, fit_to=frame, uv=mesh.uv, face_uv=mesh.face_uv,
+                                      texture=mesh.texture, smooth=False)   # flat shading: no vertex normals
+    outside = (np.asarray(registration.status) & OUTSIDE) != 0
+    colours = np.where(outside[:, None], [[220, 60, 60]], [[200, 200, 200]]).astype(np.uint8)
+    face_picture = render_with_points(registration.vertices, registration.topology.faces, [], size=THUMBNAIL_PX,
+                                      fit_to=frame, vertex_colors=colours, smooth=False)
+    save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[0]}", scan_picture)
+    save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[1]}", face_picture)
+
+
 # ----- the run ------------------------------------------------------------------------------------
 @dataclass
 class BatchResult:
-    """What a run did: ``records`` of every scan in the manifest, and the keys done / skipped now."""
+    """What a run did: ``records`` of every scan in the manifest, the keys done / skipped now, the model."""
 
     out_dir: Path
     records: list[dict]
     done: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     interrupted: bool = False
+    #: The model of the automatic landmarks ('person/expression' of a scan, or the --model path), if any.
+    model: str | None = None
 
     @property
     def failed(self) -> list[dict]:
@@ -285,11 +428,15 @@ def _read_manifest(out_dir: Path) -> dict | None:
 
 
 def _start_folder(out_dir: Path, target, manifest: dict, topology) -> None:
-    """A new (or replaced) output folder holding the topology and an empty manifest, swapped in whole."""
+    """A new (or replaced) output folder holding the topology and an empty manifest, swapped in whole
+    (the landmark corrections saved in the old one are kept)."""
     from facereg.registration.dataset import _npz_bytes
 
     with staged_output(target) as stage:
         stage.mkdir(parents=True, exist_ok=True)
+        for corrected in sorted(out_dir.glob(f"*/*{CORRECTED_SUFFIX}")) if out_dir.is_dir() else []:
+            (stage / corrected.parent.name).mkdir(exist_ok=True)
+            shutil.copy2(corrected, stage / corrected.parent.name / corrected.name)
         atomic_write_bytes(stage / "topology.npz", _npz_bytes(**topology.arrays()))
         atomic_write_text(stage / "manifest.json", json.dumps(manifest, indent=1) + "\n")
 
@@ -310,21 +457,26 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
               model: Path | str | None = None, model_landmarks: Path | str | None = None,
               model_unit: str | None = None, base: str = "ibug68", levels: int = 4, write_obj: bool = True,
               workers: int = 2, memory_limit: str | None = "2GiB", processes: bool = True,
-              scheduler: str | None = None, force: bool = False,
-              on_record: Callable[[dict, int, int], None] | None = None,
-              on_start: Callable[[int, int], None] | None = None) -> BatchResult:
+              scheduler: str | None = None, force: bool = False, landmarks: str = "given",
+              overwrite: bool = False, on_record: Callable[[dict, int, int], None] | None = None,
+              on_start: Callable[[int, int, "str | None"], None] | None = None) -> BatchResult:
     """Landmark and register every scan of `input_dir` into `out_dir` on a Dask cluster.
 
     Parameters
     ----------
     input_dir, out_dir : path
-        Scan folder and output folder (see the module docstring; `out_dir` is never inside `input_dir`).
+        Scan folder or CSV manifest, and output folder (see the module docstring; `out_dir` is never
+        inside an input folder).
     pattern : str, optional
         Flat-folder file pattern with ``{person}`` and ``{expression}``.
     unit, model_unit : str, optional
         Unit of every scan / of the model ('m', 'cm', 'mm', 'um'); guessed per file when omitted.
     model, model_landmarks : path, optional
-        Hand-landmarked model scan for scans without a landmark file (automatic landmarks).
+        Hand-landmarked model scan for scans without a landmark file (automatic landmarks); default:
+        :func:`default_model` (its landmarks are used as given).
+    landmarks : {'given', 'auto'}
+        'given': each scan's landmark file, automatic for scans without one; 'auto': automatic for
+        every scan but the model.
     base, levels, write_obj
         As in :func:`facereg.registration.dataset.register_dataset`.
     workers, memory_limit, processes : int, str, bool
@@ -333,10 +485,12 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         Address of a running Dask scheduler (``tcp://host:8786``) to use instead.
     force : bool
         Redo every scan, even those whose record hash is unchanged.
+    overwrite : bool
+        As in :func:`facereg.io.outputs.claim_output`.
     on_record : callable(record, done, total), optional
         Called in the client after each finished scan (``total`` counts only the scans to do).
-    on_start : callable(to_do, skipped), optional
-        Called once the work is known, before any scan runs.
+    on_start : callable(to_do, skipped, model), optional
+        Called once the work is known, before any scan runs (`model`: ``BatchResult.model``).
 
     Raises
     ------
@@ -350,28 +504,36 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
 
     from facereg.units import normalize_unit
 
+    if landmarks not in ("given", "auto"):
+        raise DatasetError(f"unknown --landmarks {landmarks!r}; use given or auto")
     input_dir, out_dir = Path(input_dir), Path(out_dir)
     unit = normalize_unit(unit) if unit else None
     model_unit = normalize_unit(model_unit) if model_unit else None
     scans = find_scans(input_dir, pattern=pattern)
     if (model is None) != (model_landmarks is None):
         raise DatasetError("give --model and --model-landmarks together")
-    missing = [s for s in scans if s.landmarks is None]
+    missing = [s for s in scans if s.landmarks is None or landmarks == "auto"]
+    model_scan = None
     if missing and model is None:
-        raise DatasetError(f"{len(missing)} scans have no landmark file beside them (first: {missing[0].mesh}; "
-                           f"looked for {', '.join(n.format(stem=missing[0].mesh.stem) for n in LANDMARK_NAMES)}); "
-                           "add them or give --model and --model-landmarks for automatic landmarks",
-                           path=input_dir)
+        model_scan = default_model(scans)
+        if model_scan is None:
+            first = scans[0].mesh
+            raise DatasetError(f"no scan has a landmark file beside it (first: {first}; looked for "
+                               f"{', '.join(n.format(stem=first.stem) for n in LANDMARK_NAMES)}); add them, "
+                               "or give --model and --model-landmarks for automatic landmarks", path=input_dir)
+        model, model_landmarks, model_unit = model_scan.mesh, model_scan.landmarks, model_scan.unit or unit
+        missing = [s for s in missing if s != model_scan]
     model_files = tuple(input_files([model, model_landmarks])) if model else ()
-    target = claim_output(out_dir, command=COMMAND, datasets=[input_dir], folder=True,
-                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks])
+    target = claim_output(out_dir, command=COMMAND, datasets=_input_folders(input_dir, scans), folder=True,
+                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks]
+                          + ([input_dir] if input_dir.is_file() else []), overwrite=overwrite)
     base_model = load_base(base)
     settings = _settings(base_model, levels, write_obj)
     parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
                 "source": str(input_dir.resolve()), "pattern": pattern,
                 "landmarks": "auto" if model is not None and missing else "given",
-                "landmark_model": [str(model), str(model_landmarks)] if model else None}
+                "landmark_model": [str(model), str(model_landmarks)] if model and missing else None}
     previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
     same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
     topology = subdivide(base_model, levels)
@@ -379,18 +541,21 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
     if not same_topology:
         _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
         previous = None
-    clean_stale(out_dir)
-    for child in out_dir.iterdir():
-        if child.is_dir() and not child.name.startswith(TEMP_PREFIX):
-            clean_stale(child)
+    _clean_folders(out_dir)
 
     known = {f"{r['person']}/{r['expression']}": r
              for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
     records: dict[str, dict] = {}
     tasks = []
+    automatic = set(missing)
     for scan in scans:
-        digest = scan_hash(scan, dict(parameters, landmarks="given" if scan.landmarks else "auto"),
-                           () if scan.landmarks else model_files)
+        given = scan.landmarks if scan not in automatic else None
+        corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
+        if corrected.is_file():      # saved by `facereg correct --batch OUT`: it wins
+            given = corrected
+        digest = scan_hash(dataclasses.replace(scan, landmarks=given),
+                           dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
+                           () if given else model_files)
         old = known.get(scan.key)
         # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
         # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
@@ -399,15 +564,16 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
             records[scan.key] = old
             continue
         tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
-                      "landmarks": str(scan.landmarks) if scan.landmarks else None, "unit": unit,
+                      "landmarks": str(given) if given else None, "unit": scan.unit or unit,
                       "model": str(model) if model else None,
                       "model_landmarks": str(model_landmarks) if model_landmarks else None,
                       "model_unit": model_unit, "base": base_model, "levels": int(levels),
                       "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
-    result = BatchResult(out_dir, [], skipped=sorted(records))
+    result = BatchResult(out_dir, [], skipped=sorted(records),
+                         model=(model_scan.key if model_scan else str(model)) if missing else None)
     _write_state(out_dir, manifest, records)
     if on_start:
-        on_start(len(tasks), len(records))
+        on_start(len(tasks), len(records), result.model)
     if tasks:
         try:
             _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
@@ -415,11 +581,20 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         except KeyboardInterrupt:
             result.interrupted = True
             _write_state(out_dir, manifest, records)
+            _clean_folders(out_dir)     # the staging folders of the scans the stopped workers were on
             raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
                                    f"({len(records)} recorded); run the same command again to resume",
                                    path=out_dir) from None
     result.records = [records[k] for k in sorted(records)]
     return result
+
+
+def _clean_folders(out_dir: Path) -> None:
+    """Remove the leftovers of killed runs and workers in the output folder and its person folders."""
+    clean_stale(out_dir)
+    for child in out_dir.iterdir():
+        if child.is_dir() and not child.name.startswith(TEMP_PREFIX):
+            clean_stale(child)
 
 
 def _remove_outputs(out_dir: Path, record: dict | None) -> None:
@@ -432,13 +607,28 @@ def _remove_outputs(out_dir: Path, record: dict | None) -> None:
 
 def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, memory_limit, processes, scheduler,
                on_record) -> None:
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, LocalCluster
+
+    import dask
 
     cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=max(1, min(workers, len(tasks))), threads_per_worker=1,
-                               processes=processes, memory_limit=memory_limit or 0,
-                               dashboard_address=None, silence_logs=40)
+        count = max(1, min(workers, len(tasks)))
+        environ = worker_environ(count)
+        # The nanny sets these in this process too before spawning; put ours back afterwards.
+        saved = {key: os.environ.get(key) for key in environ}
+        try:
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+                cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
+                                       memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
+                                       # no dashboard; its HTTP server on any free port (no warning about 8787)
+                                       scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        finally:
+            for key, value in saved.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
         client = Client(cluster, set_as_default=False)
     else:
         try:
@@ -447,11 +637,12 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
             raise DatasetError(f"--scheduler {scheduler}: cannot connect ({exc}); start `dask scheduler` and "
                                "`dask worker` there, or leave --scheduler out for a local cluster") from None
     futures = []
+    stop = _StopRequest()
     try:
         # pure=False: a re-run of the same scan (after --force) is new work, not a cached result
         futures = [client.submit(process_scan, task, key=f"facereg-scan-{task['hash'][:16]}-{i}", pure=False,
                                  retries=1) for i, task in enumerate(tasks)]
-        for future in as_completed(futures, loop=client.loop):
+        for future in _completed(futures, client, stop):
             try:
                 record = future.result()
             except Exception as exc:   # the worker died twice on it (killed, out of memory)
@@ -472,7 +663,70 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
     except BaseException:
         _stop(client, cluster, futures, quick=True)
         raise
+    finally:
+        stop.restore()
     _stop(client, cluster, futures, quick=False)
+
+
+class _StopRequest:
+    """Ctrl+C and SIGTERM as a request polled by the loop over the results (in the main thread).
+
+    A KeyboardInterrupt raised by a signal handler lands in whatever Python code runs at that moment
+    (a garbage-collector callback of distributed's swallows it); a flag checked between results is
+    reliable.
+    """
+
+    def __init__(self):
+        import signal
+
+        self.requested = False
+        self._previous = {}
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[signum] = signal.signal(signum, self._request)
+            except ValueError:      # not the main thread: leave the signals alone
+                break
+
+    def _request(self, signum, frame) -> None:
+        self.requested = True
+
+    def restore(self) -> None:
+        import signal
+
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
+def _completed(futures, client, stop: _StopRequest, *, poll_s: float = 0.1):
+    """The futures as they finish; KeyboardInterrupt within `poll_s` of a stop request."""
+    from distributed import as_completed
+
+    pending = as_completed(futures, loop=client.loop)
+    while not pending.is_empty():
+        if stop.requested:
+            raise KeyboardInterrupt
+        ready = pending.next_batch(block=False) if pending.has_ready() else []
+        if not ready:
+            time.sleep(poll_s)
+        for future in ready:
+            yield future
+            if stop.requested:
+                raise KeyboardInterrupt
+
+
+def worker_environ(workers: int) -> dict:
+    """Environment of the local cluster's worker processes (``distributed.nanny.pre-spawn-environ``).
+
+    Dask's defaults make every worker single-threaded in BLAS/OpenMP and set
+    ``MALLOC_TRIM_THRESHOLD_=65536``; the latter also switches off glibc's adaptive mmap threshold, so
+    every large numpy temporary is a fresh mmap (page faults on each use). Measured with
+    bench/batch.py: scans ran ~30 % slower in a worker than in the client. Here the trim setting is
+    left to glibc and the cores are shared out between the workers (variables set by the user win).
+    """
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    return {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads,
+            "OPENBLAS_NUM_THREADS": threads}
 
 
 def _stop(client, cluster, futures, *, quick: bool) -> None:
@@ -515,8 +769,9 @@ _STATUS_RANK = {"error": 0, "failed": 1, "refused": 2, "ok": 3}
 
 
 def _worst_first(record: dict):
+    """Failures first, then the successes by coverage (low first), fold-overs and alignment (high first)."""
     return (_STATUS_RANK.get(record["status"], 0), record.get("coverage", 0.0), -record.get("fold_count", 0),
-            record["person"], record["expression"])
+            -(record.get("alignment_mm") or 0.0), record["person"], record["expression"])
 
 
 def build_report(manifest: dict, records: list[dict]) -> dict:
@@ -535,31 +790,80 @@ def build_report(manifest: dict, records: list[dict]) -> dict:
             "base": manifest.get("base"), "levels": manifest.get("levels"), "scans": len(records),
             "counts": counts, "coverage": stats(r.get("coverage") for r in ok),
             "fold_count": stats(r.get("fold_count") for r in ok),
+            "alignment_mm": stats(r.get("alignment_mm") for r in ok),
             "time_s": stats(r.get("time_s") for r in records),
             "records": sorted(records, key=_worst_first)}
 
 
+def _histogram_svg(values, *, title: str, unit: str = "", bins: int = 12, width: int = 260, height: int = 90,
+                   percent: bool = False) -> str:
+    """A small inline SVG histogram of `values` (None and NaN left out)."""
+    values = np.asarray([v for v in values if v is not None], dtype=float)
+    values = values[np.isfinite(values)]
+    head = f"<figure><figcaption>{html.escape(title)} ({len(values)} scans)</figcaption>"
+    if not values.size:
+        return head + "<p>none</p></figure>"
+    low, high = float(values.min()), float(values.max())
+    if high - low < 1e-9:
+        low, high = low - 0.5 * (abs(low) or 1) * 0.01, high + 0.5 * (abs(high) or 1) * 0.01
+    counts, edges = np.histogram(values, bins=bins, range=(low, high))
+    bar_w = width / bins
+    top = max(int(counts.max()), 1)
+    bars = "".join(f'<rect x="{i * bar_w:.1f}" y="{height - 14 - (height - 24) * c / top:.1f}" width="{bar_w - 1:.1f}" '
+                   f'height="{(height - 24) * c / top:.1f}" fill="#4a7ab0"><title>{c} scans in '
+                   f'[{_fmt(edges[i], percent)}, {_fmt(edges[i + 1], percent)}]{unit}</title></rect>'
+                   for i, c in enumerate(counts))
+    labels = (f'<text x="0" y="{height - 2}" font-size="10">{_fmt(low, percent)}{unit}</text>'
+              f'<text x="{width}" y="{height - 2}" font-size="10" text-anchor="end">{_fmt(high, percent)}{unit}</text>'
+              f'<text x="0" y="9" font-size="10">{top}</text>')
+    return (head + f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+            f'viewBox="0 0 {width} {height}">{bars}{labels}</svg></figure>')
+
+
+def _fmt(value: float, percent: bool) -> str:
+    return f"{value:.1%}" if percent else f"{value:.3g}"
+
+
+def _thumbnail(record: dict, suffix: str) -> str:
+    name = next((f for f in record.get("files", []) if f.endswith(suffix)), None)
+    if name is None:
+        return ""
+    return (f'<a href="{html.escape(name)}"><img src="{html.escape(name)}" width="{THUMBNAIL_PX // 2}" '
+            f'height="{THUMBNAIL_PX // 2}" loading="lazy" alt=""></a>')
+
+
 def render_html(report: dict) -> str:
-    """A self-contained HTML page: the summary and the per-scan table, worst scans first."""
+    """A self-contained HTML page beside the scans: the summary, histograms of coverage, alignment
+    score and time, and the per-scan table with thumbnails, worst scans first."""
     rows = []
     for r in report["records"]:
         conf = r.get("landmark_confidence") or {}
-        cells = [r["person"], r["expression"], r["status"],
-                 f"{r['coverage']:.1%}" if "coverage" in r else "", str(r.get("fold_count", "")),
-                 f"{conf['min']:.2f}" if conf else "", f"{r['time_s']:.1f}" if r.get("time_s") is not None else "",
-                 r.get("reason", "")]
+        cells = [html.escape(str(c)) for c in (r["person"], r["expression"], r["status"])]
+        cells += [_thumbnail(r, THUMBNAIL_SUFFIXES[0]), _thumbnail(r, THUMBNAIL_SUFFIXES[1])]
+        cells += [html.escape(str(c)) for c in (
+            f"{r['coverage']:.1%}" if "coverage" in r else "", r.get("fold_count", ""),
+            f"{r['alignment_mm']:.2f}" if r.get("alignment_mm") is not None else "",
+            f"{conf['min']:.2f}" if conf else "", f"{r['time_s']:.1f}" if r.get("time_s") is not None else "",
+            r.get("reason", ""))]
         klass = "" if r["status"] == "ok" else ' class="bad"'
-        rows.append(f"<tr{klass}>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
+        rows.append(f"<tr{klass}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     counts = ", ".join(f"{v} {k}" for k, v in report["counts"].items() if v)
+    ok = [r for r in report["records"] if r["status"] == "ok"]
+    histograms = (_histogram_svg((r.get("coverage") for r in ok), title="coverage", percent=True)
+                  + _histogram_svg((r.get("alignment_mm") for r in ok), title="alignment score: RMS landmark "
+                                   "to registered face", unit=" mm")
+                  + _histogram_svg((r.get("time_s") for r in report["records"]), title="time per scan", unit=" s"))
     return ("<!doctype html><meta charset=utf-8><title>facereg batch report</title>"
-            "<style>body{font:14px sans-serif}td,th{padding:2px 8px;text-align:left}"
-            ".bad{background:#fdd}</style>"
+            "<style>body{font:14px sans-serif}td,th{padding:2px 8px;text-align:left;vertical-align:middle}"
+            ".bad{background:#fdd}figure{display:inline-block;margin:0 24px 12px 0}"
+            "figcaption{font-size:12px}img{border:1px solid #ccc}</style>"
             f"<h1>facereg batch</h1><p>{html.escape(str(report['source']))}: {report['scans']} scans "
             f"({html.escape(counts or 'none')}); base {html.escape(str(report['base']))}, "
-            f"levels {report['levels']}</p><table><tr><th>person<th>expression<th>status<th>coverage"
-            "<th>fold-overs<th>min landmark confidence<th>time (s)<th>reason</tr>"
+            f"levels {report['levels']}</p><div>{histograms}</div>"
+            "<table><tr><th>person<th>expression<th>status<th>scan + landmarks<th>registered (red: no scan)"
+            "<th>coverage<th>fold-overs<th>alignment (mm)<th>min landmark confidence<th>time (s)<th>reason</tr>"
             + "".join(rows) + "</table>\n")
 
 
-__all__ = ["Scan", "find_scans", "scan_hash", "process_scan", "run_batch", "BatchResult", "BatchInterrupted",
-           "build_report", "render_html"]
+__all__ = ["Scan", "find_scans", "default_model", "scan_hash", "process_scan", "run_batch", "BatchResult",
+           "BatchInterrupted", "alignment_score", "worker_environ", "build_report", "render_html"]
