@@ -417,7 +417,8 @@ def _umbrella(faces: NDArray, n: int) -> tuple["scipy.sparse.csr_matrix", NDArra
 
 def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: int = 4,
              relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5,
-             landmark_tolerance_mm: float = 2.0) -> Registration:
+             landmark_tolerance_mm: float = 2.0, repair_folds: bool = True,
+             close_seam: bool = True) -> Registration:
     """Register a scan into the shared topology of `base` subdivided `levels` times.
 
     Parameters
@@ -441,6 +442,12 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         A landmark within this distance of the scan is put on its closest scan point; a landmark
         farther away is not on the scan (not seen by the scanner) and is kept in place, flagged
         OUTSIDE (see the module notes).
+    repair_folds : bool
+        Untangle fold-overs by local relaxation kept on the scan
+        (:func:`facereg.registration.quality.untangle`; default on).
+    close_seam : bool
+        Close the lip seam where the lips touch (:func:`facereg.registration.mouth.close_lip_seam`;
+        default on; bases without an inner lip contour are unaffected).
 
     Returns
     -------
@@ -505,6 +512,25 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             vertices, face, bary = _relax(scan, vertices, face, bary, status, fixed,
                                           subdivide(base, level).faces, relax_iterations, relax_step)
 
+    seam = np.zeros(len(vertices), dtype=bool)
+    tied = None
+    if close_seam:
+        from facereg.registration.mouth import close_lip_seam, lip_seam_paths
+
+        paths = lip_seam_paths(base, topology.faces)
+        if paths is not None:
+            before = vertices
+            vertices, face, bary, status = close_lip_seam(mesh, vertices, face, bary, status, paths, base_count=b,
+                                                          projected_flag=PROJECTED, outside_flag=OUTSIDE)
+            seam = np.any(vertices != before, axis=1)
+            tied = np.stack(paths, axis=1)
+            tied = tied[np.all(vertices[tied[:, 0]] == vertices[tied[:, 1]], axis=1) & seam[tied[:, 0]]]
+            seam[tied.ravel()] = False   # closed pairs move together; partly pulled ones stay
+    if repair_folds:
+        from facereg.registration.quality import untangle
+
+        vertices, face, bary, status = untangle(scan, vertices, face, bary, status, topology, base_faces,
+                                                max_offset=max_offset, fixed=seam, tied=tied)
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
     parent_normals = geometry.face_normals(vertices[:b], base_faces)[topology.face_parent]

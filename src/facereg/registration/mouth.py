@@ -1,0 +1,142 @@
+"""The lip seam of a registration: the inner lip contour as two paired paths, and closing it.
+
+The ibug68 base leaves the mouth opening as a hole bounded by the inner lip contour
+(``lip_inner_0`` .. ``lip_inner_7``: corners 0 and 4, upper lip 1-3, lower lip 5-7), so no triangle
+bridges an open mouth. On a closed mouth the two lips of that hole project onto the scan a
+little apart (the scan's lips touch along a crease the rays reach from both sides), which shows
+as a light slit between the lips and a light wedge at each mouth corner.
+:func:`close_lip_seam` pairs the upper and lower border vertices (the i-th vertex from the right
+corner on each lip; the subdivision gives both paths the same count) and pulls each pair onto its
+midpoint's closest scan point where the lips are closed: where the inner-lip landmark pairs
+(``lip_inner_1``/``7``, ``2``/``6``, ``3``/``5``, 0 at the corners), interpolated along the contour,
+are closer than ``open_mm``, fully below ``closed_mm``, with a linear blend between. A partly open
+mouth is closed near its corners only, and the topology keeps the hole for animation (the paired
+vertices stay distinct).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facereg import geometry
+
+INNER_LIP = tuple(f"lip_inner_{i}" for i in range(8))
+
+
+@lru_cache(maxsize=16)
+def _paths_cached(faces_bytes: bytes, corner_right: int, upper_next: int, corner_left: int, lower_next: int
+                  ) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+    faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
+    border = geometry.boundary_edges(faces)
+    neighbours: dict[int, list[int]] = {}
+    for a, c in border.tolist():   # the border of a mesh: a few hundred edges
+        neighbours.setdefault(a, []).append(c)
+        neighbours.setdefault(c, []).append(a)
+
+    def walk(first: int) -> list[int] | None:
+        path, previous, current = [corner_right], corner_right, first
+        while current != corner_left:
+            path.append(current)
+            following = [v for v in neighbours.get(current, []) if v != previous]
+            if len(following) != 1 or len(path) > len(neighbours):
+                return None
+            previous, current = current, following[0]
+        return path + [corner_left]
+
+    paths = [walk(v) for v in neighbours.get(corner_right, [])]
+    paths = [p for p in paths if p is not None]
+    upper = [p for p in paths if upper_next in p and lower_next not in p]
+    lower = [p for p in paths if lower_next in p and upper_next not in p]
+    if len(upper) != 1 or len(lower) != 1 or len(upper[0]) != len(lower[0]):
+        return None
+    result = (np.array(upper[0], dtype=np.int64), np.array(lower[0], dtype=np.int64))
+    for array in result:
+        array.flags.writeable = False
+    return result
+
+
+def lip_seam_paths(base, faces: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+    """The inner lip contour as (upper, lower) paths of fine vertex indices from corner to corner.
+
+    Parameters
+    ----------
+    base : BaseModel
+        The base the fine `faces` subdivide (needs the ``lip_inner_*`` points).
+    faces : (m, 3) int
+        The fine triangles.
+
+    Returns
+    -------
+    (k,) int64 each, both starting at ``lip_inner_0`` and ending at ``lip_inner_4``, or None when
+    the base has no inner lip contour.
+    """
+    names = list(base.point_names)
+    if not all(name in names for name in INNER_LIP):
+        return None
+    index = [names.index(name) for name in INNER_LIP]
+    return _paths_cached(np.ascontiguousarray(faces, dtype=np.int64).tobytes(), index[0], index[1], index[4],
+                         index[7])
+
+
+def seam_gaps(vertices: NDArray, paths) -> NDArray[np.float64]:
+    """(k,) distance (mm) between the paired upper and lower inner-lip vertices."""
+    upper, lower = paths
+    return np.linalg.norm(vertices[upper] - vertices[lower], axis=1)
+
+
+def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, paths, *,
+                   base_count: int, closed_mm: float = 1.5, open_mm: float = 3.0, projected_flag=np.uint8(1),
+                   outside_flag=np.uint8(4)) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Pull paired inner-lip vertices together where the lips touch (see the module notes).
+
+    Parameters
+    ----------
+    scan_mesh : FaceMesh
+        The scan (mm).
+    vertices, face, bary, status : (n, 3) float, (n,) int, (n, 3) float, (n,) uint8
+        The registration (vertices in mm; scan triangle + barycentric per vertex; flags).
+    paths : (upper, lower)
+        From :func:`lip_seam_paths`.
+    base_count : int
+        The first `base_count` vertices are base points (the inner lip landmarks among them).
+    closed_mm, open_mm : float
+        Where the lips' landmarks (interpolated along the contour) are closer than `closed_mm`
+        the pairs meet; farther than `open_mm` they stay; linear in between.
+
+    Returns
+    -------
+    vertices, face, bary, status : new arrays.
+    """
+    upper, lower = paths
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    gap = seam_gaps(vertices, paths)
+    # Openness from the base points on the contour (the landmarks, placed on the seam of a closed
+    # mouth), interpolated along it: mid-edge vertices of a closed mouth bulge onto their own lip
+    # (up to ~4 mm apart), which is the slit to close, not an opening.
+    on_base = np.flatnonzero((upper < base_count) & (lower < base_count))
+    if len(on_base) >= 2:
+        opening = np.interp(np.arange(len(upper)), on_base, gap[on_base])
+    else:
+        opening = gap
+    weight = np.clip((open_mm - opening) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
+    pull = weight > 0
+    if not pull.any():
+        return vertices, face, bary, status
+    u, lo, w = upper[pull], lower[pull], weight[pull][:, None]
+    midpoint = 0.5 * (vertices[u] + vertices[lo])
+    closest = scan_mesh.closest_points(midpoint)
+    on_scan = closest.distance_mm <= np.maximum(gap[pull], 0.5)
+    meet = np.where(on_scan[:, None], closest.points, midpoint)
+    for side in (u, lo):
+        moved = (1.0 - w) * vertices[side] + w * meet
+        partial = (w[:, 0] < 1.0) & on_scan
+        if partial.any():   # a partly pulled vertex goes back onto the scan
+            moved[partial] = scan_mesh.closest_points(moved[partial]).points
+        again = scan_mesh.closest_points(moved)
+        vertices[side] = moved
+        face[side], bary[side] = again.face_index, again.barycentric
+        status[side] = np.where(on_scan, projected_flag, outside_flag).astype(np.uint8)
+    return vertices, face, bary, status
