@@ -210,6 +210,8 @@ def _staged(target):
 
 FrameOption = Annotated[str, typer.Option("--frame", help="Frame of a .glb output: head (y up, looking +z, "
                                           "origin between the eyes) or scan (the scan's own frame).")]
+MouthOption = Annotated[bool, typer.Option("--mouth/--no-mouth", help="Attach the inner-mouth surface (a "
+                                          "shaded mouth bag on the inner lip contour) to a registered face.")]
 OverwriteOption = Annotated[bool, typer.Option("--overwrite", help="Replace an existing output that this "
                                                "command did not write (never an input or another kind of folder).")]
 
@@ -691,11 +693,17 @@ def _dataset_base_name(dataset: Path) -> str:
     return open_registered(dataset).topology.base_name
 
 
-def _in_head_frame(glb_arguments: dict, frame: str, base_name: Optional[str], *, what=None) -> dict:
+def _in_head_frame(glb_arguments: dict, frame: str, base_name: Optional[str], *, what=None,
+                   mouth: bool = True) -> dict:
     """GLB arguments moved into the head frame (``--frame head``) from the registered face's
     landmarks (its first base vertices); unchanged for ``--frame scan``, and, with a note, for a face
-    whose landmarks are unknown (no sidecar or topology, or a base that does not start with them)."""
+    whose landmarks are unknown (no sidecar or topology, or a base that does not start with them).
+    With `mouth`, a registered face gets its mouth bag first (:mod:`facereg.export.interior`)."""
     from facereg.export.frame import in_frame, registered_head_frame
+    from facereg.export.interior import with_interior
+
+    if mouth:
+        glb_arguments = with_interior(glb_arguments, base_name)
 
     if frame == "scan":
         return glb_arguments
@@ -786,7 +794,7 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
             transition: Annotated[float, typer.Option(min=0.0, max=600.0, help="Seconds of each blend.")] = 0.5,
             ease: Annotated[str, typer.Option(help="linear or ease-in-out.")] = "linear",
             obj_sequence: Annotated[Optional[Path], typer.Option(help="Also write one OBJ per frame here.")] = None,
-            frame: FrameOption = "head",
+            frame: FrameOption = "head", mouth: MouthOption = True,
             overwrite: OverwriteOption = False) -> None:
     """Interpolate a person's registered expressions (paper fig. 9) into an animated GLB."""
     if ease not in ("linear", "ease-in-out"):
@@ -811,7 +819,7 @@ def animate(person: Annotated[str, typer.Argument(help="Person (subject folder) 
                   "use shorter --hold/--transition or a lower --fps")
     anim = animate_person(dataset, person, sequence=sequence.split(",") if sequence else None, fps=fps,
                           hold_s=hold, transition_s=transition, ease=ease)
-    glb = _in_head_frame(anim.glb_arguments(), frame, registered.topology.base_name)
+    glb = _in_head_frame(anim.glb_arguments(), frame, registered.topology.base_name, mouth=mouth)
     with _staged(target) as staged:
         info = write_glb(staged, **glb)
     if frames_target is not None:
@@ -859,7 +867,7 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
              target_person: Annotated[Optional[str], typer.Option(help="Target person in --dataset.")] = None,
              method: Annotated[str, typer.Option(help="plain, scaled or deformation.")] = "plain",
              unit: UnitOption = None,
-             frame: FrameOption = "head",
+             frame: FrameOption = "head", mouth: MouthOption = True,
              overwrite: OverwriteOption = False) -> None:
     """Apply one person's expressions to another registered neutral face (paper fig. 8)."""
     from facereg.animation import METHODS, transfer_expressions, transfer_person, write_expression_objs
@@ -887,7 +895,8 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
         base_name = registered_base_name(target)
     with _staged(output) as staged:
         if as_glb:
-            write_glb(staged, **_in_head_frame(anim.glb_arguments(), frame, base_name, what=target))
+            write_glb(staged, **_in_head_frame(anim.glb_arguments(), frame, base_name, what=target,
+                                               mouth=mouth))
         else:
             write_expression_objs(staged, anim)
     err.print(f"{out_path}: {', '.join(anim.target_names)} ({method})", highlight=False)
@@ -901,7 +910,7 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
                    person: Annotated[str, typer.Option(help="Person to caricature.")],
                    factor: Annotated[float, typer.Option(min=-10.0, max=10.0, help="0 = mean face, 1 = the person, >1 exaggerates.")] = 1.5,
                    scale: Annotated[bool, typer.Option(help="Similarity (size-free) mean instead of rigid.")] = False,
-                   frame: FrameOption = "head",
+                   frame: FrameOption = "head", mouth: MouthOption = True,
                    overwrite: OverwriteOption = False) -> None:
     """Exaggerate a person's difference from the dataset's mean face (paper fig. 10)."""
     _check_suffix(out_path, (".glb", ".obj", ".ply"), "output")
@@ -916,7 +925,7 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
     with _staged(target) as staged:
         if out_path.suffix.lower() == ".glb":
             write_glb(staged, **_in_head_frame(result.animation.glb_arguments(), frame,
-                                                _dataset_base_name(dataset)))
+                                                _dataset_base_name(dataset), mouth=mouth))
         else:
             a = result.animation
             save_mesh(staged, FaceMesh(result.vertices, a.faces, uv=a.uv, face_uv=a.face_uv, texture=a.texture))
@@ -980,7 +989,7 @@ def _claim_mpeg4(path: Path, command: str, *, size: int, inputs, overwrite: bool
     return _claim(path, command, inputs=inputs, overwrite=overwrite)
 
 
-def _write_mpeg4(target, animation, *, size: int, frame: str = "head") -> None:
+def _write_mpeg4(target, animation, *, size: int, frame: str = "head", mouth: bool = True) -> None:
     from facereg.export.animation import write_mpeg4_animation
     from facereg.render import rich_progress
 
@@ -989,7 +998,7 @@ def _write_mpeg4(target, animation, *, size: int, frame: str = "head") -> None:
     _check_memory(f"{animation.frame_count} frames at --size {size}", animation.frame_count * frame_bytes,
                   "use a shorter animation or a smaller --size")
     with rich_progress("Rendering", console=err.console) as progress, _staged(target) as staged:
-        write_mpeg4_animation(staged, animation, size=size, progress=progress, frame=frame)
+        write_mpeg4_animation(staged, animation, size=size, progress=progress, frame=frame, mouth=mouth)
     note = f"; not on a surface face: FAPs {list(animation.unsupported)}" if animation.unsupported else ""
     err.print(f"wrote {path}: {animation.frame_count} frames, {len(animation.targets)} morph targets{note}",
               highlight=False)
@@ -1001,7 +1010,7 @@ def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness,
                          face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
                          intensity: Annotated[float, typer.Option(min=0.0, max=3.0, help="1 = the full recipe.")] = 1.0,
                          duration: Annotated[float, typer.Option(min=0.1, max=600.0, help="Seconds, neutral -> expression -> neutral.")] = 2.0,
-                         size: SizeOption = 512, frame: FrameOption = "head",
+                         size: SizeOption = 512, frame: FrameOption = "head", mouth: MouthOption = True,
                          overwrite: OverwriteOption = False) -> None:
     """Show an MPEG-4 expression (FAP 2 recipe) on a face (paper fig. 12-13)."""
     target = _claim_mpeg4(out_path, "mpeg4 expression", size=size, inputs=[face, landmarks],
@@ -1010,7 +1019,7 @@ def mpeg4_expression_cmd(name: Annotated[str, typer.Argument(help="joy, sadness,
     from facereg.mpeg4.face import load_face
 
     _write_mpeg4(target, mpeg4_expression(load_face(face, landmarks_path=landmarks), name, intensity=intensity,
-                                            duration_s=duration), size=size, frame=frame)
+                                            duration_s=duration), size=size, frame=frame, mouth=mouth)
 
 
 @mpeg4_app.command("visemes")
@@ -1019,7 +1028,7 @@ def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.
                       face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
                       fps: Annotated[float, typer.Option(min=1.0, max=240.0, help="Frames per second.")] = 25.0,
                       phoneme_duration: Annotated[float, typer.Option(min=0.01, max=10.0, help="Seconds per phoneme.")] = 0.12,
-                      size: SizeOption = 512, frame: FrameOption = "head",
+                      size: SizeOption = 512, frame: FrameOption = "head", mouth: MouthOption = True,
                       overwrite: OverwriteOption = False) -> None:
     """Speak a phoneme string with MPEG-4 visemes on a face."""
     target = _claim_mpeg4(out_path, "mpeg4 visemes", size=size, inputs=[face, landmarks],
@@ -1028,14 +1037,15 @@ def mpeg4_visemes_cmd(phonemes: Annotated[str, typer.Argument(help='Phonemes, e.
     from facereg.mpeg4.face import load_face
 
     _write_mpeg4(target, mpeg4_visemes(phonemes, face=load_face(face, landmarks_path=landmarks), frame_rate=fps,
-                                         phoneme_duration_s=phoneme_duration), size=size, frame=frame)
+                                         phoneme_duration_s=phoneme_duration), size=size, frame=frame,
+                 mouth=mouth)
 
 
 @mpeg4_app.command("play")
 @user_errors
 def mpeg4_play_cmd(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", help="ASCII MPEG-4 .fap stream.")],
                    face: FaceOption, out_path: AnimationOutOption, landmarks: LandmarksOption = None,
-                   size: SizeOption = 512, frame: FrameOption = "head",
+                   size: SizeOption = 512, frame: FrameOption = "head", mouth: MouthOption = True,
                    overwrite: OverwriteOption = False) -> None:
     """Play a real .fap stream on a face (GLB or video)."""
     target = _claim_mpeg4(out_path, "mpeg4 play", size=size, inputs=[fap_file, face, landmarks], 
@@ -1044,7 +1054,7 @@ def mpeg4_play_cmd(fap_file: Annotated[Path, typer.Argument(metavar="FILE.fap", 
     from facereg.mpeg4.face import load_face
 
     _write_mpeg4(target, mpeg4_play(fap_file, face=load_face(face, landmarks_path=landmarks)), size=size,
-                 frame=frame)
+                 frame=frame, mouth=mouth)
 
 
 @mpeg4_app.command("fit")

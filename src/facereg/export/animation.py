@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from facereg.errors import FaceRegError
 from facereg.export.frame import check_frame, in_frame
 from facereg.export.gltf import write_glb
+from facereg.export.interior import with_interior
 from facereg.render.raster import render_sequence, write_video
 
 
@@ -19,25 +22,41 @@ def _amplitude_extras(animation) -> dict:
 
 
 def write_mpeg4_animation(path: Path | str, animation, *, size: int = 512, progress=None,
-                          frame: str = "head") -> Path:
+                          frame: str = "head", mouth: bool = True, base_name: str = "base_ibug68") -> Path:
     """Write a :class:`facereg.mpeg4.animate.Mpeg4Animation` by extension: .glb (one morph target per
     used FAP named ``FAP_03_open_jaw``, weights in [-1, 1] animated per frame, amplitudes in
     ``mesh.extras.targetAmplitudes``) or .mp4/.gif (rendered frames).
 
     `frame` "head" writes the GLB in the head frame (+y up, looking +z, origin between the eyes:
-    :mod:`facereg.export.frame`), "scan" in the face's own frame; videos are framed by the renderer."""
+    :mod:`facereg.export.frame`), "scan" in the face's own frame; videos are framed by the renderer.
+    With `mouth` a registered face (topology of `base_name`) gets its mouth bag
+    (:mod:`facereg.export.interior`) in the GLB and in the video frames."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".glb":
         check_frame(frame)
-        arguments = dict(vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets)
+        arguments = dict(vertices=animation.vertices, faces=animation.faces, morph_targets=animation.targets,
+                         **animation.texture)
+        if mouth:
+            arguments = with_interior(arguments, base_name)
         matrix = getattr(animation, "to_head", None) if frame == "head" else None
         write_glb(path, **in_frame(arguments, matrix), animation=(animation.times_s, animation.weights),
-                  name=animation.name, animation_name=animation.name, extras=_amplitude_extras(animation),
-                  **animation.texture)
+                  name=animation.name, animation_name=animation.name, extras=_amplitude_extras(animation))
     elif suffix in (".mp4", ".gif"):
-        frames = render_sequence(animation.frames(), animation.faces, size=size, progress=progress,
-                                 **animation.texture)
+        frames, faces, texture = animation.frames(), animation.faces, dict(animation.texture)
+        if mouth:
+            first = with_interior(dict(vertices=frames[0], faces=faces, **texture), base_name)
+            if len(first["vertices"]) > len(frames[0]):
+                from facereg.registration.interior import mouth_bag
+                from facereg.registration import load_base
+
+                bag = mouth_bag(load_base(base_name), faces, len(frames[0]))
+                frames = np.concatenate([frames, np.stack([bag.vertices(f) for f in frames])], axis=1)
+                faces = first["faces"]
+                texture = {key: first[key] for key in texture if key in first}
+                if "vertex_colors" in first and "texture" not in texture:
+                    texture["vertex_colors"] = first["vertex_colors"]
+        frames = render_sequence(frames, faces, size=size, progress=progress, **texture)
         write_video(path, frames, fps=animation.frame_rate)
     else:
         raise FaceRegError(f"output must be .glb, .mp4 or .gif, got {path.name!r}", path=path)

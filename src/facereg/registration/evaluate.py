@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from facereg.errors import DatasetError
 from facereg.registration.base import load_base
 from facereg.registration.dataset import open_registered
+from facereg.registration.quality import mesh_quality
 from facereg.registration.subdivide import FALLBACK, PROJECTED
 
 #: Zones of :func:`vertex_zones`, in report order.
@@ -150,7 +151,9 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
     mean / p95 / share above 10 mm, see :func:`vertex_zones`), ``by_region`` (mean per base region
     over all pairs),
     ``surface_distance_mm`` (mean/max over on-scan vertices), ``coverage`` (fraction on the scan),
-    ``fold_overs`` (per scan and total), ``scans``.
+    ``fold_overs`` (per scan and total), ``mesh_quality`` (per scan: fold-overs, local flips, smallest
+    angle, sliver share, normal jumps, degenerate triangles, see
+    :func:`~facereg.registration.quality.mesh_quality`; and a ``summary``), ``scans``.
     """
     from facereg.io import load_mesh
 
@@ -166,7 +169,7 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
         regions = np.array(["face"] * topology.vertex_count)
         zones = regions
     levels = vertex_levels(topology)
-    points, distances, coverage, folds = {}, [], [], {}
+    points, distances, coverage, folds, quality = {}, [], [], {}, {}
     for subject, expression in registered.scans:
         gt_path = dataset_dir / subject / f"{expression}.gt.npz"
         if not gt_path.is_file():
@@ -183,6 +186,7 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
         distances.append(scan.closest_points(vertices[on_scan]).distance_mm)
         coverage.append(float(on_scan.mean()))
         folds[f"{subject}/{expression}"] = int(side["fold_mask"].sum())
+        quality[f"{subject}/{expression}"] = mesh_quality(vertices, topology.faces, fold_mask=side["fold_mask"])
 
     same, across, region_errors = [], [], {r: [] for r in np.unique(regions)}
     where = {"same": [], "across": []}
@@ -224,7 +228,26 @@ def evaluate_registration(dataset_dir: Path | str, registered_dir: Path | str, *
             "by_region": {r: float(np.concatenate(e).mean()) for r, e in region_errors.items() if e},
             "surface_distance_mm": {"mean": float(all_distance.mean()), "max": float(all_distance.max())},
             "coverage": {"mean": float(np.mean(coverage)), "min": float(np.min(coverage))},
-            "fold_overs": {"total": int(sum(folds.values())), "per_scan": folds}}
+            "fold_overs": {"total": int(sum(folds.values())), "per_scan": folds},
+            "mesh_quality": {"per_scan": quality, "summary": _quality_summary(quality)}}
+
+
+def _quality_summary(quality: dict) -> dict:
+    """Worst and mean of the per-scan mesh-quality figures (:func:`~facereg.registration.quality.mesh_quality`)."""
+    if not quality:
+        return {}
+    rows = list(quality.values())
+
+    def column(key):
+        return np.array([row[key] for row in rows], dtype=np.float64)
+
+    folds, flips, jumps = column("fold_overs"), column("local_flips"), column("normal_jumps")
+    return {"fold_overs_max": int(folds.max()), "fold_overs_mean": round(float(folds.mean()), 2),
+            "scans_over_5_fold_overs": int((folds > 5).sum()), "local_flips_max": int(flips.max()),
+            "min_angle_deg": float(column("min_angle_deg").min()),
+            "sliver_share_mean": round(float(column("sliver_share").mean()), 5),
+            "normal_jumps_max": int(jumps.max()), "normal_jumps_mean": round(float(jumps.mean()), 1),
+            "degenerate_total": int(column("degenerate").sum())}
 
 
 def format_registration_report(report: dict) -> str:
@@ -246,4 +269,18 @@ def format_registration_report(report: dict) -> str:
     coverage, folds = report["coverage"], report["fold_overs"]
     lines += ["", f"surface distance {report['surface_distance_mm']['mean']:.3g} mm mean; coverage "
               f"{coverage['mean']:.1%} mean ({coverage['min']:.1%} min); fold-overs {folds['total']} in all"]
+    quality = report.get("mesh_quality", {})
+    if quality.get("per_scan"):
+        summary = quality["summary"]
+        lines += ["", f"mesh quality: fold-overs per scan {summary['fold_overs_mean']:.1f} mean, "
+                  f"{summary['fold_overs_max']} max ({summary['scans_over_5_fold_overs']} scans above 5); local flips "
+                  f"{summary['local_flips_max']} max; smallest angle {summary['min_angle_deg']:.2f} deg; "
+                  f"normal jumps (> 60 deg) {summary['normal_jumps_mean']:.0f} mean, {summary['normal_jumps_max']} max; "
+                  f"degenerate triangles {summary['degenerate_total']}", "",
+                  "| scan | fold-overs | local flips | min angle deg | slivers < 10 deg | normal jumps |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        worst = sorted(quality["per_scan"].items(), key=lambda item: -item[1]["fold_overs"])
+        for name, row in worst:
+            lines.append(f"| {name} | {row['fold_overs']} | {row['local_flips']} | {row['min_angle_deg']:.2f} "
+                         f"| {row['sliver_share']:.2%} | {row['normal_jumps']} |")
     return "\n".join(lines)

@@ -140,3 +140,119 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
         face[side], bary[side] = again.face_index, again.barycentric
         status[side] = np.where(on_scan, projected_flag, outside_flag).astype(np.uint8)
     return vertices, face, bary, status
+
+
+#: Per inner mouth corner: its outer corner, the two points whose directions from the outer corner
+#: bound the wedge the inner corner must lie in, and the base triangles that must face outwards.
+_CORNERS = {"lip_inner_0": ("lip_outer_00", ("lip_outer_01", "lip_inner_7"),
+                            (("lip_outer_00", "lip_inner_0", "lip_outer_01"),
+                             ("lip_outer_00", "lip_inner_7", "lip_inner_0"),
+                             ("lip_outer_01", "lip_inner_0", "lip_inner_1"))),
+            "lip_inner_4": ("lip_outer_06", ("lip_inner_3", "lip_outer_07"),
+                            (("lip_outer_06", "lip_inner_3", "lip_inner_4"),
+                             ("lip_outer_06", "lip_inner_4", "lip_outer_07"),
+                             ("lip_outer_07", "lip_inner_4", "lip_inner_5")))}
+
+
+def unfold_mouth_corners(base, points: NDArray, scan_mesh, *, distances_mm=(2.0, 3.0, 4.0, 5.0)
+                         ) -> tuple[NDArray, NDArray[np.bool_]]:
+    """Move an inner mouth corner into its outer corner's wedge where the corner triangles turn over.
+
+    The inner and outer mouth corners lie within a few millimetres of each other, so the base
+    triangles between them are slivers that turn over when the inner corner lands a hair outside
+    the wedge its outer corner makes with the lips (every fine triangle inside then is a fold-over).
+    Such an inner corner is moved onto that wedge's bisector, at its own distance from the outer
+    corner but at least 2 mm (then 3, 4, 5 mm until its triangles face the same way as the lip
+    strips), and put on the scan by closest point. A corner whose triangles face outwards stays.
+
+    Parameters
+    ----------
+    base : BaseModel
+    points : (b, 3) float
+        Base points on the scan (mm).
+    scan_mesh : FaceMesh
+
+    Returns
+    -------
+    points : (b, 3) float64, a new array
+    moved : (b,) bool, the base points that moved
+    """
+    names = list(base.point_names)
+    points = np.array(points, dtype=np.float64)
+    moved = np.zeros(len(points), dtype=bool)
+    needed = {name for corner, (outer, rays, triangles) in _CORNERS.items()
+              for triangle in triangles for name in triangle}
+    triangle_set = {tuple(t) for t in np.asarray(base.triangles).tolist()}
+    if not needed <= set(names):
+        return points, moved
+    regions = np.array(base.regions)
+    lips = np.asarray(base.triangles)[regions == "lips"]
+    reference = geometry.face_normals_unnormalized(points, lips).sum(axis=0)
+    for corner, (outer, rays, triangles) in _CORNERS.items():
+        index = np.array([[names.index(n) for n in triangle] for triangle in triangles])
+        if not all(any(tuple(np.roll(t, k)) in triangle_set for k in range(3)) for t in index.tolist()):
+            continue   # not this base's corner triangulation
+        c, o = names.index(corner), names.index(outer)
+
+        def facing(candidate):
+            trial = points.copy()
+            trial[c] = candidate
+            return bool((geometry.face_normals_unnormalized(trial, index) @ reference > 0).all())
+
+        if facing(points[c]):
+            continue
+        directions = [points[names.index(r)] - points[o] for r in rays]
+        bisector = geometry.normalize_rows(sum(geometry.normalize_rows(d[None]) for d in directions))[0]
+        own = float(np.linalg.norm(points[c] - points[o]))
+        for distance in distances_mm:
+            candidate = points[o] + max(own, distance) * bisector
+            candidate = scan_mesh.closest_points(candidate[None]).points[0]
+            if facing(candidate):
+                points[c] = candidate
+                moved[c] = True
+                break
+    return points, moved
+
+
+def corner_triangles(base) -> NDArray[np.int64]:
+    """Indices of the base triangles between the inner and outer mouth corners (thin slivers)."""
+    names = list(base.point_names)
+    if not all(name in names for name in ("lip_outer_00", "lip_outer_06", "lip_inner_0", "lip_inner_4")):
+        return np.zeros(0, dtype=np.int64)
+    outer = {names.index("lip_outer_00"), names.index("lip_outer_06")}
+    inner = {names.index("lip_inner_0"), names.index("lip_inner_4")}
+    triangles = np.asarray(base.triangles)
+    chosen = [i for i, t in enumerate(triangles.tolist()) if outer & set(t) and inner & set(t)]
+    return np.array(chosen, dtype=np.int64)
+
+
+def flatten_corner_slivers(vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology, base,
+                           *, outside_flag=np.uint8(4)):
+    """Put the fine vertices of the mouth-corner slivers (:func:`corner_triangles`) on the flat
+    sliver, flagged OUTSIDE (not on the scan), so they are never flipped against it.
+
+    Projection onto the scan (along interpolated normals, and also tried: along the sliver's own
+    normal) folds these 1-3 mm wide triangles at the lip commissure crease; flat they deviate from
+    the scan by a fraction of a millimetre. They are also held fixed by the fold repair.
+
+    Returns new (vertices, face, bary, status) and the (n,) mask of the flattened vertices.
+    """
+    slivers = corner_triangles(base)
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    flattened = np.zeros(len(vertices), dtype=bool)
+    if not len(slivers):
+        return vertices, face, bary, status, flattened
+    b = topology.base_count
+    triangles = np.asarray(base.triangles)
+    inside = np.isin(topology.vertex_parent_face, slivers)
+    inside[:b] = False
+    index = np.flatnonzero(inside)
+    if not len(index):
+        return vertices, face, bary, status, flattened
+    parent = topology.vertex_parent_face[index]
+    corners = vertices[triangles[parent]]                      # (k, 3, 3)
+    flat = np.einsum("kj,kjd->kd", topology.vertex_barycentric[index], corners)
+    vertices[index] = flat
+    status[index] = outside_flag
+    flattened[index] = True
+    return vertices, face, bary, status, flattened

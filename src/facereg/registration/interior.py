@@ -1,0 +1,180 @@
+"""Inner-mouth surface (a mouth bag) and eyeball proxies for registered faces.
+
+Mouth bag. The ibug68 base leaves the mouth opening as a hole, so an open mouth (surprise, fear,
+visemes, ``.fap`` playback) shows the background through the face. :func:`mouth_bag` builds a
+closed pouch attached to the inner lip contour: rings of vertices that shrink towards a tip going
+back into the head. Every bag vertex is a fixed linear combination of face vertices (the contour,
+its centroid and the midpoint of ``jaw_03``/``jaw_13``, which lies behind the mouth), so the bag is
+``weights @ face_vertices`` for any pose: it opens and closes with the lips of every morph target
+and animation frame and needs no rig. The triangles continue the face's orientation across the
+contour, so they face the viewer looking into the mouth (single-sided glTF materials show them).
+The bag lives in the registration layer because it is a function of the shared topology only;
+:mod:`facereg.export.interior` appends it to exported meshes (with a dark texel or colour).
+
+Eyeball proxies. Scanners leave holes at the eyes (glossy cornea, lashes); the registration keeps
+the closed eye triangles there on the smooth coarse surface (flag OUTSIDE), a flat patch. With
+``eye_proxy`` :func:`eyeball_proxy` moves those OUTSIDE eye-region vertices along the face
+normal onto the cap of a sphere (radius 12 mm or the contour's half width if larger) bulging in
+front of the eye contour's plane by the sagitta of half the contour's half width, blended to the
+vertex's own position over the outer 40 % towards the contour; a stand-in eyeball. Moving along the
+normal only keeps the patch a height field, so nothing turns over; vertices on the scan are not moved.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import NDArray
+
+from facereg import geometry
+
+#: Bag rings: (scale of the contour about its centroid, depth as a fraction of the vector from the
+#: contour's centroid to the midpoint of jaw_03/jaw_13); the last ring is the tip.
+BAG_RINGS = ((0.92, 0.12), (0.75, 0.3), (0.5, 0.45), (0.0, 0.55))
+EYEBALL_RADIUS_MM = 12.0
+
+
+class InteriorMesh(NamedTuple):
+    """Extra geometry attached to a registered face.
+
+    weights : (k, n) scipy.sparse.csr_matrix
+        New vertex positions as ``weights @ face_vertices``.
+    faces : (f, 3) int64
+        Triangles indexing ``[face vertices, new vertices]`` (new ones from n on).
+    depth : (k,) float64
+        Depth of each new vertex in the bag, 0 at the lips .. 1 at the tip (for shading).
+    """
+
+    weights: scipy.sparse.csr_matrix
+    faces: NDArray[np.int64]
+    depth: NDArray[np.float64]
+
+    def vertices(self, face_vertices: NDArray) -> NDArray[np.float64]:
+        """(k, 3) positions of the new vertices for face vertices (n, 3) (mm)."""
+        return np.asarray(self.weights @ np.asarray(face_vertices, dtype=np.float64))
+
+
+def _contour_loop(base, faces: NDArray) -> NDArray[np.int64] | None:
+    from facereg.registration.mouth import lip_seam_paths
+
+    paths = lip_seam_paths(base, faces)
+    if paths is None:
+        return None
+    upper, lower = paths
+    return np.concatenate([upper, lower[::-1][1:-1]])   # closed: corner, upper lip, corner, lower lip
+
+
+@lru_cache(maxsize=8)
+def _bag_cached(faces_bytes: bytes, n: int, base) -> InteriorMesh | None:
+    faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
+    loop = _contour_loop(base, faces)
+    names = list(base.point_names)
+    if loop is None or not all(name in names for name in ("jaw_03", "jaw_13")):
+        return None
+    # Orientation: the face holds the directed edge loop[0] -> loop[1] or its reverse.
+    directed = {tuple(e) for e in faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).tolist()}
+    if (int(loop[0]), int(loop[1])) not in directed:
+        loop = loop[::-1].copy()
+    k = len(loop)
+    centre = np.zeros(n)
+    centre[loop] = 1.0 / k
+    back = np.zeros(n)
+    back[names.index("jaw_03")] += 0.5
+    back[names.index("jaw_13")] += 0.5
+    back -= centre                                   # a vector: weights sum to 0
+    contour = scipy.sparse.csr_matrix((np.ones(k), (np.arange(k), loop)), shape=(k, n))
+    rows, depth = [], []
+    for scale, fraction in BAG_RINGS:
+        ring = scale * contour + scipy.sparse.csr_matrix(np.tile((1.0 - scale) * centre + fraction * back, (k, 1)))
+        if scale == 0.0:
+            ring = ring[:1]
+        rows.append(ring)
+        depth.extend([fraction / BAG_RINGS[-1][1]] * ring.shape[0])
+    weights = scipy.sparse.vstack(rows).tocsr()
+    weights.eliminate_zeros()
+    triangles = []
+    previous = loop
+    start = n
+    for scale, _ in BAG_RINGS:
+        if scale == 0.0:
+            tip = start
+            triangles.append(np.stack([np.roll(previous, -1), previous, np.full(k, tip)], axis=1))
+            break
+        ring = np.arange(start, start + k)
+        a0, a1, b0, b1 = previous, np.roll(previous, -1), ring, np.roll(ring, -1)
+        triangles.append(np.stack([a1, a0, b0], axis=1))
+        triangles.append(np.stack([a1, b0, b1], axis=1))
+        previous, start = ring, start + k
+    bag_faces = np.vstack(triangles).astype(np.int64)
+    result = InteriorMesh(weights, bag_faces, np.array(depth))
+    result.faces.flags.writeable = False
+    return result
+
+
+def mouth_bag(base, faces: NDArray, vertex_count: int) -> InteriorMesh | None:
+    """The mouth bag of a registered topology (see the module notes).
+
+    Parameters
+    ----------
+    base : BaseModel
+        The base model (needs ``lip_inner_*`` and ``jaw_03``/``jaw_13``; else None).
+    faces : (m, 3) int
+        The fine triangles.
+    vertex_count : int
+        Number of face vertices n.
+    """
+    return _bag_cached(np.ascontiguousarray(faces, dtype=np.int64).tobytes(), int(vertex_count), base)
+
+
+def eyeball_proxy(vertices: NDArray, status: NDArray, base, topology, *, outside_flag=np.uint8(4),
+                  radius_mm: float = EYEBALL_RADIUS_MM) -> NDArray[np.float64]:
+    """Vertices with the OUTSIDE vertices of each eye region moved onto a proxy eyeball.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Registered vertices (mm); the first base points include ``eye_<side>_0..5``.
+    status : (n,) uint8
+        Registration flags; only vertices with `outside_flag` move.
+    base : BaseModel
+    topology : Topology
+    radius_mm : float
+        Smallest sphere radius (an adult eyeball is about 12 mm).
+
+    Returns
+    -------
+    (n, 3) float64, a new array.
+    """
+    vertices = np.array(vertices, dtype=np.float64)
+    names = list(base.point_names)
+    regions = np.array(base.regions)
+    b = base.point_count
+    base_normals = geometry.vertex_normals(vertices[:b], np.asarray(base.triangles))
+    for side in ("right", "left"):
+        contour_names = [f"eye_{side}_{i}" for i in range(6)]
+        if not all(name in names for name in contour_names) or f"eye_{side}" not in regions:
+            continue
+        contour = [names.index(name) for name in contour_names]
+        in_region = regions[topology.vertex_parent_face] == f"eye_{side}"
+        move = in_region & ((status & outside_flag) > 0)
+        move[:b] = False
+        if not move.any():
+            continue
+        points = vertices[contour]
+        centre = points.mean(axis=0)
+        normal = geometry.normalize_rows(base_normals[contour].sum(axis=0)[None])[0]
+        half_width = float(np.linalg.norm(points - centre, axis=1).max())
+        radius = max(radius_mm, half_width)
+        # The cap of the eyeball sphere in front of the contour plane, as a height over that plane:
+        # moving only along the normal keeps the patch a height field (nothing turns over).
+        offset = vertices[move] - centre
+        height = offset @ normal
+        rho = np.linalg.norm(offset - height[:, None] * normal, axis=1)
+        bulge = radius - np.sqrt(radius ** 2 - min(half_width, radius) ** 2 * 0.25)
+        cap = np.sqrt(np.maximum(radius ** 2 - rho ** 2, 0.0)) - (radius - bulge)
+        blend = np.clip((half_width - rho) / (0.4 * half_width), 0.0, 1.0)   # 0 at the contour
+        vertices[move] += (blend * (np.maximum(cap, 0.0) - height))[:, None] * normal
+    return vertices

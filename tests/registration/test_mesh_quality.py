@@ -1,0 +1,113 @@
+"""Mesh quality of registrations: fold-over repair, the closed lip seam, unit normals over holes,
+the mouth bag and the quality figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facereg import geometry
+from facereg.export.gltf import unit_normals
+from facereg.export.interior import with_interior
+from facereg.mesh import FaceMesh
+from facereg.registration import OUTSIDE, register
+from facereg.registration.interior import mouth_bag
+from facereg.registration.mouth import lip_seam_paths, seam_gaps
+from facereg.registration.quality import base_fold_mask, local_flip_mask, mesh_quality
+
+
+@pytest.fixture(scope="module")
+def james(menpo_dir):
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+
+    return (load_mesh(menpo_dir / "james.obj", unit="mm", load_texture=False),
+            read_landmarks(menpo_dir / "james.ljson", unit="mm"))
+
+
+def with_holes(mesh: FaceMesh, landmarks) -> FaceMesh:
+    """`mesh` without its triangles within 9 mm of the eye centres and 6 mm of a cheek point."""
+    names = list(landmarks.names)
+    centres = [landmarks.positions[[names.index(f"eye_{side}_{i}") for i in range(6)]].mean(axis=0)
+               for side in ("right", "left")]
+    cheek = 0.5 * (landmarks.positions[names.index("jaw_03")] + landmarks.positions[names.index("nose_base_0")])
+    centroid = mesh.vertices[mesh.faces].mean(axis=1)
+    keep = np.ones(len(mesh.faces), dtype=bool)
+    for point, radius in ((centres[0], 9.0), (centres[1], 9.0), (cheek, 6.0)):
+        keep &= np.linalg.norm(centroid - point, axis=1) > radius
+    return FaceMesh(mesh.vertices, mesh.faces[keep])
+
+
+def test_closed_mouth_registration_has_no_lip_opening_wider_than_half_a_millimetre(james):
+    mesh, landmarks = james
+    registration = register(mesh, landmarks, base="ibug68", levels=4)
+    paths = lip_seam_paths(registration.base, registration.faces)
+    assert paths is not None and len(paths[0]) == 4 * 16 + 1
+    assert seam_gaps(registration.vertices, paths).max() <= 0.5
+    # the mouth corners are closed too: the opening ends at the inner lip corners
+    border = geometry.boundary_edges(registration.faces)
+    corners = [list(registration.base.point_names).index(f"lip_outer_{i:02d}") for i in (0, 6)]
+    assert not np.isin(border, corners).any()
+
+
+def test_registration_of_a_scan_with_holes_has_unit_normals_and_few_fold_overs(james):
+    mesh, landmarks = james
+    holey = with_holes(mesh, landmarks)
+    registration = register(holey, landmarks, base="ibug68", levels=4)
+    assert (registration.status & OUTSIDE).any()       # the holes are seen as holes
+    normals = geometry.vertex_normals(registration.vertices, registration.faces)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+    assert registration.fold_count <= 20    # 13 measured (target 5): mouth-corner slivers, eye rims
+    # with the mouth bag appended (what exports write) every normal is unit length too
+    glb = with_interior({"vertices": registration.vertices, "faces": registration.faces},
+                        registration.base.name)
+    assert len(glb["vertices"]) > registration.vertex_count
+    assert np.allclose(np.linalg.norm(unit_normals(glb["vertices"], glb["faces"]), axis=1), 1.0, atol=1e-6)
+
+
+def test_fold_repair_removes_fold_overs_and_keeps_vertices_on_the_scan(james):
+    mesh, landmarks = james
+    holey = with_holes(mesh, landmarks)
+    plain = register(holey, landmarks, base="ibug68", levels=4, repair_folds=False)
+    repaired = register(holey, landmarks, base="ibug68", levels=4)
+    assert repaired.fold_count <= plain.fold_count / 4   # 129 -> 13 measured
+    on_scan = repaired.on_scan_mask
+    assert holey.closest_points(repaired.vertices[on_scan]).distance_mm.max() < 0.05
+    assert repaired.coverage >= plain.coverage - 0.005
+
+
+def test_fold_and_flip_masks_find_a_flipped_triangle():
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [2, 0, 0], [2, 1, 0]], dtype=float)
+    faces = np.array([[0, 1, 2], [1, 3, 2], [1, 4, 3], [4, 5, 3]])
+    assert not local_flip_mask(vertices, faces).any()
+    flipped = faces.copy()
+    flipped[1] = flipped[1, ::-1]
+    assert local_flip_mask(vertices, flipped).tolist() == [False, True, False, False]
+    parent = np.zeros(4, dtype=np.int64)
+    assert base_fold_mask(vertices, flipped, parent, faces[:1], 3).tolist() == [False, True, False, False]
+    quality = mesh_quality(vertices, flipped, fold_mask=base_fold_mask(vertices, flipped, parent, faces[:1], 3))
+    assert quality["fold_overs"] == 1 and quality["local_flips"] == 1
+    assert quality["min_angle_deg"] == pytest.approx(45.0)
+    assert quality["normal_jumps"] == 2 and quality["degenerate"] == 0
+
+
+def test_mouth_bag_closes_the_opening_consistently_and_follows_the_lips(james):
+    mesh, landmarks = james
+    registration = register(mesh, landmarks, base="ibug68", levels=4)
+    n = registration.vertex_count
+    bag = mouth_bag(registration.base, registration.faces, n)
+    faces = np.vstack([registration.faces, bag.faces])
+    # the inner lip contour is no longer a border, and every edge is used once in each direction
+    # (the bag continues the face's orientation)
+    loop_vertices = np.concatenate(lip_seam_paths(registration.base, registration.faces))
+    border = geometry.boundary_edges(faces)
+    assert not np.isin(border, loop_vertices).all(axis=1).any()
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    # the bag is linear in the face: moving the face moves the bag the same way
+    shift = np.array([3.0, -2.0, 5.0])
+    assert np.allclose(bag.vertices(registration.vertices + shift), bag.vertices(registration.vertices) + shift)
+    # it lies behind the lips (into the head, against the face normal)
+    lips = registration.vertices[loop_vertices].mean(axis=0)
+    normal = geometry.vertex_normals(registration.vertices, registration.faces)[loop_vertices].mean(axis=0)
+    assert ((bag.vertices(registration.vertices) - lips) @ normal).max() < 1.0
