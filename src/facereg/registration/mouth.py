@@ -122,6 +122,13 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
     else:
         opening = gap
     weight = np.clip((open_mm - opening) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
+    weight[[0, -1]] = 0.0    # the corners are one vertex on both paths
+    if len(on_base) >= 3:
+        # Taper to 0 at the corners over the first base edge: there the lips meet at a thin corner
+        # triangle, which any pull turns over.
+        ramp = np.interp(np.arange(len(upper)), [0, on_base[1], on_base[-2], len(upper) - 1],
+                         [0.0, 1.0, 1.0, 0.0])
+        weight *= ramp
     pull = weight > 0
     if not pull.any():
         return vertices, face, bary, status
@@ -226,14 +233,17 @@ def corner_triangles(base) -> NDArray[np.int64]:
     return np.array(chosen, dtype=np.int64)
 
 
-def flatten_corner_slivers(vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology, base,
-                           *, outside_flag=np.uint8(4)):
+def flatten_corner_slivers(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray,
+                           topology, base, *, on_scan_mm: float = 0.5, projected_flag=np.uint8(1),
+                           outside_flag=np.uint8(4)):
     """Put the fine vertices of the mouth-corner slivers (:func:`corner_triangles`) on the flat
-    sliver, flagged OUTSIDE (not on the scan), so they are never flipped against it.
+    sliver, flagged OUTSIDE (not on the scan), so they are never flipped against it; a vertex
+    within `on_scan_mm` of the scan goes to its closest scan point, flagged PROJECTED. Only slivers
+    where the projection turned a fine triangle over are flattened.
 
     Projection onto the scan (along interpolated normals, and also tried: along the sliver's own
     normal) folds these 1-3 mm wide triangles at the lip commissure crease; flat they deviate from
-    the scan by a fraction of a millimetre. They are also held fixed by the fold repair.
+    the scan by a fraction of a millimetre.
 
     Returns new (vertices, face, bary, status) and the (n,) mask of the flattened vertices.
     """
@@ -244,6 +254,12 @@ def flatten_corner_slivers(vertices: NDArray, face: NDArray, bary: NDArray, stat
         return vertices, face, bary, status, flattened
     b = topology.base_count
     triangles = np.asarray(base.triangles)
+    # only slivers where the projection folded a fine triangle (on smooth surfaces none does)
+    fine_faces = np.asarray(topology.faces)
+    fine = geometry.face_normals_unnormalized(vertices, fine_faces)
+    parent = geometry.face_normals_unnormalized(vertices[:b], triangles)[topology.face_parent]
+    folded = np.einsum("ij,ij->i", fine, parent) < 0
+    slivers = np.array([t for t in slivers if folded[topology.face_parent == t].any()], dtype=np.int64)
     inside = np.isin(topology.vertex_parent_face, slivers)
     inside[:b] = False
     index = np.flatnonzero(inside)
@@ -252,7 +268,10 @@ def flatten_corner_slivers(vertices: NDArray, face: NDArray, bary: NDArray, stat
     parent = topology.vertex_parent_face[index]
     corners = vertices[triangles[parent]]                      # (k, 3, 3)
     flat = np.einsum("kj,kjd->kd", topology.vertex_barycentric[index], corners)
-    vertices[index] = flat
-    status[index] = outside_flag
+    closest = scan_mesh.closest_points(flat)
+    on_scan = closest.distance_mm <= on_scan_mm   # the scan is flat there to that precision
+    vertices[index] = np.where(on_scan[:, None], closest.points, flat)
+    face[index], bary[index] = closest.face_index, closest.barycentric
+    status[index] = np.where(on_scan, projected_flag, outside_flag).astype(np.uint8)
     flattened[index] = True
     return vertices, face, bary, status, flattened

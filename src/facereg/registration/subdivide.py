@@ -532,8 +532,9 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     if close_seam:
         from facereg.registration.mouth import flatten_corner_slivers
 
-        vertices, face, bary, status, flattened = flatten_corner_slivers(vertices, face, bary, status, topology,
-                                                                         base, outside_flag=OUTSIDE)
+        vertices, face, bary, status, flattened = flatten_corner_slivers(mesh, vertices, face, bary, status,
+                                                                         topology, base, projected_flag=PROJECTED,
+                                                                         outside_flag=OUTSIDE)
     seam = np.zeros(len(vertices), dtype=bool)
     tied = None
     if close_seam:
