@@ -42,12 +42,8 @@ def test_closed_mouth_registration_has_no_lip_opening_wider_than_half_a_millimet
     mesh, landmarks = james
     registration = register(mesh, landmarks, base="ibug68", levels=4)
     paths = lip_seam_paths(registration.base, registration.faces)
-    assert paths is not None and len(paths[0]) == 4 * 16 + 1
+    assert paths is not None and len(paths[0]) == 2 * 16 + 1   # lip_inner_1..3 and 7..5 at level 4
     assert seam_gaps(registration.vertices, paths).max() <= 0.5
-    # the mouth corners are closed too: the opening ends at the inner lip corners
-    border = geometry.boundary_edges(registration.faces)
-    corners = [list(registration.base.point_names).index(f"lip_outer_{i:02d}") for i in (0, 6)]
-    assert not np.isin(border, corners).any()
 
 
 def test_registration_of_a_scan_with_holes_has_unit_normals_and_few_fold_overs(james):
@@ -57,7 +53,7 @@ def test_registration_of_a_scan_with_holes_has_unit_normals_and_few_fold_overs(j
     assert (registration.status & OUTSIDE).any()       # the holes are seen as holes
     normals = geometry.vertex_normals(registration.vertices, registration.faces)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
-    assert registration.fold_count <= 20    # 13 measured (target 5): mouth-corner slivers, eye rims
+    assert registration.fold_count <= 10    # 6 measured (target 5): at the eyeball proxy's rims
     # with the mouth bag appended (what exports write) every normal is unit length too
     glb = with_interior({"vertices": registration.vertices, "faces": registration.faces},
                         registration.base.name)
@@ -70,7 +66,7 @@ def test_fold_repair_removes_fold_overs_and_keeps_vertices_on_the_scan(james):
     holey = with_holes(mesh, landmarks)
     plain = register(holey, landmarks, base="ibug68", levels=4, repair_folds=False)
     repaired = register(holey, landmarks, base="ibug68", levels=4)
-    assert repaired.fold_count <= plain.fold_count / 4   # 129 -> 13 measured
+    assert repaired.fold_count <= plain.fold_count / 4   # 47 -> 6 measured
     on_scan = repaired.on_scan_mask
     assert holey.closest_points(repaired.vertices[on_scan]).distance_mm.max() < 0.05
     assert repaired.coverage >= plain.coverage - 0.005

@@ -58,13 +58,26 @@ class InteriorMesh(NamedTuple):
 
 
 def _contour_loop(base, faces: NDArray) -> NDArray[np.int64] | None:
-    from facereg.registration.mouth import lip_seam_paths
-
-    paths = lip_seam_paths(base, faces)
-    if paths is None:
+    """The mouth opening's border loop (through ``lip_inner_1``), in walking order."""
+    names = list(base.point_names)
+    if "lip_inner_1" not in names:
         return None
-    upper, lower = paths
-    return np.concatenate([upper, lower[::-1][1:-1]])   # closed: corner, upper lip, corner, lower lip
+    start = names.index("lip_inner_1")
+    border = geometry.boundary_edges(faces)
+    neighbours: dict[int, list[int]] = {}
+    for a, c in border.tolist():
+        neighbours.setdefault(a, []).append(c)
+        neighbours.setdefault(c, []).append(a)
+    if len(neighbours.get(start, [])) != 2:
+        return None
+    loop, previous, current = [start], start, neighbours[start][0]
+    while current != start:   # a loop of a few hundred border vertices
+        loop.append(current)
+        following = [v for v in neighbours[current] if v != previous]
+        if len(following) != 1 or len(loop) > len(neighbours):
+            return None
+        previous, current = current, following[0]
+    return np.array(loop, dtype=np.int64)
 
 
 @lru_cache(maxsize=8)

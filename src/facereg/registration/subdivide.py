@@ -446,10 +446,8 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         Untangle fold-overs by local relaxation kept on the scan
         (:func:`facereg.registration.quality.untangle`; default on).
     close_seam : bool
-        Close the lip seam where the lips touch (:func:`facereg.registration.mouth.close_lip_seam`)
-        and move an inner mouth corner medially where the thin corner triangles would turn over
-        (:func:`facereg.registration.mouth.unfold_mouth_corners`); default on; bases without an inner
-        lip contour are unaffected.
+        Close the lip seam where the lips touch (:func:`facereg.registration.mouth.close_lip_seam`;
+        default on; bases without an inner lip contour are unaffected).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
@@ -496,13 +494,6 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     face[near], bary[near], status[near] = closest.face_index[near], closest.barycentric[near], PROJECTED
     vertices[far] = base_points[far]
     face[far], bary[far], status[far] = closest.face_index[far], closest.barycentric[far], OUTSIDE
-    if close_seam:
-        from facereg.registration.mouth import unfold_mouth_corners
-
-        vertices, corner_moved = unfold_mouth_corners(base, vertices, mesh)
-        if corner_moved.any():
-            again = mesh.closest_points(vertices[corner_moved])
-            face[corner_moved], bary[corner_moved] = again.face_index, again.barycentric
     fixed = np.ones(b, dtype=bool)
 
     for level in range(1, levels + 1):
@@ -528,13 +519,6 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         from facereg.registration.interior import eyeball_proxy
 
         vertices = eyeball_proxy(vertices, status, base, topology, outside_flag=OUTSIDE)
-    flattened = np.zeros(len(vertices), dtype=bool)
-    if close_seam:
-        from facereg.registration.mouth import flatten_corner_slivers
-
-        vertices, face, bary, status, flattened = flatten_corner_slivers(mesh, vertices, face, bary, status,
-                                                                         topology, base, projected_flag=PROJECTED,
-                                                                         outside_flag=OUTSIDE)
     seam = np.zeros(len(vertices), dtype=bool)
     tied = None
     if close_seam:
