@@ -11,19 +11,19 @@ Start-up is kept short: heavy modules (numpy, scipy, trimesh, cv2, rich) are imp
 commands that need them.
 """
 
-from __future__ import annotations
-
 import contextlib
 import errno
 import functools
 import math
 import os
+import re
 import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+import typer._coercion
 import typer.core
 from typer import _click as click   # typer vendors its own click
 from typer._click import exceptions as click_exceptions
@@ -59,6 +59,58 @@ class _OneLineErrors(typer.core.TyperGroup):
         if not standalone_mode:
             return result
         sys.exit(result if isinstance(result, int) else 0)
+
+
+_INTEGER = re.compile(r"[+-]?[0-9]+")
+_DECIMAL = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
+_typer_runtime_param = getattr(typer.core, "build_runtime_param", None)
+
+
+class _PlainValue(typer._coercion.RuntimeParam):
+    """Coerce a plain str, Path, int, float or bool parameter without pydantic.
+
+    Typer builds a pydantic TypeAdapter per parameter: importing pydantic and building the adapters
+    costs ~0.15 s of every command's start-up. Only values whose result is certain are converted
+    here; anything else (a malformed or out-of-range number, a path typer's checks would refuse)
+    goes to typer's own coercion, so results and error messages are typer's.
+    """
+
+    def __init__(self, descriptor):
+        object.__setattr__(self, "parameter_info", descriptor.parameter_info)
+        object.__setattr__(self, "annotation", descriptor.annotation)
+        object.__setattr__(self, "descriptor", descriptor)
+
+    @staticmethod
+    def accepts(descriptor) -> bool:
+        info = descriptor.parameter_info
+        return (descriptor.annotation in (str, Path, int, float, bool) and descriptor.file_annotation is None
+                and info.parser is None and not info.clamp and not info.resolve_path and not info.allow_dash
+                and info.path_type is None and info.file_okay and info.dir_okay)
+
+    def _coerce_value(self, value, param, ctx):
+        annotation, info = self.annotation, self.parameter_info
+        if annotation is bool and isinstance(value, bool):
+            return value
+        if isinstance(value, str):
+            if annotation is str:
+                return value
+            if annotation is Path and value and not info.exists and not info.writable:
+                path = Path(value)
+                if not (info.readable and os.path.exists(path) and not os.access(path, os.R_OK)):
+                    return path
+            elif annotation in (int, float) and (_INTEGER if annotation is int else _DECIMAL).fullmatch(value):
+                number = annotation(value)
+                if (info.min is None or number >= info.min) and (info.max is None or number <= info.max):
+                    return number
+        return _typer_runtime_param(self.descriptor)._coerce_value(value, param, ctx)
+
+
+def _runtime_param(descriptor):
+    return _PlainValue(descriptor) if _PlainValue.accepts(descriptor) else _typer_runtime_param(descriptor)
+
+
+if _typer_runtime_param is not None:     # typer's hook (typer.core calls it for each parameter)
+    typer.core.build_runtime_param = _runtime_param
 
 
 def _interrupt(signum, frame):
@@ -102,6 +154,15 @@ class _LazyConsole:
         return self._console
 
     def print(self, *args, **kwargs):
+        if (self._console is None and all(type(a) is str for a in args) and self._options.get("soft_wrap")
+                and not self._options.get("markup", True) and not self._options.get("highlight", True)
+                and not kwargs.get("markup") and not kwargs.get("highlight")
+                and set(kwargs) <= {"markup", "highlight"}):
+            # Plain unwrapped text: what rich would print, without importing rich (~0.1 s).
+            stream = sys.stderr if self._options.get("stderr") else sys.stdout
+            stream.write(" ".join(args) + "\n")
+            stream.flush()
+            return
         self.console.print(*args, **kwargs)
 
     def __getattr__(self, name):
@@ -232,9 +293,14 @@ def info(mesh: Annotated[Path, typer.Argument(help="Mesh file (.obj, .ply, .stl,
          unit: UnitOption = None) -> None:
     """Counts, bounding box and guessed unit, colour source, borders, components, degenerate faces."""
     from facereg.io import load_mesh
+    from facereg.io.obj import obj_texture_size
     from facereg.mesh import format_mesh_report, mesh_report
 
-    report = mesh_report(load_mesh(mesh, unit=unit))
+    # An OBJ's texture: only the image's header is read (its size is all that is printed).
+    header_only = mesh.suffix.lower() == ".obj"
+    scan = load_mesh(mesh, unit=unit, load_texture=not header_only)
+    report = mesh_report(scan, texture_size=obj_texture_size(mesh) if header_only and scan.uv is not None
+                         else None)
     out.print(format_mesh_report(report, path=mesh, unit_given=bool(unit)), highlight=False, markup=False)
 
 

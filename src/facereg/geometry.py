@@ -116,6 +116,24 @@ def edge_table(faces: NDArray) -> EdgeTable:
                      counts.astype(np.int64))
 
 
+def edge_counts(faces: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(e, 2) unique undirected edges (as :func:`unique_edges`) and (e,) faces using each.
+
+    :func:`edge_table` without the faces' edge indices: one plain sort (no argsort), about twice
+    as fast, for callers that only count (`facereg info`).
+    """
+    keys, base = _edge_keys(faces)
+    ordered = np.sort(keys)
+    if ordered.size == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    keep = np.empty(ordered.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=keep[1:])
+    starts = np.flatnonzero(keep)
+    counts = np.diff(np.append(starts, ordered.size))
+    return _decode_edges(ordered[starts], base), counts.astype(np.int64)
+
+
 def unique_edges(faces: NDArray) -> NDArray[np.int64]:
     """(e, 2) undirected edges (sorted pairs, lexicographic order), each once."""
     keys, base = _edge_keys(faces)
@@ -160,6 +178,17 @@ def graph_component_labels(edges: NDArray, vertex_count: int) -> NDArray[np.int6
     as ``scipy.sparse.csgraph.connected_components`` numbers them; computed by min-label hooking
     with pointer jumping in numpy (a few rounds of whole-array operations, no scipy import).
     """
+    # Every root is its component's smallest vertex, so ranking the roots numbers components by it.
+    _, labels = np.unique(graph_component_roots(edges, vertex_count), return_inverse=True)
+    return labels.astype(np.int64).ravel()
+
+
+def graph_component_roots(edges: NDArray, vertex_count: int) -> NDArray[np.int64]:
+    """(n,) the smallest vertex of each vertex's connected component of the graph `edges` (e, 2).
+
+    :func:`graph_component_labels` before numbering: the components of a vertex set are counted
+    as its vertices that are their own root.
+    """
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     root = np.arange(vertex_count, dtype=np.int64)
     u, v = edges[:, 0], edges[:, 1]
@@ -176,9 +205,7 @@ def graph_component_labels(edges: NDArray, vertex_count: int) -> NDArray[np.int6
             if np.array_equal(jumped, root):
                 break
             root = jumped
-    # Every root is its component's smallest vertex, so ranking the roots numbers components by it.
-    _, labels = np.unique(root, return_inverse=True)
-    return labels.astype(np.int64).ravel()
+    return root
 
 
 def boundary_loop_count(faces: NDArray, vertex_count: int, *, boundary: NDArray | None = None) -> int:

@@ -377,24 +377,42 @@ class MeshReport(NamedTuple):
     unused_vertices: int
 
 
-def mesh_report(mesh: FaceMesh) -> MeshReport:
+def mesh_report(mesh: FaceMesh, *, texture_size: tuple[int, int] | None = None) -> MeshReport:
     """Counts, bounding box, colour source and topology checks of `mesh`.
 
     Only what :class:`MeshReport` holds is computed: one sort of the edges serves the boundary
     loops and the components (no normals, trees or adjacency caches are built).
+
+    `texture_size` : (width, height) px of the texture image of a mesh read without it (`facereg
+    info` reads only the image's header); the report is then the one of the mesh with its texture.
     """
-    used = np.zeros(mesh.vertex_count, dtype=bool)
+    n = mesh.vertex_count
+    used = np.zeros(n, dtype=bool)
     used[mesh.faces.ravel()] = True
-    labels = geometry.connected_component_labels(mesh.faces, mesh.vertex_count, edges=mesh.edges)
-    texture_size = None if mesh.texture is None else (mesh.texture.shape[1], mesh.texture.shape[0])
+    if "edge_table" in mesh.__dict__:      # already built for other uses
+        edges, counts = mesh.edge_table.edges, mesh.edge_table.face_count
+    else:
+        edges, counts = geometry.edge_counts(mesh.faces)
+    # Components (of the mesh, of its boundary edges) counted as the vertices that are their own root.
+    own_root = geometry.graph_component_roots(edges, n) == np.arange(n)
+    boundary = edges[counts == 1]
+    on_boundary = np.zeros(n, dtype=bool)
+    on_boundary[boundary.ravel()] = True
+    boundary_loops = int(np.count_nonzero(on_boundary & (geometry.graph_component_roots(boundary, n)
+                                                         == np.arange(n))))
+    color_kind = mesh.color_kind
+    if mesh.texture is not None:
+        texture_size = (mesh.texture.shape[1], mesh.texture.shape[0])
+    elif texture_size is not None and mesh.uv is not None:
+        texture_size, color_kind = (int(texture_size[0]), int(texture_size[1])), "texture"
+    else:
+        texture_size = None
     return MeshReport(
         vertex_count=mesh.vertex_count, face_count=mesh.face_count,
         bbox_min_mm=mesh.vertices[used].min(axis=0), bbox_max_mm=mesh.vertices[used].max(axis=0),
-        source_unit=mesh.source_unit, color_kind=mesh.color_kind, texture_size=texture_size,
+        source_unit=mesh.source_unit, color_kind=color_kind, texture_size=texture_size,
         uv_count=0 if mesh.uv is None else len(mesh.uv),
-        boundary_loops=geometry.boundary_loop_count(mesh.faces, mesh.vertex_count,
-                                                    boundary=mesh.boundary_edges),
-        components=len(geometry.sorted_unique(labels[used])),
+        boundary_loops=boundary_loops, components=int(np.count_nonzero(own_root & used)),
         degenerate_faces=int(geometry.degenerate_face_mask(mesh.vertices, mesh.faces).sum()),
         unused_vertices=int((~used).sum()))
 

@@ -53,6 +53,30 @@ def decode_image(data: bytes | Path, *, path: Path | str) -> np.ndarray:
                              f"JPEG file?", path=path) from None
 
 
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) in pixels of an image file from its header alone (nothing is decoded).
+
+    The same refusals as :func:`decode_image` for an unreadable, unknown or too large image; a
+    file whose pixel data is corrupt past the header is not detected.
+    """
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as image:
+                width, height = image.size
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        width = height = -1
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, MemoryError,
+            IndexError, TypeError, struct_error) as exc:
+        raise InputFileError(f"cannot read image ({exc.__class__.__name__}: {exc}); is it a PNG or "
+                             f"JPEG file?", path=path) from None
+    if width * height > MAX_TEXTURE_PIXELS or width <= 0 or height <= 0:
+        raise InputFileError(f"image is too large to decode ({max(width * height, 0):,} pixels; the limit "
+                             f"is {MAX_TEXTURE_PIXELS:,} pixels): resize the texture", path=path)
+    return width, height
+
+
 def read_image(path: Path) -> np.ndarray:
     """(h, w, 3) uint8 RGB image, read-only; InputFileError for unreadable, corrupt or huge files.
 

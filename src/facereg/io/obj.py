@@ -30,7 +30,7 @@ import numpy as np
 
 from facereg.errors import InputFileError, MeshQualityError
 from facereg.io.atomic import atomic_output
-from facereg.io.image import read_image, write_png
+from facereg.io.image import image_size, read_image, write_png
 
 _MAP_OPTIONS_WITH_ARGS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1,
                           "-imfchan": 1, "-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1}
@@ -409,18 +409,47 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     out.update(vertices=vertices, faces=faces)
     if uv_faces is not None:
         out.update(uv=uv, face_uv=uv_faces)
-    mtllibs = _mtllibs(data)
-    if load_texture and mtllibs and uv_faces is not None:
-        for lib in mtllibs:
-            image_path, name = _read_mtl_texture(path.parent / lib, obj_path=path)
-            if image_path is not None:
-                if not image_path.is_file():
-                    raise MeshQualityError(f"texture image {name!r} named in {lib} is missing; put it "
-                                           f"beside the material file or pass --no-texture", path=path)
-                out["texture"] = read_image(image_path)
-                out["texture_name"] = image_path.name
-                break
+    if load_texture and uv_faces is not None:
+        image_path = _texture_path(data, path=path)
+        if image_path is not None:
+            out["texture"] = read_image(image_path)
+            out["texture_name"] = image_path.name
     return out
+
+
+def _texture_path(data: bytes, *, path: Path) -> Path | None:
+    """The texture image the OBJ `data` (of `path`) names through its first material with a map_Kd."""
+    for lib in _mtllibs(data):
+        image_path, name = _read_mtl_texture(path.parent / lib, obj_path=path)
+        if image_path is not None:
+            if not image_path.is_file():
+                raise MeshQualityError(f"texture image {name!r} named in {lib} is missing; put it "
+                                       f"beside the material file or pass --no-texture", path=path)
+            return image_path
+    return None
+
+
+def obj_texture_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) px of the texture image an OBJ names (read from the image's header), or None.
+
+    What :func:`read_obj` would decode, without decoding it (`facereg info`); the same errors for a
+    missing material file or image. Whether the OBJ has texture coordinates is not checked here.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputFileError(f"cannot read: {exc.strerror or exc}", path=path) from None
+    # Only the lines that name a material library, normalised as read_obj normalises the whole file.
+    lines, at = [], raw.find(b"mtllib")
+    while at >= 0:
+        start = max(raw.rfind(b"\n", 0, at), raw.rfind(b"\r", 0, at)) + 1
+        ends = [end for end in (raw.find(b"\n", at), raw.find(b"\r", at)) if end >= 0]
+        end = min(ends) if ends else len(raw)
+        lines.append(raw[start:end])
+        at = raw.find(b"mtllib", end)
+    image_path = _texture_path(_normalise(b"\n".join(lines)), path=path) if lines else None
+    return None if image_path is None else image_size(image_path)
 
 
 _FIXED = re.compile(r"%\.(\d)f")

@@ -1,0 +1,105 @@
+"""The command line's start-up shortcuts give what the slow paths gave.
+
+`facereg info` reads only the texture image's header; plain option values are coerced without
+pydantic; plain text is printed without rich. Each is checked against the path it replaces.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer.main
+from typer._click.exceptions import BadParameter
+from typer.testing import CliRunner
+
+from facereg.cli import _PlainValue, _typer_runtime_param, app
+from facereg.io import load_mesh, save_mesh
+from facereg.io.obj import obj_texture_size
+from facereg.mesh import format_mesh_report, mesh_report
+from helpers import grid_mesh
+
+
+def _plain_parameters():
+    group = typer.main.get_command(app)
+    found = {}
+
+    def walk(command):
+        for param in command.params:
+            descriptor = param.type_descriptor
+            if _PlainValue.accepts(descriptor):
+                info = descriptor.parameter_info
+                found.setdefault((descriptor.annotation, info.min, info.max, info.exists), (param, descriptor))
+        for sub in getattr(command, "commands", {}).values():
+            walk(sub)
+
+    walk(group)
+    return list(found.values())
+
+
+VALUES = ["3", "-2", "+7", "007", "16", "4000", "4001", "0.5", "1e3", "-1.5e-2", ".5", "5.", "nan", "inf",
+          "abc", "", " 3", "3 ", "1_000", "0x10", "out.obj", "-", "/no/such/file.obj", "."]
+
+
+def _outcome(runtime, value, param):
+    try:
+        result = runtime._coerce_value(value, param, None)
+    except BadParameter as exc:
+        return ("error", exc.format_message())
+    return (type(result), result if not (isinstance(result, float) and np.isnan(result)) else "nan")
+
+
+@pytest.mark.parametrize("value", VALUES)
+def test_plain_coercion_matches_typer(value):
+    parameters = _plain_parameters()
+    assert {d.annotation for _, d in parameters} >= {str, Path, int, float}
+    for param, descriptor in parameters:
+        expected = _outcome(_typer_runtime_param(descriptor), value, param)
+        assert _outcome(_PlainValue(descriptor), value, param) == expected, (descriptor.annotation, value)
+
+
+def test_info_reads_the_texture_header_only(tmp_path):
+    path = tmp_path / "grid.obj"
+    mesh = grid_mesh(12)
+    save_mesh(path, mesh)
+    full = mesh_report(load_mesh(path))
+    size = obj_texture_size(path)
+    assert size == (mesh.texture.shape[1], mesh.texture.shape[0])
+    header_only = mesh_report(load_mesh(path, load_texture=False), texture_size=size)
+    assert format_mesh_report(header_only, path=path, unit_given=False) == \
+        format_mesh_report(full, path=path, unit_given=False)
+    result = CliRunner().invoke(app, ["info", str(path)])
+    assert result.exit_code == 0, result.output
+    assert result.stdout == format_mesh_report(full, path=path, unit_given=False) + "\n"
+    # A texture cut short after its header: info still reports it; reading the scan refuses it.
+    png = tmp_path / "grid.png"
+    png.write_bytes(png.read_bytes()[:200])
+    result = CliRunner().invoke(app, ["info", str(path)])
+    assert result.exit_code == 0 and f"({mesh.texture.shape[1]}x{mesh.texture.shape[0]} px" in result.stdout
+    png.unlink()
+    result = CliRunner().invoke(app, ["info", str(path)])
+    assert result.exit_code == 2 and "texture image 'grid.png' named in grid.mtl is missing" in result.output
+
+
+def test_mesh_report_counts_match_the_edge_table():
+    from facereg import geometry
+
+    mesh = grid_mesh(15)
+    # Two holes and a second component: boundary loops and components from the edge table.
+    keep = np.ones(mesh.face_count, dtype=bool)
+    keep[[40, 41, 120, 121, 122]] = False
+    n = mesh.vertex_count
+    vertices = np.concatenate([mesh.vertices, mesh.vertices + 500.0, mesh.vertices[:1]])   # + one unused
+    faces = np.concatenate([mesh.faces[keep], mesh.faces + n])
+    table = geometry.edge_table(faces)
+    edges, counts = geometry.edge_counts(faces)
+    assert np.array_equal(edges, table.edges) and np.array_equal(counts, table.face_count)
+    loops = geometry.boundary_loop_count(faces, len(vertices), boundary=table.edges[table.face_count == 1])
+    from facereg.mesh import FaceMesh
+
+    report = mesh_report(FaceMesh(vertices=vertices, faces=faces))
+    assert report.boundary_loops == loops >= 3
+    labels = geometry.connected_component_labels(faces, len(vertices))
+    used = np.unique(faces)
+    assert report.components == len(np.unique(labels[used])) == 2 and report.unused_vertices == 1
