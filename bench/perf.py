@@ -26,15 +26,24 @@ Which stage is whose on the perf branch's pass (issue 16): read and write = the 
 writers (io/), imports = CLI start-up, landmark = landmarking; register, bake and info report =
 registration/mesh/geometry (this branch). The figures therefore move with those branches too.
 
-Timing figures are noisy on a shared machine; the load average at the start and the end of the
-run is recorded. Writes bench/results/perf.json.
+Children run with Python's bytecode cache on (an installed package has its ``.pyc`` files; a
+``PYTHONDONTWRITEBYTECODE`` environment would otherwise recompile every facereg module at each
+start, ~0.1-0.2 s): ``PYTHONPYCACHEPREFIX`` points into the cache folder, and one unmeasured run of
+each command fills it.
+
+Timing figures are noisy on a shared machine; the load average before and after every measured
+child is recorded beside its figures, with its CPU time (user + sys), less sensitive to the load
+than wall time. Writes bench/results/perf.json; ``--scaling-only`` measures only the in-process
+stages and writes bench/results/perf_scaling.json.
 
     PYTHONPATH=src .venv/bin/python bench/perf.py [--repeat 3] [--sizes 30k,90k,240k,1m]
+    PYTHONPATH=src .venv/bin/python bench/perf.py --scaling-only [--sizes 30k,90k,240k,1m]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -57,6 +66,17 @@ STAGE_OWNER = {"imports": "CLI start-up (lazy imports)", "read": "mesh readers (
                "register": "registration (perf)", "bake": "texture baking (perf)",
                "write": "mesh/PNG writers (io/)"}
 RESULTS = Path(__file__).resolve().parent / "results" / "perf.json"
+SCALING_RESULTS = RESULTS.with_name("perf_scaling.json")
+
+
+def child_env(env: dict | None = None) -> dict:
+    """`env` (default: ours) with the bytecode cache on, in the facereg cache folder."""
+    from facereg.paths import cache_dir
+
+    env = dict(os.environ if env is None else env)
+    if env.pop("PYTHONDONTWRITEBYTECODE", None) is not None or "PYTHONPYCACHEPREFIX" not in env:
+        env.setdefault("PYTHONPYCACHEPREFIX", str(cache_dir() / "pycache"))
+    return env
 
 
 def scan_path(size: str) -> Path:
@@ -94,25 +114,31 @@ def minimal_obj_read(path: Path):
 # ----- child processes ----------------------------------------------------------------------------
 def run_child(argv: list[str], env: dict | None = None) -> dict:
     """Wall time (s), peak RSS (MB) and exit code of one child process."""
+    load_before = os.getloadavg()[0]
     start = time.perf_counter()
-    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=child_env(env))
     _, status, usage = os.wait4(process.pid, 0)
     wall = time.perf_counter() - start
     process.returncode = os.waitstatus_to_exitcode(status)
     stderr = process.stderr.read().decode(errors="replace").strip().splitlines()
     process.stderr.close()
-    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "exit": process.returncode,
-            "last_line": stderr[-1] if stderr else ""}
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "peak_rss_mb": usage.ru_maxrss / 1024.0,
+            "exit": process.returncode, "last_line": stderr[-1] if stderr else "",
+            "load_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)]}
 
 
-def best_of(argv: list[str], repeat: int, env: dict | None = None) -> dict:
+def best_of(argv: list[str], repeat: int, env: dict | None = None, *, warm: bool = True) -> dict:
+    if warm:
+        run_child(argv, env)    # fills the bytecode cache (and the page cache) unmeasured
     runs = [run_child(argv, env) for _ in range(repeat)]
     if any(r["exit"] != 0 for r in runs):
         failed = next(r for r in runs if r["exit"] != 0)
         raise SystemExit(f"{' '.join(map(str, argv))}: exit {failed['exit']}: {failed['last_line']}")
     best = min(runs, key=lambda r: r["wall_s"])
     return {"wall_s": round(best["wall_s"], 3), "wall_s_all": [round(r["wall_s"], 3) for r in runs],
-            "peak_rss_mb": round(max(r["peak_rss_mb"] for r in runs), 1), "output": best["last_line"]}
+            "cpu_s": round(min(r["cpu_s"] for r in runs), 3),
+            "peak_rss_mb": round(max(r["peak_rss_mb"] for r in runs), 1), "output": best["last_line"],
+            "load_1min": [r["load_1min"] for r in runs]}
 
 
 def facereg_exe() -> list[str]:
@@ -136,7 +162,7 @@ def cli_section(repeat: int, sample: Path) -> dict:
             out_obj = tmp / f"reg_{size}.obj"
             register = facereg_exe() + ["register", str(scan), str(landmarks), "-o", str(out_obj)]
             cold_env = dict(os.environ, FACEREG_CACHE=str(tmp / "cold-cache"))
-            row["register_cold_layout"] = best_of(register, 1, cold_env)
+            row["register_cold_layout"] = best_of(register, 1, cold_env, warm=False)
             shutil.rmtree(tmp / "cold-cache", ignore_errors=True)
             row["register"] = best_of(register, repeat)
             row["landmark"] = best_of(facereg_exe() + [
@@ -161,13 +187,23 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _rss_mb() -> float:
+    """Resident set size now (Linux /proc; the peak where it is missing)."""
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return _peak_mb()
+
+
 def stages_child(size: str, sample: Path, out_json: Path) -> None:
     stages: dict = {}
 
     def timed(name, function):
-        start = time.perf_counter()
+        start, cpu, rss_before = time.perf_counter(), time.process_time(), _rss_mb()
         value = function()
-        stages[name] = {"s": round(time.perf_counter() - start, 3), "peak_rss_mb": round(_peak_mb(), 1)}
+        stages[name] = {"s": round(time.perf_counter() - start, 3), "cpu_s": round(time.process_time() - cpu, 3),
+                        "peak_rss_mb": round(_peak_mb(), 1), "rss_before_mb": round(rss_before, 1),
+                        "rss_after_mb": round(_rss_mb(), 1)}
         return value
 
     def imports():
@@ -209,12 +245,16 @@ def scaling_section(sizes: list[str], sample: Path) -> dict:
         scan_path(size)   # generate outside the measured child
         with tempfile.TemporaryDirectory(prefix="facereg-perf-") as tmp:
             target = Path(tmp) / "stages.json"
-            result = run_child([sys.executable, __file__, "--stages-child", size, "--sample", str(sample),
-                                "--out", str(target)])
+            argv = [sys.executable, __file__, "--stages-child", size, "--sample", str(sample), "--out", str(target)]
+            if size == sizes[0]:   # unmeasured: bytecode and layout caches as a user's second call has them
+                run_child(argv)
+            result = run_child(argv)
             if result["exit"] != 0:
                 raise SystemExit(f"stages of {size}: exit {result['exit']}: {result['last_line']}")
             out[size] = json.loads(target.read_text())
             out[size]["wall_s"] = round(result["wall_s"], 3)
+            out[size]["cpu_s"] = round(result["cpu_s"], 3)
+            out[size]["load_1min"] = result["load_1min"]
         print_stage_row(size, out[size])
     return out
 
@@ -243,14 +283,17 @@ def print_stage_row(size: str, row: dict) -> None:
 
 
 def markdown_scaling(scaling: dict) -> str:
+    """Wall s (CPU s) / peak RSS MB at the end of each stage, per size."""
     names = list(next(iter(scaling.values()))["stages"])
-    head = "| scan | vertices | " + " | ".join(names) + " | peak RSS | dominant |"
-    rule = "|" + "---|" * (len(names) + 4)
+    head = "| scan | vertices | " + " | ".join(n.replace("_", " ") for n in names) + " | peak RSS | dominant | load |"
+    rule = "|" + "---|" * (len(names) + 5)
     lines = [head, rule]
     for size, row in scaling.items():
-        cells = " | ".join(f"{row['stages'][n]['s']:.2f} s" for n in names)
+        cells = " | ".join(f"{row['stages'][n]['s']:.2f} ({row['stages'][n].get('cpu_s', float('nan')):.2f}) s, "
+                           f"{row['stages'][n]['peak_rss_mb']:.0f} MB" for n in names)
+        load = row.get("load_1min", ["?", "?"])
         lines.append(f"| {size} | {row['vertices']:,} | {cells} | {row['peak_rss_mb']:.0f} MB | "
-                     f"{row['dominant_stage']} |")
+                     f"{row['dominant_stage']} | {load[0]}-{load[1]} |")
     return "\n".join(lines)
 
 
@@ -259,6 +302,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--sizes", default=",".join(SIZES))
     parser.add_argument("--no-cli", action="store_true", help="Only the in-process scaling table.")
+    parser.add_argument("--scaling-only", action="store_true",
+                        help=f"Only the in-process scaling table, written to {SCALING_RESULTS.name}.")
     parser.add_argument("--results", default=str(RESULTS), help="Where to write the JSON.")
     parser.add_argument("--stages-child", help=argparse.SUPPRESS)
     parser.add_argument("--sample", help=argparse.SUPPRESS)
@@ -270,7 +315,11 @@ def main() -> None:
     from facereg.datasets.sample import fetch_sample
 
     sample = fetch_sample()
-    for size in args.sizes.split(",") + list(CLI_SIZES):
+    if args.scaling_only:
+        args.no_cli = True
+        if args.results == str(RESULTS):
+            args.results = str(SCALING_RESULTS)
+    for size in args.sizes.split(",") + ([] if args.no_cli else list(CLI_SIZES)):
         scan_path(size)
     result = {"load_average_start": os.getloadavg(), "cpu_count": os.cpu_count(), "stage_owner": STAGE_OWNER}
     if not args.no_cli:
@@ -287,6 +336,9 @@ def main() -> None:
     import facereg
 
     result["facereg_source"] = str(Path(facereg.__file__).parent)
+    with contextlib.suppress(OSError, subprocess.CalledProcessError):
+        result["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                                          capture_output=True, text=True, check=True).stdout.strip()
     results = Path(args.results)
     results.parent.mkdir(exist_ok=True)
     results.write_text(json.dumps(result, indent=1) + "\n")

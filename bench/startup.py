@@ -4,6 +4,8 @@ For each, the CPU time (user + sys, less sensitive than wall time to other proce
 machine) of a fresh interpreter that imports what the command imports before it does any work, beside
 the interpreter's own start-up (``python -c pass``, the floor) measured in the same run; the median of
 ``--repeat`` runs. ``--code`` compares another checkout's ``src`` folder (e.g. the main branch).
+Children run with the bytecode cache on (a ``PYTHONDONTWRITEBYTECODE`` environment would recompile
+every facereg module at each start, which no installed package does).
 
     PYTHONPATH=src python bench/startup.py [--code ../main/src] [--repeat 7]
 """
@@ -17,6 +19,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,7 +33,11 @@ CASES = {
 
 def cpu_seconds(code: str, src: Path) -> float:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    subprocess.run([sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(src)), check=True,
+    env = dict(os.environ, PYTHONPATH=str(src))
+    # With the bytecode cache, as an installed package has its .pyc files (see bench/perf.py).
+    if env.pop("PYTHONDONTWRITEBYTECODE", None) is not None:
+        env.setdefault("PYTHONPYCACHEPREFIX", str(Path(tempfile.gettempdir()) / "facereg-bench-pycache"))
+    subprocess.run([sys.executable, "-c", code], env=env, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
