@@ -38,7 +38,7 @@ def _plain_parameters():
     return list(found.values())
 
 
-VALUES = ["3", "-2", "+7", "007", "16", "4000", "4001", "0.5", "1e3", "-1.5e-2", ".5", "5.", "nan", "inf",
+VALUES = [4, 0, -1, 2.5, 0.0, float("inf"), True, False, Path("out.obj"), Path(""), "3", "-2", "+7", "007", "16", "4000", "4001", "0.5", "1e3", "-1.5e-2", ".5", "5.", "nan", "inf",
           "abc", "", " 3", "3 ", "1_000", "0x10", "out.obj", "-", "/no/such/file.obj", "."]
 
 
@@ -57,6 +57,18 @@ def test_plain_coercion_matches_typer(value):
     for param, descriptor in parameters:
         expected = _outcome(_typer_runtime_param(descriptor), value, param)
         assert _outcome(_PlainValue(descriptor), value, param) == expected, (descriptor.annotation, value)
+
+
+def test_commands_start_without_pydantic(tmp_path):
+    code = ("import sys\nfrom facereg.cli import app\nsys.argv = ['facereg', 'register', sys.argv[1], sys.argv[1], "
+            "'-o', sys.argv[2]]\ntry:\n    app()\nexcept SystemExit as exc:\n    code = exc.code\n"
+            "print(code, 'pydantic' in sys.modules)")
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", code, str(tmp_path / "missing.obj"), str(tmp_path / "out.obj")],
+                            capture_output=True, text=True, check=True)
+    assert result.stdout.split() == ["2", "False"], result.stdout + result.stderr
 
 
 def test_info_reads_the_texture_header_only(tmp_path):

@@ -89,19 +89,24 @@ class _PlainValue(typer._coercion.RuntimeParam):
 
     def _coerce_value(self, value, param, ctx):
         annotation, info = self.annotation, self.parameter_info
-        if annotation is bool and isinstance(value, bool):
-            return value
-        if isinstance(value, str):
-            if annotation is str:
+        if annotation is bool:
+            if isinstance(value, bool):
                 return value
-            if annotation is Path and value and not info.exists and not info.writable:
+        elif annotation is str:
+            if type(value) is str:
+                return value
+        elif annotation is Path:
+            if (isinstance(value, Path) or (type(value) is str and value)) and not info.exists and not info.writable:
                 path = Path(value)
                 if not (info.readable and os.path.exists(path) and not os.access(path, os.R_OK)):
                     return path
-            elif annotation in (int, float) and (_INTEGER if annotation is int else _DECIMAL).fullmatch(value):
+        else:   # int or float: the value itself (a default) or a plain decimal string, within range
+            number = value if type(value) is annotation else None
+            if type(value) is str and (_INTEGER if annotation is int else _DECIMAL).fullmatch(value):
                 number = annotation(value)
-                if (info.min is None or number >= info.min) and (info.max is None or number <= info.max):
-                    return number
+            if number is not None and (info.min is None or number >= info.min) \
+                    and (info.max is None or number <= info.max):
+                return number
         return _typer_runtime_param(self.descriptor)._coerce_value(value, param, ctx)
 
 
