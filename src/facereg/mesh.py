@@ -258,33 +258,6 @@ class FaceMesh:
             tree.init(self.vertices, self.faces)
         return tree
 
-    @cached_property
-    def _barycentric_frames(self):
-        """Per face: corner a, edges b - a and c - a, and their dot products (the terms of
-        :func:`geometry.barycentric_coordinates` that do not depend on the point)."""
-        triangles = self.vertices[self.faces]
-        a = triangles[:, 0]
-        v0, v1 = triangles[:, 1] - a, triangles[:, 2] - a
-        d00 = np.einsum("ij,ij->i", v0, v0)
-        d01 = np.einsum("ij,ij->i", v0, v1)
-        d11 = np.einsum("ij,ij->i", v1, v1)
-        denom = d00 * d11 - d01 * d01
-        denom = np.where(np.abs(denom) > 1e-30, denom, 1e-30)
-        return a, v0, v1, np.stack([d00, d01, d11, denom], axis=1)
-
-    def _barycentric(self, points: NDArray, face_index: NDArray) -> NDArray[np.float64]:
-        """geometry.barycentric_coordinates(points, triangles of face_index), the same bits, with
-        the per-face terms computed once per mesh (many queries: the texture bake's ~750k texels)."""
-        a, v0, v1, terms = self._barycentric_frames
-        v0, v1 = v0[face_index], v1[face_index]
-        d00, d01, d11, denom = terms[face_index].T
-        v2 = points - a[face_index]
-        d20 = np.einsum("ij,ij->i", v2, v0)
-        d21 = np.einsum("ij,ij->i", v2, v1)
-        v = (d11 * d20 - d01 * d21) / denom
-        w = (d00 * d21 - d01 * d20) / denom
-        return np.stack([1.0 - v - w, v, w], axis=1)
-
     def closest_points(self, points: ArrayLike) -> ClosestPoints:
         """Closest points on the surface to `points` (k, 3) mm (libigl AABB tree, built once)."""
         import igl
@@ -296,10 +269,7 @@ class FaceMesh:
             sq, face_index, closest = igl.point_mesh_squared_distance(query, self.vertices, self.faces)
         face_index = np.asarray(face_index, dtype=np.int64).ravel()
         closest = np.asarray(closest).reshape(-1, 3)
-        if 4 * len(face_index) >= self.face_count or "_barycentric_frames" in self.__dict__:
-            bary = self._barycentric(closest, face_index)   # many queries: per-face terms once
-        else:
-            bary = geometry.barycentric_coordinates(closest, self.vertices[self.faces[face_index]])
+        bary = geometry.barycentric_coordinates(closest, self.vertices[self.faces[face_index]])
         bary = np.clip(bary, 0.0, 1.0)
         bary /= bary.sum(axis=1, keepdims=True)
         return ClosestPoints(closest, np.sqrt(np.asarray(sq).ravel()), face_index, bary)
