@@ -50,6 +50,10 @@ def _outcome(runtime, value, param):
     return (type(result), result if not (isinstance(result, float) and np.isnan(result)) else "nan")
 
 
+NO_HOOK = pytest.mark.skipif(_typer_runtime_param is None, reason="this typer has no pydantic coercion to bypass")
+
+
+@NO_HOOK
 @pytest.mark.parametrize("value", VALUES)
 def test_plain_coercion_matches_typer(value):
     parameters = _plain_parameters()
@@ -59,6 +63,7 @@ def test_plain_coercion_matches_typer(value):
         assert _outcome(_PlainValue(descriptor), value, param) == expected, (descriptor.annotation, value)
 
 
+@NO_HOOK
 def test_commands_start_without_pydantic(tmp_path):
     code = ("import sys\nfrom facereg.cli import app\nsys.argv = ['facereg', 'register', sys.argv[1], sys.argv[1], "
             "'-o', sys.argv[2]]\ntry:\n    app()\nexcept SystemExit as exc:\n    code = exc.code\n"

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-import typer._coercion
 import typer.core
 from typer import _click as click   # typer vendors its own click
 from typer._click import exceptions as click_exceptions
@@ -64,9 +63,13 @@ class _OneLineErrors(typer.core.TyperGroup):
 _INTEGER = re.compile(r"[+-]?[0-9]+")
 _DECIMAL = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
 _typer_runtime_param = getattr(typer.core, "build_runtime_param", None)
+try:     # typers that coerce through pydantic (0.29 here); older ones have neither this hook nor the cost
+    from typer._coercion import RuntimeParam as _RuntimeParam
+except ImportError:
+    _RuntimeParam = _typer_runtime_param = None
 
 
-class _PlainValue(typer._coercion.RuntimeParam):
+class _PlainValue(_RuntimeParam or object):
     """Coerce a plain str, Path, int, float or bool parameter without pydantic.
 
     Typer builds a pydantic TypeAdapter per parameter: importing pydantic and building the adapters
@@ -114,7 +117,7 @@ def _runtime_param(descriptor):
     return _PlainValue(descriptor) if _PlainValue.accepts(descriptor) else _typer_runtime_param(descriptor)
 
 
-if _typer_runtime_param is not None:     # typer's hook (typer.core calls it for each parameter)
+if _typer_runtime_param is not None and _RuntimeParam is not None:   # typer.core calls it per parameter
     typer.core.build_runtime_param = _runtime_param
 
 
