@@ -172,11 +172,41 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     b = int(topology.base_count)
     vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
 
-    def flipped_faces(points):
-        return (base_fold_mask(points, faces, topology.face_parent, base_faces, b)
-                | local_flip_mask(points, faces))
+    # Flip masks and normals are kept up to date incrementally: a round moves a few hundred vertices,
+    # so only the triangles around them are recomputed (the same arithmetic as the whole-mesh
+    # masks, row for row, so the result does not depend on it).
+    incidence = geometry.vertex_face_incidence(faces, n)
+    face_of_vertex = incidence.T.tocsr()
+    fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
+    vertex_sum = incidence @ fine
+    parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
 
-    flipped = flipped_faces(vertices)
+    def flips(face_ids):
+        own = fine[face_ids]
+        neighbourhood = vertex_sum[faces[face_ids]].sum(axis=1) - 2.0 * own
+        return ((np.einsum("ij,ij->i", own, parent[face_ids]) < 0)
+                | (np.einsum("ij,ij->i", own, neighbourhood) < 0))
+
+    def faces_around(vertex_ids):
+        mask = np.zeros(n)
+        mask[vertex_ids] = 1.0
+        return np.flatnonzero(face_of_vertex @ mask)
+
+    def moved(vertex_ids):
+        """Refresh the normals of the triangles around moved vertices and the flip marks they affect."""
+        nonlocal parent
+        if len(vertex_ids) == 0:
+            return
+        if np.min(vertex_ids) < b:
+            parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
+        touched = faces_around(vertex_ids)
+        fine[touched] = geometry.face_normals_unnormalized(vertices, faces[touched])
+        corners = np.unique(faces[touched])
+        vertex_sum[corners] = incidence[corners] @ fine
+        affected = faces_around(corners)
+        flipped[affected] = flips(affected)
+
+    flipped = flips(np.arange(len(faces)))
     if not flipped.any():
         return vertices, face, bary, status
     adjacency = _adjacency(faces, n)
@@ -221,9 +251,11 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
             vertices[index] += step * (target - vertices[index])
             if tied is not None:
                 vertices[tied] = vertices[tied].mean(axis=1, keepdims=True)
+        changed = index if tied is None or not len(tied) else np.union1d(index, tied.ravel())
+        moved(changed)
         on_scan = index[status[index] != OUTSIDE]
         if len(on_scan):
-            normals = geometry.vertex_normals(vertices, faces)[on_scan]
+            normals = geometry.normalize_rows(vertex_sum[on_scan])
             projection = _project(scan, vertices[on_scan], normals, max_offset * mean_edge[on_scan] + 1e-6)
             vertices[on_scan] = projection.points
             face[on_scan], bary[on_scan] = projection.face, projection.barycentric
@@ -235,7 +267,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
                 for k in range(2):
                     vertices[pair[:, k]] = closest.points
                     face[pair[:, k]], bary[pair[:, k]] = closest.face_index, closest.barycentric
-        flipped = flipped_faces(vertices)
+        moved(changed if tied is None or not len(tied) else np.union1d(changed, pair.ravel()))
         count = int(flipped.sum())
         if count < best_count:
             best_count, best = count, (vertices.copy(), face.copy(), bary.copy(), status.copy())
