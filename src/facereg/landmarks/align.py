@@ -69,6 +69,12 @@ _CENTRAL_RADIUS_MM = 60.0
 # (pitch, yaw) offsets tried about each roll: the facing directions of two faces differ by a few
 # degrees (chin, nose and brow shapes differ), and a start within ~10 deg converges.
 _TILTS_DEG = ((0.0, 0.0), (12.0, 0.0), (-12.0, 0.0), (0.0, 12.0), (0.0, -12.0))
+# Turns of the facing direction away from the input's mean normal (about the frame's up axis,
+# after each roll): a profile-ish scan (the camera 45-70 deg to one side) looks along its mean
+# normal, its face does not, and its nose at the silhouette is no protruding nose-tip candidate
+# (:mod:`facereg.landmarks.init`). The nose tip of each turned start is the input's farthest
+# point along the turned facing direction.
+_TURNS_DEG = (-65.0, -45.0, -25.0, 25.0, 45.0, 65.0)
 
 
 class Alignment(NamedTuple):
@@ -398,8 +404,9 @@ def _forward_near(mesh: FaceMesh, centre: NDArray, radius_mm: float, face_centre
 
 
 def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, region: NDArray,
-                   rolls_deg: ArrayLike) -> list[NDArray]:
-    """Rigid starts: nose tip on nose tip, facing directions aligned, rolls and tilts about them."""
+                   rolls_deg: ArrayLike, turns_deg: ArrayLike = _TURNS_DEG) -> list[NDArray]:
+    """Rigid starts: nose tip on nose tip, facing directions aligned, rolls and tilts about them,
+    and the facing direction turned by `turns_deg` from the input's (profile-ish scans)."""
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     names = tuple(model_landmarks.names)
     face_mask = region[model_mesh.faces].all(axis=1)
@@ -428,6 +435,11 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
             local = Rotation.from_euler("zxy", [roll, tilt[0], tilt[1]], degrees=True).as_matrix()
             rotation = input_frame @ local @ model_frame.T
             starts.append(_matrix(rotation, 1.0, input_tip - rotation @ model_tip))
+        for turn in turns_deg:
+            local = Rotation.from_euler("zxy", [roll, 0.0, turn], degrees=True).as_matrix()
+            rotation = input_frame @ local @ model_frame.T
+            tip = _forward_point(input_mesh, rotation @ model_forward)
+            starts.append(_matrix(rotation, 1.0, tip - rotation @ model_tip))
     return starts
 
 

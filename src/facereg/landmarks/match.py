@@ -204,6 +204,10 @@ class MatchResult(NamedTuple):
     tried: int = 1                       # alignment hypotheses tried
 
 
+class _Implausible(Exception):
+    """A run given up before its end (the reason, one clause, is the message)."""
+
+
 class _Attributes(NamedTuple):
     color: NDArray | None    # (n, 3) normalised colour per crop vertex, or None
     hk: NDArray              # (n, 2) mu_HK per crop vertex
@@ -360,7 +364,7 @@ def require_plausible(result: MatchResult, *, path=None) -> MatchResult:
 
 def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
                     pinned: Landmarks | None = None, alignment: Alignment | None = None,
-                    hint: ArrayLike | None = None, hypotheses: int = 3, global_init: bool = True,
+                    hint: ArrayLike | None = None, hypotheses: int = 5, global_init: bool = True,
                     **options) -> MatchResult:
     """Find the model's landmarks on the input scan by structural graph matching (paper III-A),
     checking that the result is a plausible face.
@@ -390,15 +394,19 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         With ``plausibility`` and ``tried``; ``landmarks.extras`` also holds ``visible`` (k,).
     """
     from facereg.landmarks.align import align_hypotheses
-    from facereg.landmarks.plausibility import check
+    from facereg.landmarks.plausibility import MAX_RIGID_SHAPE_DISTANCE, check, fit_reason
 
     names = tuple(model_landmarks.names)
     pinned_index, pinned_positions = _pinned_index(pinned, names)
     model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)
 
-    def run(fit: Alignment, tried: int) -> MatchResult:
-        result = _match_once(model_mesh, model_landmarks, input_mesh, pinned=pinned, alignment=fit, **options)
-        verdict = check(model_mesh, model_landmarks, input_mesh, fit, result.landmarks.positions)
+    def run(fit: Alignment, tried: int, give_up: bool = False) -> MatchResult:
+        # the matching moves points by a few mm: give up only well above the final bound
+        limit = 1.25 * MAX_RIGID_SHAPE_DISTANCE if give_up else None
+        result = _match_once(model_mesh, model_landmarks, input_mesh, pinned=pinned, alignment=fit,
+                             give_up_shape_distance=limit, **options)
+        verdict = check(model_mesh, model_landmarks, input_mesh, fit, result.landmarks.positions,
+                        visible=result.landmarks.extras["visible"])
         return result._replace(plausibility=verdict, tried=tried)
 
     if alignment is not None:
@@ -417,25 +425,42 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         return run(align_model(model_mesh, model_landmarks, input_mesh, pinned_pairs=pairs), 1)
     search = align_hypotheses(model_mesh, model_landmarks, input_mesh, global_init=global_init,
                               count=max(hypotheses, 2))
-    results = []
+    results, given_up = [], []
     for which in range(min(hypotheses, len(search))):
         fit = search.refine(which)
         # First hypothesis: refine the runner-up too when the coarse stage could not separate them.
         if which == 0 and len(search) > 1 and search.starts[1][1] < 1.15 * search.starts[0][1]:
             other = search.refine(1)
             fit = min((fit, other), key=lambda a: a.score_mm)
+        # The fit's own evidence first (cheap), then the deformed configuration (before matching).
+        reason = fit_reason(model_mesh, model_landmarks, input_mesh, fit)
+        if reason:
+            given_up.append((fit, which, reason))
+            continue
         try:
-            result = run(fit, which + 1)
+            result = run(fit, which + 1, give_up=True)
         except LandmarkFitError:   # this start put the model where the input has no surface
+            continue
+        except _Implausible as exc:
+            given_up.append((fit, which, str(exc)))
             continue
         if result.plausibility.plausible:
             return result
         results.append(result)
     if not results:
+        # Every start was given up early: match the best-fitting one to the end, flagged
+        # implausible (the correction tool and the evaluations look at it; the CLI exits 3).
+        for fit, which, _ in sorted(given_up, key=lambda g: -g[0].inlier_fraction):
+            try:
+                results.append(run(fit, which + 1))
+                break
+            except LandmarkFitError:
+                continue
+    if not results:
         raise UntrustedResultError(f"no face found on the scan; {UNTRUSTED_ADVICE}",
                                    path=input_mesh.name or None)
     best = max(results, key=lambda r: r.alignment.inlier_fraction)
-    return best._replace(tried=len(results))
+    return best._replace(tried=len(results) + len(given_up))
 
 
 def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
@@ -450,6 +475,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     deform: bool = True, deform_options: dict | None = None,
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
                     shape_prior_weight: float | None = 2.0,
+                    give_up_shape_distance: float | None = None,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
     """One matching run (no plausibility check): see :func:`match_landmarks` and the module docstring.
 
@@ -513,6 +539,11 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         colour (d_A = d_HK alone, which is shared by a whole crease or ridge) and P0 comes from the
         deformation (``deform=True``); None = `prior_weight` everywhere.
         Measured in the module docstring ("Geometry-only pairs").
+    give_up_shape_distance : float, optional
+        Stop (raise ``_Implausible``) right after the deformation when the deformed landmarks'
+        Procrustes distance to the model's (visible brows, nose and eyes, see
+        :func:`facereg.landmarks.plausibility.configuration_distances`) exceeds this: the run
+        would be refused anyway, and the attributes, candidates and matching are ~2/3 of its cost.
     rng : Generator, int or None
         Seeds the candidate grid.
 
@@ -578,6 +609,27 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
 
     # 3. Attributes on crops of both meshes (curvature only near the landmarks).
     margin = gate_radius_mm + refine_radius_mm + curvature_radius_mm + 2.0
+    anchor_tree = cKDTree(p0)
+    input_near = anchor_tree.query(input_mesh.vertices, distance_upper_bound=margin)[0]
+    if np.isfinite(input_near).sum() < 30:
+        raise LandmarkFitError("the model did not align onto the input (no input surface near the "
+                               "aligned landmarks): is the input a face scan in mm?",
+                               path=input_mesh.name or None)
+    crop, crop_to_input = crop_mesh(input_mesh, np.isfinite(input_near))
+    # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
+    projected = crop.closest_points(p0)
+    # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
+    on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
+    visible = (projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
+    visible[pinned_index] = True
+    p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
+    p0[pinned_index] = pinned_positions
+    if give_up_shape_distance is not None:   # a start that bent the model out of shape: stop here
+        from facereg.landmarks.plausibility import configuration_distances
+
+        _, distance = configuration_distances(names, p0, model_positions, visible)
+        if distance > give_up_shape_distance:
+            raise _Implausible(f"eyes, nose and brows {distance:.2f} from the model's (Procrustes)")
     both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
     model_tree = cKDTree(model_points[on_model] if on_model.any() else model_points)
     model_near = model_tree.query(model_mesh.vertices, distance_upper_bound=margin)[0]
@@ -595,21 +647,6 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                    else np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.color[corners]))
     model_hk = np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.hk[corners])
 
-    anchor_tree = cKDTree(p0)
-    input_near = anchor_tree.query(input_mesh.vertices, distance_upper_bound=margin)[0]
-    if np.isfinite(input_near).sum() < 30:
-        raise LandmarkFitError("the model did not align onto the input (no input surface near the "
-                               "aligned landmarks): is the input a face scan in mm?",
-                               path=input_mesh.name or None)
-    crop, crop_to_input = crop_mesh(input_mesh, np.isfinite(input_near))
-    # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
-    projected = crop.closest_points(p0)
-    # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
-    on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
-    visible = (projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
-    visible[pinned_index] = True
-    p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
-    p0[pinned_index] = pinned_positions
     region_distance = cKDTree(p0).query(crop.vertices)[0]
     input_attr = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
                              color_space=color_space, normalize_mask=region_distance <= 15.0,

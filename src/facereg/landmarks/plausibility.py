@@ -35,8 +35,11 @@ EXEX_MM = (60.0, 125.0)
 RATIO_BANDS = {"en-en/ex-ex": (0.24, 0.50), "ch-ch/ex-ex": (0.30, 1.00), "n-sn/ex-ex": (0.30, 0.90)}
 MIN_COVERAGE = 0.42
 MAX_NOSE_GAP_MM = 12.0
-MAX_SHAPE_DISTANCE = 0.25
-MIN_NOSE_HEIGHT_MM = 6.0
+MAX_SHAPE_DISTANCE = 0.13
+MAX_RIGID_SHAPE_DISTANCE = 0.10
+RIGID_KEEP = 0.75
+_RIGID_PREFIXES = ("brow_", "nose_", "eye_")   # the landmarks expressions move least
+MIN_NOSE_HEIGHT_MM = 4.0
 _NOSE_TIP = "nose_bridge_3"
 
 
@@ -49,20 +52,50 @@ class Plausibility(NamedTuple):
     reason: str              # why not plausible ("" when plausible)
 
 
-def shape_distance(found: ArrayLike, model: ArrayLike) -> float:
+def shape_distance(found: ArrayLike, model: ArrayLike, *, keep: float = 1.0) -> float:
     """Procrustes distance (similarity, no reflection) of `found` (k, 3) to `model` (k, 3): RMS
-    residual over the model configuration's RMS radius."""
+    residual over the model configuration's RMS radius. With `keep` < 1 the fit is redone on
+    the `keep` share of the landmarks with the smallest residuals, and the RMS is over those
+    (a few points the scan did not show, put on the wrong surface, do not make a face
+    implausible; a face laid on the wrong part of a head is off everywhere)."""
     found = np.asarray(found, dtype=np.float64)
     model = np.asarray(model, dtype=np.float64)
-    fit = geometry.similarity_align(found, model, allow_scale=True)
-    moved = fit.scale * found @ fit.rotation.T + fit.translation
-    radius = np.sqrt(np.mean(np.sum((model - model.mean(axis=0)) ** 2, axis=1)))
-    return float(np.sqrt(np.mean(np.sum((moved - model) ** 2, axis=1))) / max(radius, 1e-9))
+    chosen = np.arange(len(found))
+    for _ in range(2 if keep < 1.0 else 1):
+        fit = geometry.similarity_align(found[chosen], model[chosen], allow_scale=True)
+        residual = np.linalg.norm(fit.scale * found @ fit.rotation.T + fit.translation - model, axis=1)
+        if keep < 1.0 and chosen.size == len(found):
+            chosen = np.argsort(residual)[:max(3, int(round(keep * len(found))))]
+        else:
+            break
+    centred = model[chosen] - model[chosen].mean(axis=0)
+    radius = np.sqrt(np.mean(np.sum(centred ** 2, axis=1)))
+    return float(np.sqrt(np.mean(residual[chosen] ** 2)) / max(radius, 1e-9))
 
 
-def anthropometry(names, positions: ArrayLike) -> dict:
-    """The measures of the module docstring that `names` allow (empty for other schemes)."""
-    index = {n: i for i, n in enumerate(names)}
+def configuration_distances(names, found: ArrayLike, model: ArrayLike, visible: ArrayLike | None = None
+                            ) -> tuple[float, float]:
+    """Procrustes distances (:func:`shape_distance`) of the found landmarks (k, 3) to the model's
+    (k, 3) over the `visible` ones (all when fewer than 6): all of them, and the brows, nose
+    and eyes alone (the rigid part; all visible when fewer than 6 of those, e.g. other
+    schemes)."""
+    found = np.asarray(found, dtype=np.float64)
+    model = np.asarray(model, dtype=np.float64)
+    seen = np.ones(len(names), dtype=bool) if visible is None else np.asarray(visible, dtype=bool)
+    if seen.sum() < 6:
+        seen = np.ones(len(names), dtype=bool)
+    rigid = seen & np.array([n.startswith(_RIGID_PREFIXES) for n in names], dtype=bool)
+    if rigid.sum() < 6:
+        rigid = seen
+    return (shape_distance(found[seen], model[seen]),
+            shape_distance(found[rigid], model[rigid], keep=RIGID_KEEP))
+
+
+def anthropometry(names, positions: ArrayLike, visible: ArrayLike | None = None) -> dict:
+    """The measures of the module docstring that `names` allow (empty for other schemes), from
+    the `visible` (k,) bool landmarks only (default all)."""
+    seen = np.ones(len(names), dtype=bool) if visible is None else np.asarray(visible, dtype=bool)
+    index = {n: i for i, (n, s) in enumerate(zip(names, seen)) if s}
     positions = np.asarray(positions, dtype=np.float64)
 
     def length(pair):
@@ -108,27 +141,52 @@ def nose_height(input_mesh, tip: ArrayLike, *, radius_mm: float = 35.0, near_mm:
     return float(np.max(height[near]))
 
 
-def check(model_mesh, model_landmarks, input_mesh, alignment, found_positions: ArrayLike) -> Plausibility:
-    """Plausibility of one run: `alignment` (model -> input) and the landmarks it found (k, 3) mm."""
-    names = tuple(model_landmarks.names)
-    found = np.asarray(found_positions, dtype=np.float64)
-    nose = nose_gap(model_mesh, model_landmarks, input_mesh, alignment.matrix)
-    height = nose_height(input_mesh, found[names.index(_NOSE_TIP)]) if _NOSE_TIP in names else float("nan")
-    distance = shape_distance(found, model_landmarks.positions)
-    measures = anthropometry(names, found)
+def _fit_reasons(alignment, nose: float) -> list[str]:
     reasons = []
     if alignment.inlier_fraction < MIN_COVERAGE:
         reasons.append(f"only {alignment.inlier_fraction:.0%} of the model face lies on the scan")
     if np.isfinite(nose) and nose > MAX_NOSE_GAP_MM:
         reasons.append(f"no nose under the model's (median gap {nose:.0f} mm)")
+    return reasons
+
+
+def fit_reason(model_mesh, model_landmarks, input_mesh, alignment) -> str:
+    """The part of :func:`check` that needs only the similarity fit (coverage, nose gap): why
+    it is implausible, "" when it may be a face. Cheap; a run can stop here."""
+    nose = nose_gap(model_mesh, model_landmarks, input_mesh, alignment.matrix)
+    return "; ".join(_fit_reasons(alignment, nose))
+
+
+def check(model_mesh, model_landmarks, input_mesh, alignment, found_positions: ArrayLike, *,
+          visible: ArrayLike | None = None) -> Plausibility:
+    """Plausibility of one run: `alignment` (model -> input) and the landmarks it found (k, 3) mm.
+
+    `visible` (k,) bool: the landmarks with scan surface under them (``extras["visible"]`` of
+    the run). The configuration and the anthropometry use only those (at least 6; all when
+    fewer): an invisible landmark keeps the deformed model's position, which says nothing about
+    the scan, and on a profile scan half the face is such points (measured below)."""
+    names = tuple(model_landmarks.names)
+    found = np.asarray(found_positions, dtype=np.float64)
+    seen = np.ones(len(names), dtype=bool) if visible is None else np.asarray(visible, dtype=bool)
+    if seen.sum() < 6:
+        seen = np.ones(len(names), dtype=bool)
+    nose = nose_gap(model_mesh, model_landmarks, input_mesh, alignment.matrix)
+    tip_seen = _NOSE_TIP in names and seen[names.index(_NOSE_TIP)]
+    height = nose_height(input_mesh, found[names.index(_NOSE_TIP)]) if tip_seen else float("nan")
+    distance, rigid_distance = configuration_distances(names, found, model_landmarks.positions, seen)
+    measures = anthropometry(names, found, seen)
+    reasons = _fit_reasons(alignment, nose)
     if np.isfinite(height) and height < MIN_NOSE_HEIGHT_MM:
         reasons.append(f"the nose tip found protrudes {height:.0f} mm")
     if distance > MAX_SHAPE_DISTANCE:
         reasons.append(f"landmark configuration {distance:.2f} from the model's (Procrustes)")
+    if rigid_distance > MAX_RIGID_SHAPE_DISTANCE:
+        reasons.append(f"eyes, nose and brows {rigid_distance:.2f} from the model's (Procrustes)")
     if "ex-ex_mm" in measures and not EXEX_MM[0] <= measures["ex-ex_mm"] <= EXEX_MM[1]:
         reasons.append(f"eyes {measures['ex-ex_mm']:.0f} mm apart")
     for key, (low, high) in RATIO_BANDS.items():
         if key in measures and not low <= measures[key] <= high:
             reasons.append(f"{key} = {measures[key]:.2f}")
     measures["nose_height_mm"] = height
+    measures["rigid_shape_distance"] = rigid_distance
     return Plausibility(not reasons, float(alignment.inlier_fraction), nose, distance, measures, "; ".join(reasons))
