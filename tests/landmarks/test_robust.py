@@ -172,3 +172,50 @@ def test_cli_same_points_in_metres_and_as_ply(tmp_path, model, head):
         found[path.name] = read_landmarks(out, unit="mm").positions
     assert np.abs(found["head.obj"] - found["head.ply"]).max() < 0.5
     assert np.abs(found["head.obj"] - found["head_m.ply"]).max() < 0.5
+
+
+def _wide_bench_scan(folder, subject: int, expression: str):
+    """One scan of the widened benchmark database (seed 0, 32 people: bench/landmarks_wide.py),
+    made alone; returns (mesh, truth landmarks)."""
+    from facereg.datasets.expressions import EXPRESSIONS
+    from facereg.datasets.synth import WIDE, SynthParams, _synthesize_scan
+
+    params = SynthParams(subjects=32, seed=0, **WIDE)
+    _synthesize_scan(str(folder), params, subject, params.expressions.index(expression), (12, 15))
+    stem = folder / f"s{subject:02d}" / expression
+    assert expression in EXPRESSIONS
+    return load_mesh(stem.with_suffix(".obj"), unit="mm"), read_landmarks(stem.with_suffix(".landmarks.json"), unit="mm")
+
+
+def test_profile_scan_from_a_shoulders_model_is_found_not_laid_on_the_scalp(tmp_path, ict_archive):
+    """A formerly silently wrong pair of the widened benchmark (s10 neutral, head and shoulders ->
+    s10 disgust, profile at 56 deg yaw; 44 deg apart): the face was laid on the back of the head
+    (NME 168 %) and passed as plausible. The nose at the profile's silhouette is no protruding
+    nose-tip candidate; the turned facing-direction starts find it (measured NME 1.8 %)."""
+    model_mesh, model_lm = _wide_bench_scan(tmp_path, 10, "neutral")
+    scan, truth = _wide_bench_scan(tmp_path, 10, "disgust")
+    result = match_landmarks(model_mesh, model_lm, scan)
+    seen = np.asarray(truth.extras["visible"], dtype=bool)
+    error = np.linalg.norm(result.landmarks.positions - truth.positions, axis=1)[seen]
+    assert result.plausibility.plausible
+    assert error.mean() < 5.0, error
+
+
+def test_plausibility_forgives_a_few_misplaced_points_not_a_distorted_face():
+    """The rigid-part configuration distance is trimmed: three of 31 points put 30 mm off (occluded
+    points snapped onto the wrong surface) stay plausible; the whole face stretched by half
+    sideways does not."""
+    from facereg.landmarks.plausibility import MAX_RIGID_SHAPE_DISTANCE, configuration_distances
+
+    _, model_lm = ict_face(2)
+    names, model = model_lm.names, model_lm.positions
+    few = model.copy()
+    few[[38, 39, 40]] += [30.0, 0.0, 10.0]
+    stretched = model * [1.5, 1.0, 1.0]
+    assert configuration_distances(names, model, model)[1] < 1e-6
+    assert configuration_distances(names, few, model)[1] < 0.5 * MAX_RIGID_SHAPE_DISTANCE
+    assert configuration_distances(names, stretched, model)[1] > MAX_RIGID_SHAPE_DISTANCE
+    hidden = np.ones(len(names), dtype=bool)
+    hidden[[38, 39, 40]] = False   # not visible: left out of both distances
+    whole, rigid = configuration_distances(names, few, model, hidden)
+    assert whole < 1e-6 and rigid < 1e-6

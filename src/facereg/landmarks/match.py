@@ -426,19 +426,23 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     search = align_hypotheses(model_mesh, model_landmarks, input_mesh, global_init=global_init,
                               count=max(hypotheses, 2))
     results, given_up = [], []
-    for which in range(min(hypotheses, len(search))):
-        fit = search.refine(which)
-        # First hypothesis: refine the runner-up too when the coarse stage could not separate them.
-        if which == 0 and len(search) > 1 and search.starts[1][1] < 1.15 * search.starts[0][1]:
-            other = search.refine(1)
-            fit = min((fit, other), key=lambda a: a.score_mm)
+    refined: dict = {}
+    queue = list(range(min(hypotheses, len(search))))
+    # Refine the runner-up too when the coarse stage could not separate them, and try the better
+    # fit first (the other one next: it may be the face when the better fit is a scalp).
+    if len(queue) > 1 and search.starts[1][1] < 1.15 * search.starts[0][1]:
+        refined = {0: search.refine(0), 1: search.refine(1)}
+        if refined[1].score_mm < refined[0].score_mm:
+            queue[:2] = [1, 0]
+    for attempt, which in enumerate(queue, 1):
+        fit = refined[which] if which in refined else search.refine(which)
         # The fit's own evidence first (cheap), then the deformed configuration (before matching).
         reason = fit_reason(model_mesh, model_landmarks, input_mesh, fit)
         if reason:
             given_up.append((fit, which, reason))
             continue
         try:
-            result = run(fit, which + 1, give_up=True)
+            result = run(fit, attempt, give_up=True)
         except LandmarkFitError:   # this start put the model where the input has no surface
             continue
         except _Implausible as exc:
@@ -452,7 +456,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         # implausible (the correction tool and the evaluations look at it; the CLI exits 3).
         for fit, which, _ in sorted(given_up, key=lambda g: -g[0].inlier_fraction):
             try:
-                results.append(run(fit, which + 1))
+                results.append(run(fit, len(given_up)))
                 break
             except LandmarkFitError:
                 continue
@@ -460,7 +464,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         raise UntrustedResultError(f"no face found on the scan; {UNTRUSTED_ADVICE}",
                                    path=input_mesh.name or None)
     best = max(results, key=lambda r: r.alignment.inlier_fraction)
-    return best._replace(tried=len(results) + len(given_up))
+    return best._replace(tried=len(queue))
 
 
 def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,

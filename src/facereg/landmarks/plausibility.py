@@ -134,6 +134,9 @@ def nose_height(input_mesh, tip: ArrayLike, *, radius_mm: float = 35.0, near_mm:
     tip = np.asarray(tip, dtype=np.float64)
     index = _thin(input_mesh.vertices, 5.0)
     points = input_mesh.vertices[index]
+    # the heights within near_mm of the tip depend on the points within radius_mm of those only
+    around = np.linalg.norm(points - tip, axis=1) <= near_mm + radius_mm + 1.0
+    points, index = points[around], index[around]
     near = np.linalg.norm(points - tip, axis=1) <= near_mm
     if not near.any():
         return float("nan")
