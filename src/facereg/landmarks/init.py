@@ -23,7 +23,16 @@ same way or that the input holds only a face:
    when the run is not a plausible face (:mod:`facereg.landmarks.plausibility`).
 
 The facing-direction starts of :mod:`facereg.landmarks.align` (mean normal, most forward point)
-are kept beside these and compete on the same score: on face-only scans they are as good.
+are kept beside these and compete on the same score: on face-only scans they are as good. They
+also come turned by +-25, +-45 and +-65 deg about the frame's up axis after each roll (24 more
+starts, nose tip = the input's farthest point along the turned direction): on a profile-ish scan
+(camera 45-70 deg to one side) the nose sits on the silhouette, where its one-sided neighbourhood
+gives it a protrusion of 1-7 mm (ranks 90-2000 among the scan's points, 35 mm radius; 20 and 25
+mm radii no better), so no nose-tip candidate is near it. Measured on the seven 40-70 deg pairs of
+the widened benchmark that came out catastrophic and plausible (all with a profile scan): the
+best start within 15 deg of the truth was missing in 4 of them before (their best 4 starts all
+120-180 deg off: the face laid on the back of the head), and is the top-ranked start in all 4
+with the turned starts (0-3 deg).
 
 Measured (the same 12 model/input pairs each: ICT people, model = a face-only or a whole-head
 instance, input = whole head and neck with 3 holes, no texture, yaw +-70, pitch +-35, roll +-35

@@ -18,7 +18,11 @@ Pipeline
    the input's nose-tip candidates whatever its pose and framing (:mod:`facereg.landmarks.init`),
    trimmed point-to-plane ICP of the model's face onto the input. Each run is checked
    (:mod:`facereg.landmarks.plausibility`); an implausible one moves to the next distinct start
-   (3 at most), and the result says whether any was plausible (the CLI exits 3 when none is).
+   (5 at most), and the result says whether any was plausible (the CLI exits 3 when none is). A
+   start whose fit leaves the model's nose in the air or most of its face off the scan stops
+   before the deformation, one whose deformed brows, nose and eyes are out of shape right
+   after it (:func:`_match_once`'s ``give_up_shape_distance``): a refused scan costs about one
+   full run plus a deformation per further start, not five runs.
 2. Non-rigid pre-alignment (:func:`facereg.landmarks.align.deform_model`, ``deform=True``): a
    smooth embedded-deformation field (~270 nodes 10 mm apart, ~1000 samples each way,
    point-to-plane, bending stiffness relaxed 30 -> 0.1 over 6 stages of 2 iterations, sparse

@@ -9,7 +9,23 @@ Three kinds of evidence, each with a bound a real face meets (thresholds measure
   scalp, a shoulder, a sphere or a cube leaves the nose in the air. And the protrusion of the
   input at the found nose tip (`nose_height_mm`, the measure of :mod:`facereg.landmarks.init`).
 * **Configuration**: the Procrustes distance (similarity, no reflection) of the found landmarks
-  to the model's, relative to the model configuration's RMS radius (`shape_distance`).
+  to the model's, relative to the model configuration's RMS radius (`shape_distance`), over the
+  landmarks found *visible* (an invisible one keeps the deformed model's position, which says
+  nothing about the scan): all of them (bound 0.13) and the brows, nose and eyes alone, trimmed
+  to their best-fitting 75 % (bound 0.10; an expression moves them least, and a few occluded
+  points snapped onto the wrong surface of a profile scan should not refuse a face that is
+  right elsewhere).
+
+  Measured on the widened benchmark (seed 0; 69 pairs, every 5th of protocol II and III, up to
+  4 alignment hypotheses each, 183 runs): runs that landed (NME <= 15 %, 71) reach 0.123 (all,
+  a surprise mouth) and 0.093 (rigid part, trimmed, across people); runs that did not (112)
+  start at 0.124 and 0.093, and none passes both bounds with the coverage and nose-gap tests.
+  The previous single bound (0.25 on all 68 points, invisible ones included) passed 7 of the
+  wrong runs: faces laid upside down or on the back of a head (NME 50-170 %, Procrustes
+  0.13-0.24: the deformation bends the model to any smooth surface without breaking its shape
+  much), all beside a profile scan, and refused two right ones (an en-en/ex-ex ratio and a
+  nose-tip protrusion of 5.7 mm read from invisible points or at a profile's silhouette: the
+  protrusion bound is 4 mm now, anthropometry uses visible points only).
 * **Anthropometry** (iBUG-68 names only): biocular width ex-ex (iBUG 36-45) in mm and the
   ratios en-en / ex-ex (39-42), ch-ch / ex-ex (48-54), n-sn / ex-ex (27-33). The bands are
   Farkas's adult norms (Farkas 1994, *Anthropometry of the Head and Face*: ex-ex ~88-91 mm, en-en
