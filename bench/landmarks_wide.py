@@ -26,7 +26,8 @@ Real cases: template.ply -> james.obj (menpo3d sample, james's own 68 landmarks)
 the MeshMonk demo face (head, neck and shoulders in a shirt, geometry only; 5 points = iBUG 39, 42,
 30, 48, 54), errors per landmark group (jaw 0-16, brows 17-26, nose 27-35, eyes 36-47, mouth 48-67).
 
-    PYTHONPATH=src python bench/landmarks_wide.py [DATASET_DIR] [--quick] [--peer-pairs N] [--no-peers]
+    PYTHONPATH=src python bench/landmarks_wide.py [DATASET_DIR] [--quick] [--subjects N] [--peer-pairs N]
+        [--no-peers] [--no-real] [--rerun-bad EARLIER.json] [--results OUT.json]
 
 Without DATASET_DIR the database is made in the cache when missing: 32 people x 7 expressions (409
 pairs: 192 of II, 217 of III), seed 0; ``--quick`` uses 4 people (45 pairs) and 4 peer pairs (one per input framing).
@@ -209,6 +210,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="4 people (45 pairs), 4 peer pairs")
     parser.add_argument("--subjects", type=int, default=None, help="use only the first N people")
     parser.add_argument("--peer-pairs", type=int, default=None, help="pairs for nricp / meshmonk (default 24, quick 4; spread over the input framings)")
+    parser.add_argument("--rerun-bad", type=Path, default=None, metavar="RESULTS.json",
+                        help="only the pairs that an earlier run (its 'ours' pairs) got catastrophic, refused or failed")
     parser.add_argument("--no-peers", action="store_true", help="skip nricp and meshmonk")
     parser.add_argument("--no-real", action="store_true", help="skip the real cases")
     parser.add_argument("--results", type=Path, default=None, help="JSON to write (default "
@@ -228,10 +231,19 @@ def main() -> None:
               "vertices": {f: [int(np.min(v)), int(np.median(v)), int(np.max(v))] for f, v in
                            _by_framing(manifest).items()}}
     methods = {"ours": _guarded(ours), "snap": _guarded(_snap)}
+    select = None
+    if args.rerun_bad is not None:
+        earlier = json.loads(args.rerun_bad.read_text(encoding="utf-8"))["ours"]["pairs_detail"]
+        bad = {(p["model"], p["input"]) for p in earlier if p["catastrophic"] or p["status"] != "ok"}
+        report["rerun_bad"] = {"from": str(args.rerun_bad), "pairs": len(bad)}
+
+        def select(index, protocol, model, scan):
+            return (model, scan) in bad
     full = {}
     for name, method in methods.items():
         start = time.perf_counter()
-        results = run_protocols(dataset, matcher=method, subjects=args.subjects, progress=_progress(name))
+        results = run_protocols(dataset, matcher=method, subjects=args.subjects, progress=_progress(name),
+                                select=select)
         full[name] = results
         report[name] = _method_report(results)
         a = report[name]["all"]
@@ -240,7 +252,7 @@ def main() -> None:
               f"mean {a['mean_error_mm']:.2f} mm, {report[name]['seconds_mean']:.2f} s/pair "
               f"({time.perf_counter() - start:.0f} s), crashed {report[name]['crashed_pct']:.1f} %", flush=True)
         print(breakdown_markdown(report[name]), flush=True)
-    if not args.no_peers and peer_pairs > 0:
+    if not args.no_peers and peer_pairs > 0 and select is None:   # (peer pairs index the full job list)
         # spread over the input framings (equal shares), evenly over the job list within each
         by_framing: dict = {}
         for index, r in enumerate(full["ours"]):
