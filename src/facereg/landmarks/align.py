@@ -267,7 +267,8 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
                                       - scale * fit.rotation @ np.asarray(pinned_pairs[0]).mean(axis=0)), 0.0, -1))
         search.pinned = True
         return search
-    starts = list(_coarse_starts(model_mesh, model_landmarks, input_mesh, region, rolls_deg))
+    thinned = ScoringTarget(input_mesh)
+    starts = list(_coarse_starts(model_mesh, model_landmarks, input_mesh, region, rolls_deg, sample=thinned))
     group = [-1] * len(starts)
     if global_init:
         nose_starts, nose_group = global_starts(model_mesh, model_landmarks, input_mesh, region)
@@ -276,7 +277,6 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
     if not starts:   # no facing direction, nothing protrudes (e.g. a closed convex solid)
         return search
     starts, group = np.asarray(starts), np.asarray(group)
-    thinned = ScoringTarget(input_mesh)
     starts = batch_rigid_icp(model_mesh.vertices[coarse], normals[coarse], thinned, starts)
     prescore = score_starts(model_mesh.vertices[coarse], normals[coarse], thinned, starts)
     tip = positions[np.argmin(np.linalg.norm(positions - positions.mean(axis=0), axis=1))]
@@ -404,9 +404,11 @@ def _forward_near(mesh: FaceMesh, centre: NDArray, radius_mm: float, face_centre
 
 
 def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, region: NDArray,
-                   rolls_deg: ArrayLike, turns_deg: ArrayLike = _TURNS_DEG) -> list[NDArray]:
+                   rolls_deg: ArrayLike, turns_deg: ArrayLike = _TURNS_DEG, sample=None) -> list[NDArray]:
     """Rigid starts: nose tip on nose tip, facing directions aligned, rolls and tilts about them,
-    and the facing direction turned by `turns_deg` from the input's (profile-ish scans)."""
+    and the facing direction turned by `turns_deg` from the input's (profile-ish scans; their nose
+    tips from `sample`, an :class:`facereg.landmarks.init.ScoringTarget` of the input, made when
+    not given)."""
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     names = tuple(model_landmarks.names)
     face_mask = region[model_mesh.faces].all(axis=1)
@@ -435,12 +437,30 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
             local = Rotation.from_euler("zxy", [roll, tilt[0], tilt[1]], degrees=True).as_matrix()
             rotation = input_frame @ local @ model_frame.T
             starts.append(_matrix(rotation, 1.0, input_tip - rotation @ model_tip))
-        for turn in turns_deg:
-            local = Rotation.from_euler("zxy", [roll, 0.0, turn], degrees=True).as_matrix()
-            rotation = input_frame @ local @ model_frame.T
-            tip = _forward_point(input_mesh, rotation @ model_forward)
-            starts.append(_matrix(rotation, 1.0, tip - rotation @ model_tip))
+    turned = [input_frame @ Rotation.from_euler("zxy", [roll, 0.0, turn], degrees=True).as_matrix() @ model_frame.T
+              for roll in np.asarray(rolls_deg, dtype=np.float64) for turn in turns_deg]
+    if turned:
+        # their nose tips on the input thinned to 3 mm (one batched query instead of one pass
+        # over every vertex per direction; the coarse ICP absorbs the few mm)
+        if sample is None:
+            from facereg.landmarks.init import ScoringTarget
+
+            sample = ScoringTarget(input_mesh)
+        directions = np.stack([rotation @ model_forward for rotation in turned])
+        tips = _forward_points(sample.points, sample.normals, directions)
+        starts += [_matrix(rotation, 1.0, tip - rotation @ model_tip) for rotation, tip in zip(turned, tips)]
     return starts
+
+
+def _forward_points(points: NDArray, normals: NDArray, directions: NDArray) -> NDArray[np.float64]:
+    """(d, 3) :func:`_forward_point` of the points (n, 3) with `normals` for each of the unit
+    `directions` (d, 3) at once."""
+    along = points @ directions.T                              # (n, d)
+    facing = normals @ directions.T > 0.3
+    enough = facing.sum(axis=0) > 10
+    along = np.where(facing | ~enough[None, :], along, -np.inf)
+    top = np.argpartition(-along, min(4, len(points) - 1), axis=0)[:5]     # (5, d)
+    return np.median(points[top], axis=0)
 
 
 # ----- non-rigid pre-alignment -------------------------------------------------------------------

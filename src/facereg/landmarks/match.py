@@ -624,6 +624,10 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                                "aligned landmarks): is the input a face scan in mm?",
                                path=input_mesh.name or None)
     crop, crop_to_input = crop_mesh(input_mesh, np.isfinite(input_near))
+    if crop.face_count < 10:   # vertices near the landmarks but (almost) no triangles among them
+        raise LandmarkFitError("the model did not align onto the input (no input surface near the "
+                               "aligned landmarks): is the input a face scan in mm?",
+                               path=input_mesh.name or None)
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
     projected = crop.closest_points(p0)
     # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
