@@ -177,13 +177,11 @@ def test_cli_same_points_in_metres_and_as_ply(tmp_path, model, head):
 def _wide_bench_scan(folder, subject: int, expression: str):
     """One scan of the widened benchmark database (seed 0, 32 people: bench/landmarks_wide.py),
     made alone; returns (mesh, truth landmarks)."""
-    from facereg.datasets.expressions import EXPRESSIONS
     from facereg.datasets.synth import WIDE, SynthParams, _synthesize_scan
 
     params = SynthParams(subjects=32, seed=0, **WIDE)
     _synthesize_scan(str(folder), params, subject, params.expressions.index(expression), (12, 15))
     stem = folder / f"s{subject:02d}" / expression
-    assert expression in EXPRESSIONS
     return load_mesh(stem.with_suffix(".obj"), unit="mm"), read_landmarks(stem.with_suffix(".landmarks.json"), unit="mm")
 
 
