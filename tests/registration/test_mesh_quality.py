@@ -107,3 +107,32 @@ def test_mouth_bag_closes_the_opening_consistently_and_follows_the_lips(james):
     lips = registration.vertices[loop_vertices].mean(axis=0)
     normal = geometry.vertex_normals(registration.vertices, registration.faces)[loop_vertices].mean(axis=0)
     assert ((bag.vertices(registration.vertices) - lips) @ normal).max() < 1.0
+
+
+def test_picture_sheets_show_an_open_mouth_closed_by_the_bag_not_the_background(james, tmp_path):
+    """The renderer's sheets attach the same mouth bag as the exports: in MPEG-4 surprise (jaw
+    open) the pixels between the lips are the bag's, not the white background seen through the face."""
+    from facereg.mpeg4.animate import expression
+    from facereg.mpeg4.face import load_face
+    from facereg.registration.dataset import save_registration
+    from facereg.render.raster import fit_camera, project_points, render_mesh
+    from facereg.render.sheets import _with_mouth
+
+    mesh, landmarks = james
+    save_registration(tmp_path / "james.obj", register(mesh, landmarks, base="ibug68", levels=4))
+    face = load_face(tmp_path / "james.obj")
+    opened = expression(face, "surprise", 1.0)
+    names = list(landmarks.names)
+    lips = opened[[names.index(f"lip_inner_{i}") for i in range(8)]]   # the first 68 vertices
+    camera = fit_camera(face.vertices)
+
+    def white_between_lips(vertices, faces, **options):
+        image = render_mesh(vertices, faces, camera=camera, size=256, **options)
+        col, row = np.round(project_points(lips.mean(axis=0), camera, size=256)[0][0]).astype(int)
+        window = image[row - 2:row + 3, col - 4:col + 5]
+        return float((window.min(axis=2) >= 250).mean())
+
+    assert white_between_lips(opened, face.faces) > 0.5        # see-through without the bag
+    frames, faces, options = _with_mouth(np.stack([face.vertices, opened]), face.faces, {})
+    assert len(faces) > len(face.faces)
+    assert white_between_lips(frames[1], faces, **options) == 0.0

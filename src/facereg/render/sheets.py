@@ -31,6 +31,38 @@ def _animation_options(animation: MorphAnimation, size: int) -> dict:
     return _options(size, animation.uv, animation.face_uv, animation.texture)
 
 
+#: Shipped bases a registered face may be in (the mouth bag is attached to their inner lip contour).
+_BASES = ("base_ibug68", "base_facereg48")
+
+
+def _with_mouth(frames: NDArray, faces: ArrayLike, options: dict) -> tuple[NDArray, NDArray, dict]:
+    """Frames (f, n, 3) of a registered face with its mouth bag appended
+    (:func:`facereg.registration.interior.with_interior`, as the GLB and video exports have it), so
+    open mouths are not see-through; frames of any other mesh come back unchanged."""
+    from facereg.registration.interior import with_interior
+
+    frames = np.asarray(frames, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    arguments = dict(vertices=frames[0], faces=faces,
+                     morph_targets={str(k): frames[k] - frames[0] for k in range(1, len(frames))})
+    if options.get("texture") is not None:
+        arguments.update(uv=options["uv"], face_uv=options.get("face_uv"), texture=options["texture"])
+    for base_name in _BASES:
+        result = with_interior(arguments, base_name)
+        if result is not arguments:
+            break
+    else:
+        return frames, faces, options
+    first = result["vertices"]
+    frames = np.stack([first] + [first + result["morph_targets"][str(k)] for k in range(1, len(frames))])
+    options = dict(options)
+    if "texture" in options:
+        options.update(uv=result["uv"], face_uv=result["face_uv"], texture=result["texture"])
+    else:
+        options["vertex_colors"] = result["vertex_colors"]
+    return frames, result["faces"], options
+
+
 def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int = 256, yaw_deg: float = 20.0,
                         targets: Sequence[str] | None = None) -> NDArray[np.uint8]:
     """One row per morph target: the neutral blended into it at weights 0, 1/(steps-1), ..., 1 (fig. 9).
@@ -52,7 +84,8 @@ def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int 
     for name in names:
         displacement = animation.displacements[animation.target_names.index(name)]
         frames = animation.vertices[None] + weights[:, None, None] * displacement[None]
-        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_animation_options(animation, size)))
+        frames, faces, options = _with_mouth(frames, animation.faces, _animation_options(animation, size))
+        rows.append(render_sequence(frames, faces, yaw_deg=yaw_deg, **options))
     return contact_sheet(rows, row_labels=names, col_labels=[f"w = {w:.2f}" for w in weights])
 
 
@@ -78,7 +111,8 @@ def transfer_sheet(source: MorphAnimation, transferred: Sequence[MorphAnimation]
     rows = []
     for animation in [source, *transferred]:
         frames = np.stack([animation.vertices] + [animation.target(name) for name in names])
-        rows.append(render_sequence(frames, animation.faces, yaw_deg=yaw_deg, **_animation_options(animation, size)))
+        frames, faces, options = _with_mouth(frames, animation.faces, _animation_options(animation, size))
+        rows.append(render_sequence(frames, faces, yaw_deg=yaw_deg, **options))
     return contact_sheet(rows, row_labels=[f"{source.name} (source)", *labels], col_labels=["neutral", *names])
 
 
@@ -146,7 +180,8 @@ def mpeg4_expression_sheet(faces, *, expressions: Sequence[str] = MPEG4_EXPRESSI
         if not shaded and mesh is not None and mesh.texture is not None and mesh.uv is not None:
             options.update(uv=mesh.uv, face_uv=mesh.face_uv, texture=mesh.texture)
         frames = [face.vertices if name == "neutral" else expression(face, name, intensity) for name in expressions]
-        rows.append([render_mesh(frame, face.faces, **options) for frame in frames])
+        frames, faces_with_mouth, options = _with_mouth(np.stack(frames), face.faces, options)
+        rows.append([render_mesh(frame, faces_with_mouth, **options) for frame in frames])
     return contact_sheet(rows, row_labels=list(faces), col_labels=list(expressions))
 
 
@@ -196,7 +231,8 @@ def rig_sheet(neutral: ArrayLike, faces: ArrayLike, names: Sequence[str], displa
     neutral = np.asarray(neutral, dtype=np.float64)
     displacements = np.asarray(displacements, dtype=np.float64)
     frames = np.concatenate([neutral[None], neutral[None] + displacements])
-    images = render_sequence(frames, faces, yaw_deg=yaw_deg, **_options(size, uv, face_uv, texture))
+    frames, faces, options = _with_mouth(frames, faces, _options(size, uv, face_uv, texture))
+    images = render_sequence(frames, faces, yaw_deg=yaw_deg, **options)
     labels = ["neutral", *names]
     font = _font(max(10, size // 12))
     cells = []
