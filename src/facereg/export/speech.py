@@ -202,8 +202,11 @@ def write_speech(path: Path | str, result: FaceSpeech, speech: Speech, *, size: 
             write_mpeg4_animation(path, animation, frame=frame)
         write_wav(path.with_suffix(".wav"), speech.audio, speech.sample_rate)
     elif suffix == ".mp4":
-        images = render_sequence(animation.frames(), animation.faces, size=size, progress=progress,
-                                 **animation.texture)
+        from facereg.registration.interior import frames_with_interior
+
+        # A registered face's mouth bag, as in the GLB exports: an open mouth is not see-through.
+        frames, faces, options = frames_with_interior(animation.frames(), animation.faces, dict(animation.texture))
+        images = render_sequence(frames, faces, size=size, progress=progress, **options)
         silent = path.with_name(path.stem + ".video.mp4")
         wav = path.with_name(path.stem + ".audio.wav")
         try:

@@ -277,3 +277,47 @@ def with_interior(arguments: dict, base_name: str | None) -> dict:
         result["vertex_colors"] = np.vstack([colours, np.where(deep[:, None], MOUTH_DARK, MOUTH_LIGHT)
                                              .astype(np.uint8)])
     return result
+
+
+#: Shipped bases a registered face may be in (the mouth bag is attached to their inner lip contour).
+_BASES = ("base_ibug68", "base_facereg48")
+
+
+def frames_with_interior(frames: NDArray, faces: NDArray, options: dict) -> tuple[NDArray, NDArray, dict]:
+    """Frames of a registered face, with the render options of :func:`facereg.render.render_mesh`
+    (``uv``/``face_uv``/``texture`` or none), and the mouth bag appended as the GLB exports have it
+    (:func:`with_interior`), so renders of open mouths are not see-through.
+
+    Parameters
+    ----------
+    frames : (f, n, 3) float
+        Vertex positions (mm) of each frame in a shipped base's topology.
+    faces : (m, 3) int
+    options : dict
+        Render options; a new dict is returned.
+
+    Returns
+    -------
+    frames (f, n + k, 3), faces (m + j, 3), options -- or the inputs unchanged for another mesh.
+    """
+
+    frames = np.asarray(frames, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    arguments = dict(vertices=frames[0], faces=faces,
+                     morph_targets={str(k): frames[k] - frames[0] for k in range(1, len(frames))})
+    if options.get("texture") is not None:
+        arguments.update(uv=options["uv"], face_uv=options.get("face_uv"), texture=options["texture"])
+    for base_name in _BASES:
+        result = with_interior(arguments, base_name)
+        if result is not arguments:
+            break
+    else:
+        return frames, faces, options
+    first = result["vertices"]
+    frames = np.stack([first] + [first + result["morph_targets"][str(k)] for k in range(1, len(frames))])
+    options = dict(options)
+    if "texture" in options:
+        options.update(uv=result["uv"], face_uv=result["face_uv"], texture=result["texture"])
+    else:
+        options["vertex_colors"] = result["vertex_colors"]
+    return frames, result["faces"], options

@@ -31,36 +31,10 @@ def _animation_options(animation: MorphAnimation, size: int) -> dict:
     return _options(size, animation.uv, animation.face_uv, animation.texture)
 
 
-#: Shipped bases a registered face may be in (the mouth bag is attached to their inner lip contour).
-_BASES = ("base_ibug68", "base_facereg48")
+def _with_mouth(frames, faces, options: dict):
+    from facereg.registration.interior import frames_with_interior
 
-
-def _with_mouth(frames: NDArray, faces: ArrayLike, options: dict) -> tuple[NDArray, NDArray, dict]:
-    """Frames (f, n, 3) of a registered face with its mouth bag appended
-    (:func:`facereg.registration.interior.with_interior`, as the GLB and video exports have it), so
-    open mouths are not see-through; frames of any other mesh come back unchanged."""
-    from facereg.registration.interior import with_interior
-
-    frames = np.asarray(frames, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
-    arguments = dict(vertices=frames[0], faces=faces,
-                     morph_targets={str(k): frames[k] - frames[0] for k in range(1, len(frames))})
-    if options.get("texture") is not None:
-        arguments.update(uv=options["uv"], face_uv=options.get("face_uv"), texture=options["texture"])
-    for base_name in _BASES:
-        result = with_interior(arguments, base_name)
-        if result is not arguments:
-            break
-    else:
-        return frames, faces, options
-    first = result["vertices"]
-    frames = np.stack([first] + [first + result["morph_targets"][str(k)] for k in range(1, len(frames))])
-    options = dict(options)
-    if "texture" in options:
-        options.update(uv=result["uv"], face_uv=result["face_uv"], texture=result["texture"])
-    else:
-        options["vertex_colors"] = result["vertex_colors"]
-    return frames, result["faces"], options
+    return frames_with_interior(frames, faces, options)
 
 
 def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int = 256, yaw_deg: float = 20.0,
