@@ -52,7 +52,7 @@ def test_caricature_of_a_registered_dataset(sphere, helpers, tmp_path):
     vertices, faces = sphere
     _, posed = _people(vertices, helpers)
     root = helpers.registered(tmp_path / "reg", faces, {f"s{i:02d}": {"neutral": v} for i, v in enumerate(posed)})
-    result = caricature(root, "s01", factor=1.5)
+    result = caricature(root, "s01", factor=1.5, smooth=False)
     assert result.people == ["s00", "s01", "s02", "s03"]
     animation = result.animation
     assert animation.target_names == ["caricature"]
@@ -83,7 +83,7 @@ def test_unreliable_vertices_are_filled_not_exaggerated():
     reliable = mean[:, 2] < 60.0                    # the cap above z = 60 was not scanned ...
     broken[~reliable] += [0.0, 0.0, 40.0]           # ... and holds garbage
     truth = exaggerate(person, mean, 2.0)
-    filled = exaggerate(broken, mean, 2.0, faces=sphere.faces, reliable=reliable)
+    filled = exaggerate(broken, mean, 2.0, faces=sphere.faces, reliable=reliable, smooth=False)
     assert np.abs(exaggerate(broken, mean, 2.0) - truth)[~reliable].max() > 70.0
     assert np.linalg.norm(filled - truth, axis=1)[~reliable].max() < 4.0
     assert np.allclose(filled[reliable], truth[reliable])

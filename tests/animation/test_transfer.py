@@ -26,7 +26,7 @@ def _expressions(vertices, helpers):
 def test_transfer_onto_the_source_itself_reproduces_it(sphere, helpers, method):
     vertices, faces = sphere
     displacements = _expressions(vertices, helpers)
-    out = transfer_displacements(vertices, displacements, vertices, method=method, faces=faces)
+    out = transfer_displacements(vertices, displacements, vertices, method=method, faces=faces, smooth=False)
     assert np.abs(out - displacements).max() < 1e-9
 
 
@@ -37,7 +37,7 @@ def test_onto_a_moved_and_scaled_copy_the_motion_follows_the_copy(sphere, helper
     pose = helpers.pose(4, angle_rad=0.6)
     pose[:3, :3] *= 1.25
     target = transform_points(vertices, pose)
-    out = transfer_displacements(vertices, displacements, target, method=method, faces=faces)
+    out = transfer_displacements(vertices, displacements, target, method=method, faces=faces, smooth=False)
     expected = np.stack([transform_points(vertices + d, pose) for d in displacements]) - target
     assert np.abs(out - expected).max() < 1e-8
     assert np.isclose(face_size_ratio(vertices, target), 1.25)
@@ -57,7 +57,8 @@ def test_deformation_transfer_reproduces_a_conformal_affine_map_on_another_shape
     linear = 1.2 * Rotation.from_rotvec([0.1, 0.2, -0.1]).as_matrix()
     deformed = vertices @ linear.T + [3.0, 4.0, 5.0]
     target = vertices * [1.0, 1.3, 0.8]                    # an ellipsoid: another face shape
-    out = transfer_displacements(vertices, deformed - vertices, target, method="deformation", faces=faces)[0]
+    out = transfer_displacements(vertices, deformed - vertices, target, method="deformation", faces=faces,
+                                 smooth=False)[0]
     residual = target + out - target @ linear.T
     assert np.abs(residual - residual.mean(axis=0)).max() < 1e-8
 
@@ -80,7 +81,7 @@ def test_deformation_solve_handles_two_components_and_a_degenerate_triangle(sphe
     both_faces = np.concatenate([faces, faces + len(vertices)])
     both_faces = np.concatenate([both_faces, [[0, 0, 1]]])   # a degenerate triangle
     displacements = np.concatenate([_expressions(vertices, helpers)] * 2, axis=1)
-    out = transfer_displacements(both, displacements, both, method="deformation", faces=both_faces)
+    out = transfer_displacements(both, displacements, both, method="deformation", faces=both_faces, smooth=False)
     assert np.abs(out - displacements).max() < 1e-9
 
 
@@ -95,7 +96,8 @@ def test_transfer_expressions_from_obj_files(sphere, helpers, tmp_path):
     target = vertices * [1.05, 0.95, 1.0]
     save_mesh(tmp_path / "b0.obj", FaceMesh(target, faces))
     sources = [tmp_path / f"{n}.obj" for n in names]
-    result = transfer_expressions(tmp_path / "a0.obj", sources, tmp_path / "b0.obj", method="plain", unit="mm")
+    result = transfer_expressions(tmp_path / "a0.obj", sources, tmp_path / "b0.obj", method="plain", unit="mm",
+                                  smooth=False)
     assert result.target_names == names
     assert np.abs(result.displacements - displacements).max() < 0.05
     written = write_expression_objs(tmp_path / "out", result)

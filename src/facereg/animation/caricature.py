@@ -4,7 +4,16 @@ The mean face of a set of registered neutrals is their vertex-wise average after
 Procrustes alignment (rigid by default, similarity optional; Blanz & Vetter 1999 use the mean the
 same way). A caricature is ``C = P + (f - 1)(P - mu) = mu + f (P - mu)`` with the mean mu aligned
 onto the person P: factor 0 gives the mean, 1 the person, > 1 exaggerates. As an animation, the
-mean is the base mesh and one morph target ``f (P - mu)`` is animated from weight 0 to 1.
+mean is the base mesh and one morph target ``C - mu`` is animated from weight 0 to 1.
+
+The difference ``d = P - mu`` holds both registrations' noise (a vertex a little off along the
+surface on one face and not on the other), which a factor of 2 doubles into cracks and folds. By
+default only its smooth part is exaggerated: with ``S d`` the crease-aware smoothing of the
+difference over the person (:func:`~facereg.animation.smoothing.smooth_displacements`),
+``C = mu + min(max(f, 0), 1) (d - S d) + f S d``. For 0 <= f <= 1 this is exactly
+``mu + f d`` (0 the mean, 1 the person); for f > 1 it is ``P + (f - 1) S d``: the person with
+their own fine detail, the noise never amplified beyond one time. ``smooth=False`` gives
+``mu + f d``.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ from facereg._validate import as_points
 from facereg.animation.interpolate import MorphAnimation
 from facereg.animation.person import NEUTRAL, dataset_status
 from facereg.animation.reliability import fill_unreliable, reliable_vertices
+from facereg.animation.smoothing import smooth_displacements
 from facereg.errors import DatasetError
 from facereg.geometry import similarity_align, transform_points
 
@@ -93,13 +103,17 @@ def mean_onto(person: ArrayLike, mean: ArrayLike, *, mask: ArrayLike | None = No
 
 
 def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float, *, faces: ArrayLike | None = None,
-               reliable: ArrayLike | None = None) -> NDArray[np.float64]:
+               reliable: ArrayLike | None = None, smooth: bool = True) -> NDArray[np.float64]:
     """``mean + factor (person - mean)``: 0 gives the mean, 1 the person (both in one frame, mm).
 
     With `faces` and `reliable` ((n,) bool: vertices on the scan in both faces, e.g.
     :func:`~facereg.animation.reliability.reliable_vertices` of their statuses), the difference at the
     other vertices is filled smoothly from reliable neighbours, so a border or hole of either face is
     not exaggerated into a spike.
+
+    With `smooth` (default; needs `faces`), factors outside [0, 1] exaggerate only the crease-aware
+    smoothed difference (module notes); factors in [0, 1] are unaffected. Without `faces` there is
+    nothing to smooth over and the plain formula is used.
     """
     person = as_points(person, name="person")
     mean = as_points(mean, name="mean", count=len(person))
@@ -108,24 +122,32 @@ def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float, *, faces: Arra
         if faces is None:
             raise ValueError("reliable needs faces")
         difference = fill_unreliable(difference, faces, reliable)
-    return mean + float(factor) * difference
+    factor = float(factor)
+    if not smooth or faces is None or 0.0 <= factor <= 1.0:
+        return mean + factor * difference
+    smooth_part = smooth_displacements(difference, person, faces)
+    return mean + min(max(factor, 0.0), 1.0) * (difference - smooth_part) + factor * smooth_part
 
 
 def caricature_animation(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *, factor: float = 1.5,
                          duration_s: float = 2.0, uv: ArrayLike | None = None, face_uv: ArrayLike | None = None,
                          texture: ArrayLike | None = None, name: str = "caricature",
-                         reliable: ArrayLike | None = None) -> MorphAnimation:
+                         reliable: ArrayLike | None = None, smooth: bool = True) -> MorphAnimation:
     """Morph from the mean (weight 0) to the caricature of `factor` (weight 1) over `duration_s`.
 
     `mean` must already be in the person's frame (:func:`mean_onto`). The morph target
-    ``"caricature"`` is ``factor (person - mean)``, so weight w shows the caricature of factor
-    ``w x factor``; weight ``1 / factor`` is the person. `reliable` as in :func:`exaggerate`.
+    ``"caricature"`` is the caricature minus the mean (:func:`exaggerate`). With ``smooth=False``
+    it is ``factor (person - mean)``: weight w shows the caricature of factor ``w x factor`` and
+    weight ``1 / factor`` is the person. With `smooth` (default) the unsmoothed remainder of the
+    difference is in the target at unit amplitude, so weight w scales the noise by w <= 1 and
+    weight ``1 / factor`` is the person up to ``(1 - 1 / factor)`` of that remainder.
+    `reliable` as in :func:`exaggerate`.
     """
     person = as_points(person, name="person")
     mean = as_points(mean, name="mean", count=len(person))
     if duration_s <= 0:
         raise ValueError("duration_s must be > 0")
-    displacement = (exaggerate(person, mean, factor, faces=faces, reliable=reliable) - mean)[None]
+    displacement = (exaggerate(person, mean, factor, faces=faces, reliable=reliable, smooth=smooth) - mean)[None]
     times = np.array([0.0, float(duration_s)])
     weights = np.array([[0.0], [1.0]])
     return MorphAnimation(mean, np.asarray(faces, dtype=np.int64), ["caricature"], displacement, times, weights,
@@ -143,7 +165,8 @@ class Caricature(NamedTuple):
 
 
 def caricature(registered_dir, person: str, *, factor: float = 1.5,
-               expression: str = NEUTRAL, allow_scale: bool = False, duration_s: float = 2.0) -> Caricature:
+               expression: str = NEUTRAL, allow_scale: bool = False, duration_s: float = 2.0,
+               smooth: bool = True) -> Caricature:
     """Caricature of one person of a registered dataset against the dataset's mean neutral.
 
     Parameters
@@ -158,6 +181,11 @@ def caricature(registered_dir, person: str, *, factor: float = 1.5,
         Which of the person's scans to exaggerate (default the neutral).
     allow_scale : bool
         Similarity alignment for the mean (remove face-size differences) instead of rigid.
+    duration_s : float
+        Length of the morph animation, s.
+    smooth : bool
+        Exaggerate only the crease-aware smoothed difference (module notes); False: the plain
+        ``mean + factor (person - mean)``.
 
     Returns
     -------
@@ -183,6 +211,7 @@ def caricature(registered_dir, person: str, *, factor: float = 1.5,
                                  dataset_status(dataset, person, expression))
     animation = caricature_animation(person_mesh.vertices, mean_here, dataset.faces, factor=factor,
                                      duration_s=duration_s, uv=person_mesh.uv, face_uv=person_mesh.face_uv,
-                                     texture=person_mesh.texture, name=f"{person}_caricature", reliable=reliable)
+                                     texture=person_mesh.texture, name=f"{person}_caricature", reliable=reliable,
+                                     smooth=smooth)
     vertices = animation.vertices + animation.displacements[0]   # the exaggerated face (weight 1)
     return Caricature(vertices, mean_here, animation, people)

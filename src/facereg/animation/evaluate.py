@@ -73,7 +73,8 @@ def _pairs(subjects: list[str], max_pairs: int) -> list[tuple[str, str]]:
 
 
 def evaluate_transfer(registered_dir, *, pairs: list[tuple[str, str]] | None = None,
-                      max_pairs: int = 6, methods: tuple[str, ...] = METHODS, fill: bool = True) -> TransferEvaluation:
+                      max_pairs: int = 6, methods: tuple[str, ...] = METHODS, fill: bool = True,
+                      smooth: bool = True) -> TransferEvaluation:
     """Transfer every expression from person A to person B and compare with B's real one.
 
     A's displacements are taken as :func:`~facereg.animation.person.person_motion` does (aligned,
@@ -92,6 +93,9 @@ def evaluate_transfer(registered_dir, *, pairs: list[tuple[str, str]] | None = N
         Transfer methods to evaluate (subset of "plain", "scaled", "deformation").
     fill : bool
         Fill A's unreliable displacements (False measures what the fill gains).
+    smooth : bool
+        Smooth the transferred displacements crease-aware (:func:`transfer_displacements`; False
+        measures what the smoothing gains).
 
     Returns
     -------
@@ -143,7 +147,7 @@ def evaluate_transfer(registered_dir, *, pairs: list[tuple[str, str]] | None = N
             if method == "deformation":
                 solver = solvers.get(target) or solvers.setdefault(target, DeformationTransfer(target_neutral, faces))
             results[method] = transfer_displacements(motion.neutral, displacements, target_neutral, method=method,
-                                                     faces=faces, mask=mask, solver=solver)
+                                                     faces=faces, mask=mask, solver=solver, smooth=smooth)
         for method, moved in results.items():
             error = np.linalg.norm(target_neutral[None] + moved - truth, axis=2)    # (k, n)
             for expression, row, keep in zip(common, error, measured):

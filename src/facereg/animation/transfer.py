@@ -21,7 +21,10 @@ are applied to another person's registered neutral W_0, which shares the topolog
     pinning one vertex, then the solution is shifted so that its mean displacement on the stable
     region equals the scaled transfer's.
 
-Outputs are in the target neutral's frame.
+Outputs are in the target neutral's frame. By default the transferred displacement field is then
+smoothed over the target neutral, crease-aware (:mod:`facereg.animation.smoothing`): the source's
+registration noise and the deformation solve's zig-zag at thin triangles (a sawtooth upper lip)
+would otherwise ride on the target face; ``smooth=False`` turns it off.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from facereg.animation.person import (NEUTRAL, PersonMotion, check_same_topology
                                       load_registered_mesh, person_from_dataset, person_from_files,
                                       person_motion, read_status)
 from facereg.animation.reliability import vertex_weights
+from facereg.animation.smoothing import smooth_displacements
 from facereg.errors import DatasetError, InputFileError
 from facereg.geometry import SimilarityFit, connected_component_labels, similarity_align
 from facereg.io import save_mesh
@@ -216,7 +220,7 @@ class DeformationTransfer:
 def transfer_displacements(source_neutral: ArrayLike, source_displacements: ArrayLike, target_neutral: ArrayLike,
                            *, method: str = "plain", faces: ArrayLike | None = None,
                            mask: ArrayLike | None = None, frame: str = "similarity",
-                           solver: DeformationTransfer | None = None) -> NDArray[np.float64]:
+                           solver: DeformationTransfer | None = None, smooth: bool = True) -> NDArray[np.float64]:
     """Displacements (k, n, 3) mm for the target neutral reproducing the source's expressions.
 
     Parameters
@@ -230,7 +234,7 @@ def transfer_displacements(source_neutral: ArrayLike, source_displacements: Arra
     method : {"plain", "scaled", "deformation"}
         See the module docstring.
     faces : (m, 3) int
-        The shared triangles; needed by "deformation".
+        The shared triangles; needed by "deformation" and by the smoothing.
     mask : (n,) bool or float, optional
         Stable region for the neutral-to-neutral similarity, the size ratio and the translation of
         deformation transfer; all vertices if None.
@@ -240,6 +244,10 @@ def transfer_displacements(source_neutral: ArrayLike, source_displacements: Arra
         (e.g. both built in the ICT model frame); no rotation.
     solver : DeformationTransfer, optional
         A factorisation of this target made before (reused across sources); built if None.
+    smooth : bool
+        Smooth the result over the target neutral (crease-aware,
+        :func:`~facereg.animation.smoothing.smooth_displacements`); needs `faces` (without them
+        nothing is smoothed).
 
     Returns
     -------
@@ -255,10 +263,9 @@ def transfer_displacements(source_neutral: ArrayLike, source_displacements: Arra
         raise ValueError(f"frame must be 'similarity' or 'shared', got {frame!r}")
     rotation = neutral_similarity(source, target, mask=mask).rotation if frame == "similarity" else np.eye(3)
     rotated = displacements @ rotation.T
-    if method == "plain":
-        return rotated
-    if method == "scaled":
-        return rotated * face_size_ratio(source, target, mask=mask)
+    if method != "deformation":
+        moved = rotated * face_size_ratio(source, target, mask=mask) if method == "scaled" else rotated
+        return smooth_displacements(moved, target, faces) if smooth and faces is not None else moved
     if faces is None:
         raise ValueError("deformation transfer needs faces")
     faces = as_faces(faces, vertex_count=len(source))
@@ -271,7 +278,8 @@ def transfer_displacements(source_neutral: ArrayLike, source_displacements: Arra
         solver = DeformationTransfer(target, faces)
     elif len(solver.neutral) != len(target) or not np.array_equal(solver.faces, faces):
         raise ValueError("solver was built for another target or topology")
-    return solver.solve(gradients, anchor, mask=mask)
+    moved = solver.solve(gradients, anchor, mask=mask)
+    return smooth_displacements(moved, target, faces) if smooth else moved
 
 
 # ----- high-level: files in, MorphAnimation out ------------------------------------------------------
@@ -287,19 +295,20 @@ def frame_mask(motion: PersonMotion, target_status: ArrayLike | None = None) -> 
 def transfer_motion(motion: PersonMotion, target: FaceMesh, *, method: str = "plain",
                     target_status: ArrayLike | None = None, solver: DeformationTransfer | None = None,
                     fps: float = 30.0, hold_s: float = 0.5, transition_s: float = 0.5,
-                    ease: str = "linear") -> MorphAnimation:
+                    ease: str = "linear", smooth: bool = True) -> MorphAnimation:
     """A source person's motion (:func:`~facereg.animation.person.person_motion`) on a target neutral.
 
     The neutral-to-neutral similarity (frame and size) is fitted on the source's stable region,
     weighted by the reliability of both neutrals' vertices (`target_status`: the target's
     registration flags, if known). The animation visits the expressions in turn from and back
-    to neutral; the target keeps its UVs and texture.
+    to neutral; the target keeps its UVs and texture. `smooth` as in :func:`transfer_displacements`.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     mask = frame_mask(motion, target_status)
     target_displacements = transfer_displacements(motion.neutral, motion.displacements, target.vertices,
-                                                  method=method, faces=target.faces, mask=mask, solver=solver)
+                                                  method=method, faces=target.faces, mask=mask, solver=solver,
+                                                  smooth=smooth)
     names = list(motion.names)
     keyframes = sequence_weights(default_sequence(names), fps=fps, hold_s=hold_s, transition_s=transition_s,
                                  ease=ease, targets=names)
@@ -311,7 +320,7 @@ def transfer_motion(motion: PersonMotion, target: FaceMesh, *, method: str = "pl
 def transfer_expressions(source_neutral: str | os.PathLike, sources: Sequence[str | os.PathLike],
                          target: str | os.PathLike, *, method: str = "plain", unit: str | None = None,
                          mask: ArrayLike | None = None, fill: bool = True, fps: float = 30.0, hold_s: float = 0.5,
-                         transition_s: float = 0.5, ease: str = "linear") -> MorphAnimation:
+                         transition_s: float = 0.5, ease: str = "linear", smooth: bool = True) -> MorphAnimation:
     """Transfer expressions given as registered OBJ files onto a registered target neutral (OBJ).
 
     Each source expression is aligned rigidly to the source neutral on the stable region, its
@@ -321,7 +330,8 @@ def transfer_expressions(source_neutral: str | os.PathLike, sources: Sequence[st
 
     When a registration sidecar ``<stem>.reg.npz`` is beside a file (``facereg register`` and
     ``register-dataset`` write one), its status flags are used: vertices off the scan weigh 0 in
-    the alignment and their displacements are filled from reliable neighbours (`fill`).
+    the alignment and their displacements are filled from reliable neighbours (`fill`). The
+    transferred displacements are smoothed crease-aware over the target unless ``smooth=False``.
 
     Write the result with ``write_glb(out.glb, **result.glb_arguments())`` or one OBJ per
     expression with :func:`write_expression_objs`.
@@ -343,13 +353,13 @@ def transfer_expressions(source_neutral: str | os.PathLike, sources: Sequence[st
     motion = person_motion(person, mask=mask, fill=fill)
     return transfer_motion(motion, target_mesh, method=method,
                            target_status=read_status(target, target_mesh.vertex_count), fps=fps, hold_s=hold_s,
-                           transition_s=transition_s, ease=ease)
+                           transition_s=transition_s, ease=ease, smooth=smooth)
 
 
 def transfer_person(registered_dir, source: str, target: str, *,
                     expressions: Sequence[str] | None = None, method: str = "plain",
                     mask: ArrayLike | None = None, fill: bool = True, fps: float = 30.0, hold_s: float = 0.5,
-                    transition_s: float = 0.5, ease: str = "linear") -> MorphAnimation:
+                    transition_s: float = 0.5, ease: str = "linear", smooth: bool = True) -> MorphAnimation:
     """:func:`transfer_expressions` for two people of a registered-dataset folder.
 
     `expressions` defaults to every non-neutral expression the source has. The target is the
@@ -364,7 +374,7 @@ def transfer_person(registered_dir, source: str, target: str, *,
         raise DatasetError(f"{target} has no registered neutral", path=dataset.root / target)
     return transfer_motion(motion, dataset.mesh(target, NEUTRAL), method=method,
                            target_status=dataset_status(dataset, target, NEUTRAL), fps=fps, hold_s=hold_s,
-                           transition_s=transition_s, ease=ease)
+                           transition_s=transition_s, ease=ease, smooth=smooth)
 
 
 def write_expression_objs(folder: str | os.PathLike, animation: MorphAnimation, *,
