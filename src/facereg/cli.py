@@ -1128,6 +1128,8 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
              source_person: Annotated[Optional[str], typer.Option(help="Source person in --dataset.")] = None,
              target_person: Annotated[Optional[str], typer.Option(help="Target person in --dataset.")] = None,
              method: Annotated[str, typer.Option(help="plain, scaled or deformation.")] = "plain",
+             smooth: Annotated[bool, typer.Option(help="Crease-aware smoothing of the transferred "
+                                                  "displacements (--no-smooth: as solved).")] = True,
              unit: UnitOption = None,
              frame: FrameOption = "head", mouth: MouthOption = True,
              overwrite: OverwriteOption = False) -> None:
@@ -1146,12 +1148,12 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
     if dataset is not None:
         if not (source_person and target_person):
             raise FaceRegError("--dataset needs --source-person and --target-person")
-        anim = transfer_person(dataset, source_person, target_person, method=method)
+        anim = transfer_person(dataset, source_person, target_person, method=method, smooth=smooth)
         base_name = _dataset_base_name(dataset)
     else:
         if source_neutral is None or target is None or not source:
             raise FaceRegError("give --source-neutral, --source (repeatable) and --target, or --dataset")
-        anim = transfer_expressions(source_neutral, source, target, method=method, unit=unit)
+        anim = transfer_expressions(source_neutral, source, target, method=method, unit=unit, smooth=smooth)
         from facereg.export.frame import registered_base_name
 
         base_name = registered_base_name(target)
@@ -1172,6 +1174,8 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
                    person: Annotated[str, typer.Option(help="Person to caricature.")],
                    factor: Annotated[float, typer.Option(min=-10.0, max=10.0, help="0 = mean face, 1 = the person, >1 exaggerates.")] = 1.5,
                    scale: Annotated[bool, typer.Option(help="Similarity (size-free) mean instead of rigid.")] = False,
+                   smooth: Annotated[bool, typer.Option(help="Exaggerate only the crease-aware smoothed "
+                                                        "difference (--no-smooth: the raw one).")] = True,
                    frame: FrameOption = "head", mouth: MouthOption = True,
                    overwrite: OverwriteOption = False) -> None:
     """Exaggerate a person's difference from the dataset's mean face (paper fig. 10)."""
@@ -1183,7 +1187,7 @@ def caricature_cmd(out_path: Annotated[Path, typer.Option("-o", "--out", help="O
     from facereg.io import save_mesh
     from facereg.mesh import FaceMesh
 
-    result = caricature(dataset, person, factor=factor, allow_scale=scale)
+    result = caricature(dataset, person, factor=factor, allow_scale=scale, smooth=smooth)
     with _staged(target) as staged:
         if out_path.suffix.lower() == ".glb":
             write_glb(staged, **_in_head_frame(result.animation.glb_arguments(), frame,
