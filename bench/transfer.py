@@ -15,7 +15,8 @@ garbage kept) and without the smoothing, to show what each gains.
 Smoothness of the results, with and without the smoothing (on the first --quality-pairs pairs):
 roughness of the transferred displacement field (per vertex, the length of its umbrella Laplacian,
 mm; 95th and 99th percentile per expression, averaged) and the mesh quality of B's neutral plus it
-(``facereg.registration.quality.mesh_quality``: local fold-overs, normal jumps over 60 degrees),
+(``facereg.registration.quality.mesh_quality``: fold-overs against the base triangles, local
+fold-overs, normal jumps over 60 degrees),
 against B's neutral itself. Then, when ../shared's menpo3d sample is there, the same figures for
 the caricature of james against the template (factor 2, as in the demo), with and without smoothing.
 
@@ -57,12 +58,22 @@ def registered_database(subjects: int, *, workers: int = 2) -> Path:
     return registered
 
 
-def _smoothness(vertices: np.ndarray, faces: np.ndarray, displacements: np.ndarray) -> dict:
-    """Roughness percentiles of the fields (mean over k) and mesh quality of vertices + each field."""
-    rough = displacement_roughness(displacements.reshape(-1, len(vertices), 3), faces)
-    quality = [mesh_quality(vertices + d, faces) for d in displacements.reshape(-1, len(vertices), 3)]
+def _smoothness(vertices: np.ndarray, faces: np.ndarray, displacements: np.ndarray, topology) -> dict:
+    """Roughness percentiles of the fields (mean over k) and mesh quality of vertices + each field.
+
+    ``fold_overs`` counts fine triangles against their base triangle (the registration's measure).
+    """
+    from facereg.registration.base import load_base
+    from facereg.registration.quality import base_fold_mask
+
+    base_faces = load_base(topology.base_name).triangles
+    fields = displacements.reshape(-1, len(vertices), 3)
+    rough = displacement_roughness(fields, faces)
+    quality = [mesh_quality(vertices + d, faces, fold_mask=base_fold_mask(
+        vertices + d, faces, topology.face_parent, base_faces, topology.base_count)) for d in fields]
     return {"roughness_p95_mm": float(np.percentile(rough, 95, axis=1).mean()),
             "roughness_p99_mm": float(np.percentile(rough, 99, axis=1).mean()),
+            "fold_overs": float(np.mean([q["fold_overs"] for q in quality])),
             "local_flips": float(np.mean([q["local_flips"] for q in quality])),
             "normal_jumps": float(np.mean([q["normal_jumps"] for q in quality]))}
 
@@ -80,13 +91,14 @@ def transfer_smoothness(registered: Path, pairs: list, *, methods=("scaled", "de
         neutral = dataset.vertices(target, NEUTRAL)
         mask = frame_mask(motion, dataset_status(dataset, target, NEUTRAL))
         solver = DeformationTransfer(neutral, faces)
-        rows.setdefault("target neutral", []).append(_smoothness(neutral, faces, np.zeros((1, *neutral.shape))))
+        rows.setdefault("target neutral", []).append(_smoothness(neutral, faces, np.zeros((1, *neutral.shape)),
+                                                                      dataset.topology))
         for method in methods:
             for smooth in (False, True):
                 moved = transfer_displacements(motion.neutral, motion.displacements, neutral, method=method,
                                                faces=faces, mask=mask, solver=solver, smooth=smooth)
                 rows.setdefault(f"{method}{'' if smooth else ' unsmoothed'}", []).append(
-                    _smoothness(neutral, faces, moved))
+                    _smoothness(neutral, faces, moved, dataset.topology))
     return {name: {key: round(float(np.mean([r[key] for r in values])), 4) for key in values[0]}
             for name, values in rows.items()}
 
@@ -108,21 +120,23 @@ def caricature_smoothness(factor: float = 2.0) -> dict | None:
     person, faces = james.vertices, james.faces
     mean = mean_onto(person, template.vertices)
     reliable = reliable_vertices(james.status, template.status)
-    out = {"james": _smoothness(person, faces, np.zeros((1, *person.shape))),
-           "template (mean)": _smoothness(mean, faces, np.zeros((1, *person.shape)))}
+    topology = james.topology
+    out = {"james": _smoothness(person, faces, np.zeros((1, *person.shape)), topology),
+           "template (mean)": _smoothness(mean, faces, np.zeros((1, *person.shape)), topology)}
     for smooth in (False, True):
         morph = exaggerate(person, mean, factor, faces=faces, reliable=reliable, smooth=smooth) - mean
         label = "" if smooth else " unsmoothed"
-        out[f"caricature x{factor:g}{label}"] = _smoothness(mean, faces, morph)
-        out[f"morph weight 0.75{label}"] = _smoothness(mean, faces, 0.75 * morph)
+        out[f"caricature x{factor:g}{label}"] = _smoothness(mean, faces, morph, topology)
+        out[f"morph weight 0.75{label}"] = _smoothness(mean, faces, 0.75 * morph, topology)
     return {name: {key: round(value, 4) for key, value in row.items()} for name, row in out.items()}
 
 
 def _smoothness_table(rows: dict) -> str:
-    lines = ["| field | roughness p95 / p99 (mm) | local fold-overs | normal jumps > 60 deg |", "|---|---:|---:|---:|"]
+    lines = ["| field | roughness p95 / p99 (mm) | fold-overs | local fold-overs | normal jumps > 60 deg |",
+             "|---|---:|---:|---:|---:|"]
     for name, row in rows.items():
         lines.append(f"| {name} | {row['roughness_p95_mm']:.3f} / {row['roughness_p99_mm']:.3f} | "
-                     f"{row['local_flips']:.1f} | {row['normal_jumps']:.1f} |")
+                     f"{row['fold_overs']:.1f} | {row['local_flips']:.1f} | {row['normal_jumps']:.1f} |")
     return "\n".join(lines) + "\n"
 
 
