@@ -24,11 +24,16 @@ with the same expression) with per-zone mean / p95 / share above 10 mm
 (:func:`facereg.registration.evaluate.vertex_zones`): ``ours_all_pairs``.
 Writes bench/results/registration.json.
 
-    PYTHONPATH=src .venv/bin/python bench/registration.py
+    PYTHONPATH=src .venv/bin/python bench/registration.py [--peers all|4k]
+
+``--peers 4k`` leaves out the two 10k-template NICP runs (about 75 % of the bench's time; on a
+loaded machine they alone take over half an hour): a smaller setting for when the full run
+would not finish; the JSON then says ``"peers": "4k"``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -128,12 +133,18 @@ def main() -> None:
     import trimesh
     import trimesh.registration as tr
 
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--peers", choices=("all", "4k"), default="all",
+                        help="NICP templates to run: both (default) or only the 4k one")
+    args = parser.parse_args()
     root = dataset()
     ict = load_ict()
     nicp_templates = templates()
+    if args.peers == "4k":
+        del nicp_templates["10k"]
     suffix = {"4k": "", "10k": "_10k"}
     peers = [f"{m}{suffix[t]}" for t in nicp_templates for m in ("nricp_amberg", "nricp_sumner")]
-    results = {"scans": [f"{s}/{e}" for s, e in SCANS], "levels": LEVELS,
+    results = {"scans": [f"{s}/{e}" for s, e in SCANS], "levels": LEVELS, "peers": args.peers,
                "template_vertices": {t: len(v[0]) for t, v in nicp_templates.items()}, "methods": {}}
     mapped = {"ours": [], **{name: [] for name in peers}}
     surface = {k: [] for k in mapped}
