@@ -52,7 +52,7 @@ from facereg.registration import subdivide
 from facereg.registration.base import load_base
 
 NAME_SETS = ("arkit", "ict")
-_RIG_CACHE_FORMAT = 2
+_RIG_CACHE_FORMAT = 3   # bump when the registration or evaluation that builds the cache changes
 #: Relative lid-gap change above which a shape counts as opening or closing the eyes.
 _LID_CHANGE = 0.15
 #: Eye contour base points (iBUG 37/41, 38/40 right eye; 43/47, 44/46 left): upper and lower lid.
@@ -113,7 +113,9 @@ def ict_registration(model, *, base: str = "ibug68", levels: int = 4, vertices: 
     positions = model.neutral if vertices is None else np.asarray(vertices, dtype=np.float64)
     mask = model.part_face_mask("scan")
     mesh = FaceMesh(vertices=positions, faces=model.faces[mask], name="ICT-FaceKit")
-    registration = register(mesh, ict_landmarks(model, positions), base=base, levels=levels)
+    # The lip seam stays open: a closed seam puts each upper/lower inner-lip pair on one ICT surface
+    # point, and every shape would then move both lips alike (a mouth that cannot open).
+    registration = register(mesh, ict_landmarks(model, positions), base=base, levels=levels, close_seam=False)
     return registration, np.flatnonzero(mask)[registration.scan_face]
 
 
