@@ -206,6 +206,7 @@ class MatchResult(NamedTuple):
     order: NDArray[np.int64]             # (k,) landmark indices in assignment order (pinned first)
     plausibility: object = None          # facereg.landmarks.plausibility.Plausibility of the run
     tried: int = 1                       # alignment hypotheses tried
+    scoring: object = None               # LandmarkScoring: this run's E for any positions (score_landmarks)
 
 
 class _Implausible(Exception):
@@ -756,6 +757,9 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
 
     positions[~visible] = deformed_model_landmarks[~visible]   # not snapped onto a border
+    scoring = LandmarkScoring(costs, crop=crop, attributes=input_attr,
+                              hk_known=region_distance <= gate_radius_mm + refine_radius_mm + 1.0,
+                              curvature_radius_mm=curvature_radius_mm, to_canonical=to_canonical)
     vertex_index = crop_to_input[crop.kdtree.query(positions)[1]]
     if len(pinned_index):
         vertex_index[pinned_index] = input_mesh.kdtree.query(positions[pinned_index])[1]
@@ -771,7 +775,98 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                           {"cost": cost, "d_a": d_a_out, "d_s": d_s_out, "confidence": confidence,
                            "visible": visible})
     return MatchResult(landmarks, alignment, p0, greedy_positions, cand_points, edges,
-                       np.array(assignment_order, dtype=np.int64))
+                       np.array(assignment_order, dtype=np.int64), scoring=scoring)
+
+
+class LandmarkScoring:
+    """A run's cost E (eq. 1 with its prior) for landmark positions given on the input: the same
+    terms, weights, normalisations, deformed model positions P0 and pins as the run's matching.
+
+    Appearance is read at the closest point of the run's input crop (curvature computed on demand
+    where the run did not need it); the structure term compares the edges to the neighbours'
+    positions in a given configuration. Built by :func:`_match_once`; use :func:`score_landmarks`.
+    """
+
+    def __init__(self, costs: _Costs, *, crop: FaceMesh, attributes: _Attributes, hk_known: NDArray,
+                 curvature_radius_mm: float, to_canonical: NDArray):
+        self._costs, self._crop, self._to_canonical = costs, crop, to_canonical
+        self._color = attributes.color
+        self._hk, self._hk_known = attributes.hk.copy(), np.asarray(hk_known, dtype=bool).copy()
+        self._curvature_radius_mm = curvature_radius_mm
+
+    def _hk_at(self, corners: NDArray) -> NDArray:
+        missing = np.unique(corners[~self._hk_known[corners]])
+        if len(missing):   # points the run never looked at: the same quadric fit, cached
+            from facereg.attributes import hk_attribute, principal_curvatures
+
+            mask = np.zeros(len(self._hk), dtype=bool)
+            mask[missing] = True
+            curvatures = principal_curvatures(self._crop.vertices, self._crop.faces,
+                                              radius_mm=self._curvature_radius_mm, vertex_mask=mask)
+            self._hk[missing] = hk_attribute(curvatures.H, curvatures.K)[missing]
+            self._hk_known[missing] = True
+        return self._hk[corners]
+
+    def __call__(self, positions: ArrayLike, context: ArrayLike | None = None) -> NDArray[np.float64]:
+        points = geometry.transform_points(np.asarray(positions, dtype=np.float64).reshape(-1, 3),
+                                           self._to_canonical)
+        k = len(self._costs.p0)
+        if len(points) != k:
+            raise ValueError(f"positions must be ({k}, 3), got {len(points)} points")
+        around = (points if context is None else
+                  geometry.transform_points(np.asarray(context, dtype=np.float64).reshape(k, 3), self._to_canonical))
+        closest = self._crop.closest_points(points)
+        corners = self._crop.faces[closest.face_index]
+        hk = np.einsum("kj,kjd->kd", closest.barycentric, self._hk_at(corners))
+        color = (None if self._color is None
+                 else np.einsum("kj,kjd->kd", closest.barycentric, self._color[corners]))
+        return self._costs.total(np.arange(k), points, color, hk, around)[0]
+
+
+def score_landmarks(result: MatchResult, positions: ArrayLike, *, context: ArrayLike | None = None
+                    ) -> NDArray[np.float64]:
+    """(k,) cost E of each landmark at `positions` (k, 3) mm on the input, under `result`'s run.
+
+    Landmark m is scored at ``positions[m]`` with its graph neighbours at ``context`` (k, 3)
+    (default: `positions` themselves), by the terms of the run that made `result` (appearance,
+    structure against its deformed model, prior, its pins in P0): lower is better, and scores of
+    two positions of one landmark under the same context are comparable.
+    """
+    if result.scoring is None:
+        raise ValueError("this MatchResult carries no scoring (made by an older matcher)")
+    return result.scoring(positions, context)
+
+
+class Rerun(NamedTuple):
+    positions: NDArray[np.float64]   # (k, 3) the merged positions, mm
+    moved: NDArray[np.bool_]         # (k,) took the new run's position
+    cost: NDArray[np.float64]        # (k,) score at the new run's position, merged context
+    previous_cost: NDArray[np.float64]   # (k,) score at the previous position, same context
+
+
+def keep_better(result: MatchResult, previous: ArrayLike, *, movable: ArrayLike) -> Rerun:
+    """Merge a re-run into earlier positions: a `movable` landmark takes `result`'s position only
+    where that scores lower than its `previous` (k, 3) position under `result`'s own cost
+    (:func:`score_landmarks`), with every neighbour where the merge puts it; the others keep
+    `previous` exactly.
+
+    The costs of the earlier run cannot be compared (other pins, another deformed model). Starting
+    from every movable landmark moved, those not better are put back until none is left: each
+    landmark that moves is then cheaper where it moved than where it was, in the final
+    configuration (a put-back one may change its neighbours' verdict, so this repeats, at most k
+    times, each a vectorised scoring).
+    """
+    new = np.asarray(result.landmarks.positions, dtype=np.float64)
+    previous = np.asarray(previous, dtype=np.float64).reshape(new.shape)
+    take = np.asarray(movable, dtype=bool) & (new != previous).any(axis=1)
+    while True:
+        merged = np.where(take[:, None], new, previous)
+        cost = score_landmarks(result, new, context=merged)
+        previous_cost = score_landmarks(result, previous, context=merged)
+        worse = take & ~(cost < previous_cost)
+        if not worse.any():
+            return Rerun(merged, take, cost, previous_cost)
+        take &= ~worse
 
 
 def _on_border(faces: NDArray, vertices: NDArray) -> NDArray[np.bool_]:

@@ -356,8 +356,11 @@ class CorrectionSession:
         """Match again around the pinned landmarks; an unpinned one moves only where the matcher
         places it at a lower cost (its ``cost`` extra, eq. 1 plus the prior) than where it is.
 
-        Without a ``cost`` extra on both sides (landmarks read from a .pp file, a matcher that does
-        not report one) every unpinned landmark takes the new position. Pinned ones never move.
+        "Where it is" is scored by the re-run itself when the re-matching returns a
+        ``previous_cost`` extra (:func:`facereg.viewer.session.rematch_function` does: the same
+        terms and pins for both positions); else it is the current ``cost`` extra, from the
+        earlier run. Without either on both sides (landmarks read from a .pp file, a matcher that
+        does not report one) every unpinned landmark takes the new position. Pinned ones never move.
         """
         if self.rematch_function is None:
             raise RequestError("re-matching needs the model mesh and its landmarks (--model, --model-landmarks)")
@@ -366,12 +369,14 @@ class CorrectionSession:
             result = self.rematch_function(current)
             k = len(current)
             take = ~current.pinned
-            old_cost, new_cost = current.extras.get("cost"), result.extras.get("cost")
+            extras_in = dict(result.extras)
+            old_cost = extras_in.pop("previous_cost", current.extras.get("cost"))
+            new_cost = extras_in.get("cost")
             compared = old_cost is not None and new_cost is not None and old_cost.shape == new_cost.shape == (k,)
             if compared:
                 take &= new_cost < old_cost
             extras = {}
-            for key, value in result.extras.items():
+            for key, value in extras_in.items():
                 mine = current.extras.get(key)
                 if mine is not None and mine.shape == value.shape and len(value) == k:
                     extras[key] = np.where(take.reshape((k,) + (1,) * (value.ndim - 1)), value, mine)

@@ -10,7 +10,8 @@ import numpy as np
 from facereg.errors import InputFileError
 from facereg.io import load_mesh
 from facereg.io.landmarks import Landmarks, read_landmarks, read_landmarks_on
-from facereg.landmarks.match import match_landmarks
+from facereg.landmarks.match import keep_better, match_landmarks
+from facereg.mesh import FaceMesh
 from facereg.viewer.outputs import check_output_path
 from facereg.viewer.server import CorrectionSession
 
@@ -27,8 +28,7 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
     and the model is shown beside the scan; with `preview_path` (a GLB with morph targets, e.g. the
     scan's registration exported by ``facereg export``) that mesh is shown beside it with weight sliders.
 
-    The re-matching calls :func:`facereg.landmarks.match.match_landmarks` with the pinned landmarks,
-    so they keep their positions and the rest are matched around them.
+    The re-matching is :func:`rematch_function`.
     """
     mesh_path, landmarks_path = Path(mesh_path), Path(landmarks_path)
     out_path = Path(out_path) if out_path is not None else corrected_path(landmarks_path)
@@ -53,18 +53,49 @@ def open_session(mesh_path: Path | str, landmarks_path: Path | str, *, out_path:
         model = load_mesh(model_path)
         model_landmarks = read_landmarks_on(model_landmarks_path, model)
 
-        def rematch(current: Landmarks) -> Landmarks:
-            pinned = None
-            if current.pinned.any():
-                names = [n for n, p in zip(current.names, current.pinned) if p]
-                pinned = replace(current.subset(names), pinned=np.ones(len(names), dtype=bool))
-            result = match_landmarks(model, model_landmarks, mesh, pinned=pinned).landmarks
-            reordered = result.subset(current.names)
-            return replace(reordered, scheme=current.scheme, pinned=reordered.pinned | current.pinned)
+        rematch = rematch_function(model, model_landmarks, mesh)
 
     return CorrectionSession(mesh, landmarks, out_path=out_path, rematch=rematch,
                              model=None if model is None else (model, model_landmarks), preview=preview,
                              preview_name="preview.glb" if preview_path is None else preview_path.name)
+
+
+def rematch_function(model: FaceMesh, model_landmarks: Landmarks, mesh: FaceMesh):
+    """The correction session's re-run: Landmarks on `mesh` (pinned flags set) -> new Landmarks.
+
+    :func:`facereg.landmarks.match.match_landmarks` runs with the pinned landmarks kept exactly;
+    each unpinned landmark then takes the new position only where it scores lower than its current
+    one under the new run's own cost (:func:`facereg.landmarks.match.keep_better`: same terms, same
+    pins, same neighbours), else keeps its current position bit for bit. The costs stored from the
+    earlier run are not comparable (other pins, another deformed model). The result's extras
+    ``cost`` and ``previous_cost`` are those two scores (equal where the landmark stays), which
+    :meth:`facereg.viewer.server.CorrectionSession.rematch` compares.
+    """
+    names = tuple(model_landmarks.names)
+
+    def rematch(current: Landmarks) -> Landmarks:
+        pinned = None
+        if current.pinned.any():
+            pinned_names = [n for n, p in zip(current.names, current.pinned) if p]
+            pinned = replace(current.subset(pinned_names), pinned=np.ones(len(pinned_names), dtype=bool))
+        result = match_landmarks(model, model_landmarks, mesh, pinned=pinned)
+        # The model's landmarks the session lacks are context only: at the new run's positions.
+        previous = result.landmarks.positions.copy()
+        movable = np.zeros(len(names), dtype=bool)
+        index = [names.index(n) for n in current.names]
+        placed = np.isfinite(current.positions).all(axis=1)
+        previous[np.asarray(index)[placed]] = current.positions[placed]
+        movable[np.asarray(index)[placed & ~current.pinned]] = True
+        merged = keep_better(result, previous, movable=movable)
+        extras = {**result.landmarks.extras, "cost": np.where(merged.moved, merged.cost, merged.previous_cost),
+                  "previous_cost": merged.previous_cost}
+        out = replace(result.landmarks, positions=merged.positions, extras=extras)
+        reordered = out.subset(current.names)
+        kept = ~merged.moved[index]
+        return replace(reordered, scheme=current.scheme, pinned=reordered.pinned | current.pinned,
+                       vertex_index=np.where(kept, current.vertex_index, reordered.vertex_index))
+
+    return rematch
 
 
 def template_names(*, scheme: str | None = None, names_path: Path | str | None = None) -> tuple[str, tuple[str, ...]]:
