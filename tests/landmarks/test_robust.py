@@ -217,3 +217,27 @@ def test_plausibility_forgives_a_few_misplaced_points_not_a_distorted_face():
     hidden[[38, 39, 40]] = False   # not visible: left out of both distances
     whole, rigid = configuration_distances(names, few, model, hidden)
     assert whole < 1e-6 and rigid < 1e-6
+
+
+def _seen_from_the_camera(face: FaceMesh) -> FaceMesh:
+    """What a camera far along +z scans of `face`: the triangles facing it whose centre it sees."""
+    centres = face.vertices[face.faces].mean(axis=1)
+    hits = face.cast_rays(centres + [0.0, 0.0, 1000.0], np.tile([0.0, 0.0, -1.0], (len(centres), 1)))
+    keep = (face.face_normals[:, 2] > 0.0) & (hits.face_index == np.arange(len(centres)))
+    return FaceMesh(vertices=face.vertices, faces=face.faces[keep], uv=face.uv, face_uv=face.face_uv[keep],
+                    texture=face.texture)
+
+
+def test_visible_flag_on_a_profile_scan_and_a_frontal_one(model):
+    """Turned 60 deg, the far side's jaw, brow end and eye corners are not visible (no surface there,
+    or only a surface facing another way: the nose's side); every point flagged visible is near
+    its truth. Frontal, all 68 are visible."""
+    face, truth = ict_face(2, "joy", pose=pose_matrix(60.0, 0.0, 0.0))
+    result = match_landmarks(*model, _seen_from_the_camera(face))
+    visible = result.landmarks.extras["visible"]
+    far_side = [9, 10, 11, 12, 13, 14, 15, 16, 24, 25, 26, 42, 45]
+    assert not visible[far_side].any(), np.flatnonzero(visible[far_side])
+    error = np.linalg.norm(result.landmarks.positions - truth.positions, axis=1)
+    assert error[visible].max() < 10.0
+    frontal = match_landmarks(*model, ict_face(2, "joy")[0])
+    assert frontal.landmarks.extras["visible"].all()

@@ -194,6 +194,9 @@ _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
 _PROJECT_MM = 5.0         # deformed landmarks this close to the input are put on its surface
 _BORDER_MM = 2.0          # ... unless their closest input point is a border vertex farther than this
+_NORMAL_AGREE_DEG = 60.0  # ... and the input's normal there within this of the deformed model's
+_NORMAL_RADIUS_MM = 3.0   # ... both averaged over this ball
+_NORMAL_FREE_PREFIXES = ("lip_inner_",)   # ... except in the mouth's opening (see the module docstring)
 
 
 class MatchResult(NamedTuple):
@@ -609,9 +612,10 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         anchors = (aligned[pinned_index], pinned_positions) if len(pinned_index) else None
         field = deform_model(model_mesh, model_landmarks, input_mesh, local_alignment, anchors=anchors,
                              **(deform_options or {}))
-        p0 = field.displace(aligned, sides=landmark_sides(names, aligned, field.seam))
+        sides = landmark_sides(names, aligned, field.seam)
+        p0 = field.displace(aligned, sides=sides)
     else:
-        field = None
+        field = sides = None
         p0 = aligned.copy()
     deformed_model_landmarks = p0.copy()
     p0[pinned_index] = pinned_positions
@@ -631,9 +635,14 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                                path=input_mesh.name or None)
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
     projected = crop.closest_points(p0)
-    # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
+    # Visible: scan surface under the deformed landmark, not only a hole's border beside it, and
+    # facing the way the deformed model's surface faces there (not another side of the head).
     on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
-    visible = (projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
+    facing = _normal_agreement(model_mesh, model_closest, crop, projected, alignment=local_alignment,
+                               field=field, sides=sides)
+    visible = ((projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
+               & ((facing >= np.cos(np.radians(_NORMAL_AGREE_DEG))) | ~on_model
+                  | np.array([n.startswith(_NORMAL_FREE_PREFIXES) for n in names], dtype=bool)))
     visible[pinned_index] = True
     p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
     p0[pinned_index] = pinned_positions
@@ -867,6 +876,51 @@ def keep_better(result: MatchResult, previous: ArrayLike, *, movable: ArrayLike)
         if not worse.any():
             return Rerun(merged, take, cost, previous_cost)
         take &= ~worse
+
+
+def _ball_normals(mesh: FaceMesh, centres: NDArray, radius_mm: float) -> NDArray[np.float64]:
+    """(k, 3) mean vertex normal of `mesh` over the vertices within `radius_mm` of each centre
+    (the closest vertex's when none is): a normal at the scale of a few mm, which an eyelid's or a
+    lip's fold does not turn round."""
+    groups = mesh.kdtree.query_ball_point(centres, radius_mm)
+    nearest = mesh.kdtree.query(centres)[1]
+    groups = [g if len(g) else [n] for g, n in zip(groups, nearest)]
+    flat = np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])
+    starts = np.cumsum([0] + [len(g) for g in groups[:-1]])
+    return geometry.normalize_rows(np.add.reduceat(mesh.vertex_normals[flat], starts, axis=0))
+
+
+def _normal_agreement(model_mesh: FaceMesh, model_closest, crop: FaceMesh, projected, *, alignment: Alignment,
+                      field, sides, radius_mm: float = _NORMAL_RADIUS_MM) -> NDArray[np.float64]:
+    """(k,) cosine between the input's normal where each landmark was put on it (`projected`,
+    closest points on `crop`) and the model's normal at the landmark, moved like the landmark
+    (similarity `alignment` then the deformation `field`, if any).
+
+    Both normals are means over a ball of `radius_mm` (:func:`_ball_normals`); the model's is
+    turned by the field as two chords of +-`radius_mm` across it are (an expression bends the
+    surface). If most landmarks disagree by more than 90 degrees the input's triangles are wound
+    the other way: its normals are turned round.
+    """
+    normal = _ball_normals(model_mesh, model_closest.points, radius_mm)
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = geometry.normalize_rows(np.cross(normal, helper))
+    t2 = np.cross(normal, t1)
+    centre = model_closest.points
+    stencil = np.stack([centre + radius_mm * t1, centre - radius_mm * t1,
+                        centre + radius_mm * t2, centre - radius_mm * t2], axis=1)   # (k, 4, 3)
+    moved = geometry.transform_points(stencil.reshape(-1, 3), alignment.matrix)
+    if field is not None:
+        moved = field.displace(moved, sides=None if sides is None else np.repeat(sides, 4))
+    moved = moved.reshape(-1, 4, 3)
+    model_normal = geometry.normalize_rows(np.cross(moved[:, 0] - moved[:, 1], moved[:, 2] - moved[:, 3]))
+    if np.linalg.det(alignment.matrix[:3, :3]) < 0:   # a reflection turns the cross product round
+        model_normal = -model_normal
+    input_normal = _ball_normals(crop, projected.points, radius_mm)
+    cosine = np.einsum("kd,kd->k", model_normal, input_normal)
+    near = projected.distance_mm <= _PROJECT_MM
+    if near.sum() >= 3 and np.median(cosine[near]) < 0.0:
+        cosine = -cosine
+    return cosine
 
 
 def _on_border(faces: NDArray, vertices: NDArray) -> NDArray[np.bool_]:
