@@ -163,9 +163,48 @@ Choices where the paper is vague
   exactly, start assigned, anchor the deformation field (30 samples' weight each), drive G_d, and
   with three or more also give the similarity pre-alignment's start.
 
-A landmark is *visible* when the deformed model puts it within 5 mm of the input surface and its
-closest input vertex is not on a border farther than 2 mm (a hole or the scan's edge): an
-invisible one keeps the deformed model's position (extras ``visible``), not a border point.
+A landmark is *visible* when the deformed model puts it within 5 mm of the input surface, its
+closest input vertex is not on a border farther than 2 mm (a hole or the scan's edge), and the
+input's normal there is within 60 degrees of the deformed model's normal at the landmark (both
+mean vertex normals over a 3 mm ball; the model's turned by the deformation field; not tested
+for the inner lips, nor for model landmarks off the model's surface): an invisible one keeps the
+deformed model's position (extras ``visible``), not a border point nor another side of the head.
+
+The normal test, measured (widened database seed 0, 12 pairs neutral -> expression of subjects
+s04-s09 and s29: 8 profile inputs + s29 fear, 4 face/head inputs; 684 landmarks within 5 mm,
+545 of them within 3 mm of the truth, 12 more than 10 mm off, i.e. on the wrong surface; and 5
+frontal ICT face pairs, tests/landmarks/synthetic.py):
+
+====================================  ============  ==========  ==============  ===========
+normals, bound                         frontal lost  good lost   of them truly   > 10 mm off
+                                       (5 pairs)     (of 545)    seen (truth)    caught (12)
+====================================  ============  ==========  ==============  ===========
+closest triangle / vertex, 60 deg      3-4 / pair    42          13              8
+3 mm balls, 45 deg                     0-2 / pair    14          3               4
+3 mm balls, 60 deg (kept)              0             9           1               3
+3 mm balls, 70 deg                     0             3           0               1
+model 3 mm ball, input 1.5 mm, 60 deg  0-1 / pair    11          2               4
+====================================  ============  ==========  ==============  ===========
+
+The unsmoothed normals catch most wrong-surface points but turn round at the eyelids' and lips'
+folds on a frontal face (120-170 degrees between model and input 1 mm apart); 3 mm balls keep all
+68 frontal points at 60 degrees and still drop the nose-side snaps that face sideways. An opened
+mouth turns the inner lips' surface by up to 155 degrees from a closed model mouth (measured on
+surprise, 2-4 of them lost per pair with any smoothing), hence their exemption. On those 12
+pairs the accepted runs, refusals (s07 anger, catastrophic; s29 fear, right at 2.0 mm but 0.16
+from the model's configuration through its far-side eye snapped 29-33 mm off at 30-70
+degrees: not caught) and mean errors are unchanged (1.593 -> 1.594 mm over the truly seen
+points). The snapped distance does not separate either (95th percentile 2.6 mm for the points
+within 3 mm of the truth, 3.4 mm for those 10 mm off): its bound stays 5 mm.
+
+Re-running with other pins (the correction tool): the costs of two runs are not comparable (other
+pins, another deformed model P0). :func:`score_landmarks` scores any positions under one run's
+own terms (the run's :class:`LandmarkScoring`), and :func:`keep_better` lets an unpinned
+landmark take the re-run's position only where that scores lower than where it was, with its
+neighbours where the merge leaves them; the others keep their positions bit for bit. On
+ICT person 2 (joy, 15 deg yaw) from person 5 with the upper lip's middle pinned at its truth:
+11 unpinned points change in the re-run, 10 move, mean error 3.26 -> 3.25 mm (the re-run alone
+3.28 mm).
 
 Confidence is ``1 - E_best / E_alt`` with E_alt the best cost more than 5 mm from the chosen
 point (1 for pinned landmarks): low values mark ambiguous landmarks for the correction tool.
