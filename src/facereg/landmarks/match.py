@@ -195,7 +195,9 @@ pairs the accepted runs, refusals (s07 anger, catastrophic; s29 fear, right at 2
 from the model's configuration through its far-side eye snapped 29-33 mm off at 30-70
 degrees: not caught) and mean errors are unchanged (1.593 -> 1.594 mm over the truly seen
 points). The snapped distance does not separate either (95th percentile 2.6 mm for the points
-within 3 mm of the truth, 3.4 mm for those 10 mm off): its bound stays 5 mm.
+within 3 mm of the truth, 3.4 mm for those 10 mm off): its bound stays 5 mm. bench/landmarks_wide.py
+--subjects 4 --no-peers --no-real (45 pairs), before / after: the same 2 refused (s03 neutral ->
+joy, s00 -> s01 sadness), 0 catastrophic, 3.26 % / 2.30 mm both; 6 pairs' NME moved by <= 0.03.
 
 Re-running with other pins (the correction tool): the costs of two runs are not comparable (other
 pins, another deformed model P0). :func:`score_landmarks` scores any positions under one run's
