@@ -163,9 +163,50 @@ Choices where the paper is vague
   exactly, start assigned, anchor the deformation field (30 samples' weight each), drive G_d, and
   with three or more also give the similarity pre-alignment's start.
 
-A landmark is *visible* when the deformed model puts it within 5 mm of the input surface and its
-closest input vertex is not on a border farther than 2 mm (a hole or the scan's edge): an
-invisible one keeps the deformed model's position (extras ``visible``), not a border point.
+A landmark is *visible* when the deformed model puts it within 5 mm of the input surface, its
+closest input vertex is not on a border farther than 2 mm (a hole or the scan's edge), and the
+input's normal there is within 60 degrees of the deformed model's normal at the landmark (both
+mean vertex normals over a 3 mm ball; the model's turned by the deformation field; not tested
+for the inner lips, nor for model landmarks off the model's surface): an invisible one keeps the
+deformed model's position (extras ``visible``), not a border point nor another side of the head.
+
+The normal test, measured (widened database seed 0, 12 pairs neutral -> expression of subjects
+s04-s09 and s29: 8 profile inputs + s29 fear, 4 face/head inputs; 684 landmarks within 5 mm,
+545 of them within 3 mm of the truth, 12 more than 10 mm off, i.e. on the wrong surface; and 5
+frontal ICT face pairs, tests/landmarks/synthetic.py):
+
+====================================  ============  ==========  ==============  ===========
+normals, bound                         frontal lost  good lost   of them truly   > 10 mm off
+                                       (5 pairs)     (of 545)    seen (truth)    caught (12)
+====================================  ============  ==========  ==============  ===========
+closest triangle / vertex, 60 deg      3-4 / pair    42          13              8
+3 mm balls, 45 deg                     0-2 / pair    14          3               4
+3 mm balls, 60 deg (kept)              0             9           1               3
+3 mm balls, 70 deg                     0             3           0               1
+model 3 mm ball, input 1.5 mm, 60 deg  0-1 / pair    11          2               4
+====================================  ============  ==========  ==============  ===========
+
+The unsmoothed normals catch most wrong-surface points but turn round at the eyelids' and lips'
+folds on a frontal face (120-170 degrees between model and input 1 mm apart); 3 mm balls keep all
+68 frontal points at 60 degrees and still drop the nose-side snaps that face sideways. An opened
+mouth turns the inner lips' surface by up to 155 degrees from a closed model mouth (measured on
+surprise, 2-4 of them lost per pair with any smoothing), hence their exemption. On those 12
+pairs the accepted runs, refusals (s07 anger, catastrophic; s29 fear, right at 2.0 mm but 0.16
+from the model's configuration through its far-side eye snapped 29-33 mm off at 30-70
+degrees: not caught) and mean errors are unchanged (1.593 -> 1.594 mm over the truly seen
+points). The snapped distance does not separate either (95th percentile 2.6 mm for the points
+within 3 mm of the truth, 3.4 mm for those 10 mm off): its bound stays 5 mm. bench/landmarks_wide.py
+--subjects 4 --no-peers --no-real (45 pairs), before / after: the same 2 refused (s03 neutral ->
+joy, s00 -> s01 sadness), 0 catastrophic, 3.26 % / 2.30 mm both; 6 pairs' NME moved by <= 0.03.
+
+Re-running with other pins (the correction tool): the costs of two runs are not comparable (other
+pins, another deformed model P0). :func:`score_landmarks` scores any positions under one run's
+own terms (the run's :class:`LandmarkScoring`), and :func:`keep_better` lets an unpinned
+landmark take the re-run's position only where that scores lower than where it was, with its
+neighbours where the merge leaves them; the others keep their positions bit for bit. On
+ICT person 2 (joy, 15 deg yaw) from person 5 with the upper lip's middle pinned at its truth:
+11 unpinned points change in the re-run, 10 move, mean error 3.26 -> 3.25 mm (the re-run alone
+3.28 mm).
 
 Confidence is ``1 - E_best / E_alt`` with E_alt the best cost more than 5 mm from the chosen
 point (1 for pinned landmarks): low values mark ambiguous landmarks for the correction tool.
@@ -194,6 +235,9 @@ _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
 _PROJECT_MM = 5.0         # deformed landmarks this close to the input are put on its surface
 _BORDER_MM = 2.0          # ... unless their closest input point is a border vertex farther than this
+_NORMAL_AGREE_DEG = 60.0  # ... and the input's normal there within this of the deformed model's
+_NORMAL_RADIUS_MM = 3.0   # ... both averaged over this ball
+_NORMAL_FREE_PREFIXES = ("lip_inner_",)   # ... except in the mouth's opening (see the module docstring)
 
 
 class MatchResult(NamedTuple):
@@ -206,6 +250,7 @@ class MatchResult(NamedTuple):
     order: NDArray[np.int64]             # (k,) landmark indices in assignment order (pinned first)
     plausibility: object = None          # facereg.landmarks.plausibility.Plausibility of the run
     tried: int = 1                       # alignment hypotheses tried
+    scoring: object = None               # LandmarkScoring: this run's E for any positions (score_landmarks)
 
 
 class _Implausible(Exception):
@@ -608,9 +653,10 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         anchors = (aligned[pinned_index], pinned_positions) if len(pinned_index) else None
         field = deform_model(model_mesh, model_landmarks, input_mesh, local_alignment, anchors=anchors,
                              **(deform_options or {}))
-        p0 = field.displace(aligned, sides=landmark_sides(names, aligned, field.seam))
+        sides = landmark_sides(names, aligned, field.seam)
+        p0 = field.displace(aligned, sides=sides)
     else:
-        field = None
+        field = sides = None
         p0 = aligned.copy()
     deformed_model_landmarks = p0.copy()
     p0[pinned_index] = pinned_positions
@@ -630,9 +676,14 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                                path=input_mesh.name or None)
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
     projected = crop.closest_points(p0)
-    # Visible: scan surface under the deformed landmark, not only a hole's border beside it.
+    # Visible: scan surface under the deformed landmark, not only a hole's border beside it, and
+    # facing the way the deformed model's surface faces there (not another side of the head).
     on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
-    visible = (projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
+    facing = _normal_agreement(model_mesh, model_closest, crop, projected, alignment=local_alignment,
+                               field=field, sides=sides)
+    visible = ((projected.distance_mm <= _PROJECT_MM) & ~(on_border & (projected.distance_mm > _BORDER_MM))
+               & ((facing >= np.cos(np.radians(_NORMAL_AGREE_DEG))) | ~on_model
+                  | np.array([n.startswith(_NORMAL_FREE_PREFIXES) for n in names], dtype=bool)))
     visible[pinned_index] = True
     p0 = np.where((projected.distance_mm <= _PROJECT_MM)[:, None], projected.points, p0)
     p0[pinned_index] = pinned_positions
@@ -756,6 +807,9 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
 
     positions[~visible] = deformed_model_landmarks[~visible]   # not snapped onto a border
+    scoring = LandmarkScoring(costs, crop=crop, attributes=input_attr,
+                              hk_known=region_distance <= gate_radius_mm + refine_radius_mm + 1.0,
+                              curvature_radius_mm=curvature_radius_mm, to_canonical=to_canonical)
     vertex_index = crop_to_input[crop.kdtree.query(positions)[1]]
     if len(pinned_index):
         vertex_index[pinned_index] = input_mesh.kdtree.query(positions[pinned_index])[1]
@@ -771,7 +825,143 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                           {"cost": cost, "d_a": d_a_out, "d_s": d_s_out, "confidence": confidence,
                            "visible": visible})
     return MatchResult(landmarks, alignment, p0, greedy_positions, cand_points, edges,
-                       np.array(assignment_order, dtype=np.int64))
+                       np.array(assignment_order, dtype=np.int64), scoring=scoring)
+
+
+class LandmarkScoring:
+    """A run's cost E (eq. 1 with its prior) for landmark positions given on the input: the same
+    terms, weights, normalisations, deformed model positions P0 and pins as the run's matching.
+
+    Appearance is read at the closest point of the run's input crop (curvature computed on demand
+    where the run did not need it); the structure term compares the edges to the neighbours'
+    positions in a given configuration. Built by :func:`_match_once`; use :func:`score_landmarks`.
+    """
+
+    def __init__(self, costs: _Costs, *, crop: FaceMesh, attributes: _Attributes, hk_known: NDArray,
+                 curvature_radius_mm: float, to_canonical: NDArray):
+        self._costs, self._crop, self._to_canonical = costs, crop, to_canonical
+        self._color = attributes.color
+        self._hk, self._hk_known = attributes.hk.copy(), np.asarray(hk_known, dtype=bool).copy()
+        self._curvature_radius_mm = curvature_radius_mm
+
+    def _hk_at(self, corners: NDArray) -> NDArray:
+        missing = np.unique(corners[~self._hk_known[corners]])
+        if len(missing):   # points the run never looked at: the same quadric fit, cached
+            from facereg.attributes import hk_attribute, principal_curvatures
+
+            mask = np.zeros(len(self._hk), dtype=bool)
+            mask[missing] = True
+            curvatures = principal_curvatures(self._crop.vertices, self._crop.faces,
+                                              radius_mm=self._curvature_radius_mm, vertex_mask=mask)
+            self._hk[missing] = hk_attribute(curvatures.H, curvatures.K)[missing]
+            self._hk_known[missing] = True
+        return self._hk[corners]
+
+    def __call__(self, positions: ArrayLike, context: ArrayLike | None = None) -> NDArray[np.float64]:
+        points = geometry.transform_points(np.asarray(positions, dtype=np.float64).reshape(-1, 3),
+                                           self._to_canonical)
+        k = len(self._costs.p0)
+        if len(points) != k:
+            raise ValueError(f"positions must be ({k}, 3), got {len(points)} points")
+        around = (points if context is None else
+                  geometry.transform_points(np.asarray(context, dtype=np.float64).reshape(k, 3), self._to_canonical))
+        closest = self._crop.closest_points(points)
+        corners = self._crop.faces[closest.face_index]
+        hk = np.einsum("kj,kjd->kd", closest.barycentric, self._hk_at(corners))
+        color = (None if self._color is None
+                 else np.einsum("kj,kjd->kd", closest.barycentric, self._color[corners]))
+        return self._costs.total(np.arange(k), points, color, hk, around)[0]
+
+
+def score_landmarks(result: MatchResult, positions: ArrayLike, *, context: ArrayLike | None = None
+                    ) -> NDArray[np.float64]:
+    """(k,) cost E of each landmark at `positions` (k, 3) mm on the input, under `result`'s run.
+
+    Landmark m is scored at ``positions[m]`` with its graph neighbours at ``context`` (k, 3)
+    (default: `positions` themselves), by the terms of the run that made `result` (appearance,
+    structure against its deformed model, prior, its pins in P0): lower is better, and scores of
+    two positions of one landmark under the same context are comparable.
+    """
+    if result.scoring is None:
+        raise ValueError("this MatchResult carries no scoring (made by an older matcher)")
+    return result.scoring(positions, context)
+
+
+class Rerun(NamedTuple):
+    positions: NDArray[np.float64]   # (k, 3) the merged positions, mm
+    moved: NDArray[np.bool_]         # (k,) took the new run's position
+    cost: NDArray[np.float64]        # (k,) score at the new run's position, merged context
+    previous_cost: NDArray[np.float64]   # (k,) score at the previous position, same context
+
+
+def keep_better(result: MatchResult, previous: ArrayLike, *, movable: ArrayLike) -> Rerun:
+    """Merge a re-run into earlier positions: a `movable` landmark takes `result`'s position only
+    where that scores lower than its `previous` (k, 3) position under `result`'s own cost
+    (:func:`score_landmarks`), with every neighbour where the merge puts it; the others keep
+    `previous` exactly.
+
+    The costs of the earlier run cannot be compared (other pins, another deformed model). Starting
+    from every movable landmark moved, those not better are put back until none is left: each
+    landmark that moves is then cheaper where it moved than where it was, in the final
+    configuration (a put-back one may change its neighbours' verdict, so this repeats, at most k
+    times, each a vectorised scoring).
+    """
+    new = np.asarray(result.landmarks.positions, dtype=np.float64)
+    previous = np.asarray(previous, dtype=np.float64).reshape(new.shape)
+    take = np.asarray(movable, dtype=bool) & (new != previous).any(axis=1)
+    while True:
+        merged = np.where(take[:, None], new, previous)
+        cost = score_landmarks(result, new, context=merged)
+        previous_cost = score_landmarks(result, previous, context=merged)
+        worse = take & ~(cost < previous_cost)
+        if not worse.any():
+            return Rerun(merged, take, cost, previous_cost)
+        take &= ~worse
+
+
+def _ball_normals(mesh: FaceMesh, centres: NDArray, radius_mm: float) -> NDArray[np.float64]:
+    """(k, 3) mean vertex normal of `mesh` over the vertices within `radius_mm` of each centre
+    (the closest vertex's when none is): a normal at the scale of a few mm, which an eyelid's or a
+    lip's fold does not turn round."""
+    groups = mesh.kdtree.query_ball_point(centres, radius_mm)
+    nearest = mesh.kdtree.query(centres)[1]
+    groups = [g if len(g) else [n] for g, n in zip(groups, nearest)]
+    flat = np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])
+    starts = np.cumsum([0] + [len(g) for g in groups[:-1]])
+    return geometry.normalize_rows(np.add.reduceat(mesh.vertex_normals[flat], starts, axis=0))
+
+
+def _normal_agreement(model_mesh: FaceMesh, model_closest, crop: FaceMesh, projected, *, alignment: Alignment,
+                      field, sides, radius_mm: float = _NORMAL_RADIUS_MM) -> NDArray[np.float64]:
+    """(k,) cosine between the input's normal where each landmark was put on it (`projected`,
+    closest points on `crop`) and the model's normal at the landmark, moved like the landmark
+    (similarity `alignment` then the deformation `field`, if any).
+
+    Both normals are means over a ball of `radius_mm` (:func:`_ball_normals`); the model's is
+    turned by the field as two chords of +-`radius_mm` across it are (an expression bends the
+    surface). If most landmarks disagree by more than 90 degrees the input's triangles are wound
+    the other way: its normals are turned round.
+    """
+    normal = _ball_normals(model_mesh, model_closest.points, radius_mm)
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = geometry.normalize_rows(np.cross(normal, helper))
+    t2 = np.cross(normal, t1)
+    centre = model_closest.points
+    stencil = np.stack([centre + radius_mm * t1, centre - radius_mm * t1,
+                        centre + radius_mm * t2, centre - radius_mm * t2], axis=1)   # (k, 4, 3)
+    moved = geometry.transform_points(stencil.reshape(-1, 3), alignment.matrix)
+    if field is not None:
+        moved = field.displace(moved, sides=None if sides is None else np.repeat(sides, 4))
+    moved = moved.reshape(-1, 4, 3)
+    model_normal = geometry.normalize_rows(np.cross(moved[:, 0] - moved[:, 1], moved[:, 2] - moved[:, 3]))
+    if np.linalg.det(alignment.matrix[:3, :3]) < 0:   # a reflection turns the cross product round
+        model_normal = -model_normal
+    input_normal = _ball_normals(crop, projected.points, radius_mm)
+    cosine = np.einsum("kd,kd->k", model_normal, input_normal)
+    near = projected.distance_mm <= _PROJECT_MM
+    if near.sum() >= 3 and np.median(cosine[near]) < 0.0:
+        cosine = -cosine
+    return cosine
 
 
 def _on_border(faces: NDArray, vertices: NDArray) -> NDArray[np.bool_]:
