@@ -88,4 +88,4 @@ def tree(root: Path, *, skip_times: bool = False) -> dict[str, str]:
 
 
 def temporaries(folder: Path) -> list[str]:
-    return [p.name for p in folder.rglob(".facereg-tmp-*")]
+    return [str(p.relative_to(folder)) for p in folder.rglob(".facereg-tmp-*")]

@@ -585,6 +585,9 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
             raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
                                    f"({len(records)} recorded); run the same command again to resume",
                                    path=out_dir) from None
+        # Workers of this run are gone now; a killed earlier run's worker may have outlived the
+        # clean-up at the start (its staging folder was then still in use): sweep once more.
+        _clean_folders(out_dir)
     result.records = [records[k] for k in sorted(records)]
     return result
 
