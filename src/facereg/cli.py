@@ -931,6 +931,15 @@ def _dataset_base_name(dataset: Path) -> str:
     return open_registered(dataset).topology.base_name
 
 
+def _glb_or_folder(out_path: Path, *, stem: str) -> bool:
+    """True for a .glb output, False for a folder (no suffix); any other suffix is a user error."""
+    if out_path.suffix.lower() == ".glb":
+        return True
+    if out_path.suffix:
+        raise FaceRegError(f"unsupported output {out_path.suffix!r}; give {stem}.glb or a folder", path=out_path)
+    return False
+
+
 def _in_head_frame(glb_arguments: dict, frame: str, base_name: Optional[str], *, what=None,
                    mouth: bool = True) -> dict:
     """GLB arguments moved into the head frame (``--frame head``) from the registered face's
@@ -1139,9 +1148,7 @@ def transfer(out_path: Annotated[Path, typer.Option("-o", "--out", help="OUT.glb
 
     if method not in METHODS:
         raise FaceRegError(f"unknown --method {method!r}; use one of {', '.join(METHODS)}")
-    as_glb = out_path.suffix.lower() == ".glb"
-    if not as_glb and out_path.suffix:
-        raise FaceRegError(f"unsupported output {out_path.suffix!r}; give OUT.glb or a folder", path=out_path)
+    as_glb = _glb_or_folder(out_path, stem="OUT")
     _check_frame(frame)
     output = _claim(out_path, "transfer", inputs=[*(source or []), source_neutral, target],
                     datasets=[dataset], folder=not as_glb, overwrite=overwrite)
@@ -1527,9 +1534,7 @@ def rig_cmd(neutral: Annotated[Path, typer.Argument(metavar="NEUTRAL_REGISTERED"
 
     if names not in NAME_SETS:
         raise FaceRegError(f"unknown --names {names!r}; use arkit or ict")
-    as_glb = out_path.suffix.lower() == ".glb"
-    if not as_glb and out_path.suffix:
-        raise FaceRegError(f"unsupported output {out_path.suffix!r}; give RIG.glb or a folder", path=out_path)
+    as_glb = _glb_or_folder(out_path, stem="RIG")
     _check_frame(frame)
     output = _claim(out_path, "rig", inputs=[neutral], folder=not as_glb, overwrite=overwrite)
     from facereg.animation.rig import lid_gaps, rig_from_file, write_rig_objs

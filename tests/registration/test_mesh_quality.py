@@ -116,7 +116,7 @@ def test_picture_sheets_show_an_open_mouth_closed_by_the_bag_not_the_background(
     from facereg.mpeg4.face import load_face
     from facereg.registration.dataset import save_registration
     from facereg.render.raster import fit_camera, project_points, render_mesh
-    from facereg.render.sheets import _with_mouth
+    from facereg.registration.interior import frames_with_interior
 
     mesh, landmarks = james
     save_registration(tmp_path / "james.obj", register(mesh, landmarks, base="ibug68", levels=4))
@@ -133,6 +133,6 @@ def test_picture_sheets_show_an_open_mouth_closed_by_the_bag_not_the_background(
         return float((window.min(axis=2) >= 250).mean())
 
     assert white_between_lips(opened, face.faces) > 0.5        # see-through without the bag
-    frames, faces, options = _with_mouth(np.stack([face.vertices, opened]), face.faces, {})
+    frames, faces, options = frames_with_interior(np.stack([face.vertices, opened]), face.faces, {})
     assert len(faces) > len(face.faces)
     assert white_between_lips(frames[1], faces, **options) == 0.0

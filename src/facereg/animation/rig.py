@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from facereg.animation.arkit import ARKIT_ABSENT_IN_ICT, ARKIT_FROM_ICT, ARKIT_NAMES
 from facereg.animation.reliability import HarmonicFill, vertex_weights
-from facereg.animation.transfer import neutral_similarity, triangle_frames
+from facereg.animation.transfer import anchor_components, neutral_similarity, triangle_frames
 from facereg.errors import DatasetError, InputFileError
 from facereg.io.atomic import atomic_write_bytes
 from facereg.mesh import FaceMesh
@@ -403,18 +403,8 @@ class GradientTransfer:
         # the pinned vertices sit at 0; the rest follows up to that translation
         positions[self._free] = self._solve_normal(np.asarray(self._matrix_free.T @ rhs))
         displacement = positions.reshape(n, k, 3).transpose(1, 0, 2) - self.neutral[None]
-        labels, used = self._labels, self._used.astype(np.float64)
-        count = int(labels.max()) + 1
-        weights = (np.ones(n) if mask is None else np.asarray(mask, dtype=np.float64)) * used
-        weights = np.where(np.bincount(labels, weights=weights, minlength=count)[labels] > 0, weights, used)
-        norm = np.maximum(np.bincount(labels, weights=weights, minlength=count), 1e-300)
-        for e in range(k):
-            difference = anchor[e] - displacement[e]
-            shift = np.stack([np.bincount(labels, weights=weights * difference[:, c], minlength=count)
-                              for c in range(3)], axis=1) / norm[:, None]
-            displacement[e] += shift[labels]
-            displacement[e, ~self._used] = anchor[e, ~self._used]
-        return displacement
+        weights = np.ones(n) if mask is None else np.asarray(mask, dtype=np.float64)
+        return anchor_components(displacement, anchor, self._labels, self._used, weights)
 
 
 def lid_contours(base_name: str, levels: int) -> dict[str, tuple[NDArray[np.int64], NDArray[np.int64]]]:

@@ -61,6 +61,28 @@ def _weights(mask: ArrayLike | None, n: int) -> NDArray[np.float64]:
         raise ValueError(f"mask must be (n,) = ({n},) non-negative with a positive sum")
     return weights
 
+def anchor_components(displacement: NDArray, anchor: NDArray, labels: NDArray, used: NDArray,
+                      weights: NDArray) -> NDArray[np.float64]:
+    """Fix the free translation of each connected component of a gradient-domain solve.
+
+    Each component (``labels`` (n,)) of every displacement field (k, n, 3) is shifted so that its
+    `weights`-weighted mean equals that of `anchor` (k, n, 3); components the weights miss are anchored
+    by all their vertices, and vertices no triangle uses (``used`` (n,) False) take `anchor`.
+    `displacement` is modified in place and returned.
+    """
+    used_weight = used.astype(np.float64)
+    count = int(labels.max()) + 1
+    weights = weights * used_weight
+    weights = np.where(np.bincount(labels, weights=weights, minlength=count)[labels] > 0, weights, used_weight)
+    norm = np.maximum(np.bincount(labels, weights=weights, minlength=count), 1e-300)
+    for e in range(len(displacement)):
+        difference = anchor[e] - displacement[e]
+        shift = np.stack([np.bincount(labels, weights=weights * difference[:, c], minlength=count)
+                          for c in range(3)], axis=1) / norm[:, None]
+        displacement[e] += shift[labels]
+        displacement[e, ~used] = anchor[e, ~used]
+    return displacement
+
 
 def neutral_similarity(source_neutral: ArrayLike, target_neutral: ArrayLike, *,
                        mask: ArrayLike | None = None) -> SimilarityFit:
@@ -201,20 +223,7 @@ class DeformationTransfer:
         positions[self._free] = solution
         positions = positions[:n].reshape(n, k, 3).transpose(1, 0, 2)          # (k, n, 3)
         displacement = positions - self.neutral[None]
-        used = self._used.astype(np.float64)
-        labels = self._labels
-        count = int(labels.max()) + 1
-        weights = _weights(mask, n) * used
-        # Components the mask misses are anchored by all their vertices.
-        weights = np.where(np.bincount(labels, weights=weights, minlength=count)[labels] > 0, weights, used)
-        norm = np.maximum(np.bincount(labels, weights=weights, minlength=count), 1e-300)
-        for e in range(k):
-            difference = anchor[e] - displacement[e]
-            shift = np.stack([np.bincount(labels, weights=weights * difference[:, c], minlength=count)
-                              for c in range(3)], axis=1) / norm[:, None]
-            displacement[e] += shift[labels]
-            displacement[e, ~self._used] = anchor[e, ~self._used]
-        return displacement
+        return anchor_components(displacement, anchor, self._labels, self._used, _weights(mask, n))
 
 
 def transfer_displacements(source_neutral: ArrayLike, source_displacements: ArrayLike, target_neutral: ArrayLike,

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from facereg.errors import FaceRegError
 from facereg.export.frame import check_frame, in_frame
 from facereg.export.gltf import write_glb
 from facereg.export.interior import with_interior
+from facereg.registration.interior import frames_with_interior
 from facereg.render.raster import render_sequence, write_video
 
 
@@ -44,18 +43,8 @@ def write_mpeg4_animation(path: Path | str, animation, *, size: int = 512, progr
                   name=animation.name, animation_name=animation.name, extras=_amplitude_extras(animation))
     elif suffix in (".mp4", ".gif"):
         frames, faces, texture = animation.frames(), animation.faces, dict(animation.texture)
-        if mouth:
-            first = with_interior(dict(vertices=frames[0], faces=faces, **texture), base_name)
-            if len(first["vertices"]) > len(frames[0]):
-                from facereg.registration.interior import mouth_bag
-                from facereg.registration import load_base
-
-                bag = mouth_bag(load_base(base_name), faces, len(frames[0]))
-                frames = np.concatenate([frames, np.stack([bag.vertices(f) for f in frames])], axis=1)
-                faces = first["faces"]
-                texture = {key: first[key] for key in texture if key in first}
-                if "vertex_colors" in first and "texture" not in texture:
-                    texture["vertex_colors"] = first["vertex_colors"]
+        if mouth and base_name is not None:
+            frames, faces, texture = frames_with_interior(frames, faces, texture, base_names=(base_name,))
         frames = render_sequence(frames, faces, size=size, progress=progress, **texture)
         write_video(path, frames, fps=animation.frame_rate)
     else:

@@ -73,8 +73,10 @@ class RigSpeech(NamedTuple):
         return len(self.times_s)
 
     def frames(self) -> NDArray[np.float64]:
-        stacked = np.stack(list(self.targets.values())).reshape(len(self.targets), -1)
-        return self.vertices[None] + (self.weights @ stacked).reshape(len(self.weights), -1, 3)
+        """(f, n, 3) vertices per frame."""
+        from facereg.animation import frames_from_weights
+
+        return frames_from_weights(self.vertices, np.stack(list(self.targets.values())), self.weights)
 
 
 class FaceSpeech(NamedTuple):

@@ -283,7 +283,8 @@ def with_interior(arguments: dict, base_name: str | None) -> dict:
 _BASES = ("base_ibug68", "base_facereg48")
 
 
-def frames_with_interior(frames: NDArray, faces: NDArray, options: dict) -> tuple[NDArray, NDArray, dict]:
+def frames_with_interior(frames: NDArray, faces: NDArray, options: dict, *,
+                         base_names: tuple[str, ...] = _BASES) -> tuple[NDArray, NDArray, dict]:
     """Frames of a registered face, with the render options of :func:`facereg.render.render_mesh`
     (``uv``/``face_uv``/``texture`` or none), and the mouth bag appended as the GLB exports have it
     (:func:`with_interior`), so renders of open mouths are not see-through.
@@ -295,6 +296,8 @@ def frames_with_interior(frames: NDArray, faces: NDArray, options: dict) -> tupl
     faces : (m, 3) int
     options : dict
         Render options; a new dict is returned.
+    base_names : tuple of str
+        The bases the face may be in (default every shipped one).
 
     Returns
     -------
@@ -307,7 +310,7 @@ def frames_with_interior(frames: NDArray, faces: NDArray, options: dict) -> tupl
                      morph_targets={str(k): frames[k] - frames[0] for k in range(1, len(frames))})
     if options.get("texture") is not None:
         arguments.update(uv=options["uv"], face_uv=options.get("face_uv"), texture=options["texture"])
-    for base_name in _BASES:
+    for base_name in base_names:
         result = with_interior(arguments, base_name)
         if result is not arguments:
             break

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facereg.animation import MorphAnimation, exaggerate, frames_from_weights, sample_morph_animation
+from facereg.registration.interior import frames_with_interior
 from facereg.render.raster import contact_sheet, render_mesh, render_sequence, write_video
 
 
@@ -31,10 +32,6 @@ def _animation_options(animation: MorphAnimation, size: int) -> dict:
     return _options(size, animation.uv, animation.face_uv, animation.texture)
 
 
-def _with_mouth(frames, faces, options: dict):
-    from facereg.registration.interior import frames_with_interior
-
-    return frames_with_interior(frames, faces, options)
 
 
 def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int = 256, yaw_deg: float = 20.0,
@@ -58,7 +55,7 @@ def interpolation_sheet(animation: MorphAnimation, *, steps: int = 5, size: int 
     for name in names:
         displacement = animation.displacements[animation.target_names.index(name)]
         frames = animation.vertices[None] + weights[:, None, None] * displacement[None]
-        frames, faces, options = _with_mouth(frames, animation.faces, _animation_options(animation, size))
+        frames, faces, options = frames_with_interior(frames, animation.faces, _animation_options(animation, size))
         rows.append(render_sequence(frames, faces, yaw_deg=yaw_deg, **options))
     return contact_sheet(rows, row_labels=names, col_labels=[f"w = {w:.2f}" for w in weights])
 
@@ -85,7 +82,7 @@ def transfer_sheet(source: MorphAnimation, transferred: Sequence[MorphAnimation]
     rows = []
     for animation in [source, *transferred]:
         frames = np.stack([animation.vertices] + [animation.target(name) for name in names])
-        frames, faces, options = _with_mouth(frames, animation.faces, _animation_options(animation, size))
+        frames, faces, options = frames_with_interior(frames, animation.faces, _animation_options(animation, size))
         rows.append(render_sequence(frames, faces, yaw_deg=yaw_deg, **options))
     return contact_sheet(rows, row_labels=[f"{source.name} (source)", *labels], col_labels=["neutral", *names])
 
@@ -154,7 +151,7 @@ def mpeg4_expression_sheet(faces, *, expressions: Sequence[str] = MPEG4_EXPRESSI
         if not shaded and mesh is not None and mesh.texture is not None and mesh.uv is not None:
             options.update(uv=mesh.uv, face_uv=mesh.face_uv, texture=mesh.texture)
         frames = [face.vertices if name == "neutral" else expression(face, name, intensity) for name in expressions]
-        frames, faces_with_mouth, options = _with_mouth(np.stack(frames), face.faces, options)
+        frames, faces_with_mouth, options = frames_with_interior(np.stack(frames), face.faces, options)
         rows.append([render_mesh(frame, faces_with_mouth, **options) for frame in frames])
     return contact_sheet(rows, row_labels=list(faces), col_labels=list(expressions))
 
@@ -205,7 +202,7 @@ def rig_sheet(neutral: ArrayLike, faces: ArrayLike, names: Sequence[str], displa
     neutral = np.asarray(neutral, dtype=np.float64)
     displacements = np.asarray(displacements, dtype=np.float64)
     frames = np.concatenate([neutral[None], neutral[None] + displacements])
-    frames, faces, options = _with_mouth(frames, faces, _options(size, uv, face_uv, texture))
+    frames, faces, options = frames_with_interior(frames, faces, _options(size, uv, face_uv, texture))
     images = render_sequence(frames, faces, yaw_deg=yaw_deg, **options)
     labels = ["neutral", *names]
     font = _font(max(10, size // 12))
