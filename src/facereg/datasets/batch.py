@@ -741,6 +741,12 @@ def _stop(client, cluster, futures, *, quick: bool) -> None:
     if cluster is not None and processes_of(cluster):
         pids = processes_of(cluster)
     if quick:
+        import logging
+
+        # Workers stopped on purpose make distributed's nanny log tracebacks (a cancelled start-up,
+        # a killed process); the user asked to stop and gets the one line that says so.
+        quiet_logger, level = logging.getLogger("distributed"), logging.getLogger("distributed").level
+        quiet_logger.setLevel(logging.CRITICAL + 1)
         with contextlib.suppress(Exception):
             client.cancel(futures, force=True)
     for future in futures:
@@ -754,6 +760,8 @@ def _stop(client, cluster, futures, *, quick: bool) -> None:
     if cluster is not None:
         with contextlib.suppress(Exception):
             cluster.close(timeout=1 if quick else 10)
+    if quick:
+        quiet_logger.setLevel(level)
 
 
 def processes_of(cluster) -> list[int]:
