@@ -5,7 +5,10 @@ an ICT-FaceKit face (MPEG-4), and the ICT model's own ARKit-named shapes as a ri
 shapes). For each: the coarticulated visemes and, as the peer, the step cross-fade of
 ``facereg mpeg4 visemes`` (each viseme ramps in over 60 ms at its phoneme's start). Also how far the
 espeak-ng phoneme times can be trusted (pauses against the audio; library audio against the
-``espeak-ng -w`` program's) and what a sentence costs (synthesis, animation, MP4).
+``espeak-ng -w`` program's; which boundaries were moved back onto the audio, see
+:func:`facereg.io.speech.closures_to_stops` and :func:`~facereg.io.speech.nasal_releases`, with timing
+errors against both those and espeak's event times, and for the ICT faces the correlation on the event
+times) and what a sentence costs (synthesis, animation, MP4).
 Writes bench/results/speech.json (the rig and the MP4 under $FACEREG_CACHE/bench/speech).
 """
 
@@ -77,6 +80,28 @@ def espeak_checks() -> dict:
     return {"sentences": rows}
 
 
+ABLATION_FACES = ("ict (MPEG-4)", "ict_rig (ARKit GLB)")
+
+
+def timing_against_events(speech, events, coarticulation: bool) -> dict:
+    """Viseme timing errors of the animation built on `speech` against espeak's event times."""
+    from facereg.mpeg4.speech import phoneme_visemes, step_viseme_weights, viseme_timing_errors, viseme_weights
+
+    fine = np.arange(0.0, speech.phonemes[-1].end_s, 0.001)
+    visemes = phoneme_visemes(speech.phonemes, alphabet=speech.alphabet)
+    blend = viseme_weights if coarticulation else step_viseme_weights
+    errors = viseme_timing_errors(events.phonemes, blend(speech.phonemes, fine, visemes=visemes), fine,
+                                  visemes=visemes)
+    return {"timing_centre_vs_espeak_events_mean_abs_ms": float(np.abs(errors.centre_ms).mean()),
+            "timing_onset_vs_espeak_events_mean_abs_ms": float(np.abs(errors.onset_ms).mean())}
+
+
+def boundary_moves(speech, events) -> list:
+    """Phoneme starts moved off espeak's event times (closures, nasal releases), in ms."""
+    return [{"phoneme": new.phoneme, "event_s": old.start_s, "moved_ms": 1000 * (new.start_s - old.start_s)}
+            for new, old in zip(speech.phonemes, events.phonemes) if abs(new.start_s - old.start_s) > 1e-9]
+
+
 def main() -> None:
     out = cache_dir() / "bench" / "speech"
     out.mkdir(parents=True, exist_ok=True)
@@ -103,6 +128,9 @@ def main() -> None:
     faces["ict_rig (ARKit GLB)"] = ict_rig(out / "ict_rig.glb")
 
     speeches = {text: synthesize(text) for text in SENTENCES}
+    # espeak's own event times (a stop's closure counted in the phoneme before it, a vowel after a
+    # nasal starting late): the same phonemes, so timing errors can be given against both
+    event_times = {text: synthesize(text, acoustic_boundaries=False) for text in SENTENCES}
     results: dict = {"sentences": list(SENTENCES), "voice": "en", "rate_wpm": 160, "frame_rate": 25.0,
                      "envelope": "RMS in 40 ms windows, wideband", "faces": {}}
     for label, face in faces.items():
@@ -114,12 +142,21 @@ def main() -> None:
                 result = speech_for_face(face, speech, frame_rate=25.0, coarticulation=coarticulation)
                 row[method] = lipsync_report(result, speech, frame_rate=25.0)
                 row[method]["animation_s"] = time.perf_counter() - start
+                row[method].update(timing_against_events(speech, event_times[text], coarticulation))
+            if label in ABLATION_FACES:   # the same model on espeak's event times
+                raw = event_times[text]
+                result = speech_for_face(face, raw, frame_rate=25.0)
+                row["coarticulated_on_espeak_event_times"] = lipsync_report(result, raw, frame_rate=25.0)
             rows.append(row)
             print(f"{label:26s} {text[:40]:40s} r={row['coarticulated']['correlation']:.2f} "
                   f"(step {row['step']['correlation']:.2f}) timing "
                   f"{row['coarticulated']['timing_centre_mean_abs_ms']:.0f} ms "
                   f"(step {row['step']['timing_centre_mean_abs_ms']:.0f} ms)", flush=True)
         summary = {}
+        if label in ABLATION_FACES:
+            r = [row["coarticulated_on_espeak_event_times"]["correlation"] for row in rows]
+            summary["coarticulated_on_espeak_event_times"] = {"correlation_mean": float(np.mean(r)),
+                                                              "correlation_min": float(np.min(r))}
         for method in ("coarticulated", "step"):
             r = [row[method]["correlation"] for row in rows]
             summary[method] = {"correlation_mean": float(np.mean(r)), "correlation_min": float(np.min(r)),
@@ -127,7 +164,10 @@ def main() -> None:
                                "timing_centre_mean_abs_ms": float(np.mean([row[method]["timing_centre_mean_abs_ms"]
                                                                            for row in rows])),
                                "timing_onset_mean_abs_ms": float(np.mean([row[method]["timing_onset_mean_abs_ms"]
-                                                                          for row in rows]))}
+                                                                          for row in rows])),
+                               **{key: float(np.mean([row[method][key] for row in rows]))
+                                  for key in ("timing_centre_vs_espeak_events_mean_abs_ms",
+                                              "timing_onset_vs_espeak_events_mean_abs_ms")}}
         summary["correlation_ratio_coarticulated_over_step"] = (summary["coarticulated"]["correlation_mean"]
                                                                 / summary["step"]["correlation_mean"])
         results["faces"][label] = {"sentences": rows, "summary": summary}
@@ -150,6 +190,8 @@ def main() -> None:
                                     "synthesis_x_realtime": speech.duration_s / synthesis,
                                     "note": "wall clock on a 2-core machine shared with other jobs"}
     results["espeak"] = espeak_checks()
+    results["espeak"]["boundaries_moved"] = {text: boundary_moves(speeches[text], event_times[text])
+                                             for text in SENTENCES}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=1) + "\n")
     print(f"cost: synthesis {synthesis:.2f} s ({speech.duration_s / synthesis:.0f}x real time), animation "

@@ -97,9 +97,16 @@ def _read_rig(path: Path):
     return rig
 
 
-def _rig_lip_points(names: Sequence[str], displacements: NDArray) -> tuple[int, int | None]:
-    """Vertices standing for the lower and upper lip of a rig, found from its own shapes: the one that
-    mouthLowerDown moves most (else jawOpen), and the one mouthUpperUp moves most (else none)."""
+def _rig_lip_points(names: Sequence[str], vertices: NDArray, displacements: NDArray
+                    ) -> tuple[int, int | None, NDArray]:
+    """Vertices standing for the lower and upper lip of a rig, and the direction the mouth opens in.
+
+    The lower lip: the vertex mouthLowerDown moves most (else jawOpen); the opening direction: where
+    jawOpen (else mouthLowerDown) moves that vertex. The upper lip: the rest vertex nearest to the
+    lower one, above it along the opening direction, that jawOpen moves less than a quarter as far
+    (across the mouth, not beside it on the lower lip; a vertex off the midline, like the one
+    mouthUpperUp_L moves most, would turn a smile into "opening"). None when no vertex qualifies.
+    """
     columns = arkit_columns(names)
 
     def most_moved(shapes):
@@ -111,7 +118,16 @@ def _rig_lip_points(names: Sequence[str], displacements: NDArray) -> tuple[int, 
 
     lower = most_moved(("mouthLowerDown_L", "mouthLowerDown_R"))
     lower = most_moved(("jawOpen",)) if lower is None else lower
-    return lower, most_moved(("mouthUpperUp_L", "mouthUpperUp_R"))
+    jaw = displacements[columns["jawOpen"]]
+    down = jaw[lower] if np.linalg.norm(jaw[lower]) > 0 else displacements[
+        [columns[s] for s in ("mouthLowerDown_L", "mouthLowerDown_R") if s in columns]].sum(axis=0)[lower]
+    down = down / np.linalg.norm(down)
+    offset = vertices - vertices[lower]
+    candidate = (offset @ -down > 0) & (np.linalg.norm(jaw, axis=1) < 0.25 * np.linalg.norm(jaw[lower]))
+    if not candidate.any():
+        return lower, None, down
+    distance = np.where(candidate, np.linalg.norm(offset, axis=1), np.inf)
+    return lower, int(np.argmin(distance)), down
 
 
 def speech_for_face(face_path, speech: Speech, *, frame_rate: float = 25.0, landmarks_path=None,
@@ -135,14 +151,11 @@ def speech_for_face(face_path, speech: Speech, *, frame_rate: float = 25.0, land
         targets = dict(zip(rig.target_names, rig.displacements))
         animation = RigSpeech(face_path.stem, rig.vertices, rig.faces, targets, times, morph, float(frame_rate),
                               texture)
-        lower, upper = _rig_lip_points(rig.target_names, rig.displacements)
-        low = rig.vertices[lower] + morph @ rig.displacements[:, lower]
-        if upper is None:   # no upper-lip shape: the lower point's travel from rest
-            opening = np.linalg.norm(low - rig.vertices[lower], axis=1)
-        else:
-            up = rig.vertices[upper] + morph @ rig.displacements[:, upper]
-            gap = np.linalg.norm(low - up, axis=1)
-            opening = gap - np.linalg.norm(rig.vertices[lower] - rig.vertices[upper])
+        lower, upper, down = _rig_lip_points(rig.target_names, rig.vertices, rig.displacements)
+        # the lip gap along the opening direction (signed: lips pressed past each other count < 0)
+        low = morph @ rig.displacements[:, lower]
+        up = np.zeros_like(low) if upper is None else morph @ rig.displacements[:, upper]
+        opening = (low - up) @ down
         return FaceSpeech(animation, weights, opening, "arkit", coarticulation)
     from facereg.mpeg4.animate import animation as mpeg4_animation
     from facereg.mpeg4.deform import effective_faps

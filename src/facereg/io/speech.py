@@ -177,7 +177,7 @@ def _engine():
     return _STATE
 
 
-def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160) -> Speech:
+def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160, acoustic_boundaries: bool = True) -> Speech:
     """Speak `text` with espeak-ng: the audio and its phonemes (espeak's mnemonics) with times.
 
     Parameters
@@ -188,12 +188,16 @@ def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160) -> Speech:
         An espeak-ng voice name (``espeak-ng --voices``): "en", "en-us", "de", ...
     rate_wpm : int
         Speaking rate in words per minute (80..450).
+    acoustic_boundaries : bool
+        Move boundaries espeak reports off its own audio back onto it: a stop's silent closure
+        to the stop (:func:`closures_to_stops`), a vowel's start after a nasal to the nasal's
+        release (:func:`nasal_releases`). False keeps espeak's event times.
 
     Returns
     -------
     Speech
         Mono float audio at espeak's rate (22,050 Hz) and phonemes back to back; each starts at the
-        sample espeak reports for it, pauses are ``sil``. The audio is the one ``espeak-ng -w`` writes
+        sample espeak reports for it (but see `acoustic_boundaries`), pauses are ``sil``. The audio is the one ``espeak-ng -w`` writes
         (without its final pause): every synthesis runs in a forked child that starts espeak afresh,
         because espeak carries its voice source's state from one utterance to the next (a text
         spoken after another came out up to 33 ms longer) and cannot be restarted in one process.
@@ -211,7 +215,10 @@ def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160) -> Speech:
     audio = audio16.astype(np.float32) / 32768.0
     if len(audio) == 0 or not events:
         raise FaceRegError(f"espeak-ng produced no speech for {text[:40]!r}")
-    return Speech(audio, sample_rate, _espeak_phonemes(events, len(audio), sample_rate), "espeak")
+    phonemes = _espeak_phonemes(events, len(audio), sample_rate)
+    if acoustic_boundaries:
+        phonemes = nasal_releases(closures_to_stops(phonemes, audio16, sample_rate), audio, sample_rate)
+    return Speech(audio, sample_rate, phonemes, "espeak")
 
 
 def _synthesize_here(text: str, voice: str, rate_wpm: int) -> tuple[NDArray[np.int16], int, list]:
@@ -283,6 +290,113 @@ def _espeak_phonemes(events: list, sample_count: int, sample_rate: int) -> list[
     if phonemes[-1].end_s < duration:
         phonemes.append(TimedPhoneme(SILENCE, phonemes[-1].end_s, duration))
     return phonemes
+
+
+#: Shortest run of digital silence counted as a closure, and how far before the phoneme event it may end.
+CLOSURE_MIN_S = 0.005
+CLOSURE_GAP_S = 0.003
+#: What a closure leaves of the phoneme before it.
+CLOSURE_KEEP_S = 0.010
+
+
+def closures_to_stops(phonemes: Sequence[TimedPhoneme], audio: ArrayLike, sample_rate: int
+                      ) -> list[TimedPhoneme]:
+    """Give each phoneme the digital silence just before it (espeak's pre-pause: a stop's closure).
+
+    espeak-ng writes the closure of a stop (its ``prepause``: exact zero samples) *before* the stop's
+    phoneme event (synthesize.c, ``Generate``), so in the events the silent closure of "p" in "map" is
+    the end of the vowel, and lips would still be open during it. Phoneticians and forced aligners
+    count the closure as part of the stop (the lips are shut for a p during its closure). A run of
+    zero samples of at least :data:`CLOSURE_MIN_S` ending within :data:`CLOSURE_GAP_S` of a spoken
+    phoneme's start, inside a spoken previous phoneme, moves that boundary back to the run's start
+    (the previous phoneme keeps :data:`CLOSURE_KEEP_S`). Pauses (``sil``) are left as they are.
+
+    Parameters
+    ----------
+    phonemes : sequence of TimedPhoneme
+        Back to back, as from the phoneme events.
+    audio : (k,) array
+        The samples they were timed on (int16, or float: zero is ``|x| < 0.5 / 32768``).
+    sample_rate : int
+        Hz.
+    """
+    samples = np.asarray(audio)
+    silent = samples == 0 if samples.dtype.kind in "iu" else np.abs(samples) < 0.5 / 32768
+    out = list(phonemes)
+    for i in range(1, len(out)):
+        before, phoneme = out[i - 1], out[i]
+        if phoneme.phoneme == SILENCE or before.phoneme == SILENCE:
+            continue
+        lo = int(round((before.start_s + CLOSURE_KEEP_S) * sample_rate))
+        hi = min(int(round(phoneme.start_s * sample_rate)), len(silent))
+        if hi - lo < CLOSURE_MIN_S * sample_rate:
+            continue
+        window = silent[lo:hi]
+        zeros = np.flatnonzero(window)
+        if not len(zeros) or len(window) - (zeros[-1] + 1) > CLOSURE_GAP_S * sample_rate:
+            continue                   # no silence right before the phoneme
+        sounding = np.flatnonzero(~window[:zeros[-1] + 1])
+        run_start = sounding[-1] + 1 if len(sounding) else 0
+        if zeros[-1] + 1 - run_start < CLOSURE_MIN_S * sample_rate:
+            continue
+        boundary = (lo + run_start) / sample_rate
+        out[i - 1] = before._replace(end_s=boundary)
+        out[i] = phoneme._replace(start_s=boundary)
+    return out
+
+
+#: espeak-ng nasals, and the first letters of its English vowels (SAMPA plus espeak's 0, 3, V, a#, ...).
+ESPEAK_NASALS = ("m", "n", "N")
+_ESPEAK_VOWEL_START = "aeiouAEIOUV03@{"
+#: How far before a vowel's event its release from a nasal is looked for, and the energy window.
+RELEASE_SEARCH_S = 0.04
+RELEASE_WINDOW_S = 0.016
+
+
+def nasal_releases(phonemes: Sequence[TimedPhoneme], audio: ArrayLike, sample_rate: int
+                   ) -> list[TimedPhoneme]:
+    """Start each vowel that follows a nasal at the nasal's release, not at espeak's late event.
+
+    espeak-ng reports a vowel after a nasal or liquid only once the vowel's start (its formant
+    transition) has been generated (synthesize.c: "for vowels following a liquid or nasal, do the
+    phoneme event after the vowel-start"), 15 to 30 ms after the vowel sounds. A nasal's release
+    is abrupt (the lips or tongue open the mouth and the energy jumps: an acoustic landmark), so
+    the boundary moves to the steepest rise of the log energy (:data:`RELEASE_WINDOW_S` RMS, 2.5
+    ms steps) within :data:`RELEASE_SEARCH_S` before the event, when that is earlier than the event.
+    Liquids and glides (l, r, w, j) open gradually and are left as espeak times them.
+
+    Parameters
+    ----------
+    phonemes : sequence of TimedPhoneme
+        espeak-ng mnemonics, back to back.
+    audio : (k,) float array
+        The samples they were timed on, in [-1, 1].
+    sample_rate : int
+        Hz.
+    """
+    samples = np.asarray(audio, dtype=np.float64).ravel()
+    cumulative = np.concatenate([[0.0], np.cumsum(samples ** 2)])
+    half = RELEASE_WINDOW_S * sample_rate / 2
+    out = list(phonemes)
+    for i in range(1, len(out)):
+        nasal, vowel = out[i - 1], out[i]
+        if nasal.phoneme.rstrip("#-") not in ESPEAK_NASALS or vowel.phoneme[0] not in _ESPEAK_VOWEL_START:
+            continue
+        times = np.arange(max(nasal.start_s + 0.5 * nasal.duration_s, vowel.start_s - RELEASE_SEARCH_S),
+                          vowel.start_s + 0.0101, 0.0025)
+        if len(times) < 3:
+            continue
+        centre = times * sample_rate
+        lo = np.clip(np.round(centre - half).astype(np.int64), 0, len(samples))
+        hi = np.clip(np.round(centre + half).astype(np.int64), 0, len(samples))
+        energy = (cumulative[hi] - cumulative[lo]) / np.maximum(hi - lo, 1)
+        rise = np.diff(np.log(energy + 1e-8))
+        k = int(np.argmax(rise))
+        boundary = float((times[k] + times[k + 1]) / 2)
+        if boundary < vowel.start_s:
+            out[i - 1] = nasal._replace(end_s=boundary)
+            out[i] = vowel._replace(start_s=boundary)
+    return out
 
 
 # --- phoneme files ------------------------------------------------------------------------------------------

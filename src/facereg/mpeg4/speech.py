@@ -341,7 +341,10 @@ def arkit_columns(target_names: Sequence[str]) -> dict[str, int]:
 
 
 #: ARKit shapes of the "shape" group (lip width, rounding, protrusion); the others are "opening".
-ARKIT_SHAPE_GROUP = ("mouthFunnel", "mouthPucker", "mouthSmile_L", "mouthSmile_R", "mouthStretch_L",
+#: mouthFunnel is not among them: it rounds the lips *open* (13 mm between the lip midpoints on the
+#: ICT shapes every facereg rig carries, a third of jawOpen), so it is lip aperture, which must follow
+#: the consonants' closures; the rounding that spreads over neighbouring consonants is mouthPucker's.
+ARKIT_SHAPE_GROUP = ("mouthPucker", "mouthSmile_L", "mouthSmile_R", "mouthStretch_L",
                      "mouthStretch_R", "mouthShrugUpper", "mouthShrugLower")
 
 
