@@ -231,3 +231,56 @@ def test_lipsync_coarticulation_follows_the_audio_better_than_the_step_cross_fad
     ours, step = report["summary"]["coarticulated"], report["summary"]["step"]
     assert ours["correlation_mean"] > 0.55 and ours["correlation_mean"] > 1.5 * step["correlation_mean"]
     assert ours["timing_centre_mean_abs_ms"] < 20 < step["timing_centre_mean_abs_ms"]
+
+
+def test_rig_lip_opening_is_the_gap_across_the_midline(tmp_path, aligned):
+    """evaluate lipsync measures a rig's lips where they face each other: a smile that lifts the
+    mouth corner (where mouthUpperUp_L moves the lip most) opens nothing; mouthClose pressing
+    the lower lip up past the upper one counts as less than closed."""
+    from facereg.export.speech import load_speech, speech_for_face
+
+    vertices, faces = _grid(13)                           # a column of vertices on the midline x = 0
+    n = len(vertices)
+    x, y = vertices[:, 0], vertices[:, 1]
+    lower_lip, upper_lip = np.isclose(y, -10.0), np.isclose(y, 0.0)     # rows 10 mm apart
+
+    def lift(mask, dy):
+        delta = np.zeros((n, 3))
+        delta[:, 1] = np.where(mask, dy, 0.0)
+        return delta
+
+    side = np.clip(1 - np.abs(x - 30) / 30, 0, None)       # left half, strongest at x = 30 mm
+    targets = {"jawOpen": lift(y < -5, -10.0),
+               "mouthClose": lift(lower_lip, 20.0),
+               "mouthLowerDown_L": lift(lower_lip & (x >= 0), -2.0), "mouthLowerDown_R": lift(lower_lip & (x <= 0), -2.0),
+               "mouthUpperUp_L": lift(upper_lip, 3.0 * side), "mouthUpperUp_R": lift(upper_lip, 3.0 * side[::-1]),
+               "mouthSmile_L": lift(lower_lip | upper_lip, 8.0 * side)}
+    path = tmp_path / "rig.glb"
+    write_glb(path, vertices=vertices, faces=faces, morph_targets=targets)
+    phones = tmp_path / "bob_me.csv"                      # "Bob, me": IY smiles
+    phones.write_text("start,end,phone\n0.0,0.15,sil\n0.15,0.25,B\n0.25,0.55,AA1\n0.55,0.65,M\n0.65,0.9,IY1\n"
+                      "0.9,1.2,sp\n")
+    speech = load_speech(None, phonemes_path=phones, audio_path=aligned / "take.wav")
+    result = speech_for_face(path, speech)
+    names = list(targets)
+    weights = result.animation.weights
+    mid_low = np.flatnonzero(lower_lip & np.isclose(x, 0))[0]
+    mid_up = np.flatnonzero(upper_lip & np.isclose(x, 0))[0]
+    stacked = np.stack([targets[name] for name in names])
+    truth = weights @ (stacked[:, mid_up, 1] - stacked[:, mid_low, 1])
+    assert np.abs(weights[:, names.index("mouthSmile_L")]).max() > 0.05   # the take does smile
+    assert np.allclose(result.opening_mm, truth, atol=1e-6)
+    assert result.opening_mm.min() < 0 < result.opening_mm.max()
+
+
+def test_recording_after_the_last_phone_is_rest_not_the_last_phone(rig, aligned, tmp_path):
+    """Aligners' CSVs leave the trailing silence out; the mouth must rest there."""
+    phones = tmp_path / "no_trailing_sp.csv"
+    phones.write_text("start,end,phone\n0.15,0.25,B\n0.25,0.55,AA1\n0.55,0.65,M\n0.65,0.8,AA1\n")
+    out = tmp_path / "bob.glb"
+    result = runner.invoke(app, ["speak", "--face", str(rig), "--phonemes", str(phones),
+                                 "--audio", str(aligned / "take.wav"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    glb = read_glb_morphs(out)
+    jaw = glb.weights[:, glb.target_names.index("jawOpen")]
+    assert jaw[int(0.7 * 25)] > 0.5 and jaw[-1] < 0.02      # open on the last AA, at rest 0.4 s later

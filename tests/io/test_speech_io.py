@@ -186,3 +186,63 @@ def test_espeak_gives_the_same_audio_whatever_was_spoken_before():
     synthesize("Something else entirely, with a pause.")
     again = synthesize("Please open the window, it is far too warm in here.")
     assert np.array_equal(first.audio, again.audio) and first.phonemes == again.phonemes
+
+
+# ---- espeak's boundaries moved back onto its audio -----------------------------------------------------
+def _tone(seconds, rate, amplitude, f0=120.0):
+    t = np.arange(int(round(seconds * rate))) / rate
+    return amplitude * np.sin(2 * np.pi * f0 * t)
+
+
+def test_a_closure_of_zero_samples_joins_the_stop_after_it():
+    from facereg.io.speech import closures_to_stops
+
+    rate = 20000
+    # vowel 0.10 s (sound 0.06 s, then 0.04 s of digital silence: the closure), p 0.05 s, vowel 0.1 s
+    audio = np.concatenate([_tone(0.06, rate, 0.3), np.zeros(int(0.04 * rate)), _tone(0.15, rate, 0.3)])
+    phonemes = [TimedPhoneme("a", 0.0, 0.10), TimedPhoneme("p", 0.10, 0.15), TimedPhoneme("a", 0.15, 0.25)]
+    moved = closures_to_stops(phonemes, np.round(audio * 32767).astype(np.int16), rate)
+    assert moved[1].start_s == pytest.approx(0.06, abs=1e-4) and moved[0].end_s == moved[1].start_s
+    assert moved[1].end_s == 0.15 and moved[2] == phonemes[2]            # nothing else moves
+    # quiet but not silent (a fricative's noise) is no closure; nor is a pause before a pause
+    noisy = audio.copy()
+    noisy[int(0.06 * rate): int(0.10 * rate)] = 0.01
+    assert closures_to_stops(phonemes, noisy, rate) == phonemes
+    paused = [TimedPhoneme(SILENCE, 0.0, 0.10), *phonemes[1:]]
+    assert closures_to_stops(paused, audio, rate) == paused
+
+
+def test_a_vowel_after_a_nasal_starts_at_the_release():
+    from facereg.io.speech import nasal_releases
+
+    rate = 20000
+    # m murmur (quiet) until 0.18 s, then the vowel loud; espeak's event for the vowel at 0.20 s
+    audio = np.concatenate([_tone(0.18, rate, 0.03), _tone(0.2, rate, 0.3)])
+    phonemes = [TimedPhoneme("m", 0.0, 0.20), TimedPhoneme("a", 0.20, 0.38)]
+    moved = nasal_releases(phonemes, audio, rate)
+    assert moved[1].start_s == pytest.approx(0.18, abs=0.004) and moved[0].end_s == moved[1].start_s
+    # a liquid opens gradually: espeak's time is kept
+    liquid = [TimedPhoneme("l", 0.0, 0.20), TimedPhoneme("a", 0.20, 0.38)]
+    assert nasal_releases(liquid, audio, rate) == liquid
+
+
+@needs_espeak
+def test_espeak_stops_own_their_silent_closures():
+    """In espeak's audio every phoneme that starts on digital silence starts at that silence's
+    beginning (the lips shut for the p of "map" during its closure), and the timings still tile."""
+    text = "Bob and Mary bought a map of Paris in June."
+    speech = synthesize(text)
+    events = synthesize(text, acoustic_boundaries=False)
+    assert [p.phoneme for p in speech.phonemes] == [p.phoneme for p in events.phonemes]
+    starts = np.array([p.start_s for p in speech.phonemes])
+    assert np.allclose([p.end_s for p in speech.phonemes][:-1], starts[1:])
+    samples = np.round(speech.audio * 32768).astype(np.int64)
+    rate = speech.sample_rate
+    moved = {p.phoneme: round(1000 * (e.start_s - p.start_s)) for p, e in zip(speech.phonemes, events.phonemes)
+             if e.start_s - p.start_s > 0.02}
+    assert {"t", "p"} <= set(moved) and all(20 < ms < 60 for ms in moved.values())
+    for p, e in zip(speech.phonemes, events.phonemes):
+        if e.start_s - p.start_s > 0.02 and p.phoneme in ("p", "t"):
+            closure = samples[int(round(p.start_s * rate)) + 1: int(round(e.start_s * rate)) - 70]
+            assert np.all(closure == 0)                    # the moved part is the silent closure
+            assert samples[int(round(p.start_s * rate)) - 1] != 0     # and it starts where the sound stops

@@ -122,3 +122,36 @@ def test_envelope_and_correlation_find_a_known_lag():
     opening = 0.5 + 0.5 * np.sin(2 * np.pi * 2.0 * (times - 0.06))     # mouth 60 ms late
     at_zero, best, lag = lipsync_correlation(opening, envelope, frame_rate=fps)
     assert best > 0.95 and lag == pytest.approx(0.06) and at_zero < best
+
+
+def test_funnel_closes_with_the_jaw_for_a_consonant_while_pucker_spreads_through_it():
+    """mouthFunnel rounds the lips open, so it follows the opening dominance: between two /uw/ the
+    jaw rises for a /t/ and the funnel closes with it; mouthPucker (rounding without aperture)
+    follows the weaker shape dominance of the /t/ and carries on through it."""
+    utu = _timeline([SILENCE, "UW1", "T", "UW1", SILENCE], [0.2, 0.2, 0.08, 0.2, 0.2])
+    fine = np.arange(0.0, 0.88, 0.001)
+    weights = {group: viseme_weights(utu, fine, group=group) for group in ("opening", "shape")}
+    morph = arkit_weights(weights, ["jawOpen", "mouthFunnel", "mouthPucker"])
+    t_centre, vowel_centre = 440, 300
+    funnel = morph[t_centre, 1] / morph[vowel_centre, 1]
+    pucker = morph[t_centre, 2] / morph[vowel_centre, 2]
+    assert funnel < 0.25 and pucker > 0.4 and funnel < 0.5 * pucker
+
+
+@pytest.mark.skipif(not __import__("facereg.io.speech", fromlist=["x"]).espeak_available(),
+                    reason="needs espeak-ng (Debian package): run tools/install_speech_deps.sh")
+def test_every_bilabial_of_the_three_sentences_closes_the_lips():
+    """With espeak's closures given to the stops, each p, b, m of the three sentences has an instant
+    where its closure outweighs the vowels around it at least 4 to 1."""
+    from facereg.export.speech import SENTENCES
+    from facereg.io.speech import synthesize
+
+    for text in SENTENCES:
+        speech = synthesize(text)
+        fine = np.arange(0.0, speech.duration_s, 0.001)
+        opening = viseme_weights(speech.phonemes, fine, group="opening")
+        for p in speech.phonemes:
+            if p.phoneme in ("p", "b", "m"):
+                inside = (fine >= p.start_s) & (fine < p.end_s)
+                # p b m (or the rest shape, lips shut too, for a b after a pause) take over the aperture
+                assert opening[inside][:, [0, 1]].sum(axis=1).max() > 0.8, (text, p)

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from facereg.errors import FaceRegError, InputFileError
-from facereg.io.speech import Speech, read_phonemes, read_wav, synthesize, write_wav
+from facereg.io.speech import SILENCE, Speech, TimedPhoneme, read_phonemes, read_wav, synthesize, write_wav
 from facereg.mpeg4 import speech as visemes_mod
 from facereg.mpeg4.speech import (arkit_columns, arkit_weights, audio_envelope, frame_times, group_weights,
                                   lipsync_correlation, phoneme_visemes, step_viseme_weights, viseme_timing_errors,
@@ -52,6 +52,10 @@ def load_speech(text: str | None, *, voice: str = "en", rate_wpm: int = 160, pho
         raise InputFileError(f"the phonemes end at {phonemes[-1].end_s:.2f} s but {Path(audio_path).name} lasts "
                              f"{duration:.2f} s; give the audio they were aligned to", path=phonemes_path)
     phoneme_visemes(phonemes, source=str(phonemes_path))   # unknown symbols fail here, naming the file
+    if phonemes[-1].end_s < duration:
+        # aligners' CSVs leave the silence after the last phone out: the mouth rests there, it does
+        # not hold the last phone's shape to the end of the recording
+        phonemes = [*phonemes, TimedPhoneme(SILENCE, phonemes[-1].end_s, duration)]
     return Speech(audio, rate, phonemes, "auto")
 
 

@@ -348,7 +348,7 @@ def closures_to_stops(phonemes: Sequence[TimedPhoneme], audio: ArrayLike, sample
 #: espeak-ng nasals, and the first letters of its English vowels (SAMPA plus espeak's 0, 3, V, a#, ...).
 ESPEAK_NASALS = ("m", "n", "N")
 _ESPEAK_VOWEL_START = "aeiouAEIOUV03@{"
-#: How far before a vowel's event its release from a nasal is looked for, and the energy window.
+#: How far before a vowel's event its release from a nasal is looked for, and the energy windows.
 RELEASE_SEARCH_S = 0.04
 RELEASE_WINDOW_S = 0.016
 
@@ -361,8 +361,9 @@ def nasal_releases(phonemes: Sequence[TimedPhoneme], audio: ArrayLike, sample_ra
     transition) has been generated (synthesize.c: "for vowels following a liquid or nasal, do the
     phoneme event after the vowel-start"), 15 to 30 ms after the vowel sounds. A nasal's release
     is abrupt (the lips or tongue open the mouth and the energy jumps: an acoustic landmark), so
-    the boundary moves to the steepest rise of the log energy (:data:`RELEASE_WINDOW_S` RMS, 2.5
-    ms steps) within :data:`RELEASE_SEARCH_S` before the event, when that is earlier than the event.
+    the boundary moves to the largest jump of log energy from the :data:`RELEASE_WINDOW_S` before a
+    time to the one after it (2.5 ms steps) within :data:`RELEASE_SEARCH_S` before the event, when
+    that is earlier than the event.
     Liquids and glides (l, r, w, j) open gradually and are left as espeak times them.
 
     Parameters
@@ -376,7 +377,7 @@ def nasal_releases(phonemes: Sequence[TimedPhoneme], audio: ArrayLike, sample_ra
     """
     samples = np.asarray(audio, dtype=np.float64).ravel()
     cumulative = np.concatenate([[0.0], np.cumsum(samples ** 2)])
-    half = RELEASE_WINDOW_S * sample_rate / 2
+    width = int(round(RELEASE_WINDOW_S * sample_rate))
     out = list(phonemes)
     for i in range(1, len(out)):
         nasal, vowel = out[i - 1], out[i]
@@ -386,13 +387,15 @@ def nasal_releases(phonemes: Sequence[TimedPhoneme], audio: ArrayLike, sample_ra
                           vowel.start_s + 0.0101, 0.0025)
         if len(times) < 3:
             continue
-        centre = times * sample_rate
-        lo = np.clip(np.round(centre - half).astype(np.int64), 0, len(samples))
-        hi = np.clip(np.round(centre + half).astype(np.int64), 0, len(samples))
-        energy = (cumulative[hi] - cumulative[lo]) / np.maximum(hi - lo, 1)
-        rise = np.diff(np.log(energy + 1e-8))
-        k = int(np.argmax(rise))
-        boundary = float((times[k] + times[k + 1]) / 2)
+        at = np.round(times * sample_rate).astype(np.int64)
+
+        def energy(lo, hi):
+            lo, hi = np.clip(lo, 0, len(samples)), np.clip(hi, 0, len(samples))
+            return (cumulative[hi] - cumulative[lo]) / np.maximum(hi - lo, 1) + 1e-10
+
+        # the jump from the window before a time to the window after it peaks at the release itself
+        rise = np.log(energy(at, at + width)) - np.log(energy(at - width, at))
+        boundary = float(times[int(np.argmax(rise))])
         if boundary < vowel.start_s:
             out[i - 1] = nasal._replace(end_s=boundary)
             out[i] = vowel._replace(start_s=boundary)
