@@ -252,7 +252,8 @@ def test_rig_lip_opening_is_the_gap_across_the_midline(tmp_path, aligned):
     side = np.clip(1 - np.abs(x - 30) / 30, 0, None)       # left half, strongest at x = 30 mm
     targets = {"jawOpen": lift(y < -5, -10.0),
                "mouthClose": lift(lower_lip, 20.0),
-               "mouthLowerDown_L": lift(lower_lip & (x >= 0), -2.0), "mouthLowerDown_R": lift(lower_lip & (x <= 0), -2.0),
+               "mouthLowerDown_L": lift(lower_lip & (x >= 0), -2.0),
+               "mouthLowerDown_R": lift(lower_lip & (x <= 0), -2.0),
                "mouthUpperUp_L": lift(upper_lip, 3.0 * side), "mouthUpperUp_R": lift(upper_lip, 3.0 * side[::-1]),
                "mouthSmile_L": lift(lower_lip | upper_lip, 8.0 * side)}
     path = tmp_path / "rig.glb"

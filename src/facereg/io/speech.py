@@ -197,10 +197,11 @@ def synthesize(text: str, *, voice: str = "en", rate_wpm: int = 160, acoustic_bo
     -------
     Speech
         Mono float audio at espeak's rate (22,050 Hz) and phonemes back to back; each starts at the
-        sample espeak reports for it (but see `acoustic_boundaries`), pauses are ``sil``. The audio is the one ``espeak-ng -w`` writes
-        (without its final pause): every synthesis runs in a forked child that starts espeak afresh,
-        because espeak carries its voice source's state from one utterance to the next (a text
-        spoken after another came out up to 33 ms longer) and cannot be restarted in one process.
+        sample espeak reports for it (but see `acoustic_boundaries`), pauses are ``sil``. The audio
+        is the one ``espeak-ng -w`` writes (without its final pause): every synthesis runs in a
+        forked child that starts espeak afresh, because espeak carries its voice source's state
+        from one utterance to the next (a text spoken after another came out up to 33 ms longer)
+        and cannot be restarted in one process.
     """
     if not text or not text.strip():
         raise FaceRegError("no text to speak; give a sentence, or --phonemes FILE --audio WAV")
