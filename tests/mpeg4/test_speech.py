@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from facereg.errors import FaceRegError
-from facereg.io.speech import SILENCE, TimedPhoneme
+from facereg.io.speech import SILENCE, TimedPhoneme, espeak_available
 from facereg.mpeg4.speech import (ARKIT_VISEMES, arkit_key, arkit_weights, audio_envelope, frame_times,
                                   lipsync_correlation, phoneme_visemes, step_viseme_weights, viseme_fap_values,
                                   viseme_timing_errors, viseme_weights)
@@ -138,7 +138,7 @@ def test_funnel_closes_with_the_jaw_for_a_consonant_while_pucker_spreads_through
     assert funnel < 0.25 and pucker > 0.4 and funnel < 0.5 * pucker
 
 
-@pytest.mark.skipif(not __import__("facereg.io.speech", fromlist=["x"]).espeak_available(),
+@pytest.mark.skipif(not espeak_available(),
                     reason="needs espeak-ng (Debian package): run tools/install_speech_deps.sh")
 def test_every_bilabial_of_the_three_sentences_closes_the_lips():
     """With espeak's closures given to the stops, each p, b, m of the three sentences has an instant
