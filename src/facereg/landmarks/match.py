@@ -230,6 +230,7 @@ from facereg.mesh import FaceMesh
 ORDERS = ("confident-first", "best-first", "fixed")
 PROPAGATIONS = ("shepard", "none")
 APPEARANCES = ("patch", "point")
+DETECTORS = ("none", "dlib")
 _ALT_DISTANCE_MM = 5.0
 _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
@@ -414,7 +415,7 @@ def require_plausible(result: MatchResult, *, path=None) -> MatchResult:
 def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
                     pinned: Landmarks | None = None, alignment: Alignment | None = None,
                     hint: ArrayLike | None = None, hypotheses: int = 5, global_init: bool = True,
-                    **options) -> MatchResult:
+                    detector: str = "none", **options) -> MatchResult:
     """Find the model's landmarks on the input scan by structural graph matching (paper III-A),
     checking that the result is a plausible face.
 
@@ -436,6 +437,11 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         Alignment hypotheses tried at most.
     global_init : bool
         Add the pose- and framing-independent starts of :mod:`facereg.landmarks.init`.
+    detector : {"none", "dlib"}
+        ``"dlib"``: a plausible result's landmarks are then fused with dlib's 2-D iBUG-68 detector
+        run on renders of the input (:func:`facereg.landmarks.detect2d.fuse_with_detector`; needs
+        ``facereg[detector]``, whose model excludes commercial use). Default ``"none"``: see
+        "2-D detector" in the module docstring.
 
     Returns
     -------
@@ -445,6 +451,17 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     from facereg.landmarks.align import align_hypotheses
     from facereg.landmarks.plausibility import MAX_RIGID_SHAPE_DISTANCE, check, fit_reason
 
+    if detector not in DETECTORS:
+        raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
+    if detector == "dlib":   # the structural result first, then the 2-D detector's fusion
+        from facereg.landmarks.detect2d import fuse_with_detector, require_detector
+
+        require_detector()
+        result = match_landmarks(model_mesh, model_landmarks, input_mesh, pinned=pinned, alignment=alignment,
+                                 hint=hint, hypotheses=hypotheses, global_init=global_init, **options)
+        if not result.plausibility.plausible:
+            return result
+        return fuse_with_detector(result, input_mesh, model_mesh=model_mesh, model_landmarks=model_landmarks)
     names = tuple(model_landmarks.names)
     pinned_index, pinned_positions = _pinned_index(pinned, names)
     model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)

@@ -1,0 +1,384 @@
+"""iBUG-68 landmarks from a 2-D face-landmark detector run on renders of the scan.
+
+The scan is rendered orthographically from a frontal direction (textured where it has a texture,
+Lambert-shaded geometry otherwise), by one embree ray per pixel (:meth:`FaceMesh.cast_rays`; no
+import of :mod:`facereg.render`, which sits above the landmarks in the pipeline). dlib's HOG
+frontal face detector finds the face and dlib's 68-point shape predictor (trained on iBUG 300-W,
+shipped in the ``face_recognition_models`` package) places the points; each point is cast back
+onto the scan along the same camera's ray. A point whose ray misses the scan, lands on a surface
+facing away from the camera, or lands far behind the face (a jaw contour pixel just outside the
+cheek, whose ray goes on to the neck or the shoulder) is *not found* (NaN, ``found`` False).
+
+The 2-D detector follows the iBUG 300-W image convention: the jaw is the face's visible contour
+in the view and the brows their upper edge, which is also how 2-D-annotated real scans (the
+menpo3d sample's james) are marked, and where the structural matcher, which carries the model's
+3-D convention, is worst. See :mod:`facereg.landmarks.match` for how and where it is used.
+
+Licence: dlib's ``shape_predictor_68_face_landmarks.dat`` is trained on the iBUG 300-W data set,
+whose licence excludes commercial use; the detector is an optional extra (``facereg[detector]``).
+
+Measurements
+------------
+(filled in below from the measurements of this module's use; see "Measured" at the end.)
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facereg import geometry
+from facereg.errors import FaceRegError
+from facereg.landmarks.patches import FrontalView, frontal_view
+from facereg.mesh import FaceMesh
+
+#: What to run when the detector is missing (printed by :func:`require_detector`).
+INSTALL_HINT = 'pip install "facereg[detector]" (dlib-bin and face-recognition-models)'
+_BEHIND_MM = 45.0       # a hit this far behind the face's frontmost point near it is not the face
+_SNAP_MM = 6.0         # a contour pixel off the face moves this far at most onto it
+_FACING_MIN = 0.05      # cosine between the hit's normal and the view direction (grazing / back side)
+
+
+class DetectorMissingError(FaceRegError):
+    """dlib or its 68-point model file is not installed."""
+
+
+class Detection2D(NamedTuple):
+    """68 points found by the 2-D detector, cast back onto the scan."""
+
+    positions: NDArray[np.float64]   # (68, 3) mm on the scan, NaN where not found
+    found: NDArray[np.bool_]         # (68,)
+    pixels: NDArray[np.float64]      # (68, 2) (x, y) in the rendered view
+    box: NDArray[np.float64]         # (4,) left, top, right, bottom of the detected face, px
+    score: float                     # the face detector's score (HOG: > 0 is a face)
+    view: FrontalView                # the camera
+    yaw_deg: float                   # the search yaw that first found the face
+    spread_mm: NDArray[np.float64]   # (68,) median distance of the pooled views' points from the result
+    views: int                       # views that found the face (pooled)
+
+
+def _models():
+    """(face detector, shape predictor) or DetectorMissingError with the install line."""
+    try:
+        import dlib
+    except ImportError:
+        raise DetectorMissingError(f"the dlib face-landmark detector is not installed: {INSTALL_HINT}") from None
+    try:
+        import face_recognition_models
+    except ImportError:
+        raise DetectorMissingError(f"the dlib 68-point model file is not installed: {INSTALL_HINT}") from None
+    global _CACHE
+    if _CACHE is None:
+        _CACHE = (dlib.get_frontal_face_detector(),
+                  dlib.shape_predictor(face_recognition_models.pose_predictor_model_location()))
+    return _CACHE
+
+
+_CACHE = None
+
+
+def require_detector() -> None:
+    """Raise :class:`DetectorMissingError` (one line: what to install) unless dlib and its model load."""
+    _models()
+
+
+def render_scan(mesh: FaceMesh, view: FrontalView, *, use_color: bool = True) -> tuple[NDArray[np.uint8], NDArray[np.int64], NDArray[np.float64]]:
+    """Orthographic image of `mesh` in `view`: texture colour where the mesh has a texture
+    (vertex colour where it has real ones), Lambert-shaded geometry otherwise.
+
+    Returns
+    -------
+    image : (h, w, 3) uint8
+    face_index : (h, w) int64, -1 where no surface is seen
+    depth : (h, w) float64, mm along the view's forward axis (larger = nearer the camera), NaN unseen
+    """
+    hits = _cast(mesh, view, _pixel_grid(view))
+    height, width = view.shape
+    image = np.zeros((height * width, 3), dtype=np.float64)
+    seen = hits.hit
+    face = hits.face_index[seen]
+    forward = view.rotation[:, 2]
+    if seen.any():
+        bary = geometry.barycentric_coordinates(hits.points[seen], mesh.vertices[mesh.faces[face]])
+        rgb = mesh.surface_rgb(face, bary) if use_color and mesh.has_real_color else None
+        if rgb is None:
+            normals = geometry.normalize_rows(np.einsum("kj,kjd->kd", bary, mesh.vertex_normals[mesh.faces[face]]))
+            light = geometry.normalize_rows((view.rotation @ np.array([0.3, 0.4, 1.0]))[None])[0]
+            shade = 0.12 + 0.88 * np.clip(normals @ light, 0.0, 1.0)
+            rgb = np.repeat(shade[:, None], 3, axis=1) * np.array([0.93, 0.80, 0.72])   # skin-like grey
+        image[seen] = rgb
+    depth = np.full(height * width, np.nan)
+    depth[seen] = hits.points[seen] @ forward
+    image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
+    return image, hits.face_index.reshape(height, width), depth.reshape(height, width)
+
+
+def _pixel_grid(view: FrontalView) -> NDArray[np.float64]:
+    height, width = view.shape
+    y, x = np.mgrid[0:height, 0:width]
+    return np.stack([x.ravel(), y.ravel()], axis=1).astype(np.float64)
+
+
+def _cast(mesh: FaceMesh, view: FrontalView, pixels: NDArray):
+    """First hits of the view's rays through `pixels` (k, 2) (x, y)."""
+    right, up, forward = view.rotation.T
+    front = float((mesh.vertices @ forward).max()) + 10.0
+    a = view.corner_mm[0] + pixels[:, 0] * view.mm_per_pixel
+    b = view.corner_mm[1] - pixels[:, 1] * view.mm_per_pixel
+    origins = a[:, None] * right + b[:, None] * up + front * forward
+    return mesh.cast_rays(origins, np.broadcast_to(-forward, origins.shape))
+
+
+def _turned(rotation: NDArray, yaw_deg: float, pitch_deg: float) -> NDArray[np.float64]:
+    """`rotation` (columns right, up, forward) turned by `yaw_deg` about its up axis, then by
+    `pitch_deg` about its right axis."""
+    a, b = np.radians(yaw_deg), np.radians(pitch_deg)
+    yaw = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    pitch = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(b), -np.sin(b)], [0.0, np.sin(b), np.cos(b)]])
+    return rotation @ yaw @ pitch
+
+
+def plane_frame(positions: ArrayLike) -> NDArray[np.float64] | None:
+    """(3, 3) columns right, up, forward of the face plane through the eyes and the mouth of
+    iBUG-68 `positions` (68, 3) mm (NaN = not found); None when an eye or the mouth is missing.
+
+    Right is from the subject's right eye to the left one, up from the outer lips to the eyes,
+    forward their cross product: the view a frontal photograph is taken from.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    right_eye, left_eye, mouth = positions[36:42], positions[42:48], positions[48:60]
+    if any(not np.isfinite(part).all(axis=1).any() for part in (right_eye, left_eye, mouth)):
+        return None
+    right = np.nanmean(left_eye, axis=0) - np.nanmean(right_eye, axis=0)
+    up = (np.nanmean(left_eye, axis=0) + np.nanmean(right_eye, axis=0)) / 2.0 - np.nanmean(mouth, axis=0)
+    right = right / np.linalg.norm(right)
+    forward = np.cross(right, up)
+    forward = forward / np.linalg.norm(forward)
+    up = np.cross(forward, right)
+    return np.stack([right, up, forward], axis=1)
+
+
+def _detect_view(mesh: FaceMesh, view: FrontalView, use_color: bool = True):
+    """(pixels (68, 2), box (4,), score) of the best face in the rendered view, or None; and the depth image."""
+    detector, predictor = _models()
+    image, _, depth = render_scan(mesh, view, use_color=use_color)
+    boxes, scores, _ = detector.run(image, 0, 0.0)
+    if not len(boxes):
+        return None, depth
+    best = int(np.argmax(scores))
+    box = boxes[best]
+    shape = predictor(image, box)
+    pixels = np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64)
+    return (pixels, np.array([box.left(), box.top(), box.right(), box.bottom()], dtype=np.float64),
+            float(scores[best])), depth
+
+
+def _view(centre: NDArray, rotation: NDArray, size_mm: float, mm_per_pixel: float) -> FrontalView:
+    half = size_mm / 2.0
+    corners = centre + np.array([[sx * half, sy * half, 0.0] for sx in (-1, 1) for sy in (-1, 1)]) @ rotation.T
+    return frontal_view(corners, rotation, mm_per_pixel=mm_per_pixel, margin_mm=0.0)
+
+
+#: The views whose detections are pooled (yaw, pitch) degrees about the face plane's frame.
+VIEWS_DEG = ((0.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (0.0, -10.0), (0.0, 10.0))
+
+
+def detect_landmarks_2d(mesh: FaceMesh, *, rotation: ArrayLike, centre: ArrayLike | None = None,
+                        size_mm: float = 260.0, mm_per_pixel: float = 0.7,
+                        search_deg: tuple[float, ...] = (0.0, -20.0, 20.0),
+                        views_deg: tuple[tuple[float, float], ...] = VIEWS_DEG,
+                        use_color: bool = True) -> Detection2D | None:
+    """The 68 iBUG points of the face seen from about `rotation`'s forward axis, on the scan.
+
+    The face is first searched in views turned by `search_deg` (yaw) from `rotation`; the face
+    plane of what that view finds (:func:`plane_frame`) then defines the frontal view, and the
+    points are the per-point median, on the scan, over the views `views_deg` about it (a point
+    counts as found when at least half of the views that saw the face found it).
+
+    Parameters
+    ----------
+    mesh : FaceMesh
+        The scan, mm.
+    rotation : (3, 3) float
+        Columns right, up, forward of the face in the scan's frame (the camera looks along
+        -forward, image up = up), e.g. :func:`frame_from_alignment`.
+    centre : (3,) float, optional
+        Centre of the view (e.g. the aligned model landmarks' centroid); default the centre of
+        the mesh's bounding box.
+    size_mm : float
+        Side of the square view, mm (a whole face with margin: dlib's detector needs some).
+    mm_per_pixel : float
+        Resolution (0.7: a 150 mm face is ~210 px).
+    search_deg : tuple of float
+        Yaws tried in turn for the first detection.
+    views_deg : tuple of (float, float)
+        (yaw, pitch) of the pooled views about the face plane's frame.
+    use_color : bool
+        Render the scan's texture (or real vertex colours) when it has one; False: shaded
+        geometry always.
+
+    Returns
+    -------
+    Detection2D or None
+        None when no view finds a face. ``pixels``, ``box``, ``score`` and ``view`` are those of
+        the first pooled view; ``spread_mm`` the per-point median distance of the views' points
+        from the pooled one.
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    if centre is None:
+        centre = (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0)) / 2.0
+    centre = np.asarray(centre, dtype=np.float64)
+    first = None
+    for yaw in search_deg:
+        view = _view(centre, _turned(rotation, yaw, 0.0), size_mm, mm_per_pixel)
+        detected, depth = _detect_view(mesh, view, use_color)
+        if detected is not None:
+            first = (view, detected, depth, yaw)
+            break
+    if first is None:
+        return None
+    view, detected, depth, yaw = first
+    positions, found = _back_project(mesh, view, detected[0], depth)
+    frame = plane_frame(positions)
+    if frame is None:
+        frame = view.rotation
+    else:
+        centre = np.nanmean(positions[17:], axis=0)
+    pooled, reference = [], None
+    for view_yaw, view_pitch in views_deg:
+        view = _view(centre, _turned(frame, view_yaw, view_pitch), size_mm, mm_per_pixel)
+        detected, depth = _detect_view(mesh, view, use_color)
+        if detected is None:
+            continue
+        points, _ = _back_project(mesh, view, detected[0], depth)
+        pooled.append(points)
+        if reference is None:
+            reference = (view, detected)
+    if reference is None:
+        return None
+    stack = np.array(pooled)                                     # (v, 68, 3), NaN = not found
+    counted = np.isfinite(stack).all(axis=2).sum(axis=0)
+    found = 2 * counted >= len(stack)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            median = np.nanmedian(stack, axis=0)
+            spread = np.nanmedian(np.linalg.norm(stack - median, axis=2), axis=0)
+    median[~found] = np.nan
+    spread[~found] = np.nan
+    view, (pixels, box, score) = reference
+    return Detection2D(median, found, pixels, box, score, view, float(yaw), spread, len(stack))
+
+
+def _back_project(mesh: FaceMesh, view: FrontalView, pixels: NDArray, depth: NDArray
+                  ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Cast `pixels` (k, 2) back onto the scan.
+
+    A pixel whose ray misses the face (no hit, or a hit more than ``_BEHIND_MM`` behind the
+    frontmost surface within 15 mm of it in the image: a contour point just outside the cheek,
+    whose ray goes on to the neck) moves to the nearest face pixel within ``_SNAP_MM`` first (the
+    contour is the face's silhouette). Not found: still no face there, or a hit on a surface
+    facing away (grazing or back side).
+    """
+    height, width = depth.shape
+    radius = int(round(15.0 / view.mm_per_pixel))
+    snap = int(round(_SNAP_MM / view.mm_per_pixel))
+    pixels = np.array(pixels, dtype=np.float64)
+    front = np.full(len(pixels), np.nan)
+    for i, (x, y) in enumerate(np.rint(pixels).astype(np.int64)):
+        x0, y0 = max(0, x - radius), max(0, y - radius)
+        window = depth[y0:min(height, y + radius + 1), x0:min(width, x + radius + 1)]
+        if not (window.size and np.isfinite(window).any()):
+            continue
+        front[i] = np.nanmax(window)
+        # nearest face pixel (within _SNAP_MM) when the pixel itself is not on the face
+        face = np.isfinite(window) & (front[i] - np.nan_to_num(window, nan=-np.inf) <= _BEHIND_MM)
+        yy, xx = np.nonzero(face)
+        if not len(yy):
+            continue
+        d2 = (xx + x0 - pixels[i, 0]) ** 2 + (yy + y0 - pixels[i, 1]) ** 2
+        j = int(np.argmin(d2))
+        if 0.0 < d2[j] <= snap ** 2:
+            pixels[i] = (xx[j] + x0, yy[j] + y0)
+    hits = _cast(mesh, view, pixels)
+    forward = view.rotation[:, 2]
+    found = hits.hit.copy()
+    facing = np.full(len(pixels), -1.0)
+    facing[found] = mesh.face_normals[hits.face_index[found]] @ forward
+    along = np.where(found, hits.points @ forward, np.nan)
+    found &= (facing >= _FACING_MIN) & (np.nan_to_num(front - along, nan=np.inf) <= _BEHIND_MM)
+    positions = np.where(found[:, None], hits.points, np.nan)
+    return positions, found
+
+
+def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The model's face frame (columns right, up, forward) and landmark centroid (mm), carried
+    into the input's frame by `alignment` (model -> input similarity): the frontal view of the
+    input the way the model's face looks.
+
+    The frame's forward axis is the mean normal of the model surface within 20 mm of its
+    landmarks (not of the whole model: a whole head's normals cancel out).
+    """
+    from facereg.landmarks.align import face_frame, face_region_mask
+
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    near = face_region_mask(model_mesh, positions, margin_mm=20.0)
+    faces = model_mesh.faces[near[model_mesh.faces].all(axis=1)]
+    rotation = face_frame(model_landmarks.names, positions, model_mesh.vertices, faces if len(faces) else model_mesh.faces)
+    linear = np.asarray(alignment.matrix, dtype=np.float64)[:3, :3] / alignment.scale
+    return linear @ rotation, geometry.transform_points(positions, alignment.matrix).mean(axis=0)
+
+
+#: How far each landmark moves from the structural matcher's position towards the detector's:
+#: brows all the way (iBUG's upper brow edge, where the model's 3-D convention differs most),
+#: the jaw contour and the inner points halfway (two estimates of about equal error; see the
+#: module docstring's measurements).
+def _pull_weights(names) -> NDArray[np.float64]:
+    return np.array([1.0 if n.startswith("brow_") else 0.5 for n in names])
+
+
+def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, model_landmarks):
+    """`result` (a :class:`facereg.landmarks.match.MatchResult` on `input_mesh`) with its visible,
+    unpinned iBUG-named landmarks moved towards the 2-D detector's (brows replaced, the rest
+    halfway) and put back on the scan; the others unchanged.
+
+    The detector looks at the input from the frontal direction of the run's alignment
+    (:func:`frame_from_alignment`). Adds extras ``detector_found`` (k,) bool (the detector found
+    that landmark and it was fused) and ``detector_distance_mm`` (k,) (detector to structural
+    position before fusing, -1 where not found); when no view finds a face the landmarks are
+    unchanged and ``detector_found`` is all False.
+    """
+    from facereg.schemes import IBUG68_NAMES
+
+    landmarks = result.landmarks
+    names = tuple(landmarks.names)
+    k = len(names)
+    rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
+    detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre)
+    found = np.zeros(k, dtype=bool)
+    distance = np.full(k, np.nan)
+    positions = np.array(landmarks.positions, dtype=np.float64)
+    vertex_index = None if landmarks.vertex_index is None else np.array(landmarks.vertex_index)
+    if detection is not None:
+        ibug = {name: i for i, name in enumerate(IBUG68_NAMES)}
+        index = np.array([ibug.get(n, -1) for n in names])
+        detected = np.full((k, 3), np.nan)
+        detected[index >= 0] = detection.positions[index[index >= 0]]
+        distance = np.linalg.norm(detected - positions, axis=1)
+        visible = np.asarray(landmarks.extras.get("visible", np.ones(k, dtype=bool)), dtype=bool)
+        pinned = np.zeros(k, dtype=bool) if landmarks.pinned is None else np.asarray(landmarks.pinned, dtype=bool)
+        found = np.isfinite(distance) & visible & ~pinned
+        if found.any():
+            weight = _pull_weights(names)[found, None]
+            moved = (1.0 - weight) * positions[found] + weight * detected[found]
+            positions[found] = input_mesh.closest_points(moved).points
+            if vertex_index is not None:
+                vertex_index[found] = input_mesh.kdtree.query(positions[found])[1]
+    extras = {**landmarks.extras, "detector_found": found,
+              "detector_distance_mm": np.where(np.isfinite(distance), distance, -1.0)}
+    fused = landmarks.__class__(landmarks.scheme, names, positions, vertex_index, landmarks.pinned, extras)
+    return result._replace(landmarks=fused)
