@@ -701,17 +701,27 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                                              "right inner eye corner, left inner eye corner, nose tip "
                                                              "(subject's sides), as 'x,y,z;x,y,z;x,y,z' in the input's "
                                                              "unit or a landmark file holding iBUG 39, 42, 30.")] = None,
+                 detector: Annotated[str, typer.Option("--detector", help="Fuse the result with a 2-D face-landmark "
+                                                       "detector run on renders of the scan: dlib (iBUG-68 points, "
+                                                       "pip install 'facereg[detector]'; its model excludes "
+                                                       "commercial use) or none.")] = "none",
                  overwrite: OverwriteOption = False) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
     import numpy as np
 
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
-    from facereg.landmarks.match import APPEARANCES, HINT_NAMES, match_landmarks, require_plausible
+    from facereg.landmarks.match import APPEARANCES, DETECTORS, HINT_NAMES, match_landmarks, require_plausible
     from facereg.units import MM_PER_UNIT
 
     if appearance not in APPEARANCES:
         raise FaceRegError(f"unknown --appearance {appearance!r}; use {' or '.join(APPEARANCES)}")
+    if detector not in DETECTORS:
+        raise FaceRegError(f"unknown --detector {detector!r}; use {' or '.join(DETECTORS)}")
+    if detector == "dlib":   # before any work: say what to install
+        from facereg.landmarks.detect2d import require_detector
+
+        require_detector()
     _check_suffix(out_path, (".json", ".pp", ".ljson"), "output")
     hint_file = Path(hint) if hint is not None and Path(hint).suffix.lower() in (".json", ".pp", ".ljson") else None
     target = _claim(out_path, "landmark", inputs=[input_mesh, model, model_landmarks, pinned, hint_file],
@@ -737,7 +747,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                    "corner; left inner eye corner; nose tip) or a landmark file")
             hint_points = hint_points * MM_PER_UNIT[scan.source_unit]
     result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
-                             appearance=appearance, deform=deform, hint=hint_points)
+                             appearance=appearance, deform=deform, hint=hint_points, detector=detector)
     verdict = require_plausible(result, path=input_mesh).plausibility
     landmarks = result.landmarks
     landmarks = landmarks.__class__(landmarks.scheme, landmarks.names, landmarks.positions, landmarks.vertex_index,

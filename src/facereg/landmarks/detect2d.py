@@ -59,20 +59,30 @@ class Detection2D(NamedTuple):
     views: int                       # views that found the face (pooled)
 
 
+def model_path():
+    """Path of dlib's 68-point model file in the installed ``face_recognition_models`` package,
+    found without importing it (its ``__init__`` needs ``pkg_resources``, which new setuptools
+    no longer ship); DetectorMissingError with the install line when absent."""
+    from importlib.util import find_spec
+    from pathlib import Path
+
+    spec = find_spec("face_recognition_models")
+    for folder in (spec.submodule_search_locations or []) if spec is not None else []:
+        path = Path(folder) / "models" / "shape_predictor_68_face_landmarks.dat"
+        if path.is_file():
+            return path
+    raise DetectorMissingError(f"the dlib 68-point model file is not installed: {INSTALL_HINT}")
+
+
 def _models():
     """(face detector, shape predictor) or DetectorMissingError with the install line."""
-    try:
-        import dlib
-    except ImportError:
-        raise DetectorMissingError(f"the dlib face-landmark detector is not installed: {INSTALL_HINT}") from None
-    try:
-        import face_recognition_models
-    except ImportError:
-        raise DetectorMissingError(f"the dlib 68-point model file is not installed: {INSTALL_HINT}") from None
     global _CACHE
     if _CACHE is None:
-        _CACHE = (dlib.get_frontal_face_detector(),
-                  dlib.shape_predictor(face_recognition_models.pose_predictor_model_location()))
+        try:
+            import dlib
+        except ImportError:
+            raise DetectorMissingError(f"the dlib face-landmark detector is not installed: {INSTALL_HINT}") from None
+        _CACHE = (dlib.get_frontal_face_detector(), dlib.shape_predictor(str(model_path())))
     return _CACHE
 
 
@@ -291,7 +301,8 @@ def _back_project(mesh: FaceMesh, view: FrontalView, pixels: NDArray, depth: NDA
     front = np.full(len(pixels), np.nan)
     for i, (x, y) in enumerate(np.rint(pixels).astype(np.int64)):
         x0, y0 = max(0, x - radius), max(0, y - radius)
-        window = depth[y0:min(height, y + radius + 1), x0:min(width, x + radius + 1)]
+        x1, y1 = min(width, x + radius + 1), min(height, y + radius + 1)
+        window = depth[y0:max(y0, y1), x0:max(x0, x1)]
         if not (window.size and np.isfinite(window).any()):
             continue
         front[i] = np.nanmax(window)

@@ -1,0 +1,130 @@
+"""The 2-D landmark detector on renders of a scan: back-projection, james, fusion, missing model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from facereg.cli import app
+from facereg.io.landmarks import Landmarks
+from facereg.landmarks import detect2d
+from facereg.landmarks.evaluate import LANDMARK_GROUPS
+from facereg.mesh import FaceMesh
+from facereg.schemes import IBUG68_NAMES
+
+INSTALL = 'pip install "facereg[detector]" (dlib-bin and face-recognition-models)'
+
+
+def _need_detector():
+    try:
+        detect2d.require_detector()
+    except detect2d.DetectorMissingError as exc:
+        pytest.skip(f"needs the 2-D detector: {exc}")
+
+
+def _bump(n: int = 81) -> FaceMesh:
+    """A 120 mm square with a 30 mm bump, facing +z."""
+    x, y = np.meshgrid(np.linspace(-60, 60, n), np.linspace(-60, 60, n))
+    z = 30.0 * np.exp(-(x ** 2 + y ** 2) / (2 * 25.0 ** 2))
+    vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
+    a, b, c, d = i.ravel(), i.ravel() + 1, i.ravel() + n, i.ravel() + n + 1
+    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return FaceMesh(vertices=vertices, faces=faces)
+
+
+def test_back_projection_returns_the_surface_point_seen_at_a_pixel():
+    mesh = _bump()
+    view = detect2d._view(np.zeros(3), np.eye(3), 140.0, 0.5)
+    image, face_index, depth = detect2d.render_scan(mesh, view)
+    assert image.shape == (*view.shape, 3) and (face_index >= 0).mean() > 0.7
+    points = mesh.closest_points(np.array([[0.0, 0.0, 40.0], [20.0, -10.0, 30.0], [-35.0, 25.0, 10.0]])).points
+    back, found = detect2d._back_project(mesh, view, view.pixels(points), depth)
+    assert found.all()
+    # the pixel grid's 0.5 mm rounding is all that separates them
+    assert np.linalg.norm(back - points, axis=1).max() < 0.5
+    # off the mesh, farther than the contour snap: not found
+    off, found = detect2d._back_project(mesh, view, np.array([[-100.0, -100.0]]), depth)
+    assert not found.any() and np.isnan(off).all()
+
+
+def test_detector_finds_james_face_near_its_own_landmarks(menpo_dir):
+    _need_detector()
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+
+    james = load_mesh(menpo_dir / "james.obj")
+    truth = james.closest_points(read_landmarks(menpo_dir / "james.ljson", unit="mm").positions).points
+    found = detect2d.detect_landmarks_2d(james, rotation=detect2d.plane_frame(truth), centre=truth[17:].mean(axis=0))
+    assert found is not None and found.views >= 3
+    assert found.found.sum() >= 64
+    errors = np.linalg.norm(found.positions - truth, axis=1)
+    group = {g: float(np.nanmean(errors[i])) for g, i in LANDMARK_GROUPS.items()}
+    # measured 3.2 mm over the inner 51 (brows 3.5, nose 3.3, eyes 2.2, mouth 3.6) and 13.6 mm on
+    # the jaw contour (a silhouette point's depth is ill-defined; see the module docstring)
+    assert np.nanmean(errors[17:]) < 4.0, group
+    assert group["eyes"] < 3.0 and group["brows"] < 4.5 and group["jaw"] < 16.0, group
+    assert np.nanmax(errors[17:]) < 12.0
+
+
+def test_fusion_replaces_brows_halves_the_rest_and_keeps_pinned_and_hidden(monkeypatch):
+    mesh = _bump()
+    k = len(IBUG68_NAMES)
+    rng = np.random.default_rng(0)
+    start = mesh.closest_points(np.c_[rng.uniform(-30, 30, (k, 2)), np.full(k, 40.0)]).points
+    target = mesh.closest_points(start + np.c_[rng.uniform(-4, 4, (k, 2)), np.zeros(k)]).points
+    pinned = np.zeros(k, dtype=bool)
+    pinned[30] = True
+    visible = np.ones(k, dtype=bool)
+    visible[8] = False
+    landmarks = Landmarks("ibug68", IBUG68_NAMES, start, pinned=pinned, extras={"visible": visible})
+    detected = target.copy()
+    detected[48] = np.nan     # not found
+    fake = detect2d.Detection2D(detected, np.isfinite(detected).all(axis=1), np.zeros((k, 2)), np.zeros(4), 1.0,
+                                None, 0.0, np.zeros(k), 5)
+    monkeypatch.setattr(detect2d, "detect_landmarks_2d", lambda *a, **kw: fake)
+    monkeypatch.setattr(detect2d, "frame_from_alignment", lambda *a: (np.eye(3), np.zeros(3)))
+
+    class Result:
+        def __init__(self, landmarks, alignment=None):
+            self.landmarks, self.alignment = landmarks, alignment
+
+        def _replace(self, landmarks):
+            return Result(landmarks)
+
+    fused = detect2d.fuse_with_detector(Result(landmarks), mesh, model_mesh=mesh, model_landmarks=landmarks).landmarks
+    moved = fused.extras["detector_found"]
+    assert not moved[[8, 30, 48]].any() and moved.sum() == k - 3
+    np.testing.assert_array_equal(fused.positions[[8, 30, 48]], start[[8, 30, 48]])
+    brows = np.arange(17, 27)
+    np.testing.assert_allclose(fused.positions[brows], target[brows], atol=1e-6)
+    rest = np.setdiff1d(np.flatnonzero(moved), brows)
+    halfway = mesh.closest_points((start[rest] + target[rest]) / 2).points
+    np.testing.assert_allclose(fused.positions[rest], halfway, atol=1e-6)
+    assert mesh.closest_points(fused.positions).distance_mm.max() < 1e-6     # on the scan
+
+
+def test_missing_model_file_says_how_to_install(monkeypatch):
+    import importlib.util
+
+    monkeypatch.setattr(detect2d, "_CACHE", None)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None)
+    with pytest.raises(detect2d.DetectorMissingError) as caught:
+        detect2d.model_path()
+    assert str(caught.value) == f"the dlib 68-point model file is not installed: {INSTALL}"
+
+
+def test_missing_dlib_exits_2_with_one_line(monkeypatch, tmp_path):
+    import sys
+
+    monkeypatch.setattr(detect2d, "_CACHE", None)
+    monkeypatch.setitem(sys.modules, "dlib", None)     # import dlib raises ImportError
+    scan = tmp_path / "scan.obj"
+    scan.write_text("v 0 0 0\nv 100 0 0\nv 0 100 0\nf 1 2 3\n")
+    result = CliRunner().invoke(app, ["landmark", str(scan), "--model", str(scan), "--model-landmarks",
+                                      str(tmp_path / "m.json"), "-o", str(tmp_path / "out.json"),
+                                      "--detector", "dlib"])
+    assert result.exit_code == 2, result.output
+    assert result.stderr == f"error: the dlib face-landmark detector is not installed: {INSTALL}\n"
+    assert not (tmp_path / "out.json").exists()
