@@ -17,9 +17,59 @@ menpo3d sample's james) are marked, and where the structural matcher, which carr
 Licence: dlib's ``shape_predictor_68_face_landmarks.dat`` is trained on the iBUG 300-W data set,
 whose licence excludes commercial use; the detector is an optional extra (``facereg[detector]``).
 
-Measurements
-------------
-(filled in below from the measurements of this module's use; see "Measured" at the end.)
+Views
+-----
+:func:`detect_landmarks_2d` searches the face in the view given (e.g. the run's alignment,
+:func:`frame_from_alignment`), takes the face plane of what it finds (eyes and outer lips,
+:func:`plane_frame`) as the frontal view, and pools five views about it (frontal, +-10 deg yaw
+and pitch) by a per-point median. Measured on james (template -> james's alignment): the
+alignment's own frame looked from 30 deg below (the template's mean normal near its landmarks
+points down); from it, one view gave brows 4.1, nose 5.3, eyes 2.8 mm; each of nine views of a
++-10 deg grid about it gave brows 2.5-9.5, nose 3.6-5.7 mm (the detector is view-sensitive); the
+face-plane frame plus the five-view median: brows 2.7-2.8, nose 2.7, eyes 2.2-2.4, mouth 2.9 mm.
+0.7 mm per pixel (a face ~210 px) measured as good as 0.5 (0.35: jaw worse, 18 mm); the HOG
+detector finds the face without upsampling (0.17 s a view instead of 0.6 s). Shaded geometry
+instead of james's texture: brows 7.0, eyes 4.3, jaw 18.7 mm (so a textured scan is rendered
+with its texture), but on the geometry-only MeshMonk demo face the shaded views still put its eye
+corners within 0.9 mm.
+
+Contour points: a jaw pixel just outside the cheek sends its ray to the neck (6-7 of james's 17
+were "not found"); moving such pixels onto the nearest face pixel within 6 mm (the silhouette)
+finds all 17 (jaw 13.6 mm from james's namesakes, 11 mm from james's contour polyline). The jaw
+stays the detector's weakest group everywhere: a 2-D contour point's depth is ill-defined (a
+1 mm shift in the image moves it several mm along the cheek), and james's beard shifts the chin.
+
+Fusion with the structural result (:func:`fuse_with_detector`), measured on template -> james
+(68 / inner 51 mm), james -> demo face (5 points), and 7 pairs of the widened synthetic database
+(mean over the visible truth; structural alone 7.63 / 4.42, 3.46, 3.32):
+
+==============================================  =============  =====  =========
+fusion                                          james          demo   synthetic
+==============================================  =============  =====  =========
+replace every found point                       5.40 / 2.67    2.07   6.33
+replace where the two differ by > 4 mm          5.50 / 2.80    1.77   5.96
+replace where the two differ by > 8 mm          5.67 / 3.12    3.46   5.38
+> 4 mm and the views agree (spread < 2 mm)      7.04 / 3.63    1.77   4.93
+replace where the structural confidence < 0.2   7.53 / 4.29    3.46   4.92
+replace jaw + brows                             5.67 / 3.03    3.46   --
+halfway, every found point                      4.77 / 2.84    2.35   4.08
+brows replaced, the rest halfway (kept)         4.52 / 2.51    2.35   4.47
+pin the detector's jaw + brows, match again     6.79 / 4.53    --     --
+==============================================  =============  =====  =========
+
+End to end (``match_landmarks(detector="dlib")``, points put back on the scan): james 4.50 / 2.51
+mm, demo 2.33 mm; the first 2 people of ``bench/landmarks_wide.py --quick`` (19 pairs):
+SYNTH_SHORT. The synthetic ground truth is ICT's 3-D landmark convention, which the model
+carries and the structural matcher follows to 1-2 mm; the detector run on the synthetic models
+themselves is 15-17 mm from their jaw and 3.7-8 mm from their brows, so no per-point gate found
+here separates "the structural point is wrong" (james's brows) from "the detector follows
+another convention" (the synthetic brows and jaw). Hence ``detector="none"`` by default, and
+``"dlib"`` for real scans whose landmarks should follow the iBUG 300-W image convention.
+
+Not done: the detector as a global-initialisation hypothesis (three detected points -> a
+similarity start) and as an independent plausibility check; both need views from directions
+the alignment has not given yet (the detector is frontal-only), and no scan here fails the
+current global search.
 """
 
 from __future__ import annotations
@@ -94,7 +144,8 @@ def require_detector() -> None:
     _models()
 
 
-def render_scan(mesh: FaceMesh, view: FrontalView, *, use_color: bool = True) -> tuple[NDArray[np.uint8], NDArray[np.int64], NDArray[np.float64]]:
+def render_scan(mesh: FaceMesh, view: FrontalView, *, use_color: bool = True
+                ) -> tuple[NDArray[np.uint8], NDArray[np.int64], NDArray[np.float64]]:
     """Orthographic image of `mesh` in `view`: texture colour where the mesh has a texture
     (vertex colour where it has real ones), Lambert-shaded geometry otherwise.
 
@@ -326,7 +377,8 @@ def _back_project(mesh: FaceMesh, view: FrontalView, pixels: NDArray, depth: NDA
     return positions, found
 
 
-def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment
+                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The model's face frame (columns right, up, forward) and landmark centroid (mm), carried
     into the input's frame by `alignment` (model -> input similarity): the frontal view of the
     input the way the model's face looks.
@@ -339,7 +391,8 @@ def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment) -> tu
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     near = face_region_mask(model_mesh, positions, margin_mm=20.0)
     faces = model_mesh.faces[near[model_mesh.faces].all(axis=1)]
-    rotation = face_frame(model_landmarks.names, positions, model_mesh.vertices, faces if len(faces) else model_mesh.faces)
+    rotation = face_frame(model_landmarks.names, positions, model_mesh.vertices,
+                          faces if len(faces) else model_mesh.faces)
     linear = np.asarray(alignment.matrix, dtype=np.float64)[:3, :3] / alignment.scale
     return linear @ rotation, geometry.transform_points(positions, alignment.matrix).mean(axis=0)
 
