@@ -762,7 +762,9 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     hidden = int((~landmarks.extras["visible"].astype(bool)).sum())
     err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence, "
               f"{hidden} not visible on the scan; fit: {verdict.coverage:.0%} of the model face on the scan, "
-              f"shape distance {verdict.shape_distance:.2f} (check them with `facereg correct`)", highlight=False)
+              f"shape distance {verdict.shape_distance:.2f} (check them with `facereg correct`)"
+              + (f"; 2-D detector: {int(landmarks.extras['detector_found'].sum())} fused" if detector == "dlib" else ""),
+              highlight=False)
 
 
 @app.command("correct", rich_help_panel="2. Landmarks")
