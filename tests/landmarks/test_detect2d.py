@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -32,6 +34,11 @@ def _bump(n: int = 81) -> FaceMesh:
     a, b, c, d = i.ravel(), i.ravel() + 1, i.ravel() + n, i.ravel() + n + 1
     faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
     return FaceMesh(vertices=vertices, faces=faces)
+
+
+class _Result(NamedTuple):   # the MatchResult fields fuse_with_detector reads
+    landmarks: Landmarks
+    alignment: object = None
 
 
 def test_back_projection_returns_the_surface_point_seen_at_a_pixel():
@@ -86,14 +93,7 @@ def test_fusion_replaces_brows_halves_the_rest_and_keeps_pinned_and_hidden(monke
     monkeypatch.setattr(detect2d, "detect_landmarks_2d", lambda *a, **kw: fake)
     monkeypatch.setattr(detect2d, "frame_from_alignment", lambda *a: (np.eye(3), np.zeros(3)))
 
-    class Result:
-        def __init__(self, landmarks, alignment=None):
-            self.landmarks, self.alignment = landmarks, alignment
-
-        def _replace(self, landmarks):
-            return Result(landmarks)
-
-    fused = detect2d.fuse_with_detector(Result(landmarks), mesh, model_mesh=mesh, model_landmarks=landmarks).landmarks
+    fused = detect2d.fuse_with_detector(_Result(landmarks), mesh, model_mesh=mesh, model_landmarks=landmarks).landmarks
     moved = fused.extras["detector_found"]
     assert not moved[[8, 30, 48]].any() and moved.sum() == k - 3
     np.testing.assert_array_equal(fused.positions[[8, 30, 48]], start[[8, 30, 48]])
@@ -128,3 +128,20 @@ def test_missing_dlib_exits_2_with_one_line(monkeypatch, tmp_path):
     assert result.exit_code == 2, result.output
     assert result.stderr == f"error: the dlib face-landmark detector is not installed: {INSTALL}\n"
     assert not (tmp_path / "out.json").exists()
+
+
+def test_fusion_leaves_the_result_alone_when_the_detector_found_another_face(monkeypatch):
+    mesh = _bump()
+    k = len(IBUG68_NAMES)
+    start = mesh.closest_points(np.c_[np.linspace(-20, 20, k), np.linspace(-20, 20, k), np.full(k, 40.0)]).points
+    landmarks = Landmarks("ibug68", IBUG68_NAMES, start)
+    elsewhere = mesh.closest_points(start + [30.0, 0.0, 0.0]).points
+    fake = detect2d.Detection2D(elsewhere, np.ones(k, dtype=bool), np.zeros((k, 2)), np.zeros(4), 1.0, None, 0.0,
+                                np.zeros(k), 5)
+    monkeypatch.setattr(detect2d, "detect_landmarks_2d", lambda *a, **kw: fake)
+    monkeypatch.setattr(detect2d, "frame_from_alignment", lambda *a: (np.eye(3), np.zeros(3)))
+
+    fused = detect2d.fuse_with_detector(_Result(landmarks), mesh, model_mesh=mesh, model_landmarks=landmarks).landmarks
+    assert not fused.extras["detector_found"].any()
+    np.testing.assert_array_equal(fused.positions, start)
+    assert np.median(fused.extras["detector_distance_mm"]) > 15.0

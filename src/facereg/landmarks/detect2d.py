@@ -88,6 +88,7 @@ from facereg.mesh import FaceMesh
 INSTALL_HINT = 'pip install "facereg[detector]" (dlib-bin and face-recognition-models)'
 _BEHIND_MM = 45.0       # a hit this far behind the face's frontmost point near it is not the face
 _SNAP_MM = 6.0         # a contour pixel off the face moves this far at most onto it
+_AGREE_MM = 15.0        # fuse only when the median inner point is this close to the structural one
 _FACING_MIN = 0.05      # cosine between the hit's normal and the view direction (grazing / back side)
 
 
@@ -413,8 +414,11 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
     The detector looks at the input from the frontal direction of the run's alignment
     (:func:`frame_from_alignment`). Adds extras ``detector_found`` (k,) bool (the detector found
     that landmark and it was fused) and ``detector_distance_mm`` (k,) (detector to structural
-    position before fusing, -1 where not found); when no view finds a face the landmarks are
-    unchanged and ``detector_found`` is all False.
+    position before fusing, -1 where not found). The landmarks are unchanged and
+    ``detector_found`` is all False when no view finds a face, or when the detector's inner
+    points (not the jaw) are more than ``_AGREE_MM`` from the structural ones in the median
+    (measured 2.2-4.9 mm on james, the demo face and 7 synthetic pairs): the two did not find the
+    same face, and the structural run's own checks decide.
     """
     from facereg.schemes import IBUG68_NAMES
 
@@ -436,6 +440,9 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
         visible = np.asarray(landmarks.extras.get("visible", np.ones(k, dtype=bool)), dtype=bool)
         pinned = np.zeros(k, dtype=bool) if landmarks.pinned is None else np.asarray(landmarks.pinned, dtype=bool)
         found = np.isfinite(distance) & visible & ~pinned
+        inner = np.array([not n.startswith("jaw_") for n in names]) & found
+        if inner.any() and np.median(distance[inner]) > _AGREE_MM:   # another face, or another place
+            found[:] = False
         if found.any():
             weight = _pull_weights(names)[found, None]
             moved = (1.0 - weight) * positions[found] + weight * detected[found]
