@@ -145,3 +145,13 @@ def test_fusion_leaves_the_result_alone_when_the_detector_found_another_face(mon
     assert not fused.extras["detector_found"].any()
     np.testing.assert_array_equal(fused.positions, start)
     assert np.median(fused.extras["detector_distance_mm"]) > 15.0
+
+
+def test_unknown_detector_is_one_line_exit_2(tmp_path):
+    scan = tmp_path / "scan.obj"
+    scan.write_text("v 0 0 0\nv 100 0 0\nv 0 100 0\nf 1 2 3\n")
+    result = CliRunner().invoke(app, ["landmark", str(scan), "--model", str(scan), "--model-landmarks",
+                                      str(tmp_path / "m.json"), "-o", str(tmp_path / "out.json"),
+                                      "--detector", "bogus"])
+    assert result.exit_code == 2, result.output
+    assert result.stderr == "error: unknown --detector 'bogus'; use none or dlib\n"
