@@ -398,18 +398,20 @@ def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment
     return linear @ rotation, geometry.transform_points(positions, alignment.matrix).mean(axis=0)
 
 
-#: How far each landmark moves from the structural matcher's position towards the detector's:
-#: brows all the way (iBUG's upper brow edge, where the model's 3-D convention differs most),
-#: the jaw contour and the inner points halfway (two estimates of about equal error; see the
-#: module docstring's measurements).
 def _pull_weights(names) -> NDArray[np.float64]:
+    """How far each landmark moves from the structural matcher's position towards the detector's:
+    brows all the way (iBUG's upper brow edge, where the model's 3-D convention differs most), the
+    jaw contour and the inner points halfway (two estimates of about equal error). See the module
+    docstring's measurements."""
     return np.array([1.0 if n.startswith("brow_") else 0.5 for n in names])
 
 
 def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, model_landmarks):
     """`result` (a :class:`facereg.landmarks.match.MatchResult` on `input_mesh`) with its visible,
     unpinned iBUG-named landmarks moved towards the 2-D detector's (brows replaced, the rest
-    halfway) and put back on the scan; the others unchanged.
+    halfway) and put back on the scan; the others unchanged. On a scan without real colour the
+    brows are left alone: they are hair, not shape, and the detector only guesses them on shaded
+    geometry.
 
     The detector looks at the input from the frontal direction of the run's alignment
     (:func:`frame_from_alignment`). Adds extras ``detector_found`` (k,) bool (the detector found
@@ -443,6 +445,8 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
         inner = np.array([not n.startswith("jaw_") for n in names]) & found
         if inner.any() and np.median(distance[inner]) > _AGREE_MM:   # another face, or another place
             found[:] = False
+        if not input_mesh.has_real_color:   # shaded geometry: the brows are not in the picture
+            found &= ~np.array([n.startswith("brow_") for n in names])
         if found.any():
             weight = _pull_weights(names)[found, None]
             moved = (1.0 - weight) * positions[found] + weight * detected[found]
