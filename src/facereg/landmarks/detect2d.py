@@ -58,8 +58,10 @@ pin the detector's jaw + brows, match again     6.79 / 4.53    --     --
 ==============================================  =============  =====  =========
 
 End to end (``match_landmarks(detector="dlib")``, points put back on the scan): james 4.50 / 2.51
-mm, demo 2.33 mm; the first 2 people of ``bench/landmarks_wide.py --quick`` (19 pairs):
-1.98 -> 2.87 mm, mismatch 1.35 -> 3.56 % (brows 1.8 -> 5.7, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). The synthetic ground truth is ICT's 3-D landmark convention, which the model
+mm, demo 2.33 mm; the first 2 people of ``bench/landmarks_wide.py --quick`` (19 pairs, 18
+accepted by both): 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %, 0 catastrophic (brows 1.8 -> 4.2, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Before the brows of scans without colour were left
+alone: 2.87 mm, mismatch 3.56 %, the 4 untextured pairs 1.47 -> 3.34 mm (brows 2.0 -> 8.9; after:
+2.17 mm, brows 2.0). The synthetic ground truth is ICT's 3-D landmark convention, which the model
 carries and the structural matcher follows to 1-2 mm; the detector run on the synthetic models
 themselves is 15-17 mm from their jaw and 3.7-8 mm from their brows, so no per-point gate found
 here separates "the structural point is wrong" (james's brows) from "the detector follows

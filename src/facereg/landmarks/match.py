@@ -141,11 +141,11 @@ deformation + structural matching (default)             0.59       1.99     13/1
 2-D detector (``detector="dlib"``, :mod:`facereg.landmarks.detect2d`)
 -------------------------------------------------------------------
 A plausible result is fused with dlib's iBUG-68 detector run on renders of the input seen from the
-run's frontal direction: brows replaced, every other found, visible, unpinned landmark moved
-halfway (the structural matching stays the method; the detector is a second opinion). Measured
+run's frontal direction: brows replaced (on scans with colour only), every other found, visible,
+unpinned landmark moved halfway (the structural matching stays the method; the detector is a second opinion). Measured
 (one run each): template -> james 7.63 / 4.42 mm -> 4.50 / 2.51 mm (68 / inner 51; jaw 17.3 ->
 10.5, brows 9.9 -> 2.8); james -> MeshMonk demo face 3.46 -> 2.33 mm; widened synthetic database,
-first 2 people of ``--quick``: 1.98 -> 2.87 mm, mismatch 1.35 -> 3.56 % (brows 1.8 -> 5.7, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Default ``"none"``: the synthetic truth is the model's
+first 2 people of ``--quick``: 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %, 0 catastrophic (brows 1.8 -> 4.2, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Default ``"none"``: the synthetic truth is the model's
 own 3-D convention, which the detector does not follow, and its model excludes commercial use.
 Replacing instead of fusing, only where the two disagree by more than 4-12 mm, only where the
 structural confidence is low, or pinning the detector's jaw and brows and re-running the matching
