@@ -138,6 +138,19 @@ deformation + structural matching (default)             0.59       1.99     13/1
     behind and 5-19 mm above james's, point 26 21 mm) are where the two files' conventions
     differ; snap and NICP peers are as far off there.
 
+2-D detector (``detector="dlib"``, :mod:`facereg.landmarks.detect2d`)
+-------------------------------------------------------------------
+A plausible result is fused with dlib's iBUG-68 detector run on renders of the input seen from the
+run's frontal direction: brows replaced (on scans with colour only), every other found, visible,
+unpinned landmark moved halfway (the structural matching stays the method; the detector is a second opinion). Measured
+(one run each): template -> james 7.63 / 4.42 mm -> 4.50 / 2.51 mm (68 / inner 51; jaw 17.3 ->
+10.5, brows 9.9 -> 2.8); james -> MeshMonk demo face 3.46 -> 2.33 mm; widened synthetic database,
+first 2 people of ``--quick``: 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %, 0 catastrophic (brows 1.8 -> 4.2, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Default ``"none"``: the synthetic truth is the model's
+own 3-D convention, which the detector does not follow, and its model excludes commercial use.
+Replacing instead of fusing, only where the two disagree by more than 4-12 mm, only where the
+structural confidence is low, or pinning the detector's jaw and brows and re-running the matching
+were all measured worse on one of the three sets (numbers in :mod:`facereg.landmarks.detect2d`).
+
 Choices where the paper is vague
 --------------------------------
 * ``order``: ``"best-first"`` (default; the paper's "select the lowest cost matching"),
@@ -230,6 +243,7 @@ from facereg.mesh import FaceMesh
 ORDERS = ("confident-first", "best-first", "fixed")
 PROPAGATIONS = ("shepard", "none")
 APPEARANCES = ("patch", "point")
+DETECTORS = ("none", "dlib")
 _ALT_DISTANCE_MM = 5.0
 _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
@@ -414,7 +428,7 @@ def require_plausible(result: MatchResult, *, path=None) -> MatchResult:
 def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: FaceMesh, *,
                     pinned: Landmarks | None = None, alignment: Alignment | None = None,
                     hint: ArrayLike | None = None, hypotheses: int = 5, global_init: bool = True,
-                    **options) -> MatchResult:
+                    detector: str = "none", **options) -> MatchResult:
     """Find the model's landmarks on the input scan by structural graph matching (paper III-A),
     checking that the result is a plausible face.
 
@@ -436,6 +450,11 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         Alignment hypotheses tried at most.
     global_init : bool
         Add the pose- and framing-independent starts of :mod:`facereg.landmarks.init`.
+    detector : {"none", "dlib"}
+        ``"dlib"``: a plausible result's landmarks are then fused with dlib's 2-D iBUG-68 detector
+        run on renders of the input (:func:`facereg.landmarks.detect2d.fuse_with_detector`; needs
+        ``facereg[detector]``, whose model excludes commercial use). Default ``"none"``: see
+        "2-D detector" in the module docstring.
 
     Returns
     -------
@@ -445,6 +464,17 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     from facereg.landmarks.align import align_hypotheses
     from facereg.landmarks.plausibility import MAX_RIGID_SHAPE_DISTANCE, check, fit_reason
 
+    if detector not in DETECTORS:
+        raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
+    if detector == "dlib":   # the structural result first, then the 2-D detector's fusion
+        from facereg.landmarks.detect2d import fuse_with_detector, require_detector
+
+        require_detector()
+        result = match_landmarks(model_mesh, model_landmarks, input_mesh, pinned=pinned, alignment=alignment,
+                                 hint=hint, hypotheses=hypotheses, global_init=global_init, **options)
+        if not result.plausibility.plausible:
+            return result
+        return fuse_with_detector(result, input_mesh, model_mesh=model_mesh, model_landmarks=model_landmarks)
     names = tuple(model_landmarks.names)
     pinned_index, pinned_positions = _pinned_index(pinned, names)
     model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)
