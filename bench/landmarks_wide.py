@@ -19,6 +19,8 @@ Methods, all measured in this run:
   nricp_amberg,  trimesh.registration non-rigid ICP of the model's face crop (decimated to ~3k
   nricp_sumner   vertices) from the same similarity start, landmarks carried by barycentric
                  transfer; slow, so on `--peer-pairs` pairs spread over the job list
+  ours_dlib      real cases only: `--detector dlib` (the structural result fused with dlib's 2-D
+                 iBUG-68 detector on renders; when facereg[detector] is installed)
   meshmonk       meshmonk.pyramid_register (rigid + visco-elastic pyramid, its defaults) of the same
                  crop from the same start, the same transfer; same subset
 
@@ -27,7 +29,7 @@ the MeshMonk demo face (head, neck and shoulders in a shirt, geometry only; 5 po
 30, 48, 54), errors per landmark group (jaw 0-16, brows 17-26, nose 27-35, eyes 36-47, mouth 48-67).
 
     PYTHONPATH=src python bench/landmarks_wide.py [DATASET_DIR] [--quick] [--subjects N] [--peer-pairs N]
-        [--no-peers] [--no-real] [--rerun-bad EARLIER.json] [--results OUT.json]
+        [--no-peers] [--no-real | --real-only] [--rerun-bad EARLIER.json] [--results OUT.json]
 
 Without DATASET_DIR the database is made in the cache when missing: 32 people x 7 expressions (409
 pairs: 192 of II, 217 of III), seed 0; ``--quick`` uses 4 people (45 pairs) and 4 peer pairs (one per input framing).
@@ -55,6 +57,7 @@ from facereg.io.landmarks import read_landmarks  # noqa: E402
 from facereg.landmarks.evaluate import (breakdown, breakdown_markdown, evaluate_real_case,  # noqa: E402
                                         five_point_errors, run_protocols)
 from facereg.landmarks.match import match_landmarks, require_plausible  # noqa: E402
+from facereg.landmarks.detect2d import require_detector  # noqa: E402
 from facereg.paths import cache_dir, shared_dir  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
@@ -67,6 +70,29 @@ class PeerFailed(FaceRegError):
 def ours(model_mesh, model_lm, input_mesh):
     # As `facereg landmark` does: an implausible face is refused (exit 3), not returned.
     return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh)).landmarks.positions
+
+
+def ours_dlib(model_mesh, model_lm, input_mesh):
+    # `facereg landmark --detector dlib`: the structural result fused with dlib's 2-D iBUG-68 detector.
+    return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh, detector="dlib")).landmarks.positions
+
+
+def _real_methods() -> dict:
+    real = {"ours": _guarded(ours), "snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
+            "nricp_sumner": _guarded(nricp("sumner"))}
+    if meshmonk_status().startswith("meshmonk"):
+        real["meshmonk"] = _guarded(peer_meshmonk)
+    if _detector_installed():
+        real["ours_dlib"] = _guarded(ours_dlib)
+    return real
+
+
+def _detector_installed() -> bool:
+    try:
+        require_detector()
+    except FaceRegError:
+        return False
+    return True
 
 
 def _snap(model_mesh, model_lm, input_mesh):
@@ -216,7 +242,14 @@ def main() -> None:
     parser.add_argument("--no-real", action="store_true", help="skip the real cases")
     parser.add_argument("--results", type=Path, default=None, help="JSON to write (default "
                         "bench/results/landmarks_wide.json, _quick.json with --quick)")
+    parser.add_argument("--real-only", action="store_true", help="only the real cases (writes "
+                        "bench/results/landmarks_real.json unless --results)")
     args = parser.parse_args()
+    if args.real_only:
+        path = args.results or RESULTS / "landmarks_real.json"
+        path.write_text(json.dumps({"real_cases": real_cases(_real_methods())}, indent=1) + "\n", encoding="utf-8")
+        print(f"wrote {path}")
+        return
     dataset = Path(args.dataset) if args.dataset else _default_dataset(args.quick)
     if args.dataset is None and not (dataset / "manifest.json").is_file():
         from facereg.datasets.synth import WIDE, synthesize_dataset
@@ -298,11 +331,7 @@ def main() -> None:
     report["ratios"] = ratios
     print("ratios:", json.dumps({k: round(v, 2) for k, v in ratios.items()}), flush=True)
     if not args.no_real:
-        real = {"ours": _guarded(ours), "snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
-                "nricp_sumner": _guarded(nricp("sumner"))}
-        if meshmonk_status().startswith("meshmonk"):
-            real["meshmonk"] = _guarded(peer_meshmonk)
-        report["real_cases"] = real_cases(real)
+        report["real_cases"] = real_cases(_real_methods())
     path = args.results or RESULTS / ("landmarks_wide_quick.json" if args.quick else "landmarks_wide.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
