@@ -119,9 +119,6 @@ def test_blink_closes_this_faces_lids_as_ict_does(rigs, shapes):
         assert abs(gap[side] / rest[side] - ict_gap[side] / ict_rest[side]) < 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="known defect, seen since the registration defaults changed (fold repair, seam, eye proxy): on this "
-                   "person eyeBlinkRight opens the left eye by 4.3 % (0.29 mm; ICT: 0.0006 %); eyeBlinkLeft "
-                   "leaves the right eye within 0.001 %. Not yet traced (rig locality / lid correction).")
 def test_one_sided_blink_leaves_the_other_eye_open(rigs):
     from facereg.animation.rig import lid_gaps
 
@@ -129,7 +126,18 @@ def test_one_sided_blink_leaves_the_other_eye_open(rigs):
     rest = lid_gaps(rig.neutral, "ibug68")
     for name, other in (("eyeBlinkLeft", "right"), ("eyeBlinkRight", "left")):
         gap = lid_gaps(rig.neutral + rig.displacement(name), "ibug68")
-        assert abs(gap[other] / rest[other] - 1.0) < 0.02, (name, gap[other] / rest[other])
+        # ICT's own one-sided blinks change the other eye's gap by under 0.001 %
+        assert abs(gap[other] / rest[other] - 1.0) < 0.005, (name, gap[other] / rest[other])
+
+
+def test_one_sided_lid_shapes_leave_the_other_eye_opening_still(shapes):
+    from facereg.animation.rig import eye_opening_vertices
+
+    for side, other in (("R", "left"), ("L", "right")):
+        opening = eye_opening_vertices("ibug68", 4, side=other)
+        for name in (f"eyeBlink_{side}", f"eyeSquint_{side}", f"eyeWide_{side}"):
+            # ICT moves the other lids by under 0.01 mm; the opening is filled from them
+            assert np.linalg.norm(shapes.displacement(name)[opening], axis=1).max() < 0.05, name
 
 
 def test_shapes_match_the_true_shapes_of_an_ict_person(rigs, person):

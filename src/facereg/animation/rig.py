@@ -18,9 +18,10 @@ artificial model is ICT-FaceKit, whose 53 expression shapes are named after Appl
 
 Eye openings. The base triangles inside each eye contour (region ``eye_right``/``eye_left``) lie on
 the eyeball in a scan, but a blinking lid must cover them. In ICT's shapes that change the lid gap
-(blink, squint, wide, look up/down) the vertices inside the contour take their place in a
-registration of the shape itself (on the closing lid, as in a scan of that expression); in the other
-shapes their displacements are filled harmonically from the contour, so the opening moves with the lids.
+(blink, squint, wide, look up/down) the vertices inside the contour of each eye whose gap changes take
+their place in a registration of the shape itself (on the closing lid, as in a scan of that expression);
+elsewhere (the other eye of a one-sided shape, the other shapes) their displacements are filled
+harmonically from the contour, so the opening moves with the lids.
 
 Names. ``names="arkit"`` (default) gives ARKit's 52 names in Apple's order
 (:data:`facereg.animation.arkit.ARKIT_NAMES`): ICT's split ``browInnerUp_L/_R`` and
@@ -52,7 +53,7 @@ from facereg.registration import subdivide
 from facereg.registration.base import load_base
 
 NAME_SETS = ("arkit", "ict")
-_RIG_CACHE_FORMAT = 3   # bump when the registration or evaluation that builds the cache changes
+_RIG_CACHE_FORMAT = 4   # bump when the registration or evaluation that builds the cache changes
 #: Relative lid-gap change above which a shape counts as opening or closing the eyes.
 _LID_CHANGE = 0.15
 #: Eye contour base points (iBUG 37/41, 38/40 right eye; 43/47, 44/46 left): upper and lower lid.
@@ -119,11 +120,13 @@ def ict_registration(model, *, base: str = "ibug68", levels: int = 4, vertices: 
     return registration, np.flatnonzero(mask)[registration.scan_face]
 
 
-def eye_opening_vertices(base_name: str, levels: int) -> NDArray[np.bool_]:
-    """(n,) True for the vertices strictly inside the eye contours (every incident triangle in an eye region)."""
+def eye_opening_vertices(base_name: str, levels: int, *, side: str | None = None) -> NDArray[np.bool_]:
+    """(n,) True for the vertices strictly inside the eye contours (every incident triangle in an eye
+    region); only those of the ``"right"`` or ``"left"`` eye with `side`."""
     base = load_base(base_name)
     topology = subdivide(base, levels)
-    in_eye = base.region_mask("eye_right", "eye_left")[topology.face_parent]
+    regions = ("eye_right", "eye_left") if side is None else (f"eye_{side}",)
+    in_eye = base.region_mask(*regions)[topology.face_parent]
     n = topology.vertex_count
     touches_other = np.zeros(n, dtype=bool)
     touches_other[topology.faces[~in_eye].ravel()] = True
@@ -190,14 +193,20 @@ def ict_shapes(*, base: str = "ibug68", levels: int = 4, source: Path | str | No
     displacements = filler.fill(flat, ~inside).reshape(registration.vertex_count, len(names), 3).transpose(1, 0, 2)
     # Shapes that open or close the lids: the eye opening follows the lid surface, found as a scan's
     # is, by registering the shape itself (its landmarks move with it) and keeping its opening.
+    # Only the eye whose gap changes: the shape's registration also places the other eye's opening a
+    # little elsewhere (0.6-1.4 mm with eyeSquint_R / eyeBlink_R), which would open that eye.
     rest = lid_gaps(registration.vertices, base_name)
+    opening = {side: eye_opening_vertices(base_name, levels, side=side) for side in rest}
     for j, row in enumerate(rows):
-        moved = np.asarray(model.expression_deltas[row], dtype=np.float64)
         gaps = lid_gaps(registration.vertices + displacements[j], base_name)
-        if max(abs(gaps[side] / rest[side] - 1.0) for side in rest) > _LID_CHANGE:
+        changed = [side for side in rest if abs(gaps[side] / rest[side] - 1.0) > _LID_CHANGE]
+        if changed:
+            moved = np.asarray(model.expression_deltas[row], dtype=np.float64)
             shape_registration, _ = ict_registration(model, base=base_name, levels=levels,
                                                      vertices=model.neutral + moved)
-            displacements[j, inside] = shape_registration.vertices[inside] - registration.vertices[inside]
+            for side in changed:
+                own = opening[side]
+                displacements[j, own] = shape_registration.vertices[own] - registration.vertices[own]
     shapes = IctShapes(np.array(registration.vertices), np.array(registration.faces), tuple(names),
                        displacements.astype(np.float32), np.array(registration.status), base_name, int(levels))
     if cache:
