@@ -119,6 +119,21 @@ def test_blink_closes_this_faces_lids_as_ict_does(rigs, shapes):
         assert abs(gap[side] / rest[side] - ict_gap[side] / ict_rest[side]) < 0.02
 
 
+def test_blink_moves_the_lower_lid_as_the_true_shape_does(rigs, person):
+    from facereg.animation.rig import lid_contours
+
+    rig, contours = rigs["arkit"], lid_contours("ibug68", 4)
+    relative = []
+    for name, side in (("eyeBlinkLeft", "left"), ("eyeBlinkRight", "right")):
+        lower = contours[side][1]
+        truth = person["truth"](ARKIT_FROM_ICT[name])[lower]
+        error = np.linalg.norm(rig.displacement(name)[lower] - truth, axis=1).mean()
+        relative.append(error / np.linalg.norm(truth, axis=1).mean())
+    # with the eye openings' triangles at full weight in the solve, ICT's squashed opening dragged
+    # this face's lower lid (1.0 of its true motion on average); 0.57 with them light
+    assert np.mean(relative) < 0.75, relative
+
+
 def test_one_sided_blink_leaves_the_other_eye_open(rigs):
     from facereg.animation.rig import lid_gaps
 

@@ -12,7 +12,8 @@ artificial model is ICT-FaceKit, whose 53 expression shapes are named after Appl
    Popovic 2004, in the Poisson form of :class:`GradientTransfer`, same result as
    :class:`~facereg.animation.transfer.DeformationTransfer`): the per-triangle deformation
    gradients of ICT neutral -> shape, rotated into the target's frame, solved in least squares on
-   the target (one factorisation for all shapes). Where ICT's shape does not move the result fades
+   the target (one factorisation for all shapes; the eye openings' triangles weigh little,
+   ``opening_weight``, so the lids follow their skin). Where ICT's shape does not move the result fades
    to zero (``locality_mm``), and the lid gap of every eye-opening or -closing shape is made to
    follow ICT's (``close_lids``).
 
@@ -56,6 +57,8 @@ NAME_SETS = ("arkit", "ict")
 _RIG_CACHE_FORMAT = 4   # bump when the registration or evaluation that builds the cache changes
 #: Relative lid-gap change above which a shape counts as opening or closing the eyes.
 _LID_CHANGE = 0.15
+#: Default weight of the eye openings' triangles in the deformation-transfer solve (build_rig).
+OPENING_WEIGHT = 0.01
 #: Eye contour base points (iBUG 37/41, 38/40 right eye; 43/47, 44/46 left): upper and lower lid.
 LID_PAIRS = {"right": (("eye_right_1", "eye_right_5"), ("eye_right_2", "eye_right_4")),
              "left": (("eye_left_1", "eye_left_5"), ("eye_left_2", "eye_left_4"))}
@@ -342,10 +345,10 @@ class GradientTransfer:
     the normal part exactly, so the result equals :class:`~facereg.animation.transfer.DeformationTransfer`'s
     (measured: identical to 1e-9 mm on james); with the triangular solves below it is several times
     faster for 51 shapes. Translation per component as there: pinned, then shifted
-    onto the anchor's mean.
+    onto the anchor's mean. `face_weights` (m,) multiply the triangles' areas in the energy.
     """
 
-    def __init__(self, target_neutral: ArrayLike, faces: ArrayLike):
+    def __init__(self, target_neutral: ArrayLike, faces: ArrayLike, *, face_weights: ArrayLike | None = None):
         import scipy.sparse
         import scipy.sparse.linalg
 
@@ -368,6 +371,8 @@ class GradientTransfer:
         grads = np.cross(unit[:, None, :], opposite) / double_area[valid, None, None]
         self._projector = np.eye(3) - unit[:, :, None] * unit[:, None, :]          # (m, 3, 3)
         root_area = np.sqrt(0.5 * double_area[valid])
+        if face_weights is not None:
+            root_area = root_area * np.sqrt(np.asarray(face_weights, dtype=np.float64)[valid])
         m = len(faces_v)
         rows = np.broadcast_to((3 * np.arange(m))[:, None, None] + np.arange(3)[None, :, None], (m, 3, 3))
         cols = np.broadcast_to(faces_v[:, None, :], (m, 3, 3))
@@ -530,7 +535,7 @@ def _name_rows(names: str, ict_names: Sequence[str]) -> tuple[list[str], NDArray
 def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", status: ArrayLike | None = None,
               uv: ArrayLike | None = None, face_uv: ArrayLike | None = None, texture: ArrayLike | None = None,
               shapes: IctShapes | None = None, base_name: str | None = None, levels: int | None = None,
-              close_lids: bool = True, locality_mm: float = 0.1) -> Rig:
+              close_lids: bool = True, locality_mm: float = 0.1, opening_weight: float = OPENING_WEIGHT) -> Rig:
     """Carry ICT's expression shapes onto a registered neutral by deformation transfer.
 
     Parameters
@@ -554,6 +559,12 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
         (:func:`_locality`): the least-squares solve spreads a faint drift over the whole face
         (0.1-0.2 mm on the far side of a one-sided shape), which a one-sided shape must not have.
         0 keeps the plain solution.
+    opening_weight : float
+        Weight of the eye openings' triangles in the solve, relative to their area (1 = plain
+        deformation transfer). ICT's opening triangles of a blink are squashed tenfold onto a lid
+        unlike this face's opening, and at full weight that strain pulls the lid margins (the lower
+        lid dropped 1.2 mm where ICT's stays): at 0.01 the lids follow the skin around them, the
+        opening fills in between and the lid correction (`close_lids`) sets the gap.
     close_lids : bool
         Make the lid gap of every shape that opens or closes ICT's eyes follow ICT's gap ratio on
         this face (:func:`_close_lids`): deformation transfer alone leaves a blinking lid a third
@@ -585,7 +596,8 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
     source_displacements = np.tensordot(combine, np.asarray(shapes.displacements, dtype=np.float64), axes=1)
     gradients = _gradients(shapes.neutral, shapes.neutral[None] + source_displacements, faces)
     gradients = rotation @ gradients @ rotation.T
-    solver = GradientTransfer(neutral, faces)
+    in_opening = load_base(base_name).region_mask("eye_right", "eye_left")[subdivide(base_name, levels).face_parent]
+    solver = GradientTransfer(neutral, faces, face_weights=np.where(in_opening, opening_weight, 1.0))
     # The free translation per component: the rotated, size-scaled ICT displacement (near zero
     # away from each shape, so local shapes stay local).
     anchor = source_displacements @ rotation.T * fit.scale

@@ -18,6 +18,14 @@ the registered neutral W0 alone; for shape k the truth is the registered shape s
   contains the registration's own sliding: subdivision vertices between base points that an
   expression moves land on other surface points than in the neutral, which no transfer of surface
   motion reproduces (the plain peer shows the same floor).
+* ``sliding_mm``: mean ``|(Wk - W0) - T_k|``, how far the registered truth itself is from the exact
+  motion (chiefly tangential: skin sliding between landmarks that the shape scan's registration does
+  not follow, e.g. the cheek rising in a squint), and ``sliding_ratio`` = sliding over no motion: the
+  ratio the exact motion itself scores against the registered truth. Where it exceeds 0.5 the
+  registered-truth target is out of reach of any transfer of the true surface motion.
+* ``surface_mm`` / ``surface_no_motion_mm``: mean distance from the region's vertices of the rig's
+  shape (``W0 + D_k``) / of the neutral to the shape's scan surface, and their ``surface_ratio``:
+  the shape's geometry without its parametrisation (blind to sliding along the surface).
 
 A shape's region is where its exact motion exceeds ``max(0.3 mm, 10 % of its largest)`` and both
 registrations are on the scan (vertices off the scan carry no measurement). The same measures are
@@ -70,30 +78,42 @@ class RigEvaluation:
                "max_exact_ratio": float(max(table[n]["exact_ratio"] for n in self.names)),
                "worst_exact_shape": max(self.names, key=lambda n: table[n]["exact_ratio"]),
                "shapes_over_half": [n for n, r in zip(self.names, ratio) if r > 0.5],
+               "shapes_whose_exact_motion_is_over_half": [n for n in self.names if table[n]["sliding_ratio"] > 0.5],
+               "max_surface_ratio": float(max(table[n]["surface_ratio"] for n in self.names)),
+               "worst_surface_shape": max(self.names, key=lambda n: table[n]["surface_ratio"]),
+               "mean_surface_mm": float(np.mean([table[n]["surface_mm"] for n in self.names])),
                "rig_seconds": [p["seconds_rig"] for p in self.people],
                "rig_cpu_seconds": [p["cpu_seconds_rig"] for p in self.people]}
         for peer in PEERS:
             out[f"mean_{peer}_mm"] = float(np.mean([table[n][f"{peer}_mm"] for n in self.names]))
         out["targets"] = {"every_ratio_le_0.5": bool(ratio.max() <= 0.5), "mean_le_1mm": bool(transfer.mean() <= 1.0),
                           "exact_every_ratio_le_0.5": bool(out["max_exact_ratio"] <= 0.5),
-                          "exact_mean_le_1mm": bool(out["mean_exact_mm"] <= 1.0)}
+                          "exact_mean_le_1mm": bool(out["mean_exact_mm"] <= 1.0),
+                          "surface_every_ratio_le_0.5": bool(out["max_surface_ratio"] <= 0.5)}
         return out
 
     def markdown(self) -> str:
         table = self.per_shape()
         lines = ["| shape | rig (mm) | no motion (mm) | ratio | plain (mm) | scaled (mm) | exact: rig (mm) | "
-                 "exact: no motion (mm) | exact ratio |",
-                 "|---|---|---|---|---|---|---|---|---|"]
+                 "exact: no motion (mm) | exact ratio | truth's sliding (mm) | exact motion's ratio | "
+                 "surface: rig (mm) | surface: no motion (mm) | surface ratio |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name in self.names:
             r = table[name]
             lines.append(f"| {name} | {r['transfer_mm']:.2f} | {r['no_motion_mm']:.2f} | {r['ratio']:.2f} | "
                          f"{r['plain_mm']:.2f} | {r['scaled_mm']:.2f} | {r['exact_mm']:.2f} | "
-                         f"{r['exact_no_motion_mm']:.2f} | {r['exact_ratio']:.2f} |")
+                         f"{r['exact_no_motion_mm']:.2f} | {r['exact_ratio']:.2f} | {r['sliding_mm']:.2f} | "
+                         f"{r['sliding_ratio']:.2f} | {r['surface_mm']:.2f} | {r['surface_no_motion_mm']:.2f} | "
+                         f"{r['surface_ratio']:.2f} |")
         s = self.summary()
         exact_still = np.mean([table[n]["exact_no_motion_mm"] for n in self.names])
         lines.append(f"| **mean** | **{s['mean_transfer_mm']:.2f}** | {s['mean_no_motion_mm']:.2f} | "
                      f"max {s['max_ratio']:.2f} | {s['mean_plain_mm']:.2f} | {s['mean_scaled_mm']:.2f} | "
-                     f"**{s['mean_exact_mm']:.2f}** | {exact_still:.2f} | max {s['max_exact_ratio']:.2f} |")
+                     f"**{s['mean_exact_mm']:.2f}** | {exact_still:.2f} | max {s['max_exact_ratio']:.2f} | "
+                     f"{np.mean([table[n]['sliding_mm'] for n in self.names]):.2f} | "
+                     f"max {max(table[n]['sliding_ratio'] for n in self.names):.2f} | {s['mean_surface_mm']:.2f} | "
+                     f"{np.mean([table[n]['surface_no_motion_mm'] for n in self.names]):.2f} | "
+                     f"max {s['max_surface_ratio']:.2f} |")
         return "\n".join(lines)
 
 
@@ -191,6 +211,16 @@ def evaluate_rig(*, people: int = 2, seed: int = 0, names: list[str] | None = No
                 if region.any() else 0.0
             row["exact_no_motion_mm"] = float(magnitude[region].mean()) if region.any() else 0.0
             row["exact_ratio"] = row["exact_mm"] / max(row["exact_no_motion_mm"], 1e-9)
+            row["sliding_mm"] = float(np.linalg.norm(truth - exact, axis=1)[region].mean()) if region.any() else 0.0
+            row["sliding_ratio"] = row["sliding_mm"] / max(row["no_motion_mm"], 1e-9)
+            if region.any():
+                surface = scan_k.mesh.closest_points(np.concatenate([(reg0.vertices + rig.displacement(name))[region],
+                                                                     reg0.vertices[region]])).distance_mm
+                row["surface_mm"] = float(surface[:region.sum()].mean())
+                row["surface_no_motion_mm"] = float(surface[region.sum():].mean())
+            else:
+                row["surface_mm"] = row["surface_no_motion_mm"] = 0.0
+            row["surface_ratio"] = row["surface_mm"] / max(row["surface_no_motion_mm"], 1e-9)
             row["region_vertices"] = int(region.sum())
             record["shapes"][name] = row
             if name in ("eyeBlinkLeft", "eyeBlinkRight"):
