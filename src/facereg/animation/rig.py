@@ -594,13 +594,16 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
     fit = neutral_similarity(shapes.neutral, neutral, mask=weights)
     rotation = fit.rotation
     source_displacements = np.tensordot(combine, np.asarray(shapes.displacements, dtype=np.float64), axes=1)
-    gradients = _gradients(shapes.neutral, shapes.neutral[None] + source_displacements, faces)
-    gradients = rotation @ gradients @ rotation.T
+    # R S R^T for every triangle, computed as the gradients of ICT rotated into this frame (the frames
+    # are rotation-equivariant): one (n, 3) product per shape instead of two (m, 3, 3) ones.
+    rotated_neutral = shapes.neutral @ rotation.T
+    rotated_displacements = source_displacements @ rotation.T
+    gradients = _gradients(rotated_neutral, rotated_neutral[None] + rotated_displacements, faces)
     in_opening = load_base(base_name).region_mask("eye_right", "eye_left")[subdivide(base_name, levels).face_parent]
     solver = GradientTransfer(neutral, faces, face_weights=np.where(in_opening, opening_weight, 1.0))
     # The free translation per component: the rotated, size-scaled ICT displacement (near zero
     # away from each shape, so local shapes stay local).
-    anchor = source_displacements @ rotation.T * fit.scale
+    anchor = rotated_displacements * fit.scale
     displacements = solver.solve(gradients, anchor, mask=weights)
     if locality_mm > 0:
         displacements *= _locality(np.linalg.norm(anchor, axis=2), faces, locality_mm)[:, :, None]
