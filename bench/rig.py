@@ -7,7 +7,10 @@ synthetic database, one pose per person, 0.1 mm depth noise, no holes) the neutr
 ARKit shapes ICT has are scanned and registered with ground-truth landmarks (ibug68 base, 4 levels);
 the rig is built on the registered neutral alone and every shape is compared with the registered
 shape scan on the shape's region: rig error, no-motion error, their ratio (target <= 0.5 for every
-shape), the error against the exact motion of the same surface points, and two peers measured on
+shape), the error against the exact motion of the same surface points, the registered truth's own
+distance from that exact motion (the ratio the exact motion itself would score: where it is over 0.5
+the target is out of reach of the true motion), the distance to the shape's scan surface (blind to
+sliding along it), and two peers measured on
 the same scans (ICT's displacements rotated, and rotated and size-scaled). Also the rig build time
 (wall and CPU; target <= 10 s for 52 shapes) and the lid gap at eyeBlink = 1 on each person.
 
@@ -44,7 +47,9 @@ def main() -> None:
     summary = evaluation.summary()
     print(f"\nrig error / no-motion error: max {summary['max_ratio']:.2f} ({summary['worst_shape']}), against the "
           f"exact motion max {summary['max_exact_ratio']:.2f} ({summary['worst_exact_shape']}), mean "
-          f"{summary['mean_exact_mm']:.2f} mm; "
+          f"{summary['mean_exact_mm']:.2f} mm; the exact motion itself over half against the registered truth on "
+          f"{', '.join(summary['shapes_whose_exact_motion_is_over_half']) or 'no shape'}; against the scan surface "
+          f"max {summary['max_surface_ratio']:.2f} ({summary['worst_surface_shape']}); "
           f"mean rig {summary['mean_transfer_mm']:.2f} mm vs plain {summary['mean_plain_mm']:.2f} mm, "
           f"scaled {summary['mean_scaled_mm']:.2f} mm (rig / plain = "
           f"{summary['mean_transfer_mm'] / summary['mean_plain_mm']:.2f}); rig build "
