@@ -12,15 +12,17 @@ artificial model is ICT-FaceKit, whose 53 expression shapes are named after Appl
    Popovic 2004, in the Poisson form of :class:`GradientTransfer`, same result as
    :class:`~facereg.animation.transfer.DeformationTransfer`): the per-triangle deformation
    gradients of ICT neutral -> shape, rotated into the target's frame, solved in least squares on
-   the target (one factorisation for all shapes). Where ICT's shape does not move the result fades
+   the target (one factorisation for all shapes; the eye openings' triangles weigh little,
+   ``opening_weight``, so the lids follow their skin). Where ICT's shape does not move the result fades
    to zero (``locality_mm``), and the lid gap of every eye-opening or -closing shape is made to
    follow ICT's (``close_lids``).
 
 Eye openings. The base triangles inside each eye contour (region ``eye_right``/``eye_left``) lie on
 the eyeball in a scan, but a blinking lid must cover them. In ICT's shapes that change the lid gap
-(blink, squint, wide, look up/down) the vertices inside the contour take their place in a
-registration of the shape itself (on the closing lid, as in a scan of that expression); in the other
-shapes their displacements are filled harmonically from the contour, so the opening moves with the lids.
+(blink, squint, wide, look up/down) the vertices inside the contour of each eye whose gap changes take
+their place in a registration of the shape itself (on the closing lid, as in a scan of that expression);
+elsewhere (the other eye of a one-sided shape, the other shapes) their displacements are filled
+harmonically from the contour, so the opening moves with the lids.
 
 Names. ``names="arkit"`` (default) gives ARKit's 52 names in Apple's order
 (:data:`facereg.animation.arkit.ARKIT_NAMES`): ICT's split ``browInnerUp_L/_R`` and
@@ -52,9 +54,11 @@ from facereg.registration import subdivide
 from facereg.registration.base import load_base
 
 NAME_SETS = ("arkit", "ict")
-_RIG_CACHE_FORMAT = 3   # bump when the registration or evaluation that builds the cache changes
+_RIG_CACHE_FORMAT = 4   # bump when the registration or evaluation that builds the cache changes
 #: Relative lid-gap change above which a shape counts as opening or closing the eyes.
 _LID_CHANGE = 0.15
+#: Default weight of the eye openings' triangles in the deformation-transfer solve (build_rig).
+OPENING_WEIGHT = 0.01
 #: Eye contour base points (iBUG 37/41, 38/40 right eye; 43/47, 44/46 left): upper and lower lid.
 LID_PAIRS = {"right": (("eye_right_1", "eye_right_5"), ("eye_right_2", "eye_right_4")),
              "left": (("eye_left_1", "eye_left_5"), ("eye_left_2", "eye_left_4"))}
@@ -119,11 +123,13 @@ def ict_registration(model, *, base: str = "ibug68", levels: int = 4, vertices: 
     return registration, np.flatnonzero(mask)[registration.scan_face]
 
 
-def eye_opening_vertices(base_name: str, levels: int) -> NDArray[np.bool_]:
-    """(n,) True for the vertices strictly inside the eye contours (every incident triangle in an eye region)."""
+def eye_opening_vertices(base_name: str, levels: int, *, side: str | None = None) -> NDArray[np.bool_]:
+    """(n,) True for the vertices strictly inside the eye contours (every incident triangle in an eye
+    region); only those of the ``"right"`` or ``"left"`` eye with `side`."""
     base = load_base(base_name)
     topology = subdivide(base, levels)
-    in_eye = base.region_mask("eye_right", "eye_left")[topology.face_parent]
+    regions = ("eye_right", "eye_left") if side is None else (f"eye_{side}",)
+    in_eye = base.region_mask(*regions)[topology.face_parent]
     n = topology.vertex_count
     touches_other = np.zeros(n, dtype=bool)
     touches_other[topology.faces[~in_eye].ravel()] = True
@@ -190,14 +196,20 @@ def ict_shapes(*, base: str = "ibug68", levels: int = 4, source: Path | str | No
     displacements = filler.fill(flat, ~inside).reshape(registration.vertex_count, len(names), 3).transpose(1, 0, 2)
     # Shapes that open or close the lids: the eye opening follows the lid surface, found as a scan's
     # is, by registering the shape itself (its landmarks move with it) and keeping its opening.
+    # Only the eye whose gap changes: the shape's registration also places the other eye's opening a
+    # little elsewhere (0.6-1.4 mm with eyeSquint_R / eyeBlink_R), which would open that eye.
     rest = lid_gaps(registration.vertices, base_name)
+    opening = {side: eye_opening_vertices(base_name, levels, side=side) for side in rest}
     for j, row in enumerate(rows):
-        moved = np.asarray(model.expression_deltas[row], dtype=np.float64)
         gaps = lid_gaps(registration.vertices + displacements[j], base_name)
-        if max(abs(gaps[side] / rest[side] - 1.0) for side in rest) > _LID_CHANGE:
+        changed = [side for side in rest if abs(gaps[side] / rest[side] - 1.0) > _LID_CHANGE]
+        if changed:
+            moved = np.asarray(model.expression_deltas[row], dtype=np.float64)
             shape_registration, _ = ict_registration(model, base=base_name, levels=levels,
                                                      vertices=model.neutral + moved)
-            displacements[j, inside] = shape_registration.vertices[inside] - registration.vertices[inside]
+            for side in changed:
+                own = opening[side]
+                displacements[j, own] = shape_registration.vertices[own] - registration.vertices[own]
     shapes = IctShapes(np.array(registration.vertices), np.array(registration.faces), tuple(names),
                        displacements.astype(np.float32), np.array(registration.status), base_name, int(levels))
     if cache:
@@ -333,10 +345,10 @@ class GradientTransfer:
     the normal part exactly, so the result equals :class:`~facereg.animation.transfer.DeformationTransfer`'s
     (measured: identical to 1e-9 mm on james); with the triangular solves below it is several times
     faster for 51 shapes. Translation per component as there: pinned, then shifted
-    onto the anchor's mean.
+    onto the anchor's mean. `face_weights` (m,) multiply the triangles' areas in the energy.
     """
 
-    def __init__(self, target_neutral: ArrayLike, faces: ArrayLike):
+    def __init__(self, target_neutral: ArrayLike, faces: ArrayLike, *, face_weights: ArrayLike | None = None):
         import scipy.sparse
         import scipy.sparse.linalg
 
@@ -359,6 +371,8 @@ class GradientTransfer:
         grads = np.cross(unit[:, None, :], opposite) / double_area[valid, None, None]
         self._projector = np.eye(3) - unit[:, :, None] * unit[:, None, :]          # (m, 3, 3)
         root_area = np.sqrt(0.5 * double_area[valid])
+        if face_weights is not None:
+            root_area = root_area * np.sqrt(np.asarray(face_weights, dtype=np.float64)[valid])
         m = len(faces_v)
         rows = np.broadcast_to((3 * np.arange(m))[:, None, None] + np.arange(3)[None, :, None], (m, 3, 3))
         cols = np.broadcast_to(faces_v[:, None, :], (m, 3, 3))
@@ -521,7 +535,7 @@ def _name_rows(names: str, ict_names: Sequence[str]) -> tuple[list[str], NDArray
 def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", status: ArrayLike | None = None,
               uv: ArrayLike | None = None, face_uv: ArrayLike | None = None, texture: ArrayLike | None = None,
               shapes: IctShapes | None = None, base_name: str | None = None, levels: int | None = None,
-              close_lids: bool = True, locality_mm: float = 0.1) -> Rig:
+              close_lids: bool = True, locality_mm: float = 0.1, opening_weight: float = OPENING_WEIGHT) -> Rig:
     """Carry ICT's expression shapes onto a registered neutral by deformation transfer.
 
     Parameters
@@ -545,6 +559,12 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
         (:func:`_locality`): the least-squares solve spreads a faint drift over the whole face
         (0.1-0.2 mm on the far side of a one-sided shape), which a one-sided shape must not have.
         0 keeps the plain solution.
+    opening_weight : float
+        Weight of the eye openings' triangles in the solve, relative to their area (1 = plain
+        deformation transfer). ICT's opening triangles of a blink are squashed tenfold onto a lid
+        unlike this face's opening, and at full weight that strain pulls the lid margins (the lower
+        lid dropped 1.2 mm where ICT's stays): at 0.01 the lids follow the skin around them, the
+        opening fills in between and the lid correction (`close_lids`) sets the gap.
     close_lids : bool
         Make the lid gap of every shape that opens or closes ICT's eyes follow ICT's gap ratio on
         this face (:func:`_close_lids`): deformation transfer alone leaves a blinking lid a third
@@ -574,12 +594,16 @@ def build_rig(neutral: ArrayLike, faces: ArrayLike, *, names: str = "arkit", sta
     fit = neutral_similarity(shapes.neutral, neutral, mask=weights)
     rotation = fit.rotation
     source_displacements = np.tensordot(combine, np.asarray(shapes.displacements, dtype=np.float64), axes=1)
-    gradients = _gradients(shapes.neutral, shapes.neutral[None] + source_displacements, faces)
-    gradients = rotation @ gradients @ rotation.T
-    solver = GradientTransfer(neutral, faces)
+    # R S R^T for every triangle, computed as the gradients of ICT rotated into this frame (the frames
+    # are rotation-equivariant): one (n, 3) product per shape instead of two (m, 3, 3) ones.
+    rotated_neutral = shapes.neutral @ rotation.T
+    rotated_displacements = source_displacements @ rotation.T
+    gradients = _gradients(rotated_neutral, rotated_neutral[None] + rotated_displacements, faces)
+    in_opening = load_base(base_name).region_mask("eye_right", "eye_left")[subdivide(base_name, levels).face_parent]
+    solver = GradientTransfer(neutral, faces, face_weights=np.where(in_opening, opening_weight, 1.0))
     # The free translation per component: the rotated, size-scaled ICT displacement (near zero
     # away from each shape, so local shapes stay local).
-    anchor = source_displacements @ rotation.T * fit.scale
+    anchor = rotated_displacements * fit.scale
     displacements = solver.solve(gradients, anchor, mask=weights)
     if locality_mm > 0:
         displacements *= _locality(np.linalg.norm(anchor, axis=2), faces, locality_mm)[:, :, None]
