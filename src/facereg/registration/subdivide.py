@@ -288,7 +288,8 @@ class Registration:
             return FaceMesh(self.vertices, self.faces, name=name)
         if uv_mode == "baked":
             uv = shared_uv(self.base or load_base(self.topology.base_name), self.topology)
-            texture = bake_texture(self.vertices, self.faces, uv, scan, size=texture_size)
+            texture = bake_texture(self.vertices, self.faces, uv, scan, size=texture_size, scan_face=self.scan_face,
+                                   scan_barycentric=self.scan_barycentric, on_scan=self.on_scan_mask)
             return FaceMesh(self.vertices, self.faces, uv=uv, face_uv=self.faces, texture=texture, name=name)
         if self.uv is None or scan.texture is None:
             return FaceMesh(self.vertices, self.faces, name=name)

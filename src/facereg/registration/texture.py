@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from facereg import geometry
 from facereg.mesh import FaceMesh
 from facereg.registration.layout_cache import cached_layout, layout_key
 
@@ -97,8 +98,26 @@ def _uv_raster(uv: NDArray, faces: NDArray, size: int):
     return arrays["covered"], arrays["face_index"], arrays["barycentric"].astype(np.float64), arrays["fill"]
 
 
+def uv_charts(scan: FaceMesh) -> NDArray[np.int64]:
+    """(m,) chart of every scan triangle: triangles sharing a UV corner are in one chart (a texture
+    atlas's separate photos, or the two sides of a UV seam, are different charts)."""
+    face_uv = np.asarray(scan.face_uv, dtype=np.int64)
+    edges = np.concatenate([face_uv[:, [0, 1]], face_uv[:, [1, 2]]])
+    return geometry.graph_component_roots(edges, len(scan.uv))[face_uv[:, 0]]
+
+
+def _interpolable_faces(faces: NDArray, scan: FaceMesh, scan_face: NDArray, on_scan: NDArray) -> NDArray[np.bool_]:
+    """(m,) registered triangles whose corners all lie on the scan in one UV chart."""
+    charts = uv_charts(scan)
+    corner_chart = charts[np.asarray(scan_face, dtype=np.int64)][faces]
+    ok = (np.all(np.asarray(on_scan, dtype=bool)[faces], axis=1)
+          & (corner_chart[:, 0] == corner_chart[:, 1]) & (corner_chart[:, 1] == corner_chart[:, 2]))
+    return ok
+
+
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
-                 size: int = 1024) -> NDArray[np.uint8] | None:
+                 size: int = 1024, scan_face: NDArray | None = None, scan_barycentric: NDArray | None = None,
+                 on_scan: NDArray | None = None) -> NDArray[np.uint8] | None:
     """(size, size, 3) texture for a mesh with per-vertex `uv`, read from `scan`'s real colour.
 
     Parameters
@@ -112,17 +131,37 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
         The scan with its texture or vertex colours; None is returned when it has no real colour.
     size : int
         Texture width and height in pixels.
+    scan_face, scan_barycentric, on_scan : (n,) int, (n, 3) float, (n,) bool, optional
+        Where each vertex lies on the scan (a :class:`~facereg.registration.subdivide.Registration`'s
+        ``scan_face``, ``scan_barycentric`` and ``on_scan_mask``). With them, a textured scan's
+        texels inside a triangle whose three corners are on the scan in one UV chart read the scan
+        texture at the UV interpolated from its corners' scan UVs (a few ms) instead of at their
+        closest scan point (an AABB query per texel, ~2 s per megapixel); the two agree to a
+        fraction of a scan texel (bench/registration.py reports the difference). Other texels
+        (corners off the scan or across a chart seam) keep the closest-point lookup.
     """
     if not scan.has_real_color:
         return None
     covered, face_index, bary, fill = _uv_raster(uv, faces, size)
     colors = np.empty((len(face_index), 3), dtype=np.uint8)
+    pending = np.arange(len(face_index))
+    if (scan_face is not None and scan_barycentric is not None and on_scan is not None
+            and scan.color_kind == "texture"):
+        interpolable = _interpolable_faces(faces, scan, scan_face, on_scan)[face_index]
+        fast = np.flatnonzero(interpolable)
+        pending = np.flatnonzero(~interpolable)
+        scan_uv = np.einsum("kj,kjd->kd", np.asarray(scan_barycentric, dtype=np.float64),
+                            scan.uv[scan.face_uv[np.asarray(scan_face, dtype=np.int64)]])
+        for start in range(0, len(fast), _BAKE_CHUNK):
+            part = fast[start:start + _BAKE_CHUNK]
+            texel_uv = np.einsum("kj,kjd->kd", bary[part], scan_uv[faces[face_index[part]]])
+            colors[part] = np.clip(np.round(geometry.sample_texture(scan.texture, texel_uv) * 255.0), 0, 255)
     # Queried triangle by triangle rather than row by row: consecutive queries then fall in the
     # same part of the scan's AABB tree (~15% faster; each texel's answer is the same in any order).
-    order = np.argsort(face_index, kind="stable")
+    order = pending[np.argsort(face_index[pending], kind="stable")]
     # In chunks: every texel is independent, and the closest-point and barycentric temporaries of
     # a million texels at once would add ~300 MB to the peak.
-    for start in range(0, len(face_index), _BAKE_CHUNK):
+    for start in range(0, len(order), _BAKE_CHUNK):
         part = order[start:start + _BAKE_CHUNK]
         points = np.einsum("kj,kjd->kd", bary[part], vertices[faces[face_index[part]]])
         closest = scan.closest_points(points)
