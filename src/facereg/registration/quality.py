@@ -176,7 +176,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     # so only the triangles around them are recomputed (the same arithmetic as the whole-mesh
     # masks, row for row, so the result does not depend on it).
     incidence = geometry.vertex_face_incidence(faces, n)
-    face_of_vertex = incidence.T.tocsr()
+    incident_start, incident_face, incident_weight = incidence.indptr, incidence.indices, incidence.data
     fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
     vertex_sum = incidence @ fine
     parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
@@ -187,10 +187,25 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         return ((np.einsum("ij,ij->i", own, parent[face_ids]) < 0)
                 | (np.einsum("ij,ij->i", own, neighbourhood) < 0))
 
+    def incident(vertex_ids):
+        """Positions in the incidence matrix's CSR arrays of the rows `vertex_ids`, row by row."""
+        start = incident_start[vertex_ids]
+        count = incident_start[np.asarray(vertex_ids) + 1] - start
+        return np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum())), count
+
     def faces_around(vertex_ids):
-        mask = np.zeros(n)
-        mask[vertex_ids] = 1.0
-        return np.flatnonzero(face_of_vertex @ mask)
+        mask = np.zeros(len(faces), dtype=bool)
+        mask[incident_face[incident(vertex_ids)[0]]] = True
+        return np.flatnonzero(mask)
+
+    def refresh_vertex_sum(vertex_ids):
+        # incidence[vertex_ids] @ fine without slicing the sparse matrix: bincount adds each row's
+        # terms in CSR order from 0, as the sparse product does, so the sums are the same bits.
+        at, count = incident(vertex_ids)
+        row = np.repeat(np.arange(len(vertex_ids)), count)
+        terms = incident_weight[at, None] * fine[incident_face[at]]
+        for axis in range(3):
+            vertex_sum[vertex_ids, axis] = np.bincount(row, weights=terms[:, axis], minlength=len(vertex_ids))
 
     def moved(vertex_ids):
         """Refresh the normals of the triangles around moved vertices and the flip marks they affect."""
@@ -201,8 +216,10 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
             parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
         touched = faces_around(vertex_ids)
         fine[touched] = geometry.face_normals_unnormalized(vertices, faces[touched])
-        corners = np.unique(faces[touched])
-        vertex_sum[corners] = incidence[corners] @ fine
+        corners = np.zeros(n, dtype=bool)
+        corners[faces[touched]] = True
+        corners = np.flatnonzero(corners)
+        refresh_vertex_sum(corners)
         affected = faces_around(corners)
         flipped[affected] = flips(affected)
 

@@ -115,6 +115,35 @@ def _interpolable_faces(faces: NDArray, scan: FaceMesh, scan_face: NDArray, on_s
     return ok
 
 
+def _sample_bilinear(texture: NDArray, uv: NDArray) -> NDArray[np.uint8]:
+    """(k, 3) uint8 bilinear colour of `texture` (h, w, 3) uint8 at `uv` (k, 2) in [0, 1] (v up),
+    clamped to the border: :func:`facereg.geometry.sample_texture` rounded to bytes, in float32
+    (the weights lose nothing a byte keeps)."""
+    height, width = texture.shape[:2]
+    x = np.clip(uv[:, 0], 0.0, 1.0) * np.float32(width - 1)
+    y = (1.0 - np.clip(uv[:, 1], 0.0, 1.0)) * np.float32(height - 1)
+    x0 = np.clip(x.astype(np.int64), 0, max(width - 2, 0))
+    y0 = np.clip(y.astype(np.int64), 0, max(height - 2, 0))
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    # One 32-bit word per pixel: a texel's four neighbours are four 1-d gathers (np.take on words
+    # is several times faster than gathering rows of bytes).
+    words = np.zeros((height * width, 4), dtype=np.uint8)
+    words[:, :3] = texture.reshape(height * width, -1)[:, :3]
+    words = words.view(np.uint32).ravel()
+    at = y0 * width + x0
+    right = 1 if width > 1 else 0
+    down = width if height > 1 else 0
+
+    def texel(index):
+        return np.take(words, index).view(np.uint8).reshape(-1, 4)[:, :3]
+
+    top = texel(at) * (1 - fx) + texel(at + right) * fx
+    bottom = texel(at + down) * (1 - fx) + texel(at + down + right) * fx
+    rgb = top * (1 - fy) + bottom * fy
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+
+
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
                  size: int = 1024, scan_face: NDArray | None = None, scan_barycentric: NDArray | None = None,
                  on_scan: NDArray | None = None) -> NDArray[np.uint8] | None:
@@ -152,10 +181,11 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
         pending = np.flatnonzero(~interpolable)
         scan_uv = np.einsum("kj,kjd->kd", np.asarray(scan_barycentric, dtype=np.float64),
                             scan.uv[scan.face_uv[np.asarray(scan_face, dtype=np.int64)]])
+        corner_uv = scan_uv[faces].astype(np.float32)
         for start in range(0, len(fast), _BAKE_CHUNK):
             part = fast[start:start + _BAKE_CHUNK]
-            texel_uv = np.einsum("kj,kjd->kd", bary[part], scan_uv[faces[face_index[part]]])
-            colors[part] = np.clip(np.round(geometry.sample_texture(scan.texture, texel_uv) * 255.0), 0, 255)
+            texel_uv = np.einsum("kj,kjd->kd", bary[part].astype(np.float32), corner_uv[face_index[part]])
+            colors[part] = _sample_bilinear(scan.texture, texel_uv)
     # Queried triangle by triangle rather than row by row: consecutive queries then fall in the
     # same part of the scan's AABB tree (~15% faster; each texel's answer is the same in any order).
     order = pending[np.argsort(face_index[pending], kind="stable")]
