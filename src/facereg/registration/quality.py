@@ -179,7 +179,8 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     incident_start, incident_face, incident_weight = incidence.indptr, incidence.indices, incidence.data
     fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
     vertex_sum = incidence @ fine
-    parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
+    base_normals = geometry.face_normals_unnormalized(vertices[:b], base_faces)
+    parent = base_normals[topology.face_parent]
 
     def flips(face_ids):
         own = fine[face_ids]
@@ -213,7 +214,11 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         if len(vertex_ids) == 0:
             return
         if np.min(vertex_ids) < b:
-            parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
+            nonlocal base_normals
+            now = geometry.face_normals_unnormalized(vertices[:b], base_faces)
+            if not np.array_equal(now, base_normals):      # base points moved (a tied pair holds one)
+                base_normals = now
+                parent = base_normals[topology.face_parent]
         touched = faces_around(vertex_ids)
         fine[touched] = geometry.face_normals_unnormalized(vertices, faces[touched])
         corners = np.zeros(n, dtype=bool)
@@ -227,6 +232,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     if not flipped.any():
         return vertices, face, bary, status
     adjacency = _adjacency(faces, n)
+    ring_start, ring_vertex = adjacency.indptr, adjacency.indices
     border_edges = geometry.boundary_edges(faces)
     border = np.zeros(n, dtype=bool)
     border[border_edges.ravel()] = True
@@ -257,14 +263,27 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         region = np.zeros(n, dtype=bool)
         region[faces[flipped].ravel()] = True
         for _ in range(1 + round_index // 4):   # grow the neighbourhood as rounds go by
-            region |= (adjacency @ region.astype(np.float64)) > 0
+            # by one ring: the neighbours of the region's vertices (the adjacency is symmetric), read
+            # from its CSR rows rather than by a product over the whole mesh
+            inside = np.flatnonzero(region)
+            start, count = ring_start[inside], ring_start[inside + 1] - ring_start[inside]
+            region[ring_vertex[np.repeat(start - (np.cumsum(count) - count), count)
+                               + np.arange(int(count.sum()))]] = True
         free = region & movable
         if not free.any():
             break
         index = np.flatnonzero(free)
-        operator = (umbrella if round_index < rounds // 2 else umbrella_all)[index]
+        operator = umbrella if round_index < rounds // 2 else umbrella_all
+        # operator[index] @ vertices without slicing the sparse matrix: bincount adds each row's
+        # terms in CSR order from 0, as the sparse product does (the same bits).
+        start, count = operator.indptr[index], operator.indptr[index + 1] - operator.indptr[index]
+        at = np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+        row, column, weight = np.repeat(np.arange(len(index)), count), operator.indices[at], operator.data[at, None]
+        target = np.empty((len(index), 3))
         for _ in range(smoothing_steps):
-            target = operator @ vertices
+            terms = weight * vertices[column]
+            for axis in range(3):
+                target[:, axis] = np.bincount(row, weights=terms[:, axis], minlength=len(index))
             vertices[index] += step * (target - vertices[index])
             if tied is not None:
                 vertices[tied] = vertices[tied].mean(axis=1, keepdims=True)
