@@ -4,7 +4,9 @@ Every registered face gets the same UVs: each fine vertex's position in its base
 out on the schematic frontal face (:func:`facereg.schemes.schematic_ibug68_mm`), which no base
 triangle folds over. The scan's photo is baked into that layout: every texel is a point of a
 registered triangle; its colour is read from the scan triangle closest to it, through that
-triangle's own UVs. This is why the registered mesh carries its photo even when the scan's
+triangle's own UVs (or, when the triangle's three corners lie on the scan in one UV chart, at the
+scan UV interpolated from its corners' scan points: nearly the same texture point, without a
+closest-point query per texel). This is why the registered mesh carries its photo even when the scan's
 texture is an atlas of several photos: per-vertex UVs into such an atlas would interpolate across
 chart seams (a black or smeared line through the face), while a per-texel lookup never does.
 Because the layout is shared, baked textures of different scans are pixel-aligned: they can be
@@ -166,8 +168,9 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
         texels inside a triangle whose three corners are on the scan in one UV chart read the scan
         texture at the UV interpolated from its corners' scan UVs (a few ms) instead of at their
         closest scan point (an AABB query per texel, ~2 s per megapixel); the two agree to a
-        fraction of a scan texel (bench/registration.py reports the difference). Other texels
-        (corners off the scan or across a chart seam) keep the closest-point lookup.
+        scan texel or so (james at 1024 px: mean 0.57/255, 99th percentile 5/255, differences at
+        sharp edges of the photo; tests/registration/test_bake.py). Other texels (a corner off the
+        scan, corners across a UV chart seam) keep the closest-point lookup.
     """
     if not scan.has_real_color:
         return None
@@ -175,7 +178,8 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
     colors = np.empty((len(face_index), 3), dtype=np.uint8)
     pending = np.arange(len(face_index))
     if (scan_face is not None and scan_barycentric is not None and on_scan is not None
-            and scan.color_kind == "texture"):
+            and scan.color_kind == "texture" and len(scan_face) == len(vertices)
+            and (len(scan_face) == 0 or 0 <= int(np.min(scan_face)) <= int(np.max(scan_face)) < scan.face_count)):
         interpolable = _interpolable_faces(faces, scan, scan_face, on_scan)[face_index]
         fast = np.flatnonzero(interpolable)
         pending = np.flatnonzero(~interpolable)
