@@ -130,6 +130,16 @@ def _adjacency(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
     return adjacency
 
 
+def _row_entries(indptr: NDArray, rows: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Positions in a CSR matrix's ``indices``/``data`` of the entries of `rows`, row by row in
+    stored order, and each row's entry count (the rows of a few hundred vertices, without slicing
+    the sparse matrix)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    start = indptr[rows]
+    count = indptr[rows + 1] - start
+    return np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum())), count
+
+
 def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology,
              base_faces: NDArray, *, rounds: int = 40, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
@@ -189,10 +199,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
                 | (np.einsum("ij,ij->i", own, neighbourhood) < 0))
 
     def incident(vertex_ids):
-        """Positions in the incidence matrix's CSR arrays of the rows `vertex_ids`, row by row."""
-        start = incident_start[vertex_ids]
-        count = incident_start[np.asarray(vertex_ids) + 1] - start
-        return np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum())), count
+        return _row_entries(incident_start, vertex_ids)
 
     def faces_around(vertex_ids):
         mask = np.zeros(len(faces), dtype=bool)
@@ -210,11 +217,10 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
 
     def moved(vertex_ids):
         """Refresh the normals of the triangles around moved vertices and the flip marks they affect."""
-        nonlocal parent
+        nonlocal parent, base_normals
         if len(vertex_ids) == 0:
             return
         if np.min(vertex_ids) < b:
-            nonlocal base_normals
             now = geometry.face_normals_unnormalized(vertices[:b], base_faces)
             if not np.array_equal(now, base_normals):      # base points moved (a tied pair holds one)
                 base_normals = now
@@ -265,10 +271,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         for _ in range(1 + round_index // 4):   # grow the neighbourhood as rounds go by
             # by one ring: the neighbours of the region's vertices (the adjacency is symmetric), read
             # from its CSR rows rather than by a product over the whole mesh
-            inside = np.flatnonzero(region)
-            start, count = ring_start[inside], ring_start[inside + 1] - ring_start[inside]
-            region[ring_vertex[np.repeat(start - (np.cumsum(count) - count), count)
-                               + np.arange(int(count.sum()))]] = True
+            region[ring_vertex[_row_entries(ring_start, np.flatnonzero(region))[0]]] = True
         free = region & movable
         if not free.any():
             break
@@ -276,8 +279,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         operator = umbrella if round_index < rounds // 2 else umbrella_all
         # operator[index] @ vertices without slicing the sparse matrix: bincount adds each row's
         # terms in CSR order from 0, as the sparse product does (the same bits).
-        start, count = operator.indptr[index], operator.indptr[index + 1] - operator.indptr[index]
-        at = np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+        at, count = _row_entries(operator.indptr, index)
         row, column, weight = np.repeat(np.arange(len(index)), count), operator.indices[at], operator.data[at, None]
         target = np.empty((len(index), 3))
         for _ in range(smoothing_steps):
