@@ -130,6 +130,16 @@ def _adjacency(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
     return adjacency
 
 
+def _row_entries(indptr: NDArray, rows: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Positions in a CSR matrix's ``indices``/``data`` of the entries of `rows`, row by row in
+    stored order, and each row's entry count (the rows of a few hundred vertices, without slicing
+    the sparse matrix)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    start = indptr[rows]
+    count = indptr[rows + 1] - start
+    return np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum())), count
+
+
 def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology,
              base_faces: NDArray, *, rounds: int = 40, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
@@ -176,10 +186,11 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     # so only the triangles around them are recomputed (the same arithmetic as the whole-mesh
     # masks, row for row, so the result does not depend on it).
     incidence = geometry.vertex_face_incidence(faces, n)
-    face_of_vertex = incidence.T.tocsr()
+    incident_start, incident_face, incident_weight = incidence.indptr, incidence.indices, incidence.data
     fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
     vertex_sum = incidence @ fine
-    parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
+    base_normals = geometry.face_normals_unnormalized(vertices[:b], base_faces)
+    parent = base_normals[topology.face_parent]
 
     def flips(face_ids):
         own = fine[face_ids]
@@ -187,22 +198,39 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         return ((np.einsum("ij,ij->i", own, parent[face_ids]) < 0)
                 | (np.einsum("ij,ij->i", own, neighbourhood) < 0))
 
+    def incident(vertex_ids):
+        return _row_entries(incident_start, vertex_ids)
+
     def faces_around(vertex_ids):
-        mask = np.zeros(n)
-        mask[vertex_ids] = 1.0
-        return np.flatnonzero(face_of_vertex @ mask)
+        mask = np.zeros(len(faces), dtype=bool)
+        mask[incident_face[incident(vertex_ids)[0]]] = True
+        return np.flatnonzero(mask)
+
+    def refresh_vertex_sum(vertex_ids):
+        # incidence[vertex_ids] @ fine without slicing the sparse matrix: bincount adds each row's
+        # terms in CSR order from 0, as the sparse product does, so the sums are the same bits.
+        at, count = incident(vertex_ids)
+        row = np.repeat(np.arange(len(vertex_ids)), count)
+        terms = incident_weight[at, None] * fine[incident_face[at]]
+        for axis in range(3):
+            vertex_sum[vertex_ids, axis] = np.bincount(row, weights=terms[:, axis], minlength=len(vertex_ids))
 
     def moved(vertex_ids):
         """Refresh the normals of the triangles around moved vertices and the flip marks they affect."""
-        nonlocal parent
+        nonlocal parent, base_normals
         if len(vertex_ids) == 0:
             return
         if np.min(vertex_ids) < b:
-            parent = geometry.face_normals_unnormalized(vertices[:b], base_faces)[topology.face_parent]
+            now = geometry.face_normals_unnormalized(vertices[:b], base_faces)
+            if not np.array_equal(now, base_normals):      # base points moved (a tied pair holds one)
+                base_normals = now
+                parent = base_normals[topology.face_parent]
         touched = faces_around(vertex_ids)
         fine[touched] = geometry.face_normals_unnormalized(vertices, faces[touched])
-        corners = np.unique(faces[touched])
-        vertex_sum[corners] = incidence[corners] @ fine
+        corners = np.zeros(n, dtype=bool)
+        corners[faces[touched]] = True
+        corners = np.flatnonzero(corners)
+        refresh_vertex_sum(corners)
         affected = faces_around(corners)
         flipped[affected] = flips(affected)
 
@@ -210,6 +238,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     if not flipped.any():
         return vertices, face, bary, status
     adjacency = _adjacency(faces, n)
+    ring_start, ring_vertex = adjacency.indptr, adjacency.indices
     border_edges = geometry.boundary_edges(faces)
     border = np.zeros(n, dtype=bool)
     border[border_edges.ravel()] = True
@@ -240,14 +269,23 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         region = np.zeros(n, dtype=bool)
         region[faces[flipped].ravel()] = True
         for _ in range(1 + round_index // 4):   # grow the neighbourhood as rounds go by
-            region |= (adjacency @ region.astype(np.float64)) > 0
+            # by one ring: the neighbours of the region's vertices (the adjacency is symmetric), read
+            # from its CSR rows rather than by a product over the whole mesh
+            region[ring_vertex[_row_entries(ring_start, np.flatnonzero(region))[0]]] = True
         free = region & movable
         if not free.any():
             break
         index = np.flatnonzero(free)
-        operator = (umbrella if round_index < rounds // 2 else umbrella_all)[index]
+        operator = umbrella if round_index < rounds // 2 else umbrella_all
+        # operator[index] @ vertices without slicing the sparse matrix: bincount adds each row's
+        # terms in CSR order from 0, as the sparse product does (the same bits).
+        at, count = _row_entries(operator.indptr, index)
+        row, column, weight = np.repeat(np.arange(len(index)), count), operator.indices[at], operator.data[at, None]
+        target = np.empty((len(index), 3))
         for _ in range(smoothing_steps):
-            target = operator @ vertices
+            terms = weight * vertices[column]
+            for axis in range(3):
+                target[:, axis] = np.bincount(row, weights=terms[:, axis], minlength=len(index))
             vertices[index] += step * (target - vertices[index])
             if tied is not None:
                 vertices[tied] = vertices[tied].mean(axis=1, keepdims=True)

@@ -4,7 +4,9 @@ Every registered face gets the same UVs: each fine vertex's position in its base
 out on the schematic frontal face (:func:`facereg.schemes.schematic_ibug68_mm`), which no base
 triangle folds over. The scan's photo is baked into that layout: every texel is a point of a
 registered triangle; its colour is read from the scan triangle closest to it, through that
-triangle's own UVs. This is why the registered mesh carries its photo even when the scan's
+triangle's own UVs (or, when the triangle's three corners lie on the scan in one UV chart, at the
+scan UV interpolated from its corners' scan points: nearly the same texture point, without a
+closest-point query per texel). This is why the registered mesh carries its photo even when the scan's
 texture is an atlas of several photos: per-vertex UVs into such an atlas would interpolate across
 chart seams (a black or smeared line through the face), while a per-texel lookup never does.
 Because the layout is shared, baked textures of different scans are pixel-aligned: they can be
@@ -21,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from facereg import geometry
 from facereg.mesh import FaceMesh
 from facereg.registration.layout_cache import cached_layout, layout_key
 
@@ -97,8 +100,55 @@ def _uv_raster(uv: NDArray, faces: NDArray, size: int):
     return arrays["covered"], arrays["face_index"], arrays["barycentric"].astype(np.float64), arrays["fill"]
 
 
+def uv_charts(scan: FaceMesh) -> NDArray[np.int64]:
+    """(m,) chart of every scan triangle: triangles sharing a UV corner are in one chart (a texture
+    atlas's separate photos, or the two sides of a UV seam, are different charts)."""
+    face_uv = np.asarray(scan.face_uv, dtype=np.int64)
+    edges = np.concatenate([face_uv[:, [0, 1]], face_uv[:, [1, 2]]])
+    return geometry.graph_component_roots(edges, len(scan.uv))[face_uv[:, 0]]
+
+
+def _interpolable_faces(faces: NDArray, scan: FaceMesh, scan_face: NDArray, on_scan: NDArray) -> NDArray[np.bool_]:
+    """(m,) registered triangles whose corners all lie on the scan in one UV chart."""
+    charts = uv_charts(scan)
+    corner_chart = charts[np.asarray(scan_face, dtype=np.int64)][faces]
+    ok = (np.all(np.asarray(on_scan, dtype=bool)[faces], axis=1)
+          & (corner_chart[:, 0] == corner_chart[:, 1]) & (corner_chart[:, 1] == corner_chart[:, 2]))
+    return ok
+
+
+def _sample_bilinear(texture: NDArray, uv: NDArray) -> NDArray[np.uint8]:
+    """(k, 3) uint8 bilinear colour of `texture` (h, w, 3) uint8 at `uv` (k, 2) in [0, 1] (v up),
+    clamped to the border: :func:`facereg.geometry.sample_texture` rounded to bytes, in float32
+    (the weights lose nothing a byte keeps)."""
+    height, width = texture.shape[:2]
+    x = np.clip(uv[:, 0], 0.0, 1.0) * np.float32(width - 1)
+    y = (1.0 - np.clip(uv[:, 1], 0.0, 1.0)) * np.float32(height - 1)
+    x0 = np.clip(x.astype(np.int64), 0, max(width - 2, 0))
+    y0 = np.clip(y.astype(np.int64), 0, max(height - 2, 0))
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    # One 32-bit word per pixel: a texel's four neighbours are four 1-d gathers (np.take on words
+    # is several times faster than gathering rows of bytes).
+    words = np.zeros((height * width, 4), dtype=np.uint8)
+    words[:, :3] = texture.reshape(height * width, -1)[:, :3]
+    words = words.view(np.uint32).ravel()
+    at = y0 * width + x0
+    right = 1 if width > 1 else 0
+    down = width if height > 1 else 0
+
+    def texel(index):
+        return np.take(words, index).view(np.uint8).reshape(-1, 4)[:, :3]
+
+    top = texel(at) * (1 - fx) + texel(at + right) * fx
+    bottom = texel(at + down) * (1 - fx) + texel(at + down + right) * fx
+    rgb = top * (1 - fy) + bottom * fy
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+
+
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
-                 size: int = 1024) -> NDArray[np.uint8] | None:
+                 size: int = 1024, scan_face: NDArray | None = None, scan_barycentric: NDArray | None = None,
+                 on_scan: NDArray | None = None) -> NDArray[np.uint8] | None:
     """(size, size, 3) texture for a mesh with per-vertex `uv`, read from `scan`'s real colour.
 
     Parameters
@@ -112,17 +162,40 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
         The scan with its texture or vertex colours; None is returned when it has no real colour.
     size : int
         Texture width and height in pixels.
+    scan_face, scan_barycentric, on_scan : (n,) int, (n, 3) float, (n,) bool, optional
+        Where each vertex lies on the scan (a :class:`~facereg.registration.subdivide.Registration`'s
+        ``scan_face``, ``scan_barycentric`` and ``on_scan_mask``). With them, a textured scan's
+        texels inside a triangle whose three corners are on the scan in one UV chart read the scan
+        texture at the UV interpolated from its corners' scan UVs (a few ms) instead of at their
+        closest scan point (an AABB query per texel, ~2 s per megapixel); the two agree to a
+        scan texel or so (james at 1024 px: mean 0.57/255, 99th percentile 5/255, differences at
+        sharp edges of the photo; tests/registration/test_bake.py). Other texels (a corner off the
+        scan, corners across a UV chart seam) keep the closest-point lookup.
     """
     if not scan.has_real_color:
         return None
     covered, face_index, bary, fill = _uv_raster(uv, faces, size)
     colors = np.empty((len(face_index), 3), dtype=np.uint8)
+    pending = np.arange(len(face_index))
+    if (scan_face is not None and scan_barycentric is not None and on_scan is not None
+            and scan.color_kind == "texture" and len(scan_face) == len(vertices)
+            and (len(scan_face) == 0 or 0 <= int(np.min(scan_face)) <= int(np.max(scan_face)) < scan.face_count)):
+        interpolable = _interpolable_faces(faces, scan, scan_face, on_scan)[face_index]
+        fast = np.flatnonzero(interpolable)
+        pending = np.flatnonzero(~interpolable)
+        scan_uv = np.einsum("kj,kjd->kd", np.asarray(scan_barycentric, dtype=np.float64),
+                            scan.uv[scan.face_uv[np.asarray(scan_face, dtype=np.int64)]])
+        corner_uv = scan_uv[faces].astype(np.float32)
+        for start in range(0, len(fast), _BAKE_CHUNK):
+            part = fast[start:start + _BAKE_CHUNK]
+            texel_uv = np.einsum("kj,kjd->kd", bary[part].astype(np.float32), corner_uv[face_index[part]])
+            colors[part] = _sample_bilinear(scan.texture, texel_uv)
     # Queried triangle by triangle rather than row by row: consecutive queries then fall in the
     # same part of the scan's AABB tree (~15% faster; each texel's answer is the same in any order).
-    order = np.argsort(face_index, kind="stable")
+    order = pending[np.argsort(face_index[pending], kind="stable")]
     # In chunks: every texel is independent, and the closest-point and barycentric temporaries of
     # a million texels at once would add ~300 MB to the peak.
-    for start in range(0, len(face_index), _BAKE_CHUNK):
+    for start in range(0, len(order), _BAKE_CHUNK):
         part = order[start:start + _BAKE_CHUNK]
         points = np.einsum("kj,kjd->kd", bary[part], vertices[faces[face_index[part]]])
         closest = scan.closest_points(points)
