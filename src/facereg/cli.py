@@ -708,6 +708,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
     from facereg.landmarks.match import APPEARANCES, HINT_NAMES, match_landmarks, require_plausible
+    from facereg.landmarks.memo import load_model, save_model
     from facereg.units import MM_PER_UNIT
 
     if appearance not in APPEARANCES:
@@ -716,7 +717,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     hint_file = Path(hint) if hint is not None and Path(hint).suffix.lower() in (".json", ".pp", ".ljson") else None
     target = _claim(out_path, "landmark", inputs=[input_mesh, model, model_landmarks, pinned, hint_file],
                     overwrite=overwrite)
-    model_mesh = load_mesh(model, unit=model_unit)
+    model_mesh = load_model(model, unit=model_unit)   # from the model cache after the first run
     model_lm = read_landmarks_on(model_landmarks, model_mesh)
     scan = load_mesh(input_mesh, unit=unit)
     fixed = read_landmarks_on(pinned, scan) if pinned else None
@@ -738,6 +739,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
             hint_points = hint_points * MM_PER_UNIT[scan.source_unit]
     result = match_landmarks(model_mesh, model_lm, scan, pinned=fixed, lam=lam, lam_a=lam_a, lam_s=lam_s,
                              appearance=appearance, deform=deform, hint=hint_points)
+    save_model(model_mesh)
     verdict = require_plausible(result, path=input_mesh).plausibility
     landmarks = result.landmarks
     landmarks = landmarks.__class__(landmarks.scheme, landmarks.names, landmarks.positions, landmarks.vertex_index,

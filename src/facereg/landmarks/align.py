@@ -88,11 +88,17 @@ class Alignment(NamedTuple):
 
 def face_region_mask(mesh: FaceMesh, landmark_positions: ArrayLike, *, margin_mm: float = 15.0
                      ) -> NDArray[np.bool_]:
-    """(n,) True for vertices within `margin_mm` of some landmark (k, 3) mm."""
-    from scipy.spatial import cKDTree
+    """(n,) True for vertices within `margin_mm` of some landmark (k, 3) mm (read-only; once per
+    mesh, landmarks and margin: :func:`facereg.landmarks.memo.memoised`)."""
+    from facereg.landmarks.memo import memoised, points_key
 
-    distance, _ = cKDTree(np.asarray(landmark_positions, dtype=np.float64)).query(mesh.vertices)
-    return distance <= margin_mm
+    def compute():
+        from scipy.spatial import cKDTree
+
+        distance, _ = cKDTree(np.asarray(landmark_positions, dtype=np.float64)).query(mesh.vertices)
+        return distance <= margin_mm
+
+    return memoised(mesh, f"region:{margin_mm!r}:{points_key(landmark_positions)}", compute)
 
 
 def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
@@ -108,6 +114,20 @@ def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
     first = np.ones(len(order), dtype=bool)
     first[1:] = sorted_key[1:] != sorted_key[:-1]
     return np.sort(order[first])
+
+
+def thin_vertices(mesh: FaceMesh, spacing: float, subset: NDArray | None = None, *, subset_key: str = ""
+                  ) -> NDArray[np.int64]:
+    """``subset[_thin(mesh.vertices[subset], spacing)]`` (all vertices when `subset` is None),
+    once per mesh, spacing and `subset_key` (which must name the subset)."""
+    from facereg.landmarks.memo import memoised
+
+    def compute():
+        if subset is None:
+            return _thin(mesh.vertices, spacing)
+        return subset[_thin(mesh.vertices[subset], spacing)]
+
+    return memoised(mesh, f"thin:{spacing!r}:{subset_key}", compute)
 
 
 def _mean_normal(mesh: FaceMesh, face_mask: NDArray | None = None) -> NDArray[np.float64]:
@@ -255,8 +275,11 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
                                "landmarks belong to this model mesh (unit, frame)?")
     region_index = np.flatnonzero(region)
     normals = model_mesh.vertex_normals
-    fine = region_index[_thin(model_mesh.vertices[region_index], spacing_mm)]
-    coarse = region_index[_thin(model_mesh.vertices[region_index], 3.0 * spacing_mm)]
+    from facereg.landmarks.memo import points_key
+
+    region_key = f"region:{margin_mm!r}:{points_key(positions)}"
+    fine = thin_vertices(model_mesh, spacing_mm, region_index, subset_key=region_key)
+    coarse = thin_vertices(model_mesh, 3.0 * spacing_mm, region_index, subset_key=region_key)
     bounds = (1.0 / (1.0 + max_scale_change), 1.0 + max_scale_change)
     search = AlignmentSearch(model_mesh, input_mesh, fine, bounds, trim, [], pinned=False)
 
@@ -418,7 +441,10 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
         model_tip = _forward_point(model_mesh, _mean_normal(model_mesh, face_mask))
     # Facing direction = mean normal of the central face (a ball round the nose tip): the same
     # definition on both meshes, so neck, hair or a missing chin bias neither.
-    model_forward = _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM)
+    from facereg.landmarks.memo import memoised, points_key
+
+    model_forward = memoised(model_mesh, f"forward:{_CENTRAL_RADIUS_MM!r}:{points_key(model_tip)}",
+                             lambda: _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM))
     try:
         input_forward = _mean_normal(input_mesh)
         centres = input_mesh.vertices[input_mesh.faces].mean(axis=1)

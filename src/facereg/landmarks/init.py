@@ -139,7 +139,9 @@ def nose_candidates(mesh: FaceMesh, *, radius_mm: float = 35.0, spacing_mm: floa
     heights : (c,) float, mm
         Their protrusion, decreasing; only points above `min_height_mm` (c may be 0).
     """
-    index = _thin(mesh.vertices, spacing_mm)
+    from facereg.landmarks.align import thin_vertices
+
+    index = thin_vertices(mesh, spacing_mm)
     points = mesh.vertices[index]
     height, plane = protrusion(points, mesh.vertex_normals[index], radius_mm=radius_mm)
     order = np.argsort(-height)
@@ -157,7 +159,18 @@ def nose_candidates(mesh: FaceMesh, *, radius_mm: float = 35.0, spacing_mm: floa
 def model_nose(model_mesh: FaceMesh, names, positions: NDArray, region: NDArray, *, radius_mm: float = 35.0,
                spacing_mm: float = 5.0) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The model's nose tip (its iBUG 30 landmark, or the most protruding point of its face region)
-    and its plane normal by the same definition as the input candidates'."""
+    and its plane normal by the same definition as the input candidates' (once per model, landmarks
+    and parameters: :func:`facereg.landmarks.memo.memoised`)."""
+    from facereg.landmarks.memo import memoised, points_key
+
+    key = (f"nose:{radius_mm!r}:{spacing_mm!r}:{points_key(positions)}:{'|'.join(names)}:"
+           f"{points_key(np.asarray(region, dtype=np.float64)[:, None])}")
+    return memoised(model_mesh, key, lambda: _model_nose(model_mesh, names, positions, region,
+                                                         radius_mm=radius_mm, spacing_mm=spacing_mm))
+
+
+def _model_nose(model_mesh: FaceMesh, names, positions: NDArray, region: NDArray, *, radius_mm: float,
+                spacing_mm: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     index = _thin(model_mesh.vertices, spacing_mm)
     points = model_mesh.vertices[index]
     names = tuple(names)
@@ -195,7 +208,9 @@ class ScoringTarget:
     scan; they only have to rank the starts (the fine ICP uses the whole scan)."""
 
     def __init__(self, mesh: FaceMesh, *, spacing_mm: float = 3.0):
-        index = _thin(mesh.vertices, spacing_mm)
+        from facereg.landmarks.align import thin_vertices
+
+        index = thin_vertices(mesh, spacing_mm)
         self.points, self.normals = mesh.vertices[index], mesh.vertex_normals[index]
         self.tree = cKDTree(self.points)
         # the names the coarse ICP of facereg.landmarks.align pairs against (nearest vertices)

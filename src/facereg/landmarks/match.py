@@ -283,16 +283,46 @@ def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[n
 def _attributes(mesh: FaceMesh, *, curvature_radius_mm: float, use_color: bool, color_space: str,
                 normalize_mask: NDArray, color_normalize: bool, where: NDArray | None = None) -> _Attributes:
     """mu_UV and mu_HK per vertex of `mesh` (curvature only at the `where` vertices, if given)."""
-    from facereg.attributes import hk_attribute, principal_curvatures, vertex_colors
+    from facereg.attributes import hk_attribute, principal_curvatures
 
     curvatures = principal_curvatures(mesh.vertices, mesh.faces, radius_mm=curvature_radius_mm,
                                       vertex_mask=where)
     hk = hk_attribute(curvatures.H, curvatures.K)
-    color = vertex_colors(mesh, space=color_space) if use_color else None
+    color = (_colors(mesh, color_space=color_space, normalize_mask=normalize_mask, color_normalize=color_normalize)
+             if use_color else None)
+    return _Attributes(color, hk, curvatures)
+
+
+def _colors(mesh: FaceMesh, *, color_space: str, normalize_mask: NDArray, color_normalize: bool) -> NDArray:
+    """mu_UV per vertex of `mesh` (z-scored over `normalize_mask` when `color_normalize`)."""
+    from facereg.attributes import vertex_colors
+
+    color = vertex_colors(mesh, space=color_space)
     if color is not None and color_normalize:
         reference = color[normalize_mask] if normalize_mask.sum() >= 10 else color
         color = (color - reference.mean(axis=0)) / np.maximum(reference.std(axis=0), 1e-3)
-    return _Attributes(color, hk, curvatures)
+    return color
+
+
+def _model_crop(model_mesh: FaceMesh, anchors: NDArray, *, margin: float, curvature_radius_mm: float):
+    """The model's crop within `margin` of `anchors` (its landmarks on its surface), its vertices'
+    original indices and distances to the anchors, and mu_HK at the crop vertices within 3 mm of
+    them (elsewhere 0: never read). Depends only on the model: memoised (and kept on disk with a
+    model from :func:`facereg.landmarks.memo.load_model`)."""
+    from facereg.landmarks.memo import memoised, points_key
+
+    def compute():
+        model_near = cKDTree(anchors).query(model_mesh.vertices, distance_upper_bound=margin)[0]
+        crop, index = crop_mesh(model_mesh, np.isfinite(model_near))
+        distance = model_near[index]   # every crop vertex is within the margin
+        hk = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=False, color_space="rgb",
+                         normalize_mask=distance <= 15.0, color_normalize=False, where=distance <= 3.0).hk
+        return np.isfinite(model_near), distance, hk
+
+    inside, distance, hk = memoised(model_mesh, f"crop:{margin!r}:{curvature_radius_mm!r}:{points_key(anchors)}",
+                                    compute)
+    crop, index = crop_mesh(model_mesh, inside)
+    return crop, index, distance, hk
 
 
 def _pinned_index(pinned: Landmarks | None, names: tuple[str, ...]) -> tuple[NDArray, NDArray]:
@@ -694,13 +724,12 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         if distance > give_up_shape_distance:
             raise _Implausible(f"eyes, nose and brows {distance:.2f} from the model's (Procrustes)")
     both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
-    model_tree = cKDTree(model_points[on_model] if on_model.any() else model_points)
-    model_near = model_tree.query(model_mesh.vertices, distance_upper_bound=margin)[0]
-    model_crop, model_crop_index = crop_mesh(model_mesh, np.isfinite(model_near))
-    model_distance = model_near[model_crop_index]   # every crop vertex is within the margin
-    model_attr = _attributes(model_crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
-                             color_space=color_space, normalize_mask=model_distance <= 15.0,
-                             color_normalize=color_normalize, where=model_distance <= 3.0)
+    model_crop, model_crop_index, model_distance, model_hk_crop = _model_crop(
+        model_mesh, model_points[on_model] if on_model.any() else model_points, margin=margin,
+        curvature_radius_mm=curvature_radius_mm)
+    model_attr = _Attributes(_colors(model_crop, color_space=color_space, normalize_mask=model_distance <= 15.0,
+                                     color_normalize=color_normalize) if both_color else None,
+                             model_hk_crop, None)
     # At the landmarks: their model triangle's corners in the crop (off-surface ones: any vertex).
     to_crop = np.full(model_mesh.vertex_count, -1, dtype=np.int64)
     to_crop[model_crop_index] = np.arange(len(model_crop_index))
@@ -942,7 +971,10 @@ def _normal_agreement(model_mesh: FaceMesh, model_closest, crop: FaceMesh, proje
     surface). If most landmarks disagree by more than 90 degrees the input's triangles are wound
     the other way: its normals are turned round.
     """
-    normal = _ball_normals(model_mesh, model_closest.points, radius_mm)
+    from facereg.landmarks.memo import memoised, points_key
+
+    normal = memoised(model_mesh, f"ball-normals:{radius_mm!r}:{points_key(model_closest.points)}",
+                      lambda: _ball_normals(model_mesh, model_closest.points, radius_mm))
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     t1 = geometry.normalize_rows(np.cross(normal, helper))
     t2 = np.cross(normal, t1)

@@ -145,10 +145,11 @@ def nose_height(input_mesh, tip: ArrayLike, *, radius_mm: float = 35.0, near_mm:
     """Protrusion (mm) of the input at the found nose tip `tip` (3,): the largest height of the
     nose-tip candidates' measure (:func:`facereg.landmarks.init.protrusion`, input thinned to 5 mm)
     among the sample points within `near_mm` of it (nan: none)."""
-    from facereg.landmarks.init import _thin, protrusion
+    from facereg.landmarks.align import thin_vertices
+    from facereg.landmarks.init import protrusion
 
     tip = np.asarray(tip, dtype=np.float64)
-    index = _thin(input_mesh.vertices, 5.0)
+    index = thin_vertices(input_mesh, 5.0)
     points = input_mesh.vertices[index]
     # the heights within near_mm of the tip depend on the points within radius_mm of those only
     around = np.linalg.norm(points - tip, axis=1) <= near_mm + radius_mm + 1.0
