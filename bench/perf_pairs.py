@@ -6,10 +6,15 @@ and CPU time (user + sys of the child) of every run, their medians, the child's 
 1-minute load average before each run. Children run with the bytecode cache on (as an installed
 package has its ``.pyc`` files; see bench/perf.py) and one unmeasured run of each fills it.
 
-Commands: ``--help``, ``mpeg4 info`` on a sample .fap, ``info`` and ``register`` on the synthetic
-90k-vertex (and, with --sizes, 240k) scan of bench/perf.py. ``python -c pass`` is the floor.
+Commands: ``--help``, ``mpeg4 info`` on a sample .fap, ``info``, ``register`` and ``landmark`` (model:
+the menpo3d template, ``facereg data sample``, as in bench/perf.py) on the synthetic 90k-vertex (and,
+with --sizes, 240k) scan of bench/perf.py. ``python -c pass`` is the floor. ``--only`` picks
+commands by name prefix (e.g. ``--only landmark``). The unmeasured first run of each version also
+fills its caches (the layout cache, the model cache of ``landmark``), as a user's second call finds
+them.
 
     PYTHONPATH=src .venv/bin/python bench/perf_pairs.py --base /tmp/base/src [--repeat 5] [--sizes 90k]
+        [--only landmark]
 
 `--base` is the ``src`` folder of the code before the change (e.g. ``git archive HEAD~3 src``).
 Writes bench/results/perf_pairs.json.
@@ -34,6 +39,9 @@ FAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mpeg4-fap-sampl
 
 
 def commands(sizes: list[str], out: Path) -> dict[str, list[str]]:
+    from facereg.datasets.sample import fetch_sample
+
+    sample = fetch_sample()
     exe = facereg_exe()
     cases = {"python -c pass": [sys.executable, "-c", "pass"], "--help": exe + ["--help"]}
     if FAP.is_file():
@@ -44,6 +52,9 @@ def commands(sizes: list[str], out: Path) -> dict[str, list[str]]:
         cases[f"info {size}"] = exe + ["info", str(scan)]
         cases[f"register {size}"] = exe + ["register", str(scan), str(landmarks), "-o", str(out / f"{size}.obj"),
                                            "--overwrite"]
+        cases[f"landmark {size}"] = exe + ["landmark", str(scan), "--model", str(sample / "template.ply"),
+                                           "--model-landmarks", str(sample / "template.ljson"),
+                                           "-o", str(out / f"lm_{size}.json"), "--overwrite"]
     return cases
 
 
@@ -53,12 +64,15 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--sizes", default="90k")
     parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--only", default=None, help="Comma-separated name prefixes of the commands to run.")
     args = parser.parse_args()
     versions = {"base": str(Path(args.base).resolve()), "new": str(SRC)}
     result = {"load_average_start": os.getloadavg(), "cpu_count": os.cpu_count(), "versions": versions,
               "commands": {}}
     with tempfile.TemporaryDirectory(prefix="facereg-pairs-") as tmp:
         for name, argv in commands(args.sizes.split(","), Path(tmp)).items():
+            if args.only and not name.startswith(tuple(p.strip() for p in args.only.split(","))):
+                continue
             runs: dict = {"base": [], "new": []}
             for version, src in versions.items():    # unmeasured: bytecode and page caches
                 run_child(argv, dict(os.environ, PYTHONPATH=src))

@@ -268,7 +268,9 @@ def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[n
     original index (n_sub,) of each of its vertices."""
     face_keep = vertex_mask[mesh.faces].all(axis=1)
     faces = mesh.faces[face_keep]
-    used = np.unique(faces)
+    used = np.zeros(mesh.vertex_count, dtype=bool)   # np.unique(faces) without its sort
+    used[faces.ravel()] = True
+    used = np.flatnonzero(used)
     remap = np.full(mesh.vertex_count, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     sub = FaceMesh(
@@ -278,6 +280,45 @@ def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[n
         vertex_colors=None if mesh.vertex_colors is None else mesh.vertex_colors[used],
         colors_are_false=mesh.colors_are_false, source_unit=mesh.source_unit, name=mesh.name)
     return sub, used
+
+
+def closest_points_near(mesh: FaceMesh, points: NDArray):
+    """``mesh.closest_points(points)`` for a few points (k, 3), bit for bit, without building the
+    AABB tree of the whole mesh (most of a scan's cost for 68 queries).
+
+    A query's closest point lies in a triangle, within that triangle's longest edge of each of its
+    corners, so it is in a triangle with a vertex within (nearest-vertex distance + longest edge)
+    of the query. The few triangles with an edge longer than 4 x the median (across depth jumps)
+    are always candidates; the others are found by one kd-tree ball query; the exact query runs on
+    the candidates. Falls back to the mesh's own tree when it exists or the candidates are many.
+    """
+    import igl
+
+    from facereg.mesh import ClosestPoints
+
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if "_aabb" in mesh.__dict__ or len(points) == 0 or mesh.face_count < 1000:
+        return mesh.closest_points(points)
+    corners = mesh.vertices[mesh.faces]
+    edge = np.sqrt(np.maximum(np.maximum(((corners[:, 0] - corners[:, 1]) ** 2).sum(axis=1),
+                                         ((corners[:, 1] - corners[:, 2]) ** 2).sum(axis=1)),
+                              ((corners[:, 2] - corners[:, 0]) ** 2).sum(axis=1)))
+    long_faces = edge > 4.0 * float(np.median(edge))
+    bound = float(edge[~long_faces].max()) if (~long_faces).any() else 0.0
+    nearest = mesh.kdtree.query(points)[0]
+    groups = mesh.kdtree.query_ball_point(points, nearest + bound * (1.0 + 1e-9) + 1e-9)
+    near = np.zeros(mesh.vertex_count, dtype=bool)
+    near[np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])] = True
+    candidates = np.flatnonzero(near[mesh.faces].any(axis=1) | long_faces)
+    if len(candidates) > mesh.face_count // 3:
+        return mesh.closest_points(points)
+    sq, face_index, closest = igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces[candidates])
+    face_index = candidates[np.asarray(face_index, dtype=np.int64).ravel()]
+    closest = np.asarray(closest).reshape(-1, 3)
+    bary = geometry.barycentric_coordinates(closest, mesh.vertices[mesh.faces[face_index]])
+    bary = np.clip(bary, 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return ClosestPoints(closest, np.sqrt(np.asarray(sq).ravel()), face_index, bary)
 
 
 def _attributes(mesh: FaceMesh, *, curvature_radius_mm: float, use_color: bool, color_space: str,
@@ -705,7 +746,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                                "aligned landmarks): is the input a face scan in mm?",
                                path=input_mesh.name or None)
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
-    projected = crop.closest_points(p0)
+    projected = closest_points_near(crop, p0)
     # Visible: scan surface under the deformed landmark, not only a hole's border beside it, and
     # facing the way the deformed model's surface faces there (not another side of the head).
     on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
@@ -810,7 +851,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
             positions[m] = cand_points[c]
             used[c] = True
         else:   # empty gate: the closest surface point to the G_d position
-            positions[m] = crop.closest_points(deformed[m][None]).points[0]
+            positions[m] = closest_points_near(crop, deformed[m][None]).points[0]
         cost[m], d_a_out[m], d_s_out[m] = best["cost"][pick], best["d_a"][pick], best["d_s"][pick]
         confidence[m] = best["confidence"][pick]
         assigned[m] = True
