@@ -215,9 +215,10 @@ def _point_to_plane_step(moved: NDArray, closest: NDArray, normals: NDArray, all
 
 
 def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDArray, *,
-         iterations: int, trim: float, scale_bounds: tuple[float, float], exact: bool = True
-         ) -> tuple[NDArray, float, float]:
-    """Trimmed point-to-plane ICP (similarity); returns (matrix, truncated score mm, trimmed rms mm).
+         iterations: int, trim: float, scale_bounds: tuple[float, float], exact: bool = True,
+         distances: bool = False) -> tuple[NDArray, float, float]:
+    """Trimmed point-to-plane ICP (similarity); returns (matrix, truncated score mm, trimmed rms mm)
+    and, with `distances`, the final (s,) pair distances (mm) too.
 
     Point-to-plane (Chen & Medioni 1992) lets the surfaces slide along each other, so it converges
     in a few iterations where point-to-point needs tens.
@@ -250,6 +251,8 @@ def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDA
     truncated = np.where(agree, np.minimum(distance, cap), cap)
     kept = np.sort(distance[agree])[: max(1, int(trim * agree.sum()))]
     rms = float(np.sqrt(np.mean(kept ** 2))) if len(kept) else float(cap)   # no normal agrees: as bad as the cap
+    if distances:
+        return matrix, float(truncated.mean()), rms, distance
     return matrix, float(truncated.mean()), rms
 
 
@@ -347,10 +350,9 @@ class AlignmentSearch:
         model, target = self.model_mesh, self.input_mesh
         source, source_normals = model.vertices[self.fine], model.vertex_normals[self.fine]
         start, _, hypothesis = self.starts[which]
-        matrix, score, rms = _icp(source, source_normals, target, start, iterations=iterations, trim=self.trim,
-                                  scale_bounds=self.bounds, exact=exact)
-        moved = geometry.transform_points(source, matrix)
-        inliers = float((_pairs(target, moved, exact)[1] <= 3.0).mean())
+        matrix, score, rms, distance = _icp(source, source_normals, target, start, iterations=iterations,
+                                            trim=self.trim, scale_bounds=self.bounds, exact=exact, distances=True)
+        inliers = float((distance <= 3.0).mean())   # the final pairs: those of the returned matrix
         scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
         return Alignment(matrix, scale, rms, inliers, -1 if self.pinned else hypothesis, score)
 
