@@ -1,0 +1,67 @@
+"""The model cache (facereg.landmarks.memo): a model read from its cache entry finds exactly what
+the model read from its file finds, and an entry never outlives a change of the model's files."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facereg.io import load_mesh, save_mesh
+from facereg.io.landmarks import read_landmarks_on, write_landmarks
+from facereg.landmarks.match import match_landmarks
+from facereg.landmarks.memo import load_model, model_cache_dir, save_model
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synthetic import ict_face, pose_matrix  # noqa: E402
+
+
+@pytest.fixture()
+def model_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
+    mesh, landmarks = ict_face(5)
+    mesh_path, landmarks_path = tmp_path / "model.ply", tmp_path / "model.json"
+    save_mesh(mesh_path, mesh)
+    write_landmarks(landmarks_path, landmarks, unit="mm")
+    return mesh_path, landmarks_path
+
+
+def _match(mesh, landmarks_path, scan):
+    return match_landmarks(mesh, read_landmarks_on(landmarks_path, mesh), scan).landmarks
+
+
+def test_cached_model_finds_the_same_landmarks_bit_for_bit(model_files):
+    mesh_path, landmarks_path = model_files
+    scan = ict_face(2, "joy", pose=pose_matrix(15.0, -5.0, 3.0, (4.0, -7.0, 30.0)))[0]
+    plain = _match(load_mesh(mesh_path), landmarks_path, scan)
+    first = load_model(mesh_path)            # no entry yet: read from the file, values computed
+    from_file = _match(first, landmarks_path, scan)
+    save_model(first)
+    entries = list(model_cache_dir().glob("*.npz"))
+    assert len(entries) == 1
+    second = load_model(mesh_path)           # from the entry: mesh arrays and memoised values
+    from_cache = _match(second, landmarks_path, scan)
+    for other in (from_file, from_cache):
+        assert np.array_equal(other.positions, plain.positions)
+        assert np.array_equal(other.vertex_index, plain.vertex_index)
+        assert np.array_equal(other.extras["cost"], plain.extras["cost"])
+    assert np.array_equal(second.vertices, first.vertices) and np.array_equal(second.faces, first.faces)
+    assert second.source_unit == first.source_unit and second.name == str(mesh_path)
+
+
+def test_changed_model_file_is_not_served_from_the_old_entry(model_files):
+    mesh_path, _ = model_files
+    first = load_model(mesh_path)
+    first.vertex_normals
+    save_model(first)
+    moved = load_mesh(mesh_path).with_vertices(load_mesh(mesh_path).vertices + [0.0, 0.0, 5.0])
+    save_mesh(mesh_path, moved)
+    again, fresh = load_model(mesh_path), load_mesh(mesh_path)
+    assert np.array_equal(again.vertices, fresh.vertices)
+    assert not np.array_equal(again.vertices, first.vertices)
+    assert np.array_equal(again.vertex_normals, fresh.vertex_normals)   # computed, not the old entry's
+    assert len(list(model_cache_dir().glob("*.npz"))) == 1   # the new entry is written by save_model only
+    save_model(again)
+    assert len(list(model_cache_dir().glob("*.npz"))) == 2
