@@ -65,3 +65,19 @@ def test_changed_model_file_is_not_served_from_the_old_entry(model_files):
     assert len(list(model_cache_dir().glob("*.npz"))) == 1   # the new entry is written by save_model only
     save_model(again)
     assert len(list(model_cache_dir().glob("*.npz"))) == 2
+
+
+def test_closest_points_near_is_the_aabb_answer():
+    """The few-query closest points (no AABB over the whole crop) give the same surface points and
+    distances as the mesh's AABB tree, for points on, near and off the surface."""
+    from facereg.landmarks.match import closest_points_near
+
+    mesh = ict_face(3)[0]
+    rng = np.random.default_rng(4)
+    queries = mesh.vertices[rng.integers(0, mesh.vertex_count, 12)] + rng.normal(0.0, 1.5, (12, 3))
+    queries[:2] += [0.0, 0.0, 8.0]
+    near = closest_points_near(mesh, queries)
+    exact = mesh.closest_points(queries)
+    assert np.allclose(near.points, exact.points, rtol=0.0, atol=1e-9)
+    assert np.allclose(near.distance_mm, exact.distance_mm, rtol=0.0, atol=1e-9)
+    assert np.allclose(mesh.barycentric_to_points(near.face_index, near.barycentric), near.points, atol=1e-6)
