@@ -17,6 +17,11 @@ parse), building the model's AABB tree and every model-side computation. Values 
 for bit (``.npz``), so a run with a cached model finds exactly what it finds without. Writes are
 atomic (temporary file, then rename); an unreadable entry is rebuilt silently; a cache folder that
 cannot be written is ignored. Deleting the folder is always safe.
+
+Measured (90k-vertex textured scan, the menpo3d template as the model, load 10-12, so CPU seconds):
+reading model + scan 1.05 -> 0.43 CPU s with the entry (the template's PLY alone ~0.66 s, most of
+it trimesh's import), the landmark file's surface check without the model's AABB tree; the entry
+is ~10 MB (mesh arrays, normals and nine memoised values) and is written once per model content.
 """
 
 from __future__ import annotations
