@@ -216,7 +216,7 @@ def _point_to_plane_step(moved: NDArray, closest: NDArray, normals: NDArray, all
 
 def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDArray, *,
          iterations: int, trim: float, scale_bounds: tuple[float, float], exact: bool = True,
-         distances: bool = False) -> tuple[NDArray, float, float]:
+         distances: bool = False) -> tuple:
     """Trimmed point-to-plane ICP (similarity); returns (matrix, truncated score mm, trimmed rms mm)
     and, with `distances`, the final (s,) pair distances (mm) too.
 
