@@ -88,11 +88,17 @@ class Alignment(NamedTuple):
 
 def face_region_mask(mesh: FaceMesh, landmark_positions: ArrayLike, *, margin_mm: float = 15.0
                      ) -> NDArray[np.bool_]:
-    """(n,) True for vertices within `margin_mm` of some landmark (k, 3) mm."""
-    from scipy.spatial import cKDTree
+    """(n,) True for vertices within `margin_mm` of some landmark (k, 3) mm (read-only; once per
+    mesh, landmarks and margin: :func:`facereg.landmarks.memo.memoised`)."""
+    from facereg.landmarks.memo import memoised, points_key
 
-    distance, _ = cKDTree(np.asarray(landmark_positions, dtype=np.float64)).query(mesh.vertices)
-    return distance <= margin_mm
+    def compute():
+        from scipy.spatial import cKDTree
+
+        distance, _ = cKDTree(np.asarray(landmark_positions, dtype=np.float64)).query(mesh.vertices)
+        return distance <= margin_mm
+
+    return memoised(mesh, f"region:{margin_mm!r}:{points_key(landmark_positions)}", compute)
 
 
 def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
@@ -108,6 +114,20 @@ def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
     first = np.ones(len(order), dtype=bool)
     first[1:] = sorted_key[1:] != sorted_key[:-1]
     return np.sort(order[first])
+
+
+def thin_vertices(mesh: FaceMesh, spacing: float, subset: NDArray | None = None, *, subset_key: str = ""
+                  ) -> NDArray[np.int64]:
+    """``subset[_thin(mesh.vertices[subset], spacing)]`` (all vertices when `subset` is None),
+    once per mesh, spacing and `subset_key` (which must name the subset)."""
+    from facereg.landmarks.memo import memoised
+
+    def compute():
+        if subset is None:
+            return _thin(mesh.vertices, spacing)
+        return subset[_thin(mesh.vertices[subset], spacing)]
+
+    return memoised(mesh, f"thin:{spacing!r}:{subset_key}", compute)
 
 
 def _mean_normal(mesh: FaceMesh, face_mask: NDArray | None = None) -> NDArray[np.float64]:
@@ -195,9 +215,10 @@ def _point_to_plane_step(moved: NDArray, closest: NDArray, normals: NDArray, all
 
 
 def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDArray, *,
-         iterations: int, trim: float, scale_bounds: tuple[float, float], exact: bool = True
-         ) -> tuple[NDArray, float, float]:
-    """Trimmed point-to-plane ICP (similarity); returns (matrix, truncated score mm, trimmed rms mm).
+         iterations: int, trim: float, scale_bounds: tuple[float, float], exact: bool = True,
+         distances: bool = False) -> tuple:
+    """Trimmed point-to-plane ICP (similarity); returns (matrix, truncated score mm, trimmed rms mm)
+    and, with `distances`, the final (s,) pair distances (mm) too.
 
     Point-to-plane (Chen & Medioni 1992) lets the surfaces slide along each other, so it converges
     in a few iterations where point-to-point needs tens.
@@ -230,6 +251,8 @@ def _icp(source: NDArray, source_normals: NDArray, target: FaceMesh, matrix: NDA
     truncated = np.where(agree, np.minimum(distance, cap), cap)
     kept = np.sort(distance[agree])[: max(1, int(trim * agree.sum()))]
     rms = float(np.sqrt(np.mean(kept ** 2))) if len(kept) else float(cap)   # no normal agrees: as bad as the cap
+    if distances:
+        return matrix, float(truncated.mean()), rms, distance
     return matrix, float(truncated.mean()), rms
 
 
@@ -255,8 +278,11 @@ def align_hypotheses(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh
                                "landmarks belong to this model mesh (unit, frame)?")
     region_index = np.flatnonzero(region)
     normals = model_mesh.vertex_normals
-    fine = region_index[_thin(model_mesh.vertices[region_index], spacing_mm)]
-    coarse = region_index[_thin(model_mesh.vertices[region_index], 3.0 * spacing_mm)]
+    from facereg.landmarks.memo import points_key
+
+    region_key = f"region:{margin_mm!r}:{points_key(positions)}"
+    fine = thin_vertices(model_mesh, spacing_mm, region_index, subset_key=region_key)
+    coarse = thin_vertices(model_mesh, 3.0 * spacing_mm, region_index, subset_key=region_key)
     bounds = (1.0 / (1.0 + max_scale_change), 1.0 + max_scale_change)
     search = AlignmentSearch(model_mesh, input_mesh, fine, bounds, trim, [], pinned=False)
 
@@ -324,10 +350,9 @@ class AlignmentSearch:
         model, target = self.model_mesh, self.input_mesh
         source, source_normals = model.vertices[self.fine], model.vertex_normals[self.fine]
         start, _, hypothesis = self.starts[which]
-        matrix, score, rms = _icp(source, source_normals, target, start, iterations=iterations, trim=self.trim,
-                                  scale_bounds=self.bounds, exact=exact)
-        moved = geometry.transform_points(source, matrix)
-        inliers = float((_pairs(target, moved, exact)[1] <= 3.0).mean())
+        matrix, score, rms, distance = _icp(source, source_normals, target, start, iterations=iterations,
+                                            trim=self.trim, scale_bounds=self.bounds, exact=exact, distances=True)
+        inliers = float((distance <= 3.0).mean())   # the final pairs: those of the returned matrix
         scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
         return Alignment(matrix, scale, rms, inliers, -1 if self.pinned else hypothesis, score)
 
@@ -418,7 +443,10 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
         model_tip = _forward_point(model_mesh, _mean_normal(model_mesh, face_mask))
     # Facing direction = mean normal of the central face (a ball round the nose tip): the same
     # definition on both meshes, so neck, hair or a missing chin bias neither.
-    model_forward = _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM)
+    from facereg.landmarks.memo import memoised, points_key
+
+    model_forward = memoised(model_mesh, f"forward:{_CENTRAL_RADIUS_MM!r}:{points_key(model_tip)}",
+                             lambda: _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM))
     try:
         input_forward = _mean_normal(input_mesh)
         centres = input_mesh.vertices[input_mesh.faces].mean(axis=1)
@@ -863,7 +891,11 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
                 + point_weight * (point.T @ (wt3 * (q_rows - x_rows).ravel()))
             if anchor_lhs is not None:
                 lhs, rhs = lhs + anchor_lhs, rhs + anchor_rhs
-            translations = scipy.sparse.linalg.spsolve(lhs.tocsc(), rhs).reshape(n_nodes, 3)
+            # symmetric positive definite: minimum-degree ordering of A^T + A and diagonal pivots
+            # (half of SuperLU's default COLAMD factorisation time here, same solution to 1e-13)
+            translations = scipy.sparse.linalg.splu(
+                lhs.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True}).solve(rhs).reshape(n_nodes, 3)
             moved = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
             residual = np.einsum("ij,ij->i", normal, moved - target)
     rms = float(np.sqrt(np.mean(residual[keep] ** 2))) if keep.any() else float("nan")

@@ -282,7 +282,9 @@ def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[n
     original index (n_sub,) of each of its vertices."""
     face_keep = vertex_mask[mesh.faces].all(axis=1)
     faces = mesh.faces[face_keep]
-    used = np.unique(faces)
+    used = np.zeros(mesh.vertex_count, dtype=bool)   # np.unique(faces) without its sort
+    used[faces.ravel()] = True
+    used = np.flatnonzero(used)
     remap = np.full(mesh.vertex_count, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     sub = FaceMesh(
@@ -294,19 +296,88 @@ def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[n
     return sub, used
 
 
+def closest_points_near(mesh: FaceMesh, points: NDArray):
+    """``mesh.closest_points(points)`` for a few points (k, 3), bit for bit, without building the
+    AABB tree of the whole mesh (most of a scan's cost for 68 queries).
+
+    A query's closest point lies in a triangle, within that triangle's longest edge of each of its
+    corners, so it is in a triangle with a vertex within (nearest-vertex distance + longest edge)
+    of the query. The few triangles with an edge longer than 4 x the median (across depth jumps)
+    are always candidates; the others are found by one kd-tree ball query; the exact query runs on
+    the candidates. Falls back to the mesh's own tree when it exists or the candidates are many.
+    """
+    import igl
+
+    from facereg.mesh import ClosestPoints
+
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if "_aabb" in mesh.__dict__ or len(points) == 0 or mesh.face_count < 1000:
+        return mesh.closest_points(points)
+    corners = mesh.vertices[mesh.faces]
+    edge = np.sqrt(np.maximum(np.maximum(((corners[:, 0] - corners[:, 1]) ** 2).sum(axis=1),
+                                         ((corners[:, 1] - corners[:, 2]) ** 2).sum(axis=1)),
+                              ((corners[:, 2] - corners[:, 0]) ** 2).sum(axis=1)))
+    long_faces = edge > 4.0 * float(np.median(edge))
+    bound = float(edge[~long_faces].max()) if (~long_faces).any() else 0.0
+    nearest = mesh.kdtree.query(points)[0]
+    groups = mesh.kdtree.query_ball_point(points, nearest + bound * (1.0 + 1e-9) + 1e-9)
+    near = np.zeros(mesh.vertex_count, dtype=bool)
+    near[np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])] = True
+    candidates = np.flatnonzero(near[mesh.faces].any(axis=1) | long_faces)
+    if len(candidates) > mesh.face_count // 3:
+        return mesh.closest_points(points)
+    sq, face_index, closest = igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces[candidates])
+    face_index = candidates[np.asarray(face_index, dtype=np.int64).ravel()]
+    closest = np.asarray(closest).reshape(-1, 3)
+    bary = geometry.barycentric_coordinates(closest, mesh.vertices[mesh.faces[face_index]])
+    bary = np.clip(bary, 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return ClosestPoints(closest, np.sqrt(np.asarray(sq).ravel()), face_index, bary)
+
+
 def _attributes(mesh: FaceMesh, *, curvature_radius_mm: float, use_color: bool, color_space: str,
                 normalize_mask: NDArray, color_normalize: bool, where: NDArray | None = None) -> _Attributes:
     """mu_UV and mu_HK per vertex of `mesh` (curvature only at the `where` vertices, if given)."""
-    from facereg.attributes import hk_attribute, principal_curvatures, vertex_colors
+    from facereg.attributes import hk_attribute, principal_curvatures
 
     curvatures = principal_curvatures(mesh.vertices, mesh.faces, radius_mm=curvature_radius_mm,
                                       vertex_mask=where)
     hk = hk_attribute(curvatures.H, curvatures.K)
-    color = vertex_colors(mesh, space=color_space) if use_color else None
+    color = (_colors(mesh, color_space=color_space, normalize_mask=normalize_mask, color_normalize=color_normalize)
+             if use_color else None)
+    return _Attributes(color, hk, curvatures)
+
+
+def _colors(mesh: FaceMesh, *, color_space: str, normalize_mask: NDArray, color_normalize: bool) -> NDArray:
+    """mu_UV per vertex of `mesh` (z-scored over `normalize_mask` when `color_normalize`)."""
+    from facereg.attributes import vertex_colors
+
+    color = vertex_colors(mesh, space=color_space)
     if color is not None and color_normalize:
         reference = color[normalize_mask] if normalize_mask.sum() >= 10 else color
         color = (color - reference.mean(axis=0)) / np.maximum(reference.std(axis=0), 1e-3)
-    return _Attributes(color, hk, curvatures)
+    return color
+
+
+def _model_crop(model_mesh: FaceMesh, anchors: NDArray, *, margin: float, curvature_radius_mm: float):
+    """The model's crop within `margin` of `anchors` (its landmarks on its surface), its vertices'
+    original indices and distances to the anchors, and mu_HK at the crop vertices within 3 mm of
+    them (elsewhere 0: never read). Depends only on the model: memoised (and kept on disk with a
+    model from :func:`facereg.landmarks.memo.load_model`)."""
+    from facereg.landmarks.memo import memoised, points_key
+
+    def compute():
+        model_near = cKDTree(anchors).query(model_mesh.vertices, distance_upper_bound=margin)[0]
+        crop, index = crop_mesh(model_mesh, np.isfinite(model_near))
+        distance = model_near[index]   # every crop vertex is within the margin
+        hk = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=False, color_space="rgb",
+                         normalize_mask=distance <= 15.0, color_normalize=False, where=distance <= 3.0).hk
+        return np.isfinite(model_near), distance, hk
+
+    inside, distance, hk = memoised(model_mesh, f"crop:{margin!r}:{curvature_radius_mm!r}:{points_key(anchors)}",
+                                    compute)
+    crop, index = crop_mesh(model_mesh, inside)
+    return crop, index, distance, hk
 
 
 def _pinned_index(pinned: Landmarks | None, names: tuple[str, ...]) -> tuple[NDArray, NDArray]:
@@ -705,7 +776,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                                "aligned landmarks): is the input a face scan in mm?",
                                path=input_mesh.name or None)
     # On the input surface (the crop holds every point within `margin` of the deformed landmarks).
-    projected = crop.closest_points(p0)
+    projected = closest_points_near(crop, p0)
     # Visible: scan surface under the deformed landmark, not only a hole's border beside it, and
     # facing the way the deformed model's surface faces there (not another side of the head).
     on_border = _on_border(input_mesh.faces, crop_to_input[crop.kdtree.query(p0)[1]])
@@ -724,13 +795,12 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         if distance > give_up_shape_distance:
             raise _Implausible(f"eyes, nose and brows {distance:.2f} from the model's (Procrustes)")
     both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
-    model_tree = cKDTree(model_points[on_model] if on_model.any() else model_points)
-    model_near = model_tree.query(model_mesh.vertices, distance_upper_bound=margin)[0]
-    model_crop, model_crop_index = crop_mesh(model_mesh, np.isfinite(model_near))
-    model_distance = model_near[model_crop_index]   # every crop vertex is within the margin
-    model_attr = _attributes(model_crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
-                             color_space=color_space, normalize_mask=model_distance <= 15.0,
-                             color_normalize=color_normalize, where=model_distance <= 3.0)
+    model_crop, model_crop_index, model_distance, model_hk_crop = _model_crop(
+        model_mesh, model_points[on_model] if on_model.any() else model_points, margin=margin,
+        curvature_radius_mm=curvature_radius_mm)
+    model_attr = _Attributes(_colors(model_crop, color_space=color_space, normalize_mask=model_distance <= 15.0,
+                                     color_normalize=color_normalize) if both_color else None,
+                             model_hk_crop, None)
     # At the landmarks: their model triangle's corners in the crop (off-surface ones: any vertex).
     to_crop = np.full(model_mesh.vertex_count, -1, dtype=np.int64)
     to_crop[model_crop_index] = np.arange(len(model_crop_index))
@@ -811,7 +881,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
             positions[m] = cand_points[c]
             used[c] = True
         else:   # empty gate: the closest surface point to the G_d position
-            positions[m] = crop.closest_points(deformed[m][None]).points[0]
+            positions[m] = closest_points_near(crop, deformed[m][None]).points[0]
         cost[m], d_a_out[m], d_s_out[m] = best["cost"][pick], best["d_a"][pick], best["d_s"][pick]
         confidence[m] = best["confidence"][pick]
         assigned[m] = True
@@ -972,7 +1042,10 @@ def _normal_agreement(model_mesh: FaceMesh, model_closest, crop: FaceMesh, proje
     surface). If most landmarks disagree by more than 90 degrees the input's triangles are wound
     the other way: its normals are turned round.
     """
-    normal = _ball_normals(model_mesh, model_closest.points, radius_mm)
+    from facereg.landmarks.memo import memoised, points_key
+
+    normal = memoised(model_mesh, f"ball-normals:{radius_mm!r}:{points_key(model_closest.points)}",
+                      lambda: _ball_normals(model_mesh, model_closest.points, radius_mm))
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     t1 = geometry.normalize_rows(np.cross(normal, helper))
     t2 = np.cross(normal, t1)
