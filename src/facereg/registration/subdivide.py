@@ -392,7 +392,7 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     facing[rays.hit] = (scan.sign * scan.face_normals[rays.face_index[rays.hit]]) @ frontal > 0.0
     ok = rays.hit & facing
     missed = index[~ok]
-    vertices[missed] = base_points[missed]
+    vertices[missed] = _hole_depth(scan, base_points[missed], frontal, extent)
     status[missed] = OUTSIDE
     index = index[ok]
     vertices[index] = rays.points[ok]
@@ -401,6 +401,54 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     b = np.clip(geometry.barycentric_coordinates(vertices[index], triangles), 0.0, 1.0)
     bary[index] = b / b.sum(axis=1, keepdims=True)
     status[index] = PROJECTED
+
+
+#: Ring radii (mm) tried around a derived point whose frontal ray falls into a hole of the scan.
+HOLE_RING_MM = (3.0, 6.0, 10.0, 15.0)
+
+
+def _hole_depth(scan: _ScanIndex, points: NDArray, frontal: NDArray, extent: float, *,
+                directions: int = 8) -> NDArray[np.float64]:
+    """(k, 3) `points` moved along `frontal` to the depth of the scan around them, where it surrounds them.
+
+    A derived point whose frontal ray misses lies over a hole of the scan (a glossy patch the
+    scanner lost) or beyond its border (a cropped forehead). Over a hole, its affine depth can be
+    10-20 mm off the surface around it (measured: 17 mm on a forehead hole), and the fine vertices
+    between it and its on-scan neighbours then fold into a crack. So frontal rays are cast on rings
+    around the point (:data:`HOLE_RING_MM`, smallest first); on the first ring whose hits surround
+    the point (a facing hit in every quarter and in at least three quarters of the directions) the
+    point takes their mean depth. Beyond a border no ring surrounds it, and it stays where it is.
+    The point stays flagged OUTSIDE either way: it is not on the scan.
+    """
+    points = np.array(points, dtype=np.float64)
+    if not len(points):
+        return points
+    helper = np.eye(3)[int(np.argmin(np.abs(frontal)))]
+    u = geometry.normalize_rows(np.cross(frontal, helper)[None])[0]
+    v = np.cross(frontal, u)
+    angles = 2.0 * np.pi * np.arange(directions) / directions
+    ring = np.cos(angles)[:, None] * u + np.sin(angles)[:, None] * v            # (d, 3)
+    quarter = (np.arange(directions) * 4) // directions
+    pending = np.ones(len(points), dtype=bool)
+    for radius in HOLE_RING_MM:
+        index = np.flatnonzero(pending)
+        if not len(index):
+            break
+        origins = (points[index, None, :] + radius * ring[None] + extent * frontal).reshape(-1, 3)
+        rays = scan.mesh.cast_rays(origins, np.broadcast_to(-frontal, origins.shape))
+        facing = np.zeros(len(origins), dtype=bool)
+        facing[rays.hit] = (scan.sign * scan.face_normals[rays.face_index[rays.hit]]) @ frontal > 0.0
+        good = (rays.hit & facing).reshape(len(index), directions)
+        quarters = np.stack([good[:, quarter == q].any(axis=1) for q in range(4)], axis=1)
+        surround = quarters.all(axis=1) & (good.sum(axis=1) >= (3 * directions) // 4)
+        if not surround.any():
+            continue
+        depth = np.where(good, (np.nan_to_num(rays.points) @ frontal).reshape(len(index), directions), 0.0)
+        mean_depth = depth.sum(axis=1) / np.maximum(good.sum(axis=1), 1)
+        chosen = index[surround]
+        points[chosen] += (mean_depth[surround] - points[chosen] @ frontal)[:, None] * frontal
+        pending[chosen] = False
+    return points
 
 
 def _umbrella(faces: NDArray, n: int) -> tuple["scipy.sparse.csr_matrix", NDArray[np.bool_]]:
