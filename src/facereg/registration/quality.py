@@ -133,7 +133,8 @@ def _adjacency(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
 def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology,
              base_faces: NDArray, *, rounds: int = 40, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
-             tied: NDArray | None = None, patience: int = 40) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+             tied: NDArray | None = None, patience: int = 40,
+             release: bool = True) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Repair fold-overs by local relaxation kept on the scan (see the module notes).
 
     Parameters
@@ -160,6 +161,9 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         Vertex pairs that move together and stay at one point (a closed lip seam).
     patience : int
         Stop after this many rounds without fewer flipped triangles.
+    release : bool
+        Let the vertices of folds still there after the rounds leave the scan and open as a
+        membrane (:func:`_release_folds`; flagged OUTSIDE).
 
     Returns
     -------
@@ -274,4 +278,113 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
             best_round = round_index
         elif round_index - best_round >= patience:   # stuck (folds held by base points)
             break
+    if release and best_count:
+        best = _release_folds(scan, *best, faces, parent_of=lambda v: geometry.face_normals_unnormalized(
+            v[:b], base_faces)[topology.face_parent], movable=movable, adjacency=adjacency, tied=tied,
+            outside_flag=OUTSIDE, max_offset=max_offset)
     return best
+
+
+def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray) -> NDArray[np.bool_]:
+    """Flipped against the base triangle (`parent` normals) or locally (as :func:`untangle`)."""
+    fine = geometry.face_normals_unnormalized(vertices, faces)
+    return (np.einsum("ij,ij->i", fine, parent) < 0) | local_flip_mask(vertices, faces)
+
+
+def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, movable, adjacency, tied,
+                   outside_flag, max_offset: float, grow: int = 3, steps: int = 30):
+    """Let the vertices of folds the on-scan repair could not open leave the scan (flag OUTSIDE).
+
+    What remains after :func:`untangle`'s rounds are pleats of a few triangles in a crease of the
+    scan (under the nostrils, along the inner lip contour, at a hole's rim): every point of the scan
+    the rays or the closest point offer there keeps the pleat, because the scan surface itself folds
+    back under the vertex. The vertices of the still-flipped triangles (base points and `movable`
+    False excepted) are then solved as a membrane held by their unflipped neighbours (harmonic:
+    repeated umbrella averaging with the rest fixed), which opens a pleat whose rim is not folded;
+    if triangles are still flipped the free patch grows by a ring (up to `grow` rings). A released
+    vertex that ends within 0.01 mm of the scan stays on it (snapped to its closest point); the
+    others are flagged `outside_flag`, with their closest scan triangle as for any OUTSIDE vertex.
+    The release is kept only if it leaves fewer flipped triangles.
+    """
+    from facereg.registration.subdivide import _project
+
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    flipped = _flip_mask(vertices, faces, parent_of(vertices))
+    initial = flipped.copy()
+    before = int(flipped.sum())
+    start = vertices.copy()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    umbrella = (scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency).tocsr()
+    released = np.zeros(len(vertices), dtype=bool)
+    seed = np.zeros(len(vertices), dtype=bool)
+    for ring in range(grow + 1):
+        if not flipped.any():
+            break
+        seed[faces[flipped].ravel()] = True
+        region = seed.copy()
+        for _ in range(ring):
+            region |= (adjacency @ region.astype(np.float64)) > 0
+        index = np.flatnonzero(region & movable)
+        if not len(index):
+            break
+        released[index] = True
+        operator = umbrella[index]
+        for _ in range(steps):
+            vertices[index] = operator @ vertices
+            if tied is not None and len(tied):
+                vertices[tied] = vertices[tied].mean(axis=1, keepdims=True)
+        flipped = _flip_mask(vertices, faces, parent_of(vertices))
+    if flipped.any():
+        # Patches still folded (a pleat around a base point, which cannot move) go back as they were.
+        from scipy.sparse.csgraph import connected_components
+
+        index = np.flatnonzero(released)
+        count, label = connected_components(adjacency[index][:, index], directed=False)
+        vertex_label = np.full(len(vertices), -1)
+        vertex_label[index] = label
+        face_label = vertex_label[faces].max(axis=1)   # patches are separated by unreleased rings
+        touched = face_label >= 0
+        was = np.bincount(face_label[touched & initial], minlength=count)
+        now = np.bincount(face_label[touched & flipped], minlength=count)
+        revert = index[(now >= was)[label]]
+        vertices[revert] = start[revert]
+        released[revert] = False
+        flipped = _flip_mask(vertices, faces, parent_of(vertices))
+    if int(flipped.sum()) >= before:
+        return start, face, bary, status
+    index = np.flatnonzero(released & np.any(vertices != start, axis=1))
+    closest = scan.mesh.closest_points(vertices[index])
+    face[index], bary[index] = closest.face_index, closest.barycentric
+    status[index] = (status[index] & ~np.uint8(7)) | outside_flag
+    # Back onto the scan (the registration's ray rule along the membrane's normals) wherever that
+    # turns no triangle over: most of a membrane lies within a fraction of a millimetre of the scan.
+    membrane = vertices.copy()
+    normals = geometry.vertex_normals(vertices, faces)[index]
+    edges = geometry.unique_edges(faces)
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    mean_edge = (np.bincount(edges.ravel(), weights=np.repeat(length, 2), minlength=len(vertices))
+                 / np.maximum(np.bincount(edges.ravel(), minlength=len(vertices)), 1))
+    projection = _project(scan, vertices[index], normals, max_offset * mean_edge[index] + 1e-6)
+    back = index[projection.status != outside_flag]
+    keep = projection.status != outside_flag
+    vertices[back] = projection.points[keep]
+    attempt = (face.copy(), bary.copy(), status.copy())
+    attempt[0][back], attempt[1][back] = projection.face[keep], projection.barycentric[keep]
+    attempt[2][back] = (status[back] & ~np.uint8(7)) | projection.status[keep]
+    if tied is not None and len(tied):
+        loose = np.any(vertices[tied[:, 0]] != vertices[tied[:, 1]], axis=1)
+        vertices[tied[loose]] = membrane[tied[loose]]
+    trying = np.zeros(len(vertices), dtype=bool)
+    trying[back] = True
+    for _ in range(6):   # undo the projection around triangles it turned over
+        now = _flip_mask(vertices, faces, parent_of(vertices))
+        undo = np.zeros(len(vertices), dtype=bool)
+        undo[faces[now & ~flipped].ravel()] = True
+        undo &= trying
+        if not undo.any():
+            break
+        vertices[undo] = membrane[undo]
+        trying &= ~undo
+    chosen = np.flatnonzero(trying)
+    face[chosen], bary[chosen], status[chosen] = attempt[0][chosen], attempt[1][chosen], attempt[2][chosen]
+    return vertices, face, bary, status
