@@ -278,7 +278,11 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
             best_round = round_index
         elif round_index - best_round >= patience:   # stuck (folds held by base points)
             break
-    if release and best_count:
+    if best_count:
+        best = _kernel_repair(scan, *best, faces, incidence.tocsr(), parent_of=lambda v: geometry.face_normals_unnormalized(
+            v[:b], base_faces)[topology.face_parent], movable=movable, tied=tied, max_offset=max_offset)
+    if release and int(_flip_mask(best[0], faces, geometry.face_normals_unnormalized(
+            best[0][:b], base_faces)[topology.face_parent]).sum()):
         best = _release_folds(scan, *best, faces, parent_of=lambda v: geometry.face_normals_unnormalized(
             v[:b], base_faces)[topology.face_parent], movable=movable, adjacency=adjacency, tied=tied,
             outside_flag=OUTSIDE, max_offset=max_offset)
@@ -289,6 +293,91 @@ def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray) -> NDArray[np
     """Flipped against the base triangle (`parent` normals) or locally (as :func:`untangle`)."""
     fine = geometry.face_normals_unnormalized(vertices, faces)
     return (np.einsum("ij,ij->i", fine, parent) < 0) | local_flip_mask(vertices, faces)
+
+
+def _kernel_repair(scan, vertices, face, bary, status, faces, vertex_faces, *, parent_of, movable, tied,
+                   max_offset: float, sweeps: int = 10):
+    """Move each vertex of a flipped triangle into the kernel of its fan, then back onto the scan if that keeps it.
+
+    A pleat next to a base point (a vertex that slid past the landmark beside a nostril) survives
+    smoothing: the umbrella centroid of its neighbours is not inside their star when the fixed
+    landmark is one of them. Whether a fan triangle ``(v, a, c)`` points along its base triangle's
+    normal ``n`` is linear in ``v``: ``v . (n x (c - a)) + n . (a x c) > 0``, so the positions
+    that turn all of a vertex's triangles the right way are a convex polygon (the fan's kernel).
+    Each vertex of a flipped triangle (base points, `movable` False and tied seam vertices
+    excepted) goes to the Chebyshev centre of that polygon within its tangent plane (a 3-variable
+    linear programme), Gauss-Seidel over the vertices, a few sweeps. It then goes back onto the scan
+    by the ray rule along its normal if the fan stays right there; else it stays at the centre,
+    flagged OUTSIDE (with its closest scan triangle). A vertex whose fan has no kernel stays put.
+    """
+    from scipy.optimize import linprog
+
+    from facereg.registration.subdivide import OUTSIDE, _project
+
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    n = len(vertices)
+    locked = ~np.asarray(movable, dtype=bool)
+    if tied is not None and len(tied):
+        locked[np.asarray(tied).ravel()] = True
+    parent = parent_of(vertices)
+    unit_parent = geometry.normalize_rows(parent)
+
+    def fan_terms(vertex, fan):
+        """Per fan triangle: (a, c) the other corners in order, n its base normal."""
+        corners = faces[fan]
+        position = np.argmax(corners == vertex, axis=1)
+        a = vertices[corners[np.arange(len(fan)), (position + 1) % 3]]
+        c = vertices[corners[np.arange(len(fan)), (position + 2) % 3]]
+        return a, c, unit_parent[fan]
+
+    def margin(point, a, c, normal):
+        return np.einsum("ij,ij->i", normal, np.cross(a - point, c - point))
+
+    for _ in range(sweeps):
+        flipped = _flip_mask(vertices, faces, parent)
+        candidates = np.unique(faces[flipped].ravel())
+        candidates = candidates[~locked[candidates]]
+        if not len(candidates):
+            break
+        changed = False
+        for vertex in candidates.tolist():
+            fan = vertex_faces.indices[vertex_faces.indptr[vertex]:vertex_faces.indptr[vertex + 1]]
+            a, c, normal = fan_terms(vertex, fan)
+            if (margin(vertices[vertex], a, c, normal) > 0).all():
+                continue
+            edge = c - a
+            length = np.linalg.norm(edge, axis=1)
+            scale = float(length.mean()) + 1e-12
+            tangent_normal = geometry.normalize_rows(normal.sum(axis=0)[None])[0]
+            helper = np.eye(3)[int(np.argmin(np.abs(tangent_normal)))]
+            u = geometry.normalize_rows(np.cross(tangent_normal, helper)[None])[0]
+            w = np.cross(tangent_normal, u)
+            # g(v) = v . (n x e) + n . (a x c) >= s |e|, with v = x0 + alpha u + beta w
+            gradient = np.cross(normal, edge)
+            offset = np.einsum("ij,ij->i", normal, np.cross(a, c))
+            x0 = vertices[vertex]
+            base_value = gradient @ x0 + offset
+            matrix = np.stack([-(gradient @ u), -(gradient @ w), length], axis=1)
+            solution = linprog([0.0, 0.0, -1.0], A_ub=matrix, b_ub=base_value,
+                               bounds=[(-2 * scale, 2 * scale), (-2 * scale, 2 * scale), (None, scale)],
+                               method="highs")
+            if solution.status != 0 or solution.x[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
+                continue
+            centre = x0 + solution.x[0] * u + solution.x[1] * w
+            projection = _project(scan, centre[None], tangent_normal[None], np.array([max_offset * scale + 1e-6]))
+            if projection.status[0] != OUTSIDE and (margin(projection.points[0], a, c, normal) > 0).all():
+                vertices[vertex] = projection.points[0]
+                face[vertex], bary[vertex] = projection.face[0], projection.barycentric[0]
+                status[vertex] = (status[vertex] & ~np.uint8(7)) | projection.status[0]
+            else:
+                closest = scan.mesh.closest_points(centre[None])
+                vertices[vertex] = centre
+                face[vertex], bary[vertex] = closest.face_index[0], closest.barycentric[0]
+                status[vertex] = (status[vertex] & ~np.uint8(7)) | OUTSIDE
+            changed = True
+        if not changed:
+            break
+    return vertices, face, bary, status
 
 
 def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, movable, adjacency, tied,
