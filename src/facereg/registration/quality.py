@@ -23,6 +23,8 @@ share of triangles below 10 degrees, normal jumps (edges whose two triangles dif
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import scipy.sparse
 from numpy.typing import NDArray
@@ -278,24 +280,54 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
             best_round = round_index
         elif round_index - best_round >= patience:   # stuck (folds held by base points)
             break
+    # Base points never move, so the base normals are fixed from here on.
+    parent = geometry.face_normals_unnormalized(best[0][:b], base_faces)[topology.face_parent]
     if best_count:
-        best = _kernel_repair(scan, *best, faces, incidence.tocsr(), parent_of=lambda v: geometry.face_normals_unnormalized(
-            v[:b], base_faces)[topology.face_parent], movable=movable, tied=tied, max_offset=max_offset)
-    if release and int(_flip_mask(best[0], faces, geometry.face_normals_unnormalized(
-            best[0][:b], base_faces)[topology.face_parent]).sum()):
-        best = _release_folds(scan, *best, faces, parent_of=lambda v: geometry.face_normals_unnormalized(
-            v[:b], base_faces)[topology.face_parent], movable=movable, adjacency=adjacency, tied=tied,
-            outside_flag=OUTSIDE, max_offset=max_offset)
+        best = _kernel_repair(scan, *best, faces, incidence, parent=parent, movable=movable, tied=tied,
+                              max_offset=max_offset)
+    if release and _flip_mask(best[0], faces, parent, incidence).any():
+        best = _release_folds(scan, *best, faces, incidence, parent=parent, movable=movable, adjacency=adjacency,
+                              tied=tied, outside_flag=OUTSIDE, max_offset=max_offset)
     return best
 
 
-def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray) -> NDArray[np.bool_]:
-    """Flipped against the base triangle (`parent` normals) or locally (as :func:`untangle`)."""
+def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray, incidence) -> NDArray[np.bool_]:
+    """Flipped against the base triangle (`parent` normals) or locally (as :func:`untangle`).
+
+    `incidence` is ``geometry.vertex_face_incidence(faces, n)`` (built once by the caller).
+    """
     fine = geometry.face_normals_unnormalized(vertices, faces)
-    return (np.einsum("ij,ij->i", fine, parent) < 0) | local_flip_mask(vertices, faces)
+    neighbourhood = (incidence @ fine)[faces].sum(axis=1) - 2.0 * fine
+    return (np.einsum("ij,ij->i", fine, parent) < 0) | (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
 
 
-def _kernel_repair(scan, vertices, face, bary, status, faces, vertex_faces, *, parent_of, movable, tied,
+def _chebyshev_centre(matrix: NDArray, rhs: NDArray, box: float, cap: float) -> NDArray | None:
+    """Maximise s subject to ``matrix @ (alpha, beta, s) <= rhs``, |alpha|, |beta| <= box, s <= cap.
+
+    The optimum of a 3-variable linear programme is at a vertex of its feasible set, so every
+    triple of constraints (a fan has 4-8 triangles: at most a few hundred triples) is solved at once
+    and the best feasible one kept; ``(alpha, beta, s)``, or None if nothing is feasible. Much
+    cheaper than a general LP solver for these sizes.
+    """
+    bounds = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+    a = np.vstack([matrix, bounds])
+    b = np.concatenate([rhs, [box, box, box, box, cap]])
+    triples = np.array(list(itertools.combinations(range(len(a)), 3)))
+    systems = a[triples]
+    determinant = np.linalg.det(systems)
+    regular = np.abs(determinant) > 1e-12 * (np.abs(systems).max(axis=(1, 2)) ** 3 + 1e-300)
+    if not regular.any():
+        return None
+    points = np.linalg.solve(systems[regular], b[triples[regular]][..., None])[..., 0]
+    slack = 1e-9 * (np.abs(b).max() + 1.0)
+    feasible = np.all(points @ a.T <= b + slack, axis=1)
+    if not feasible.any():
+        return None
+    candidates = points[feasible]
+    return candidates[np.argmax(candidates[:, 2])]
+
+
+def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, parent, movable, tied,
                    max_offset: float, sweeps: int = 10):
     """Move each vertex of a flipped triangle into the kernel of its fan, then back onto the scan if that keeps it.
 
@@ -310,16 +342,13 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, vertex_faces, *, p
     by the ray rule along its normal if the fan stays right there; else it stays at the centre,
     flagged OUTSIDE (with its closest scan triangle). A vertex whose fan has no kernel stays put.
     """
-    from scipy.optimize import linprog
-
     from facereg.registration.subdivide import OUTSIDE, _project
 
     vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
-    n = len(vertices)
     locked = ~np.asarray(movable, dtype=bool)
     if tied is not None and len(tied):
         locked[np.asarray(tied).ravel()] = True
-    parent = parent_of(vertices)
+    vertex_faces = incidence.tocsr()
     unit_parent = geometry.normalize_rows(parent)
 
     def fan_terms(vertex, fan):
@@ -334,7 +363,7 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, vertex_faces, *, p
         return np.einsum("ij,ij->i", normal, np.cross(a - point, c - point))
 
     for _ in range(sweeps):
-        flipped = _flip_mask(vertices, faces, parent)
+        flipped = _flip_mask(vertices, faces, parent, incidence)
         candidates = np.unique(faces[flipped].ravel())
         candidates = candidates[~locked[candidates]]
         if not len(candidates):
@@ -358,12 +387,10 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, vertex_faces, *, p
             x0 = vertices[vertex]
             base_value = gradient @ x0 + offset
             matrix = np.stack([-(gradient @ u), -(gradient @ w), length], axis=1)
-            solution = linprog([0.0, 0.0, -1.0], A_ub=matrix, b_ub=base_value,
-                               bounds=[(-2 * scale, 2 * scale), (-2 * scale, 2 * scale), (None, scale)],
-                               method="highs")
-            if solution.status != 0 or solution.x[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
+            solution = _chebyshev_centre(matrix, base_value, 2.0 * scale, scale)
+            if solution is None or solution[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
                 continue
-            centre = x0 + solution.x[0] * u + solution.x[1] * w
+            centre = x0 + solution[0] * u + solution[1] * w
             projection = _project(scan, centre[None], tangent_normal[None], np.array([max_offset * scale + 1e-6]))
             if projection.status[0] != OUTSIDE and (margin(projection.points[0], a, c, normal) > 0).all():
                 vertices[vertex] = projection.points[0]
@@ -380,7 +407,7 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, vertex_faces, *, p
     return vertices, face, bary, status
 
 
-def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, movable, adjacency, tied,
+def _release_folds(scan, vertices, face, bary, status, faces, incidence, *, parent, movable, adjacency, tied,
                    outside_flag, max_offset: float, grow: int = 3, steps: int = 30):
     """Let the vertices of folds the on-scan repair could not open leave the scan (flag OUTSIDE).
 
@@ -398,7 +425,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, mova
     from facereg.registration.subdivide import _project
 
     vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
-    flipped = _flip_mask(vertices, faces, parent_of(vertices))
+    flipped = _flip_mask(vertices, faces, parent, incidence)
     initial = flipped.copy()
     before = int(flipped.sum())
     start = vertices.copy()
@@ -422,7 +449,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, mova
             vertices[index] = operator @ vertices
             if tied is not None and len(tied):
                 vertices[tied] = vertices[tied].mean(axis=1, keepdims=True)
-        flipped = _flip_mask(vertices, faces, parent_of(vertices))
+        flipped = _flip_mask(vertices, faces, parent, incidence)
     if flipped.any():
         # Patches still folded (a pleat around a base point, which cannot move) go back as they were.
         from scipy.sparse.csgraph import connected_components
@@ -438,7 +465,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, mova
         revert = index[(now >= was)[label]]
         vertices[revert] = start[revert]
         released[revert] = False
-        flipped = _flip_mask(vertices, faces, parent_of(vertices))
+        flipped = _flip_mask(vertices, faces, parent, incidence)
     if int(flipped.sum()) >= before:
         return start, face, bary, status
     index = np.flatnonzero(released & np.any(vertices != start, axis=1))
@@ -466,7 +493,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, *, parent_of, mova
     trying = np.zeros(len(vertices), dtype=bool)
     trying[back] = True
     for _ in range(6):   # undo the projection around triangles it turned over
-        now = _flip_mask(vertices, faces, parent_of(vertices))
+        now = _flip_mask(vertices, faces, parent, incidence)
         undo = np.zeros(len(vertices), dtype=bool)
         undo[faces[now & ~flipped].ravel()] = True
         undo &= trying
