@@ -133,9 +133,9 @@ def _adjacency(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
 
 
 def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology,
-             base_faces: NDArray, *, rounds: int = 40, smoothing_steps: int = 4, step: float = 0.5,
+             base_faces: NDArray, *, rounds: int = 20, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
-             tied: NDArray | None = None, patience: int = 40,
+             tied: NDArray | None = None, patience: int = 6,
              release: bool = True) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Repair fold-overs by local relaxation kept on the scan (see the module notes).
 
