@@ -135,8 +135,8 @@ def _adjacency(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
 def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology,
              base_faces: NDArray, *, rounds: int = 20, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
-             tied: NDArray | None = None, patience: int = 6,
-             release: bool = True) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+             tied: NDArray | None = None, patience: int = 6, release: bool = True,
+             kernel_fixed: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Repair fold-overs by local relaxation kept on the scan (see the module notes).
 
     Parameters
@@ -166,6 +166,10 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     release : bool
         Let the vertices of folds still there after the rounds leave the scan and open as a
         membrane (:func:`_release_folds`; flagged OUTSIDE).
+    kernel_fixed : (n,) bool, optional
+        Vertices the kernel stage (:func:`_kernel_repair`) must not move either; default `fixed`.
+        A vertex held during smoothing (a partly pulled lip-seam vertex) may still need a small
+        move into its fan's kernel to turn its triangles the right way.
 
     Returns
     -------
@@ -283,7 +287,8 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     # Base points never move, so the base normals are fixed from here on.
     parent = geometry.face_normals_unnormalized(best[0][:b], base_faces)[topology.face_parent]
     if best_count:
-        best = _kernel_repair(scan, *best, faces, incidence, parent=parent, movable=movable, tied=tied,
+        kernel_movable = movable if kernel_fixed is None else (np.arange(n) >= b) & ~np.asarray(kernel_fixed, bool)
+        best = _kernel_repair(scan, *best, faces, incidence, parent=parent, movable=kernel_movable, tied=tied,
                               max_offset=max_offset)
     if release and _flip_mask(best[0], faces, parent, incidence).any():
         best = _release_folds(scan, *best, faces, incidence, parent=parent, movable=movable, adjacency=adjacency,
@@ -336,8 +341,8 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
     landmark is one of them. Whether a fan triangle ``(v, a, c)`` points along its base triangle's
     normal ``n`` is linear in ``v``: ``v . (n x (c - a)) + n . (a x c) > 0``, so the positions
     that turn all of a vertex's triangles the right way are a convex polygon (the fan's kernel).
-    Each vertex of a flipped triangle (base points, `movable` False and tied seam vertices
-    excepted) goes to the Chebyshev centre of that polygon within its tangent plane (a 3-variable
+    Each vertex of a flipped triangle (base points and `movable` False excepted; a tied seam pair
+    moves as one point into the kernel of both its fans) goes to the Chebyshev centre of that polygon within its tangent plane (a 3-variable
     linear programme), Gauss-Seidel over the vertices, a few sweeps. It then goes back onto the scan
     by the ray rule along its normal if the fan stays right there; else it stays at the centre,
     flagged OUTSIDE (with its closest scan triangle). A vertex whose fan has no kernel stays put.
@@ -346,15 +351,25 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
 
     vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
     locked = ~np.asarray(movable, dtype=bool)
+    # A closed seam pair is one point with two fans: it moves as one, into both fans' kernel.
+    partner = np.arange(len(vertices))
     if tied is not None and len(tied):
-        locked[np.asarray(tied).ravel()] = True
+        tied = np.asarray(tied)
+        partner[tied[:, 0]], partner[tied[:, 1]] = tied[:, 1], tied[:, 0]
+        locked[tied[locked[tied].any(axis=1)].ravel()] = True
     vertex_faces = incidence.tocsr()
     unit_parent = geometry.normalize_rows(parent)
 
-    def fan_terms(vertex, fan):
+    def fan_of(vertex):
+        group = np.unique([vertex, partner[vertex]])
+        fan = np.unique(np.concatenate([vertex_faces.indices[vertex_faces.indptr[v]:vertex_faces.indptr[v + 1]]
+                                        for v in group]))
+        return group, fan[np.isin(faces[fan], group).sum(axis=1) == 1]
+
+    def fan_terms(group, fan):
         """Per fan triangle: (a, c) the other corners in order, n its base normal."""
         corners = faces[fan]
-        position = np.argmax(corners == vertex, axis=1)
+        position = np.argmax(np.isin(corners, group), axis=1)
         a = vertices[corners[np.arange(len(fan)), (position + 1) % 3]]
         c = vertices[corners[np.arange(len(fan)), (position + 2) % 3]]
         return a, c, unit_parent[fan]
@@ -370,8 +385,8 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
             break
         changed = False
         for vertex in candidates.tolist():
-            fan = vertex_faces.indices[vertex_faces.indptr[vertex]:vertex_faces.indptr[vertex + 1]]
-            a, c, normal = fan_terms(vertex, fan)
+            group, fan = fan_of(vertex)
+            a, c, normal = fan_terms(group, fan)
             if (margin(vertices[vertex], a, c, normal) > 0).all():
                 continue
             edge = c - a
@@ -393,14 +408,14 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
             centre = x0 + solution[0] * u + solution[1] * w
             projection = _project(scan, centre[None], tangent_normal[None], np.array([max_offset * scale + 1e-6]))
             if projection.status[0] != OUTSIDE and (margin(projection.points[0], a, c, normal) > 0).all():
-                vertices[vertex] = projection.points[0]
-                face[vertex], bary[vertex] = projection.face[0], projection.barycentric[0]
-                status[vertex] = (status[vertex] & ~np.uint8(7)) | projection.status[0]
+                vertices[group] = projection.points[0]
+                face[group], bary[group] = projection.face[0], projection.barycentric[0]
+                status[group] = (status[group] & ~np.uint8(7)) | projection.status[0]
             else:
                 closest = scan.mesh.closest_points(centre[None])
-                vertices[vertex] = centre
-                face[vertex], bary[vertex] = closest.face_index[0], closest.barycentric[0]
-                status[vertex] = (status[vertex] & ~np.uint8(7)) | OUTSIDE
+                vertices[group] = centre
+                face[group], bary[group] = closest.face_index[0], closest.barycentric[0]
+                status[group] = (status[group] & ~np.uint8(7)) | OUTSIDE
             changed = True
         if not changed:
             break

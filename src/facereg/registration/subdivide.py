@@ -585,7 +585,8 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         from facereg.registration.quality import untangle
 
         vertices, face, bary, status = untangle(scan, vertices, face, bary, status, topology, base_faces,
-                                                max_offset=max_offset, fixed=seam, tied=tied)
+                                                max_offset=max_offset, fixed=seam, tied=tied,
+                                                kernel_fixed=np.zeros(len(vertices), dtype=bool))
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
     parent_normals = geometry.face_normals(vertices[:b], base_faces)[topology.face_parent]
