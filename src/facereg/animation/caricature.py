@@ -14,6 +14,15 @@ difference over the person (:func:`~facereg.animation.smoothing.smooth_displacem
 ``mu + f d`` (0 the mean, 1 the person); for f > 1 it is ``P + (f - 1) S d``: the person with
 their own fine detail, the noise never amplified beyond one time. ``smooth=False`` gives
 ``mu + f d``.
+
+Exaggerating still turns some triangles over where the difference changes fast across the
+surface (james x 2 against the template: 1069 fold-overs against the base triangles with the
+smoothing alone, mostly on the forehead and the nose bridge). A factor above 1 is therefore
+followed by a local untangle (:func:`facereg.registration.quality.untangle_free`): each vertex of a
+triangle facing against the same triangle on the person moves into its fan's kernel, and what
+is still folded opens as a membrane held by its neighbours; the mesh border stays. Measured on
+james x 2 (bench/transfer.py): 1069 -> 321 fold-overs, 97.7 % of the exaggeration (``C - P``,
+projected on the unrepaired one) kept, largest vertex move 12 mm.
 """
 
 from __future__ import annotations
@@ -103,7 +112,8 @@ def mean_onto(person: ArrayLike, mean: ArrayLike, *, mask: ArrayLike | None = No
 
 
 def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float, *, faces: ArrayLike | None = None,
-               reliable: ArrayLike | None = None, smooth: bool = True) -> NDArray[np.float64]:
+               reliable: ArrayLike | None = None, smooth: bool = True,
+               untangle: bool = True) -> NDArray[np.float64]:
     """``mean + factor (person - mean)``: 0 gives the mean, 1 the person (both in one frame, mm).
 
     With `faces` and `reliable` ((n,) bool: vertices on the scan in both faces, e.g.
@@ -114,6 +124,11 @@ def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float, *, faces: Arra
     With `smooth` (default; needs `faces`), factors outside [0, 1] exaggerate only the crease-aware
     smoothed difference (module notes); factors in [0, 1] are unaffected. Without `faces` there is
     nothing to smooth over and the plain formula is used.
+
+    With `untangle` (default; needs `faces`), a factor above 1 is followed by
+    :func:`~facereg.registration.quality.untangle_free` against the person's own triangle normals
+    (module notes): the triangles the exaggeration turned over are opened locally, the rest of the
+    caricature is unchanged.
     """
     person = as_points(person, name="person")
     mean = as_points(mean, name="mean", count=len(person))
@@ -123,10 +138,18 @@ def exaggerate(person: ArrayLike, mean: ArrayLike, factor: float, *, faces: Arra
             raise ValueError("reliable needs faces")
         difference = fill_unreliable(difference, faces, reliable)
     factor = float(factor)
-    if not smooth or faces is None or 0.0 <= factor <= 1.0:
-        return mean + factor * difference
-    smooth_part = smooth_displacements(difference, person, faces)
-    return mean + min(max(factor, 0.0), 1.0) * (difference - smooth_part) + factor * smooth_part
+    if smooth and faces is not None and not 0.0 <= factor <= 1.0:
+        smooth_part = smooth_displacements(difference, person, faces)
+        result = mean + min(max(factor, 0.0), 1.0) * (difference - smooth_part) + factor * smooth_part
+    else:
+        result = mean + factor * difference
+    if untangle and faces is not None and factor > 1.0:
+        from facereg.geometry import face_normals
+        from facereg.registration.quality import untangle_free
+
+        faces = np.asarray(faces, dtype=np.int64)
+        result = untangle_free(result, faces, face_normals(person, faces))
+    return result
 
 
 def caricature_animation(person: ArrayLike, mean: ArrayLike, faces: ArrayLike, *, factor: float = 1.5,

@@ -296,6 +296,49 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     return best
 
 
+def untangle_free(vertices: NDArray, faces: NDArray, reference: NDArray, *, fixed: NDArray | None = None,
+                  sweeps: int = 10, grow: int = 3) -> NDArray[np.float64]:
+    """Untangle a mesh that has no scan to stay on (a caricature, a morph target at full weight).
+
+    The final stages of :func:`untangle` without the scan: every vertex of a triangle that points
+    against its `reference` normal (or against its neighbourhood's) moves to the Chebyshev centre
+    of its fan's kernel (:func:`_kernel_repair`), and what is still folded opens as a membrane held by
+    its unfolded neighbours (:func:`_release_folds`, patches that do not improve kept as they were).
+    Vertices away from folds do not move.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Positions (mm).
+    faces : (m, 3) int
+    reference : (m, 3) float
+        Direction each triangle should face (e.g. the same triangle's normal on the undeformed face).
+    fixed : (n,) bool, optional
+        Vertices that must not move (besides the mesh border, which never moves).
+
+    Returns
+    -------
+    (n, 3) float64, a new array.
+    """
+    vertices = np.array(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    movable = np.ones(n, dtype=bool) if fixed is None else ~np.asarray(fixed, dtype=bool)
+    movable[geometry.boundary_edges(faces).ravel()] = False   # the rim and openings keep their outline
+    incidence = geometry.vertex_face_incidence(faces, n)
+    parent = np.asarray(reference, dtype=np.float64)
+    if not _flip_mask(vertices, faces, parent, incidence).any():
+        return vertices
+    dummy = (np.zeros(n, dtype=np.int64), np.zeros((n, 3)), np.zeros(n, dtype=np.uint8))
+    vertices = _kernel_repair(None, vertices, *dummy, faces, incidence, parent=parent, movable=movable, tied=None,
+                              max_offset=0.5, sweeps=sweeps)[0]
+    if _flip_mask(vertices, faces, parent, incidence).any():
+        vertices = _release_folds(None, vertices, *dummy, faces, incidence, parent=parent, movable=movable,
+                                  adjacency=_adjacency(faces, n), tied=None, outside_flag=np.uint8(4),
+                                  max_offset=0.5, grow=grow)[0]
+    return vertices
+
+
 def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray, incidence) -> NDArray[np.bool_]:
     """Flipped against the base triangle (`parent` normals) or locally (as :func:`untangle`).
 
@@ -332,6 +375,42 @@ def _chebyshev_centre(matrix: NDArray, rhs: NDArray, box: float, cap: float) -> 
     return candidates[np.argmax(candidates[:, 2])]
 
 
+def _fan_margin(point: NDArray, a: NDArray, c: NDArray, normal: NDArray) -> NDArray[np.float64]:
+    """(k,) ``normal . ((a - point) x (c - point))``: > 0 where fan triangle (point, a, c) faces `normal`."""
+    return np.einsum("ij,ij->i", normal, np.cross(a - point, c - point))
+
+
+def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: NDArray, unit_parent: NDArray):
+    """Chebyshev centre of the kernel of the fan `fan` around the vertex `group` (one point, see
+    :func:`_kernel_repair`), or None when the fan is right already or has no kernel.
+
+    Returns ``(centre, tangent normal, mean opposite-edge length, (a, c, normal))``.
+    """
+    corners = faces[fan]
+    position = np.argmax(np.isin(corners, group), axis=1)
+    a = vertices[corners[np.arange(len(fan)), (position + 1) % 3]]
+    c = vertices[corners[np.arange(len(fan)), (position + 2) % 3]]
+    normal = unit_parent[fan]
+    x0 = vertices[group[0]]
+    if (_fan_margin(x0, a, c, normal) > 0).all():
+        return None
+    edge = c - a
+    length = np.linalg.norm(edge, axis=1)
+    scale = float(length.mean()) + 1e-12
+    tangent_normal = geometry.normalize_rows(normal.sum(axis=0)[None])[0]
+    helper = np.eye(3)[int(np.argmin(np.abs(tangent_normal)))]
+    u = geometry.normalize_rows(np.cross(tangent_normal, helper)[None])[0]
+    w = np.cross(tangent_normal, u)
+    # g(v) = v . (n x e) + n . (a x c) >= s |e|, with v = x0 + alpha u + beta w
+    gradient = np.cross(normal, edge)
+    value = gradient @ x0 + np.einsum("ij,ij->i", normal, np.cross(a, c))
+    matrix = np.stack([-(gradient @ u), -(gradient @ w), length], axis=1)
+    solution = _chebyshev_centre(matrix, value, 2.0 * scale, scale)
+    if solution is None or solution[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
+        return None
+    return x0 + solution[0] * u + solution[1] * w, tangent_normal, scale, (a, c, normal)
+
+
 def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, parent, movable, tied,
                    max_offset: float, sweeps: int = 10):
     """Move each vertex of a flipped triangle into the kernel of its fan, then back onto the scan if that keeps it.
@@ -366,17 +445,6 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
                                         for v in group]))
         return group, fan[np.isin(faces[fan], group).sum(axis=1) == 1]
 
-    def fan_terms(group, fan):
-        """Per fan triangle: (a, c) the other corners in order, n its base normal."""
-        corners = faces[fan]
-        position = np.argmax(np.isin(corners, group), axis=1)
-        a = vertices[corners[np.arange(len(fan)), (position + 1) % 3]]
-        c = vertices[corners[np.arange(len(fan)), (position + 2) % 3]]
-        return a, c, unit_parent[fan]
-
-    def margin(point, a, c, normal):
-        return np.einsum("ij,ij->i", normal, np.cross(a - point, c - point))
-
     for _ in range(sweeps):
         flipped = _flip_mask(vertices, faces, parent, incidence)
         candidates = np.unique(faces[flipped].ravel())
@@ -386,28 +454,16 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
         changed = False
         for vertex in candidates.tolist():
             group, fan = fan_of(vertex)
-            a, c, normal = fan_terms(group, fan)
-            if (margin(vertices[vertex], a, c, normal) > 0).all():
+            found = _fan_kernel_centre(vertices, faces, group, fan, unit_parent)
+            if found is None:
                 continue
-            edge = c - a
-            length = np.linalg.norm(edge, axis=1)
-            scale = float(length.mean()) + 1e-12
-            tangent_normal = geometry.normalize_rows(normal.sum(axis=0)[None])[0]
-            helper = np.eye(3)[int(np.argmin(np.abs(tangent_normal)))]
-            u = geometry.normalize_rows(np.cross(tangent_normal, helper)[None])[0]
-            w = np.cross(tangent_normal, u)
-            # g(v) = v . (n x e) + n . (a x c) >= s |e|, with v = x0 + alpha u + beta w
-            gradient = np.cross(normal, edge)
-            offset = np.einsum("ij,ij->i", normal, np.cross(a, c))
-            x0 = vertices[vertex]
-            base_value = gradient @ x0 + offset
-            matrix = np.stack([-(gradient @ u), -(gradient @ w), length], axis=1)
-            solution = _chebyshev_centre(matrix, base_value, 2.0 * scale, scale)
-            if solution is None or solution[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
+            centre, tangent_normal, scale, (a, c, normal) = found
+            changed = True
+            if scan is None:
+                vertices[group] = centre
                 continue
-            centre = x0 + solution[0] * u + solution[1] * w
             projection = _project(scan, centre[None], tangent_normal[None], np.array([max_offset * scale + 1e-6]))
-            if projection.status[0] != OUTSIDE and (margin(projection.points[0], a, c, normal) > 0).all():
+            if projection.status[0] != OUTSIDE and (_fan_margin(projection.points[0], a, c, normal) > 0).all():
                 vertices[group] = projection.points[0]
                 face[group], bary[group] = projection.face[0], projection.barycentric[0]
                 status[group] = (status[group] & ~np.uint8(7)) | projection.status[0]
@@ -483,6 +539,8 @@ def _release_folds(scan, vertices, face, bary, status, faces, incidence, *, pare
         flipped = _flip_mask(vertices, faces, parent, incidence)
     if int(flipped.sum()) >= before:
         return start, face, bary, status
+    if scan is None:
+        return vertices, face, bary, status
     index = np.flatnonzero(released & np.any(vertices != start, axis=1))
     closest = scan.mesh.closest_points(vertices[index])
     face[index], bary[index] = closest.face_index, closest.barycentric
