@@ -462,7 +462,8 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
             if scan is None:
                 vertices[group] = centre
                 continue
-            projection = _project(scan, centre[None], tangent_normal[None], np.array([max_offset * scale + 1e-6]))
+            projection = _project(scan, centre[None], tangent_normal[None],
+                                  np.array([max_offset * scale + 1e-6]))
             if projection.status[0] != OUTSIDE and (_fan_margin(projection.points[0], a, c, normal) > 0).all():
                 vertices[group] = projection.points[0]
                 face[group], bary[group] = projection.face[0], projection.barycentric[0]
