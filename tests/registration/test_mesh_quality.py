@@ -53,7 +53,7 @@ def test_registration_of_a_scan_with_holes_has_unit_normals_and_few_fold_overs(j
     assert (registration.status & OUTSIDE).any()       # the holes are seen as holes
     normals = geometry.vertex_normals(registration.vertices, registration.faces)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
-    assert registration.fold_count <= 10    # 6 measured (target 5): at the eyeball proxy's rims
+    assert registration.fold_count <= 5     # the target; 2 measured (6 before the kernel stage)
     # with the mouth bag appended (what exports write) every normal is unit length too
     glb = with_interior({"vertices": registration.vertices, "faces": registration.faces},
                         registration.base.name)
@@ -66,7 +66,7 @@ def test_fold_repair_removes_fold_overs_and_keeps_vertices_on_the_scan(james):
     holey = with_holes(mesh, landmarks)
     plain = register(holey, landmarks, base="ibug68", levels=4, repair_folds=False)
     repaired = register(holey, landmarks, base="ibug68", levels=4)
-    assert repaired.fold_count <= plain.fold_count / 4   # 47 -> 6 measured
+    assert repaired.fold_count <= plain.fold_count / 8   # 47 -> 2 measured
     on_scan = repaired.on_scan_mask
     assert holey.closest_points(repaired.vertices[on_scan]).distance_mm.max() < 0.05
     assert repaired.coverage >= plain.coverage - 0.005
@@ -136,3 +136,25 @@ def test_picture_sheets_show_an_open_mouth_closed_by_the_bag_not_the_background(
     frames, faces, options = frames_with_interior(np.stack([face.vertices, opened]), face.faces, {})
     assert len(faces) > len(face.faces)
     assert white_between_lips(frames[1], faces, **options) == 0.0
+
+
+def test_untangle_free_opens_a_fold_and_leaves_the_rest_alone():
+    from facereg.registration.quality import untangle_free
+
+    # a flat 9 x 9 grid (1 mm) with one interior vertex pushed 1.6 mm past its right neighbour
+    side = 9
+    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
+    flat = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
+    index = np.arange(side * side).reshape(side, side)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    faces = np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    reference = geometry.face_normals(flat, faces)
+    folded = flat.copy()
+    folded[index[4, 4], 0] += 1.6
+    flipped = np.einsum("ij,ij->i", geometry.face_normals(folded, faces), reference) < 0
+    assert flipped.any()
+    repaired = untangle_free(folded, faces, reference)
+    assert not (np.einsum("ij,ij->i", geometry.face_normals(repaired, faces), reference) < 0).any()
+    moved = np.linalg.norm(repaired - folded, axis=1) > 1e-12
+    # only the folded neighbourhood moves (the vertex and at most its ring), the border never
+    assert moved.sum() <= 7 and not moved[geometry.boundary_edges(faces).ravel()].any()

@@ -9,8 +9,21 @@ Laplacian, which untangles a patch held by its rim, and then put back on
 the scan along the smoothed patch's normals (the same ray rule as the registration: nearest hit
 within the bound on a triangle facing the same way, else the closest non-border point, else the
 vertex stays off the scan with the OUTSIDE flag). This repeats, with the neighbourhood growing
-every few rounds, until no triangle is flipped or the rounds run out. Vertices far from a fold
-are never moved, so correspondence elsewhere is unchanged.
+every few rounds, until no triangle is flipped, the rounds run out (20) or 6 rounds bring no
+progress. Vertices far from a fold are never moved, so correspondence elsewhere is unchanged.
+
+What smoothing cannot open are pleats of a few triangles where a vertex slid past a fixed base
+point (under the nostrils, beside ``nose_base_1``/``nose_base_3``) or a seam vertex is held.
+Two final stages deal with them. The kernel stage (:func:`_kernel_repair`) moves each vertex of a
+flipped triangle to the Chebyshev centre of its fan's kernel (the positions that turn every fan
+triangle the right way: a convex polygon, since that test is linear in the vertex) and back onto
+the scan where the fan stays right. The release stage (:func:`_release_folds`) solves what is
+still folded as a membrane held by its unfolded neighbours, off the scan (flag OUTSIDE) except
+where projecting back turns nothing over; a patch that does not improve is put back.
+
+Measured on the 21 synthetic scans of bench/mesh_quality.py (with the hole-aware placement of
+derived base points in :mod:`~facereg.registration.subdivide`): fold-overs per scan mean 15.8 ->
+1.2, max 170 -> 5, scans over 5: 11 -> 0, coverage 0.9222 -> 0.9227.
 
 A triangle counts as flipped when its normal points against its base triangle's (the registration's
 ``fold_mask``) or against the area-weighted normal of its own neighbourhood (a local flip, which also
@@ -421,10 +434,12 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
     normal ``n`` is linear in ``v``: ``v . (n x (c - a)) + n . (a x c) > 0``, so the positions
     that turn all of a vertex's triangles the right way are a convex polygon (the fan's kernel).
     Each vertex of a flipped triangle (base points and `movable` False excepted; a tied seam pair
-    moves as one point into the kernel of both its fans) goes to the Chebyshev centre of that polygon within its tangent plane (a 3-variable
-    linear programme), Gauss-Seidel over the vertices, a few sweeps. It then goes back onto the scan
-    by the ray rule along its normal if the fan stays right there; else it stays at the centre,
-    flagged OUTSIDE (with its closest scan triangle). A vertex whose fan has no kernel stays put.
+    moves as one point into the kernel of both its fans) goes to the Chebyshev centre of that
+    polygon within its tangent plane (a 3-variable linear programme, :func:`_chebyshev_centre`),
+    Gauss-Seidel over the vertices, a few sweeps. It then goes back onto the scan by the ray rule
+    along its normal if the fan stays right there; else it stays at the centre, flagged OUTSIDE
+    (with its closest scan triangle). A vertex whose fan has no kernel stays put. Without a scan
+    (`scan` None, :func:`untangle_free`) the vertex stays at the centre.
     """
     from facereg.registration.subdivide import OUTSIDE, _project
 
