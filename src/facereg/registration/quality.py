@@ -37,6 +37,7 @@ share of triangles below 10 degrees, normal jumps (edges whose two triangles dif
 from __future__ import annotations
 
 import itertools
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse
@@ -362,6 +363,17 @@ def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray, incidence) ->
     return (np.einsum("ij,ij->i", fine, parent) < 0) | (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
 
 
+def _cross(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """Row-wise cross product of (k, 3) arrays (np.cross's axis handling dominates for small k)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+@lru_cache(maxsize=64)
+def _triples(count: int) -> NDArray[np.int64]:
+    return np.array(list(itertools.combinations(range(count), 3)), dtype=np.int64)
+
+
 def _chebyshev_centre(matrix: NDArray, rhs: NDArray, box: float, cap: float) -> NDArray | None:
     """Maximise s subject to ``matrix @ (alpha, beta, s) <= rhs``, |alpha|, |beta| <= box, s <= cap.
 
@@ -373,7 +385,7 @@ def _chebyshev_centre(matrix: NDArray, rhs: NDArray, box: float, cap: float) -> 
     bounds = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
     a = np.vstack([matrix, bounds])
     b = np.concatenate([rhs, [box, box, box, box, cap]])
-    triples = np.array(list(itertools.combinations(range(len(a)), 3)))
+    triples = _triples(len(a))
     systems = a[triples]
     determinant = np.linalg.det(systems)
     regular = np.abs(determinant) > 1e-12 * (np.abs(systems).max(axis=(1, 2)) ** 3 + 1e-300)
@@ -390,7 +402,7 @@ def _chebyshev_centre(matrix: NDArray, rhs: NDArray, box: float, cap: float) -> 
 
 def _fan_margin(point: NDArray, a: NDArray, c: NDArray, normal: NDArray) -> NDArray[np.float64]:
     """(k,) ``normal . ((a - point) x (c - point))``: > 0 where fan triangle (point, a, c) faces `normal`."""
-    return np.einsum("ij,ij->i", normal, np.cross(a - point, c - point))
+    return np.einsum("ij,ij->i", normal, _cross(a - point, c - point))
 
 
 def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: NDArray, unit_parent: NDArray):
@@ -412,11 +424,11 @@ def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: N
     scale = float(length.mean()) + 1e-12
     tangent_normal = geometry.normalize_rows(normal.sum(axis=0)[None])[0]
     helper = np.eye(3)[int(np.argmin(np.abs(tangent_normal)))]
-    u = geometry.normalize_rows(np.cross(tangent_normal, helper)[None])[0]
-    w = np.cross(tangent_normal, u)
+    u = geometry.normalize_rows(_cross(tangent_normal, helper)[None])[0]
+    w = _cross(tangent_normal, u)
     # g(v) = v . (n x e) + n . (a x c) >= s |e|, with v = x0 + alpha u + beta w
-    gradient = np.cross(normal, edge)
-    value = gradient @ x0 + np.einsum("ij,ij->i", normal, np.cross(a, c))
+    gradient = _cross(normal, edge)
+    value = gradient @ x0 + np.einsum("ij,ij->i", normal, _cross(a, c))
     matrix = np.stack([-(gradient @ u), -(gradient @ w), length], axis=1)
     solution = _chebyshev_centre(matrix, value, 2.0 * scale, scale)
     if solution is None or solution[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
@@ -455,6 +467,8 @@ def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, pare
     unit_parent = geometry.normalize_rows(parent)
 
     def fan_of(vertex):
+        if partner[vertex] == vertex:
+            return np.array([vertex]), vertex_faces.indices[vertex_faces.indptr[vertex]:vertex_faces.indptr[vertex + 1]]
         group = np.unique([vertex, partner[vertex]])
         fan = np.unique(np.concatenate([vertex_faces.indices[vertex_faces.indptr[v]:vertex_faces.indptr[v + 1]]
                                         for v in group]))
