@@ -158,3 +158,23 @@ def test_untangle_free_opens_a_fold_and_leaves_the_rest_alone():
     moved = np.linalg.norm(repaired - folded, axis=1) > 1e-12
     # only the folded neighbourhood moves (the vertex and at most its ring), the border never
     assert moved.sum() <= 7 and not moved[geometry.boundary_edges(faces).ravel()].any()
+
+
+def test_a_derived_point_over_a_scan_hole_takes_the_depth_around_it_and_not_beyond_the_border():
+    from facereg.registration.subdivide import _hole_depth, _ScanIndex
+
+    # a flat 41 x 41 mm scan at z = 0 facing +z, with a 8 mm wide square hole in the middle
+    side = 42
+    x, y = np.meshgrid(np.arange(side, dtype=float) - 20.5, np.arange(side, dtype=float) - 20.5)
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
+    index = np.arange(side * side).reshape(side, side)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    faces = np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    centroid = vertices[faces].mean(axis=1)
+    scan = _ScanIndex(FaceMesh(vertices, faces[np.abs(centroid[:, :2]).max(axis=1) > 4.0]))
+    frontal = np.array([0.0, 0.0, 1.0])
+    points = np.array([[0.5, 0.5, 17.0],      # over the hole, 17 mm in front: goes to the surface
+                       [60.0, 0.0, 17.0]])    # beyond the scan's border: stays
+    moved = _hole_depth(scan, points, frontal, 100.0)
+    assert np.allclose(moved[0], [0.5, 0.5, 0.0], atol=1e-9)
+    assert np.allclose(moved[1], points[1])
