@@ -9,8 +9,21 @@ Laplacian, which untangles a patch held by its rim, and then put back on
 the scan along the smoothed patch's normals (the same ray rule as the registration: nearest hit
 within the bound on a triangle facing the same way, else the closest non-border point, else the
 vertex stays off the scan with the OUTSIDE flag). This repeats, with the neighbourhood growing
-every few rounds, until no triangle is flipped or the rounds run out. Vertices far from a fold
-are never moved, so correspondence elsewhere is unchanged.
+every few rounds, until no triangle is flipped, the rounds run out (20) or 6 rounds bring no
+progress. Vertices far from a fold are never moved, so correspondence elsewhere is unchanged.
+
+What smoothing cannot open are pleats of a few triangles where a vertex slid past a fixed base
+point (under the nostrils, beside ``nose_base_1``/``nose_base_3``) or a seam vertex is held.
+Two final stages deal with them. The kernel stage (:func:`_kernel_repair`) moves each vertex of a
+flipped triangle to the Chebyshev centre of its fan's kernel (the positions that turn every fan
+triangle the right way: a convex polygon, since that test is linear in the vertex) and back onto
+the scan where the fan stays right. The release stage (:func:`_release_folds`) solves what is
+still folded as a membrane held by its unfolded neighbours, off the scan (flag OUTSIDE) except
+where projecting back turns nothing over; a patch that does not improve is put back.
+
+Measured on the 21 synthetic scans of bench/mesh_quality.py (with the hole-aware placement of
+derived base points in :mod:`~facereg.registration.subdivide`): fold-overs per scan mean 15.8 ->
+1.2, max 170 -> 5, scans over 5: 11 -> 0, coverage 0.9222 -> 0.9227.
 
 A triangle counts as flipped when its normal points against its base triangle's (the registration's
 ``fold_mask``) or against the area-weighted normal of its own neighbourhood (a local flip, which also
@@ -22,6 +35,9 @@ share of triangles below 10 degrees, normal jumps (edges whose two triangles dif
 """
 
 from __future__ import annotations
+
+import itertools
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse
@@ -141,9 +157,10 @@ def _row_entries(indptr: NDArray, rows: NDArray) -> tuple[NDArray[np.int64], NDA
 
 
 def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, topology,
-             base_faces: NDArray, *, rounds: int = 40, smoothing_steps: int = 4, step: float = 0.5,
+             base_faces: NDArray, *, rounds: int = 20, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
-             tied: NDArray | None = None, patience: int = 40) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+             tied: NDArray | None = None, patience: int = 6, release: bool = True,
+             kernel_fixed: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Repair fold-overs by local relaxation kept on the scan (see the module notes).
 
     Parameters
@@ -170,6 +187,13 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         Vertex pairs that move together and stay at one point (a closed lip seam).
     patience : int
         Stop after this many rounds without fewer flipped triangles.
+    release : bool
+        Let the vertices of folds still there after the rounds leave the scan and open as a
+        membrane (:func:`_release_folds`; flagged OUTSIDE).
+    kernel_fixed : (n,) bool, optional
+        Vertices the kernel stage (:func:`_kernel_repair`) must not move either; default `fixed`.
+        A vertex held during smoothing (a partly pulled lip-seam vertex) may still need a small
+        move into its fan's kernel to turn its triangles the right way.
 
     Returns
     -------
@@ -312,4 +336,312 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
             best_round = round_index
         elif round_index - best_round >= patience:   # stuck (folds held by base points)
             break
+    # Base points never move, so the base normals are fixed from here on.
+    parent = geometry.face_normals_unnormalized(best[0][:b], base_faces)[topology.face_parent]
+    if best_count:
+        kernel_movable = movable if kernel_fixed is None else (np.arange(n) >= b) & ~np.asarray(kernel_fixed, bool)
+        best = _kernel_repair(scan, *best, faces, incidence, parent=parent, movable=kernel_movable, tied=tied,
+                              max_offset=max_offset)
+    if release and _flip_mask(best[0], faces, parent, incidence).any():
+        best = _release_folds(scan, *best, faces, incidence, parent=parent, movable=movable, adjacency=adjacency,
+                              tied=tied, outside_flag=OUTSIDE, max_offset=max_offset)
     return best
+
+
+def untangle_free(vertices: NDArray, faces: NDArray, reference: NDArray, *, fixed: NDArray | None = None,
+                  sweeps: int = 10, grow: int = 3) -> NDArray[np.float64]:
+    """Untangle a mesh that has no scan to stay on (a caricature, a morph target at full weight).
+
+    The final stages of :func:`untangle` without the scan: every vertex of a triangle that points
+    against its `reference` normal (or against its neighbourhood's) moves to the Chebyshev centre
+    of its fan's kernel (:func:`_kernel_repair`), and what is still folded opens as a membrane held by
+    its unfolded neighbours (:func:`_release_folds`, patches that do not improve kept as they were).
+    Vertices away from folds do not move.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Positions (mm).
+    faces : (m, 3) int
+    reference : (m, 3) float
+        Direction each triangle should face (e.g. the same triangle's normal on the undeformed face).
+    fixed : (n,) bool, optional
+        Vertices that must not move (besides the mesh border, which never moves).
+
+    Returns
+    -------
+    (n, 3) float64, a new array.
+    """
+    vertices = np.array(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    movable = np.ones(n, dtype=bool) if fixed is None else ~np.asarray(fixed, dtype=bool)
+    movable[geometry.boundary_edges(faces).ravel()] = False   # the rim and openings keep their outline
+    incidence = geometry.vertex_face_incidence(faces, n)
+    parent = np.asarray(reference, dtype=np.float64)
+    if not _flip_mask(vertices, faces, parent, incidence).any():
+        return vertices
+    dummy = (np.zeros(n, dtype=np.int64), np.zeros((n, 3)), np.zeros(n, dtype=np.uint8))
+    vertices = _kernel_repair(None, vertices, *dummy, faces, incidence, parent=parent, movable=movable, tied=None,
+                              max_offset=0.5, sweeps=sweeps)[0]
+    if _flip_mask(vertices, faces, parent, incidence).any():
+        vertices = _release_folds(None, vertices, *dummy, faces, incidence, parent=parent, movable=movable,
+                                  adjacency=_adjacency(faces, n), tied=None, outside_flag=np.uint8(4),
+                                  max_offset=0.5, grow=grow)[0]
+    return vertices
+
+
+def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray, incidence) -> NDArray[np.bool_]:
+    """Flipped against the base triangle (`parent` normals) or locally (as :func:`untangle`).
+
+    `incidence` is ``geometry.vertex_face_incidence(faces, n)`` (built once by the caller).
+    """
+    fine = geometry.face_normals_unnormalized(vertices, faces)
+    neighbourhood = (incidence @ fine)[faces].sum(axis=1) - 2.0 * fine
+    return (np.einsum("ij,ij->i", fine, parent) < 0) | (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
+
+
+def _cross(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """Row-wise cross product of (k, 3) arrays (np.cross's axis handling dominates for small k)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+@lru_cache(maxsize=64)
+def _triples(count: int) -> NDArray[np.int64]:
+    return np.array(list(itertools.combinations(range(count), 3)), dtype=np.int64)
+
+
+def _chebyshev_centre(matrix: NDArray, rhs: NDArray, box: float, cap: float) -> NDArray | None:
+    """Maximise s subject to ``matrix @ (alpha, beta, s) <= rhs``, |alpha|, |beta| <= box, s <= cap.
+
+    The optimum of a 3-variable linear programme is at a vertex of its feasible set, so every
+    triple of constraints (a fan has 4-8 triangles: at most a few hundred triples) is solved at once
+    and the best feasible one kept; ``(alpha, beta, s)``, or None if nothing is feasible. Much
+    cheaper than a general LP solver for these sizes.
+    """
+    bounds = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+    a = np.vstack([matrix, bounds])
+    b = np.concatenate([rhs, [box, box, box, box, cap]])
+    triples = _triples(len(a))
+    systems = a[triples]
+    determinant = np.linalg.det(systems)
+    regular = np.abs(determinant) > 1e-12 * (np.abs(systems).max(axis=(1, 2)) ** 3 + 1e-300)
+    if not regular.any():
+        return None
+    points = np.linalg.solve(systems[regular], b[triples[regular]][..., None])[..., 0]
+    slack = 1e-9 * (np.abs(b).max() + 1.0)
+    feasible = np.all(points @ a.T <= b + slack, axis=1)
+    if not feasible.any():
+        return None
+    candidates = points[feasible]
+    return candidates[np.argmax(candidates[:, 2])]
+
+
+def _fan_margin(point: NDArray, a: NDArray, c: NDArray, normal: NDArray) -> NDArray[np.float64]:
+    """(k,) ``normal . ((a - point) x (c - point))``: > 0 where fan triangle (point, a, c) faces `normal`."""
+    return np.einsum("ij,ij->i", normal, _cross(a - point, c - point))
+
+
+def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: NDArray, unit_parent: NDArray):
+    """Chebyshev centre of the kernel of the fan `fan` around the vertex `group` (one point, see
+    :func:`_kernel_repair`), or None when the fan is right already or has no kernel.
+
+    Returns ``(centre, tangent normal, mean opposite-edge length, (a, c, normal))``.
+    """
+    corners = faces[fan]
+    position = np.argmax(np.isin(corners, group), axis=1)
+    a = vertices[corners[np.arange(len(fan)), (position + 1) % 3]]
+    c = vertices[corners[np.arange(len(fan)), (position + 2) % 3]]
+    normal = unit_parent[fan]
+    x0 = vertices[group[0]]
+    if (_fan_margin(x0, a, c, normal) > 0).all():
+        return None
+    edge = c - a
+    length = np.linalg.norm(edge, axis=1)
+    scale = float(length.mean()) + 1e-12
+    tangent_normal = geometry.normalize_rows(normal.sum(axis=0)[None])[0]
+    helper = np.eye(3)[int(np.argmin(np.abs(tangent_normal)))]
+    u = geometry.normalize_rows(_cross(tangent_normal, helper)[None])[0]
+    w = _cross(tangent_normal, u)
+    # g(v) = v . (n x e) + n . (a x c) >= s |e|, with v = x0 + alpha u + beta w
+    gradient = _cross(normal, edge)
+    value = gradient @ x0 + np.einsum("ij,ij->i", normal, _cross(a, c))
+    matrix = np.stack([-(gradient @ u), -(gradient @ w), length], axis=1)
+    solution = _chebyshev_centre(matrix, value, 2.0 * scale, scale)
+    if solution is None or solution[2] <= 1e-3 * scale:   # no kernel (or a sliver's)
+        return None
+    return x0 + solution[0] * u + solution[1] * w, tangent_normal, scale, (a, c, normal)
+
+
+def _kernel_repair(scan, vertices, face, bary, status, faces, incidence, *, parent, movable, tied,
+                   max_offset: float, sweeps: int = 10):
+    """Move each vertex of a flipped triangle into the kernel of its fan, then back onto the scan if that keeps it.
+
+    A pleat next to a base point (a vertex that slid past the landmark beside a nostril) survives
+    smoothing: the umbrella centroid of its neighbours is not inside their star when the fixed
+    landmark is one of them. Whether a fan triangle ``(v, a, c)`` points along its base triangle's
+    normal ``n`` is linear in ``v``: ``v . (n x (c - a)) + n . (a x c) > 0``, so the positions
+    that turn all of a vertex's triangles the right way are a convex polygon (the fan's kernel).
+    Each vertex of a flipped triangle (base points and `movable` False excepted; a tied seam pair
+    moves as one point into the kernel of both its fans) goes to the Chebyshev centre of that
+    polygon within its tangent plane (a 3-variable linear programme, :func:`_chebyshev_centre`),
+    Gauss-Seidel over the vertices, a few sweeps. It then goes back onto the scan by the ray rule
+    along its normal if the fan stays right there; else it stays at the centre, flagged OUTSIDE
+    (with its closest scan triangle). A vertex whose fan has no kernel stays put. Without a scan
+    (`scan` None, :func:`untangle_free`) the vertex stays at the centre.
+    """
+    from facereg.registration.subdivide import OUTSIDE, _project
+
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    locked = ~np.asarray(movable, dtype=bool)
+    # A closed seam pair is one point with two fans: it moves as one, into both fans' kernel.
+    partner = np.arange(len(vertices))
+    if tied is not None and len(tied):
+        tied = np.asarray(tied)
+        partner[tied[:, 0]], partner[tied[:, 1]] = tied[:, 1], tied[:, 0]
+        locked[tied[locked[tied].any(axis=1)].ravel()] = True
+    vertex_faces = incidence.tocsr()
+    unit_parent = geometry.normalize_rows(parent)
+
+    def fan_of(vertex):
+        if partner[vertex] == vertex:
+            return np.array([vertex]), vertex_faces.indices[vertex_faces.indptr[vertex]:vertex_faces.indptr[vertex + 1]]
+        group = np.unique([vertex, partner[vertex]])
+        fan = np.unique(np.concatenate([vertex_faces.indices[vertex_faces.indptr[v]:vertex_faces.indptr[v + 1]]
+                                        for v in group]))
+        return group, fan[np.isin(faces[fan], group).sum(axis=1) == 1]
+
+    for _ in range(sweeps):
+        flipped = _flip_mask(vertices, faces, parent, incidence)
+        candidates = np.unique(faces[flipped].ravel())
+        candidates = candidates[~locked[candidates]]
+        if not len(candidates):
+            break
+        changed = False
+        for vertex in candidates.tolist():
+            group, fan = fan_of(vertex)
+            found = _fan_kernel_centre(vertices, faces, group, fan, unit_parent)
+            if found is None:
+                continue
+            centre, tangent_normal, scale, (a, c, normal) = found
+            changed = True
+            if scan is None:
+                vertices[group] = centre
+                continue
+            projection = _project(scan, centre[None], tangent_normal[None],
+                                  np.array([max_offset * scale + 1e-6]))
+            if projection.status[0] != OUTSIDE and (_fan_margin(projection.points[0], a, c, normal) > 0).all():
+                vertices[group] = projection.points[0]
+                face[group], bary[group] = projection.face[0], projection.barycentric[0]
+                status[group] = (status[group] & ~np.uint8(7)) | projection.status[0]
+            else:
+                closest = scan.mesh.closest_points(centre[None])
+                vertices[group] = centre
+                face[group], bary[group] = closest.face_index[0], closest.barycentric[0]
+                status[group] = (status[group] & ~np.uint8(7)) | OUTSIDE
+            changed = True
+        if not changed:
+            break
+    return vertices, face, bary, status
+
+
+def _release_folds(scan, vertices, face, bary, status, faces, incidence, *, parent, movable, adjacency, tied,
+                   outside_flag, max_offset: float, grow: int = 3, steps: int = 30):
+    """Let the vertices of folds the on-scan repair could not open leave the scan (flag OUTSIDE).
+
+    What remains after :func:`untangle`'s rounds are pleats of a few triangles in a crease of the
+    scan (under the nostrils, along the inner lip contour, at a hole's rim): every point of the scan
+    the rays or the closest point offer there keeps the pleat, because the scan surface itself folds
+    back under the vertex. The vertices of the still-flipped triangles (base points and `movable`
+    False excepted) are then solved as a membrane held by their unflipped neighbours (harmonic:
+    repeated umbrella averaging with the rest fixed), which opens a pleat whose rim is not folded;
+    if triangles are still flipped the free patch grows by a ring (up to `grow` rings). A released
+    vertex that ends within 0.01 mm of the scan stays on it (snapped to its closest point); the
+    others are flagged `outside_flag`, with their closest scan triangle as for any OUTSIDE vertex.
+    The release is kept only if it leaves fewer flipped triangles.
+    """
+    from facereg.registration.subdivide import _project
+
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    flipped = _flip_mask(vertices, faces, parent, incidence)
+    initial = flipped.copy()
+    before = int(flipped.sum())
+    start = vertices.copy()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    umbrella = (scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency).tocsr()
+    released = np.zeros(len(vertices), dtype=bool)
+    seed = np.zeros(len(vertices), dtype=bool)
+    for ring in range(grow + 1):
+        if not flipped.any():
+            break
+        seed[faces[flipped].ravel()] = True
+        region = seed.copy()
+        for _ in range(ring):
+            region |= (adjacency @ region.astype(np.float64)) > 0
+        index = np.flatnonzero(region & movable)
+        if not len(index):
+            break
+        released[index] = True
+        operator = umbrella[index]
+        for _ in range(steps):
+            vertices[index] = operator @ vertices
+            if tied is not None and len(tied):
+                vertices[tied] = vertices[tied].mean(axis=1, keepdims=True)
+        flipped = _flip_mask(vertices, faces, parent, incidence)
+    if flipped.any():
+        # Patches still folded (a pleat around a base point, which cannot move) go back as they were.
+        from scipy.sparse.csgraph import connected_components
+
+        index = np.flatnonzero(released)
+        count, label = connected_components(adjacency[index][:, index], directed=False)
+        vertex_label = np.full(len(vertices), -1)
+        vertex_label[index] = label
+        face_label = vertex_label[faces].max(axis=1)   # patches are separated by unreleased rings
+        touched = face_label >= 0
+        was = np.bincount(face_label[touched & initial], minlength=count)
+        now = np.bincount(face_label[touched & flipped], minlength=count)
+        revert = index[(now >= was)[label]]
+        vertices[revert] = start[revert]
+        released[revert] = False
+        flipped = _flip_mask(vertices, faces, parent, incidence)
+    if int(flipped.sum()) >= before:
+        return start, face, bary, status
+    if scan is None:
+        return vertices, face, bary, status
+    index = np.flatnonzero(released & np.any(vertices != start, axis=1))
+    closest = scan.mesh.closest_points(vertices[index])
+    face[index], bary[index] = closest.face_index, closest.barycentric
+    status[index] = (status[index] & ~np.uint8(7)) | outside_flag
+    # Back onto the scan (the registration's ray rule along the membrane's normals) wherever that
+    # turns no triangle over: most of a membrane lies within a fraction of a millimetre of the scan.
+    membrane = vertices.copy()
+    normals = geometry.vertex_normals(vertices, faces)[index]
+    edges = geometry.unique_edges(faces)
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    mean_edge = (np.bincount(edges.ravel(), weights=np.repeat(length, 2), minlength=len(vertices))
+                 / np.maximum(np.bincount(edges.ravel(), minlength=len(vertices)), 1))
+    projection = _project(scan, vertices[index], normals, max_offset * mean_edge[index] + 1e-6)
+    back = index[projection.status != outside_flag]
+    keep = projection.status != outside_flag
+    vertices[back] = projection.points[keep]
+    attempt = (face.copy(), bary.copy(), status.copy())
+    attempt[0][back], attempt[1][back] = projection.face[keep], projection.barycentric[keep]
+    attempt[2][back] = (status[back] & ~np.uint8(7)) | projection.status[keep]
+    if tied is not None and len(tied):
+        loose = np.any(vertices[tied[:, 0]] != vertices[tied[:, 1]], axis=1)
+        vertices[tied[loose]] = membrane[tied[loose]]
+    trying = np.zeros(len(vertices), dtype=bool)
+    trying[back] = True
+    for _ in range(6):   # undo the projection around triangles it turned over
+        now = _flip_mask(vertices, faces, parent, incidence)
+        undo = np.zeros(len(vertices), dtype=bool)
+        undo[faces[now & ~flipped].ravel()] = True
+        undo &= trying
+        if not undo.any():
+            break
+        vertices[undo] = membrane[undo]
+        trying &= ~undo
+    chosen = np.flatnonzero(trying)
+    face[chosen], bary[chosen], status[chosen] = attempt[0][chosen], attempt[1][chosen], attempt[2][chosen]
+    return vertices, face, bary, status
