@@ -104,7 +104,9 @@ def test_left_and_right_shapes_stay_on_their_side(rigs, person, shapes):
         ratio = motion[own * side > 15].sum() / max(motion[own * side < -15].sum(), 1e-9)
         source = np.linalg.norm(shapes.displacement(ARKIT_FROM_ICT[name][0]), axis=1)
         ict_ratio = source[own * ict_side > 15].sum() / max(source[own * ict_side < -15].sum(), 1e-9)
-        assert ratio > 5 and ratio > 0.5 * ict_ratio, (name, ratio, ict_ratio)
+        # at least half of ICT's own sidedness, or the other side moving under 1 % of this side's
+        # (ICT's ratios reach ~1000: half of that is sub-per-mille motion, already on its side)
+        assert ratio > 5 and ratio > min(0.5 * ict_ratio, 100.0), (name, ratio, ict_ratio)
 
 
 def test_blink_closes_this_faces_lids_as_ict_does(rigs, shapes):
