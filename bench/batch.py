@@ -2,28 +2,36 @@
 overhead against calling the same per-scan function directly in one process.
 
 Data: 5 synthetic people x 7 expressions (35 scans, 120 x 140 range images, ground-truth landmarks
-beside each scan), made once in the cache (needs ICT-FaceKit in ../shared). Three runs, each into a
-fresh output folder, levels 4, textured OBJ written:
+beside each scan), made once in the cache (needs ICT-FaceKit: ../shared or `facereg data ict`). Runs,
+each into a fresh output folder, levels 4, textured OBJ and the two report thumbnails written:
 
-* ``direct``: :func:`facereg.datasets.batch.process_scan` called for every scan in this process
-  (load, landmarks, registration, files), no Dask, no manifest;
+* ``direct``: :func:`facereg.datasets.batch.process_scan` called for every scan in this process: the
+  same steps and per-scan files as a batch (load, landmarks, registration, OBJ + texture, flags,
+  landmarks used, thumbnails), no Dask, no input hashing, no manifest or report;
 * ``batch_1_worker`` / ``batch_2_workers``: :func:`facereg.datasets.batch.run_batch` with a
   LocalCluster of 1 / 2 worker processes, wall time including the cluster's start and stop, the
-  input hashing and the manifest/report written after every scan;
-* ``batch_1_worker_dask_env``: the same 1-worker run with Dask's own worker environment
-  (``MALLOC_TRIM_THRESHOLD_=65536``, one BLAS/OpenMP thread) instead of
-  :func:`facereg.datasets.batch.worker_environ`: where the engine's overhead was.
+  input hashing and the manifest (after every scan) and report;
+* ``direct`` runs twice, before and after ``batch_1_worker`` (A-B-A): the overhead compares the batch
+  with the mean of the two, which cancels a load that drifts steadily during the runs;
+* with ``--dask-env``, also ``batch_1_worker_dask_env``: the 1-worker run with Dask's own worker
+  environment (``MALLOC_TRIM_THRESHOLD_=65536``, one BLAS/OpenMP thread) instead of
+  :func:`facereg.datasets.batch.worker_environ`.
 
-overhead = batch_1_worker / direct - 1 (goal of issue 13: <= 5 %); and, less sensitive to the load
-changing between runs, the share of the 1-worker run's wall time spent outside the scans themselves
-(wall - sum of the per-scan times its records give). The machine is shared: figures are noisy. Writes bench/results/batch.json.
+overhead = batch_1_worker / direct - 1 (goal of issue 13: <= 5 %), in wall time and in CPU time (user
++ sys of this process and of the worker processes it started; much less sensitive to other jobs on
+the machine than wall time); and the share of the 1-worker run's wall time spent outside the scans
+themselves (wall - sum of the per-scan times its records give). The 1-minute load average is
+recorded at the start and end of every run. The machine is shared: figures are noisy. Writes
+bench/results/batch.json.
 
-    PYTHONPATH=src .venv/bin/python bench/batch.py
+    PYTHONPATH=src .venv/bin/python bench/batch.py [--dask-env]
 """
 
 from __future__ import annotations
 
 import json
+import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -47,72 +55,107 @@ def dataset() -> Path:
     return root
 
 
-def direct(root: Path, out: Path) -> tuple[float, float]:
+def _cpu_s() -> float:
+    """User + sys CPU seconds of this process and of its children that have ended (the workers)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+class Run:
+    """Wall and CPU time and the load average of one run."""
+
+    def __enter__(self):
+        self.load = [os.getloadavg()[0]]
+        self.cpu, self.started = _cpu_s(), time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.started
+        self.cpu = _cpu_s() - self.cpu
+        self.load.append(os.getloadavg()[0])
+
+
+def direct(root: Path, out: Path) -> tuple[Run, float]:
     base = load_base("ibug68")
     scans = find_scans(root)
-    started, work = time.perf_counter(), 0.0
-    for scan in scans:
-        record = process_scan({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
-                               "landmarks": str(scan.landmarks), "unit": None, "model": None,
-                               "model_landmarks": None, "model_unit": None, "base": base, "levels": LEVELS,
-                               "write_obj": True, "out": str(out), "hash": ""})
-        assert record["status"] == "ok", record
-        work += record["time_s"]
-    return time.perf_counter() - started, work
+    work = 0.0
+    with Run() as run:
+        for scan in scans:
+            record = process_scan({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
+                                   "landmarks": str(scan.landmarks), "unit": None, "model": None,
+                                   "model_landmarks": None, "model_unit": None, "base": base, "levels": LEVELS,
+                                   "write_obj": True, "out": str(out), "hash": ""})
+            assert record["status"] == "ok", record
+            work += record["time_s"]
+    return run, work
 
 
 def dask_environ(workers: int) -> dict:
     return {"MALLOC_TRIM_THRESHOLD_": 65536, "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
 
 
-def batch(root: Path, out: Path, workers: int, *, environ=None) -> tuple[float, float]:
+def batch(root: Path, out: Path, workers: int, *, environ=None) -> tuple[Run, float]:
     import facereg.datasets.batch as engine
 
     ours = engine.worker_environ
     engine.worker_environ = environ or ours
-    started = time.perf_counter()
     try:
-        result = run_batch(root, out, levels=LEVELS, workers=workers)
+        with Run() as run:
+            result = run_batch(root, out, levels=LEVELS, workers=workers)
     finally:
         engine.worker_environ = ours
-    elapsed = time.perf_counter() - started
     assert not result.failed, result.failed[:1]
-    return elapsed, sum(r["time_s"] for r in result.records)
+    return run, sum(r["time_s"] for r in result.records)
 
 
 def main() -> None:
     root = dataset()
     count = len(find_scans(root))
     work = Path(tempfile.mkdtemp(prefix="facereg-bench-batch-"))
+    runs = {}
     try:
-        runs = {"direct": direct(root, work / "direct"),
-                "batch_1_worker": batch(root, work / "b1", 1),
-                "batch_2_workers": batch(root, work / "b2", 2),
-                "batch_1_worker_dask_env": batch(root, work / "b1d", 1, environ=dask_environ)}
+        runs["direct"] = direct(root, work / "direct")
+        runs["batch_1_worker"] = batch(root, work / "b1", 1)
+        runs["direct_again"] = direct(root, work / "direct2")
+        runs["batch_2_workers"] = batch(root, work / "b2", 2)
+        if "--dask-env" in sys.argv:
+            runs["batch_1_worker_dask_env"] = batch(root, work / "b1d", 1, environ=dask_environ)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    times = {name: wall for name, (wall, _) in runs.items()}
-    figures = {name: {"seconds": round(wall, 2), "scans_per_minute": round(60 * count / wall, 1),
-                      "sum_of_per_scan_seconds": round(scans, 2)} for name, (wall, scans) in runs.items()}
-    figures["overhead_1_worker_vs_direct"] = round(times["batch_1_worker"] / times["direct"] - 1, 4)
-    figures["overhead_1_worker_dask_env_vs_direct"] = round(times["batch_1_worker_dask_env"] / times["direct"] - 1, 4)
-    # Less sensitive to the load of other users between runs: the 1-worker wall time against the
-    # time its worker spent in the scans themselves (start-up, scheduling, hashing, manifests).
-    wall, scans = runs["batch_1_worker"]
-    figures["engine_share_of_1_worker_wall"] = round((wall - scans) / wall, 4)
-    figures["speedup_2_workers_vs_1"] = round(times["batch_1_worker"] / times["batch_2_workers"], 3)
+    figures = {name: {"seconds": round(run.wall, 2), "scans_per_minute": round(60 * count / run.wall, 1),
+                      "cpu_seconds": round(run.cpu, 2), "sum_of_per_scan_seconds": round(scans, 2),
+                      "load_average_1min": [round(v, 2) for v in run.load]}
+               for name, (run, scans) in runs.items()}
+    wall = {name: run.wall for name, (run, _) in runs.items()}
+    cpu = {name: run.cpu for name, (run, _) in runs.items()}
+    direct_wall = (wall["direct"] + wall["direct_again"]) / 2
+    direct_cpu = (cpu["direct"] + cpu["direct_again"]) / 2
+    figures["overhead_1_worker_vs_direct"] = round(wall["batch_1_worker"] / direct_wall - 1, 4)
+    figures["cpu_overhead_1_worker_vs_direct"] = round(cpu["batch_1_worker"] / direct_cpu - 1, 4)
+    figures["cpu_overhead_2_workers_vs_direct"] = round(cpu["batch_2_workers"] / direct_cpu - 1, 4)
+    if "batch_1_worker_dask_env" in wall:
+        figures["overhead_1_worker_dask_env_vs_direct"] = round(wall["batch_1_worker_dask_env"] / direct_wall - 1, 4)
+    # The 1-worker wall time against the time its worker spent in the scans themselves (start-up,
+    # scheduling, hashing, manifests): the part of the overhead that does not scale with the load.
+    run, scans = runs["batch_1_worker"]
+    figures["engine_share_of_1_worker_wall"] = round((run.wall - scans) / run.wall, 4)
+    figures["speedup_2_workers_vs_1"] = round(wall["batch_1_worker"] / wall["batch_2_workers"], 3)
     import subprocess
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=Path(__file__).parent).stdout.strip()
     result = {"scans": count, "levels": LEVELS, "scan_size": "120x140 range image", "commit": commit,
-              "note": "shared 2-core machine under load from other jobs: figures are noisy", **figures}
-    for name, t in times.items():
-        print(f"{name:16s} {t:7.1f} s  {60 * count / t:6.1f} scans/min")
-    print(f"overhead of the engine (1 worker vs direct): {figures['overhead_1_worker_vs_direct']:+.1%} "
-          f"(with Dask's worker environment: {figures['overhead_1_worker_dask_env_vs_direct']:+.1%}); "
-          f"2 workers vs 1: x{figures['speedup_2_workers_vs_1']:.2f}; time outside the scans in the 1-worker "
-          f"run: {figures['engine_share_of_1_worker_wall']:.1%} of its wall time")
+              "cpus": os.cpu_count(), "thumbnails": "written by every run (direct and batch)",
+              "note": "shared machine under load from other jobs (load_average_1min: at the start and end "
+                      "of each run): wall times are noisy, CPU times less so", **figures}
+    for name, (run, _) in runs.items():
+        print(f"{name:24s} {run.wall:7.1f} s  {60 * count / run.wall:6.1f} scans/min  CPU {run.cpu:7.1f} s  "
+              f"load {run.load[0]:.1f} -> {run.load[1]:.1f}")
+    print(f"overhead of the engine (1 worker vs the mean of the two direct runs): wall "
+          f"{figures['overhead_1_worker_vs_direct']:+.1%}, CPU {figures['cpu_overhead_1_worker_vs_direct']:+.1%}"
+          f" (2 workers: CPU {figures['cpu_overhead_2_workers_vs_direct']:+.1%}); 2 workers vs 1: "
+          f"x{figures['speedup_2_workers_vs_1']:.2f}; time outside the scans in the 1-worker run: "
+          f"{figures['engine_share_of_1_worker_wall']:.1%} of its wall time")
     out = Path(__file__).parent / "results" / "batch.json"
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out}", file=sys.stderr)

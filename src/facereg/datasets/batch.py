@@ -441,16 +441,38 @@ def _start_folder(out_dir: Path, target, manifest: dict, topology) -> None:
         atomic_write_text(stage / "manifest.json", json.dumps(manifest, indent=1) + "\n")
 
 
-def _write_state(out_dir: Path, manifest: dict, records: dict[str, dict]) -> None:
+#: During a run the report is rewritten at most this often (the manifest after every scan).
+REPORT_EVERY_S = 5.0
+
+
+def _json_text(document: dict) -> str:
+    """`document` as JSON with one line per key and per record of its lists of records.
+
+    ``json.dumps(indent=...)`` runs Python's own encoder, ~10x slower than the C one that encodes each
+    line here; the manifest is rewritten after every scan, with every record so far.
+    """
+    lines = []
+    for key, value in document.items():
+        if isinstance(value, list) and value and all(isinstance(item, dict) for item in value):
+            text = "[\n  " + ",\n  ".join(json.dumps(item) for item in value) + "\n ]"
+        else:
+            text = json.dumps(value)
+        lines.append(f" {json.dumps(key)}: {text}")
+    return "{\n" + ",\n".join(lines) + "\n}\n"
+
+
+def _write_state(out_dir: Path, manifest: dict, records: dict[str, dict], *, report: bool = True) -> None:
+    """Write ``manifest.json`` from `records` (and ``report.json`` / ``report.html`` if `report`)."""
     ordered = [records[k] for k in sorted(records)]
     ok = [r for r in ordered if r["status"] == "ok"]
     manifest = dict(manifest, scans=ok, failures=[r for r in ordered if r["status"] != "ok"],
                     subjects=sorted({r["person"] for r in ok}),
                     expressions=sorted({r["expression"] for r in ok}, key=_expression_key))
-    atomic_write_text(out_dir / "manifest.json", json.dumps(manifest, indent=1) + "\n")
-    report = build_report(manifest, ordered)
-    atomic_write_text(out_dir / "report.json", json.dumps(report, indent=1) + "\n")
-    atomic_write_text(out_dir / "report.html", render_html(report))
+    atomic_write_text(out_dir / "manifest.json", _json_text(manifest))
+    if report:
+        summary = build_report(manifest, ordered)
+        atomic_write_text(out_dir / "report.json", _json_text(summary))
+        atomic_write_text(out_dir / "report.html", render_html(summary))
 
 
 def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None = None, unit: str | None = None,
@@ -585,6 +607,9 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
             raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
                                    f"({len(records)} recorded); run the same command again to resume",
                                    path=out_dir) from None
+        except BaseException:
+            _write_state(out_dir, manifest, records)    # the report of what was done
+            raise
         # Workers of this run are gone now; a killed earlier run's worker may have outlived the
         # clean-up at the start (its staging folder was then still in use): sweep once more.
         _clean_folders(out_dir)
@@ -621,7 +646,8 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
         # The nanny sets these in this process too before spawning; put ours back afterwards.
         saved = {key: os.environ.get(key) for key in environ}
         try:
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            # The nannies hand this configuration on to the worker processes they start.
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_CLUSTER_CONFIG}):
                 cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
                                        memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
                                        # no dashboard; its HTTP server on any free port (no warning about 8787)
@@ -641,6 +667,7 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
                                "`dask worker` there, or leave --scheduler out for a local cluster") from None
     futures = []
     stop = _StopRequest()
+    reported = time.monotonic()
     try:
         # pure=False: a re-run of the same scan (after --force) is new work, not a cached result
         futures = [client.submit(process_scan, task, key=f"facereg-scan-{task['hash'][:16]}-{i}", pure=False,
@@ -660,7 +687,12 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
                 _remove_outputs(out_dir, records.get(key) or known.get(key))
             records[key] = record
             result.done.append(key)
-            _write_state(out_dir, manifest, records)
+            # the report is a summary: rewritten every few seconds and at the end (for a large study,
+            # after every scan it would cost as much as the scans)
+            report = time.monotonic() - reported >= REPORT_EVERY_S or len(result.done) == len(tasks)
+            _write_state(out_dir, manifest, records, report=report)
+            if report:
+                reported = time.monotonic()
             if on_record:
                 on_record(record, len(result.done), len(tasks))
     except BaseException:
@@ -716,6 +748,19 @@ def _completed(futures, client, stop: _StopRequest, *, poll_s: float = 0.1):
             yield future
             if stop.requested:
                 raise KeyboardInterrupt
+
+
+#: Dask settings of the local cluster (scheduler, nannies and workers). Dask's defaults wake every
+#: server 50 times a second to check its event loop, sample the stacks of a running task every 10 ms
+#: (the worker's profiler), poll the host every 0.5 s and look for work to steal every second: for
+#: the dashboard, which the local cluster does not start, and for many short tasks, where ours are
+#: few and long (and queued on the scheduler, so there is nothing to steal). Measured (bench/batch.py):
+#: an idle 1-worker cluster used 9 % of a core with the defaults and 3 % with these. The memory
+#: limit's monitor is left as it is.
+LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s", "distributed.worker.profile.enabled": False,
+                        "distributed.admin.system-monitor.interval": "2s",
+                        "distributed.admin.system-monitor.gil.enabled": False,
+                        "distributed.scheduler.work-stealing": False}
 
 
 def worker_environ(workers: int) -> dict:
