@@ -22,11 +22,11 @@ install: $(STAMP)
 
 # Without ../shared, the ICT-FaceKit model and the .fap samples are fetched from upstream into the
 # cache first (pinned, checked, resumable); offline, the demo skips the steps that need them.
+# (facereg.paths.find_data: where the library, the demo and the tests look, ../shared then the cache)
+HAVE = $(BIN)/python -c "import sys; from facereg.paths import find_data; sys.exit(find_data(sys.argv[1]) is None)"
 demo: $(STAMP)
-	@if ! $(BIN)/python -c "import sys; from facereg.paths import shared_dir; sys.exit(not (shared_dir() / 'data').is_dir())"; then \
-		$(BIN)/facereg data ict || echo "demo: going on without the ICT-FaceKit model"; \
-		$(BIN)/facereg data fap-samples || echo "demo: going on without the .fap samples"; \
-	fi
+	@$(HAVE) ict || $(BIN)/facereg data ict || echo "demo: going on without the ICT-FaceKit model"
+	@$(HAVE) fap-samples || $(BIN)/facereg data fap-samples || echo "demo: going on without the .fap samples"
 	$(BIN)/python -m facereg.demo --out $(OUT)
 
 test: $(STAMP)

@@ -1,4 +1,9 @@
-"""Shared fixtures: paths to ../shared data (skipping with the reason when absent)."""
+"""Shared fixtures: paths to ../shared data (skipping with the reason when absent).
+
+ICT-FaceKit and the .fap samples are found by :func:`facereg.paths.find_data`, as the library finds
+them: in ../shared, else the copies `facereg data ict` / `facereg data fap-samples` fetched into the
+cache (a fresh clone without ../shared); the skip reason names the command.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +22,15 @@ def _need(path: Path) -> Path:
     return path
 
 
+def _need_data(name: str) -> Path:
+    from facereg.paths import find_data, missing_data_hint
+
+    found = find_data(name)
+    if found is None:
+        pytest.skip(missing_data_hint(name))
+    return found
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     return _need(SHARED)
@@ -29,12 +43,26 @@ def menpo_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def ict_archive() -> Path:
-    return _need(SHARED / "data" / "ict-facekit" / "FaceXModel.tar.xz")
+    """The ICT-FaceKit model for :func:`facereg.models.ict.load_ict`: ``FaceXModel.tar.xz`` from
+    ../shared, or the fetched ``FaceXModel/`` files (a folder)."""
+    return _need_data("ict")
+
+
+@pytest.fixture(scope="session")
+def ict_tarball() -> Path:
+    """``FaceXModel.tar.xz`` itself (for tests of the archive reader; `facereg data ict` fetches the
+    files, not the archive)."""
+    found = _need_data("ict")
+    if not found.is_file():
+        pytest.skip(f"needs the archive FaceXModel.tar.xz (ICT-FaceKit in ../shared/data/ict-facekit); "
+                    f"`facereg data ict` fetched the model's files into {found}, not the archive")
+    return found
 
 
 @pytest.fixture(scope="session")
 def fap_dir() -> Path:
-    return _need(SHARED / "data" / "mpeg4-fap-samples")
+    """The MPEG-4 .fap samples folder (xface/, vreng/, greta/)."""
+    return _need_data("fap-samples")
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -258,7 +258,6 @@ def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
     from facereg.export.animation import write_mpeg4_animation
     from facereg.mpeg4.animate import mpeg4_expression, mpeg4_play, mpeg4_visemes
     from facereg.mpeg4.face import load_face
-    from facereg.paths import shared_dir
     from facereg.render import save_png
     from facereg.render.sheets import mpeg4_expression_sheet
 
@@ -279,13 +278,11 @@ def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
     write_mpeg4_animation(out_dir / "mpeg4_hello_world.mp4", speech, size=size // 4 * 4)
     log.say("`mpeg4_joy.glb` (joy as FAP morph targets) and `mpeg4_hello_world.mp4` (visemes for "
             "'hello world').")
-    samples = shared_dir() / "data" / "mpeg4-fap-samples"
-    if not samples.is_dir():           # fetched by `facereg data fap-samples` (make demo does)
-        from facereg.paths import cache_dir
+    from facereg.paths import find_data, missing_data_hint
 
-        samples = cache_dir() / "mpeg4-fap-samples"
-    fap = samples / "vreng" / "surp.fap"
-    if fap.is_file():
+    samples = find_data("fap-samples")     # ../shared, or fetched by `facereg data fap-samples`
+    fap = samples / "vreng" / "surp.fap" if samples else None
+    if fap is not None and fap.is_file():
         played = mpeg4_play(fap, face=face)
         write_mpeg4_animation(out_dir / "mpeg4_play_surp.glb", played)
         write_mpeg4_animation(out_dir / "mpeg4_play_surp.mp4", played, size=size // 4 * 4)
@@ -297,7 +294,7 @@ def _mpeg4_steps(out_dir, log, james_mesh, sample, *, size):
                 log.say(f"`mpeg4_play_surp_{name}.glb`: the same file on the registered synthetic scan {name}.")
                 break
     else:
-        log.say(f"Skipped .fap playback: {samples} is not there.")
+        log.say(f"Skipped .fap playback: {missing_data_hint('fap-samples')}.")
 
 
 TALKING_JAMES_TEXT = "Hello, I am James. I was scanned, registered, and now I can talk."

@@ -42,3 +42,52 @@ def shared_dir() -> Path:
         if candidate.is_dir():
             return candidate
     return candidates[0]
+
+
+#: Data sets that ``facereg data <name>`` fetches into the cache when ../shared is absent:
+#: name -> (folder under ``shared_dir()/data`` and under the cache, what the shared copy is, what it is).
+FETCHABLE = {"ict": ("ict-facekit", "FaceXModel.tar.xz", "the ICT-FaceKit face model"),
+             "fap-samples": ("mpeg4-fap-samples", "", "the MPEG-4 .fap samples")}
+
+
+def _fetched_complete(name: str, folder: Path) -> bool:
+    """Every file pinned for `name` (``facereg/data/fetch_<name>.json``) is in `folder`, with its size.
+
+    A download is renamed into place only once its sha256 is checked, so a file of the right size is
+    the pinned file; a fetch stopped half-way leaves some files missing.
+    """
+    import json
+    from importlib import resources
+
+    spec = resources.files("facereg") / "data" / f"fetch_{name.replace('-', '_')}.json"
+    files = json.loads(spec.read_text(encoding="utf-8"))["files"]
+    for item in files:
+        path = folder / item["path"]
+        if not path.is_file() or path.stat().st_size != int(item["size"]):
+            return False
+    return True
+
+
+def find_data(name: str) -> Path | None:
+    """Where the data set `name` ('ict', 'fap-samples') is on this machine, or None.
+
+    The shared copy first (``shared_dir()/data/ict-facekit/FaceXModel.tar.xz``,
+    ``shared_dir()/data/mpeg4-fap-samples``), else the copy ``facereg data <name>`` fetched into
+    ``cache_dir()/<folder>`` when it is complete (for 'ict' the ``FaceXModel/`` files of a clone:
+    :func:`facereg.models.ict.load_ict` reads either). The library's defaults, ``make demo`` and the
+    test fixtures all look here.
+    """
+    folder, shared_file, _ = FETCHABLE[name]
+    shared = shared_dir() / "data" / folder / shared_file if shared_file else shared_dir() / "data" / folder
+    if shared.is_file() if shared_file else shared.is_dir():
+        return shared
+    fetched = cache_dir() / folder
+    return fetched if fetched.is_dir() and _fetched_complete(name, fetched) else None
+
+
+def missing_data_hint(name: str) -> str:
+    """What to do when :func:`find_data` found nothing: the shared path looked at and the command."""
+    folder, shared_file, about = FETCHABLE[name]
+    shared = shared_dir() / "data" / folder / shared_file if shared_file else shared_dir() / "data" / folder
+    return (f"needs {about}: neither {shared} nor a complete {cache_dir() / folder} is there; run "
+            f"`facereg data {name}` to fetch it (or `facereg data {name} --from PATH` from a copy)")

@@ -101,3 +101,46 @@ def test_offline_names_from_path(name, tmp_path, monkeypatch):
     assert result.exit_code == 2
     assert result.stderr.count("\n") == 1 and result.stderr.startswith(f"error: http://127.0.0.1:{port}/")
     assert result.stderr.rstrip().endswith(f"`facereg data {name} --from PATH`")
+
+
+def test_fetched_copies_are_found_without_shared(tmp_path, monkeypatch, fap_dir):
+    """A fresh machine: no ../shared; what `facereg data ...` fetched is found by the library (and by
+    the test fixtures, which use the same find_data), only once complete."""
+    from facereg.models.ict import default_ict_source
+    from facereg.paths import find_data, missing_data_hint
+
+    monkeypatch.setenv("FACEREG_SHARED", str(tmp_path / "no-shared"))
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
+    for name in ("fap-samples", "ict"):
+        assert find_data(name) is None
+        assert f"run `facereg data {name}` to fetch it" in missing_data_hint(name)
+    assert default_ict_source() == tmp_path / "no-shared" / "data" / "ict-facekit" / "FaceXModel.tar.xz"
+
+    fetched = fetch_data("fap-samples", from_path=fap_dir)
+    assert fetched == tmp_path / "cache" / "mpeg4-fap-samples" and find_data("fap-samples") == fetched
+    (fetched / "vreng" / "surp.fap").unlink()              # a fetch stopped half-way: not found
+    assert find_data("fap-samples") is None
+
+    # the ICT files in place with their pinned sizes (sparse stand-ins: only the sizes are looked at)
+    folder = tmp_path / "cache" / "ict-facekit"
+    for item in data_set("ict").files:
+        (folder / item.path).parent.mkdir(parents=True, exist_ok=True)
+        with open(folder / item.path, "wb") as handle:
+            handle.truncate(item.size)
+    assert find_data("ict") == folder and default_ict_source() == folder
+
+    # ../shared wins over the cache
+    shared = tmp_path / "no-shared" / "data" / "mpeg4-fap-samples"
+    shutil.copytree(fap_dir, shared)
+    assert find_data("fap-samples") == shared
+
+
+def test_fixture_skip_reason_names_the_command(tmp_path, monkeypatch, fap_dir):
+    from conftest import _need_data      # what the ict_archive / fap_dir fixtures call
+
+    monkeypatch.setenv("FACEREG_SHARED", str(tmp_path / "no-shared"))
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(pytest.skip.Exception, match=r"run `facereg data fap-samples` to fetch it"):
+        _need_data("fap-samples")
+    fetch_data("fap-samples", from_path=fap_dir)
+    assert _need_data("fap-samples") == tmp_path / "cache" / "mpeg4-fap-samples"

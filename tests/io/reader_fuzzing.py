@@ -80,10 +80,16 @@ def _seed_mesh():
 
 
 def fap_samples(shared: Path | None) -> dict[str, Path]:
-    """Real .fap/.fdp files of ../shared (small ones: each kind of writer), when present."""
-    if shared is None:
-        return {}
-    folder = shared / "data" / "mpeg4-fap-samples"
+    """Real .fap/.fdp files (small ones: each kind of writer) of ../shared, or when `shared` is None
+    of the copies `facereg data fap-samples` fetched (:func:`facereg.paths.find_data`), when present."""
+    if shared is not None:
+        folder = shared / "data" / "mpeg4-fap-samples"
+    else:
+        from facereg.paths import find_data
+
+        folder = find_data("fap-samples")
+        if folder is None:
+            return {}
     picks = {"fap_greta": folder / "greta" / "AU_Interpolation_2.fap",
              "fap_vreng": folder / "vreng" / "sad.fap",
              "fap_xface": folder / "xface" / "test.fap",

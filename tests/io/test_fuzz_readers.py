@@ -9,9 +9,7 @@ time of one call. tools/fuzz_readers.py runs the same cases 10,000 times each un
 
 from __future__ import annotations
 
-import os
 import shutil
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -20,8 +18,6 @@ from hypothesis import strategies as st
 import reader_fuzzing
 from facereg.errors import FaceRegError
 
-REPO = Path(__file__).resolve().parents[2]
-SHARED = Path(os.environ.get("FACEREG_SHARED", REPO.parent / "shared"))
 MESH_CASES = ["obj", "obj_colours", "ply_ascii", "ply_binary", "stl_binary", "stl_ascii", "glb_static",
               "glb_morph", "png_texture"]
 LANDMARK_CASES = ["landmarks_json", "landmarks_pp", "landmarks_ljson"]
@@ -32,14 +28,16 @@ EXAMPLES = 120
 
 @pytest.fixture(scope="module")
 def seeds(tmp_path_factory):
-    return reader_fuzzing.make_seeds(tmp_path_factory.mktemp("seeds"),
-                                     shared=SHARED if SHARED.is_dir() else None)
+    # the .fap seeds from ../shared or the fetched copies (facereg.paths.find_data)
+    return reader_fuzzing.make_seeds(tmp_path_factory.mktemp("seeds"), shared=None)
 
 
 @pytest.mark.parametrize("case", MESH_CASES + LANDMARK_CASES + FAP_CASES)
 def test_mutated_file_gives_a_result_or_a_facereg_error(case, seeds, tmp_path):
     if case not in seeds:
-        pytest.skip(f"needs {SHARED}/data/mpeg4-fap-samples: see ../shared/README.md")
+        from facereg.paths import missing_data_hint
+
+        pytest.skip(missing_data_hint("fap-samples"))
     seed = seeds[case]
     folder = tmp_path / case
     shutil.copytree(seed.parent, folder)

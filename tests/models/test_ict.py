@@ -245,9 +245,9 @@ def test_folder_without_model(tmp_path):
         load_ict(tmp_path, cache=False)
 
 
-def test_truncated_archive(ict_archive, tmp_path):
+def test_truncated_archive(ict_tarball, tmp_path):
     truncated = tmp_path / "FaceXModel.tar.xz"
-    truncated.write_bytes(ict_archive.read_bytes()[:1_000_000])
+    truncated.write_bytes(ict_tarball.read_bytes()[:1_000_000])
     with pytest.raises(InputFileError, match="truncated"):
         load_ict(truncated, cache=False)
 
@@ -260,8 +260,8 @@ def test_not_an_archive(tmp_path):
 
 
 @pytest.mark.slow
-def test_folder_source_equals_archive(model, ict_archive, tmp_path):
-    with tarfile.open(ict_archive) as archive:
+def test_folder_source_equals_archive(model, ict_tarball, tmp_path):
+    with tarfile.open(ict_tarball) as archive:
         archive.extractall(tmp_path, filter="data")
     clone = tmp_path        # a clone holds FaceXModel/; the FaceXModel folder itself works too
     from_folder = load_ict(clone, cache=False)

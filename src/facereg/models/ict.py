@@ -606,13 +606,12 @@ def _model(parsed: dict, source: Path) -> IctModel:
 
 
 def default_ict_source() -> Path:
-    """``shared_dir()/data/ict-facekit/FaceXModel.tar.xz`` (see :func:`facereg.paths.shared_dir`), or
-    when that is absent and ``facereg data ict`` fetched the model, ``cache_dir()/ict-facekit``."""
-    shared = shared_dir() / "data" / "ict-facekit" / "FaceXModel.tar.xz"
-    fetched = cache_dir() / "ict-facekit"
-    if not shared.is_file() and (fetched / "FaceXModel" / "vertex_indices.json").is_file():
-        return fetched
-    return shared
+    """:func:`facereg.paths.find_data` of 'ict': ``shared_dir()/data/ict-facekit/FaceXModel.tar.xz``,
+    else the ``FaceXModel/`` files ``facereg data ict`` fetched into ``cache_dir()/ict-facekit``; the
+    shared path when neither is there (named by the error)."""
+    from facereg.paths import find_data
+
+    return find_data("ict") or shared_dir() / "data" / "ict-facekit" / "FaceXModel.tar.xz"
 
 
 def load_ict(source: Path | str | None = None, *, cache: bool = True,
@@ -640,7 +639,8 @@ def load_ict(source: Path | str | None = None, *, cache: bool = True,
     if not path.exists():
         raise InputFileError("ICT-FaceKit model not found; pass FaceXModel.tar.xz or a clone of "
                              "github.com/ICT-VGL/ICT-FaceKit (default: "
-                             "$FACEREG_SHARED/data/ict-facekit/FaceXModel.tar.xz)", path=path)
+                             "$FACEREG_SHARED/data/ict-facekit/FaceXModel.tar.xz, else what `facereg data ict` "
+                             "fetches)", path=path)
     reader = _Source(path)
     folder = Path(cache_root if cache_root is not None else cache_dir()) / "ict" / reader.fingerprint()
     if cache:
