@@ -546,75 +546,81 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         model, model_landmarks, model_unit = model_scan.mesh, model_scan.landmarks, model_scan.unit or unit
         missing = [s for s in missing if s != model_scan]
     model_files = tuple(input_files([model, model_landmarks])) if model else ()
-    target = claim_output(out_dir, command=COMMAND, datasets=_input_folders(input_dir, scans), folder=True,
-                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks]
-                          + ([input_dir] if input_dir.is_file() else []), overwrite=overwrite)
-    base_model = load_base(base)
-    settings = _settings(base_model, levels, write_obj)
-    parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
-    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
-                "source": str(input_dir.resolve()), "pattern": pattern,
-                "landmarks": "auto" if model is not None and missing else "given",
-                "landmark_model": [str(model), str(model_landmarks)] if model and missing else None}
-    previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
-    same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
-    topology = subdivide(base_model, levels)
-    manifest.update(vertex_count=topology.vertex_count, face_count=int(len(topology.faces)))
-    if not same_topology:
-        _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
-        previous = None
-    _clean_folders(out_dir)
-
-    known = {f"{r['person']}/{r['expression']}": r
-             for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
-    records: dict[str, dict] = {}
-    tasks = []
-    automatic = set(missing)
-    for scan in scans:
-        given = scan.landmarks if scan not in automatic else None
-        corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
-        if corrected.is_file():      # saved by `facereg correct --batch OUT`: it wins
-            given = corrected
-        digest = scan_hash(dataclasses.replace(scan, landmarks=given),
-                           dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
-                           () if given else model_files)
-        old = known.get(scan.key)
-        # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
-        # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
-        if (not force and old is not None and old.get("hash") == digest and old["status"] != "error"
-                and not old.get("retry")):
-            records[scan.key] = old
-            continue
-        tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
-                      "landmarks": str(given) if given else None, "unit": scan.unit or unit,
-                      "model": str(model) if model else None,
-                      "model_landmarks": str(model_landmarks) if model_landmarks else None,
-                      "model_unit": model_unit, "base": base_model, "levels": int(levels),
-                      "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
-    result = BatchResult(out_dir, [], skipped=sorted(records),
-                         model=(model_scan.key if model_scan else str(model)) if missing else None)
-    _write_state(out_dir, manifest, records)
-    if on_start:
-        on_start(len(tasks), len(records), result.model)
-    if tasks:
-        try:
-            _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
-                       processes=processes, scheduler=scheduler, on_record=on_record)
-        except KeyboardInterrupt:
-            result.interrupted = True
-            _write_state(out_dir, manifest, records)
-            _clean_folders(out_dir)     # the staging folders of the scans the stopped workers were on
-            raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
-                                   f"({len(records)} recorded); run the same command again to resume",
-                                   path=out_dir) from None
-        except BaseException:
-            _write_state(out_dir, manifest, records)    # the report of what was done
-            raise
-        # Workers of this run are gone now; a killed earlier run's worker may have outlived the
-        # clean-up at the start (its staging folder was then still in use): sweep once more.
+    # A Ctrl+C before the scans run (while inputs are hashed, the cluster starts) also says how to
+    # resume; during the run, _run_tasks turns it into a clean stop below.
+    try:
+        target = claim_output(out_dir, command=COMMAND, datasets=_input_folders(input_dir, scans), folder=True,
+                              inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks]
+                              + ([input_dir] if input_dir.is_file() else []), overwrite=overwrite)
+        base_model = load_base(base)
+        settings = _settings(base_model, levels, write_obj)
+        parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
+        manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
+                    "source": str(input_dir.resolve()), "pattern": pattern,
+                    "landmarks": "auto" if model is not None and missing else "given",
+                    "landmark_model": [str(model), str(model_landmarks)] if model and missing else None}
+        previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
+        same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
+        topology = subdivide(base_model, levels)
+        manifest.update(vertex_count=topology.vertex_count, face_count=int(len(topology.faces)))
+        if not same_topology:
+            _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
+            previous = None
         _clean_folders(out_dir)
-    result.records = [records[k] for k in sorted(records)]
-    return result
+
+        known = {f"{r['person']}/{r['expression']}": r
+                 for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
+        records: dict[str, dict] = {}
+        tasks = []
+        automatic = set(missing)
+        for scan in scans:
+            given = scan.landmarks if scan not in automatic else None
+            corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
+            if corrected.is_file():      # saved by `facereg correct --batch OUT`: it wins
+                given = corrected
+            digest = scan_hash(dataclasses.replace(scan, landmarks=given),
+                               dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
+                               () if given else model_files)
+            old = known.get(scan.key)
+            # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
+            # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
+            if (not force and old is not None and old.get("hash") == digest and old["status"] != "error"
+                    and not old.get("retry")):
+                records[scan.key] = old
+                continue
+            tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
+                          "landmarks": str(given) if given else None, "unit": scan.unit or unit,
+                          "model": str(model) if model else None,
+                          "model_landmarks": str(model_landmarks) if model_landmarks else None,
+                          "model_unit": model_unit, "base": base_model, "levels": int(levels),
+                          "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
+        result = BatchResult(out_dir, [], skipped=sorted(records),
+                             model=(model_scan.key if model_scan else str(model)) if missing else None)
+        _write_state(out_dir, manifest, records)
+        if on_start:
+            on_start(len(tasks), len(records), result.model)
+        if tasks:
+            try:
+                _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
+                           processes=processes, scheduler=scheduler, on_record=on_record)
+            except KeyboardInterrupt:
+                result.interrupted = True
+                _write_state(out_dir, manifest, records)
+                _clean_folders(out_dir)     # the staging folders of the scans the stopped workers were on
+                raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
+                                       f"({len(records)} recorded); run the same command again to resume",
+                                       path=out_dir) from None
+            except BaseException:
+                _write_state(out_dir, manifest, records)    # the report of what was done
+                raise
+            # Workers of this run are gone now; a killed earlier run's worker may have outlived the
+            # clean-up at the start (its staging folder was then still in use): sweep once more.
+            _clean_folders(out_dir)
+        result.records = [records[k] for k in sorted(records)]
+        return result
+    except KeyboardInterrupt:
+        raise BatchInterrupted("interrupted; the scans finished so far are kept: run the same command again "
+                               "to resume", path=out_dir) from None
 
 
 def _clean_folders(out_dir: Path) -> None:
