@@ -1019,6 +1019,10 @@ def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", hel
                        overwrite=overwrite)
 
 
+def _count(number: int, noun: str) -> str:
+    return f"{number} {noun}{'' if number == 1 else 's'}"
+
+
 def _run_batch_command(input_dir: Path, out_dir: Path, *, workers: int = 2, scheduler: Optional[str] = None,
                        **options) -> None:
     """`facereg batch` (and its alias `register-dataset`): progress, one line per scan, the summary."""
@@ -1030,7 +1034,7 @@ def _run_batch_command(input_dir: Path, out_dir: Path, *, workers: int = 2, sche
 
     def started(to_do: int, skipped: int, model: Optional[str] = None) -> None:
         _say(f"{out_dir}: {to_do} scans to do, {skipped} unchanged and skipped"
-             + ("" if scheduler else f", on {min(workers, max(to_do, 1))} local workers"))
+             + ("" if scheduler else f", on {_count(min(workers, max(to_do, 1)), 'local worker')}"))
         if model and to_do:
             model_said["model"] = model
             _say(f"automatic landmarks from the model {model}")
