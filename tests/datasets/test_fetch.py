@@ -136,7 +136,15 @@ def test_fetched_copies_are_found_without_shared(tmp_path, monkeypatch, fap_dir)
 
 
 def test_fixture_skip_reason_names_the_command(tmp_path, monkeypatch, fap_dir):
-    from conftest import _need_data      # what the ict_archive / fap_dir fixtures call
+    import importlib.util
+    from pathlib import Path
+
+    # tests/conftest.py by its path (other folders have a conftest module too): what the
+    # ict_archive / fap_dir fixtures call
+    spec = importlib.util.spec_from_file_location("root_conftest", Path(__file__).parents[1] / "conftest.py")
+    root_conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(root_conftest)
+    _need_data = root_conftest._need_data
 
     monkeypatch.setenv("FACEREG_SHARED", str(tmp_path / "no-shared"))
     monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
