@@ -760,13 +760,15 @@ def _completed(futures, client, stop: _StopRequest, *, poll_s: float = 0.1):
 #: server 50 times a second to check its event loop, sample the stacks of a running task every 10 ms
 #: (the worker's profiler), poll the host every 0.5 s and look for work to steal every second: for
 #: the dashboard, which the local cluster does not start, and for many short tasks, where ours are
-#: few and long (and queued on the scheduler, so there is nothing to steal). Measured (bench/batch.py):
-#: an idle 1-worker cluster used 9 % of a core with the defaults and 3 % with these. The memory
-#: limit's monitor is left as it is.
+#: few and long (and queued on the scheduler, so there is nothing to steal); the memory limit is
+#: checked every 0.5 s instead of 0.1 s (a scan takes seconds). Measured: a 1-worker cluster waiting
+#: on a task used 9 % of a core with Dask's defaults, 1.7 % with these; that CPU time grows with
+#: the wall time of the run, so on a machine loaded by others it is a larger share of the work.
 LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s", "distributed.worker.profile.enabled": False,
                         "distributed.admin.system-monitor.interval": "2s",
                         "distributed.admin.system-monitor.gil.enabled": False,
-                        "distributed.scheduler.work-stealing": False}
+                        "distributed.scheduler.work-stealing": False,
+                        "distributed.worker.memory.monitor-interval": "500ms"}
 
 
 def worker_environ(workers: int) -> dict:
