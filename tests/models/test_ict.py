@@ -233,11 +233,10 @@ def test_missing_archive(tmp_path):
 
 def test_default_source_follows_facereg_shared(tmp_path, monkeypatch):
     monkeypatch.setenv("FACEREG_SHARED", str(tmp_path / "nowhere"))
-    assert shared_dir() == tmp_path / "nowhere"
-    with pytest.raises(InputFileError, match="FACEREG_SHARED"):
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "c"))     # nor a copy fetched by `facereg data ict`
+    assert shared_dir() == tmp_path / "nowhere" and cache_dir() == tmp_path / "c"
+    with pytest.raises(InputFileError, match="FACEREG_SHARED.*facereg data ict"):
         load_ict(cache_root=tmp_path)
-    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "c"))
-    assert cache_dir() == tmp_path / "c"
 
 
 def test_folder_without_model(tmp_path):
