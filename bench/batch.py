@@ -11,8 +11,9 @@ each into a fresh output folder, levels 4, textured OBJ and the two report thumb
 * ``batch_1_worker`` / ``batch_2_workers``: :func:`facereg.datasets.batch.run_batch` with a
   LocalCluster of 1 / 2 worker processes, wall time including the cluster's start and stop, the
   input hashing and the manifest (after every scan) and report;
-* ``direct`` runs twice, before and after ``batch_1_worker`` (A-B-A): the overhead compares the batch
-  with the mean of the two, which cancels a load that drifts steadily during the runs;
+* ``direct`` runs twice, before and after ``batch_1_worker`` (A-B-A), each in a new process (cold,
+  like a batch worker: a second loop in a warm process was 10-15 % cheaper in CPU): the overhead
+  compares the batch with the mean of the two, which cancels a load that drifts steadily;
 * with ``--dask-env``, also ``batch_1_worker_dask_env``: the 1-worker run with Dask's own worker
   environment (``MALLOC_TRIM_THRESHOLD_=65536``, one BLAS/OpenMP thread) instead of
   :func:`facereg.datasets.batch.worker_environ`.
@@ -75,6 +76,20 @@ class Run:
         self.load.append(os.getloadavg()[0])
 
 
+def direct_in_fresh_process(root: Path, out: Path) -> tuple[Run, float]:
+    """:func:`direct` in a new Python process: cold like a batch worker (lazy imports, in-memory
+    caches of the topology and layouts), whichever run came before. Its wall and CPU time are measured
+    in it, around the loop (after the imports this script makes at its top, as in this process)."""
+    import subprocess
+
+    said = subprocess.run([sys.executable, __file__, "--direct", str(root), str(out)], capture_output=True,
+                          text=True, check=True).stdout
+    figures = json.loads(said.strip().splitlines()[-1])
+    run = Run()
+    run.wall, run.cpu, run.load = figures["wall"], figures["cpu"], figures["load"]
+    return run, figures["work"]
+
+
 def direct(root: Path, out: Path) -> tuple[Run, float]:
     base = load_base("ibug68")
     scans = find_scans(root)
@@ -114,9 +129,9 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="facereg-bench-batch-"))
     runs = {}
     try:
-        runs["direct"] = direct(root, work / "direct")
+        runs["direct"] = direct_in_fresh_process(root, work / "direct")
         runs["batch_1_worker"] = batch(root, work / "b1", 1)
-        runs["direct_again"] = direct(root, work / "direct2")
+        runs["direct_again"] = direct_in_fresh_process(root, work / "direct2")
         runs["batch_2_workers"] = batch(root, work / "b2", 2)
         if "--dask-env" in sys.argv:
             runs["batch_1_worker_dask_env"] = batch(root, work / "b1d", 1, environ=dask_environ)
@@ -162,4 +177,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--direct"]:
+        run, work = direct(Path(sys.argv[2]), Path(sys.argv[3]))
+        print(json.dumps({"wall": run.wall, "cpu": run.cpu, "load": run.load, "work": work}))
+    else:
+        main()
