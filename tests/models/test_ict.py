@@ -233,11 +233,10 @@ def test_missing_archive(tmp_path):
 
 def test_default_source_follows_facereg_shared(tmp_path, monkeypatch):
     monkeypatch.setenv("FACEREG_SHARED", str(tmp_path / "nowhere"))
-    assert shared_dir() == tmp_path / "nowhere"
-    with pytest.raises(InputFileError, match="FACEREG_SHARED"):
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "c"))     # nor a copy fetched by `facereg data ict`
+    assert shared_dir() == tmp_path / "nowhere" and cache_dir() == tmp_path / "c"
+    with pytest.raises(InputFileError, match="FACEREG_SHARED.*facereg data ict"):
         load_ict(cache_root=tmp_path)
-    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "c"))
-    assert cache_dir() == tmp_path / "c"
 
 
 def test_folder_without_model(tmp_path):
@@ -245,9 +244,9 @@ def test_folder_without_model(tmp_path):
         load_ict(tmp_path, cache=False)
 
 
-def test_truncated_archive(ict_archive, tmp_path):
+def test_truncated_archive(ict_tarball, tmp_path):
     truncated = tmp_path / "FaceXModel.tar.xz"
-    truncated.write_bytes(ict_archive.read_bytes()[:1_000_000])
+    truncated.write_bytes(ict_tarball.read_bytes()[:1_000_000])
     with pytest.raises(InputFileError, match="truncated"):
         load_ict(truncated, cache=False)
 
@@ -260,8 +259,8 @@ def test_not_an_archive(tmp_path):
 
 
 @pytest.mark.slow
-def test_folder_source_equals_archive(model, ict_archive, tmp_path):
-    with tarfile.open(ict_archive) as archive:
+def test_folder_source_equals_archive(model, ict_tarball, tmp_path):
+    with tarfile.open(ict_tarball) as archive:
         archive.extractall(tmp_path, filter="data")
     clone = tmp_path        # a clone holds FaceXModel/; the FaceXModel folder itself works too
     from_folder = load_ict(clone, cache=False)

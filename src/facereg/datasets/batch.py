@@ -441,16 +441,38 @@ def _start_folder(out_dir: Path, target, manifest: dict, topology) -> None:
         atomic_write_text(stage / "manifest.json", json.dumps(manifest, indent=1) + "\n")
 
 
-def _write_state(out_dir: Path, manifest: dict, records: dict[str, dict]) -> None:
+#: During a run the report is rewritten at most this often (the manifest after every scan).
+REPORT_EVERY_S = 5.0
+
+
+def _json_text(document: dict) -> str:
+    """`document` as JSON with one line per key and per record of its lists of records.
+
+    ``json.dumps(indent=...)`` runs Python's own encoder, ~10x slower than the C one that encodes each
+    line here; the manifest is rewritten after every scan, with every record so far.
+    """
+    lines = []
+    for key, value in document.items():
+        if isinstance(value, list) and value and all(isinstance(item, dict) for item in value):
+            text = "[\n  " + ",\n  ".join(json.dumps(item) for item in value) + "\n ]"
+        else:
+            text = json.dumps(value)
+        lines.append(f" {json.dumps(key)}: {text}")
+    return "{\n" + ",\n".join(lines) + "\n}\n"
+
+
+def _write_state(out_dir: Path, manifest: dict, records: dict[str, dict], *, report: bool = True) -> None:
+    """Write ``manifest.json`` from `records` (and ``report.json`` / ``report.html`` if `report`)."""
     ordered = [records[k] for k in sorted(records)]
     ok = [r for r in ordered if r["status"] == "ok"]
     manifest = dict(manifest, scans=ok, failures=[r for r in ordered if r["status"] != "ok"],
                     subjects=sorted({r["person"] for r in ok}),
                     expressions=sorted({r["expression"] for r in ok}, key=_expression_key))
-    atomic_write_text(out_dir / "manifest.json", json.dumps(manifest, indent=1) + "\n")
-    report = build_report(manifest, ordered)
-    atomic_write_text(out_dir / "report.json", json.dumps(report, indent=1) + "\n")
-    atomic_write_text(out_dir / "report.html", render_html(report))
+    atomic_write_text(out_dir / "manifest.json", _json_text(manifest))
+    if report:
+        summary = build_report(manifest, ordered)
+        atomic_write_text(out_dir / "report.json", _json_text(summary))
+        atomic_write_text(out_dir / "report.html", render_html(summary))
 
 
 def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None = None, unit: str | None = None,
@@ -524,72 +546,81 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         model, model_landmarks, model_unit = model_scan.mesh, model_scan.landmarks, model_scan.unit or unit
         missing = [s for s in missing if s != model_scan]
     model_files = tuple(input_files([model, model_landmarks])) if model else ()
-    target = claim_output(out_dir, command=COMMAND, datasets=_input_folders(input_dir, scans), folder=True,
-                          inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks]
-                          + ([input_dir] if input_dir.is_file() else []), overwrite=overwrite)
-    base_model = load_base(base)
-    settings = _settings(base_model, levels, write_obj)
-    parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
-    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
-                "source": str(input_dir.resolve()), "pattern": pattern,
-                "landmarks": "auto" if model is not None and missing else "given",
-                "landmark_model": [str(model), str(model_landmarks)] if model and missing else None}
-    previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
-    same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
-    topology = subdivide(base_model, levels)
-    manifest.update(vertex_count=topology.vertex_count, face_count=int(len(topology.faces)))
-    if not same_topology:
-        _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
-        previous = None
-    _clean_folders(out_dir)
-
-    known = {f"{r['person']}/{r['expression']}": r
-             for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
-    records: dict[str, dict] = {}
-    tasks = []
-    automatic = set(missing)
-    for scan in scans:
-        given = scan.landmarks if scan not in automatic else None
-        corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
-        if corrected.is_file():      # saved by `facereg correct --batch OUT`: it wins
-            given = corrected
-        digest = scan_hash(dataclasses.replace(scan, landmarks=given),
-                           dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
-                           () if given else model_files)
-        old = known.get(scan.key)
-        # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
-        # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
-        if (not force and old is not None and old.get("hash") == digest and old["status"] != "error"
-                and not old.get("retry")):
-            records[scan.key] = old
-            continue
-        tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
-                      "landmarks": str(given) if given else None, "unit": scan.unit or unit,
-                      "model": str(model) if model else None,
-                      "model_landmarks": str(model_landmarks) if model_landmarks else None,
-                      "model_unit": model_unit, "base": base_model, "levels": int(levels),
-                      "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
-    result = BatchResult(out_dir, [], skipped=sorted(records),
-                         model=(model_scan.key if model_scan else str(model)) if missing else None)
-    _write_state(out_dir, manifest, records)
-    if on_start:
-        on_start(len(tasks), len(records), result.model)
-    if tasks:
-        try:
-            _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
-                       processes=processes, scheduler=scheduler, on_record=on_record)
-        except KeyboardInterrupt:
-            result.interrupted = True
-            _write_state(out_dir, manifest, records)
-            _clean_folders(out_dir)     # the staging folders of the scans the stopped workers were on
-            raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
-                                   f"({len(records)} recorded); run the same command again to resume",
-                                   path=out_dir) from None
-        # Workers of this run are gone now; a killed earlier run's worker may have outlived the
-        # clean-up at the start (its staging folder was then still in use): sweep once more.
+    # A Ctrl+C before the scans run (while inputs are hashed, the cluster starts) also says how to
+    # resume; during the run, _run_tasks turns it into a clean stop below.
+    try:
+        target = claim_output(out_dir, command=COMMAND, datasets=_input_folders(input_dir, scans), folder=True,
+                              inputs=([Path(base)] if Path(base).suffix else []) + [model, model_landmarks]
+                              + ([input_dir] if input_dir.is_file() else []), overwrite=overwrite)
+        base_model = load_base(base)
+        settings = _settings(base_model, levels, write_obj)
+        parameters = dict(settings, unit=unit, model_unit=model_unit, record_version=RECORD_VERSION)
+        manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "command": COMMAND, **settings,
+                    "source": str(input_dir.resolve()), "pattern": pattern,
+                    "landmarks": "auto" if model is not None and missing else "given",
+                    "landmark_model": [str(model), str(model_landmarks)] if model and missing else None}
+        previous = _read_manifest(out_dir) if folder_kind(out_dir) == COMMAND else None
+        same_topology = previous is not None and all(previous.get(k) == v for k, v in settings.items())
+        topology = subdivide(base_model, levels)
+        manifest.update(vertex_count=topology.vertex_count, face_count=int(len(topology.faces)))
+        if not same_topology:
+            _start_folder(out_dir, target, dict(manifest, scans=[], failures=[]), topology)
+            previous = None
         _clean_folders(out_dir)
-    result.records = [records[k] for k in sorted(records)]
-    return result
+
+        known = {f"{r['person']}/{r['expression']}": r
+                 for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
+        records: dict[str, dict] = {}
+        tasks = []
+        automatic = set(missing)
+        for scan in scans:
+            given = scan.landmarks if scan not in automatic else None
+            corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
+            if corrected.is_file():      # saved by `facereg correct --batch OUT`: it wins
+                given = corrected
+            digest = scan_hash(dataclasses.replace(scan, landmarks=given),
+                               dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
+                               () if given else model_files)
+            old = known.get(scan.key)
+            # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
+            # skipped too; a bug ('error') or a worker that died ('retry') is tried again.
+            if (not force and old is not None and old.get("hash") == digest and old["status"] != "error"
+                    and not old.get("retry")):
+                records[scan.key] = old
+                continue
+            tasks.append({"person": scan.person, "expression": scan.expression, "mesh": str(scan.mesh),
+                          "landmarks": str(given) if given else None, "unit": scan.unit or unit,
+                          "model": str(model) if model else None,
+                          "model_landmarks": str(model_landmarks) if model_landmarks else None,
+                          "model_unit": model_unit, "base": base_model, "levels": int(levels),
+                          "write_obj": bool(write_obj), "out": str(out_dir), "hash": digest})
+        result = BatchResult(out_dir, [], skipped=sorted(records),
+                             model=(model_scan.key if model_scan else str(model)) if missing else None)
+        _write_state(out_dir, manifest, records)
+        if on_start:
+            on_start(len(tasks), len(records), result.model)
+        if tasks:
+            try:
+                _run_tasks(tasks, records, known, manifest, out_dir, result, workers=workers, memory_limit=memory_limit,
+                           processes=processes, scheduler=scheduler, on_record=on_record)
+            except KeyboardInterrupt:
+                result.interrupted = True
+                _write_state(out_dir, manifest, records)
+                _clean_folders(out_dir)     # the staging folders of the scans the stopped workers were on
+                raise BatchInterrupted(f"interrupted: {len(result.done)} of {len(tasks)} scans finished now and kept "
+                                       f"({len(records)} recorded); run the same command again to resume",
+                                       path=out_dir) from None
+            except BaseException:
+                _write_state(out_dir, manifest, records)    # the report of what was done
+                raise
+            # Workers of this run are gone now; a killed earlier run's worker may have outlived the
+            # clean-up at the start (its staging folder was then still in use): sweep once more.
+            _clean_folders(out_dir)
+        result.records = [records[k] for k in sorted(records)]
+        return result
+    except KeyboardInterrupt:
+        raise BatchInterrupted("interrupted; the scans finished so far are kept: run the same command again "
+                               "to resume", path=out_dir) from None
 
 
 def _clean_folders(out_dir: Path) -> None:
@@ -621,7 +652,8 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
         # The nanny sets these in this process too before spawning; put ours back afterwards.
         saved = {key: os.environ.get(key) for key in environ}
         try:
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            # The nannies hand this configuration on to the worker processes they start.
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_CLUSTER_CONFIG}):
                 cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
                                        memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
                                        # no dashboard; its HTTP server on any free port (no warning about 8787)
@@ -641,6 +673,7 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
                                "`dask worker` there, or leave --scheduler out for a local cluster") from None
     futures = []
     stop = _StopRequest()
+    reported = time.monotonic()
     try:
         # pure=False: a re-run of the same scan (after --force) is new work, not a cached result
         futures = [client.submit(process_scan, task, key=f"facereg-scan-{task['hash'][:16]}-{i}", pure=False,
@@ -660,7 +693,12 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
                 _remove_outputs(out_dir, records.get(key) or known.get(key))
             records[key] = record
             result.done.append(key)
-            _write_state(out_dir, manifest, records)
+            # the report is a summary: rewritten every few seconds and at the end (for a large study,
+            # after every scan it would cost as much as the scans)
+            report = time.monotonic() - reported >= REPORT_EVERY_S or len(result.done) == len(tasks)
+            _write_state(out_dir, manifest, records, report=report)
+            if report:
+                reported = time.monotonic()
             if on_record:
                 on_record(record, len(result.done), len(tasks))
     except BaseException:
@@ -716,6 +754,21 @@ def _completed(futures, client, stop: _StopRequest, *, poll_s: float = 0.1):
             yield future
             if stop.requested:
                 raise KeyboardInterrupt
+
+
+#: Dask settings of the local cluster (scheduler, nannies and workers). Dask's defaults wake every
+#: server 50 times a second to check its event loop, sample the stacks of a running task every 10 ms
+#: (the worker's profiler), poll the host every 0.5 s and look for work to steal every second: for
+#: the dashboard, which the local cluster does not start, and for many short tasks, where ours are
+#: few and long (and queued on the scheduler, so there is nothing to steal); the memory limit is
+#: checked every 0.5 s instead of 0.1 s (a scan takes seconds). Measured: a 1-worker cluster waiting
+#: on a task used 9 % of a core with Dask's defaults, 1.7 % with these; that CPU time grows with
+#: the wall time of the run, so on a machine loaded by others it is a larger share of the work.
+LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s", "distributed.worker.profile.enabled": False,
+                        "distributed.admin.system-monitor.interval": "2s",
+                        "distributed.admin.system-monitor.gil.enabled": False,
+                        "distributed.scheduler.work-stealing": False,
+                        "distributed.worker.memory.monitor-interval": "500ms"}
 
 
 def worker_environ(workers: int) -> dict:
