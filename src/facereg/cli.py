@@ -971,26 +971,10 @@ def _glb_or_folder(out_path: Path, *, stem: str) -> bool:
 
 def _in_head_frame(glb_arguments: dict, frame: str, base_name: Optional[str], *, what=None,
                    mouth: bool = True) -> dict:
-    """GLB arguments moved into the head frame (``--frame head``) from the registered face's
-    landmarks (its first base vertices); unchanged for ``--frame scan``, and, with a note, for a face
-    whose landmarks are unknown (no sidecar or topology, or a base that does not start with them).
-    With `mouth`, a registered face gets its mouth bag first (:mod:`facereg.export.interior`)."""
-    from facereg.export.frame import in_frame, registered_head_frame
-    from facereg.export.interior import with_interior
+    """:func:`facereg.export.frame.glb_in_head_frame`, its note said on stderr."""
+    from facereg.export.frame import glb_in_head_frame
 
-    if mouth:
-        glb_arguments = with_interior(glb_arguments, base_name)
-
-    if frame == "scan":
-        return glb_arguments
-    try:
-        if base_name is None:
-            raise FaceRegError(f"{what}: no .reg.npz sidecar or topology.npz beside it")
-        matrix = registered_head_frame(glb_arguments["vertices"], base_name)
-    except FaceRegError as exc:
-        _say(f"note: kept the scan's frame ({str(exc).split(';')[0]}); the head frame needs a registered face")
-        return glb_arguments
-    return in_frame(glb_arguments, matrix)
+    return glb_in_head_frame(glb_arguments, frame, base_name, what=what, mouth=mouth, note=_say)
 
 
 @app.command("batch", rich_help_panel="3. Registration")
@@ -1021,15 +1005,26 @@ def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", hel
               force: Annotated[bool, typer.Option("--force", help="Redo every scan, even unchanged ones.")] = False,
               landmarks: Annotated[str, typer.Option(help="given (each scan's landmark file; automatic for scans "
                                                      "without one) or auto (automatic for all but the model).")] = "given",
+              animate: Annotated[bool, typer.Option("--animate", help="Also write <out>/<person>/animation.glb: "
+                                                    "every registered expression from and back to neutral.")] = False,
+              transfer_from: Annotated[Optional[str], typer.Option("--transfer-from", metavar="PERSON",
+                                                                   help="Also write <out>/<person>/transfer_from_"
+                                                                   "PERSON.glb: PERSON's expressions on each other "
+                                                                   "person's neutral.")] = None,
+              transfer_method: Annotated[str, typer.Option(help="Method of --transfer-from: plain, scaled or "
+                                                           "deformation.")] = "plain",
               overwrite: OverwriteOption = False) -> None:
     """Landmark and register a folder of scans (or a CSV manifest) on Dask: per-scan commits, resumable, a report.
 
     Automatic landmarks come from --model/--model-landmarks, by default from the first neutral scan
     with a landmark file. A CSV manifest has a header row and the columns scan (path relative to the
-    CSV), and optionally person, expression, landmarks, unit."""
+    CSV), and optionally person, expression, landmarks, unit. --animate and --transfer-from run per
+    person once the scans are registered (head frame, mouth bag, as `facereg animate` / `transfer`),
+    recorded in the manifest and the report, skipped on a re-run when unchanged."""
     _run_batch_command(input_dir, out_dir, pattern=pattern, unit=unit, model=model, model_landmarks=model_landmarks,
                        model_unit=model_unit, levels=levels, base=base, write_obj=write_obj, workers=workers,
                        memory_limit=f"{memory_limit}GiB", scheduler=scheduler, force=force, landmarks=landmarks,
+                       animate=animate, transfer_from=transfer_from, transfer_method=transfer_method,
                        overwrite=overwrite)
 
 
@@ -1069,9 +1064,14 @@ def _run_batch_command(input_dir: Path, out_dir: Path, *, workers: int = 2, sche
         else:
             _say(line)
 
+    def stepped(record: dict, done: int, total: int) -> None:
+        what = record["step"] + (f" from {record['source']}" if record["step"] == "transfer" else "")
+        detail = record["output"] if record["status"] == "ok" else record.get("reason", "")
+        _say(f"[{done}/{total}] {record['person']} {what}: {record['status']} ({detail})")
+
     try:
         result = run_batch(input_dir, out_dir, workers=workers, scheduler=scheduler, on_start=started,
-                           on_record=finished, **options)
+                           on_record=finished, on_step=stepped, **options)
     finally:
         if "bar" in bar_state:
             bar_state["bar"].stop()
@@ -1080,10 +1080,16 @@ def _run_batch_command(input_dir: Path, out_dir: Path, *, workers: int = 2, sche
     report_fields(out=str(out_dir), scans=len(result.records), counts=counts, done=result.done, skipped=result.skipped,
            model=result.model, report=str(out_dir / "report.json"),
            failures=[{"scan": f"{r['person']}/{r['expression']}", "status": r["status"], "reason": r.get("reason")}
-                     for r in bad])
+                     for r in bad],
+           steps=[{k: r.get(k) for k in ("person", "step", "source", "status", "reason", "time_s", "output")}
+                  for r in result.steps], steps_done=result.steps_done, steps_skipped=result.steps_skipped)
     _say(f"{out_dir}: {len(result.records) - len(bad)} of {len(result.records)} scans registered"
          + (f", {len(bad)} failed or refused (see {out_dir / 'report.html'})" if bad else "")
          + f"; report {out_dir / 'report.json'}")
+    if result.steps:
+        step_counts = {s: sum(r["status"] == s for r in result.steps) for s in ("ok", "failed", "skipped")}
+        _say(f"{out_dir}: per-person steps: " + ", ".join(f"{v} {k}" for k, v in step_counts.items() if v)
+             + (f" ({len(result.steps_skipped)} unchanged)" if result.steps_skipped else ""))
 
 
 @app.command("animate", rich_help_panel="4. Animation")

@@ -30,6 +30,10 @@ Output folder (a registered dataset, readable with
     OUT/<person>/<expr>.thumb-face.png     the registered face (red: no scan under it)
     OUT/<person>/<expr>.corrected.json     landmarks saved by ``facereg correct --batch OUT``; the next
                                            run uses them instead of the scan's (and redoes the scan)
+    OUT/<person>/animation.glb             with ``animate``: every registered expression from and back
+                                           to neutral (one morph target each), head frame, mouth bag
+    OUT/<person>/transfer_from_<P>.glb     with ``transfer_from=P``: P's expressions on this person's
+                                           registered neutral (``transfer_method``)
 
 Each scan is committed on its own: its files are written into a temporary folder, renamed into
 place, then its record is added to ``manifest.json`` (written atomically). A scan counts as done only
@@ -38,6 +42,12 @@ the sha256 of the scan's input files and of the parameters; a later run skips th
 unchanged, including those that failed with a FaceRegError (same inputs, same failure), and redoes
 the others, the scans that hit a bug and those whose worker died (``force`` redoes all). Tasks ship file paths, never meshes: workers need to see the same
 file system as the client (one machine, or a cluster on a shared file system).
+
+The per-person steps (``animate``, ``transfer_from``) run once the scans are committed, in the
+client, one person at a time (see :func:`run_person_steps` for why); each GLB is written atomically
+and recorded in the manifest's ``person_steps`` (status ok, failed or skipped, reason, time, output)
+with a hash of the step's parameters and of the scan hashes of the registered faces it reads: a re-run
+skips the unchanged ones.
 """
 
 from __future__ import annotations
@@ -390,6 +400,167 @@ def _write_thumbnails(folder: Path, stem: str, mesh, landmarks, registration) ->
     save_png(folder / f"{stem}{THUMBNAIL_SUFFIXES[1]}", face_picture)
 
 
+# ----- per-person steps: animation and expression transfer ------------------------------------------
+#: File of the animation of a person, and of the transfer of `source`'s expressions, in OUT/<person>/.
+ANIMATION_NAME = "animation.glb"
+TRANSFER_NAME = "transfer_from_{source}.glb"
+STEP_VERSION = 1
+NEUTRAL = "neutral"
+
+
+def _registered_of(records: dict[str, dict], person: str) -> dict[str, dict]:
+    """The successful scan records of `person`, by expression."""
+    return {r["expression"]: r for r in records.values() if r["person"] == person and r["status"] == "ok"}
+
+
+def _step_hash(step: dict, *scan_records: dict) -> str:
+    """sha256 of a step's parameters and of the hashes of the scans it reads (their inputs + parameters)."""
+    digest = hashlib.sha256(json.dumps(step, sort_keys=True).encode())
+    for record in sorted(scan_records, key=lambda r: (r["person"], r["expression"])):
+        digest.update(f"\0{record['person']}/{record['expression']}\0{record['hash']}".encode())
+    return digest.hexdigest()
+
+
+def plan_person_steps(people: list[str], records: dict[str, dict], *, animate: bool, transfer_from: str | None,
+                      transfer_method: str) -> list[dict]:
+    """The per-person steps of a run: one dict each with ``key``, ``person``, ``step``, ``parameters``,
+    ``output`` (relative to the output folder) and either ``hash`` or ``skip`` (why it cannot run)."""
+    steps = []
+    for person in people:
+        own = _registered_of(records, person)
+        if animate:
+            step = {"step": "animate", "person": person, "version": STEP_VERSION}
+            entry = {"key": f"{person}/animate", "person": person, "step": "animate", "parameters": step,
+                     "output": f"{person}/{ANIMATION_NAME}"}
+            if NEUTRAL not in own:
+                entry["skip"] = f"{person}: no registered neutral; the animation starts and ends on it"
+            elif len(own) < 2:
+                entry["skip"] = f"{person}: no registered expression besides neutral; nothing to animate"
+            else:
+                entry["hash"] = _step_hash(step, *own.values())
+            steps.append(entry)
+        if transfer_from is not None and person != transfer_from:
+            source = _registered_of(records, transfer_from)
+            step = {"step": "transfer", "person": person, "source": transfer_from, "method": transfer_method,
+                    "smooth": True, "version": STEP_VERSION}
+            entry = {"key": f"{person}/transfer_from_{transfer_from}", "person": person, "step": "transfer",
+                     "parameters": step, "output": f"{person}/{TRANSFER_NAME.format(source=transfer_from)}"}
+            if NEUTRAL not in own:
+                entry["skip"] = f"{person}: no registered neutral to transfer {transfer_from}'s expressions onto"
+            elif NEUTRAL not in source:
+                entry["skip"] = f"{transfer_from}: no registered neutral; nothing to transfer from"
+            elif len(source) < 2:
+                entry["skip"] = f"{transfer_from}: no registered expression besides neutral; nothing to transfer"
+            else:
+                entry["hash"] = _step_hash(step, own[NEUTRAL], *source.values())
+            steps.append(entry)
+    return steps
+
+
+def run_person_step(out_dir: Path, dataset, entry: dict) -> dict:
+    """Run one planned step on the registered `dataset` of `out_dir` and commit its GLB atomically;
+    return its record (status ok, or failed with the one-line reason of a FaceRegError; a bug is
+    failed too, with its type, and marked ``retry`` so that the next run tries again)."""
+    record = {"person": entry["person"], "step": entry["step"], **({"source": entry["parameters"]["source"],
+              "method": entry["parameters"]["method"]} if entry["step"] == "transfer" else {}),
+              "output": entry["output"], "hash": entry.get("hash"), "parameters": entry["parameters"]}
+    if "skip" in entry:
+        return dict(record, status="skipped", reason=entry["skip"], time_s=0.0)
+    started = time.perf_counter()
+    try:
+        record.update(_person_step(out_dir, dataset, entry), status="ok")
+    except FaceRegError as exc:
+        record.update(status="failed", reason=str(exc).splitlines()[0])
+    except MemoryError:
+        record.update(status="failed", reason=f"{out_dir / entry['output']}: not enough memory for the "
+                      f"{entry['step']} step; use fewer --levels")
+    except Exception as exc:    # a bug: recorded so that the others go on, with its type to report it
+        record.update(status="failed", retry=True,
+                      reason=f"{out_dir / entry['output']}: {type(exc).__name__}: {exc}".splitlines()[0])
+    record["time_s"] = round(time.perf_counter() - started, 3)
+    return record
+
+
+def _person_step(out_dir: Path, dataset, entry: dict) -> dict:
+    from facereg.animation import animate_person, transfer_person
+    from facereg.export import write_glb
+    from facereg.export.frame import glb_in_head_frame
+    from facereg.io.atomic import atomic_output
+
+    parameters = entry["parameters"]
+    if entry["step"] == "animate":
+        animation = animate_person(dataset, entry["person"])
+    else:
+        animation = transfer_person(dataset, parameters["source"], entry["person"], method=parameters["method"],
+                                    smooth=parameters["smooth"])
+    notes: list[str] = []
+    # as `facereg animate` / `facereg transfer` with their defaults: head frame, mouth bag
+    glb = glb_in_head_frame(animation.glb_arguments(), "head", dataset.topology.base_name,
+                            what=f"{entry['person']}/{NEUTRAL}", note=notes.append)
+    with atomic_output(out_dir / entry["output"]) as staged:
+        info = write_glb(staged, **glb)
+    result = {"targets": list(info.target_names)}
+    if notes:
+        result["note"] = notes[0]
+    return result
+
+
+def run_person_steps(out_dir: Path, manifest: dict, records: dict[str, dict], steps: dict[str, dict],
+                     planned: list[dict], *, force: bool,
+                     on_step: Callable[[dict, int, int], None] | None = None) -> tuple[list[str], list[str]]:
+    """Run the `planned` steps whose hash changed (all with `force`), recording each in `steps` and the
+    manifest as it finishes; return the keys done and skipped as unchanged.
+
+    In the client, after the scans, one step at a time: a step reads all of a person's registered
+    faces (a transfer, the source's too), so it can only start once those are committed; it reads them
+    through the manifest, which the client writes; and it takes a fraction of one scan's registration
+    (one linear solve per expression on the registered faces, no search on a scan), so a cluster would
+    add its start-up (seconds) to a run that only adds ``--animate`` to a finished batch.
+    """
+    from facereg.registration.dataset import open_registered
+
+    planned_keys = {e["key"] for e in planned}
+    for key in [k for k in steps if k not in planned_keys]:
+        old = steps.pop(key)     # a step not asked for this run: dropped with its file
+        _remove_step_output(out_dir, old)
+    to_do, unchanged = [], []
+    for entry in planned:
+        old = steps.get(entry["key"])
+        if (not force and old is not None and "hash" in entry and old.get("hash") == entry["hash"]
+                and old["status"] in ("ok", "failed") and not old.get("retry")
+                and (old["status"] != "ok" or (out_dir / old["output"]).is_file())):
+            unchanged.append(entry["key"])
+        else:
+            to_do.append(entry)
+    done = []
+    dataset = None
+    for entry in to_do:
+        if "hash" in entry and dataset is None:
+            dataset = open_registered(out_dir)
+        record = run_person_step(out_dir, dataset, entry)
+        if record["status"] != "ok":
+            _remove_step_output(out_dir, steps.get(entry["key"]))
+        steps[entry["key"]] = record
+        done.append(entry["key"])
+        manifest["person_steps"] = [steps[k] for k in sorted(steps)]
+        _write_state(out_dir, manifest, records, report=False)    # the caller writes the report at the end
+        if on_step:
+            on_step(record, len(done), len(to_do))
+    return done, unchanged
+
+
+def _step_key(record: dict) -> str:
+    if record["step"] == "animate":
+        return f"{record['person']}/animate"
+    return f"{record['person']}/transfer_from_{record['source']}"
+
+
+def _remove_step_output(out_dir: Path, record: dict | None) -> None:
+    path = out_dir / (record or {}).get("output", "")
+    if record and path.parent.parent == out_dir and path.is_file():
+        path.unlink()
+
+
 # ----- the run ------------------------------------------------------------------------------------
 @dataclass
 class BatchResult:
@@ -402,6 +573,11 @@ class BatchResult:
     interrupted: bool = False
     #: The model of the automatic landmarks ('person/expression' of a scan, or the --model path), if any.
     model: str | None = None
+    #: Records of the per-person steps (animate, transfer) in the manifest, and the keys done / skipped
+    #: as unchanged now ('person/animate', 'person/transfer_from_P').
+    steps: list[dict] = field(default_factory=list)
+    steps_done: list[str] = field(default_factory=list)
+    steps_skipped: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> list[dict]:
@@ -480,8 +656,10 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
               model_unit: str | None = None, base: str = "ibug68", levels: int = 4, write_obj: bool = True,
               workers: int = 2, memory_limit: str | None = "2GiB", processes: bool = True,
               scheduler: str | None = None, force: bool = False, landmarks: str = "given",
-              overwrite: bool = False, on_record: Callable[[dict, int, int], None] | None = None,
-              on_start: Callable[[int, int, "str | None"], None] | None = None) -> BatchResult:
+              overwrite: bool = False, animate: bool = False, transfer_from: str | None = None,
+              transfer_method: str = "plain", on_record: Callable[[dict, int, int], None] | None = None,
+              on_start: Callable[[int, int, "str | None"], None] | None = None,
+              on_step: Callable[[dict, int, int], None] | None = None) -> BatchResult:
     """Landmark and register every scan of `input_dir` into `out_dir` on a Dask cluster.
 
     Parameters
@@ -509,15 +687,26 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         Redo every scan, even those whose record hash is unchanged.
     overwrite : bool
         As in :func:`facereg.io.outputs.claim_output`.
+    animate : bool
+        After the scans, write ``OUT/<person>/animation.glb`` for every person with a registered
+        neutral and another expression (as ``facereg animate`` with its defaults).
+    transfer_from : str, optional
+        After the scans, write ``OUT/<person>/transfer_from_<transfer_from>.glb`` for every other
+        person: that person's expressions on their registered neutral (as ``facereg transfer``).
+    transfer_method : {'plain', 'scaled', 'deformation'}
+        Method of the transfer (:data:`facereg.animation.METHODS`).
     on_record : callable(record, done, total), optional
         Called in the client after each finished scan (``total`` counts only the scans to do).
     on_start : callable(to_do, skipped, model), optional
         Called once the work is known, before any scan runs (`model`: ``BatchResult.model``).
+    on_step : callable(record, done, total), optional
+        Called in the client after each per-person step that ran (``total``: the steps to do).
 
     Raises
     ------
     DatasetError
-        Bad input folder or pattern, a scan without landmarks and no model, a forbidden output.
+        Bad input folder or pattern, a scan without landmarks and no model, a forbidden output, a
+        `transfer_from` that is no person of the input, an unknown `transfer_method`.
     BatchInterrupted
         KeyboardInterrupt during the run; the finished scans are kept and recorded.
     """
@@ -532,6 +721,13 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
     unit = normalize_unit(unit) if unit else None
     model_unit = normalize_unit(model_unit) if model_unit else None
     scans = find_scans(input_dir, pattern=pattern)
+    people = sorted({s.person for s in scans})
+    if transfer_from is not None and transfer_from not in people:
+        shown = ", ".join(people[:10]) + (", ..." if len(people) > 10 else "")
+        raise DatasetError(f"--transfer-from {transfer_from!r} is not a person of the input; use one of {shown}",
+                           path=input_dir)
+    if transfer_method not in ("plain", "scaled", "deformation"):     # facereg.animation.METHODS
+        raise DatasetError(f"unknown --transfer-method {transfer_method!r}; use plain, scaled or deformation")
     if (model is None) != (model_landmarks is None):
         raise DatasetError("give --model and --model-landmarks together")
     missing = [s for s in scans if s.landmarks is None or landmarks == "auto"]
@@ -570,6 +766,10 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
 
         known = {f"{r['person']}/{r['expression']}": r
                  for r in (previous or {}).get("scans", []) + (previous or {}).get("failures", [])}
+        # the steps of the last run stay listed (their hashes name the scans they were made from)
+        # until the step phase below redoes or drops them
+        steps = {_step_key(r): r for r in (previous or {}).get("person_steps", [])}
+        manifest["person_steps"] = [steps[k] for k in sorted(steps)]
         records: dict[str, dict] = {}
         tasks = []
         automatic = set(missing)
@@ -616,7 +816,16 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
             # Workers of this run are gone now; a killed earlier run's worker may have outlived the
             # clean-up at the start (its staging folder was then still in use): sweep once more.
             _clean_folders(out_dir)
+        planned = plan_person_steps(people, records, animate=animate, transfer_from=transfer_from,
+                                    transfer_method=transfer_method)
+        try:
+            result.steps_done, result.steps_skipped = run_person_steps(out_dir, manifest, records, steps, planned,
+                                                                       force=force, on_step=on_step)
+        finally:
+            manifest["person_steps"] = [steps[k] for k in sorted(steps)]
+            _write_state(out_dir, manifest, records)
         result.records = [records[k] for k in sorted(records)]
+        result.steps = list(manifest["person_steps"])
         return result
     except KeyboardInterrupt:
         raise BatchInterrupted("interrupted; the scans finished so far are kept: run the same command again "
@@ -856,7 +1065,31 @@ def build_report(manifest: dict, records: list[dict]) -> dict:
             "fold_count": stats(r.get("fold_count") for r in ok),
             "alignment_mm": stats(r.get("alignment_mm") for r in ok),
             "time_s": stats(r.get("time_s") for r in records),
-            "records": sorted(records, key=_worst_first)}
+            "records": sorted(records, key=_worst_first),
+            "person_steps": sorted(manifest.get("person_steps") or [], key=lambda r: (
+                _STEP_RANK.get(r["status"], 0), r["person"], r["step"], r.get("source") or ""))}
+
+
+_STEP_RANK = {"failed": 0, "skipped": 1, "ok": 2}
+
+
+def _steps_table(steps: list[dict]) -> str:
+    """The per-person steps of a report as an HTML table (failed first), empty without steps."""
+    if not steps:
+        return ""
+    rows = []
+    for r in steps:
+        what = r["step"] + (f" from {r['source']} ({r['method']})" if r["step"] == "transfer" else "")
+        output = (f'<a href="{html.escape(r["output"])}">{html.escape(r["output"])}</a>' if r["status"] == "ok"
+                  else "")
+        cells = [html.escape(r["person"]), html.escape(what), html.escape(r["status"]), output,
+                 html.escape(str(len(r.get("targets") or [])) if r["status"] == "ok" else ""),
+                 html.escape(f"{r['time_s']:.1f}" if r.get("time_s") is not None else ""),
+                 html.escape(r.get("reason") or r.get("note") or "")]
+        klass = "" if r["status"] == "ok" else ' class="bad"'
+        rows.append(f"<tr{klass}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    return ("<h2>Per-person steps</h2><table><tr><th>person<th>step<th>status<th>output (GLB)<th>morph targets"
+            "<th>time (s)<th>reason</tr>" + "".join(rows) + "</table>\n")
 
 
 def _histogram_svg(values, *, title: str, unit: str = "", bins: int = 12, width: int = 260, height: int = 90,
@@ -926,8 +1159,9 @@ def render_html(report: dict) -> str:
             f"levels {report['levels']}</p><div>{histograms}</div>"
             "<table><tr><th>person<th>expression<th>status<th>scan + landmarks<th>registered (red: no scan)"
             "<th>coverage<th>fold-overs<th>alignment (mm)<th>min landmark confidence<th>time (s)<th>reason</tr>"
-            + "".join(rows) + "</table>\n")
+            + "".join(rows) + "</table>\n" + _steps_table(report.get("person_steps") or []))
 
 
 __all__ = ["Scan", "find_scans", "default_model", "scan_hash", "process_scan", "run_batch", "BatchResult",
+           "plan_person_steps", "run_person_step", "run_person_steps",
            "BatchInterrupted", "alignment_score", "worker_environ", "build_report", "render_html"]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -104,3 +105,39 @@ def check_frame(frame: str) -> str:
         raise FaceRegError(f"unknown --frame {frame!r}; use head (y up, looking +z, origin between the "
                            "eyes) or scan (the scan's own frame)")
     return frame
+
+
+def glb_in_head_frame(glb_arguments: dict, frame: str, base_name: str | None, *, what=None, mouth: bool = True,
+                      note: Callable[[str], None] | None = None) -> dict:
+    """``write_glb`` arguments of a registered face moved into the head frame (`frame` 'head') from
+    its landmarks (its first base vertices); unchanged for 'scan', and, with a `note`, for a face
+    whose landmarks are unknown (`base_name` None: no sidecar or topology, or a base that does not
+    start with them). With `mouth`, the face gets its mouth bag first (:mod:`facereg.export.interior`).
+
+    Parameters
+    ----------
+    glb_arguments : dict
+        ``write_glb`` keyword arguments (vertices (n, 3) mm, morph targets (n, 3) mm, ...).
+    frame : {'head', 'scan'}
+    base_name : str or None
+        Base model of the registered face (ibug68, facereg48).
+    what : object, optional
+        Names the face in the note when `base_name` is None.
+    note : callable(str), optional
+        Told, in one line, why the scan's frame was kept.
+    """
+    from facereg.export.interior import with_interior
+
+    if mouth:
+        glb_arguments = with_interior(glb_arguments, base_name)
+    if frame == "scan":
+        return glb_arguments
+    try:
+        if base_name is None:
+            raise FaceRegError(f"{what}: no .reg.npz sidecar or topology.npz beside it")
+        matrix = registered_head_frame(glb_arguments["vertices"], base_name)
+    except FaceRegError as exc:
+        if note is not None:
+            note(f"note: kept the scan's frame ({str(exc).split(';')[0]}); the head frame needs a registered face")
+        return glb_arguments
+    return in_frame(glb_arguments, matrix)
