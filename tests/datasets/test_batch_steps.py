@@ -120,6 +120,14 @@ def test_rerun_skips_unchanged_steps_redoes_changed_and_force(stepped):
     forced = run_batch(root / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False,
                        animate=True, transfer_from="anna", transfer_method="scaled", force=True)
     assert forced.steps_skipped == [] and len(forced.steps_done) == 7
+    # a run without the options keeps the GLBs that are still current, drops those that are not
+    plain = run_batch(root / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False)
+    assert sorted(steps_by_key(plain)) == ["anna/animate", "bert/animate", "bert/transfer_from_anna",
+                                           "cleo/transfer_from_anna"]
+    write_landmarks(root / "scans" / "bert" / "smile.landmarks.json", expression_landmarks(1.0))
+    dropped = run_batch(root / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False)
+    assert "bert/animate" not in steps_by_key(dropped) and not (out / "bert" / "animation.glb").exists()
+    assert (out / "anna" / "animation.glb").is_file()
 
 
 def test_a_failing_step_is_recorded_and_the_others_go_on(tmp_path, monkeypatch):

@@ -509,20 +509,30 @@ def run_person_steps(out_dir: Path, manifest: dict, records: dict[str, dict], st
                      planned: list[dict], *, force: bool,
                      on_step: Callable[[dict, int, int], None] | None = None) -> tuple[list[str], list[str]]:
     """Run the `planned` steps whose hash changed (all with `force`), recording each in `steps` and the
-    manifest as it finishes; return the keys done and skipped as unchanged.
+    manifest as it finishes; return the keys done and skipped as unchanged. The steps of an earlier run
+    that are not planned now stay in `steps` (and their files) while their hash is still current.
 
     In the client, after the scans, one step at a time: a step reads all of a person's registered
     faces (a transfer, the source's too), so it can only start once those are committed; it reads them
-    through the manifest, which the client writes; and it takes a fraction of one scan's registration
-    (one linear solve per expression on the registered faces, no search on a scan), so a cluster would
-    add its start-up (seconds) to a run that only adds ``--animate`` to a finished batch.
+    through the manifest, which the client writes; and it is short against a scan's landmarking and
+    registration (no search on a scan; measured at levels 4, 17k vertices: 0.3-0.6 s per step,
+    1.5 s for a deformation transfer of two expressions), so a cluster would add its start-up
+    (seconds) to a run that only adds ``--animate`` to a finished batch. For a large study a step per
+    person as a Dask task would overlap them with the scans; not done yet.
     """
     from facereg.registration.dataset import open_registered
 
     planned_keys = {e["key"] for e in planned}
     for key in [k for k in steps if k not in planned_keys]:
-        old = steps.pop(key)     # a step not asked for this run: dropped with its file
-        _remove_step_output(out_dir, old)
+        # A step of an earlier run not asked for now: kept while it is current (same scans, same
+        # parameters), else dropped with its file (it would show faces that are no longer registered).
+        old = steps[key]
+        again = plan_person_steps([old["person"]], records, animate=old["step"] == "animate",
+                                  transfer_from=old.get("source"), transfer_method=old.get("method") or "plain")
+        current = next((e for e in again if e["key"] == key), None)
+        if current is None or current.get("hash") is None or current["hash"] != old.get("hash"):
+            steps.pop(key)
+            _remove_step_output(out_dir, old)
     to_do, unchanged = [], []
     for entry in planned:
         old = steps.get(entry["key"])
