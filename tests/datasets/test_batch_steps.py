@@ -101,7 +101,7 @@ def test_rerun_skips_unchanged_steps_redoes_changed_and_force(stepped):
     before = {p: p.read_bytes() for p in out.glob("*/*.glb")}
     again = run_batch(root / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False,
                       animate=True, transfer_from="anna")
-    assert again.done == [] and again.steps_skipped == ["anna/animate", "bert/animate", "bert/transfer_from_anna",
+    assert again.done == [] and again.steps_done == [] and again.steps_skipped == ["anna/animate", "bert/animate", "bert/transfer_from_anna",
                                                          "cleo/transfer_from_anna"]
     assert {p: p.read_bytes() for p in out.glob("*/*.glb")} == before
     # bert's smile changes: bert's animation is redone; the transfer onto bert reads only bert's neutral
@@ -119,7 +119,7 @@ def test_rerun_skips_unchanged_steps_redoes_changed_and_force(stepped):
     assert steps_by_key(scaled)["cleo/transfer_from_anna"]["method"] == "scaled"
     forced = run_batch(root / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False,
                        animate=True, transfer_from="anna", transfer_method="scaled", force=True)
-    assert forced.steps_skipped == [] and len(forced.steps_done) == 7
+    assert forced.steps_skipped == [] and len(forced.steps_done) == 4     # the 3 that cannot run: recorded
     # a run without the options keeps the GLBs that are still current, drops those that are not
     plain = run_batch(root / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False)
     assert sorted(steps_by_key(plain)) == ["anna/animate", "bert/animate", "bert/transfer_from_anna",

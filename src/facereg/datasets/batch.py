@@ -509,7 +509,8 @@ def run_person_steps(out_dir: Path, manifest: dict, records: dict[str, dict], st
                      planned: list[dict], *, force: bool,
                      on_step: Callable[[dict, int, int], None] | None = None) -> tuple[list[str], list[str]]:
     """Run the `planned` steps whose hash changed (all with `force`), recording each in `steps` and the
-    manifest as it finishes; return the keys done and skipped as unchanged. The steps of an earlier run
+    manifest as it finishes; return the keys of the steps that ran and of those skipped as unchanged
+    (a step that cannot run, e.g. for a person without a neutral, is in neither). The steps of an earlier run
     that are not planned now stay in `steps` (and their files) while their hash is still current.
 
     In the client, after the scans, one step at a time: a step reads all of a person's registered
@@ -544,18 +545,19 @@ def run_person_steps(out_dir: Path, manifest: dict, records: dict[str, dict], st
             to_do.append(entry)
     done = []
     dataset = None
-    for entry in to_do:
+    for number, entry in enumerate(to_do, start=1):
         if "hash" in entry and dataset is None:
             dataset = open_registered(out_dir)
         record = run_person_step(out_dir, dataset, entry)
         if record["status"] != "ok":
             _remove_step_output(out_dir, steps.get(entry["key"]))
         steps[entry["key"]] = record
-        done.append(entry["key"])
+        if "skip" not in entry:      # a step that cannot run is recorded again, not 'done'
+            done.append(entry["key"])
         manifest["person_steps"] = [steps[k] for k in sorted(steps)]
         _write_state(out_dir, manifest, records, report=False)    # the caller writes the report at the end
         if on_step:
-            on_step(record, len(done), len(to_do))
+            on_step(record, number, len(to_do))
     return done, unchanged
 
 
