@@ -163,3 +163,22 @@ def test_unknown_transfer_from_is_refused_before_any_work(tmp_path):
     assert failed.stderr == (f"error: {tmp_path / 'scans'}: --transfer-from 'zed' is not a person of the input; "
                              "use one of anna, bert, cleo, dora\n")
     assert not (tmp_path / "out").exists()
+
+
+def test_the_glbs_are_those_of_the_animate_and_transfer_commands(tmp_path):
+    from typer.testing import CliRunner
+
+    from facereg.cli import app
+
+    make_people(tmp_path / "scans")
+    out = tmp_path / "out"
+    run_batch(tmp_path / "scans", out, levels=LEVELS, workers=1, processes=False, write_obj=False,
+              animate=True, transfer_from="anna", transfer_method="scaled")
+    runner = CliRunner()
+    animated = runner.invoke(app, ["animate", "bert", "--dataset", str(out), "-o", str(tmp_path / "a.glb")])
+    assert animated.exit_code == 0, animated.output
+    assert (tmp_path / "a.glb").read_bytes() == (out / "bert" / "animation.glb").read_bytes()
+    moved = runner.invoke(app, ["transfer", "--dataset", str(out), "--source-person", "anna", "--target-person",
+                                "cleo", "--method", "scaled", "-o", str(tmp_path / "t.glb")])
+    assert moved.exit_code == 0, moved.output
+    assert (tmp_path / "t.glb").read_bytes() == (out / "cleo" / "transfer_from_anna.glb").read_bytes()
