@@ -119,16 +119,22 @@ def test_missing_model_file_says_how_to_install(monkeypatch):
     assert str(caught.value) == f"the dlib 68-point model file is not installed: {INSTALL}"
 
 
+def _landmark_with_detector(tmp_path, detector: str):
+    """`facereg landmark` on a one-triangle scan with a missing model landmark file and `--detector`:
+    the detector option is checked before any file is read."""
+    scan = tmp_path / "scan.obj"
+    scan.write_text("v 0 0 0\nv 100 0 0\nv 0 100 0\nf 1 2 3\n")
+    return CliRunner().invoke(app, ["landmark", str(scan), "--model", str(scan), "--model-landmarks",
+                                    str(tmp_path / "m.json"), "-o", str(tmp_path / "out.json"),
+                                    "--detector", detector])
+
+
 def test_missing_dlib_exits_2_with_one_line(monkeypatch, tmp_path):
     import sys
 
     monkeypatch.setattr(detect2d, "_CACHE", None)
     monkeypatch.setitem(sys.modules, "dlib", None)     # import dlib raises ImportError
-    scan = tmp_path / "scan.obj"
-    scan.write_text("v 0 0 0\nv 100 0 0\nv 0 100 0\nf 1 2 3\n")
-    result = CliRunner().invoke(app, ["landmark", str(scan), "--model", str(scan), "--model-landmarks",
-                                      str(tmp_path / "m.json"), "-o", str(tmp_path / "out.json"),
-                                      "--detector", "dlib"])
+    result = _landmark_with_detector(tmp_path, "dlib")
     assert result.exit_code == 2, result.output
     assert result.stderr == f"error: the dlib face-landmark detector is not installed: {INSTALL}\n"
     assert not (tmp_path / "out.json").exists()
@@ -152,10 +158,6 @@ def test_fusion_leaves_the_result_alone_when_the_detector_found_another_face(mon
 
 
 def test_unknown_detector_is_one_line_exit_2(tmp_path):
-    scan = tmp_path / "scan.obj"
-    scan.write_text("v 0 0 0\nv 100 0 0\nv 0 100 0\nf 1 2 3\n")
-    result = CliRunner().invoke(app, ["landmark", str(scan), "--model", str(scan), "--model-landmarks",
-                                      str(tmp_path / "m.json"), "-o", str(tmp_path / "out.json"),
-                                      "--detector", "bogus"])
+    result = _landmark_with_detector(tmp_path, "bogus")
     assert result.exit_code == 2, result.output
     assert result.stderr == "error: unknown --detector 'bogus'; use none or dlib\n"
