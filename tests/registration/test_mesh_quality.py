@@ -178,3 +178,46 @@ def test_a_derived_point_over_a_scan_hole_takes_the_depth_around_it_and_not_beyo
     moved = _hole_depth(scan, points, frontal, 100.0)
     assert np.allclose(moved[0], [0.5, 0.5, 0.0], atol=1e-9)
     assert np.allclose(moved[1], points[1])
+
+
+@pytest.mark.parametrize("name", ["james", "template"])
+def test_registered_mouth_corners_show_no_background(menpo_dir, name):
+    """The thin wedge at each mouth corner (issue 15: white in ``registration.png``) is covered:
+    rendered from the front on a magenta background, a 13 mm window around each outer mouth
+    corner shows almost none of it (measured 5 and 0 px for james, 42 and 29 for the template;
+    1679, 78, 2892 and 669 before the corner triangle and the corner zip)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+    from facereg.render.raster import Camera, render_mesh
+
+    unit = "mm" if name == "james" else "um"
+    suffix = "obj" if name == "james" else "ply"
+    mesh = load_mesh(menpo_dir / f"{name}.{suffix}", unit=unit, load_texture=False)
+    landmarks = read_landmarks(menpo_dir / f"{name}.ljson", unit=unit)
+    registration = register(mesh, landmarks, base="ibug68", levels=4)
+    names = list(registration.base.point_names)
+    for corner in ("lip_outer_00", "lip_outer_06"):
+        camera = Camera(center=registration.vertices[names.index(corner)], distance_mm=60.0, yaw_deg=0.0,
+                        pitch_deg=0.0, fov_deg=25.0)   # 400 px over 26.6 mm
+        image = render_mesh(registration.vertices, registration.faces, camera=camera, size=400,
+                            background=(255, 0, 255))
+        background = np.all(image[100:300, 100:300] == [255, 0, 255], axis=2)
+        assert background.sum() <= 100, (corner, int(background.sum()))
+
+
+def test_a_standing_lip_triangle_is_checked_against_its_neighbours():
+    from facereg.registration.quality import fold_reference_normals
+
+    # a flat square (two triangles facing +z) and a thin wall hanging from its lower edge, its
+    # points nearly on one line seen from the front (like lip_outer_00, lip_inner_0, lip_outer_01)
+    vertices = np.array([[0, 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0], [1, -0.05, -1]], dtype=float)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [1, 0, 4]])
+    own = geometry.face_normals_unnormalized(vertices, faces)
+    assert np.array_equal(fold_reference_normals(vertices, faces), own)   # no candidates: unchanged
+    reference = fold_reference_normals(vertices, faces, candidates=np.array([True, True, True]))
+    assert np.array_equal(reference[:2], own[:2])      # the flat ones keep their own normal
+    unit = reference[2] / np.linalg.norm(reference[2])
+    assert abs(own[2, 2]) < 0.1 * np.linalg.norm(own[2]) and unit == pytest.approx([0, 0, 1])   # the wall: +z
+    assert np.linalg.norm(reference[2]) == pytest.approx(np.linalg.norm(own[2]))
+    kept = fold_reference_normals(vertices, faces, candidates=np.array([True, True, False]))
+    assert np.array_equal(kept, own)                    # only candidates may stand

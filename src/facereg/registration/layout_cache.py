@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from facereg.paths import cache_dir
 
 #: Part of every key: raise it when the subdivision, the UV layout or the texel raster changes.
-LAYOUT_CACHE_VERSION = 1
+LAYOUT_CACHE_VERSION = 2
 
 _MEMORY: dict[str, dict[str, NDArray]] = {}
 _MEMORY_LIMIT = 16   # entries; a process uses one or two topologies, the limit only bounds memory

@@ -148,3 +148,137 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
         face[side], bary[side] = again.face_index, again.barycentric
         status[side] = np.where(on_scan, projected_flag, outside_flag).astype(np.uint8)
     return vertices, face, bary, status
+
+
+#: The two mouth corners: (upper seam end, lower seam end, outer corner) base point names.
+CORNERS = (("lip_inner_1", "lip_inner_7", "lip_outer_00"), ("lip_inner_3", "lip_inner_5", "lip_outer_06"))
+
+
+@lru_cache(maxsize=16)
+def _corners_cached(faces_bytes: bytes, ends: tuple[tuple[int, int, int], ...]):
+    faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
+    border = geometry.boundary_edges(faces)
+    neighbours: dict[int, list[int]] = {}
+    for a, c in border.tolist():   # the border of a mesh: a few hundred edges
+        neighbours.setdefault(a, []).append(c)
+        neighbours.setdefault(c, []).append(a)
+
+    def walk(start: int, first: int, end: int) -> list[int] | None:
+        path, previous, current = [start], start, first
+        while current != end:
+            path.append(current)
+            following = [v for v in neighbours.get(current, []) if v != previous]
+            if len(following) != 1 or len(path) > len(neighbours):
+                return None
+            previous, current = current, following[0]
+        return path + [end]
+
+    result = []
+    for upper, lower, corner in ends:
+        loops = [p for p in (walk(upper, v, lower) for v in neighbours.get(upper, [])) if p is not None and corner in p]
+        if len(loops) != 1:
+            return None
+        loop = loops[0]
+        k = loop.index(corner)
+        sides = (np.array(loop[:k + 1], dtype=np.int64), np.array(loop[k:][::-1], dtype=np.int64))
+        for array in sides:
+            array.flags.writeable = False
+        result.append(sides)
+    return tuple(result)
+
+
+def lip_corner_paths(base, faces: NDArray):
+    """The two sides of the opening's border at each mouth corner, from the seam's end to the corner.
+
+    At each corner the border of the mouth opening runs from the last paired seam vertices
+    (``lip_inner_1``/``lip_inner_7`` on the subject's right, ``lip_inner_3``/``lip_inner_5`` on the
+    left) to the outer corner (``lip_outer_00`` / ``lip_outer_06``) along two sides of different
+    length: the base has no triangle at the corner (the thin corner triangles stand or turn over
+    on many faces), so the border there bounds a thin wedge.
+
+    Returns
+    -------
+    ((a, b), (a, b)) : the right and left corner, each two (k,) int64 paths that start at a seam
+    end (the upper, the lower) and end at the shared outer corner; None when the base has no such
+    corners (no inner lip contour).
+    """
+    names = list(base.point_names)
+    if not all(name in names for corner in CORNERS for name in corner):
+        return None
+    ends = tuple(tuple(names.index(name) for name in corner) for corner in CORNERS)
+    return _corners_cached(np.ascontiguousarray(faces, dtype=np.int64).tobytes(), ends)
+
+
+def close_lip_corners(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, corners, *,
+                      reference: NDArray, base_count: int, closed_mm: float = 1.5, open_mm: float = 3.0,
+                      projected_flag=np.uint8(1), outside_flag=np.uint8(4)) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Zip the wedge left open at each mouth corner onto one line, where the lips are closed.
+
+    At each corner (:func:`lip_corner_paths`) the shorter side's vertices move onto the longer
+    side's polyline at matching arc length (the longer side's base points, e.g. ``lip_inner_0``,
+    are hit exactly; the longer side does not move), so both sides end up on one polyline (up to
+    the chords between two of the shorter side's vertices) and the opening has no area. The
+    pull is weighted like :func:`close_lip_seam`: the opening, from the seam end's landmark gap
+    (in `reference`) down to 0 at the outer corner linearly along the corner, below `closed_mm`
+    zips fully, above `open_mm` not at all. A moved vertex goes onto its closest scan point (the
+    chords lie within the lips' curvature of the scan, a fraction of a millimetre; seen from the
+    front the two sides still meet).
+
+    Parameters
+    ----------
+    scan_mesh : FaceMesh
+        The scan (mm).
+    vertices, face, bary, status : (n, 3) float, (n,) int, (n, 3) float, (n,) uint8
+        The registration after :func:`close_lip_seam`.
+    corners : from :func:`lip_corner_paths`.
+    reference : (n, 3) float
+        The vertices before the seam was closed (the seam ends' landmark gap is measured there).
+    base_count : int
+        The first `base_count` vertices are base points: they never move.
+
+    Returns
+    -------
+    vertices, face, bary, status : new arrays.
+    """
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    index, goal, weight = [], [], []
+    for a, b in corners:
+        if len(a) < 2 or len(b) < 2:
+            continue
+        long_, short = (a, b) if len(a) >= len(b) else (b, a)
+        points = vertices[long_]
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+        total = arc[-1]
+        if total <= 1e-9:
+            continue
+        m, k = len(long_) - 1, len(short) - 1
+        inner = np.flatnonzero(long_[1:-1] < base_count) + 1   # base points on the longer side
+        knots_long = np.concatenate([[0], inner, [m]])
+        knots_short = np.round(knots_long * k / m).astype(np.int64)
+        keep = np.concatenate([[True], np.diff(knots_short) > 0])
+        keep[-1] = True
+        knots_long, knots_short = knots_long[keep], knots_short[keep]
+        knots_short[-1] = k
+        if len(knots_short) > 2 and knots_short[-2] >= k:
+            knots_long, knots_short = np.delete(knots_long, -2), np.delete(knots_short, -2)
+        short_arc = np.interp(np.arange(k + 1), knots_short, arc[knots_long])
+        short_goal = np.column_stack([np.interp(short_arc, arc, points[:, d]) for d in range(3)])
+        gap = float(np.linalg.norm(reference[a[0]] - reference[b[0]]))
+        opening = gap * (1.0 - short_arc / total)
+        w = np.clip((open_mm - opening) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
+        move = (short >= base_count) & (w > 0)
+        move[0] = move[-1] = False
+        index.append(short[move])
+        goal.append(short_goal[move])
+        weight.append(w[move])
+    if not index or not sum(len(i) for i in index):
+        return vertices, face, bary, status
+    index, goal, weight = np.concatenate(index), np.vstack(goal), np.concatenate(weight)[:, None]
+    moved = (1.0 - weight) * vertices[index] + weight * goal
+    closest = scan_mesh.closest_points(moved)
+    on_scan = closest.distance_mm <= 0.5   # a chord of on-scan points lies within the lips' curvature
+    vertices[index] = np.where(on_scan[:, None], closest.points, moved)
+    face[index], bary[index] = closest.face_index, closest.barycentric
+    status[index] = np.where(on_scan, projected_flag, outside_flag).astype(np.uint8)
+    return vertices, face, bary, status
+

@@ -51,9 +51,56 @@ NORMAL_JUMP_DEG = 60.0
 SLIVER_ANGLE_DEG = 10.0
 
 
+#: A base triangle whose normal is farther than this (degrees) from its neighbours' stands
+#: (a wall seen edge-on, or turned over): its fine triangles are checked against the neighbours'.
+STANDING_DEG = 60.0
+
+
+def fold_reference_normals(base_vertices: NDArray, base_faces: NDArray, *,
+                           candidates: NDArray | None = None) -> NDArray[np.float64]:
+    """(t, 3) the normal each base triangle's fine triangles are checked against for fold-overs.
+
+    A base triangle's own normal (length 2 x area), except for a standing one: a thin triangle
+    between points that line up seen from the front (the mouth corner's ``lip_outer_00``,
+    ``lip_inner_0``, ``lip_outer_01``) stands on edge or turns over on many faces, while the scan
+    surface its fine triangles lie on faces the front like its neighbours. When its unit normal is
+    more than :data:`STANDING_DEG` from the area-weighted normal of the base triangles sharing a
+    corner with it, that neighbourhood normal (scaled to the triangle's length) is its reference.
+
+    Parameters
+    ----------
+    base_vertices : (b, 3) float
+        Base point positions (mm).
+    base_faces : (t, 3) int
+    candidates : (t,) bool, optional
+        The base triangles that may stand (the registration passes its ``lips`` triangles: the
+        steep sides of the nose are real walls whose own normal is the right reference); default none.
+    """
+    normals = geometry.face_normals_unnormalized(base_vertices, base_faces)
+    t = len(base_faces)
+    if candidates is None or t < 2 or not np.any(candidates):
+        return normals
+    incidence = scipy.sparse.csr_matrix((np.ones(3 * t), (np.repeat(np.arange(t), 3), np.ravel(base_faces))),
+                                        shape=(t, int(np.max(base_faces)) + 1))
+    shared = (incidence @ incidence.T).tolil()
+    shared.setdiag(0)                                     # the triangles sharing a corner, not itself
+    shared = shared.tocsr()
+    shared.eliminate_zeros()
+    shared.data[:] = 1.0
+    neighbourhood = shared @ normals
+    length = np.linalg.norm(normals, axis=1)
+    around = np.linalg.norm(neighbourhood, axis=1)
+    cosine = np.einsum("ij,ij->i", normals, neighbourhood) / np.maximum(length * around, 1e-300)
+    standing = np.asarray(candidates, bool) & (around > 0) & (cosine < np.cos(np.radians(STANDING_DEG)))
+    reference = normals.copy()
+    reference[standing] = neighbourhood[standing] * (np.maximum(length[standing], 1e-12) / around[standing])[:, None]
+    return reference
+
+
 def base_fold_mask(vertices: NDArray, faces: NDArray, face_parent: NDArray, base_faces: NDArray,
-                   base_count: int) -> NDArray[np.bool_]:
-    """(m,) fine triangles whose normal points against their base triangle's normal.
+                   base_count: int, *, candidates: NDArray | None = None) -> NDArray[np.bool_]:
+    """(m,) fine triangles whose normal points against their base triangle's fold reference
+    (:func:`fold_reference_normals`: its normal, or its neighbours' where it stands).
 
     Parameters
     ----------
@@ -65,7 +112,7 @@ def base_fold_mask(vertices: NDArray, faces: NDArray, face_parent: NDArray, base
         Base triangles over the first `base_count` vertices.
     """
     fine = geometry.face_normals_unnormalized(vertices, faces)
-    parent = geometry.face_normals_unnormalized(vertices[:base_count], base_faces)[face_parent]
+    parent = fold_reference_normals(vertices[:base_count], base_faces, candidates=candidates)[face_parent]
     return np.einsum("ij,ij->i", fine, parent) < 0
 
 
@@ -160,7 +207,8 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
              base_faces: NDArray, *, rounds: int = 20, smoothing_steps: int = 4, step: float = 0.5,
              max_offset: float = 0.5, fixed: NDArray | None = None,
              tied: NDArray | None = None, patience: int = 6, release: bool = True,
-             kernel_fixed: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+             kernel_fixed: NDArray | None = None, standing: NDArray | None = None
+             ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Repair fold-overs by local relaxation kept on the scan (see the module notes).
 
     Parameters
@@ -194,6 +242,8 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         Vertices the kernel stage (:func:`_kernel_repair`) must not move either; default `fixed`.
         A vertex held during smoothing (a partly pulled lip-seam vertex) may still need a small
         move into its fan's kernel to turn its triangles the right way.
+    standing : (t,) bool, optional
+        Base triangles that may stand (`candidates` of :func:`fold_reference_normals`).
 
     Returns
     -------
@@ -213,7 +263,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
     incident_start, incident_face, incident_weight = incidence.indptr, incidence.indices, incidence.data
     fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
     vertex_sum = incidence @ fine
-    base_normals = geometry.face_normals_unnormalized(vertices[:b], base_faces)
+    base_normals = fold_reference_normals(vertices[:b], base_faces, candidates=standing)
     parent = base_normals[topology.face_parent]
 
     def flips(face_ids):
@@ -245,7 +295,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         if len(vertex_ids) == 0:
             return
         if np.min(vertex_ids) < b:
-            now = geometry.face_normals_unnormalized(vertices[:b], base_faces)
+            now = fold_reference_normals(vertices[:b], base_faces, candidates=standing)
             if not np.array_equal(now, base_normals):      # base points moved (a tied pair holds one)
                 base_normals = now
                 parent = base_normals[topology.face_parent]
@@ -337,7 +387,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
         elif round_index - best_round >= patience:   # stuck (folds held by base points)
             break
     # Base points never move, so the base normals are fixed from here on.
-    parent = geometry.face_normals_unnormalized(best[0][:b], base_faces)[topology.face_parent]
+    parent = fold_reference_normals(best[0][:b], base_faces, candidates=standing)[topology.face_parent]
     if best_count:
         kernel_movable = movable if kernel_fixed is None else (np.arange(n) >= b) & ~np.asarray(kernel_fixed, bool)
         best = _kernel_repair(scan, *best, faces, incidence, parent=parent, movable=kernel_movable, tied=tied,

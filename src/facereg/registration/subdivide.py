@@ -617,13 +617,18 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     seam = np.zeros(len(vertices), dtype=bool)
     tied = None
     if close_seam:
-        from facereg.registration.mouth import close_lip_seam, lip_seam_paths
+        from facereg.registration.mouth import close_lip_corners, close_lip_seam, lip_corner_paths, lip_seam_paths
 
         paths = lip_seam_paths(base, topology.faces)
         if paths is not None:
             before = vertices
             vertices, face, bary, status = close_lip_seam(mesh, vertices, face, bary, status, paths, base_count=b,
                                                           projected_flag=PROJECTED, outside_flag=OUTSIDE)
+            corners = lip_corner_paths(base, topology.faces)
+            if corners is not None:
+                vertices, face, bary, status = close_lip_corners(
+                    mesh, vertices, face, bary, status, corners, reference=before, base_count=b,
+                    projected_flag=PROJECTED, outside_flag=OUTSIDE)
             seam = np.any(vertices != before, axis=1)
             tied = np.stack(paths, axis=1)
             # every pair that meets (pulled together, or already one point) moves as one point
@@ -634,10 +639,14 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
 
         vertices, face, bary, status = untangle(scan, vertices, face, bary, status, topology, base_faces,
                                                 max_offset=max_offset, fixed=seam, tied=tied,
-                                                kernel_fixed=np.zeros(len(vertices), dtype=bool))
+                                                kernel_fixed=np.zeros(len(vertices), dtype=bool),
+                                                standing=base.region_mask("lips"))
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
-    parent_normals = geometry.face_normals(vertices[:b], base_faces)[topology.face_parent]
+    from facereg.registration.quality import fold_reference_normals
+
+    parent_normals = fold_reference_normals(vertices[:b], base_faces,
+                                            candidates=base.region_mask("lips"))[topology.face_parent]
     fold_mask = np.einsum("ij,ij->i", fine_normals, parent_normals) < 0
     uv = None
     if mesh.uv is not None:
