@@ -9,9 +9,13 @@ the face.
 
 Shipped models (``src/facereg/data/base_<scheme>.json``), designed on the menpo3d template:
 
-* ``ibug68``: 68 landmarks + 18 derived points, 133 triangles. Lips are covered by strips between
-  the outer and inner lip contours; the inner contour (the mouth opening) is a hole, so no triangle
-  bridges an open mouth (surprise, fear). Eyes are covered by triangles inside the eye contour: a
+* ``ibug68``: 68 landmarks + 18 derived points, 134 triangles. Lips are covered by strips between
+  the outer and inner lip contours, each mouth corner by one lip triangle to the outer corner
+  (``lip_outer_06, lip_inner_4, lip_outer_07`` on the subject's left, ``lip_outer_00,
+  lip_inner_0, lip_outer_01`` on the right; the latter stands on edge on many faces, so fold-overs
+  there are checked against its neighbours', see
+  :func:`facereg.registration.quality.fold_reference_normals`); the inner contour (the mouth
+  opening) is a hole, so no triangle bridges an open mouth (surprise, fear). Eyes are covered by triangles inside the eye contour: a
   scan has a surface there (lids or eyeball) and the registration stays closed; those triangles
   carry the region ``eye_right``/``eye_left`` so later steps can mask them.
 * ``facereg48``: the 48 landmarks of the paper + the same 18 derived points, 100 triangles. It has

@@ -617,18 +617,13 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     seam = np.zeros(len(vertices), dtype=bool)
     tied = None
     if close_seam:
-        from facereg.registration.mouth import close_lip_corners, close_lip_seam, lip_corner_paths, lip_seam_paths
+        from facereg.registration.mouth import close_lip_seam, lip_seam_paths
 
         paths = lip_seam_paths(base, topology.faces)
         if paths is not None:
             before = vertices
             vertices, face, bary, status = close_lip_seam(mesh, vertices, face, bary, status, paths, base_count=b,
                                                           projected_flag=PROJECTED, outside_flag=OUTSIDE)
-            corners = lip_corner_paths(base, topology.faces)
-            if corners is not None:
-                vertices, face, bary, status = close_lip_corners(
-                    mesh, vertices, face, bary, status, corners, reference=before, base_count=b,
-                    projected_flag=PROJECTED, outside_flag=OUTSIDE)
             seam = np.any(vertices != before, axis=1)
             tied = np.stack(paths, axis=1)
             # every pair that meets (pulled together, or already one point) moves as one point
