@@ -15,9 +15,10 @@ Shipped models (``src/facereg/data/base_<scheme>.json``), designed on the menpo3
   lip_inner_0, lip_outer_01`` on the right; the latter stands on edge on many faces, so fold-overs
   there are checked against its neighbours', see
   :func:`facereg.registration.quality.fold_reference_normals`); the inner contour (the mouth
-  opening) is a hole, so no triangle bridges an open mouth (surprise, fear). Eyes are covered by triangles inside the eye contour: a
-  scan has a surface there (lids or eyeball) and the registration stays closed; those triangles
-  carry the region ``eye_right``/``eye_left`` so later steps can mask them.
+  opening) is a hole, so no triangle bridges an open mouth (surprise, fear). Eyes are covered by
+  triangles inside the eye contour: a scan has a surface there (lids or eyeball) and the
+  registration stays closed; those triangles carry the region ``eye_right``/``eye_left`` so later
+  steps can mask them.
 * ``facereg48``: the 48 landmarks of the paper + the same 18 derived points, 100 triangles. It has
   no inner-lip landmarks, so the whole outer lip contour is left open: a triangle across the lips
   would land in the gap of an open mouth.
