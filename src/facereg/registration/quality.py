@@ -110,6 +110,9 @@ def base_fold_mask(vertices: NDArray, faces: NDArray, face_parent: NDArray, base
         Fine triangles and the base triangle each lies in.
     base_faces : (t, 3) int
         Base triangles over the first `base_count` vertices.
+    candidates : (t,) bool, optional
+        Base triangles that may stand (:func:`fold_reference_normals`); a registration's
+        ``fold_mask`` uses its base's ``lips`` triangles.
     """
     fine = geometry.face_normals_unnormalized(vertices, faces)
     parent = fold_reference_normals(vertices[:base_count], base_faces, candidates=candidates)[face_parent]
