@@ -14,6 +14,7 @@ commands that need them.
 import contextlib
 import errno
 import functools
+import gc
 import math
 import os
 import re
@@ -40,6 +41,10 @@ class _OneLineErrors(typer.core.TyperGroup):
         previous = None
         with contextlib.suppress(ValueError):   # not the main thread: leave signals alone
             previous = signal.signal(signal.SIGTERM, _interrupt)
+        # What exists now (the interpreter, typer, this module) lives until the command ends: kept
+        # out of the cyclic collector's passes while it runs (a command that imports scipy would
+        # otherwise traverse it all again in a full collection, ~40 ms of `landmark`).
+        gc.freeze()
         try:
             result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click_exceptions.NoArgsIsHelpError as exc:
@@ -59,6 +64,7 @@ class _OneLineErrors(typer.core.TyperGroup):
         except typer.Abort:
             result = 130
         finally:
+            gc.unfreeze()
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
         if not standalone_mode:
