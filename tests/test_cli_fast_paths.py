@@ -6,6 +6,7 @@ pydantic; plain text is printed without rich. Each is checked against the path i
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -120,3 +121,70 @@ def test_mesh_report_counts_match_the_edge_table():
     labels = geometry.connected_component_labels(faces, len(vertices))
     used = np.unique(faces)
     assert report.components == len(np.unique(labels[used])) == 2 and report.unused_vertices == 1
+
+
+def _pil_size(path):
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return image.size
+
+
+@pytest.mark.parametrize("mode", ["RGB", "RGBA", "L", "LA", "P", "I;16", "1"])
+@pytest.mark.parametrize("interlace", [False, True])
+def test_png_header_size_is_pillows(tmp_path, mode, interlace):
+    from PIL import Image
+
+    from facereg.io.image import _png_header_size, image_size
+
+    path = tmp_path / "t.png"
+    Image.new(mode, (37, 23)).save(path, interlace=interlace)
+    assert _png_header_size(path) == _pil_size(path) == image_size(path) == (37, 23)
+
+
+def test_png_header_that_pillow_refuses_is_refused(tmp_path):
+    from PIL import Image
+
+    from facereg.errors import InputFileError
+    from facereg.io.image import MAX_TEXTURE_PIXELS, _png_header_size, image_size
+
+    assert MAX_TEXTURE_PIXELS == Image.MAX_IMAGE_PIXELS   # Pillow's guard, as decode_image applies it
+    path = tmp_path / "t.png"
+    Image.new("RGB", (40, 30)).save(path)
+    good = path.read_bytes()
+    # (byte, new value, checksum made valid): height without its checksum, the checksum, a bit depth,
+    # a colour type, the compression and filter methods, a zero width, the signature.
+    for at, value, checksum in ((23, 0x42, False), (30, 0x00, False), (24, 7, True), (25, 5, True),
+                                (26, 1, True), (27, 1, True), (19, 0, True), (1, ord("Q"), False)):
+        broken = bytearray(good)
+        broken[at] = value if broken[at] != value else value + 1
+        if checksum:
+            broken[29:33] = zlib.crc32(bytes(broken[12:29])).to_bytes(4, "big")
+        path.write_bytes(bytes(broken))
+        assert _png_header_size(path) is None, at
+        try:   # then Pillow decides, as before: the size when it opens the file, else the error
+            expected = _pil_size(path)
+        except Exception:
+            with pytest.raises(InputFileError, match="cannot read image|too large"):
+                image_size(path)
+        else:
+            assert image_size(path) == expected, at
+    path.write_bytes(good[:20])
+    assert _png_header_size(path) is None
+    with pytest.raises(InputFileError, match="cannot read image"):
+        image_size(path)
+    jpeg = tmp_path / "t.jpg"
+    Image.new("RGB", (40, 30)).save(jpeg)
+    assert _png_header_size(jpeg) is None and image_size(jpeg) == (40, 30)
+
+
+def test_info_starts_without_pillow(tmp_path):
+    path = tmp_path / "grid.obj"
+    save_mesh(path, grid_mesh(8))
+    code = ("import sys\nfrom facereg.cli import app\nsys.argv = ['facereg', 'info', sys.argv[1]]\ntry:\n    app()\n"
+            "except SystemExit as exc:\n    assert not exc.code, exc.code\nprint('PIL' in sys.modules, file=sys.stderr)")
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
+    assert "UVs + texture" in result.stdout and result.stderr.split()[-1] == "False", result.stdout + result.stderr
