@@ -3,7 +3,8 @@
 For each, the CPU time (user + sys, less sensitive than wall time to other processes on a shared
 machine) of a fresh interpreter that imports what the command imports before it does any work, beside
 the interpreter's own start-up (``python -c pass``, the floor) measured in the same run; the median of
-``--repeat`` runs. ``--code`` compares another checkout's ``src`` folder (e.g. the main branch).
+``--repeat`` runs. ``--code`` compares another checkout's ``src`` folder (e.g. the main branch); the
+checkouts' runs alternate case by case.
 Children run with the bytecode cache on (a ``PYTHONDONTWRITEBYTECODE`` environment would recompile
 every facereg module at each start, which no installed package does).
 
@@ -49,12 +50,17 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
     sources = {"this checkout": REPO / "src", **{str(p): p.resolve() for p in args.code}}
-    results = {}
-    for label, src in sources.items():
-        results[label] = {}
-        for name, code in CASES.items():
-            cpu_seconds(code, src)   # warm the file cache
-            results[label][name] = round(statistics.median(cpu_seconds(code, src) for _ in range(args.repeat)), 4)
+    # Alternated (each case: this checkout, the others, this checkout, ...), so that a load that
+    # moves during the run weighs on every checkout alike.
+    runs = {label: {name: [] for name in CASES} for label in sources}
+    for name, code in CASES.items():
+        for src in sources.values():
+            cpu_seconds(code, src)   # warm the file and bytecode caches
+        for _ in range(args.repeat):
+            for label, src in sources.items():
+                runs[label][name].append(cpu_seconds(code, src))
+    results = {label: {name: round(statistics.median(times), 4) for name, times in cases.items()}
+               for label, cases in runs.items()}
     floor_label = "python -c pass (floor)"
     print(f"{'CPU s (median)':40s}" + "".join(f"{label[-28:]:>30s}" for label in sources))
     for name in CASES:
