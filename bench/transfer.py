@@ -61,16 +61,18 @@ def registered_database(subjects: int, *, workers: int = 2) -> Path:
 def _smoothness(vertices: np.ndarray, faces: np.ndarray, displacements: np.ndarray, topology) -> dict:
     """Roughness percentiles of the fields (mean over k) and mesh quality of vertices + each field.
 
-    ``fold_overs`` counts fine triangles against their base triangle (the registration's measure).
+    ``fold_overs`` counts fine triangles against their base triangle's fold reference (the registration's
+    measure: standing lip triangles against their neighbours').
     """
     from facereg.registration.base import load_base
     from facereg.registration.quality import base_fold_mask
 
-    base_faces = load_base(topology.base_name).triangles
+    base = load_base(topology.base_name)
     fields = displacements.reshape(-1, len(vertices), 3)
     rough = displacement_roughness(fields, faces)
     quality = [mesh_quality(vertices + d, faces, fold_mask=base_fold_mask(
-        vertices + d, faces, topology.face_parent, base_faces, topology.base_count)) for d in fields]
+        vertices + d, faces, topology.face_parent, base.triangles, topology.base_count,
+        candidates=base.region_mask("lips"))) for d in fields]
     return {"roughness_p95_mm": float(np.percentile(rough, 95, axis=1).mean()),
             "roughness_p99_mm": float(np.percentile(rough, 99, axis=1).mean()),
             "fold_overs": float(np.mean([q["fold_overs"] for q in quality])),
