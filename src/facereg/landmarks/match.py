@@ -587,9 +587,13 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         if not result.plausibility.plausible:
             return result
         return fuse_with_detector(result, input_mesh, model_mesh=model_mesh, model_landmarks=model_landmarks)
+    from facereg.landmarks.symmetry import complete_by_symmetry
+
     names = tuple(model_landmarks.names)
     pinned_index, pinned_positions = _pinned_index(pinned, names)
     model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    # A model that did not see its far side: that side filled in by its mirror image.
+    model_mesh = complete_by_symmetry(model_mesh, names, model_positions)
 
     def run(fit: Alignment, tried: int, give_up: bool = False) -> MatchResult:
         # the matching moves points by a few mm: give up only well above the final bound
