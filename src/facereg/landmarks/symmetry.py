@@ -63,13 +63,13 @@ def complete_by_symmetry(model_mesh: FaceMesh, names, positions: ArrayLike) -> F
     The added triangles are the model's, reflected across :func:`symmetry_plane` of the model's
     landmarks `positions` (k, 3) mm, winding reversed, sharing the model's UVs and texture (or
     carrying its vertex colours), kept where the reflected triangle is within 30 mm of the landmarks and its centre more
-    than 3 mm from every model vertex. The model's own vertices and faces come first, unchanged.
+    than 3 mm from every vertex of the model's triangles. The model's own vertices and faces come first, unchanged.
     """
     partner = mirror_partners(names)
     if partner is None:
         return model_mesh
     positions = np.asarray(positions, dtype=np.float64)
-    off = model_mesh.kdtree.query(positions)[0] > _OFF_SURFACE_MM
+    off = model_mesh.closest_points(positions).distance_mm > _OFF_SURFACE_MM
     if not (off & ~off[partner] & (partner != np.arange(len(partner)))).any():
         return model_mesh
     from scipy.spatial import cKDTree
@@ -78,9 +78,17 @@ def complete_by_symmetry(model_mesh: FaceMesh, names, positions: ArrayLike) -> F
     vertices = model_mesh.vertices
     mirrored = vertices - 2.0 * ((vertices - centre) @ normal)[:, None] * normal
     # only the face the landmarks span (mirrored: its far-side landmarks' surroundings)
-    near = np.isfinite(cKDTree(positions).query(mirrored, distance_upper_bound=_REGION_MM)[0])
+    landmark_tree = cKDTree(positions)
+    near = np.isfinite(landmark_tree.query(mirrored, distance_upper_bound=_REGION_MM)[0])
     region = np.flatnonzero(near[model_mesh.faces].all(axis=1))
-    gap = model_mesh.kdtree.query(mirrored[model_mesh.faces[region]].mean(axis=1), distance_upper_bound=_GAP_MM)[0]
+    # the model's surface there: the vertices of its triangles (not vertices no triangle uses)
+    on_surface = np.zeros(model_mesh.vertex_count, dtype=bool)
+    on_surface[model_mesh.faces.ravel()] = True
+    around = on_surface & np.isfinite(landmark_tree.query(vertices, distance_upper_bound=_REGION_MM + _GAP_MM)[0])
+    surface = cKDTree(vertices[around]) if around.any() else None
+    centres = mirrored[model_mesh.faces[region]].mean(axis=1)
+    gap = (np.full(len(region), np.inf) if surface is None
+           else surface.query(centres, distance_upper_bound=_GAP_MM)[0])
     chosen = region[~np.isfinite(gap)]
     added = model_mesh.faces[chosen][:, ::-1]
     if len(added) == 0:
