@@ -151,6 +151,27 @@ Replacing instead of fusing, only where the two disagree by more than 4-12 mm, o
 structural confidence is low, or pinning the detector's jaw and brows and re-running the matching
 were all measured worse on one of the three sets (numbers in :mod:`facereg.landmarks.detect2d`).
 
+Unseen model landmarks (a model scan that did not see its far side)
+-------------------------------------------------------------------
+Where the widened database's mismatches came from (bench/landmarks_wide_analysis.py, session 7;
+137 pairs = every third of the 409, seed 0): 1.66 % / 2.34 mm; the jaw contour held 75 of the 97
+mismatches, the mouth corners of joy 18; 67 of the 97 were landmarks the *model's* scanner had not
+seen (off the model surface, 967 of the 5841 counted points: 6.9 % mismatch, 3.8 mm, against 0.6 %
+/ 2.05 mm for the seen ones), at the largest pose differences and for profile and shoulders
+models; the structural stage moved the mean by +0.1 mm over the deformation's P0 and no mismatch
+either way, and the found ``visible`` flag was false for 30 of them (7.5 mm). Those landmarks have
+no model surface for the deformation to fit, so the field only extrapolates them. Before the
+search, :func:`facereg.landmarks.symmetry.complete_by_symmetry` adds to such a model the mirror
+image (across the symmetry plane of its left/right landmark pairs) of its triangles within 30 mm
+of the landmarks whose mirror falls where it has no surface; the landmarks whose partner it saw
+are then on surface and matched like the others. Same pairs, before / after: 1.66 % / 2.34 mm ->
+1.13 % / 2.21 mm, refused 7 -> 2 of the 137; jaw 6.93 % / 3.68 -> 4.52 % / 3.45 mm, mouth 1.13 %
+/ 2.33 -> 0.72 % / 2.18 mm, eyes 1.82 -> 1.70 mm, brows 2.37 -> 2.26 mm; the unseen landmarks 6.9
+% / 3.79 -> 3.2 % / 3.17 mm, the seen ones 0.62 % / 2.05 -> 0.72 % / 2.02 mm; pose 40-70 deg 2.93
+-> 1.41 %, input profile 2.40 -> 2.69 %. Quick set (45 pairs, 43 ok in both): 3.26 % / 2.30 mm
+-> 1.31 % / 2.04 mm, 70-180 deg 12.4 % -> 0.3 %, refused 2 -> 0. A model whose landmarks are all
+on its surface (the real template and james) is used as it is (bit for bit the same results).
+
 Choices where the paper is vague
 --------------------------------
 * ``order``: ``"best-first"`` (default; the paper's "select the lowest cost matching"),

@@ -25,7 +25,7 @@ _IBUG_PAIRS = ([(i, 16 - i) for i in range(8)] + [(17 + i, 26 - i) for i in rang
                + [(31, 35), (32, 34), (36, 45), (37, 44), (38, 43), (39, 42), (40, 47), (41, 46),
                   (48, 54), (49, 53), (50, 52), (55, 59), (56, 58), (60, 64), (61, 63), (65, 67)])
 _GAP_MM = 3.0          # a mirrored triangle is added where the model's nearest vertex is farther than this
-_REGION_MM = 30.0     # ... within this of a landmark
+_FILL_MM = 15.0       # ... and within this of a landmark it fills
 _OFF_SURFACE_MM = 2.0  # as facereg.landmarks.match._ON_SURFACE_MM
 
 
@@ -62,29 +62,32 @@ def complete_by_symmetry(model_mesh: FaceMesh, names, positions: ArrayLike) -> F
 
     The added triangles are the model's, reflected across :func:`symmetry_plane` of the model's
     landmarks `positions` (k, 3) mm, winding reversed, sharing the model's UVs and texture (or
-    carrying its vertex colours), kept where the reflected triangle is within 30 mm of the landmarks and its centre more
-    than 3 mm from every vertex of the model's triangles. The model's own vertices and faces come first, unchanged.
+    carrying its vertex colours), kept where the reflected triangle is within 15 mm of a landmark
+    it fills (one off the surface whose partner is on it) and its centre more than 3 mm from
+    every vertex of the model's triangles. The model's own vertices and faces come first,
+    unchanged.
     """
     partner = mirror_partners(names)
     if partner is None:
         return model_mesh
     positions = np.asarray(positions, dtype=np.float64)
     off = model_mesh.closest_points(positions).distance_mm > _OFF_SURFACE_MM
-    if not (off & ~off[partner] & (partner != np.arange(len(partner)))).any():
+    fillable = off & ~off[partner] & (partner != np.arange(len(partner)))
+    if not fillable.any():
         return model_mesh
     from scipy.spatial import cKDTree
 
     normal, centre = symmetry_plane(positions, partner)
     vertices = model_mesh.vertices
     mirrored = vertices - 2.0 * ((vertices - centre) @ normal)[:, None] * normal
-    # only the face the landmarks span (mirrored: its far-side landmarks' surroundings)
-    landmark_tree = cKDTree(positions)
-    near = np.isfinite(landmark_tree.query(mirrored, distance_upper_bound=_REGION_MM)[0])
+    # only around the landmarks it fills (not where both partners are unseen: under the chin)
+    fill_tree = cKDTree(positions[fillable])
+    near = np.isfinite(fill_tree.query(mirrored, distance_upper_bound=_FILL_MM)[0])
     region = np.flatnonzero(near[model_mesh.faces].all(axis=1))
     # the model's surface there: the vertices of its triangles (not vertices no triangle uses)
     on_surface = np.zeros(model_mesh.vertex_count, dtype=bool)
     on_surface[model_mesh.faces.ravel()] = True
-    around = on_surface & np.isfinite(landmark_tree.query(vertices, distance_upper_bound=_REGION_MM + _GAP_MM)[0])
+    around = on_surface & np.isfinite(fill_tree.query(vertices, distance_upper_bound=_FILL_MM + _GAP_MM)[0])
     surface = cKDTree(vertices[around]) if around.any() else None
     centres = mirrored[model_mesh.faces[region]].mean(axis=1)
     gap = (np.full(len(region), np.inf) if surface is None
