@@ -53,6 +53,7 @@ def test_the_cut_side_is_filled_and_the_model_kept_as_it_is():
     off = cut.closest_points(landmarks.positions).distance_mm > 2.0
     assert off.sum() >= 15   # the left eye's outer half, brow, jaw
     full = complete_by_symmetry(cut, landmarks.names, landmarks.positions)
+    assert complete_by_symmetry(cut, landmarks.names, landmarks.positions) is full   # kept with the model
     assert full.vertex_count > cut.vertex_count
     np.testing.assert_array_equal(full.vertices[:cut.vertex_count], cut.vertices)
     np.testing.assert_array_equal(full.faces[:cut.face_count], cut.faces)

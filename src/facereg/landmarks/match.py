@@ -19,6 +19,8 @@ Pipeline
    trimmed point-to-plane ICP of the model's face onto the input. Each run is checked
    (:mod:`facereg.landmarks.plausibility`); an implausible one moves to the next distinct start
    (5 at most), and the result says whether any was plausible (the CLI exits 3 when none is). A
+   model that did not see some landmarks whose mirror partners it saw first gets its far side
+   filled in by its mirror image (see "Unseen model landmarks" below). A
    start whose fit leaves the model's nose in the air or most of its face off the scan stops
    before the deformation, one whose deformed brows, nose and eyes are out of shape right
    after it (:func:`_match_once`'s ``give_up_shape_distance``): a refused scan costs about one
@@ -162,15 +164,29 @@ models; the structural stage moved the mean by +0.1 mm over the deformation's P0
 either way, and the found ``visible`` flag was false for 30 of them (7.5 mm). Those landmarks have
 no model surface for the deformation to fit, so the field only extrapolates them. Before the
 search, :func:`facereg.landmarks.symmetry.complete_by_symmetry` adds to such a model the mirror
-image (across the symmetry plane of its left/right landmark pairs) of its triangles within 30 mm
-of the landmarks whose mirror falls where it has no surface; the landmarks whose partner it saw
-are then on surface and matched like the others. Same pairs, before / after: 1.66 % / 2.34 mm ->
-1.13 % / 2.21 mm, refused 7 -> 2 of the 137; jaw 6.93 % / 3.68 -> 4.52 % / 3.45 mm, mouth 1.13 %
-/ 2.33 -> 0.72 % / 2.18 mm, eyes 1.82 -> 1.70 mm, brows 2.37 -> 2.26 mm; the unseen landmarks 6.9
-% / 3.79 -> 3.2 % / 3.17 mm, the seen ones 0.62 % / 2.05 -> 0.72 % / 2.02 mm; pose 40-70 deg 2.93
--> 1.41 %, input profile 2.40 -> 2.69 %. Quick set (45 pairs, 43 ok in both): 3.26 % / 2.30 mm
--> 1.31 % / 2.04 mm, 70-180 deg 12.4 % -> 0.3 %, refused 2 -> 0. A model whose landmarks are all
-on its surface (the real template and james) is used as it is (bit for bit the same results).
+image (across the symmetry plane of its left/right landmark pairs) of its triangles within 15 mm
+of those landmarks whose partner it saw, where the mirror falls on no model surface; they are
+then on surface and matched like the others (landmarks whose partner it did not see either, e.g.
+under the chin, are left as they were: mirroring within 30 mm of every landmark put some of those
+on a mirrored neck, 15 mm off). Measured, before / after:
+
+* The full 409 pairs (bench/results/landmarks_wide_full_s6.json / _s7.json): 0 / 0 catastrophic,
+  refused 6.8 -> 2.9 % (28 -> 12 pairs; 4 newly refused, 20 now found), mismatch 2.03 -> 0.85 %,
+  mean 2.28 -> 2.08 mm; NME over the 377 pairs returned by both 2.55 -> 2.34 %; 70-180 deg
+  6.10 % / 2.94 mm (39.7 % refused) -> 1.1 % / 2.26 mm (8.6 % refused), 40-70 deg 2.64 % / 2.44
+  -> 1.0 % / 2.16 mm; input profile 2.01 % / 2.45 -> 1.5 % / 2.39 mm.
+* Every third pair (137; the 129 returned by both; per landmark): 1.64 % / 2.33 mm -> 1.03 % /
+  2.17 mm; jaw 6.80 % / 3.66 -> 4.28 % / 3.32 mm, mouth 1.14 % / 2.33 -> 0.54 % / 2.17, eyes 1.82
+  -> 1.66 mm, brows 2.37 -> 2.21, nose 1.40 -> 1.40; the unseen landmarks 6.94 % / 3.79 -> 3.21 %
+  / 3.11 mm, the seen ones 0.58 % / 2.04 -> 0.60 % / 1.99 mm; profile models 3.08 % / 2.78 ->
+  1.44 % / 2.21 mm. Left: the jaw contour (46 of the 60 mismatches), mostly points neither side
+  of the model saw, and joy's mouth corners.
+* Quick set (45 pairs, the 43 returned by both): 3.26 % / 2.30 -> 0.95 % / 2.01 mm, 70-180 deg
+  12.4 % -> 0.3 %, eyes 5.3 % -> 0, brows 3.8 % -> 0.
+
+A model whose landmarks are all on its surface (e.g. the real template and james) is used as it
+is: template -> james 7.63 / 4.42 mm and james -> MeshMonk demo face
+3.46 mm, unchanged.
 
 Choices where the paper is vague
 --------------------------------

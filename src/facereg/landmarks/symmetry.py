@@ -67,10 +67,24 @@ def complete_by_symmetry(model_mesh: FaceMesh, names, positions: ArrayLike) -> F
     every vertex of the model's triangles. The model's own vertices and faces come first,
     unchanged.
     """
+    from facereg.landmarks.memo import points_key
+
     partner = mirror_partners(names)
     if partner is None:
         return model_mesh
     positions = np.asarray(positions, dtype=np.float64)
+    # Kept on the model object (as its cached properties are), so that the completed mesh's own
+    # caches (trees, crops, samples) serve every run with this model, as the model's would.
+    key = points_key(positions)
+    kept = model_mesh.__dict__.get("_symmetric_completion")
+    if kept is not None and kept[0] == key:
+        return model_mesh if kept[1] is None else kept[1]
+    completed = _complete(model_mesh, partner, positions)
+    model_mesh.__dict__["_symmetric_completion"] = (key, None if completed is model_mesh else completed)
+    return completed
+
+
+def _complete(model_mesh: FaceMesh, partner: NDArray, positions: NDArray) -> FaceMesh:
     off = model_mesh.closest_points(positions).distance_mm > _OFF_SURFACE_MM
     fillable = off & ~off[partner] & (partner != np.arange(len(partner)))
     if not fillable.any():
