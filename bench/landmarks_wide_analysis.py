@@ -4,7 +4,8 @@ Runs ``match_landmarks`` (as bench/landmarks_wide.py's ``ours``: implausible run
 subset of the widened synthetic database and keeps per landmark: the final error, the error of the
 deformed model's landmark (P0, before the structural matching), the run's ``visible`` flag and the
 view angle at the true point (cosine between the input scan's normal there and the direction to
-the virtual camera at the origin: small = at a silhouette / on the far side). Writes a pickle
+the virtual camera at the origin: small = at a silhouette / on the far side) and whether the
+model's scanner saw the landmark (its ``visible`` flag). Writes a pickle
 (``--out``) that ``--report`` turns into tables per landmark group, pose bin, view angle and
 expression.
 
@@ -77,7 +78,7 @@ def run(args):
                "pose_difference_deg": diff, "input_framing": scans[input_name].get("framing"),
                "model_framing": scans[model_name].get("framing"),
                "textured": bool(scans[input_name].get("textured", True)), "truth_visible": seen,
-               "view_cos": view_cos, "iod": float(np.linalg.norm(truth.positions[36] - truth.positions[45])),
+               "view_cos": view_cos, "model_visible": np.asarray(model_lm.extras.get("visible", np.ones(68)), bool), "iod": float(np.linalg.norm(truth.positions[36] - truth.positions[45])),
                "names": list(truth.names)}
         start = time.perf_counter()
         try:
@@ -164,6 +165,9 @@ def report(paths):
         print_table("per pose bin", table(records, lambda r, m: pose_bin(r["pose_difference_deg"])), total_bad)
         print_table("per view angle at the truth", table(records, lambda r, m: view_bin(r["view_cos"][m])), total_bad)
         print_table("per group x view", table(records, lambda r, m: f"{GROUP_OF[m]} {view_bin(r['view_cos'][m])}"), total_bad)
+        if "model_visible" in ok[0]:
+            print_table("seen by the model's scanner (on its surface) or not",
+                        table(records, lambda r, m: f"model saw it: {bool(r['model_visible'][m])}"), total_bad)
         print_table("per found-visible flag", table(records, lambda r, m: f"visible={bool(r['found_visible'][m])}"), total_bad)
         print_table("mouth per expression", table(records, lambda r, m: r["expression"] if GROUP_OF[m] == "mouth" else None), total_bad)
         print_table("per input framing", table(records, lambda r, m: r["input_framing"]), total_bad)

@@ -264,3 +264,18 @@ def test_visible_flag_on_a_profile_scan_and_a_frontal_one(model):
     assert error[visible].max() < 10.0
     frontal = match_landmarks(*model, ict_face(2, "joy")[0])
     assert frontal.landmarks.extras["visible"].all()
+
+
+def test_landmarks_a_shoulders_model_did_not_see_are_found_on_its_mirror_side(tmp_path, ict_archive):
+    """The widened benchmark's pair s22 neutral (head and shoulders) -> s22 anger (head and
+    shoulders), 55 deg apart: 14 of the landmarks the input shows were not seen by the model's
+    scanner (off its surface) and the deformation field only extrapolated them: 7.0 mm mean, 15 mm
+    worst, 6 mismatches. With the model's far side filled in by its mirror image
+    (facereg.landmarks.symmetry) measured 1.7 mm mean, 2.9 mm worst."""
+    model_mesh, model_lm = _wide_bench_scan(tmp_path, 22, "neutral")
+    scan, truth = _wide_bench_scan(tmp_path, 22, "anger")
+    result = require_plausible(match_landmarks(model_mesh, model_lm, scan))
+    unseen = np.asarray(truth.extras["visible"], dtype=bool) & ~np.asarray(model_lm.extras["visible"], dtype=bool)
+    error = np.linalg.norm(result.landmarks.positions - truth.positions, axis=1)[unseen]
+    assert unseen.sum() >= 10
+    assert error.mean() < 3.5 and error.max() < 8.0, error
