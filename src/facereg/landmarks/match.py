@@ -19,6 +19,8 @@ Pipeline
    trimmed point-to-plane ICP of the model's face onto the input. Each run is checked
    (:mod:`facereg.landmarks.plausibility`); an implausible one moves to the next distinct start
    (5 at most), and the result says whether any was plausible (the CLI exits 3 when none is). A
+   model that did not see some landmarks whose mirror partners it saw first gets its far side
+   filled in by its mirror image (see "Unseen model landmarks" below). A
    start whose fit leaves the model's nose in the air or most of its face off the scan stops
    before the deformation, one whose deformed brows, nose and eyes are out of shape right
    after it (:func:`_match_once`'s ``give_up_shape_distance``): a refused scan costs about one
@@ -150,6 +152,41 @@ own 3-D convention, which the detector does not follow, and its model excludes c
 Replacing instead of fusing, only where the two disagree by more than 4-12 mm, only where the
 structural confidence is low, or pinning the detector's jaw and brows and re-running the matching
 were all measured worse on one of the three sets (numbers in :mod:`facereg.landmarks.detect2d`).
+
+Unseen model landmarks (a model scan that did not see its far side)
+-------------------------------------------------------------------
+Where the widened database's mismatches came from (bench/landmarks_wide_analysis.py, session 7;
+137 pairs = every third of the 409, seed 0): 1.66 % / 2.34 mm; the jaw contour held 75 of the 97
+mismatches, the mouth corners of joy 18; 67 of the 97 were landmarks the *model's* scanner had not
+seen (off the model surface, 967 of the 5841 counted points: 6.9 % mismatch, 3.8 mm, against 0.6 %
+/ 2.05 mm for the seen ones), at the largest pose differences and for profile and shoulders
+models; the structural stage moved the mean by +0.1 mm over the deformation's P0 and no mismatch
+either way, and the found ``visible`` flag was false for 30 of them (7.5 mm). Those landmarks have
+no model surface for the deformation to fit, so the field only extrapolates them. Before the
+search, :func:`facereg.landmarks.symmetry.complete_by_symmetry` adds to such a model the mirror
+image (across the symmetry plane of its left/right landmark pairs) of its triangles within 15 mm
+of those landmarks whose partner it saw, where the mirror falls on no model surface; they are
+then on surface and matched like the others (landmarks whose partner it did not see either, e.g.
+under the chin, are left as they were: mirroring within 30 mm of every landmark put some of those
+on a mirrored neck, 15 mm off). Measured, before / after:
+
+* The full 409 pairs (bench/results/landmarks_wide_full_s6.json / _s7.json): 0 / 0 catastrophic,
+  refused 6.8 -> 2.9 % (28 -> 12 pairs; 4 newly refused, 20 now found), mismatch 2.03 -> 0.85 %,
+  mean 2.28 -> 2.08 mm; NME over the 377 pairs returned by both 2.55 -> 2.34 %; 70-180 deg
+  6.10 % / 2.94 mm (39.7 % refused) -> 1.1 % / 2.26 mm (8.6 % refused), 40-70 deg 2.64 % / 2.44
+  -> 1.0 % / 2.16 mm; input profile 2.01 % / 2.45 -> 1.5 % / 2.39 mm.
+* Every third pair (137; the 129 returned by both; per landmark): 1.64 % / 2.33 mm -> 1.03 % /
+  2.17 mm; jaw 6.80 % / 3.66 -> 4.28 % / 3.32 mm, mouth 1.14 % / 2.33 -> 0.54 % / 2.17, eyes 1.82
+  -> 1.66 mm, brows 2.37 -> 2.21, nose 1.40 -> 1.40; the unseen landmarks 6.94 % / 3.79 -> 3.21 %
+  / 3.11 mm, the seen ones 0.58 % / 2.04 -> 0.60 % / 1.99 mm; profile models 3.08 % / 2.78 ->
+  1.44 % / 2.21 mm. Left: the jaw contour (46 of the 60 mismatches), mostly points neither side
+  of the model saw, and joy's mouth corners.
+* Quick set (45 pairs, the 43 returned by both): 3.26 % / 2.30 -> 0.95 % / 2.01 mm, 70-180 deg
+  12.4 % -> 0.3 %, eyes 5.3 % -> 0, brows 3.8 % -> 0.
+
+A model whose landmarks are all on its surface (e.g. the real template and james) is used as it
+is: template -> james 7.63 / 4.42 mm and james -> MeshMonk demo face
+3.46 mm, unchanged.
 
 Choices where the paper is vague
 --------------------------------
@@ -587,9 +624,13 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         if not result.plausibility.plausible:
             return result
         return fuse_with_detector(result, input_mesh, model_mesh=model_mesh, model_landmarks=model_landmarks)
+    from facereg.landmarks.symmetry import complete_by_symmetry
+
     names = tuple(model_landmarks.names)
     pinned_index, pinned_positions = _pinned_index(pinned, names)
     model_positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    # A model that did not see its far side: that side filled in by its mirror image.
+    model_mesh = complete_by_symmetry(model_mesh, names, model_positions)
 
     def run(fit: Alignment, tried: int, give_up: bool = False) -> MatchResult:
         # the matching moves points by a few mm: give up only well above the final bound
