@@ -178,3 +178,31 @@ def test_a_derived_point_over_a_scan_hole_takes_the_depth_around_it_and_not_beyo
     moved = _hole_depth(scan, points, frontal, 100.0)
     assert np.allclose(moved[0], [0.5, 0.5, 0.0], atol=1e-9)
     assert np.allclose(moved[1], points[1])
+
+
+def test_a_landmark_that_turns_its_base_triangles_over_moves_and_the_registration_does_not_fold(james):
+    from facereg.registration.subdivide import _turned_base
+
+    mesh, landmarks = james
+    names = list(landmarks.names)
+    # An automatic landmark the scanner did not see (the far nostril of a profile scan) lands on the
+    # scan 6-19 mm off, past its neighbour: here nose_base_0 is put on the scan 19 mm away, beyond
+    # nose_base_1, which turns the base triangles between them over (168 fold-overs without the step).
+    positions = np.array(landmarks.positions, dtype=np.float64)
+    a, b = names.index("nose_base_0"), names.index("nose_base_1")
+    positions[a] = mesh.closest_points((positions[b] + 0.8 * (positions[b] - positions[a]))[None]).points[0]
+    moved = landmarks.with_positions(positions)
+    registration = register(mesh, moved, base="ibug68", levels=4)
+    assert registration.fold_count <= 5
+    count = registration.topology.base_count
+    base_points = registration.vertices[:count]
+    assert not _turned_base(base_points, registration.base.triangles)[0].any()
+    # only the misplaced point moved, and it stays on the scan
+    placed = register(mesh, moved, base="ibug68", levels=0, untangle_base=False, repair_folds=False).vertices
+    shifted = np.flatnonzero(np.linalg.norm(base_points - placed, axis=1) > 1e-9)
+    assert [registration.base.point_names[i] for i in shifted] == ["nose_base_0"]
+    assert registration.on_scan_mask[shifted].all()
+    # with the true landmarks nothing is turned: the registration is the one without the step
+    plain = register(mesh, landmarks, base="ibug68", levels=4)
+    assert np.array_equal(plain.vertices, register(mesh, landmarks, base="ibug68", levels=4,
+                                                   untangle_base=False).vertices)

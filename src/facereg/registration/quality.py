@@ -443,9 +443,10 @@ def _fan_margin(point: NDArray, a: NDArray, c: NDArray, normal: NDArray) -> NDAr
     return np.einsum("ij,ij->i", normal, _cross(a - point, c - point))
 
 
-def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: NDArray, unit_parent: NDArray):
+def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: NDArray, unit_parent: NDArray, *,
+                       force: bool = False):
     """Chebyshev centre of the kernel of the fan `fan` around the vertex `group` (one point, see
-    :func:`_kernel_repair`), or None when the fan is right already or has no kernel.
+    :func:`_kernel_repair`), or None when the fan is right already (unless `force`) or has no kernel.
 
     Returns ``(centre, tangent normal, mean opposite-edge length, (a, c, normal))``.
     """
@@ -455,7 +456,7 @@ def _fan_kernel_centre(vertices: NDArray, faces: NDArray, group: NDArray, fan: N
     c = vertices[corners[np.arange(len(fan)), (position + 2) % 3]]
     normal = unit_parent[fan]
     x0 = vertices[group[0]]
-    if (_fan_margin(x0, a, c, normal) > 0).all():
+    if not force and (_fan_margin(x0, a, c, normal) > 0).all():
         return None
     edge = c - a
     length = np.linalg.norm(edge, axis=1)

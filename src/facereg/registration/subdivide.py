@@ -513,7 +513,7 @@ def _umbrella(faces: NDArray, n: int) -> tuple["scipy.sparse.csr_matrix", NDArra
 def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: int = 4,
              relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5,
              landmark_tolerance_mm: float = 2.0, repair_folds: bool = True,
-             close_seam: bool = True, eye_proxy: bool = True) -> Registration:
+             close_seam: bool = True, eye_proxy: bool = True, untangle_base: bool = True) -> Registration:
     """Register a scan into the shared topology of `base` subdivided `levels` times.
 
     Parameters
@@ -546,6 +546,10 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
+    untangle_base : bool
+        Move a base point that turns a base triangle over (a misplaced automatic landmark) into the
+        kernel of its base fan before subdividing (:func:`_untangle_base`; default on; no effect
+        when no base triangle is turned, as with ground-truth landmarks).
 
     Returns
     -------
@@ -589,6 +593,8 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     face[near], bary[near], status[near] = closest.face_index[near], closest.barycentric[near], PROJECTED
     vertices[far] = base_points[far]
     face[far], bary[far], status[far] = closest.face_index[far], closest.barycentric[far], OUTSIDE
+    if untangle_base:
+        _untangle_base(scan, base, vertices, face, bary, status, base_bound)
     fixed = np.ones(b, dtype=bool)
 
     for level in range(1, levels + 1):
@@ -645,6 +651,96 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     _freeze(vertices, status, face, bary, fold_mask, *((uv,) if uv is not None else ()))
     return Registration(vertices, topology.faces, uv, status, topology, face, bary,
                         int(fold_mask.sum()), fold_mask, base)
+
+
+#: A base triangle whose normal is farther than this from the mean vertex normal of its corners
+#: (cosine below) counts as turned by a misplaced landmark (:func:`_untangle_base`). Ground-truth
+#: landmarks on 65 synthetic scans of all framings: smallest cosine 0.44 (lips excepted).
+TURNED_BASE_COS = 0.4
+#: Fractions of the way to its fan's kernel centre tried for a base point that turns triangles over.
+MOVE_FRACTIONS = np.linspace(0.1, 1.0, 10)
+#: Among the moves that leave the fewest turned triangles, the one leaving the fewest steeper than this
+#: (cosine) is taken, then the shortest.
+STEEP_BASE_COS = 0.8
+
+
+def _turned_base(points: NDArray, triangles: NDArray, *, cosine: float = TURNED_BASE_COS
+                 ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """(t,) base triangles turned away from the mean vertex normal of their corners (cosine below
+    `cosine`), and (t, 3) that mean."""
+    reference = geometry.normalize_rows(geometry.vertex_normals(points, triangles)[triangles].sum(axis=1))
+    return np.einsum("ij,ij->i", geometry.face_normals(points, triangles), reference) < cosine, reference
+
+
+def _untangle_base(scan: _ScanIndex, base: BaseModel, vertices: NDArray, face: NDArray, bary: NDArray,
+                   status: NDArray, bound: NDArray, *, rounds: int = 6) -> None:
+    """Move base points that turn a base triangle over toward the kernel of their base fan (in place).
+
+    A base triangle turned away from its neighbours (its normal more than 66 degrees from the mean
+    vertex normal of its corners, :data:`TURNED_BASE_COS`) means a misplaced landmark: an automatic
+    landmark the scanner did not see (the far nostril of a profile scan, 6-19 mm off) put on the
+    wrong side of its neighbours. Every fine triangle subdivided from it then lies on the scan
+    turned against it, a fold-over no repair can open (the base points never move). Not seen with
+    ground-truth landmarks (65 scans of all framings: smallest cosine 0.44, lips excepted), where
+    this step changes nothing. Greedily, one corner of a turned triangle moves per round: each is
+    tried at :data:`MOVE_FRACTIONS` of the way to the Chebyshev centre of its fan's kernel
+    (:func:`facereg.registration.quality._fan_kernel_centre`, reference normals as above); the
+    trial leaving the fewest turned triangles, then the fewest steeper than
+    :data:`STEEP_BASE_COS`, then the shortest move, is taken. The point goes back onto the scan
+    along the reference normal (the projection rule, its base bound) if that keeps its fan right;
+    else it stays there flagged OUTSIDE. Lip triangles are left alone (the thin mouth-corner
+    triangles turn with correct landmarks too).
+
+    Measured on 65 scans of the 210-scan synthetic database (the 25 worst of bench/batch210.py and
+    5 more per framing, plus the people's neutrals; automatic landmarks as `facereg batch
+    --landmarks auto`): fold-overs per scan mean 55.2 -> 24.1, profile framing 130.9 -> 47.0 (max
+    474 -> 196), same-person correspondence 2.50 -> 2.48 mm, coverage 0.786 -> 0.786. Moving all
+    the way to the kernel centre (moves up to 105 mm of derived jaw points) gave 28.7. Also
+    measured and not adopted: filling the OUTSIDE fine vertices smoothly before the repair (the
+    base surface plus a harmonic offset held by the on-scan vertices and base points; or the base
+    surface alone): mean 28.7 -> 32.3 or 25.3 with coverage 0.786 -> 0.781, because the folds left
+    off the scan are pinned between misplaced OUTSIDE base points (the carried far jaw contour) and
+    the scan, and a fill held by both reproduces them; and letting the release stage grow a patch
+    by 6 then 10 rings: 28.7 -> 27.0 with 0.4 % less coverage.
+    """
+    from facereg.registration.quality import _fan_kernel_centre, _fan_margin
+
+    b = base.point_count
+    triangles = np.asarray(base.triangles, dtype=np.int64)
+    considered = np.array(base.regions) != "lips"
+    points = vertices[:b]
+    for _ in range(rounds):
+        turned, reference = _turned_base(points, triangles)
+        turned &= considered
+        count = int(turned.sum())
+        if not count:
+            return
+        best = None
+        for vertex in np.unique(triangles[turned]).tolist():
+            fan = np.flatnonzero((triangles == vertex).any(axis=1))
+            found = _fan_kernel_centre(points, triangles, np.array([vertex]), fan, reference, force=True)
+            if found is None:
+                continue
+            # the shortest step toward the centre that leaves the fewest turned triangles
+            for fraction in MOVE_FRACTIONS:
+                trial = points.copy()
+                trial[vertex] = points[vertex] + fraction * (found[0] - points[vertex])
+                left = int((_turned_base(trial, triangles)[0] & considered).sum())
+                steep = int((_turned_base(trial, triangles, cosine=STEEP_BASE_COS)[0] & considered).sum())
+                key = (left, steep, fraction * float(np.linalg.norm(found[0] - points[vertex])))
+                if left < count and (best is None or key < best[0]):
+                    best = (key, vertex, trial[vertex], found)
+        if best is None:
+            return
+        _, vertex, centre, (_, normal, _, (a, c, fan_normal)) = best
+        projection = _project(scan, centre[None], normal[None], bound[vertex:vertex + 1])
+        if projection.status[0] != OUTSIDE and (_fan_margin(projection.points[0], a, c, fan_normal) > 0).all():
+            points[vertex], face[vertex], bary[vertex] = projection.points[0], projection.face[0], projection.barycentric[0]
+            status[vertex] = projection.status[0]
+        else:
+            closest = scan.mesh.closest_points(centre[None])
+            points[vertex], face[vertex], bary[vertex] = centre, closest.face_index[0], closest.barycentric[0]
+            status[vertex] = OUTSIDE
 
 
 def _relax(scan: _ScanIndex, vertices, face, bary, status, fixed, faces, iterations: int, step: float):
