@@ -662,14 +662,23 @@ MOVE_FRACTIONS = np.linspace(0.1, 1.0, 10)
 #: Among the moves that leave the fewest turned triangles, the one leaving the fewest steeper than this
 #: (cosine) is taken, then the shortest.
 STEEP_BASE_COS = 0.8
+#: Longest move of a landmark by :func:`_untangle_base` (mm; the misplaced automatic landmarks seen
+#: were 6-19 mm off). A derived point (a construction, on profile scans tens of mm off) may move farther.
+MAX_LANDMARK_MOVE_MM = 20.0
 
 
-def _turned_base(points: NDArray, triangles: NDArray, *, cosine: float = TURNED_BASE_COS
-                 ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
-    """(t,) base triangles turned away from the mean vertex normal of their corners (cosine below
-    `cosine`), and (t, 3) that mean."""
+def _base_cosine(points: NDArray, triangles: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(t,) cosine between each base triangle's normal and the mean vertex normal of its corners,
+    and (t, 3) that mean (unit)."""
     reference = geometry.normalize_rows(geometry.vertex_normals(points, triangles)[triangles].sum(axis=1))
-    return np.einsum("ij,ij->i", geometry.face_normals(points, triangles), reference) < cosine, reference
+    return np.einsum("ij,ij->i", geometry.face_normals(points, triangles), reference), reference
+
+
+def _turned_base(points: NDArray, triangles: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """(t,) base triangles turned away from their neighbours (cosine below :data:`TURNED_BASE_COS`,
+    :func:`_base_cosine`), and (t, 3) the reference normals."""
+    cosine, reference = _base_cosine(points, triangles)
+    return cosine < TURNED_BASE_COS, reference
 
 
 def _untangle_base(scan: _ScanIndex, base: BaseModel, vertices: NDArray, face: NDArray, bary: NDArray,
@@ -681,33 +690,38 @@ def _untangle_base(scan: _ScanIndex, base: BaseModel, vertices: NDArray, face: N
     landmark the scanner did not see (the far nostril of a profile scan, 6-19 mm off) put on the
     wrong side of its neighbours. Every fine triangle subdivided from it then lies on the scan
     turned against it, a fold-over no repair can open (the base points never move). Not seen with
-    ground-truth landmarks (65 scans of all framings: smallest cosine 0.44, lips excepted), where
-    this step changes nothing. Greedily, one corner of a turned triangle moves per round: each is
-    tried at :data:`MOVE_FRACTIONS` of the way to the Chebyshev centre of its fan's kernel
-    (:func:`facereg.registration.quality._fan_kernel_centre`, reference normals as above); the
-    trial leaving the fewest turned triangles, then the fewest steeper than
-    :data:`STEEP_BASE_COS`, then the shortest move, is taken. The point goes back onto the scan
-    along the reference normal (the projection rule, its base bound) if that keeps its fan right;
-    else it stays there flagged OUTSIDE. Lip triangles are left alone (the thin mouth-corner
-    triangles turn with correct landmarks too).
+    ground-truth landmarks (65 scans of all framings: smallest cosine 0.44, lips excepted), except
+    where derived points projected on a profile scan turn one (3 of those scans). Greedily, one
+    corner of a turned triangle moves per round: each is tried at :data:`MOVE_FRACTIONS` of the way
+    to the Chebyshev centre of its fan's kernel
+    (:func:`facereg.registration.quality._fan_kernel_centre`, reference normals as above); the trial
+    leaving the fewest turned triangles, then the fewest steeper than :data:`STEEP_BASE_COS`, then a
+    derived point before a landmark, then the shortest move, is taken (a landmark moves at most
+    :data:`MAX_LANDMARK_MOVE_MM`). The point goes back onto the scan along the reference normal (the
+    projection rule, its base bound) if that keeps its fan right; else it stays there flagged
+    OUTSIDE. Lip triangles are left alone (the thin mouth-corner triangles turn with correct
+    landmarks too).
 
-    Measured on 65 scans of the 210-scan synthetic database (the 25 worst of bench/batch210.py and
-    5 more per framing, plus the people's neutrals; automatic landmarks as `facereg batch
-    --landmarks auto`): fold-overs per scan mean 55.2 -> 24.1, profile framing 130.9 -> 47.0 (max
-    474 -> 196), same-person correspondence 2.50 -> 2.48 mm, coverage 0.786 -> 0.786. Moving all
-    the way to the kernel centre (moves up to 105 mm of derived jaw points) gave 28.7. Also
-    measured and not adopted: filling the OUTSIDE fine vertices smoothly before the repair (the
-    base surface plus a harmonic offset held by the on-scan vertices and base points; or the base
-    surface alone): mean 28.7 -> 32.3 or 25.3 with coverage 0.786 -> 0.781, because the folds left
-    off the scan are pinned between misplaced OUTSIDE base points (the carried far jaw contour) and
-    the scan, and a fill held by both reproduces them; and letting the release stage grow a patch
-    by 6 then 10 rings: 28.7 -> 27.0 with 0.4 % less coverage.
+    Measured on 65 scans of the 210-scan synthetic database (the 25 worst of bench/batch210.py and 5
+    more per framing, plus the people's neutrals; automatic landmarks as `facereg batch --landmarks
+    auto`): fold-overs per scan mean 55.2 -> 23.8, profile framing 130.9 -> 46.2 (max 474 -> 189),
+    same-person correspondence 2.50 -> 2.49 mm, coverage 0.786 -> 0.786; with their ground-truth
+    landmarks 7.46 -> 6.74 (3 profile scans change: 47 -> 7, 15 -> 11, 13 -> 10), 0.978 -> 0.980 mm.
+    Moving all the way to the kernel centre (up to 105 mm) gave 28.7; without the cap on landmark
+    moves ground-truth jaw landmarks moved 30 mm. Also measured and not adopted: filling the OUTSIDE
+    fine vertices smoothly before the repair (the base surface plus a harmonic offset held by the
+    on-scan vertices and base points; or the base surface alone): mean 28.7 -> 32.3 or 25.3 with
+    coverage 0.786 -> 0.781, because the folds left off the scan are pinned between misplaced
+    OUTSIDE base points (the carried far jaw contour) and the scan, and a fill held by both
+    reproduces them; and letting the release stage grow a patch by 6 then 10 rings: 28.7 -> 27.0
+    with 0.4 % less coverage.
     """
     from facereg.registration.quality import _fan_kernel_centre, _fan_margin
 
     b = base.point_count
     triangles = np.asarray(base.triangles, dtype=np.int64)
     considered = np.array(base.regions) != "lips"
+    derived = base.derived_mask
     points = vertices[:b]
     for _ in range(rounds):
         turned, reference = _turned_base(points, triangles)
@@ -725,18 +739,20 @@ def _untangle_base(scan: _ScanIndex, base: BaseModel, vertices: NDArray, face: N
             for fraction in MOVE_FRACTIONS:
                 trial = points.copy()
                 trial[vertex] = points[vertex] + fraction * (found[0] - points[vertex])
-                left = int((_turned_base(trial, triangles)[0] & considered).sum())
-                steep = int((_turned_base(trial, triangles, cosine=STEEP_BASE_COS)[0] & considered).sum())
-                key = (left, steep, fraction * float(np.linalg.norm(found[0] - points[vertex])))
-                if left < count and (best is None or key < best[0]):
+                cosine = _base_cosine(trial, triangles)[0][considered]
+                left = int((cosine < TURNED_BASE_COS).sum())
+                distance = fraction * float(np.linalg.norm(found[0] - points[vertex]))
+                key = (left, int((cosine < STEEP_BASE_COS).sum()), not derived[vertex], distance)
+                allowed = derived[vertex] or distance <= MAX_LANDMARK_MOVE_MM
+                if left < count and allowed and (best is None or key < best[0]):
                     best = (key, vertex, trial[vertex], found)
         if best is None:
             return
         _, vertex, centre, (_, normal, _, (a, c, fan_normal)) = best
         projection = _project(scan, centre[None], normal[None], bound[vertex:vertex + 1])
         if projection.status[0] != OUTSIDE and (_fan_margin(projection.points[0], a, c, fan_normal) > 0).all():
-            points[vertex], face[vertex], bary[vertex] = projection.points[0], projection.face[0], projection.barycentric[0]
-            status[vertex] = projection.status[0]
+            points[vertex], face[vertex] = projection.points[0], projection.face[0]
+            bary[vertex], status[vertex] = projection.barycentric[0], projection.status[0]
         else:
             closest = scan.mesh.closest_points(centre[None])
             points[vertex], face[vertex], bary[vertex] = centre, closest.face_index[0], closest.barycentric[0]
