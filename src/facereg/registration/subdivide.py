@@ -710,7 +710,8 @@ def _untangle_base(scan: _ScanIndex, base: BaseModel, vertices: NDArray, face: N
     Moving all the way to the kernel centre (up to 105 mm) gave 28.7; without the cap on landmark
     moves ground-truth jaw landmarks moved 30 mm. Also measured and not adopted: filling the OUTSIDE
     fine vertices smoothly before the repair (the base surface plus a harmonic offset held by the
-    on-scan vertices and base points; or the base surface alone): mean 28.7 -> 32.3 or 25.3 with
+    on-scan vertices and base points; or the base surface alone, with the wider release below), from
+    the first version's 28.7: 32.3, or 25.3 with
     coverage 0.786 -> 0.781, because the folds left off the scan are pinned between misplaced
     OUTSIDE base points (the carried far jaw contour) and the scan, and a fill held by both
     reproduces them; and letting the release stage grow a patch by 6 then 10 rings: 28.7 -> 27.0
