@@ -96,9 +96,54 @@ def seam_gaps(vertices: NDArray, paths) -> NDArray[np.float64]:
     return np.linalg.norm(vertices[upper] - vertices[lower], axis=1)
 
 
+def scan_contact(scan_mesh, vertices: NDArray, faces: NDArray, paths, *, samples: int = 9, closed_mm: float = 1.0,
+                 open_mm: float = 2.0) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """How far the scan shows the lips touching between each upper/lower inner-lip pair.
+
+    Rays cast from in front (along the pair's mean vertex normal, from 3 mm out) at `samples`
+    points of the segment between the two vertices: where the lips touch, every ray hits the
+    scan's lip surface just behind the segment (the crease, under ~1 mm deep); where the mouth is
+    open, rays miss (the scan's mouth opening is a hole), hit a triangle on the scan's border, or
+    reach the mouth's inside far behind. The largest depth gives the contact: 1 up to `closed_mm`,
+    0 from `open_mm`, linear between; 0 where a ray misses or hits the scan's border.
+
+    Parameters
+    ----------
+    scan_mesh : FaceMesh
+        The scan (mm).
+    vertices : (n, 3) float
+        The registration's vertices (mm).
+    faces : (m, 3) int
+        The fine triangles (for the vertex normals).
+    paths : (upper, lower)
+        From :func:`lip_seam_paths`.
+
+    Returns
+    -------
+    contact : (k,) float in [0, 1], per pair.
+    hole : (k,) bool, the pairs with a ray that missed or hit the scan's border.
+    """
+    upper, lower = paths
+    normals = geometry.vertex_normals(vertices, faces)
+    direction = geometry.normalize_rows(normals[upper] + normals[lower])
+    t = np.linspace(0.0, 1.0, samples + 2)[1:-1]
+    points = vertices[upper][:, None] * (1.0 - t)[None, :, None] + vertices[lower][:, None] * t[None, :, None]
+    origin = points + 3.0 * direction[:, None]
+    rays = scan_mesh.cast_rays(origin.reshape(-1, 3), np.repeat(-direction, samples, axis=0))
+    border = scan_mesh.boundary_vertex_mask
+    on_border = np.zeros(len(rays.hit), dtype=bool)
+    on_border[rays.hit] = border[scan_mesh.faces[rays.face_index[rays.hit]]].any(axis=1)
+    hole = (~rays.hit | on_border).reshape(len(upper), samples).any(axis=1)
+    depth = np.where(rays.hit, rays.distance_mm - 3.0, np.inf).reshape(len(upper), samples).max(axis=1)
+    contact = np.clip((open_mm - depth) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
+    contact[hole] = 0.0
+    return contact, hole
+
+
 def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, paths, *,
                    base_count: int, closed_mm: float = 1.5, open_mm: float = 3.0, projected_flag=np.uint8(1),
-                   outside_flag=np.uint8(4)) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+                   outside_flag=np.uint8(4), faces: NDArray | None = None
+                   ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Pull paired inner-lip vertices together where the lips touch (see the module notes).
 
     Parameters
@@ -131,6 +176,9 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
     else:
         opening = gap
     weight = np.clip((open_mm - opening) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
+    if faces is not None:
+        contact, hole = scan_contact(scan_mesh, vertices, faces, paths)
+        weight = np.where(hole, weight, np.maximum(weight, contact))
     pull = weight > 0
     if not pull.any():
         return vertices, face, bary, status

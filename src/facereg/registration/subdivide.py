@@ -623,7 +623,8 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         if paths is not None:
             before = vertices
             vertices, face, bary, status = close_lip_seam(mesh, vertices, face, bary, status, paths, base_count=b,
-                                                          projected_flag=PROJECTED, outside_flag=OUTSIDE)
+                                                          projected_flag=PROJECTED, outside_flag=OUTSIDE,
+                                                          faces=topology.faces)
             seam = np.any(vertices != before, axis=1)
             tied = np.stack(paths, axis=1)
             # every pair that meets (pulled together, or already one point) moves as one point
