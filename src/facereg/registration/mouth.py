@@ -137,7 +137,90 @@ def scan_contact(scan_mesh, vertices: NDArray, faces: NDArray, paths, *, samples
     depth = np.where(rays.hit, rays.distance_mm - 3.0, np.inf).reshape(len(upper), samples).max(axis=1)
     contact = np.clip((open_mm - depth) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
     contact[hole] = 0.0
-    return contact, hole
+    # a median over three neighbouring pairs: one pair alone (a hair-thin slit of the scan between
+    # touching lips, a lone ray through a crease) does not decide
+    return _median3(contact), _median3(hole.astype(np.float64)) > 0.5
+
+
+def _median3(values: NDArray) -> NDArray[np.float64]:
+    if len(values) < 3:
+        return np.asarray(values, dtype=np.float64)
+    padded = np.concatenate([values[:1], values, values[-1:]]).astype(np.float64)
+    return np.median(np.stack([padded[:-2], padded[1:-1], padded[2:]]), axis=0)
+
+
+def hold_partial_pairs(scan_mesh, repaired, held, pairs: NDArray, faces: NDArray, parent_normals: NDArray):
+    """Put partly pulled seam pairs the fold-over repair moved apart back where the seam closing left them.
+
+    A pair goes back (both vertices, with their scan triangle, barycentric and flags) where the
+    repair widened its gap and the move back turns no triangle around either vertex over against
+    its fold reference (tried together, then without the pairs next to a new fold, until none);
+    the pairs that cannot go all the way back go 3/4, 1/2 or 1/4 of the way (and onto the scan's
+    closest point).
+
+    Parameters
+    ----------
+    scan_mesh : FaceMesh
+        The scan (mm).
+    repaired, held : (vertices, face, bary, status)
+        The registration after the repair, and as the seam closing left it.
+    pairs : (k, 2) int
+        The partly pulled (upper, lower) pairs.
+    faces : (m, 3) int
+        The fine triangles.
+    parent_normals : (m, 3) float
+        Each fine triangle's fold reference normal (:func:`facereg.registration.quality.fold_reference_normals`
+        of its base triangle).
+
+    Returns
+    -------
+    vertices, face, bary, status : new arrays.
+    """
+    result = tuple(np.array(a, copy=True) for a in repaired)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if not len(pairs):
+        return result
+    vertices, held_vertices = result[0], held[0]
+    widened = (np.linalg.norm(vertices[pairs[:, 0]] - vertices[pairs[:, 1]], axis=1)
+               > np.linalg.norm(held_vertices[pairs[:, 0]] - held_vertices[pairs[:, 1]], axis=1) + 1e-6)
+    pairs = pairs[widened]
+    if not len(pairs):
+        return result
+    around = np.flatnonzero(np.isin(faces, pairs.ravel()).any(axis=1))
+    local = faces[around]
+
+    def folded(points):
+        normals = geometry.face_normals_unnormalized(points, local)
+        return np.einsum("ij,ij->i", normals, parent_normals[around]) < 0
+
+    before = folded(vertices)
+    current = vertices.copy()
+    for fraction in (1.0, 0.75, 0.5, 0.25):
+        trying = pairs
+        while len(trying):
+            chosen = trying.ravel()
+            trial = current.copy()
+            trial[chosen] += fraction * (held_vertices[chosen] - current[chosen])
+            if fraction < 1.0:
+                trial[chosen] = scan_mesh.closest_points(trial[chosen]).points
+            new = folded(trial) & ~before
+            if not new.any():
+                break
+            trying = trying[~np.isin(trying, local[new].ravel()).any(axis=1)]
+        if not len(trying):
+            continue
+        chosen = trying.ravel()
+        if fraction == 1.0:
+            for array, source in zip(result, held):
+                array[chosen] = source[chosen]
+        else:
+            closest = scan_mesh.closest_points(trial[chosen])
+            result[0][chosen], result[1][chosen], result[2][chosen] = closest.points, closest.face_index, closest.barycentric
+        current[chosen] = result[0][chosen]
+        pairs = pairs[~np.isin(pairs, chosen).any(axis=1)]
+        if not len(pairs):
+            break
+    return result
 
 
 def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, paths, *,

@@ -631,12 +631,22 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             tied = tied[np.all(vertices[tied[:, 0]] == vertices[tied[:, 1]], axis=1) & (tied[:, 0] != tied[:, 1])]
             seam[tied.ravel()] = False   # closed pairs move together; partly pulled ones stay
     if repair_folds:
-        from facereg.registration.quality import untangle
+        from facereg.registration.quality import fold_reference_normals, untangle
 
+        held = (vertices, face, bary, status)
         vertices, face, bary, status = untangle(scan, vertices, face, bary, status, topology, base_faces,
                                                 max_offset=max_offset, fixed=seam, tied=tied,
                                                 kernel_fixed=np.zeros(len(vertices), dtype=bool),
                                                 standing=base.region_mask("lips"))
+        if tied is not None and seam.any():   # partly pulled seam pairs the repair moved apart go back
+            from facereg.registration.mouth import hold_partial_pairs
+
+            pairs = np.stack(paths, axis=1)
+            reference = fold_reference_normals(vertices[:b], base_faces,
+                                               candidates=base.region_mask("lips"))[topology.face_parent]
+            vertices, face, bary, status = hold_partial_pairs(mesh, (vertices, face, bary, status), held,
+                                                              pairs[seam[pairs].all(axis=1)], topology.faces,
+                                                              reference)
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
     from facereg.registration.quality import fold_reference_normals
