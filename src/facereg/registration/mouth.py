@@ -96,16 +96,19 @@ def seam_gaps(vertices: NDArray, paths) -> NDArray[np.float64]:
     return np.linalg.norm(vertices[upper] - vertices[lower], axis=1)
 
 
-def scan_contact(scan_mesh, vertices: NDArray, faces: NDArray, paths, *, samples: int = 9, closed_mm: float = 1.0,
-                 open_mm: float = 2.0) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+def scan_contact(scan_mesh, vertices: NDArray, faces: NDArray, paths, *, samples: int = 9, closed_mm: float = 2.0,
+                 open_mm: float = 3.0) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """How far the scan shows the lips touching between each upper/lower inner-lip pair.
 
     Rays cast from in front (along the pair's mean vertex normal, from 3 mm out) at `samples`
     points of the segment between the two vertices: where the lips touch, every ray hits the
     scan's lip surface just behind the segment (the crease, under ~1 mm deep); where the mouth is
     open, rays miss (the scan's mouth opening is a hole), hit a triangle on the scan's border, or
-    reach the mouth's inside far behind. The largest depth gives the contact: 1 up to `closed_mm`,
-    0 from `open_mm`, linear between; 0 where a ray misses or hits the scan's border.
+    reach the teeth or the mouth's inside behind the gap, as deep next to the lips as in the middle
+    (a cliff, not a crease: the rays next to each vertex over half the deepest on average; teeth
+    1-3 mm behind an open mouth's lips on the synthetic disgust scans). The largest depth gives the
+    contact: 1 up to `closed_mm`, 0 from `open_mm`, linear between; 0 where a ray misses or hits
+    the scan's border, or on a cliff (then `hole` too).
 
     Parameters
     ----------
@@ -134,7 +137,14 @@ def scan_contact(scan_mesh, vertices: NDArray, faces: NDArray, paths, *, samples
     on_border = np.zeros(len(rays.hit), dtype=bool)
     on_border[rays.hit] = border[scan_mesh.faces[rays.face_index[rays.hit]]].any(axis=1)
     hole = (~rays.hit | on_border).reshape(len(upper), samples).any(axis=1)
-    depth = np.where(rays.hit, rays.distance_mm - 3.0, np.inf).reshape(len(upper), samples).max(axis=1)
+    profile = np.where(rays.hit, rays.distance_mm - 3.0, np.inf).reshape(len(upper), samples)
+    depth = profile.max(axis=1)
+    # touching lips meet in a crease, deepest in the middle and rising to each lip (the samples next
+    # to the vertices under a third of the deepest); an open mouth shows the teeth or its inside
+    # across the whole gap, about as deep next to the lips as in the middle (a cliff at the lip edge)
+    with np.errstate(invalid="ignore"):
+        cliff = (depth > 0.5) & (0.5 * (profile[:, 0] + profile[:, -1]) > 0.5 * depth)
+    hole |= cliff
     contact = np.clip((open_mm - depth) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
     contact[hole] = 0.0
     # a median over three neighbouring pairs: one pair alone (a hair-thin slit of the scan between
