@@ -46,6 +46,61 @@ def test_closed_mouth_registration_has_no_lip_opening_wider_than_half_a_millimet
     assert seam_gaps(registration.vertices, paths).max() <= 0.5
 
 
+def test_closed_mouth_with_template_landmarks_matched_onto_it_has_no_lip_opening(james, menpo_dir):
+    """The demo path: the template's landmarks matched onto james put his inner lip landmarks 4.6 mm
+    apart on a closed mouth; the scan (its lip surface continuous between the lips, a shallow crease)
+    decides that the lips touch, so no slit shows (4.6 mm before the scan was asked)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+    from facereg.landmarks.match import match_landmarks
+
+    mesh, _ = james
+    template = load_mesh(menpo_dir / "template.ply", unit="um", load_texture=False)
+    matched = match_landmarks(template, read_landmarks(menpo_dir / "template.ljson", unit="um"), mesh).landmarks
+    registration = register(mesh, matched, base="ibug68", levels=4)
+    paths = lip_seam_paths(registration.base, registration.faces)
+    names = list(matched.names)
+    assert np.linalg.norm(matched.positions[names.index("lip_inner_2")]
+                          - matched.positions[names.index("lip_inner_6")]) > 3.0   # the case, not a closed pair
+    assert seam_gaps(registration.vertices, paths).max() <= 0.5
+    assert registration.fold_count <= 5
+
+
+def _inner_lips_apart(landmarks, mm: float):
+    """`landmarks` with the upper inner lip points moved `mm`/2 up and the lower ones `mm`/2 down."""
+    from facereg.io.landmarks import Landmarks
+
+    names, positions = list(landmarks.names), np.array(landmarks.positions, dtype=np.float64)
+    up = positions[names.index("lip_inner_2")] - positions[names.index("lip_inner_6")]
+    up /= np.linalg.norm(up)
+    for i, sign in ((1, 1), (2, 1), (3, 1), (5, -1), (6, -1), (7, -1)):
+        positions[names.index(f"lip_inner_{i}")] += sign * 0.5 * mm * up
+    return Landmarks(scheme=landmarks.scheme, names=landmarks.names, positions=positions)
+
+
+def test_seam_closes_where_the_scan_shows_the_lips_touching_and_stays_open_over_a_mouth_opening(james):
+    """Inner lip landmarks 4 mm apart: on the closed scan the seam closes; with the scan cut open
+    between the lips (an open mouth's hole) the pairs stay apart."""
+    mesh, landmarks = james
+    apart = _inner_lips_apart(landmarks, 4.0)
+    closed = register(mesh, apart, base="ibug68", levels=4)
+    paths = lip_seam_paths(closed.base, closed.faces)
+    assert seam_gaps(closed.vertices, paths).max() <= 0.5
+    # cut the scan along the lips' crease (the polyline through the inner corners and the midpoints
+    # of the inner lip pairs): its triangles with a corner within 2 mm of it, a slit of a few mm
+    names = list(landmarks.names)
+    point = {i: landmarks.positions[names.index(f"lip_inner_{i}")] for i in range(8)}
+    crease = [point[0]] + [0.5 * (point[i] + point[8 - i]) for i in (1, 2, 3)] + [point[4]]
+    distance = np.full(len(mesh.vertices), np.inf)
+    for a, c in zip(crease[:-1], crease[1:]):
+        t = np.clip((mesh.vertices - a) @ (c - a) / ((c - a) @ (c - a)), 0.0, 1.0)
+        distance = np.minimum(distance, np.linalg.norm(mesh.vertices - (a + t[:, None] * (c - a)), axis=1))
+    near = (distance[mesh.faces] < 2.0).any(axis=1)
+    opened = register(FaceMesh(mesh.vertices, mesh.faces[~near]), apart, base="ibug68", levels=4)
+    gaps = seam_gaps(opened.vertices, lip_seam_paths(opened.base, opened.faces))
+    assert np.median(gaps) > 2.0
+
+
 def test_registration_of_a_scan_with_holes_has_unit_normals_and_few_fold_overs(james):
     mesh, landmarks = james
     holey = with_holes(mesh, landmarks)
