@@ -9,9 +9,14 @@ between the inner lip landmarks (:func:`lip_seam_paths`; the subdivision gives b
 and pulls each pair onto its
 midpoint's closest scan point where the lips are closed: where the inner-lip landmark pairs
 (``lip_inner_1``/``7``, ``2``/``6``, ``3``/``5``, 0 at the corners), interpolated along the contour,
-are closer than ``open_mm``, fully below ``closed_mm``, with a linear blend between. A partly open
-mouth is closed near its corners only, and the topology keeps the hole for animation (the paired
-vertices stay distinct).
+are closer than ``open_mm``, fully below ``closed_mm``, with a linear blend between, or where the
+scan shows the lips touching (:func:`scan_contact`: rays from in front across the pair reach the lip
+surface in a shallow crease, no hole, no cliff), whichever closes more; where the scan shows a hole
+or a cliff between the pair, the landmarks alone decide. Automatic landmarks can put a closed
+mouth's inner lip points 4-5 mm apart (the template's matched onto james: 4.6 mm), which the
+landmarks alone read as open. A partly open mouth is closed near its corners only, and the topology
+keeps the hole for animation (the paired vertices stay distinct). :func:`hold_partial_pairs` puts
+partly pulled pairs that the fold-over repair moved apart back where that turns nothing over.
 """
 
 from __future__ import annotations
@@ -225,7 +230,8 @@ def hold_partial_pairs(scan_mesh, repaired, held, pairs: NDArray, faces: NDArray
                 array[chosen] = source[chosen]
         else:
             closest = scan_mesh.closest_points(trial[chosen])
-            result[0][chosen], result[1][chosen], result[2][chosen] = closest.points, closest.face_index, closest.barycentric
+            result[0][chosen], result[1][chosen] = closest.points, closest.face_index
+            result[2][chosen] = closest.barycentric
         current[chosen] = result[0][chosen]
         pairs = pairs[~np.isin(pairs, chosen).any(axis=1)]
         if not len(pairs):
@@ -252,6 +258,9 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
     closed_mm, open_mm : float
         Where the lips' landmarks (interpolated along the contour) are closer than `closed_mm`
         the pairs meet; farther than `open_mm` they stay; linear in between.
+    faces : (m, 3) int, optional
+        The fine triangles: with them the scan decides too (:func:`scan_contact`); without, the
+        landmarks alone.
 
     Returns
     -------
