@@ -241,7 +241,7 @@ def hold_partial_pairs(scan_mesh, repaired, held, pairs: NDArray, faces: NDArray
 
 def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray, paths, *,
                    base_count: int, closed_mm: float = 1.5, open_mm: float = 3.0, projected_flag=np.uint8(1),
-                   outside_flag=np.uint8(4), faces: NDArray | None = None
+                   outside_flag=np.uint8(4), faces: NDArray | None = None, reach_mm: float = 5.0
                    ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Pull paired inner-lip vertices together where the lips touch (see the module notes).
 
@@ -261,6 +261,11 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
     faces : (m, 3) int, optional
         The fine triangles: with them the scan decides too (:func:`scan_contact`); without, the
         landmarks alone.
+    reach_mm : float
+        The scan closes pairs whose landmarks are up to `reach_mm` apart (0.5 mm blend beyond):
+        automatic landmarks on a closed mouth are a few mm apart (james 4.6 mm), while on an open
+        mouth whose registered contour landed on the teeth (synthetic disgust, 5.7-7.2 mm) the teeth
+        look like touching lips.
 
     Returns
     -------
@@ -280,6 +285,7 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
     weight = np.clip((open_mm - opening) / max(open_mm - closed_mm, 1e-9), 0.0, 1.0)
     if faces is not None:
         contact, hole = scan_contact(scan_mesh, vertices, faces, paths)
+        contact = contact * np.clip((reach_mm + 0.5 - opening) / 0.5, 0.0, 1.0)
         weight = np.where(hole, weight, np.maximum(weight, contact))
     pull = weight > 0
     if not pull.any():
