@@ -193,6 +193,89 @@ def eyeball_proxy(vertices: NDArray, status: NDArray, base, topology, *, outside
     return vertices
 
 
+def _enclosed(faces: NDArray, free: NDArray) -> NDArray[np.bool_]:
+    """(n,) the `free` vertices whose connected region does not reach the outer border."""
+    n = len(free)
+    edges = geometry.unique_edges(faces)
+    border = geometry.boundary_edges(faces)
+    border_roots = geometry.graph_component_roots(border, n)
+    on_border = np.zeros(n, dtype=bool)
+    on_border[border.ravel()] = True
+    roots, counts = np.unique(border_roots[on_border], return_counts=True)
+    outer = on_border & (border_roots == roots[np.argmax(counts)]) if len(roots) else on_border
+    inside = edges[free[edges[:, 0]] & free[edges[:, 1]]]
+    region = geometry.graph_component_roots(inside, n)
+    reaching = np.unique(region[outer & free])
+    return free & ~np.isin(region, reaching)
+
+
+def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray | None = None,
+                rounds: int = 4) -> NDArray[np.float64]:
+    """Vertices with the `free` ones moved onto the smoothest surface through all the others.
+
+    Where the scan has no surface (a hole, a region it did not see), the subdivision leaves each new
+    vertex at the midpoint of its parents: the fill is then the coarse triangles, faceted along
+    their edges, with a step where it meets the scan. Solving the (uniform) bi-Laplacian with the
+    other vertices held gives a surface that joins the scan with matching tangents (C1) and passes
+    through the held base points. Measured on the synthetic database (issue 15): a shadow hole beside
+    the nose and the unseen side of a turned head no longer show facets or a cliff at the border.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Registered vertices (mm).
+    faces : (m, 3) int
+        The registration's triangles.
+    free : (n,) bool
+        Vertices to place (the scan does not reach them); every connected region of them should
+        touch a held vertex (a tiny pull to their current position keeps the system regular).
+
+    Returns
+    -------
+    (n, 3) float64, a new array.
+    """
+    import scipy.sparse.linalg
+
+    start = np.array(vertices, dtype=np.float64)
+    free = np.array(free, dtype=bool)
+    import os
+    if os.environ.get("FILL_ENCLOSED", "1") == "1":
+        free = _enclosed(faces, free)
+    if not free.any():
+        return start
+    faces = np.asarray(faces)
+    n = len(start)
+    adjacency = geometry.vertex_adjacency(faces, n)
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    laplacian = (scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / degree) @ adjacency).tocsr()
+    folded_before = None
+    if reference is not None:
+        folded_before = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(start, faces), reference) < 0
+    vertices = start
+    for _ in range(rounds):
+        unknown = np.flatnonzero(free)
+        if unknown.size == 0:
+            return start
+        held = start.copy()
+        held[unknown] = 0.0
+        rows = laplacian[:, unknown]            # the bi-Laplacian energy |L x|^2 in the unknowns
+        system = (rows.T @ rows + 1e-9 * scipy.sparse.identity(unknown.size)).tocsc()
+        rhs = -(rows.T @ (laplacian @ held)) + 1e-9 * start[unknown]
+        vertices = start.copy()
+        vertices[unknown] = scipy.sparse.linalg.splu(system).solve(rhs)
+        if reference is None:
+            break
+        turned = (np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0) & ~folded_before
+        if not turned.any():
+            break
+        # keep the midpoints of the faces the fill would turn over, and one ring around them
+        keep = np.zeros(n, dtype=bool)
+        keep[faces[turned].ravel()] = True
+        keep[faces[keep[faces].any(axis=1)].ravel()] = True
+        free &= ~keep
+    return vertices
+
+
 # ----- attaching the bag to a mesh to export or render ------------------------------------------------
 #: sRGB of the bag near the lips and at its back.
 MOUTH_LIGHT = (118, 42, 46)

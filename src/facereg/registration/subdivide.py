@@ -513,7 +513,8 @@ def _umbrella(faces: NDArray, n: int) -> tuple["scipy.sparse.csr_matrix", NDArra
 def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: int = 4,
              relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5,
              landmark_tolerance_mm: float = 2.0, repair_folds: bool = True,
-             close_seam: bool = True, eye_proxy: bool = True, untangle_base: bool = True) -> Registration:
+             close_seam: bool = True, eye_proxy: bool = True, untangle_base: bool = True,
+             fill_holes: bool = True) -> Registration:
     """Register a scan into the shared topology of `base` subdivided `levels` times.
 
     Parameters
@@ -543,6 +544,10 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     close_seam : bool
         Close the lip seam where the lips touch (:func:`facereg.registration.mouth.close_lip_seam`;
         default on; bases without an inner lip contour are unaffected).
+    fill_holes : bool
+        Put the vertices the scan does not reach (holes, unseen parts) on the smoothest surface
+        through the others (:func:`facereg.registration.interior.fill_unseen`; default on; they
+        stay flagged OUTSIDE).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
@@ -616,6 +621,15 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             vertices, face, bary = _relax(scan, vertices, face, bary, status, fixed,
                                           subdivide(base, level).faces, relax_iterations, relax_step)
 
+    if fill_holes:
+        from facereg.registration.interior import fill_unseen
+
+        unseen = ((status & OUTSIDE) > 0) & (np.arange(len(status)) >= b)
+        from facereg.registration.quality import fold_reference_normals
+
+        reference = fold_reference_normals(vertices[:b], base_faces,
+                                           candidates=base.region_mask("lips"))[topology.face_parent]
+        vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
     if eye_proxy:
         from facereg.registration.interior import eyeball_proxy
 
