@@ -5,7 +5,7 @@ framing, ground-truth iBUG-68 landmarks, 2 holes per scan on average; generated 
 cache) and james of the menpo3d sample (its own landmarks, and the template's landmarks matched
 onto it as in the demo), each twice: with the default repair (:func:`facereg.registration.quality.untangle`
 and :func:`facereg.registration.mouth.close_lip_seam`) and without (``repair_folds=False,
-close_seam=False``, the registration before). Per scan: fold-overs, local flips, smallest angle,
+close_seam=False, fill_holes=False``, the registration before). Per scan: fold-overs, local flips, smallest angle,
 sliver share, normal jumps (:func:`facereg.registration.quality.mesh_quality`), coverage, the
 widest lip-seam gap and the time (the ratio repaired / plain measured in the same run).
 
@@ -60,7 +60,7 @@ def measure(mesh, landmarks, **options) -> dict:
 
 def both(mesh, landmarks) -> dict:
     return {"repaired": measure(mesh, landmarks), "plain": measure(mesh, landmarks, repair_folds=False,
-                                                                   close_seam=False)}
+                                                                   close_seam=False, fill_holes=False)}
 
 
 def corner_edit(mesh, landmarks) -> dict:

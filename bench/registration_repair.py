@@ -4,10 +4,10 @@ On the 3 people x neutral/joy/surprise synthetic scans of bench/registration.py 
 iBUG-68 landmarks, levels 4), :func:`facereg.registration.register` is run in three settings:
 
 * ``default``: fold-over repair (``untangle``), closed lip seam and eyeball proxy (the defaults);
-* ``no_repair``: ``repair_folds=False, close_seam=False`` (eyeball proxy still on; the "plain" of
+* ``no_repair``: ``repair_folds=False, close_seam=False, fill_holes=False`` (eyeball proxy still on; the "plain" of
   bench/mesh_quality.py);
-* ``plain``: ``repair_folds=False, close_seam=False, eye_proxy=False`` (the registration before
-  these three were added).
+* ``plain``: ``repair_folds=False, close_seam=False, eye_proxy=False, fill_holes=False`` (the
+  registration before these four were added).
 
 For each: the correspondence error of bench/registration.py's table (mean of s00 neutral vs
 surprise and s00 vs s01 neutral), the same-person / across-people summaries over all pairs
@@ -36,8 +36,8 @@ from facereg.models.ict import load_ict  # noqa: E402
 from facereg.registration import FALLBACK, PROJECTED, load_base, register, subdivide  # noqa: E402
 from facereg.registration.evaluate import error_table, vertex_zones  # noqa: E402
 
-VARIANTS = {"default": {}, "no_repair": {"repair_folds": False, "close_seam": False},
-            "plain": {"repair_folds": False, "close_seam": False, "eye_proxy": False}}
+VARIANTS = {"default": {}, "no_repair": {"repair_folds": False, "close_seam": False, "fill_holes": False},
+            "plain": {"repair_folds": False, "close_seam": False, "eye_proxy": False, "fill_holes": False}}
 
 
 def summary(errors: list, zones: list) -> dict:

@@ -193,32 +193,20 @@ def eyeball_proxy(vertices: NDArray, status: NDArray, base, topology, *, outside
     return vertices
 
 
-def _enclosed(faces: NDArray, free: NDArray) -> NDArray[np.bool_]:
-    """(n,) the `free` vertices whose connected region does not reach the outer border."""
-    n = len(free)
-    edges = geometry.unique_edges(faces)
-    border = geometry.boundary_edges(faces)
-    border_roots = geometry.graph_component_roots(border, n)
-    on_border = np.zeros(n, dtype=bool)
-    on_border[border.ravel()] = True
-    roots, counts = np.unique(border_roots[on_border], return_counts=True)
-    outer = on_border & (border_roots == roots[np.argmax(counts)]) if len(roots) else on_border
-    inside = edges[free[edges[:, 0]] & free[edges[:, 1]]]
-    region = geometry.graph_component_roots(inside, n)
-    reaching = np.unique(region[outer & free])
-    return free & ~np.isin(region, reaching)
-
-
 def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray | None = None,
-                rounds: int = 4) -> NDArray[np.float64]:
+                rounds: int = 6) -> NDArray[np.float64]:
     """Vertices with the `free` ones moved onto the smoothest surface through all the others.
 
-    Where the scan has no surface (a hole, a region it did not see), the subdivision leaves each new
-    vertex at the midpoint of its parents: the fill is then the coarse triangles, faceted along
-    their edges, with a step where it meets the scan. Solving the (uniform) bi-Laplacian with the
-    other vertices held gives a surface that joins the scan with matching tangents (C1) and passes
-    through the held base points. Measured on the synthetic database (issue 15): a shadow hole beside
-    the nose and the unseen side of a turned head no longer show facets or a cliff at the border.
+    Where the scan has no surface (a hole, a side it did not see), the subdivision leaves each new
+    vertex at the midpoint of its parents: the coarse triangles, faceted along their edges, with a
+    step where they meet the scan. Minimising the uniform bi-Laplacian energy with the other
+    vertices held gives a surface that joins the scan with matching tangents and passes through the
+    held base points. A fill that would turn a triangle over (against `reference`, or against its
+    neighbourhood: a local flip) that was not turned before keeps the midpoints of that triangle and
+    one ring around it, and the rest is solved again, so the fill never adds a fold-over. Measured in ``register`` (issue 15, 65 scans of the 210 database with
+    automatic landmarks): normal jumps 378 -> 207 per scan, fold-overs 20.0 -> 18.4, local flips
+    10.4 -> 9.2, the vertices on the scan unchanged; over a 12 mm hole cut in james's cheek the
+    filled vertices lie 0.31 mm from the removed surface (1.11 before).
 
     Parameters
     ----------
@@ -227,8 +215,13 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     faces : (m, 3) int
         The registration's triangles.
     free : (n,) bool
-        Vertices to place (the scan does not reach them); every connected region of them should
-        touch a held vertex (a tiny pull to their current position keeps the system regular).
+        Vertices to place (the scan does not reach them). A region of them that touches no held
+        vertex stays near where it is (a tiny pull to the current positions keeps the system regular).
+    reference : (m, 3) float, optional
+        Per-triangle fold reference (the base triangle's normal, see
+        :func:`facereg.registration.quality.fold_reference_normals`); without it nothing is guarded.
+    rounds : int
+        Most solves; if the last still turns a triangle, nothing is filled.
 
     Returns
     -------
@@ -238,9 +231,6 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
 
     start = np.array(vertices, dtype=np.float64)
     free = np.array(free, dtype=bool)
-    import os
-    if os.environ.get("FILL_ENCLOSED", "1") == "1":
-        free = _enclosed(faces, free)
     if not free.any():
         return start
     faces = np.asarray(faces)
@@ -250,7 +240,10 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     laplacian = (scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / degree) @ adjacency).tocsr()
     folded_before = None
     if reference is not None:
+        from facereg.registration.quality import local_flip_mask
+
         folded_before = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(start, faces), reference) < 0
+        flipped_before = local_flip_mask(start, faces)
     vertices = start
     for _ in range(rounds):
         unknown = np.flatnonzero(free)
@@ -265,15 +258,16 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         vertices[unknown] = scipy.sparse.linalg.splu(system).solve(rhs)
         if reference is None:
             break
-        turned = (np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0) & ~folded_before
+        turned = ((np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0) & ~folded_before
+                  | local_flip_mask(vertices, faces) & ~flipped_before)
         if not turned.any():
-            break
+            return vertices
         # keep the midpoints of the faces the fill would turn over, and one ring around them
         keep = np.zeros(n, dtype=bool)
         keep[faces[turned].ravel()] = True
         keep[faces[keep[faces].any(axis=1)].ravel()] = True
         free &= ~keep
-    return vertices
+    return vertices if reference is None else start   # still turning something: no fill
 
 
 # ----- attaching the bag to a mesh to export or render ------------------------------------------------

@@ -621,19 +621,14 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             vertices, face, bary = _relax(scan, vertices, face, bary, status, fixed,
                                           subdivide(base, level).faces, relax_iterations, relax_step)
 
-    if fill_holes:
-        from facereg.registration.interior import fill_unseen
-
-        unseen = ((status & OUTSIDE) > 0) & (np.arange(len(status)) >= b)
-        from facereg.registration.quality import fold_reference_normals
-
-        reference = fold_reference_normals(vertices[:b], base_faces,
-                                           candidates=base.region_mask("lips"))[topology.face_parent]
-        vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
     if eye_proxy:
         from facereg.registration.interior import eyeball_proxy
 
+        before_proxy = vertices
         vertices = eyeball_proxy(vertices, status, base, topology, outside_flag=OUTSIDE)
+        on_eyeball = np.any(vertices != before_proxy, axis=1)
+    else:
+        on_eyeball = np.zeros(len(vertices), dtype=bool)
     seam = np.zeros(len(vertices), dtype=bool)
     tied = None
     if close_seam:
@@ -656,6 +651,16 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
                                                 max_offset=max_offset, fixed=seam, tied=tied,
                                                 kernel_fixed=np.zeros(len(vertices), dtype=bool),
                                                 standing=base.region_mask("lips"))
+    if fill_holes:
+        from facereg.registration.interior import fill_unseen
+        from facereg.registration.quality import fold_reference_normals
+
+        unseen = ((status & OUTSIDE) > 0) & (np.arange(len(status)) >= b) & ~on_eyeball & ~seam
+        if tied is not None:
+            unseen[tied.ravel()] = False
+        reference = fold_reference_normals(vertices[:b], base_faces,
+                                           candidates=base.region_mask("lips"))[topology.face_parent]
+        vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
     from facereg.registration.quality import fold_reference_normals
