@@ -513,7 +513,8 @@ def _umbrella(faces: NDArray, n: int) -> tuple["scipy.sparse.csr_matrix", NDArra
 def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: int = 4,
              relax_iterations: int = 0, relax_step: float = 0.3, max_offset: float = 0.5,
              landmark_tolerance_mm: float = 2.0, repair_folds: bool = True,
-             close_seam: bool = True, eye_proxy: bool = True, untangle_base: bool = True) -> Registration:
+             close_seam: bool = True, eye_proxy: bool = True, untangle_base: bool = True,
+             fill_holes: bool = True) -> Registration:
     """Register a scan into the shared topology of `base` subdivided `levels` times.
 
     Parameters
@@ -543,6 +544,10 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     close_seam : bool
         Close the lip seam where the lips touch (:func:`facereg.registration.mouth.close_lip_seam`;
         default on; bases without an inner lip contour are unaffected).
+    fill_holes : bool
+        Put the vertices the scan does not reach (holes, unseen parts) on the smoothest surface
+        through the others (:func:`facereg.registration.interior.fill_unseen`; default on; they
+        stay flagged OUTSIDE).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
@@ -619,7 +624,11 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     if eye_proxy:
         from facereg.registration.interior import eyeball_proxy
 
+        before_proxy = vertices
         vertices = eyeball_proxy(vertices, status, base, topology, outside_flag=OUTSIDE)
+        on_eyeball = np.any(vertices != before_proxy, axis=1)
+    else:
+        on_eyeball = np.zeros(len(vertices), dtype=bool)
     seam = np.zeros(len(vertices), dtype=bool)
     tied = None
     if close_seam:
@@ -636,8 +645,13 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             # every pair that meets (pulled together, or already one point) moves as one point
             tied = tied[np.all(vertices[tied[:, 0]] == vertices[tied[:, 1]], axis=1) & (tied[:, 0] != tied[:, 1])]
             seam[tied.ravel()] = False   # closed pairs move together; partly pulled ones stay
+    from facereg.registration.quality import fold_reference_normals
+
+    # the base points no longer move: one fold reference per fine triangle for the stages below
+    reference = fold_reference_normals(vertices[:b], base_faces,
+                                       candidates=base.region_mask("lips"))[topology.face_parent]
     if repair_folds:
-        from facereg.registration.quality import fold_reference_normals, untangle
+        from facereg.registration.quality import untangle
 
         held = (vertices, face, bary, status)
         vertices, face, bary, status = untangle(scan, vertices, face, bary, status, topology, base_faces,
@@ -648,18 +662,19 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             from facereg.registration.mouth import hold_partial_pairs
 
             pairs = np.stack(paths, axis=1)
-            reference = fold_reference_normals(vertices[:b], base_faces,
-                                               candidates=base.region_mask("lips"))[topology.face_parent]
             vertices, face, bary, status = hold_partial_pairs(mesh, (vertices, face, bary, status), held,
                                                               pairs[seam[pairs].all(axis=1)], topology.faces,
                                                               reference)
+    if fill_holes:
+        from facereg.registration.interior import fill_unseen
+
+        unseen = ((status & OUTSIDE) > 0) & (np.arange(len(status)) >= b) & ~on_eyeball & ~seam
+        if tied is not None:
+            unseen[tied.ravel()] = False
+        vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
-    from facereg.registration.quality import fold_reference_normals
-
-    parent_normals = fold_reference_normals(vertices[:b], base_faces,
-                                            candidates=base.region_mask("lips"))[topology.face_parent]
-    fold_mask = np.einsum("ij,ij->i", fine_normals, parent_normals) < 0
+    fold_mask = np.einsum("ij,ij->i", fine_normals, reference) < 0
     uv = None
     if mesh.uv is not None:
         uv = np.einsum("kj,kjd->kd", bary, mesh.uv[mesh.face_uv[face]])
