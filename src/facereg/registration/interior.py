@@ -203,12 +203,13 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     vertices held gives a surface that joins the scan with matching tangents and passes through the
     held base points. A fill that would turn a triangle over (against `reference`, or against its
     neighbourhood: a local flip) that was not turned before keeps the midpoints of that triangle and
-    one ring around it, and the rest is solved again, so the fill never adds a fold-over. Measured in ``register`` (issue 15, 65 scans of the 210 database with
-    automatic landmarks): normal jumps 378 -> 207 per scan, fold-overs 20.0 -> 18.4, local flips
-    10.4 -> 9.2, the vertices on the scan unchanged; over a 12 mm hole cut in james's cheek the
-    filled vertices lie 0.31 mm from the removed surface (1.11 before). Solved by libigl's `min_quad_with_fixed` (its sparse
-    Cholesky; equal to scipy's `splu` to 1e-10 mm), since importing scipy.sparse.linalg would add 0.15 s to
-    `register`.
+    one ring around it, and the rest is solved again, so the fill never adds a fold-over. Measured
+    in ``register`` (issue 15, 65 scans of the 210 database with automatic landmarks): normal jumps
+    378 -> 210 per scan, fold-overs 20.0 -> 18.3, local flips 10.4 -> 9.2, the vertices on the scan
+    unchanged; over a 12 mm hole cut in james's cheek the filled vertices lie 0.31 mm from the
+    removed surface (1.11 before). Solved by libigl's ``min_quad_with_fixed`` (its sparse Cholesky;
+    equal to scipy's ``splu`` to 1e-10 mm): importing scipy.sparse.linalg would add 0.15 s to
+    ``register``.
 
     Parameters
     ----------
