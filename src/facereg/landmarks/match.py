@@ -55,6 +55,8 @@ Pipeline
    serves one landmark (the paper's isomorphism).
 6. Refinement (``refine_radius_mm``, 5 mm): each landmark moves to the input vertex within that
    radius minimising the same E with its neighbours at their final positions (two sweeps).
+7. Mouth corners (``lip_corners``, inputs with real colour): moved outward to the ends of the
+   input's lip colour (:mod:`facereg.landmarks.mouth`; see "Mouth corners from the lip colour").
 
 Measurements (bench/landmarks.py; tuned on a synthetic database of seed 1, 4-6 subjects, final
 figures on seed 0 in bench/results/landmarks.json)
@@ -187,6 +189,28 @@ on a mirrored neck, 15 mm off). Measured, before / after:
 A model whose landmarks are all on its surface (e.g. the real template and james) is used as it
 is: template -> james 7.63 / 4.42 mm and james -> MeshMonk demo face
 3.46 mm, unchanged.
+
+Mouth corners from the lip colour (an expression's mouth, not the model's)
+--------------------------------------------------------------------------
+The deformation is point-to-plane: nothing pulls the model's mouth along the skin, so a smile
+kept most of the neutral model's width. Widened database, every third pair (seed 0, session 7),
+protocol II neutral -> joy: the found mouth 47-57 mm wide against 58-73 mm, the corners 4-13 mm
+inside and 1-5 mm below the true ones, the lip points between them compressed in proportion
+(outer lip 49 / 50 / 51: 4.4 / 2.3 / 0.1 mm inside); the structural matching (4 mm gate, prior,
+edges compared with the deformed model's) leaves them there (P0 and final errors within 0.5 mm).
+Where the input has real colour, the lips are redder than the skin (green/red ratio ~0.4 against
+~0.75 on the synthetic texture) and the true corner is where that colour ends;
+:func:`facereg.landmarks.mouth.lip_colour_corners` moves each corner to the farthest-out
+lip-coloured vertex along the corner-to-corner axis within 12 mm, outward only (pressed lips in
+anger thin their colour 2-3 mm before the corner: moving inward too took anger's corners from
+1.32 to 2.89 mm), and not when the lips are not redder than the skin by 0.12. Measured on the
+corners alone, offline on the found landmarks of every third pair (textured inputs, 157
+corners): 3.06 mm / 7 mismatches -> 2.18 mm / 0 (joy 5.49 -> 2.50 mm, anger / sadness / disgust
+unchanged, surprise 2.03 -> 2.22, fear 2.35 -> 2.78 mm). In the pipeline, before / after:
+
+MOUTH_RESULTS_PLACEHOLDER
+
+Not done: the lip points between the corners (49, 53, 55, 59, 60, 64) could follow in proportion.
 
 Choices where the paper is vague
 --------------------------------
@@ -738,7 +762,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     deform: bool = True, deform_options: dict | None = None,
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
                     shape_prior_weight: float | None = 2.0,
-                    give_up_shape_distance: float | None = None,
+                    give_up_shape_distance: float | None = None, lip_corners: bool = True,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
     """One matching run (no plausibility check): see :func:`match_landmarks` and the module docstring.
 
@@ -807,6 +831,11 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         Procrustes distance to the model's (visible brows, nose and eyes, see
         :func:`facereg.landmarks.plausibility.configuration_distances`) exceeds this: the run
         would be refused anyway, and the attributes, candidates and matching are ~2/3 of its cost.
+    lip_corners : bool
+        After the matching, move the mouth corners (iBUG 48, 54) outward to the ends of the
+        input's lip colour when the input has real colour (and `use_color`):
+        :func:`facereg.landmarks.mouth.lip_colour_corners`, measured in the module docstring
+        ("Mouth corners from the lip colour").
     rng : Generator, int or None
         Seeds the candidate grid.
 
@@ -1018,6 +1047,16 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     positions[m] = crop.vertices[near[j]]
                     cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
 
+    # 6. Mouth corners at the ends of the input's lip colour (an expression's mouth, not the model's).
+    if lip_corners and use_color and input_mesh.has_real_color:
+        from facereg.attributes import vertex_colors
+        from facereg.landmarks.mouth import lip_colour_corners
+
+        crop_rgb = vertex_colors(crop)
+        if crop_rgb is not None:
+            moved = lip_colour_corners(crop.vertices, crop_rgb, positions, names, tree=crop.kdtree)
+            moved[pinned_index] = positions[pinned_index]
+            positions = moved
     positions[~visible] = deformed_model_landmarks[~visible]   # not snapped onto a border
     scoring = LandmarkScoring(costs, crop=crop, attributes=input_attr,
                               hk_known=region_distance <= gate_radius_mm + refine_radius_mm + 1.0,
