@@ -282,13 +282,13 @@ def test_landmarks_a_shoulders_model_did_not_see_are_found_on_its_mirror_side(tm
 
 
 def test_smiling_mouth_corners_follow_the_input_lips_not_the_neutral_model(tmp_path, ict_archive):
-    """The widened benchmark's pair s10 neutral -> s10 joy (protocol II, textured): the deformation
-    kept most of the neutral mouth's width (point-to-plane has no pull along the skin), so the
-    found smile was 54 mm wide against 71 mm and its right corner 24 mm off (13 mm inside, 18 mm
-    below; the other 8 mm). Moving the corners to the ends of the input's lip colour
-    (facereg.landmarks.mouth) finds both within 5 mm."""
-    model_mesh, model_lm = _wide_bench_scan(tmp_path, 10, "neutral")
-    scan, truth = _wide_bench_scan(tmp_path, 10, "joy")
+    """The widened benchmark's pair s01 neutral (whole head) -> s01 joy (head and shoulders),
+    protocol II, textured: the deformation kept most of the neutral mouth's width (point-to-plane
+    has no pull along the skin), so the found smile was 50 mm wide against 64 mm and its corners
+    10.9 and 9.7 mm off (7 mm inside, 3-4 mm below), both mismatches. Moving the corners to the
+    ends of the input's lip colour (facereg.landmarks.mouth) measured 1.9 and 2.1 mm."""
+    model_mesh, model_lm = _wide_bench_scan(tmp_path, 1, "neutral")
+    scan, truth = _wide_bench_scan(tmp_path, 1, "joy")
     result = require_plausible(match_landmarks(model_mesh, model_lm, scan))
     error = np.linalg.norm(result.landmarks.positions - truth.positions, axis=1)
-    assert error[[48, 54]].max() < 5.0, error[[48, 54]]
+    assert error[[48, 54]].max() < 4.0, error[[48, 54]]

@@ -208,9 +208,20 @@ corners alone, offline on the found landmarks of every third pair (textured inpu
 corners): 3.06 mm / 7 mismatches -> 2.18 mm / 0 (joy 5.49 -> 2.50 mm, anger / sadness / disgust
 unchanged, surprise 2.03 -> 2.22, fear 2.35 -> 2.78 mm). In the pipeline, before / after:
 
-MOUTH_RESULTS_PLACEHOLDER
-
-Not done: the lip points between the corners (49, 53, 55, 59, 60, 64) could follow in proportion.
+* Quick set (45 pairs, the 44 returned by both; other groups bit-identical): mouth 0.71 % /
+  2.09 -> 0.36 % / 1.94 mm, all 0.98 % / 2.02 -> 0.87 % / 1.98 mm; mouth per expression joy 4.5 %
+  / 3.46 -> 2.2 % / 2.65 mm, fear 2.14 -> 1.73, sadness 1.28 -> 1.37, surprise 1.46 -> 1.58 mm,
+  the rest unchanged.
+* Every third pair (137; 134 returned by both), corners only (before the lip points between
+  followed): mouth 0.58 % / 2.19 -> 0.29 % / 2.11 mm, all 1.04 % / 2.19 -> 0.95 % / 2.16 mm. The
+  points between following, estimated offline on the pairs whose corners moved (296 points):
+  2.91 -> 2.00 mm (joy 3.00 -> 1.96 mm).
+* FULL_RUN_PLACEHOLDER
+* The real cases are unchanged (template -> james 7.63 / 4.42 mm, james -> MeshMonk demo face
+  3.46 mm: the demo face has no colour, james's corners do not move).
+* Left: corners the deformation put 10-24 mm off with a large vertical error (e.g. s10 joy's
+  right corner 18 mm low, with its half of the mouth; s02, s16, s26 one corner each) are not
+  within reach of this rule; geometry-only inputs keep the deformation's mouth.
 
 Choices where the paper is vague
 --------------------------------
