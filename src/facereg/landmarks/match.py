@@ -216,7 +216,10 @@ unchanged, surprise 2.03 -> 2.22, fear 2.35 -> 2.78 mm). In the pipeline, before
   followed): mouth 0.58 % / 2.19 -> 0.29 % / 2.11 mm, all 1.04 % / 2.19 -> 0.95 % / 2.16 mm. The
   points between following, estimated offline on the pairs whose corners moved (296 points):
   2.91 -> 2.00 mm (joy 3.00 -> 1.96 mm).
-* FULL_RUN_PLACEHOLDER
+* The full 409 pairs (bench/results/landmarks_wide_full_s7.json -> _full_s7_lip.json): 0 / 0
+  catastrophic, refused 2.9 / 2.9 % (the same 12 pairs), mismatch 0.85 -> 0.82 %, mean 2.08 ->
+  2.06 mm; textured inputs 0.79 % / 2.05 -> 0.7 % / 2.02 mm, untextured unchanged (2.18 mm); snap
+  unchanged (15.31 mm). The step costs ~0.02-0.08 s CPU on a 38k-vertex scan.
 * The real cases are unchanged (template -> james 7.63 / 4.42 mm, james -> MeshMonk demo face
   3.46 mm: the demo face has no colour, james's corners do not move).
 * Left: corners the deformation put 10-24 mm off with a large vertical error (e.g. s10 joy's
