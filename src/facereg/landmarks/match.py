@@ -1061,6 +1061,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     positions[m] = crop.vertices[near[j]]
                     cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
 
+    lip_moved = np.zeros(k, dtype=bool)
     # 6. Mouth corners at the ends of the input's lip colour (an expression's mouth, not the model's).
     if lip_corners and use_color and input_mesh.has_real_color:
         from facereg.attributes import vertex_colors
@@ -1070,6 +1071,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         if crop_rgb is not None:
             moved = lip_colour_corners(crop.vertices, crop_rgb, positions, names, tree=crop.kdtree)
             moved[pinned_index] = positions[pinned_index]
+            lip_moved = (moved != positions).any(axis=1)
             positions = moved
     positions[~visible] = deformed_model_landmarks[~visible]   # not snapped onto a border
     scoring = LandmarkScoring(costs, crop=crop, attributes=input_attr,
@@ -1079,6 +1081,13 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     if len(pinned_index):
         vertex_index[pinned_index] = input_mesh.kdtree.query(positions[pinned_index])[1]
     positions = geometry.transform_points(positions, rigid)
+    if lip_moved.any():   # their costs, and their neighbours' (structure), where they are now
+        rescore = lip_moved.copy()
+        for m in np.flatnonzero(lip_moved):
+            rescore[list(neighbors[m])] = True
+        rescore[pinned_index] = False
+        total, d_a, d_s = scoring.terms(positions)
+        cost[rescore], d_a_out[rescore], d_s_out[rescore] = total[rescore], d_a[rescore], d_s[rescore]
     greedy_positions = geometry.transform_points(greedy_positions, rigid)
     p0 = geometry.transform_points(p0, rigid)
     cand_points = geometry.transform_points(cand_points, rigid)
@@ -1123,6 +1132,12 @@ class LandmarkScoring:
         return self._hk[corners]
 
     def __call__(self, positions: ArrayLike, context: ArrayLike | None = None) -> NDArray[np.float64]:
+        return self.terms(positions, context)[0]
+
+    def terms(self, positions: ArrayLike, context: ArrayLike | None = None
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(k,) E, d_A and d_S of each landmark at `positions` (k, 3) mm on the input, neighbours
+        at `context` (default `positions`)."""
         points = geometry.transform_points(np.asarray(positions, dtype=np.float64).reshape(-1, 3),
                                            self._to_canonical)
         k = len(self._costs.p0)
@@ -1135,7 +1150,7 @@ class LandmarkScoring:
         hk = np.einsum("kj,kjd->kd", closest.barycentric, self._hk_at(corners))
         color = (None if self._color is None
                  else np.einsum("kj,kjd->kd", closest.barycentric, self._color[corners]))
-        return self._costs.total(np.arange(k), points, color, hk, around)[0]
+        return self._costs.total(np.arange(k), points, color, hk, around)
 
 
 def score_landmarks(result: MatchResult, positions: ArrayLike, *, context: ArrayLike | None = None
