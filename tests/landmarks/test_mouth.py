@@ -48,3 +48,20 @@ def test_corners_never_move_inward_nor_without_lip_contrast_nor_for_other_scheme
     vertices, colors, positions = _plane_with_lips(32.0)
     names = [f"p{i}" for i in range(68)]
     assert np.array_equal(lip_colour_corners(vertices, colors, positions, names), positions)
+
+
+def test_a_fixed_corner_stays_and_its_side_of_the_lips_with_it():
+    """The far corner of a turned head has no surface under it: the matcher puts it back on the
+    deformed model afterwards, so its lip points must not follow a move that is undone (on a
+    profile scan of the 210 database they moved 7-11 mm and turned the lips' base triangles
+    over: 538 fold-overs in its registration, 34 without)."""
+    vertices, colors, positions = _plane_with_lips(32.0)
+    fixed = np.zeros(68, dtype=bool)
+    fixed[54] = True
+    moved = lip_colour_corners(vertices, colors, positions, IBUG68_NAMES, fixed=fixed)
+    assert np.allclose(moved[48], (-32.0, 0.0, 0.0), atol=0.8)      # the free corner still moves
+    assert np.array_equal(moved[54], positions[54])
+    right_side = [i for i in range(49, 68) if positions[i, 0] > 0]
+    assert right_side and np.array_equal(moved[right_side], positions[right_side])
+    left_side = [i for i in (61, 67) if positions[i, 0] < 0]
+    assert np.all(np.abs(moved[left_side, 0]) > np.abs(positions[left_side, 0]))

@@ -222,6 +222,10 @@ unchanged, surprise 2.03 -> 2.22, fear 2.35 -> 2.78 mm). In the pipeline, before
   unchanged (15.31 mm). The step costs ~0.02-0.08 s CPU on a 38k-vertex scan.
 * The real cases are unchanged (template -> james 7.63 / 4.42 mm, james -> MeshMonk demo face
   3.46 mm: the demo face has no colour, james's corners do not move).
+* A corner with no surface under it (the far corner of a turned head) is reset to the deformed
+  model afterwards, but its side's lip points had followed its move (7-11 mm on the profile scan
+  s21/fear of the 210 database, whose registration then had 538 fold-overs instead of 34): such a
+  corner and its side now stay. Quick set: mismatch 0.87 % both, mean 1.981 -> 1.977 mm.
 * Left: corners the deformation put 10-24 mm off with a large vertical error (e.g. s10 joy's
   right corner 18 mm low, with its half of the mouth; s02, s16, s26 one corner each) are not
   within reach of this rule; geometry-only inputs keep the deformation's mouth.
@@ -1069,8 +1073,11 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
 
         crop_rgb = vertex_colors(crop)
         if crop_rgb is not None:
-            moved = lip_colour_corners(crop.vertices, crop_rgb, positions, names, tree=crop.kdtree)
-            moved[pinned_index] = positions[pinned_index]
+            # a corner with no surface under it (reset to the deformed model below) stays, and so
+            # do its side's lip points: they would follow a move that is then undone
+            stay = ~visible
+            stay[pinned_index] = True
+            moved = lip_colour_corners(crop.vertices, crop_rgb, positions, names, tree=crop.kdtree, fixed=stay)
             lip_moved = (moved != positions).any(axis=1)
             positions = moved
     positions[~visible] = deformed_model_landmarks[~visible]   # not snapped onto a border

@@ -33,7 +33,8 @@ def _redness(colors: NDArray) -> NDArray[np.float64]:
 
 
 def lip_colour_corners(vertices: ArrayLike, colors: ArrayLike, positions: ArrayLike, names, *,
-                       search_radius_mm: float = SEARCH_RADIUS_MM, tree=None) -> NDArray[np.float64]:
+                       search_radius_mm: float = SEARCH_RADIUS_MM, tree=None,
+                       fixed: ArrayLike | None = None) -> NDArray[np.float64]:
     """`positions` (68, 3) mm with the mouth corners (iBUG 48, 54) moved to the lateral ends of the
     lip colour; unchanged when the names are not iBUG-68's or the lips are not redder than the skin.
 
@@ -51,6 +52,9 @@ def lip_colour_corners(vertices: ArrayLike, colors: ArrayLike, positions: ArrayL
         How far a corner may move.
     tree : scipy.spatial.cKDTree, optional
         Of `vertices` (built when not given).
+    fixed : (68,) bool, optional
+        Landmarks that stay (pinned, or with no surface under them: the far corner of a turned
+        head); a side whose corner stays keeps its lip points too.
 
     Lip colour: green/red ratio below the midpoint of the lips' (median within 2 mm of the inner-lip
     points 61-63, 65-67) and the skin's (median over vertices 12-20 mm from the mouth's centre
@@ -94,7 +98,10 @@ def lip_colour_corners(vertices: ArrayLike, colors: ArrayLike, positions: ArrayL
         return positions
     threshold = 0.5 * (lip_value + skin_value)
     out = positions.copy()
+    fixed = np.zeros(len(positions), dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
     for index, sign in zip(_CORNERS, (-1.0, 1.0)):
+        if fixed[index]:
+            continue
         near = np.asarray(tree.query_ball_point(positions[index], search_radius_mm), dtype=np.int64)
         near = near[ratio[near] < threshold]
         if len(near) < 3:
@@ -112,7 +119,7 @@ def lip_colour_corners(vertices: ArrayLike, colors: ArrayLike, positions: ArrayL
     corner = np.where(lateral > 0, _CORNERS[1], _CORNERS[0])
     fraction = np.clip(np.abs(lateral) / (0.5 * width), 0.0, 1.0)
     shift = fraction[:, None] * (out[corner] - positions[corner])
-    moving = np.abs(shift).sum(axis=1) > 0
+    moving = (np.abs(shift).sum(axis=1) > 0) & ~fixed[between]
     if moving.any():
         moved = positions[between[moving]] + shift[moving]
         out[between[moving]] = vertices[tree.query(moved)[1]]
