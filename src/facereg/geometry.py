@@ -181,6 +181,16 @@ def vertex_adjacency(faces: NDArray, vertex_count: int, *, weights: NDArray | No
     return (adjacency + adjacency.T).tocsr()
 
 
+def uniform_laplacian(adjacency: "scipy.sparse.spmatrix") -> "scipy.sparse.csr_matrix":
+    """(n, n) ``I - D^-1 A``, the uniform (umbrella) Laplacian of a sparse adjacency `A` (an
+    isolated vertex keeps its own row: degree taken as at least 1)."""
+    import scipy.sparse
+
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    n = adjacency.shape[0]
+    return (scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / degree) @ adjacency).tocsr()
+
+
 def edge_length_adjacency(vertices: NDArray, faces: NDArray, *, edges: NDArray | None = None
                           ) -> "scipy.sparse.csr_matrix":
     """(n, n) sparse adjacency whose values are edge lengths in mm (for Dijkstra)."""

@@ -741,9 +741,7 @@ def _node_laplacian(nodes: NDArray, k: int = 8, *, node_sides: NDArray | None = 
         keep = node_sides[adjacency.row] * node_sides[adjacency.col] >= 0
         adjacency = scipy.sparse.coo_matrix((adjacency.data[keep], (adjacency.row[keep], adjacency.col[keep])),
                                             shape=(n, n))
-    adjacency = adjacency.tocsr()
-    degree = np.asarray(adjacency.sum(axis=1)).ravel()
-    return scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
+    return geometry.uniform_laplacian(adjacency.tocsr())
 
 
 def _field_rows(index: NDArray, weight: NDArray, vectors: NDArray | None, n_nodes: int):

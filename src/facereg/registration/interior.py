@@ -238,9 +238,7 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         return start
     faces = np.asarray(faces)
     n = len(start)
-    adjacency = geometry.vertex_adjacency(faces, n)
-    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
-    laplacian = (scipy.sparse.identity(n, format="csr") - scipy.sparse.diags(1.0 / degree) @ adjacency).tocsr()
+    laplacian = geometry.uniform_laplacian(geometry.vertex_adjacency(faces, n))
     # |L x|^2 + 1e-9 |x - start|^2 (the tiny pull keeps a region touching no held vertex regular)
     energy = (laplacian.T @ laplacian + 1e-9 * scipy.sparse.identity(n)).tocsc()
     pull = -1e-9 * start
@@ -252,8 +250,7 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         flipped_before = local_flip_mask(start, faces)
     vertices = start
     for _ in range(rounds):
-        unknown = np.flatnonzero(free)
-        if unknown.size == 0:
+        if not free.any():
             return start
         known = np.flatnonzero(~free)
         vertices = igl.min_quad_with_fixed(energy, pull, known, start[known], pd=True)
