@@ -292,3 +292,20 @@ def test_smiling_mouth_corners_follow_the_input_lips_not_the_neutral_model(tmp_p
     result = require_plausible(match_landmarks(model_mesh, model_lm, scan))
     error = np.linalg.norm(result.landmarks.positions - truth.positions, axis=1)
     assert error[[48, 54]].max() < 4.0, error[[48, 54]]
+
+
+def test_register_dataset_auto_refuses_an_implausible_face(tmp_path, model):
+    """The Python API's automatic dataset registration stops at a scan with no plausible face (as
+    `facereg landmark` exits 3) instead of registering it into the dataset; nothing is written."""
+    from facereg.errors import UntrustedResultError
+    from facereg.registration.dataset import register_dataset
+
+    scans = tmp_path / "scans" / "s00"
+    scans.mkdir(parents=True)
+    save_mesh(scans / "neutral.obj", model[0])
+    write_landmarks(scans / "neutral.landmarks.json", model[1])
+    save_mesh(scans / "sphere.obj", _non_faces()["sphere"])
+    out = tmp_path / "reg"
+    with pytest.raises(UntrustedResultError, match=r"s00/sphere: no plausible face found by automatic landmarking"):
+        register_dataset(tmp_path / "scans", out, landmarks="auto", levels=1, workers=1, write_obj=False)
+    assert not out.exists()

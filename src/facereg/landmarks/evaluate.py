@@ -188,14 +188,14 @@ def run_protocols(dataset_dir: Path | str, *, matcher=None, subjects: int | None
     subset of the pairs (index in the full job list; model and input as "s00/neutral").
     """
     from facereg.errors import FaceRegError, UntrustedResultError
-    from facereg.landmarks.match import match_landmarks
+    from facereg.landmarks.match import match_landmarks, require_plausible
 
     dataset_dir = Path(dataset_dir)
     names, expressions, summaries = _open(dataset_dir)
     names = names[:subjects] if subjects else names
     if matcher is None:
-        def matcher(model_mesh, model_lm, input_mesh):
-            return match_landmarks(model_mesh, model_lm, input_mesh).landmarks.positions
+        def matcher(model_mesh, model_lm, input_mesh):   # as `facereg landmark`: implausible is refused
+            return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh)).landmarks.positions
     cache: dict = {}
 
     def scan(subject, expression):
@@ -388,10 +388,10 @@ def evaluate_real_case(model_mesh, model_landmarks: Landmarks, input_mesh, truth
     from facereg.io.atomic import atomic_write_text
 
     if matcher is None:
-        from facereg.landmarks.match import match_landmarks
+        from facereg.landmarks.match import match_landmarks, require_plausible
 
-        def matcher(model, model_lm, scan):
-            return match_landmarks(model, model_lm, scan).landmarks.positions
+        def matcher(model, model_lm, scan):   # as `facereg landmark`: an implausible face raises (exit 3)
+            return require_plausible(match_landmarks(model, model_lm, scan), path=input_mesh.name).landmarks.positions
     on_surface = input_mesh.closest_points(truth.positions).points
     start = time.perf_counter()
     found = matcher(model_mesh, model_landmarks, input_mesh)

@@ -130,11 +130,21 @@ def _register_one(task: dict) -> dict:
     if task["landmarks"] == "truth" or task.get("is_model"):
         landmarks = read_landmarks(_landmark_path(dataset_dir, subject, expression), unit="mm")
     else:
+        from facereg.errors import UntrustedResultError
         from facereg.landmarks.match import match_landmarks
 
         model_mesh = load_mesh(Path(task["model_scan"]), unit="mm")
         model_landmarks = read_landmarks(Path(task["model_landmarks"]), unit="mm")
-        landmarks = _visible_or_carried(match_landmarks(model_mesh, model_landmarks, mesh), mesh)
+        match = match_landmarks(model_mesh, model_landmarks, mesh)
+        if not match.plausibility.plausible:
+            # a dataset is registered whole (mean faces, transfer read every scan): one implausible
+            # face stops it rather than entering it; `facereg batch` skips and lists such scans instead
+            raise UntrustedResultError(
+                f"{subject}/{expression}: no plausible face found by automatic landmarking "
+                f"({match.plausibility.reason}); nothing written: give this scan a landmark file and use "
+                "landmarks='truth', or run `facereg batch --landmarks auto`, which skips such scans and lists them",
+                path=dataset_dir)
+        landmarks = _visible_or_carried(match, mesh)
     landmark_time = time.perf_counter() - started
     registration = register(mesh, landmarks, base=task["base"], levels=task["levels"])
     folder = out_dir / subject
