@@ -329,3 +329,23 @@ def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold
     assert local_flip_mask(filled.vertices, filled.faces).sum() <= local_flip_mask(faceted.vertices, faceted.faces).sum()
     normals = geometry.vertex_normals(filled.vertices, filled.faces)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+
+
+def test_a_filled_border_stays_along_its_held_points_and_does_not_sag_into_scallops():
+    """A flat grid whose top three rows the scan does not reach (but near its side borders), the
+    border held only at every fifth vertex (base points): the fill keeps the flat, straight border
+    (the umbrella over a border vertex's one-sided ring pulled it up to 0.49 mm into the mesh between
+    the held points: the scalloped forehead edge of the registered template)."""
+    from facereg.registration.interior import fill_unseen
+
+    side = 21
+    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(side * side)])
+    index = np.arange(side * side).reshape(side, side)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, 1:].ravel(), index[1:, :-1].ravel()
+    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    free = np.zeros(side * side, dtype=bool)
+    free[index[-3:, 3:-3].ravel()] = True
+    free[index[-1, ::5]] = False
+    filled = fill_unseen(vertices, faces, free, reference=np.tile([0.0, 0.0, 1.0], (len(faces), 1)))
+    assert np.abs(filled - vertices).max() < 1e-6

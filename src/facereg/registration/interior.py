@@ -201,7 +201,10 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     vertex at the midpoint of its parents: the coarse triangles, faceted along their edges, with a
     step where they meet the scan. Minimising the uniform bi-Laplacian energy with the other
     vertices held gives a surface that joins the scan with matching tangents and passes through the
-    held base points. A fill that would turn a triangle over (against `reference`, or against its
+    held base points. A vertex on the mesh's border (a forehead above a cropped scan's top) is
+    smoothed along the border only: the umbrella over its one-sided ring pulled the border into the
+    mesh between the held base points (scallops of up to 2 mm on the registered template's forehead
+    edge). A fill that would turn a triangle over (against `reference`, or against its
     neighbourhood: a local flip) that was not turned before keeps the midpoints of that triangle and
     one ring around it, and the rest is solved again, so the fill never adds a fold-over. Measured
     in ``register`` (issue 15, 65 scans of the 210 database with automatic landmarks): normal jumps
@@ -238,7 +241,16 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         return start
     faces = np.asarray(faces)
     n = len(start)
-    laplacian = geometry.uniform_laplacian(geometry.vertex_adjacency(faces, n))
+    adjacency = geometry.vertex_adjacency(faces, n)
+    border_edges = geometry.boundary_edges(faces)
+    if len(border_edges):
+        # border vertices: the Laplacian along the border (see above)
+        on_border = np.zeros(n, dtype=bool)
+        on_border[border_edges.ravel()] = True
+        along = geometry.vertex_adjacency(faces, n, edges=border_edges)
+        adjacency = (scipy.sparse.diags((~on_border).astype(np.float64)) @ adjacency
+                     + scipy.sparse.diags(on_border.astype(np.float64)) @ along)
+    laplacian = geometry.uniform_laplacian(adjacency.tocsr())
     # |L x|^2 + 1e-9 |x - start|^2 (the tiny pull keeps a region touching no held vertex regular)
     energy = (laplacian.T @ laplacian + 1e-9 * scipy.sparse.identity(n)).tocsc()
     pull = -1e-9 * start
