@@ -67,6 +67,31 @@ def test_closed_mouth_with_template_landmarks_matched_onto_it_has_no_lip_opening
     assert registration.fold_count <= 5
 
 
+@pytest.mark.parametrize("name", ["template", "james"])
+def test_closed_mouth_corners_have_no_opening_beside_the_seam(menpo_dir, name):
+    """Between the paired seam and each outer mouth corner the opening's border runs along two
+    stretches of different lengths (the upper one through the inner corner at the subject's right,
+    the lower one at the left): on a closed mouth the shorter one is laid onto the other, so no slit
+    shows there (the template: 1.07 / 1.22 mm wide before, the white slits of ``registration.png``)."""
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+    from facereg.registration.mouth import corner_stretches
+
+    unit, suffix = ("mm", "obj") if name == "james" else ("um", "ply")
+    mesh = load_mesh(menpo_dir / f"{name}.{suffix}", unit=unit, load_texture=False)
+    registration = register(mesh, read_landmarks(menpo_dir / f"{name}.ljson", unit=unit), base="ibug68", levels=4)
+    stretches = corner_stretches(registration.base, registration.faces)
+    assert stretches is not None and [len(m) for _, m in stretches] == [17, 17]   # one base edge at level 4
+    for held, moving in stretches:
+        polyline = registration.vertices[held]
+        a, b = polyline[:-1], polyline[1:]
+        points = registration.vertices[moving]
+        t = np.clip(np.einsum("kij,ij->ki", points[:, None] - a[None], b - a) / ((b - a) ** 2).sum(axis=1), 0.0, 1.0)
+        distance = np.linalg.norm(points[:, None] - (a[None] + t[..., None] * (b - a)[None]), axis=2).min(axis=1)
+        assert distance.max() <= 0.5, distance.max()
+    assert registration.fold_count <= 5
+
+
 def _inner_lips_apart(landmarks, mm: float):
     """`landmarks` with the upper inner lip points moved `mm`/2 up and the lower ones `mm`/2 down."""
     from facereg.io.landmarks import Landmarks
@@ -236,13 +261,14 @@ def test_a_derived_point_over_a_scan_hole_takes_the_depth_around_it_and_not_beyo
     assert np.allclose(moved[1], points[1])
 
 
-@pytest.mark.parametrize("name, right_most, left_most", [("james", 20, 100), ("template", 1000, 700)])
+@pytest.mark.parametrize("name, right_most, left_most", [("james", 30, 30), ("template", 30, 60)])
 def test_registered_mouth_corners_show_little_background(menpo_dir, name, right_most, left_most):
     """The wedge at the subject's right mouth corner (issue 15: white in ``registration.png``, the
     background seen through the hole between ``lip_outer_00``, ``lip_inner_0`` and ``lip_outer_01``)
-    is covered by its base triangle: rendered from the front on a magenta background, a 13 mm window
-    around the outer corner shows 2 px of background on james and 596 on the template (1679 and
-    2892 without the triangle). The left corner's sliver is unchanged (78 and 669 px)."""
+    is covered by its base triangle, and the slivers beside the seam by laying the corners' shorter
+    stretch onto the longer one: rendered from the front on a magenta background, a 13 mm window
+    around each outer corner shows 8 / 2 px of background on james and 3 / 19 on the template
+    (2 / 78 and 596 / 669 with the triangle alone, 1679 and 2892 at the right corner without it)."""
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks
     from facereg.render.raster import Camera, render_mesh

@@ -15,7 +15,12 @@ Shipped models (``src/facereg/data/base_<scheme>.json``), designed on the menpo3
   lip_inner_0, lip_outer_01`` on the right; the latter stands on edge on many faces, so fold-overs
   there are checked against its neighbours', see
   :func:`facereg.registration.quality.fold_reference_normals`); the inner contour (the mouth
-  opening) is a hole, so no triangle bridges an open mouth (surprise, fear). Eyes are covered by
+  opening) is a hole, so no triangle bridges an open mouth (surprise, fear). Closing the two
+  slivers of opening beside the inner corners by base triangles (``lip_outer_00, lip_inner_7,
+  lip_inner_0`` and ``lip_outer_06, lip_inner_3, lip_inner_4``) was tried and dropped: the inner
+  corner lies almost on the line between the other two, so those triangles are degenerate and
+  their fine triangles turned over (james 0 -> 22 fold-overs, the template 4 -> 15); the slivers are
+  closed in the registration instead (:func:`facereg.registration.mouth.close_corner_slivers`). Eyes are covered by
   triangles inside the eye contour: a scan has a surface there (lids or eyeball) and the
   registration stays closed; those triangles carry the region ``eye_right``/``eye_left`` so later
   steps can mask them.

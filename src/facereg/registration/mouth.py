@@ -17,6 +17,16 @@ mouth's inner lip points 4-5 mm apart (the template's matched onto james: 4.6 mm
 landmarks alone read as open. A partly open mouth is closed near its corners only, and the topology
 keeps the hole for animation (the paired vertices stay distinct). :func:`hold_partial_pairs` puts
 partly pulled pairs that the fold-over repair moved apart back where that turns nothing over.
+
+Beside a closed seam, from its ends to the outer mouth corners, the opening's border runs along two
+stretches of different lengths (:func:`corner_stretches`) with a sliver of opening between them:
+1.1-1.2 mm wide on the template, the white slits at its mouth corners. :func:`close_corner_slivers`
+lays the shorter stretch onto the longer by arc length, the move spread over 8 rings of its lip and
+kept on the scan; a corner that keeps a fold-over after the repair is registered again without
+it. Background pixels in a 13 mm window at the right / left corner, rendered from the front: the
+template 596 / 669 -> 3 / 19, james 2 / 78 -> 8 / 2; 21 synthetic scans: fold-overs 24 -> 24
+(s01 anger's right corner, 2.2 mm wide, stays open), normal jumps 101.8 -> 100.9 per scan; about
++0.03 s CPU per registration.
 """
 
 from __future__ import annotations
@@ -73,8 +83,8 @@ def lip_seam_paths(base, faces: NDArray) -> tuple[NDArray[np.int64], NDArray[np.
     lower: from ``lip_inner_7`` through ``lip_inner_6`` to ``lip_inner_5`` (the i-th vertex of each
     is the same position along its lip). The stretches from there to the mouth corners are not
     paired: the contour's two sides there differ in length (one runs through the inner corner
-    landmark, ``lip_inner_0`` / ``lip_inner_4``) and leave a thin sliver open at each corner (zipping
-    it onto one line made the corner triangles turn over in the MPEG-4 smile).
+    landmark, ``lip_inner_0`` / ``lip_inner_4``; zipping them pairwise made the corner triangles turn
+    over in the MPEG-4 smile); :func:`close_corner_slivers` lays the shorter onto the longer.
 
     Parameters
     ----------
@@ -305,3 +315,163 @@ def close_lip_seam(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, s
         face[side], bary[side] = again.face_index, again.barycentric
         status[side] = np.where(on_scan, projected_flag, outside_flag).astype(np.uint8)
     return vertices, face, bary, status
+
+
+#: (upper inner-lip landmark, lower inner-lip landmark, outer corner) of each mouth corner.
+CORNERS = (("lip_inner_1", "lip_inner_7", "lip_outer_00"), ("lip_inner_3", "lip_inner_5", "lip_outer_06"))
+
+
+@lru_cache(maxsize=16)
+def _corner_stretches_cached(faces_bytes: bytes, ends: tuple[tuple[int, int, int], ...], base_count: int):
+    faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
+    border = geometry.boundary_edges(faces)
+    neighbours: dict[int, list[int]] = {}
+    for a, c in border.tolist():   # the border of a mesh: a few hundred edges
+        neighbours.setdefault(a, []).append(c)
+        neighbours.setdefault(c, []).append(a)
+
+    def walk(start: int, end: int, avoid: int) -> list[int] | None:
+        found = []
+        for first in neighbours.get(start, []):
+            path, previous, current = [start], start, first
+            while current != end and current != avoid and len(path) <= len(neighbours):
+                following = [v for v in neighbours[current] if v != previous]
+                if len(following) != 1:
+                    break
+                path.append(current)
+                previous, current = current, following[0]
+            if current == end:
+                found.append(path + [end])
+        return min(found, key=len) if found else None
+
+    stretches = []
+    for upper_landmark, lower_landmark, outer in ends:
+        upper, lower = walk(upper_landmark, outer, lower_landmark), walk(lower_landmark, outer, upper_landmark)
+        if upper is None or lower is None:
+            return None
+        # the stretch through the inner corner landmark (a base point inside it) stays, the other moves
+        inner_upper = any(v < base_count for v in upper[1:-1])
+        inner_lower = any(v < base_count for v in lower[1:-1])
+        if inner_upper == inner_lower:
+            return None
+        held, moving = (upper, lower) if inner_upper else (lower, upper)
+        stretches.append((np.array(held, dtype=np.int64), np.array(moving, dtype=np.int64)))
+    return tuple(stretches)
+
+
+def corner_stretches(base, faces: NDArray) -> tuple[tuple[NDArray[np.int64], NDArray[np.int64]], ...] | None:
+    """The mouth opening's border between the paired seam and each outer mouth corner.
+
+    At the subject's right corner the opening's border runs from ``lip_inner_1`` through the inner
+    corner ``lip_inner_0`` to the outer corner ``lip_outer_00`` above, and straight from
+    ``lip_inner_7`` to ``lip_outer_00`` below (at the left corner the other way round): two
+    stretches of different lengths that :func:`lip_seam_paths` does not pair, with a thin sliver of
+    opening between them.
+
+    Returns
+    -------
+    ((held, moving), (held, moving)) : per corner (right, left), the border vertices (int64, from
+    the inner-lip landmark to the outer corner) of the stretch through the inner corner landmark
+    and of the other one; or None when the base has no such corners.
+    """
+    names = list(base.point_names)
+    if not all(name in names for corner in CORNERS for name in corner):
+        return None
+    ends = tuple(tuple(names.index(name) for name in corner) for corner in CORNERS)
+    return _corner_stretches_cached(np.ascontiguousarray(faces, dtype=np.int64).tobytes(), ends,
+                                    base.point_count)
+
+
+def _arc_fraction(points: NDArray) -> NDArray[np.float64]:
+    length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    return length / max(length[-1], 1e-12)
+
+
+def close_corner_slivers(scan_mesh, vertices: NDArray, face: NDArray, bary: NDArray, status: NDArray,
+                         stretches, faces: NDArray, *, base_count: int, rings: int = 8,
+                         skip: tuple[int, ...] = (), projected_flag=np.uint8(1)):
+    """Lay each closed corner's moving stretch onto its held one, the pull spread over its lip.
+
+    Where the seam met at the stretches' first vertices (the inner-lip landmark pair pulled onto
+    one point by :func:`close_lip_seam`), the moving stretch's vertex at arc-length fraction t goes
+    to the held stretch's point at the same fraction: the sliver of opening between them closes.
+    The move fades over a band of `rings` rings around the moving stretch (a bi-harmonic extension
+    of the stretch's move, zero beyond the band, on the other border vertices and on base points),
+    and the band's other vertices go onto their closest scan points. The fold-over repair then
+    holds the laid stretch; ``register`` registers a corner again without laying it when a fold is
+    left in its band.
+
+    Parameters
+    ----------
+    scan_mesh : FaceMesh
+        The scan (mm).
+    vertices, face, bary, status : (n, 3) float, (n,) int, (n, 3) float, (n,) uint8
+        The registration after :func:`close_lip_seam`.
+    stretches : from :func:`corner_stretches`.
+    faces : (m, 3) int
+        The fine triangles.
+    base_count : int
+        The first `base_count` vertices are base points (they stay).
+    skip : tuple of int
+        Corners (indices into `stretches`) to leave as they are.
+
+    Returns
+    -------
+    (vertices, face, bary, status), laid, bands : the new arrays, the (n,) bool mask of the laid
+    stretches' vertices (to hold in the fold-over repair), and per laid corner (its index, the (k,)
+    triangles around its band).
+    """
+    vertices, face, bary, status = vertices.copy(), face.copy(), bary.copy(), status.copy()
+    n = len(vertices)
+    border = np.zeros(n, dtype=bool)
+    border[geometry.boundary_edges(faces).ravel()] = True
+    laid = np.zeros(n, dtype=bool)
+    bands = []
+    for corner, (held, moving) in enumerate(stretches):
+        if corner in skip or len(moving) < 3 or not np.array_equal(vertices[held[0]], vertices[moving[0]]):
+            continue   # nothing between the ends, or the seam is open there (an open mouth keeps its corners)
+        held_t = _arc_fraction(vertices[held])
+        inner = moving[1:-1]   # the ends are already shared (seam point, outer corner)
+        targets = np.column_stack([np.interp(_arc_fraction(vertices[moving])[1:-1], held_t, vertices[held][:, k])
+                                   for k in range(3)])
+        region, move, around = _corner_band(vertices, faces, inner, targets - vertices[inner], border, base_count,
+                                            rings)
+        vertices[region] += move
+        vertices[inner] = targets   # exactly on the held stretch
+        off = region[~np.isin(region, inner)]
+        closest = scan_mesh.closest_points(vertices[off])
+        vertices[off] = closest.points
+        face[off], bary[off] = closest.face_index, closest.barycentric
+        at = scan_mesh.closest_points(targets)
+        face[inner], bary[inner] = at.face_index, at.barycentric
+        status[region] = projected_flag
+        laid[inner] = True
+        bands.append((corner, around))
+    return (vertices, face, bary, status), laid, bands
+
+
+def _corner_band(vertices, faces, inner, step, border, base_count, rings):
+    """The band of `rings` rings around a corner's moving stretch and its move (the stretch's
+    `step`, bi-harmonically extended, zero beyond the band, on other border vertices and base points)."""
+    import igl
+    import scipy.sparse
+
+    n = len(vertices)
+    band = np.zeros(n, dtype=bool)
+    band[inner] = True
+    for _ in range(rings):
+        band[faces[band[faces].any(axis=1)].ravel()] = True
+    band &= ~border | np.isin(np.arange(n), inner)
+    band[:base_count] = False
+    around = np.flatnonzero(band[faces].any(axis=1))
+    local = np.unique(faces[around])
+    index = np.full(n, -1)
+    index[local] = np.arange(len(local))
+    laplacian = geometry.uniform_laplacian(geometry.vertex_adjacency(index[faces[around]], len(local)))
+    energy = (laplacian.T @ laplacian + 1e-9 * scipy.sparse.identity(len(local))).tocsc()
+    known = np.flatnonzero(~band[local] | np.isin(local, inner))
+    given = np.zeros((len(local), 3))
+    given[index[inner]] = step
+    spread = igl.min_quad_with_fixed(energy, np.zeros((len(local), 3)), known, given[known], pd=True)
+    region = np.flatnonzero(band)
+    return region, spread[index[region]], around

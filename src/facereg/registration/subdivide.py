@@ -630,7 +630,7 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     else:
         on_eyeball = np.zeros(len(vertices), dtype=bool)
     seam = np.zeros(len(vertices), dtype=bool)
-    tied = None
+    tied = paths = None
     if close_seam:
         from facereg.registration.mouth import close_lip_seam, lip_seam_paths
 
@@ -650,6 +650,50 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     # the base points no longer move: one fold reference per fine triangle for the stages below
     reference = fold_reference_normals(vertices[:b], base_faces,
                                        candidates=base.region_mask("lips"))[topology.face_parent]
+    stretches = None
+    if paths is not None:
+        from facereg.registration.mouth import corner_stretches
+
+        stretches = corner_stretches(base, topology.faces)
+    closed = (vertices, face, bary, status)
+    folded_before = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, topology.faces),
+                              reference) < 0
+    skip: tuple[int, ...] = ()
+    while True:
+        vertices, face, bary, status = closed
+        held_seam, bands = seam, []
+        if stretches is not None:   # the slivers of opening beside a closed seam's ends
+            from facereg.registration.mouth import close_corner_slivers
+
+            (vertices, face, bary, status), laid, bands = close_corner_slivers(
+                mesh, vertices, face, bary, status, stretches, topology.faces, base_count=b,
+                projected_flag=PROJECTED, skip=skip)
+            held_seam = seam | laid
+        vertices, face, bary, status = _repair_and_fill(
+            scan, mesh, (vertices, face, bary, status), topology, base_faces, base, reference, b,
+            seam=held_seam, tied=tied, paths=paths, on_eyeball=on_eyeball, max_offset=max_offset,
+            repair_folds=repair_folds, fill_holes=fill_holes)
+        # a corner whose laying leaves a fold there after the repair stays open (registered again)
+        folded = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, topology.faces), reference) < 0
+        worse = tuple(k for k, around in bands if (folded & ~folded_before)[around].any())
+        if not worse:
+            break
+        skip += worse
+    status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
+    fine_normals = geometry.face_normals(vertices, topology.faces)
+    fold_mask = np.einsum("ij,ij->i", fine_normals, reference) < 0
+    uv = None
+    if mesh.uv is not None:
+        uv = np.einsum("kj,kjd->kd", bary, mesh.uv[mesh.face_uv[face]])
+    _freeze(vertices, status, face, bary, fold_mask, *((uv,) if uv is not None else ()))
+    return Registration(vertices, topology.faces, uv, status, topology, face, bary,
+                        int(fold_mask.sum()), fold_mask, base)
+
+
+def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, b, *, seam, tied, paths,
+                     on_eyeball, max_offset, repair_folds, fill_holes):
+    """The fold-over repair (seam vertices held, closed pairs tied) and the fill of unseen vertices."""
+    vertices, face, bary, status = arrays
     if repair_folds:
         from facereg.registration.quality import untangle
 
@@ -672,15 +716,7 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         if tied is not None:
             unseen[tied.ravel()] = False
         vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
-    status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
-    fine_normals = geometry.face_normals(vertices, topology.faces)
-    fold_mask = np.einsum("ij,ij->i", fine_normals, reference) < 0
-    uv = None
-    if mesh.uv is not None:
-        uv = np.einsum("kj,kjd->kd", bary, mesh.uv[mesh.face_uv[face]])
-    _freeze(vertices, status, face, bary, fold_mask, *((uv,) if uv is not None else ()))
-    return Registration(vertices, topology.faces, uv, status, topology, face, bary,
-                        int(fold_mask.sum()), fold_mask, base)
+    return vertices, face, bary, status
 
 
 #: A base triangle whose normal is farther than this from the mean vertex normal of its corners
