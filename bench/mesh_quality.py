@@ -13,6 +13,10 @@ The landmark-edit check moves james's right mouth corner (``lip_outer_00``) 8 mm
 mouth line and registers again: largest distance (mm) of a vertex near that corner from the
 scan, and normal jumps within 10 mm of it.
 
+The mouth check renders james and the template (each with its own landmarks) from the front on
+magenta: background pixels in 13 mm windows at the outer mouth corners and over the whole mouth,
+and the widest gap left between each corner's two border stretches (the slivers beside the seam).
+
 Writes bench/results/mesh_quality.json.
 
     PYTHONPATH=src .venv/bin/python bench/mesh_quality.py [--dataset DIR]
@@ -82,6 +86,36 @@ def corner_edit(mesh, landmarks) -> dict:
     return result
 
 
+def mouth_background(mesh, landmarks) -> dict:
+    """Background pixels (magenta) seen through the mouth of a registration rendered from the front:
+    13 mm windows at the outer corners (as tests/registration/test_mesh_quality.py) and a 60 mm window
+    over the whole mouth; and the widest gap between each corner's two border stretches (mm)."""
+    from facereg.registration.mouth import corner_stretches
+    from facereg.render.raster import Camera, render_mesh
+
+    registration = register(mesh, landmarks, base="ibug68", levels=4)
+    vertices, names = registration.vertices, list(registration.base.point_names)
+
+    def magenta(center, distance_mm, fov_deg, size, window):
+        camera = Camera(center=center, distance_mm=distance_mm, yaw_deg=0.0, pitch_deg=0.0, fov_deg=fov_deg)
+        image = render_mesh(vertices, registration.faces, camera=camera, size=size, background=(255, 0, 255))
+        return int(np.all(image[window] == [255, 0, 255], axis=2).sum())
+
+    corners = [names.index("lip_outer_00"), names.index("lip_outer_06")]
+    result = {f"corner_{side}": magenta(vertices[k], 60.0, 25.0, 400, np.s_[100:300, 100:300])
+              for side, k in zip(("right", "left"), corners)}
+    result["mouth"] = magenta(vertices[corners].mean(axis=0), 90.0, 40.0, 600, np.s_[200:400, 100:500])
+    gaps = []
+    for held, moving in corner_stretches(registration.base, registration.faces) or ():
+        a, b = vertices[held][:-1], vertices[held][1:]
+        points = vertices[moving]
+        t = np.clip(np.einsum("kij,ij->ki", points[:, None] - a[None], b - a) / ((b - a) ** 2).sum(axis=1), 0, 1)
+        gaps.append(round(float(np.linalg.norm(points[:, None] - (a[None] + t[..., None] * (b - a)[None]),
+                                               axis=2).min(axis=1).max()), 3))
+    result["corner_gap_max_mm"] = gaps
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--dataset", type=Path, default=None)
@@ -105,6 +139,8 @@ def main() -> None:
     matched = match_landmarks(sample.template, sample.template_landmarks, sample.james).landmarks
     james["template_matched_landmarks"] = both(sample.james, matched)
     james["corner_edit_8mm"] = corner_edit(sample.james, sample.james_landmarks)
+    james["mouth_background_px"] = {"james": mouth_background(sample.james, sample.james_landmarks),
+                                    "template": mouth_background(sample.template, sample.template_landmarks)}
     print("james", json.dumps(james), flush=True)
 
     def summary(kind):
