@@ -215,9 +215,17 @@ class FaceMesh:
 
     @cached_property
     def boundary_edges(self) -> NDArray[np.int64]:
-        """(b, 2) edges used by exactly one face (scan borders and holes)."""
-        table = self.edge_table
-        return self._freeze(table.edges[table.face_count == 1])
+        """(b, 2) edges used by exactly one face (scan borders and holes), lexicographic order.
+
+        From the edge table when it is built, else by one plain sort of the edges
+        (:func:`geometry.edge_counts`, the same edges in the same order, ~2x faster than the
+        table's argsort and inverse, which registration does not otherwise need).
+        """
+        if "edge_table" in self.__dict__:
+            edges, counts = self.edge_table.edges, self.edge_table.face_count
+        else:
+            edges, counts = geometry.edge_counts(self.faces)
+        return self._freeze(edges[counts == 1])
 
     @cached_property
     def mean_edge_length(self) -> float:

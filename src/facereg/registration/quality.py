@@ -80,14 +80,7 @@ def fold_reference_normals(base_vertices: NDArray, base_faces: NDArray, *,
     t = len(base_faces)
     if candidates is None or t < 2 or not np.any(candidates):
         return normals
-    incidence = scipy.sparse.csr_matrix((np.ones(3 * t), (np.repeat(np.arange(t), 3), np.ravel(base_faces))),
-                                        shape=(t, int(np.max(base_faces)) + 1))
-    shared = (incidence @ incidence.T).tolil()
-    shared.setdiag(0)                                     # the triangles sharing a corner, not itself
-    shared = shared.tocsr()
-    shared.eliminate_zeros()
-    shared.data[:] = 1.0
-    neighbourhood = shared @ normals
+    neighbourhood = _corner_sharing(base_faces) @ normals
     length = np.linalg.norm(normals, axis=1)
     around = np.linalg.norm(neighbourhood, axis=1)
     cosine = np.einsum("ij,ij->i", normals, neighbourhood) / np.maximum(length * around, 1e-300)
@@ -95,6 +88,28 @@ def fold_reference_normals(base_vertices: NDArray, base_faces: NDArray, *,
     reference = normals.copy()
     reference[standing] = neighbourhood[standing] * (np.maximum(length[standing], 1e-12) / around[standing])[:, None]
     return reference
+
+
+def _corner_sharing(base_faces: NDArray) -> scipy.sparse.csr_matrix:
+    """(t, t) 1 where two base triangles share a corner (not on the diagonal); made once per
+    triangulation (the repair asks for the fold references after every round that moves a base
+    point)."""
+    faces = np.ascontiguousarray(base_faces)
+    return _corner_sharing_of(faces.tobytes(), faces.dtype.str, faces.shape)
+
+
+@lru_cache(maxsize=8)
+def _corner_sharing_of(data: bytes, dtype: str, shape: tuple[int, ...]) -> scipy.sparse.csr_matrix:
+    base_faces = np.frombuffer(data, dtype=dtype).reshape(shape)
+    t = len(base_faces)
+    incidence = scipy.sparse.csr_matrix((np.ones(3 * t), (np.repeat(np.arange(t), 3), np.ravel(base_faces))),
+                                        shape=(t, int(np.max(base_faces)) + 1))
+    shared = (incidence @ incidence.T).tolil()
+    shared.setdiag(0)                                     # the triangles sharing a corner, not itself
+    shared = shared.tocsr()
+    shared.eliminate_zeros()
+    shared.data[:] = 1.0
+    return shared
 
 
 def base_fold_mask(vertices: NDArray, faces: NDArray, face_parent: NDArray, base_faces: NDArray,

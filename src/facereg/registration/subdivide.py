@@ -314,21 +314,13 @@ class _ScanIndex:
 
     @cached_property
     def _boundary(self) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
-        """Sorted keys ``low * n + high`` of the scan's boundary edges, and its boundary-vertex mask.
-
-        From the mesh's edge table when it has one, else by one plain sort of the edges
-        (:func:`geometry.edge_counts`, ~2x faster than the table's argsort and inverse).
-        """
+        """Sorted keys ``low * n + high`` of the scan's boundary edges, and its boundary-vertex mask
+        (the mesh's shared :attr:`~facereg.mesh.FaceMesh.boundary_edges` and
+        :attr:`~facereg.mesh.FaceMesh.boundary_vertex_mask`, which the lip seam uses too)."""
         mesh = self.mesh
-        if "edge_table" in mesh.__dict__:
-            boundary = mesh.boundary_edges
-        else:
-            edges, counts = geometry.edge_counts(mesh.faces)
-            boundary = edges[counts == 1]
+        boundary = mesh.boundary_edges
         keys = boundary[:, 0] * mesh.vertex_count + boundary[:, 1]   # sorted (lexicographic pairs, high < n)
-        mask = np.zeros(mesh.vertex_count, dtype=bool)
-        mask[boundary.ravel()] = True
-        return keys, mask
+        return keys, mesh.boundary_vertex_mask
 
     def face_normals(self, face: NDArray) -> NDArray[np.float64]:
         """(k, 3) unit normals of scan triangles `face` (k,): the mesh's own when it has them, else
