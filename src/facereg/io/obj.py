@@ -230,17 +230,20 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
     rows = lines.rows(_F)
     block, offsets = lines.block(rows, 1)
     corners = lines.count(block, offsets, _SPACE) - 1
-    slashes = lines.count(block, offsets, _SLASH)
-    if b"//" in lines.data:
-        pair = np.zeros(len(block), dtype=bool)
-        pair[:-1] = (block[:-1] == _SLASH) & (block[1:] == _SLASH)
+    # One slash mask serves the counts, the "//" test and the replacement below (bytes.find of
+    # "//" over the whole file costs more than all three: a slash starts every other token).
+    slash = block == _SLASH
+    slashes = np.add.reduceat(slash, offsets, dtype=np.int32) if len(offsets) else np.zeros(0, dtype=np.int32)
+    pair = np.zeros(len(block), dtype=bool)
+    np.logical_and(slash[:-1], slash[1:], out=pair[:-1])
+    if pair.any():
         doubles = np.add.reduceat(pair, offsets, dtype=np.int32)
     else:
         doubles = np.zeros(len(offsets), dtype=np.int32)
     # Numbers of v and vt lines before each face line: negative indices are relative to them.
     v_before = np.searchsorted(lines.rows(_V), rows)
     t_before = np.searchsorted(lines.rows(_VT), rows)
-    block[block == _SLASH] = _SPACE
+    np.copyto(block, _SPACE, where=slash)
     lengths = np.diff(np.append(offsets, len(block)))
     limit = 2**21 - 1     # wider counts (a corrupt line) fall to the per-line path below
     keys = (np.minimum(corners, limit).astype(np.int64) << 42) | (np.minimum(slashes, limit).astype(np.int64) << 21) \
