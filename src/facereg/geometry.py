@@ -354,10 +354,11 @@ def sample_texture(texture: NDArray, uv: NDArray) -> NDArray[np.float64]:
     y1 = np.minimum(y0 + 1, height - 1)
     fx = (x - x0)[:, None]
     fy = (y - y0)[:, None]
-    image = texture.reshape(height, width, -1)
+    image = texture.reshape(height * width, -1)
 
     def texel(y, x):   # gather first, convert after: the same values without a float copy of the image
-        return image[y, x].astype(np.float64) / 255.0
+        # one flat np.take of whole pixels: several times faster than the 2-d fancy index image[y, x]
+        return np.take(image, y * width + x, axis=0).astype(np.float64) / 255.0
 
     top = texel(y0, x0) * (1 - fx) + texel(y0, x1) * fx
     bottom = texel(y1, x0) * (1 - fx) + texel(y1, x1) * fx

@@ -213,9 +213,14 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
         rgb = scan.surface_rgb(closest.face_index, closest.barycentric)
         colors[part] = np.clip(np.round(rgb * 255.0), 0, 255)
     # Quantised per covered texel before the fill (the fill only copies texels, so the bytes are
-    # those of quantising the filled image), which moves bytes instead of float64 triples.
-    image = np.zeros((size * size, 3), dtype=np.uint8)
-    image[covered.ravel()] = colors
+    # those of quantising the filled image), which moves bytes instead of float64 triples, as one
+    # 32-bit word per texel (a 1-d gather of words is several times faster than one of 3-byte rows).
+    padded = np.zeros((len(colors), 4), dtype=np.uint8)
+    padded[:, :3] = colors
+    image = np.zeros(size * size, dtype=np.uint32)
+    image[covered.ravel()] = padded.view(np.uint32).ravel()
     # Fill uncovered texels with the nearest covered colour, so filtering at triangle borders and
     # at the layout's edge never pulls in black.
-    return image[fill].reshape(size, size, 3)
+    out = np.empty((size, size, 3), dtype=np.uint8)
+    out.reshape(size * size, 3)[:] = np.take(image, fill).view(np.uint8).reshape(size * size, 4)[:, :3]
+    return out
