@@ -134,3 +134,28 @@ def test_sorted_unique_is_np_unique():
                    rng.normal(size=100).round(1)):
         assert np.array_equal(geometry.sorted_unique(values), np.unique(values))
         assert geometry.sorted_unique(values).dtype == np.unique(values).dtype
+
+
+def test_boundary_edges_are_the_same_with_or_without_the_edge_table():
+    # Registration reads a scan's border without building its edge table; `info` and others may
+    # have built it: both give the same edges in the same (lexicographic) order.
+    plain, tabled = _holed_grid(), _holed_grid()
+    tabled.edge_table
+    assert "edge_table" not in plain.__dict__
+    assert np.array_equal(plain.boundary_edges, tabled.boundary_edges)
+    assert "edge_table" not in plain.__dict__
+    assert np.array_equal(plain.boundary_vertex_mask, tabled.boundary_vertex_mask)
+    assert len(plain.boundary_edges) > 0
+
+
+def test_corner_sum_is_the_gathered_sum_bit_for_bit():
+    rng = np.random.default_rng(3)
+    values = rng.standard_normal((40, 3)) * 10.0 ** rng.integers(-30, 30, (40, 3))
+    values[rng.random(values.shape) < 0.3] = -0.0          # signed zeros: numpy's sum starts from 0.0
+    values[0] = [np.inf, -np.inf, np.nan]
+    faces = rng.integers(0, 40, (500, 3))
+    with np.errstate(invalid="ignore"):
+        expected = values[faces].sum(axis=1)
+        got = geometry.corner_sum(values, faces)
+    assert got.tobytes() == expected.tobytes()
+    assert got.shape == (500, 3)

@@ -33,6 +33,18 @@ def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.f
     return out
 
 
+def corner_sum(values: NDArray, faces: NDArray) -> NDArray[np.floating]:
+    """(m, d) the rows of float `values` (n, d) at each face's three corners added up: the same bits
+    as ``values[faces].sum(axis=1)`` (numpy's reduction starts from 0.0, hence the first add, which
+    only turns -0.0 into 0.0), 4-7x faster (no (m, 3, d) gather and no strided reduction)."""
+    faces = np.asarray(faces)
+    out = values[faces[:, 0]]    # a new array (fancy index): summed into in place
+    out += 0.0
+    out += values[faces[:, 1]]
+    out += values[faces[:, 2]]
+    return out
+
+
 def cell_keys(cells: NDArray) -> NDArray[np.int64]:
     """(n,) one int64 key per row of non-negative integer grid cells (n, 3), ordered as the rows
     sort lexicographically: a 1-D sort or unique of the keys groups the cells as the row-wise

@@ -139,7 +139,7 @@ def local_flip_mask(vertices: NDArray, faces: NDArray) -> NDArray[np.bool_]:
     fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
     incidence = geometry.vertex_face_incidence(faces, len(vertices))
     vertex_sum = incidence @ fine
-    neighbourhood = vertex_sum[faces].sum(axis=1) - 2.0 * fine   # the fans without the face itself
+    neighbourhood = geometry.corner_sum(vertex_sum, faces) - 2.0 * fine   # the fans without the face itself
     return np.einsum("ij,ij->i", fine, neighbourhood) < 0
 
 
@@ -286,7 +286,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
 
     def flips(face_ids):
         own = fine[face_ids]
-        neighbourhood = vertex_sum[faces[face_ids]].sum(axis=1) - 2.0 * own
+        neighbourhood = geometry.corner_sum(vertex_sum, faces[face_ids]) - 2.0 * own
         return ((np.einsum("ij,ij->i", own, parent[face_ids]) < 0)
                 | (np.einsum("ij,ij->i", own, neighbourhood) < 0))
 
@@ -465,7 +465,7 @@ def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray, incidence) ->
     `incidence` is ``geometry.vertex_face_incidence(faces, n)`` (built once by the caller).
     """
     fine = geometry.face_normals_unnormalized(vertices, faces)
-    neighbourhood = (incidence @ fine)[faces].sum(axis=1) - 2.0 * fine
+    neighbourhood = geometry.corner_sum(incidence @ fine, faces) - 2.0 * fine
     return (np.einsum("ij,ij->i", fine, parent) < 0) | (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
 
 
