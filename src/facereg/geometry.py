@@ -19,8 +19,15 @@ from facereg._validate import as_points
 
 def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     """(m, 3) cross products of two triangle edges; length = 2 x triangle area."""
-    corners = vertices[faces]
-    a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    faces = np.asarray(faces)
+    if faces.ndim == 2 and faces.shape[1] == 3:
+        # One gather per corner: contiguous (m, 3) rows instead of strided slices of an (m, 3, 3)
+        # gather (the same differences, ~2.5x faster on the 35k fine triangles of a registration).
+        first = vertices[faces[:, 0]]
+        a, b = vertices[faces[:, 1]] - first, vertices[faces[:, 2]] - first
+    else:
+        corners = vertices[faces]
+        a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
     # np.cross's own products and differences in its order (the same bits), without its axis
     # handling and temporaries (~30% faster on a scan's faces; ~90 calls per registration).
     out = np.empty_like(a)
