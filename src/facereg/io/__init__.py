@@ -55,8 +55,8 @@ def _check_arrays(arrays: dict, *, path: Path) -> None:
             or len(vertices) == 0 or len(faces) == 0:
         raise MeshQualityError("no vertices or no triangles: facereg needs a triangle or quad mesh "
                                "(point clouds are not supported)", path=path)
-    finite = np.isfinite(vertices).all(axis=1)
-    if not finite.all():
+    if not np.isfinite(vertices).all():      # one flat test; the per-vertex one for the message
+        finite = np.isfinite(vertices).all(axis=1)
         raise MeshQualityError(f"{int((~finite).sum())} vertices have NaN or infinite coordinates "
                                f"(first: vertex {int(np.argmin(finite))}); repair or re-export the "
                                "scan", path=path)
@@ -114,12 +114,17 @@ def load_mesh(path: Path | str, *, unit: str | None = None, load_texture: bool =
     vertices = arrays["vertices"]
     used = np.zeros(len(vertices), dtype=bool)      # a mask, not np.unique: no sort of 3 x faces
     used[arrays["faces"].ravel()] = True
-    extent = np.ptp(vertices[used], axis=0)
+    # The bounding box from contiguous coordinate rows: a reduction along axis 0 of an (n, 3) array
+    # is ~50x slower than along a row, and np.ptp made three of them here (with the unit's).
+    coordinates = vertices[used].T.copy()
+    low, high = coordinates.min(axis=1), coordinates.max(axis=1)
+    extent = high - low
     if np.count_nonzero(extent > 0) < 2:
         raise MeshQualityError("all vertices are (nearly) on one line or point: degenerate mesh",
                                path=path)
     try:
-        source_unit = resolve_unit(vertices[used], unit, what="mesh")
+        # the unit depends on the extent only: the box's two corners have the vertices' extent
+        source_unit = resolve_unit(np.stack([low, high]), unit, what="mesh")
     except UnitsError as exc:
         exc.path = path
         raise
