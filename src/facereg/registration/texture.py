@@ -148,10 +148,19 @@ def _sample_bilinear(texture: NDArray, uv: NDArray, *, words: NDArray | None = N
     def texel(index):
         return np.take(words, index).view(np.uint8).reshape(-1, 4)[:, :3]
 
-    top = texel(at) * (1 - fx) + texel(at + right) * fx
-    bottom = texel(at + down) * (1 - fx) + texel(at + down + right) * fx
-    rgb = top * (1 - fy) + bottom * fy
-    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    # The same operations in the same order as ``t00 * (1 - fx) + t01 * fx`` etc., accumulated in
+    # place (fewer (k, 3) float64 temporaries; the same bits).
+    gx, gy = 1 - fx, 1 - fy
+    top = texel(at) * gx
+    top += texel(at + right) * fx
+    bottom = texel(at + down) * gx
+    bottom += texel(at + down + right) * fx
+    top *= gy
+    bottom *= fy
+    top += bottom
+    np.rint(top, out=top)
+    np.clip(top, 0, 255, out=top)
+    return top.astype(np.uint8)
 
 
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
