@@ -75,18 +75,35 @@ class _Lines:
 
     def __init__(self, data: bytes):
         self.data = data
-        # Padding: a line end after the last line, and bytes to look at past short lines.
-        self.buf = np.frombuffer(data + b"\n\0\0", dtype=np.uint8)
-        ends = np.flatnonzero(self.buf[:len(data) + 1] == 10)
+        n = len(data)
+        # Lines as if the buffer were padded with b"\n\0\0": a line end after the last line (an
+        # empty last line when the data ends with one), and bytes to look at past short lines.
+        if n and data.endswith(b"\n"):
+            # No padded copy (the file's size again): every statement line ends inside the data,
+            # and the bytes past its end read as the padding's (data[-1] is the pad's "\n").
+            self.buf = np.frombuffer(data, dtype=np.uint8)
+            ends = np.append(np.flatnonzero(self.buf == 10), n)
+        else:
+            self.buf = np.frombuffer(data + b"\n\0\0", dtype=np.uint8)
+            ends = np.flatnonzero(self.buf[:n + 1] == 10)
         self.starts = np.concatenate(([0], ends[:-1] + 1))
         self.ends = ends                                   # index of each line's "\n"
-        c0, c1, c2 = (self.buf[self.starts + k] for k in range(3))
+        c0, c1, c2 = (self._padded_bytes(self.starts + k) for k in range(3))
         lone = self.ends - self.starts == 1                # "v" or "f" without anything after it
         self.kind = np.zeros(len(self.starts), dtype=np.int8)
         self.kind[(c0 == 118) & ((c1 == _SPACE) | lone)] = _V
         self.kind[(c0 == 118) & (c1 == 116) & ((c2 == _SPACE) | (c2 == 10))] = _VT
         self.kind[(c0 == 118) & (c1 == 110) & ((c2 == _SPACE) | (c2 == 10))] = _VN
         self.kind[(c0 == 102) & ((c1 == _SPACE) | lone)] = _F
+
+    def _padded_bytes(self, index: np.ndarray) -> np.ndarray:
+        """Bytes at `index` of the data padded with b"\n\0\0"."""
+        n = len(self.data)
+        if len(self.buf) > n:                              # the padded copy
+            return self.buf[index]
+        out = self.buf[np.minimum(index, n - 1)]           # data[-1] is "\n", as the pad's first byte
+        out[index > n] = 0
+        return out
 
     def rows(self, kind: int) -> np.ndarray:
         return np.flatnonzero(self.kind == kind)
