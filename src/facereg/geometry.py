@@ -19,8 +19,15 @@ from facereg._validate import as_points
 
 def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     """(m, 3) cross products of two triangle edges; length = 2 x triangle area."""
-    corners = vertices[faces]
-    a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    faces = np.asarray(faces)
+    if faces.ndim == 2 and faces.shape[1] == 3:
+        # One gather per corner: contiguous (m, 3) rows instead of strided slices of an (m, 3, 3)
+        # gather (the same differences, ~2.5x faster on the 35k fine triangles of a registration).
+        first = vertices[faces[:, 0]]
+        a, b = vertices[faces[:, 1]] - first, vertices[faces[:, 2]] - first
+    else:
+        corners = vertices[faces]
+        a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
     # np.cross's own products and differences in its order (the same bits), without its axis
     # handling and temporaries (~30% faster on a scan's faces; ~90 calls per registration).
     out = np.empty_like(a)
@@ -30,6 +37,18 @@ def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.f
     out[:, 1] -= a[:, 0] * b[:, 2]
     np.multiply(a[:, 0], b[:, 1], out=out[:, 2])
     out[:, 2] -= a[:, 1] * b[:, 0]
+    return out
+
+
+def corner_sum(values: NDArray, faces: NDArray) -> NDArray[np.floating]:
+    """(m, d) the rows of float `values` (n, d) at each face's three corners added up: the same bits
+    as ``values[faces].sum(axis=1)`` (numpy's reduction starts from 0.0, hence the first add, which
+    only turns -0.0 into 0.0), 4-7x faster (no (m, 3, d) gather and no strided reduction)."""
+    faces = np.asarray(faces)
+    out = values[faces[:, 0]]    # a new array (fancy index): summed into in place
+    out += 0.0
+    out += values[faces[:, 1]]
+    out += values[faces[:, 2]]
     return out
 
 
@@ -354,10 +373,11 @@ def sample_texture(texture: NDArray, uv: NDArray) -> NDArray[np.float64]:
     y1 = np.minimum(y0 + 1, height - 1)
     fx = (x - x0)[:, None]
     fy = (y - y0)[:, None]
-    image = texture.reshape(height, width, -1)
+    image = texture.reshape(height * width, -1)
 
     def texel(y, x):   # gather first, convert after: the same values without a float copy of the image
-        return image[y, x].astype(np.float64) / 255.0
+        # one flat np.take of whole pixels: several times faster than the 2-d fancy index image[y, x]
+        return np.take(image, y * width + x, axis=0).astype(np.float64) / 255.0
 
     top = texel(y0, x0) * (1 - fx) + texel(y0, x1) * fx
     bottom = texel(y1, x0) * (1 - fx) + texel(y1, x1) * fx

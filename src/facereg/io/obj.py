@@ -75,18 +75,35 @@ class _Lines:
 
     def __init__(self, data: bytes):
         self.data = data
-        # Padding: a line end after the last line, and bytes to look at past short lines.
-        self.buf = np.frombuffer(data + b"\n\0\0", dtype=np.uint8)
-        ends = np.flatnonzero(self.buf[:len(data) + 1] == 10)
+        n = len(data)
+        # Lines as if the buffer were padded with b"\n\0\0": a line end after the last line (an
+        # empty last line when the data ends with one), and bytes to look at past short lines.
+        if n and data.endswith(b"\n"):
+            # No padded copy (the file's size again): every statement line ends inside the data,
+            # and the bytes past its end read as the padding's (data[-1] is the pad's "\n").
+            self.buf = np.frombuffer(data, dtype=np.uint8)
+            ends = np.append(np.flatnonzero(self.buf == 10), n)
+        else:
+            self.buf = np.frombuffer(data + b"\n\0\0", dtype=np.uint8)
+            ends = np.flatnonzero(self.buf[:n + 1] == 10)
         self.starts = np.concatenate(([0], ends[:-1] + 1))
         self.ends = ends                                   # index of each line's "\n"
-        c0, c1, c2 = (self.buf[self.starts + k] for k in range(3))
+        c0, c1, c2 = (self._padded_bytes(self.starts + k) for k in range(3))
         lone = self.ends - self.starts == 1                # "v" or "f" without anything after it
         self.kind = np.zeros(len(self.starts), dtype=np.int8)
         self.kind[(c0 == 118) & ((c1 == _SPACE) | lone)] = _V
         self.kind[(c0 == 118) & (c1 == 116) & ((c2 == _SPACE) | (c2 == 10))] = _VT
         self.kind[(c0 == 118) & (c1 == 110) & ((c2 == _SPACE) | (c2 == 10))] = _VN
         self.kind[(c0 == 102) & ((c1 == _SPACE) | lone)] = _F
+
+    def _padded_bytes(self, index: np.ndarray) -> np.ndarray:
+        """Bytes at `index` of the data padded with b"\n\0\0"."""
+        n = len(self.data)
+        if len(self.buf) > n:                              # the padded copy
+            return self.buf[index]
+        out = self.buf[np.minimum(index, n - 1)]           # data[-1] is "\n", as the pad's first byte
+        out[index > n] = 0
+        return out
 
     def rows(self, kind: int) -> np.ndarray:
         return np.flatnonzero(self.kind == kind)
@@ -230,17 +247,20 @@ def _parse_faces(lines: _Lines, *, path: Path, vertex_count: int, uv_count: int)
     rows = lines.rows(_F)
     block, offsets = lines.block(rows, 1)
     corners = lines.count(block, offsets, _SPACE) - 1
-    slashes = lines.count(block, offsets, _SLASH)
-    if b"//" in lines.data:
-        pair = np.zeros(len(block), dtype=bool)
-        pair[:-1] = (block[:-1] == _SLASH) & (block[1:] == _SLASH)
+    # One slash mask serves the counts, the "//" test and the replacement below (bytes.find of
+    # "//" over the whole file costs more than all three: a slash starts every other token).
+    slash = block == _SLASH
+    slashes = np.add.reduceat(slash, offsets, dtype=np.int32) if len(offsets) else np.zeros(0, dtype=np.int32)
+    pair = np.zeros(len(block), dtype=bool)
+    np.logical_and(slash[:-1], slash[1:], out=pair[:-1])
+    if pair.any():
         doubles = np.add.reduceat(pair, offsets, dtype=np.int32)
     else:
         doubles = np.zeros(len(offsets), dtype=np.int32)
     # Numbers of v and vt lines before each face line: negative indices are relative to them.
     v_before = np.searchsorted(lines.rows(_V), rows)
     t_before = np.searchsorted(lines.rows(_VT), rows)
-    block[block == _SLASH] = _SPACE
+    np.copyto(block, _SPACE, where=slash)
     lengths = np.diff(np.append(offsets, len(block)))
     limit = 2**21 - 1     # wider counts (a corrupt line) fall to the per-line path below
     keys = (np.minimum(corners, limit).astype(np.int64) << 42) | (np.minimum(slashes, limit).astype(np.int64) << 21) \

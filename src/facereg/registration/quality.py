@@ -80,14 +80,7 @@ def fold_reference_normals(base_vertices: NDArray, base_faces: NDArray, *,
     t = len(base_faces)
     if candidates is None or t < 2 or not np.any(candidates):
         return normals
-    incidence = scipy.sparse.csr_matrix((np.ones(3 * t), (np.repeat(np.arange(t), 3), np.ravel(base_faces))),
-                                        shape=(t, int(np.max(base_faces)) + 1))
-    shared = (incidence @ incidence.T).tolil()
-    shared.setdiag(0)                                     # the triangles sharing a corner, not itself
-    shared = shared.tocsr()
-    shared.eliminate_zeros()
-    shared.data[:] = 1.0
-    neighbourhood = shared @ normals
+    neighbourhood = _corner_sharing(base_faces) @ normals
     length = np.linalg.norm(normals, axis=1)
     around = np.linalg.norm(neighbourhood, axis=1)
     cosine = np.einsum("ij,ij->i", normals, neighbourhood) / np.maximum(length * around, 1e-300)
@@ -95,6 +88,28 @@ def fold_reference_normals(base_vertices: NDArray, base_faces: NDArray, *,
     reference = normals.copy()
     reference[standing] = neighbourhood[standing] * (np.maximum(length[standing], 1e-12) / around[standing])[:, None]
     return reference
+
+
+def _corner_sharing(base_faces: NDArray) -> scipy.sparse.csr_matrix:
+    """(t, t) 1 where two base triangles share a corner (not on the diagonal); made once per
+    triangulation (the repair asks for the fold references after every round that moves a base
+    point)."""
+    faces = np.ascontiguousarray(base_faces)
+    return _corner_sharing_of(faces.tobytes(), faces.dtype.str, faces.shape)
+
+
+@lru_cache(maxsize=8)
+def _corner_sharing_of(data: bytes, dtype: str, shape: tuple[int, ...]) -> scipy.sparse.csr_matrix:
+    base_faces = np.frombuffer(data, dtype=dtype).reshape(shape)
+    t = len(base_faces)
+    incidence = scipy.sparse.csr_matrix((np.ones(3 * t), (np.repeat(np.arange(t), 3), np.ravel(base_faces))),
+                                        shape=(t, int(np.max(base_faces)) + 1))
+    shared = (incidence @ incidence.T).tolil()
+    shared.setdiag(0)                                     # the triangles sharing a corner, not itself
+    shared = shared.tocsr()
+    shared.eliminate_zeros()
+    shared.data[:] = 1.0
+    return shared
 
 
 def base_fold_mask(vertices: NDArray, faces: NDArray, face_parent: NDArray, base_faces: NDArray,
@@ -124,7 +139,7 @@ def local_flip_mask(vertices: NDArray, faces: NDArray) -> NDArray[np.bool_]:
     fine = geometry.face_normals_unnormalized(vertices, faces)   # length = 2 x area
     incidence = geometry.vertex_face_incidence(faces, len(vertices))
     vertex_sum = incidence @ fine
-    neighbourhood = vertex_sum[faces].sum(axis=1) - 2.0 * fine   # the fans without the face itself
+    neighbourhood = geometry.corner_sum(vertex_sum, faces) - 2.0 * fine   # the fans without the face itself
     return np.einsum("ij,ij->i", fine, neighbourhood) < 0
 
 
@@ -271,7 +286,7 @@ def untangle(scan, vertices: NDArray, face: NDArray, bary: NDArray, status: NDAr
 
     def flips(face_ids):
         own = fine[face_ids]
-        neighbourhood = vertex_sum[faces[face_ids]].sum(axis=1) - 2.0 * own
+        neighbourhood = geometry.corner_sum(vertex_sum, faces[face_ids]) - 2.0 * own
         return ((np.einsum("ij,ij->i", own, parent[face_ids]) < 0)
                 | (np.einsum("ij,ij->i", own, neighbourhood) < 0))
 
@@ -450,7 +465,7 @@ def _flip_mask(vertices: NDArray, faces: NDArray, parent: NDArray, incidence) ->
     `incidence` is ``geometry.vertex_face_incidence(faces, n)`` (built once by the caller).
     """
     fine = geometry.face_normals_unnormalized(vertices, faces)
-    neighbourhood = (incidence @ fine)[faces].sum(axis=1) - 2.0 * fine
+    neighbourhood = geometry.corner_sum(incidence @ fine, faces) - 2.0 * fine
     return (np.einsum("ij,ij->i", fine, parent) < 0) | (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
 
 

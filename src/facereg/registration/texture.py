@@ -148,10 +148,19 @@ def _sample_bilinear(texture: NDArray, uv: NDArray, *, words: NDArray | None = N
     def texel(index):
         return np.take(words, index).view(np.uint8).reshape(-1, 4)[:, :3]
 
-    top = texel(at) * (1 - fx) + texel(at + right) * fx
-    bottom = texel(at + down) * (1 - fx) + texel(at + down + right) * fx
-    rgb = top * (1 - fy) + bottom * fy
-    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    # The same operations in the same order as ``t00 * (1 - fx) + t01 * fx`` etc., accumulated in
+    # place (fewer (k, 3) float64 temporaries; the same bits).
+    gx, gy = 1 - fx, 1 - fy
+    top = texel(at) * gx
+    top += texel(at + right) * fx
+    bottom = texel(at + down) * gx
+    bottom += texel(at + down + right) * fx
+    top *= gy
+    bottom *= fy
+    top += bottom
+    np.rint(top, out=top)
+    np.clip(top, 0, 255, out=top)
+    return top.astype(np.uint8)
 
 
 def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh, *,
@@ -213,9 +222,14 @@ def bake_texture(vertices: NDArray, faces: NDArray, uv: NDArray, scan: FaceMesh,
         rgb = scan.surface_rgb(closest.face_index, closest.barycentric)
         colors[part] = np.clip(np.round(rgb * 255.0), 0, 255)
     # Quantised per covered texel before the fill (the fill only copies texels, so the bytes are
-    # those of quantising the filled image), which moves bytes instead of float64 triples.
-    image = np.zeros((size * size, 3), dtype=np.uint8)
-    image[covered.ravel()] = colors
+    # those of quantising the filled image), which moves bytes instead of float64 triples, as one
+    # 32-bit word per texel (a 1-d gather of words is several times faster than one of 3-byte rows).
+    padded = np.zeros((len(colors), 4), dtype=np.uint8)
+    padded[:, :3] = colors
+    image = np.zeros(size * size, dtype=np.uint32)
+    image[covered.ravel()] = padded.view(np.uint32).ravel()
     # Fill uncovered texels with the nearest covered colour, so filtering at triangle borders and
     # at the layout's edge never pulls in black.
-    return image[fill].reshape(size, size, 3)
+    out = np.empty((size, size, 3), dtype=np.uint8)
+    out.reshape(size * size, 3)[:] = np.take(image, fill).view(np.uint8).reshape(size * size, 4)[:, :3]
+    return out
