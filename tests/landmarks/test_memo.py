@@ -81,3 +81,43 @@ def test_closest_points_near_is_the_aabb_answer():
     assert np.allclose(near.points, exact.points, rtol=0.0, atol=1e-9)
     assert np.allclose(near.distance_mm, exact.distance_mm, rtol=0.0, atol=1e-9)
     assert np.allclose(mesh.barycentric_to_points(near.face_index, near.barycentric), near.points, atol=1e-6)
+
+
+def test_symmetric_completion_of_a_cached_model_is_kept_on_disk_bit_for_bit(tmp_path, monkeypatch):
+    """A model that did not see its far side is matched as its mirror completion: with the model
+    cache the completion (and its memoised values) comes from an entry beside the model's, and the
+    landmarks found are those of the plain model's completion."""
+    from facereg.io.landmarks import read_landmarks
+    from facereg.landmarks import symmetry
+    from facereg.mesh import FaceMesh
+
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
+    face, landmarks = ict_face(2)
+    left = landmarks.positions[45] - landmarks.positions[36]
+    x = (face.vertices - landmarks.positions[27]) @ (left / np.linalg.norm(left))
+    keep = (x[face.faces] < 15.0).all(axis=1)
+    cut = FaceMesh(vertices=face.vertices, faces=face.faces[keep], uv=face.uv, face_uv=face.face_uv[keep],
+                   texture=face.texture)
+    mesh_path, landmarks_path = tmp_path / "cut.obj", tmp_path / "cut.json"
+    save_mesh(mesh_path, cut)
+    write_landmarks(landmarks_path, landmarks, unit="mm")
+    scan = ict_face(2, "joy", pose=pose_matrix(-30.0, 0.0, 0.0, (5.0, -3.0, 20.0)))[0]
+    plain_mesh = load_mesh(mesh_path)
+    plain_lm = read_landmarks(landmarks_path)   # (off the cut surface: no fit check)
+    assert symmetry.complete_by_symmetry(plain_mesh, plain_lm.names, plain_lm.positions) is not plain_mesh
+    plain = match_landmarks(plain_mesh, plain_lm, scan).landmarks
+    first = load_model(mesh_path)
+    from_file = match_landmarks(first, plain_lm, scan).landmarks
+    save_model(first)
+    assert len(list(model_cache_dir().glob("*.sym-*.npz"))) == 1
+    assert len(list(model_cache_dir().glob("*.npz"))) == 2
+
+    def not_again(*args, **kwargs):
+        raise AssertionError("the completion was rebuilt")
+
+    monkeypatch.setattr(symmetry, "_complete", not_again)
+    from_cache = match_landmarks(load_model(mesh_path), plain_lm, scan).landmarks
+    for other in (from_file, from_cache):
+        assert np.array_equal(other.positions, plain.positions)
+        assert np.array_equal(other.vertex_index, plain.vertex_index)
+        assert np.array_equal(other.extras["cost"], plain.extras["cost"])

@@ -22,6 +22,15 @@ Measured (90k-vertex textured scan, the menpo3d template as the model, load 10-1
 reading model + scan 1.05 -> 0.43 CPU s with the entry (the template's PLY alone ~0.66 s, most of
 it trimesh's import), the landmark file's surface check without the model's AABB tree; the entry
 is ~10 MB (mesh arrays, normals and nine memoised values) and is written once per model content.
+
+A model that did not see some of its landmarks is matched as its symmetric completion
+(:func:`facereg.landmarks.symmetry.complete_by_symmetry`), a new mesh: :func:`derived_model`
+keeps it, with its own memoised values, in an entry beside the model's
+(``<model entry>.sym-<landmarks>.npz``), written by the same :func:`save_model`. Without it
+every run with such a model (most scans of the synthetic databases used as models) rebuilt the
+completion and every model-side value (its AABB tree, face crop and curvature, samples, nose
+plane): measured 0.3-0.6 CPU s per `facereg landmark` call on the 40-50k-vertex quick widened
+scans as models.
 """
 
 from __future__ import annotations
@@ -55,6 +64,7 @@ class _Store:
         self.values: dict[str, object] = {}
         self.dirty = False
         self.path: Path | None = None
+        self.derived: list[FaceMesh] = []   # models made from this one (kept on disk beside it)
 
 
 _STORES: "weakref.WeakKeyDictionary[FaceMesh, _Store]" = weakref.WeakKeyDictionary()
@@ -161,6 +171,31 @@ def load_model(path: Path | str, *, unit: str | None = None) -> FaceMesh:
     return mesh
 
 
+def derived_model(mesh: FaceMesh, key: str, compute: Callable[[], FaceMesh]) -> FaceMesh:
+    """``compute()``, a mesh made from the model `mesh` alone (e.g. its symmetric completion,
+    :func:`facereg.landmarks.symmetry.complete_by_symmetry`), kept on disk beside `mesh`'s entry
+    as a model of its own: read from there (with its memoised values) when an entry exists, else
+    computed; :func:`save_model` of `mesh` writes it. `key` must name everything the mesh depends
+    on besides `mesh` (parameters, :func:`points_key` of landmarks); raise
+    :data:`MODEL_CACHE_VERSION` when `compute` changes. A `mesh` not from :func:`load_model`, or
+    a `compute` returning `mesh` itself, is plain ``compute()``."""
+    store = _STORES.get(mesh)
+    if store is None or store.path is None:
+        return compute()
+    entry = store.path.with_name(f"{store.path.stem}.{key}.npz")
+    derived = _read_entry(entry, name=mesh.name)
+    if derived is None:
+        plain = compute()
+        if plain is mesh:
+            return mesh
+        derived = _ModelMesh(**{f: getattr(plain, f) for f in (*_MESH_FIELDS, *_MESH_META, "name")})
+        derived.__dict__.update({p: plain.__dict__[p] for p in _PROPERTIES if p in plain.__dict__})
+        _store(derived).dirty = True
+    _store(derived).path = entry
+    store.derived.append(derived)
+    return derived
+
+
 def _read_entry(entry: Path, *, name: str) -> FaceMesh | None:
     try:
         with np.load(entry, allow_pickle=False) as data:
@@ -196,7 +231,11 @@ def save_model(mesh: FaceMesh) -> None:
     """Write `mesh`'s memoised values to its model cache entry when some are new (meshes not
     from :func:`load_model` are left alone); silent when the cache cannot be written."""
     store = _STORES.get(mesh)
-    if store is None or store.path is None or not store.dirty:
+    if store is None or store.path is None:
+        return
+    for derived in store.derived:
+        save_model(derived)
+    if not store.dirty:
         return
     arrays: dict[str, np.ndarray] = {}
     meta = {m: getattr(mesh, m) for m in _MESH_META}

@@ -79,7 +79,10 @@ def complete_by_symmetry(model_mesh: FaceMesh, names, positions: ArrayLike) -> F
     kept = model_mesh.__dict__.get("_symmetric_completion")
     if kept is not None and kept[0] == key:
         return model_mesh if kept[1] is None else kept[1]
-    completed = _complete(model_mesh, partner, positions)
+    from facereg.landmarks.memo import derived_model
+
+    # a model from the model cache: the completion (and what is computed on it) is kept on disk too
+    completed = derived_model(model_mesh, f"sym-{key}", lambda: _complete(model_mesh, partner, positions))
     model_mesh.__dict__["_symmetric_completion"] = (key, None if completed is model_mesh else completed)
     return completed
 
