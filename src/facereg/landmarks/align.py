@@ -982,8 +982,12 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
             plane = _field_rows(w_index[which], w_value[which], n_rows, n_nodes)
             point = _field_rows(w_index[which], w_value[which], None, n_nodes)
             wt3 = np.repeat(wt, 3)
-            lhs = plane.T @ scipy.sparse.diags(wt) @ plane \
-                + point_weight * (point.T @ scipy.sparse.diags(wt3) @ point) \
+            # All weights 1 (reverse_weight 1, the default): the products without the diagonal
+            # scalings, x * 1.0 being x and the sums taken in the same order (the same matrix)
+            unit = bool((wt == 1.0).all())
+            plane_t = plane.T if unit else plane.T @ scipy.sparse.diags(wt)
+            point_t = point.T if unit else point.T @ scipy.sparse.diags(wt3)
+            lhs = plane_t @ plane + point_weight * (point_t @ point) \
                 + (stage * wt.sum() / n_nodes) * bending + regular
             rhs = plane.T @ (wt * np.einsum("ij,ij->i", n_rows, q_rows - x_rows)) \
                 + point_weight * (point.T @ (wt3 * (q_rows - x_rows).ravel()))

@@ -113,7 +113,7 @@ def protrusion(points: ArrayLike, normals: ArrayLike, *, radius_mm: float = 35.0
     p = len(points)
     rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(p)])
     cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(p)])
-    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(p, p))
+    adjacency = _canonical_ones(rows, cols, p)
     count = np.asarray(adjacency.sum(axis=1)).ravel()
     centroid = (adjacency @ points) / count[:, None]
     second = (adjacency @ (points[:, :, None] * points[:, None, :]).reshape(p, 9)).reshape(p, 3, 3)
@@ -124,6 +124,21 @@ def protrusion(points: ArrayLike, normals: ArrayLike, *, radius_mm: float = 35.0
     near = tree.query_ball_point(points, min_support_mm, return_length=True) - 1
     height[(near < min_support) | (count < 3 * min_support)] = -np.inf
     return height, plane
+
+
+def _canonical_ones(rows: NDArray, cols: NDArray, p: int) -> "scipy.sparse.csr_matrix":
+    """(p, p) CSR of ones at the distinct (rows, cols): ``csr_matrix((ones, (rows, cols)))``, the
+    same arrays (column indices sorted per row), by two stable 16-bit (radix) sorts instead of its
+    per-row sorts (~2x cheaper on a scan's ~0.5 M pairs)."""
+    if p >= 2 ** 16 or not len(rows):
+        return scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(p, p))
+    order = np.argsort(cols.astype(np.uint16), kind="stable")
+    order = order[np.argsort(rows[order].astype(np.uint16), kind="stable")]
+    indptr = np.zeros(p + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=p), out=indptr[1:])
+    index_type = np.int32 if len(rows) < 2 ** 31 else np.int64
+    return scipy.sparse.csr_matrix((np.ones(len(rows)), cols[order].astype(index_type), indptr.astype(index_type)),
+                                   shape=(p, p))
 
 
 def nose_candidates(mesh: FaceMesh, *, radius_mm: float = 35.0, spacing_mm: float = 5.0, count: int = 12,
