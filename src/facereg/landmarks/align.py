@@ -514,13 +514,22 @@ def _forward_point(mesh: FaceMesh, forward: NDArray) -> NDArray[np.float64]:
     return np.median(mesh.vertices[top], axis=0)
 
 
+def _face_centres(mesh: FaceMesh) -> NDArray[np.float64]:
+    """(m, 3) the faces' centroids: ``vertices[faces].mean(axis=1)``, the same sums (corner 0 +
+    corner 1, + corner 2, / 3) column by column (~3x cheaper)."""
+    corner = mesh.faces
+    vertices = mesh.vertices
+    return (vertices[corner[:, 0]] + vertices[corner[:, 1]] + vertices[corner[:, 2]]) / 3
+
+
 def _forward_near(mesh: FaceMesh, centre: NDArray, radius_mm: float, face_centres: NDArray | None = None
                   ) -> NDArray[np.float64]:
     """Area-weighted mean normal of the faces within `radius_mm` of `centre` (`face_centres`
     (m, 3): the faces' centroids, computed when not given)."""
     if face_centres is None:
-        face_centres = mesh.vertices[mesh.faces].mean(axis=1)
-    near = np.einsum("ij,ij->i", face_centres - centre, face_centres - centre) <= radius_mm ** 2
+        face_centres = _face_centres(mesh)
+    offset = face_centres - centre
+    near = np.einsum("ij,ij->i", offset, offset) <= radius_mm ** 2
     return _mean_normal(mesh, near if near.sum() >= 10 else None)
 
 
@@ -545,7 +554,7 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
                              lambda: _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM))
     try:
         input_forward = _mean_normal(input_mesh)
-        centres = input_mesh.vertices[input_mesh.faces].mean(axis=1)
+        centres = _face_centres(input_mesh)
         for _ in range(3):
             input_tip = _forward_point(input_mesh, input_forward)
             input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM, centres)
