@@ -101,11 +101,20 @@ def face_region_mask(mesh: FaceMesh, landmark_positions: ArrayLike, *, margin_mm
     return memoised(mesh, f"region:{margin_mm!r}:{points_key(landmark_positions)}", compute)
 
 
+def in_box(points: NDArray, low: NDArray, high: NDArray) -> NDArray[np.bool_]:
+    """(n,) True where ``low <= point <= high`` in every coordinate (points (n, 3)): the
+    ``np.all(..., axis=1)`` of the comparisons, column by column (~4x cheaper)."""
+    inside = (points >= low) & (points <= high)
+    return inside[:, 0] & inside[:, 1] & inside[:, 2]
+
+
 def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
     """One index per cubic cell of side `spacing` (the cell's point closest to its centre)."""
-    origin = points.min(axis=0)
+    # (column by column: the same minima and norms, ((x^2 + y^2) + z^2) as np.linalg.norm sums, ~4x cheaper)
+    origin = np.array([points[:, 0].min(), points[:, 1].min(), points[:, 2].min()])
     cells = np.floor((points - origin) / spacing).astype(np.int64)
-    offset = np.linalg.norm(points - (origin + (cells + 0.5) * spacing), axis=1)
+    centred = points - (origin + (cells + 0.5) * spacing)
+    offset = np.sqrt((centred[:, 0] * centred[:, 0] + centred[:, 1] * centred[:, 1]) + centred[:, 2] * centred[:, 2])
     # One int64 key per cell in the (x, y, z) lexicographic order: a two-key sort instead of four.
     key = geometry.cell_keys(cells)
     # = np.lexsort((offset, key)) and the first of each cell, with a 1-D (radix) sort: per cell
@@ -928,8 +937,7 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     # Input samples: the input thinned like the model, near the aligned model face.
     if reverse_weight > 0:
         # Only input vertices in the samples' bounding box + 20 mm can be within 20 mm of one.
-        box = np.flatnonzero(np.all((input_vertices >= samples.min(axis=0) - 20.0)
-                                    & (input_vertices <= samples.max(axis=0) + 20.0), axis=1))
+        box = np.flatnonzero(in_box(input_vertices, samples.min(axis=0) - 20.0, samples.max(axis=0) + 20.0))
         near = box[np.isfinite(cKDTree(samples).query(input_vertices[box], distance_upper_bound=20.0)[0])]
         input_index = near[_thin(input_vertices[near], sample_spacing_mm)] if len(near) else near
     else:

@@ -315,7 +315,7 @@ from scipy.spatial import cKDTree
 from facereg import geometry
 from facereg.errors import LandmarkFitError, UntrustedResultError
 from facereg.io.landmarks import Landmarks
-from facereg.landmarks.align import Alignment, align_model, deform_model, landmark_sides
+from facereg.landmarks.align import Alignment, align_model, deform_model, in_box, landmark_sides
 from facereg.landmarks.graph import graph_edges, neighbor_lists
 from facereg.mesh import FaceMesh
 
@@ -933,8 +933,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # 3. Attributes on crops of both meshes (curvature only near the landmarks).
     margin = gate_radius_mm + refine_radius_mm + curvature_radius_mm + 2.0
     # Only vertices in the landmarks' bounding box + margin can be within the margin of one.
-    box = np.flatnonzero(np.all((input_mesh.vertices >= p0.min(axis=0) - margin)
-                                & (input_mesh.vertices <= p0.max(axis=0) + margin), axis=1))
+    box = np.flatnonzero(in_box(input_mesh.vertices, p0.min(axis=0) - margin, p0.max(axis=0) + margin))
     input_near = np.full(input_mesh.vertex_count, np.inf)
     input_near[box] = cKDTree(p0).query(input_mesh.vertices[box], distance_upper_bound=margin)[0]
     if np.isfinite(input_near).sum() < 30:
