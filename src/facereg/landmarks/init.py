@@ -162,11 +162,17 @@ def nose_candidates(mesh: FaceMesh, *, radius_mm: float = 35.0, spacing_mm: floa
     order = np.argsort(-height)
     order = order[height[order] > min_height_mm]
     chosen: list[int] = []
+    # squared distances decide all but the pairs within 1e-9 of the separation (those by the norm)
+    low, high = (separation_mm * (1.0 - 1e-9)) ** 2, (separation_mm * (1.0 + 1e-9)) ** 2
     for i in order:   # greedy non-maximum suppression over a short sorted list
-        if all(np.linalg.norm(points[i] - points[j]) >= separation_mm for j in chosen):
-            chosen.append(int(i))
-            if len(chosen) == count:
-                break
+        if chosen:
+            closest = float((((points[chosen] - points[i]) ** 2).sum(axis=1)).min())
+            if closest < low or (closest <= high and not all(np.linalg.norm(points[i] - points[j]) >= separation_mm
+                                                             for j in chosen)):
+                continue
+        chosen.append(int(i))
+        if len(chosen) == count:
+            break
     chosen_index = np.asarray(chosen, dtype=np.int64)
     return points[chosen_index], plane[chosen_index], height[chosen_index]
 

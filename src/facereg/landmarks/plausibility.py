@@ -133,9 +133,15 @@ def nose_gap(model_mesh, model_landmarks, input_mesh, matrix: NDArray, *, radius
     names = tuple(model_landmarks.names)
     if _NOSE_TIP not in names:
         return float("nan")
+    from facereg.landmarks.memo import memoised, points_key
+
     tip = np.asarray(model_landmarks.positions, dtype=np.float64)[names.index(_NOSE_TIP)]
-    near = np.linalg.norm(model_mesh.vertices - tip, axis=1) <= radius_mm
-    points = model_mesh.vertices[near][:: max(1, int(near.sum()) // 400)]
+
+    def around_tip():   # depends on the model alone: once per model (and on disk with a cached one)
+        near = np.linalg.norm(model_mesh.vertices - tip, axis=1) <= radius_mm
+        return model_mesh.vertices[near][:: max(1, int(near.sum()) // 400)]
+
+    points = memoised(model_mesh, f"nose-gap:{radius_mm!r}:{points_key(tip)}", around_tip)
     if len(points) == 0:
         return float("nan")
     return float(np.median(input_mesh.kdtree.query(geometry.transform_points(points, matrix))[0]))
