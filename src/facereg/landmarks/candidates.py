@@ -286,12 +286,20 @@ def _render_corners(mesh: FaceMesh, *, max_corners, quality_level, min_distance_
     return face_index[found], bary[found], score[found]
 
 
-def _ball_extrema(mesh: FaceMesh, values: NDArray, radius_mm: float, candidates: NDArray
+def _ball_extrema(mesh: FaceMesh, values: NDArray, radius_mm: float, candidates: NDArray, neighbours=None
                   ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """(n,) masks of vertices that are the maximum / minimum of `values` within `radius_mm`."""
+    """(n,) masks of vertices that are the maximum / minimum of `values` within `radius_mm`.
+
+    `neighbours` {k: (sorted vertices, distances, neighbours)}: the k-nearest query of
+    `radius_mm` already made for a superset of the vertices (rows read from it: the same answer)."""
     def test(which: NDArray, k: int) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
         k = int(min(k, mesh.vertex_count))
-        distance, neighbor = mesh.kdtree.query(mesh.vertices[which], k=k, distance_upper_bound=radius_mm)
+        if neighbours is not None and k in neighbours:
+            known, distance, neighbor = neighbours[k]
+            rows = np.searchsorted(known, which)
+            distance, neighbor = distance[rows], neighbor[rows]
+        else:
+            distance, neighbor = mesh.kdtree.query(mesh.vertices[which], k=k, distance_upper_bound=radius_mm)
         neighbor = np.where(np.isfinite(distance), neighbor, which[:, None])
         neighbor_values = values[neighbor]
         mine = values[which]
@@ -312,9 +320,15 @@ def _curvature_extrema(mesh: FaceMesh, curvatures: Curvatures, *, radius_mm: flo
     interior = np.flatnonzero(~mesh.boundary_vertex_mask & (np.abs(curvatures.H) > 0))
     found, strength = [], []
     root_k = np.sign(curvatures.K) * np.sqrt(np.abs(curvatures.K))
+    # the first (12-nearest) ball test of both passes from one query of their vertices' union
+    both = np.union1d(*(interior[np.abs(values[interior]) > min_abs_h] for values in (curvatures.H, root_k)))
+    neighbours = None
+    if len(both):
+        k = int(min(12, mesh.vertex_count))
+        neighbours = {k: (both, *mesh.kdtree.query(mesh.vertices[both], k=k, distance_upper_bound=radius_mm))}
     for values in (curvatures.H, root_k):
         significant = interior[np.abs(values[interior]) > min_abs_h]   # only these can qualify
-        is_max, is_min = _ball_extrema(mesh, values, radius_mm, significant)
+        is_max, is_min = _ball_extrema(mesh, values, radius_mm, significant, neighbours)
         for mask in (is_max, is_min):
             chosen = significant[mask]
             found.append(chosen)
