@@ -484,11 +484,30 @@ def _colors(mesh: FaceMesh, *, color_space: str, normalize_mask: NDArray, color_
     """mu_UV per vertex of `mesh` (z-scored over `normalize_mask` when `color_normalize`)."""
     from facereg.attributes import vertex_colors
 
-    color = vertex_colors(mesh, space=color_space)
+    from facereg.landmarks.memo import memoised
+
+    # (once per mesh object: the mouth-corner step reads the crop's RGB colours too)
+    color = memoised(mesh, f"vertex-colors:{color_space}", lambda: vertex_colors(mesh, space=color_space))
     if color is not None and color_normalize:
         reference = color[normalize_mask] if normalize_mask.sum() >= 10 else color
         color = (color - reference.mean(axis=0)) / np.maximum(reference.std(axis=0), 1e-3)
     return color
+
+
+def _model_colors(model_mesh: FaceMesh, model_crop: FaceMesh, distance: NDArray, crop_key: str, *,
+                  color_space: str, color_normalize: bool) -> NDArray:
+    """:func:`_colors` of the model's crop from :func:`_model_crop` (`distance` its vertices'
+    distances to the anchors, `crop_key` naming its margin, radius and anchors): depends only on
+    the model, memoised (on disk with a cached model)."""
+    from facereg.landmarks.memo import memoised
+
+    def compute():
+        return _colors(model_crop, color_space=color_space, normalize_mask=distance <= 15.0,
+                       color_normalize=color_normalize)
+
+    if model_crop.color_kind not in ("texture", "vertex"):   # no real colour: nothing to keep
+        return compute()
+    return memoised(model_mesh, f"crop-colors:{crop_key}:{color_space}:{color_normalize!r}", compute)
 
 
 def _model_crop(model_mesh: FaceMesh, anchors: NDArray, *, margin: float, curvature_radius_mm: float):
@@ -965,11 +984,15 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         if distance > give_up_shape_distance:
             raise _Implausible(f"eyes, nose and brows {distance:.2f} from the model's (Procrustes)")
     both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
+    from facereg.landmarks.memo import points_key
+
+    model_anchors = model_points[on_model] if on_model.any() else model_points
     model_crop, model_crop_index, model_distance, model_hk_crop = _model_crop(
-        model_mesh, model_points[on_model] if on_model.any() else model_points, margin=margin,
-        curvature_radius_mm=curvature_radius_mm)
-    model_attr = _Attributes(_colors(model_crop, color_space=color_space, normalize_mask=model_distance <= 15.0,
-                                     color_normalize=color_normalize) if both_color else None,
+        model_mesh, model_anchors, margin=margin, curvature_radius_mm=curvature_radius_mm)
+    model_attr = _Attributes(_model_colors(model_mesh, model_crop, model_distance,
+                                           f"{margin!r}:{curvature_radius_mm!r}:{points_key(model_anchors)}",
+                                           color_space=color_space, color_normalize=color_normalize)
+                             if both_color else None,
                              model_hk_crop, None)
     # At the landmarks: their model triangle's corners in the crop (off-surface ones: any vertex).
     to_crop = np.full(model_mesh.vertex_count, -1, dtype=np.int64)
@@ -1080,9 +1103,10 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # 6. Mouth corners at the ends of the input's lip colour (an expression's mouth, not the model's).
     if lip_corners and use_color and input_mesh.has_real_color:
         from facereg.attributes import vertex_colors
+        from facereg.landmarks.memo import memoised
         from facereg.landmarks.mouth import lip_colour_corners
 
-        crop_rgb = vertex_colors(crop)
+        crop_rgb = memoised(crop, "vertex-colors:rgb", lambda: vertex_colors(crop))   # (as _colors made it)
         if crop_rgb is not None:
             # a corner with no surface under it (reset to the deformed model below) stays, and so
             # do its side's lip points: they would follow a move that is then undone
