@@ -99,6 +99,15 @@ def _weighted_quadric_fit(u: NDArray, v: NDArray, w: NDArray, weight: NDArray) -
     return np.linalg.solve(normal_matrix, rhs[:, :, None])[:, :, 0]
 
 
+def _vertex_normals_at(vertices: NDArray, faces: NDArray, index: NDArray) -> NDArray[np.float64]:
+    """``geometry.vertex_normals(vertices, faces)[index]`` from the faces around those vertices
+    alone: each vertex's face vectors are added in the same (face) order, the same sums."""
+    mark = np.zeros(len(vertices), dtype=bool)
+    mark[index] = True
+    corners = mark[faces]
+    return geometry.vertex_normals(vertices, faces[corners[:, 0] | corners[:, 1] | corners[:, 2]])[index]
+
+
 def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: float = 12.0,
                          max_neighbors: int = 128, normals: ArrayLike | None = None,
                          vertex_mask: ArrayLike | None = None) -> Curvatures:
@@ -144,9 +153,7 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
     if radius_mm <= 0:
         raise ValueError(f"radius_mm must be positive, got {radius_mm}")
     n = len(vertices)
-    if normals is None:
-        normals = geometry.vertex_normals(vertices, faces)
-    else:
+    if normals is not None:   # (default: the vertex normals, at the fit centres only, below)
         normals = geometry.normalize_rows(as_points(normals, name="normals", count=n))
     used = np.zeros(n, dtype=bool)
     used[faces.ravel()] = True
@@ -165,7 +172,7 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
     centre_index = wanted_index[_subsample(vertices[wanted_index], radius_mm / 4.0)]
     pool = vertices[used_index[_subsample(vertices[used_index], radius_mm / 6.0)]]
     centres = vertices[centre_index]
-    centre_normals = normals[centre_index]
+    centre_normals = normals[centre_index] if normals is not None else _vertex_normals_at(vertices, faces, centre_index)
     k = int(min(max_neighbors, len(pool)))
     distance, neighbor = cKDTree(pool).query(centres, k=k, distance_upper_bound=radius_mm)
     distance = distance.reshape(len(centres), k)
