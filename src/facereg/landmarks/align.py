@@ -101,11 +101,20 @@ def face_region_mask(mesh: FaceMesh, landmark_positions: ArrayLike, *, margin_mm
     return memoised(mesh, f"region:{margin_mm!r}:{points_key(landmark_positions)}", compute)
 
 
+def in_box(points: NDArray, low: NDArray, high: NDArray) -> NDArray[np.bool_]:
+    """(n,) True where ``low <= point <= high`` in every coordinate (points (n, 3)): the
+    ``np.all(..., axis=1)`` of the comparisons, column by column (~4x cheaper)."""
+    inside = (points >= low) & (points <= high)
+    return inside[:, 0] & inside[:, 1] & inside[:, 2]
+
+
 def _thin(points: NDArray, spacing: float) -> NDArray[np.int64]:
     """One index per cubic cell of side `spacing` (the cell's point closest to its centre)."""
-    origin = points.min(axis=0)
+    # (column by column: the same minima and norms, ((x^2 + y^2) + z^2) as np.linalg.norm sums, ~4x cheaper)
+    origin = np.array([points[:, 0].min(), points[:, 1].min(), points[:, 2].min()])
     cells = np.floor((points - origin) / spacing).astype(np.int64)
-    offset = np.linalg.norm(points - (origin + (cells + 0.5) * spacing), axis=1)
+    centred = points - (origin + (cells + 0.5) * spacing)
+    offset = np.sqrt((centred[:, 0] * centred[:, 0] + centred[:, 1] * centred[:, 1]) + centred[:, 2] * centred[:, 2])
     # One int64 key per cell in the (x, y, z) lexicographic order: a two-key sort instead of four.
     key = geometry.cell_keys(cells)
     # = np.lexsort((offset, key)) and the first of each cell, with a 1-D (radix) sort: per cell
@@ -514,13 +523,22 @@ def _forward_point(mesh: FaceMesh, forward: NDArray) -> NDArray[np.float64]:
     return np.median(mesh.vertices[top], axis=0)
 
 
+def _face_centres(mesh: FaceMesh) -> NDArray[np.float64]:
+    """(m, 3) the faces' centroids: ``vertices[faces].mean(axis=1)``, the same sums (corner 0 +
+    corner 1, + corner 2, / 3) column by column (~3x cheaper)."""
+    corner = mesh.faces
+    vertices = mesh.vertices
+    return (vertices[corner[:, 0]] + vertices[corner[:, 1]] + vertices[corner[:, 2]]) / 3
+
+
 def _forward_near(mesh: FaceMesh, centre: NDArray, radius_mm: float, face_centres: NDArray | None = None
                   ) -> NDArray[np.float64]:
     """Area-weighted mean normal of the faces within `radius_mm` of `centre` (`face_centres`
     (m, 3): the faces' centroids, computed when not given)."""
     if face_centres is None:
-        face_centres = mesh.vertices[mesh.faces].mean(axis=1)
-    near = np.einsum("ij,ij->i", face_centres - centre, face_centres - centre) <= radius_mm ** 2
+        face_centres = _face_centres(mesh)
+    offset = face_centres - centre
+    near = np.einsum("ij,ij->i", offset, offset) <= radius_mm ** 2
     return _mean_normal(mesh, near if near.sum() >= 10 else None)
 
 
@@ -545,7 +563,7 @@ def _coarse_starts(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, 
                              lambda: _forward_near(model_mesh, model_tip, _CENTRAL_RADIUS_MM))
     try:
         input_forward = _mean_normal(input_mesh)
-        centres = input_mesh.vertices[input_mesh.faces].mean(axis=1)
+        centres = _face_centres(input_mesh)
         for _ in range(3):
             input_tip = _forward_point(input_mesh, input_forward)
             input_forward = _forward_near(input_mesh, input_tip, _CENTRAL_RADIUS_MM, centres)
@@ -919,8 +937,7 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     # Input samples: the input thinned like the model, near the aligned model face.
     if reverse_weight > 0:
         # Only input vertices in the samples' bounding box + 20 mm can be within 20 mm of one.
-        box = np.flatnonzero(np.all((input_vertices >= samples.min(axis=0) - 20.0)
-                                    & (input_vertices <= samples.max(axis=0) + 20.0), axis=1))
+        box = np.flatnonzero(in_box(input_vertices, samples.min(axis=0) - 20.0, samples.max(axis=0) + 20.0))
         near = box[np.isfinite(cKDTree(samples).query(input_vertices[box], distance_upper_bound=20.0)[0])]
         input_index = near[_thin(input_vertices[near], sample_spacing_mm)] if len(near) else near
     else:
@@ -982,8 +999,12 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
             plane = _field_rows(w_index[which], w_value[which], n_rows, n_nodes)
             point = _field_rows(w_index[which], w_value[which], None, n_nodes)
             wt3 = np.repeat(wt, 3)
-            lhs = plane.T @ scipy.sparse.diags(wt) @ plane \
-                + point_weight * (point.T @ scipy.sparse.diags(wt3) @ point) \
+            # All weights 1 (reverse_weight 1, the default): the products without the diagonal
+            # scalings, x * 1.0 being x and the sums taken in the same order (the same matrix)
+            unit = bool((wt == 1.0).all())
+            plane_t = plane.T if unit else plane.T @ scipy.sparse.diags(wt)
+            point_t = point.T if unit else point.T @ scipy.sparse.diags(wt3)
+            lhs = plane_t @ plane + point_weight * (point_t @ point) \
                 + (stage * wt.sum() / n_nodes) * bending + regular
             rhs = plane.T @ (wt * np.einsum("ij,ij->i", n_rows, q_rows - x_rows)) \
                 + point_weight * (point.T @ (wt3 * (q_rows - x_rows).ravel()))

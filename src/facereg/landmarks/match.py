@@ -315,7 +315,7 @@ from scipy.spatial import cKDTree
 from facereg import geometry
 from facereg.errors import LandmarkFitError, UntrustedResultError
 from facereg.io.landmarks import Landmarks
-from facereg.landmarks.align import Alignment, align_model, deform_model, landmark_sides
+from facereg.landmarks.align import Alignment, align_model, deform_model, in_box, landmark_sides
 from facereg.landmarks.graph import graph_edges, neighbor_lists
 from facereg.mesh import FaceMesh
 
@@ -356,10 +356,22 @@ class _Attributes(NamedTuple):
     curvatures: object       # the Curvatures behind mu_HK
 
 
+def _all_corners(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
+    """(m,) ``mask[faces].all(axis=1)`` for triangles (m, 3), column by column (~5x cheaper)."""
+    corners = mask[faces]
+    return corners[:, 0] & corners[:, 1] & corners[:, 2]
+
+
+def _any_corner(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
+    """(m,) ``mask[faces].any(axis=1)`` for triangles (m, 3), column by column (~5x cheaper)."""
+    corners = mask[faces]
+    return corners[:, 0] | corners[:, 1] | corners[:, 2]
+
+
 def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[np.int64]]:
     """Sub-mesh of the faces whose three vertices are in `vertex_mask`; returns it and the
     original index (n_sub,) of each of its vertices."""
-    face_keep = vertex_mask[mesh.faces].all(axis=1)
+    face_keep = _all_corners(vertex_mask, mesh.faces)
     faces = mesh.faces[face_keep]
     used = np.zeros(mesh.vertex_count, dtype=bool)   # np.unique(faces) without its sort
     used[faces.ravel()] = True
@@ -399,7 +411,7 @@ def closest_points_near(mesh: FaceMesh, points: NDArray):
     groups = mesh.kdtree.query_ball_point(points, nearest + bound * (1.0 + 1e-9) + 1e-9)
     near = np.zeros(mesh.vertex_count, dtype=bool)
     near[np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])] = True
-    candidates = np.flatnonzero(near[mesh.faces].any(axis=1) | long_faces)
+    candidates = np.flatnonzero(_any_corner(near, mesh.faces) | long_faces)
     if len(candidates) > mesh.face_count // 3:
         return mesh.closest_points(points)
     sq, face_index, closest = igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces[candidates])
@@ -472,11 +484,30 @@ def _colors(mesh: FaceMesh, *, color_space: str, normalize_mask: NDArray, color_
     """mu_UV per vertex of `mesh` (z-scored over `normalize_mask` when `color_normalize`)."""
     from facereg.attributes import vertex_colors
 
-    color = vertex_colors(mesh, space=color_space)
+    from facereg.landmarks.memo import memoised
+
+    # (once per mesh object: the mouth-corner step reads the crop's RGB colours too)
+    color = memoised(mesh, f"vertex-colors:{color_space}", lambda: vertex_colors(mesh, space=color_space))
     if color is not None and color_normalize:
         reference = color[normalize_mask] if normalize_mask.sum() >= 10 else color
         color = (color - reference.mean(axis=0)) / np.maximum(reference.std(axis=0), 1e-3)
     return color
+
+
+def _model_colors(model_mesh: FaceMesh, model_crop: FaceMesh, distance: NDArray, crop_key: str, *,
+                  color_space: str, color_normalize: bool) -> NDArray:
+    """:func:`_colors` of the model's crop from :func:`_model_crop` (`distance` its vertices'
+    distances to the anchors, `crop_key` naming its margin, radius and anchors): depends only on
+    the model, memoised (on disk with a cached model)."""
+    from facereg.landmarks.memo import memoised
+
+    def compute():
+        return _colors(model_crop, color_space=color_space, normalize_mask=distance <= 15.0,
+                       color_normalize=color_normalize)
+
+    if model_crop.color_kind not in ("texture", "vertex"):   # no real colour: nothing to keep
+        return compute()
+    return memoised(model_mesh, f"crop-colors:{crop_key}:{color_space}:{color_normalize!r}", compute)
 
 
 def _model_crop(model_mesh: FaceMesh, anchors: NDArray, *, margin: float, curvature_radius_mm: float):
@@ -921,8 +952,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # 3. Attributes on crops of both meshes (curvature only near the landmarks).
     margin = gate_radius_mm + refine_radius_mm + curvature_radius_mm + 2.0
     # Only vertices in the landmarks' bounding box + margin can be within the margin of one.
-    box = np.flatnonzero(np.all((input_mesh.vertices >= p0.min(axis=0) - margin)
-                                & (input_mesh.vertices <= p0.max(axis=0) + margin), axis=1))
+    box = np.flatnonzero(in_box(input_mesh.vertices, p0.min(axis=0) - margin, p0.max(axis=0) + margin))
     input_near = np.full(input_mesh.vertex_count, np.inf)
     input_near[box] = cKDTree(p0).query(input_mesh.vertices[box], distance_upper_bound=margin)[0]
     if np.isfinite(input_near).sum() < 30:
@@ -954,11 +984,15 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         if distance > give_up_shape_distance:
             raise _Implausible(f"eyes, nose and brows {distance:.2f} from the model's (Procrustes)")
     both_color = use_color and model_mesh.has_real_color and input_mesh.has_real_color
+    from facereg.landmarks.memo import points_key
+
+    model_anchors = model_points[on_model] if on_model.any() else model_points
     model_crop, model_crop_index, model_distance, model_hk_crop = _model_crop(
-        model_mesh, model_points[on_model] if on_model.any() else model_points, margin=margin,
-        curvature_radius_mm=curvature_radius_mm)
-    model_attr = _Attributes(_colors(model_crop, color_space=color_space, normalize_mask=model_distance <= 15.0,
-                                     color_normalize=color_normalize) if both_color else None,
+        model_mesh, model_anchors, margin=margin, curvature_radius_mm=curvature_radius_mm)
+    model_attr = _Attributes(_model_colors(model_mesh, model_crop, model_distance,
+                                           f"{margin!r}:{curvature_radius_mm!r}:{points_key(model_anchors)}",
+                                           color_space=color_space, color_normalize=color_normalize)
+                             if both_color else None,
                              model_hk_crop, None)
     # At the landmarks: their model triangle's corners in the crop (off-surface ones: any vertex).
     to_crop = np.full(model_mesh.vertex_count, -1, dtype=np.int64)
@@ -1069,9 +1103,10 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # 6. Mouth corners at the ends of the input's lip colour (an expression's mouth, not the model's).
     if lip_corners and use_color and input_mesh.has_real_color:
         from facereg.attributes import vertex_colors
+        from facereg.landmarks.memo import memoised
         from facereg.landmarks.mouth import lip_colour_corners
 
-        crop_rgb = vertex_colors(crop)
+        crop_rgb = memoised(crop, "vertex-colors:rgb", lambda: vertex_colors(crop))   # (as _colors made it)
         if crop_rgb is not None:
             # a corner with no surface under it (reset to the deformed model below) stays, and so
             # do its side's lip points: they would follow a move that is then undone
@@ -1262,7 +1297,7 @@ def _on_border(faces: NDArray, vertices: NDArray) -> NDArray[np.bool_]:
     mark = np.zeros(int(faces.max(initial=-1)) + 1 if faces.size else 0, dtype=bool)
     vertices = np.asarray(vertices, dtype=np.int64)
     mark[vertices[vertices < len(mark)]] = True
-    around = faces[mark[faces].any(axis=1)]   # = np.isin(faces, vertices), without its sort
+    around = faces[_any_corner(mark, faces)]   # = np.isin(faces, vertices), without its sort
     edges = np.sort(np.concatenate([around[:, [0, 1]], around[:, [1, 2]], around[:, [2, 0]]]), axis=1)
     unique, count = np.unique(edges, axis=0, return_counts=True)
     border = np.unique(unique[count == 1])
