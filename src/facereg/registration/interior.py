@@ -268,6 +268,108 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     return vertices if reference is None else start   # still turning something: no fill
 
 
+#: Fractions of the way from the flat base-surface position back to where it is tried for an unseen
+#: vertex of a fold-over by :func:`unfold_unseen` (largest first: the smallest move that opens it).
+UNFOLD_FRACTIONS = (0.75, 0.5, 0.25, 0.0)
+
+
+def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray, flat: NDArray,
+                  fractions: tuple[float, ...] = UNFOLD_FRACTIONS, rings: int = 4, sweeps: int = 4
+                  ) -> NDArray[np.float64]:
+    """Vertices with the `free` vertices of fold-overs moved toward the flat base surface until they open.
+
+    What is left folded after the repair and the fill lies mostly off the scan (issue 15, 79 scans
+    of the 210 database with more than 5 fold-overs: half the folded triangles have no corner on the
+    scan): on a profile scan the automatic landmarks of the far side are guesses tens of mm off, the
+    base triangles between them stand at odd angles, and the smooth surface through the seen side
+    and those points turns against them. A vertex off the scan has no position to keep, and at its
+    flat position (its subdivision parameter in its base triangle, ``flat``) every fine triangle
+    with all its corners there faces its base triangle's way (its fold reference, unless the base
+    triangle stands). So the free vertices of folded triangles (against `reference` or locally), grown
+    by 0..`rings` rings over free vertices, are moved to ``flat + f (x - flat)`` for each fraction f
+    of `fractions`; each connected patch keeps the move when it leaves fewer folded plus locally
+    flipped triangles within a ring of it and no more folded ones (and so does the whole mesh).
+    Repeated while it helps (`sweeps`). Vertices on the scan never move; fold-overs never grow.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Registered vertices (mm).
+    faces : (m, 3) int
+    free : (n,) bool
+        Vertices that may move (off the scan, not base points, not held by the lip seam or an eyeball).
+    reference : (m, 3) float
+        Per-triangle fold reference (:func:`facereg.registration.quality.fold_reference_normals`).
+    flat : (n, 3) float
+        Each vertex's position on the flat base triangulation (mm).
+
+    Returns
+    -------
+    (n, 3) float64, a new array.
+    """
+    vertices = np.array(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    free = np.asarray(free, dtype=bool)
+    flat = np.asarray(flat, dtype=np.float64)
+    n = len(vertices)
+    incidence = geometry.vertex_face_incidence(faces, n)
+
+    def bad(x):
+        fine = geometry.face_normals_unnormalized(x, faces)
+        neighbourhood = (incidence @ fine)[faces].sum(axis=1) - 2.0 * fine
+        return (np.einsum("ij,ij->i", fine, reference) < 0), (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
+
+    fold, local = bad(vertices)
+    if not free[faces[fold | local]].any():
+        return vertices
+    adjacency = geometry.vertex_adjacency(faces, n).tocsr()
+    for _ in range(sweeps):
+        progress = False
+        for ring in range(rings + 1):
+            for fraction in fractions:
+                region = np.zeros(n, dtype=bool)
+                region[faces[fold | local].ravel()] = True
+                region &= free
+                for _ in range(ring):
+                    region |= (adjacency @ region.astype(np.float64)) > 0
+                    region &= free
+                index = np.flatnonzero(region)
+                if not len(index):
+                    continue
+                sub = adjacency[index][:, index].tocoo()
+                label = geometry.graph_component_labels(np.column_stack([sub.row, sub.col]), len(index))
+                count = int(label.max()) + 1
+                vertex_label = np.full(n, -1)
+                vertex_label[index] = label
+                # faces within a ring of a patch: a local flip depends on the fans around a triangle
+                near = np.full(n, -1)
+                np.maximum.at(near, faces.ravel(), np.repeat(vertex_label[faces].max(axis=1), 3))
+                face_label = near[faces].max(axis=1)
+                trial = vertices.copy()
+                trial[index] = flat[index] + fraction * (vertices[index] - flat[index])
+                trial_fold, trial_local = bad(trial)
+                touched = face_label >= 0
+
+                def per_patch(mask):
+                    return np.bincount(face_label[touched & mask], minlength=count)
+
+                before_fold, after_fold = per_patch(fold), per_patch(trial_fold)
+                before_local, after_local = per_patch(local), per_patch(trial_local)
+                better = (after_fold <= before_fold) & (after_fold + after_local < before_fold + before_local)
+                take = index[better[label]]
+                if not len(take):
+                    continue
+                candidate = vertices.copy()
+                candidate[take] = trial[take]
+                new_fold, new_local = bad(candidate)
+                if new_fold.sum() <= fold.sum() and new_fold.sum() + new_local.sum() < fold.sum() + local.sum():
+                    vertices, fold, local = candidate, new_fold, new_local
+                    progress = True
+        if not progress or not free[faces[fold | local]].any():
+            break
+    return vertices
+
+
 # ----- attaching the bag to a mesh to export or render ------------------------------------------------
 #: sRGB of the bag near the lips and at its back.
 MOUTH_LIGHT = (118, 42, 46)

@@ -672,6 +672,12 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         if tied is not None:
             unseen[tied.ravel()] = False
         vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
+        if repair_folds:
+            from facereg.registration.interior import unfold_unseen
+
+            flat = np.einsum("nj,njd->nd", topology.vertex_barycentric,
+                             vertices[:b][np.asarray(base_faces)[topology.vertex_parent_face]])
+            vertices = unfold_unseen(vertices, topology.faces, unseen, reference=reference, flat=flat)
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
     fine_normals = geometry.face_normals(vertices, topology.faces)
     fold_mask = np.einsum("ij,ij->i", fine_normals, reference) < 0
