@@ -329,3 +329,60 @@ def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold
     assert local_flip_mask(filled.vertices, filled.faces).sum() <= local_flip_mask(faceted.vertices, faceted.faces).sum()
     normals = geometry.vertex_normals(filled.vertices, filled.faces)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+
+
+def test_unfold_unseen_opens_a_crumpled_off_scan_patch_and_leaves_the_held_vertices_alone():
+    from facereg.registration.interior import unfold_unseen
+
+    # a flat 12 x 12 grid (1 mm, its own flat base surface); a 4 x 4 block of off-scan vertices
+    # mirrored about the block's centre line turns its triangles over, as far-side guesses do
+    side = 12
+    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
+    flat = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
+    index = np.arange(side * side).reshape(side, side)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    faces = np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    reference = geometry.face_normals(flat, faces)
+    free = np.zeros(side * side, dtype=bool)
+    free[index[4:8, 4:8].ravel()] = True
+    crumpled = flat.copy()
+    crumpled[free, 0] = 11.0 - crumpled[free, 0]
+    crumpled[free, 2] = 2.0
+    folded = np.einsum("ij,ij->i", geometry.face_normals(crumpled, faces), reference) < 0
+    assert folded.sum() >= 10
+    opened = unfold_unseen(crumpled, faces, free, reference=reference, flat=flat)
+    assert not (np.einsum("ij,ij->i", geometry.face_normals(opened, faces), reference) < 0).any()
+    assert np.array_equal(opened[~free], crumpled[~free])      # vertices on the scan never move
+    # nothing folded: nothing moves
+    assert np.array_equal(unfold_unseen(flat, faces, free, reference=reference, flat=flat), flat)
+
+
+def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_the_seen_side_stays(james,
+                                                                                                 monkeypatch):
+    """A profile-like scan: james without his left side, the landmarks there guessed 10 mm off
+    (the automatic landmarker's guesses for points the scanner did not see). The off-scan vertices
+    of what is still folded after the repair and the fill move toward the flat base surface."""
+    import facereg.registration.interior as interior
+
+    mesh, landmarks = james
+    names = list(landmarks.names)
+    positions = np.array(landmarks.positions, dtype=np.float64)
+    right, left = positions[names.index("eye_right_0")], positions[names.index("eye_left_3")]
+    axis = (left - right) / np.linalg.norm(left - right)
+    middle = 0.5 * (right + left)
+    centroid = mesh.vertices[mesh.faces].mean(axis=1)
+    cut = FaceMesh(mesh.vertices, mesh.faces[(centroid - middle) @ axis < 20.0])
+    unseen = (positions - middle) @ axis > 22.0
+    assert unseen.sum() >= 12
+    positions[unseen] += 10.0 * np.random.default_rng(0).normal(size=(int(unseen.sum()), 3))
+    guessed = landmarks.with_positions(positions)
+    registration = register(cut, guessed, base="ibug68", levels=4)
+    monkeypatch.setattr(interior, "unfold_unseen", lambda vertices, *args, **options: np.array(vertices))
+    without = register(cut, guessed, base="ibug68", levels=4)
+    assert without.fold_count >= 40                            # 64 measured
+    assert registration.fold_count <= 0.7 * without.fold_count  # 35 measured
+    assert local_flip_mask(registration.vertices, registration.faces).sum() <= \
+        local_flip_mask(without.vertices, without.faces).sum()
+    moved = np.any(registration.vertices != without.vertices, axis=1)
+    assert moved.any() and not registration.on_scan_mask[moved].any()
+    assert np.array_equal(registration.status, without.status)

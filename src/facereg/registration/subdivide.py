@@ -547,7 +547,9 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     fill_holes : bool
         Put the vertices the scan does not reach (holes, unseen parts) on the smoothest surface
         through the others (:func:`facereg.registration.interior.fill_unseen`; default on; they
-        stay flagged OUTSIDE).
+        stay flagged OUTSIDE). With `repair_folds` too, those of them in triangles still folded
+        then move toward the flat base surface until the folds open
+        (:func:`facereg.registration.interior.unfold_unseen`).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
