@@ -314,12 +314,39 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
     n = len(vertices)
     incidence = geometry.vertex_face_incidence(faces, n)
 
+    from facereg.registration.quality import _row_entries
+
     def bad(x):
         fine = geometry.face_normals_unnormalized(x, faces)
-        neighbourhood = (incidence @ fine)[faces].sum(axis=1) - 2.0 * fine
-        return (np.einsum("ij,ij->i", fine, reference) < 0), (np.einsum("ij,ij->i", fine, neighbourhood) < 0)
+        vertex_sum = incidence @ fine
+        neighbourhood = vertex_sum[faces].sum(axis=1) - 2.0 * fine
+        return ((np.einsum("ij,ij->i", fine, reference) < 0), (np.einsum("ij,ij->i", fine, neighbourhood) < 0),
+                fine, vertex_sum)
 
-    fold, local = bad(vertices)
+    def bad_after_move(x, moved):
+        # bad(x) when only the vertices `moved` differ from the current state: the triangles around
+        # them and their neighbours' fans are redone (bincount adds each CSR row's terms in order, as
+        # the sparse product does: the same bits as the whole-mesh masks)
+        changed = moved[faces].any(axis=1)
+        corner = np.zeros(n, dtype=bool)
+        corner[faces[changed].ravel()] = True
+        affected = corner[faces].any(axis=1)
+        trial_fine = fine.copy()
+        trial_fine[changed] = geometry.face_normals_unnormalized(x, faces[changed])
+        rows = np.flatnonzero(corner)
+        at, count = _row_entries(incidence.indptr, rows)
+        row = np.repeat(np.arange(len(rows)), count)
+        terms = incidence.data[at, None] * trial_fine[incidence.indices[at]]
+        sums = vertex_sum.copy()
+        for axis in range(3):
+            sums[rows, axis] = np.bincount(row, weights=terms[:, axis], minlength=len(rows))
+        trial_fold, trial_local = fold.copy(), local.copy()
+        trial_fold[changed] = np.einsum("ij,ij->i", trial_fine[changed], reference[changed]) < 0
+        own = trial_fine[affected]
+        trial_local[affected] = np.einsum("ij,ij->i", own, sums[faces[affected]].sum(axis=1) - 2.0 * own) < 0
+        return trial_fold, trial_local
+
+    fold, local, fine, vertex_sum = bad(vertices)
     if not free[faces[fold | local]].any():
         return vertices
     adjacency = geometry.vertex_adjacency(faces, n).tocsr()
@@ -343,11 +370,13 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
                 vertex_label[index] = label
                 # faces within a ring of a patch: a local flip depends on the fans around a triangle
                 near = np.full(n, -1)
-                np.maximum.at(near, faces.ravel(), np.repeat(vertex_label[faces].max(axis=1), 3))
+                patch_face = vertex_label[faces].max(axis=1)
+                on_patch = np.flatnonzero(patch_face >= 0)
+                np.maximum.at(near, faces[on_patch].ravel(), np.repeat(patch_face[on_patch], 3))
                 face_label = near[faces].max(axis=1)
                 trial = vertices.copy()
                 trial[index] = flat[index] + fraction * (vertices[index] - flat[index])
-                trial_fold, trial_local = bad(trial)
+                trial_fold, trial_local = bad_after_move(trial, region)
                 touched = face_label >= 0
 
                 def per_patch(mask):
@@ -361,9 +390,12 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
                     continue
                 candidate = vertices.copy()
                 candidate[take] = trial[take]
-                new_fold, new_local = bad(candidate)
+                taken = np.zeros(n, dtype=bool)
+                taken[take] = True
+                new_fold, new_local = bad_after_move(candidate, taken)
                 if new_fold.sum() <= fold.sum() and new_fold.sum() + new_local.sum() < fold.sum() + local.sum():
-                    vertices, fold, local = candidate, new_fold, new_local
+                    vertices = candidate
+                    fold, local, fine, vertex_sum = bad(vertices)
                     progress = True
         if not progress or not free[faces[fold | local]].any():
             break
