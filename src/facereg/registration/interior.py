@@ -290,6 +290,10 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
     of `fractions`; each connected patch keeps the move when it leaves fewer folded plus locally
     flipped triangles within a ring of it and no more folded ones (and so does the whole mesh).
     Repeated while it helps (`sweeps`). Vertices on the scan never move; fold-overs never grow.
+    Measured on the 210 database (bench/batch210.py, automatic landmarks): fold-overs per scan
+    13.1 -> 10.6 (profile 38.3 -> 28.6, max 361 -> 272), landmark error, coverage and the vertices
+    on the scan unchanged; about 0.2 s CPU on a scan where a folded or locally flipped triangle
+    touches an off-scan vertex, nothing otherwise.
 
     Parameters
     ----------
