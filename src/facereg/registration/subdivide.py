@@ -539,7 +539,9 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
     fill_holes : bool
         Put the vertices the scan does not reach (holes, unseen parts) on the smoothest surface
         through the others (:func:`facereg.registration.interior.fill_unseen`; default on; they
-        stay flagged OUTSIDE).
+        stay flagged OUTSIDE). With `repair_folds` too, those of them in triangles still folded
+        then move toward the flat base surface until the folds open
+        (:func:`facereg.registration.interior.unfold_unseen`).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
@@ -708,6 +710,12 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
         if tied is not None:
             unseen[tied.ravel()] = False
         vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
+        if repair_folds:
+            from facereg.registration.interior import unfold_unseen
+
+            flat = np.einsum("nj,njd->nd", topology.vertex_barycentric,
+                             vertices[:b][np.asarray(base_faces)[topology.vertex_parent_face]])
+            vertices = unfold_unseen(vertices, topology.faces, unseen, reference=reference, flat=flat)
     return vertices, face, bary, status
 
 
