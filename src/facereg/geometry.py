@@ -185,6 +185,16 @@ def boundary_edges(faces: NDArray) -> NDArray[np.int64]:
     return _decode_edges(unique[counts == 1], base)
 
 
+def border_neighbours(faces: NDArray) -> dict[int, list[int]]:
+    """Each border vertex's neighbours along the border (:func:`boundary_edges`), for walking a
+    mesh's openings (a registration's border: a few hundred edges, so a plain dict)."""
+    neighbours: dict[int, list[int]] = {}
+    for a, c in boundary_edges(faces).tolist():
+        neighbours.setdefault(a, []).append(c)
+        neighbours.setdefault(c, []).append(a)
+    return neighbours
+
+
 def vertex_adjacency(faces: NDArray, vertex_count: int, *, weights: NDArray | None = None,
                      edges: NDArray | None = None) -> "scipy.sparse.csr_matrix":
     """(n, n) symmetric sparse adjacency of the mesh edges (weights default to 1).

@@ -63,11 +63,7 @@ def _contour_loop(base, faces: NDArray) -> NDArray[np.int64] | None:
     if "lip_inner_1" not in names:
         return None
     start = names.index("lip_inner_1")
-    border = geometry.boundary_edges(faces)
-    neighbours: dict[int, list[int]] = {}
-    for a, c in border.tolist():
-        neighbours.setdefault(a, []).append(c)
-        neighbours.setdefault(c, []).append(a)
+    neighbours = geometry.border_neighbours(faces)
     if len(neighbours.get(start, [])) != 2:
         return None
     loop, previous, current = [start], start, neighbours[start][0]

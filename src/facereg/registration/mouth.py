@@ -45,11 +45,7 @@ INNER_LIP = tuple(f"lip_inner_{i}" for i in range(8))
 def _paths_cached(faces_bytes: bytes, upper_first: int, upper_last: int, lower_first: int, lower_last: int,
                   corners: tuple[int, int]) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
     faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
-    border = geometry.boundary_edges(faces)
-    neighbours: dict[int, list[int]] = {}
-    for a, c in border.tolist():   # the border of a mesh: a few hundred edges
-        neighbours.setdefault(a, []).append(c)
-        neighbours.setdefault(c, []).append(a)
+    neighbours = geometry.border_neighbours(faces)
 
     def walk(start: int, first: int, end: int) -> list[int] | None:
         path, previous, current = [start], start, first
@@ -324,11 +320,7 @@ CORNERS = (("lip_inner_1", "lip_inner_7", "lip_outer_00"), ("lip_inner_3", "lip_
 @lru_cache(maxsize=16)
 def _corner_stretches_cached(faces_bytes: bytes, ends: tuple[tuple[int, int, int], ...], base_count: int):
     faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
-    border = geometry.boundary_edges(faces)
-    neighbours: dict[int, list[int]] = {}
-    for a, c in border.tolist():   # the border of a mesh: a few hundred edges
-        neighbours.setdefault(a, []).append(c)
-        neighbours.setdefault(c, []).append(a)
+    neighbours = geometry.border_neighbours(faces)
 
     def walk(start: int, end: int, avoid: int) -> list[int] | None:
         found = []
