@@ -153,6 +153,33 @@ def test_deformation_anchors_pull_points_to_their_targets(ict_ready):
     assert _errors(field.displace(source), target).max() < 1.5
 
 
+def test_deformation_keeps_its_stages_from_the_jaw_start_to_the_final_field(ict_ready):
+    from facereg.landmarks.align import align_model, deform_model
+
+    model, model_lm = ict_face(0)
+    scan, _ = ict_face(0, "surprise", pose=pose_matrix(-15, 8, -4, (20.0, 0.0, 500.0)))
+    fit = align_model(model, model_lm, scan)
+    aligned = transform_points(model_lm.positions, fit.matrix)
+    field = deform_model(model, model_lm, scan, fit, stiffness=(30.0, 3.0, 0.3))
+    assert len(field.stage_translations) == 4
+    np.testing.assert_array_equal(field.displace(aligned, stage=3), field.displace(aligned))
+    # stage 0 is the jaw opening alone: the upper face has not moved, the chin has
+    start = _errors(field.displace(aligned, stage=0), aligned)
+    assert start[[27, 30, 36, 45]].max() < 1e-9 and start[8] > 3.0
+    assert not np.array_equal(field.displace(aligned, stage=1), field.displace(aligned))
+
+
+def test_only_the_jaw_contour_follows_the_stiff_stage(ict_ready):
+    from facereg.landmarks.match import match_landmarks
+
+    model, model_lm = ict_face(0)
+    scan, _ = ict_face(1, pose=pose_matrix(15, -5, 3, (20.0, 0.0, 500.0)))
+    stiff = match_landmarks(model, model_lm, scan, contour_stage=1).initial_positions
+    final = match_landmarks(model, model_lm, scan, contour_stage=None).initial_positions
+    np.testing.assert_array_equal(stiff[17:], final[17:])
+    assert (_errors(stiff[:17], final[:17]) > 0.0).all()
+
+
 # ----- matching --------------------------------------------------------------------------------
 def test_self_match_finds_the_model_landmarks(ict_ready):
     from facereg.landmarks.match import match_landmarks

@@ -16,6 +16,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from synthetic import ict_face, pose_matrix  # noqa: E402
 
 PIN = 51   # the upper lip's middle, as in the james report of issue #14
+# A pin whose re-run also moves points to where they score worse (to be put back): with the jaw
+# contour carried by the field's stiff stage (match's ``contour_stage``) pin 51's re-run moves
+# none such on this pair (8 changed, 8 kept); the inner lip's 61 moves 20, 11 kept.
+PIN_PUT_BACK = 61
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +30,9 @@ def pair():
     return model, scan, truth, first
 
 
-def _pin_truth(first, truth):
+def _pin_truth(first, truth, pin=PIN):
     positions, pinned = first.positions.copy(), first.pinned.copy()
-    positions[PIN], pinned[PIN] = truth.positions[PIN], True
+    positions[pin], pinned[pin] = truth.positions[pin], True
     return replace(first, positions=positions, pinned=pinned)
 
 
@@ -43,8 +47,8 @@ def test_scoring_reproduces_the_runs_own_cost(pair):
 
 def test_rerun_moves_a_point_only_where_its_new_position_scores_lower(pair):
     model, scan, truth, first = pair
-    current = _pin_truth(first, truth)
-    result = match_landmarks(*model, scan, pinned=current.subset([current.names[PIN]]))
+    current = _pin_truth(first, truth, PIN_PUT_BACK)
+    result = match_landmarks(*model, scan, pinned=current.subset([current.names[PIN_PUT_BACK]]))
     merged = keep_better(result, current.positions, movable=~current.pinned)
     moved = merged.moved
     changed = (result.landmarks.positions != current.positions).any(axis=1) & ~current.pinned
@@ -56,7 +60,7 @@ def test_rerun_moves_a_point_only_where_its_new_position_scores_lower(pair):
     assert (here[moved] < back[moved]).all()
     # Everything else is exactly where it was; the pin too.
     assert np.array_equal(final[~moved], current.positions[~moved])
-    assert np.array_equal(final[PIN], truth.positions[PIN])
+    assert np.array_equal(final[PIN_PUT_BACK], truth.positions[PIN_PUT_BACK])
 
 
 def test_correction_session_rerun_keeps_unimproved_points_bit_identical(pair, tmp_path):

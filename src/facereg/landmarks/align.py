@@ -691,16 +691,21 @@ class Deformation(NamedTuple):
     seam: LipSeam | None = None         # the field is cut here (nodes above do not move points below)
     node_sides: NDArray[np.int8] | None = None   # (N,) each node's side of the seam
     jaw_opening_deg: float = 0.0        # the jaw rotation the fit started from (see deform_model)
+    stage_translations: tuple = ()      # (N, 3) node displacements at the start (the jaw opening) and
+    #                                     at the end of each stiffness stage
 
-    def displace(self, points: ArrayLike, *, sides: ArrayLike | None = None) -> NDArray[np.float64]:
+    def displace(self, points: ArrayLike, *, sides: ArrayLike | None = None, stage: int | None = None
+                 ) -> NDArray[np.float64]:
         """Points (k, 3) moved by the field; `sides` (k,) overrides their side of the lip seam
-        (see :func:`landmark_sides`)."""
+        (see :func:`landmark_sides`); `stage` uses the field as it was at the start (0) or at the end
+        of stiffness stage `stage` (1, 2, ...: ``stage_translations``) instead of the final one."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if self.seam is not None and sides is None:
             sides = self.seam.side(points)
         index, weight = _node_weights(self.nodes, points, self.sigma_mm, point_sides=sides,
                                       node_sides=self.node_sides)
-        return points + np.einsum("pk,pkd->pd", weight, self.translations[index])
+        translations = self.translations if stage is None else self.stage_translations[stage]
+        return points + np.einsum("pk,pkd->pd", weight, translations[index])
 
 
 def _node_weights(nodes: NDArray, points: NDArray, sigma: float, k: int = 8, *,
@@ -952,6 +957,7 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
 
     keep = np.ones(len(samples), dtype=bool)
     residual = np.zeros(len(samples))
+    stage_translations = [translations]
     for stage, limit in zip(stages, limits):
         for _ in range(iterations_per_stage):
             current = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
@@ -996,5 +1002,7 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
                 options={"SymmetricMode": True}).solve(rhs).reshape(n_nodes, 3)
             moved = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
             residual = np.einsum("ij,ij->i", normal, moved - target)
+        stage_translations.append(translations)
     rms = float(np.sqrt(np.mean(residual[keep] ** 2))) if keep.any() else float("nan")
-    return Deformation(nodes, translations, sigma, rms, float(keep.mean()), seam, node_sides, jaw_deg)
+    return Deformation(nodes, translations, sigma, rms, float(keep.mean()), seam, node_sides, jaw_deg,
+                       tuple(stage_translations))

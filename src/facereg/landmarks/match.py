@@ -230,6 +230,43 @@ unchanged, surprise 2.03 -> 2.22, fear 2.35 -> 2.78 mm). In the pipeline, before
   right corner 18 mm low, with its half of the mouth; s02, s16, s26 one corner each) are not
   within reach of this rule; geometry-only inputs keep the deformation's mouth.
 
+Jaw contour from the stiff field (``contour_stage``)
+---------------------------------------------------
+After the mouth corners, the jaw contour (iBUG 0-16) held most of the mismatches left (quick
+set: 14 of 17, 3.27 mm against 1.3-2.0 mm for the other groups), and the deformation, not the
+matching, put it there (P0 3.23 mm); across people (protocol III) 4.3 mm against 2.4 mm for one
+person. The contour sits on smooth skin: across the contour the surface normal turns by 2-8
+degrees over +-4 mm at points 0-4 and 12-16, and the largest curvature within 12 mm across the
+contour moves by 3-9 mm (standard deviation over the 28 quick-set scans) relative to the true
+point, so no ridge or crease can place it; it is where the face's layout puts it. The final, soft stages of the field
+(bending stiffness 1 -> 0.1) fit the model's outline to the input by closest points, which slide
+it along the skin; the stiff first stage keeps the model's layout. Jaw points carried by the field
+as it was after stage k (0 = similarity and jaw opening alone; other landmarks unchanged), quick
+set (45 pairs, the 44 returned; jaw mismatch % / mm, II / III jaw mm, all mismatch % / mm):
+
+=================  ============  ===========  ===============
+field for the jaw  jaw           II / III     all
+=================  ============  ===========  ===============
+final (stage 6)    3.98 / 3.27   2.35 / 4.34  0.87 / 1.977
+after stage 4 (1)  2.84 / 3.13   2.25 / 4.16  0.67 / 1.956
+after stage 3 (3)  1.42 / 3.05   2.15 / 4.10  0.41 / 1.942
+after stage 2 (10) 1.42 / 2.93   2.09 / 3.91  0.36 / 1.921
+after stage 1 (30) 0.85 / 2.80   2.08 / 3.64  0.31 / 1.886
+start (stage 0)    0.28 / 2.93   2.27 / 3.70  0.15 / 1.914
+=================  ============  ===========  ===============
+
+Stage 1 (default). On the first 12 people of the 32-person database (149 pairs, 147 returned by
+both, same refusals): 0.83 % / 2.030 -> 0.24 % / 1.951 mm; jaw 3.67 % / 3.25 -> 0.48 % / 2.81 mm
+(II 2.26 -> 1.99, III 4.18 -> 3.57 mm), the other groups within 0.01 mm; input framing face 1.85
+-> 1.80, head 1.90 -> 1.87, shoulders 2.15 -> 2.03, profile 2.33 -> 2.19 mm. Real cases:
+template -> james 7.63 / 4.42 -> 6.95 / 4.37 mm (68 / inner 51; jaw 17.27 -> 14.68, brows 9.88
+-> 9.63 mm through the edges to the jaw), james -> MeshMonk demo face 3.46 mm unchanged. Not kept:
+the whole field stopped after stage 4 (all landmarks: eyes 1.40 -> 1.45 mm); the brows by stage 1
+too (brows 1.98 -> 2.19 mm); the mean of stages 0 and 1 for the jaw (quick set 1.886 -> 1.881 mm,
+II jaw 2.08 -> 2.14: within noise); the model's jaw carried by a similarity fitted to the found
+landmarks, alone or averaged with the field's (offline on the quick set: 3.41 / 2.83 mm against
+the final field's 3.27, II worse, III better).
+
 Choices where the paper is vague
 --------------------------------
 * ``order``: ``"best-first"`` (default; the paper's "select the lowest cost matching"),
@@ -298,7 +335,8 @@ landmark take the re-run's position only where that scores lower than where it w
 neighbours where the merge leaves them; the others keep their positions bit for bit. On
 ICT person 2 (joy, 15 deg yaw) from person 5 with the upper lip's middle pinned at its truth:
 11 unpinned points change in the re-run, 10 move, mean error 3.26 -> 3.25 mm (the re-run alone
-3.28 mm).
+3.28 mm); with the jaw carried by the stiff stage (``contour_stage=1``) 8 change, 8 move, 3.50 ->
+3.50 mm (pinning the inner lip's 61 instead: 20 change, 11 move).
 
 Confidence is ``1 - E_best / E_alt`` with E_alt the best cost more than 5 mm from the chosen
 point (1 for pinned landmarks): low values mark ambiguous landmarks for the correction tool.
@@ -569,6 +607,7 @@ class _Costs:
         return total, d_a, d_s
 
 
+_CONTOUR_PREFIXES = ("jaw_",)   # carried by the stiff stage of the field (``contour_stage``)
 _FREE_PREFIXES = ("jaw_", "brow_")   # outline landmarks: the structure, not the prior, places them
 
 
@@ -781,6 +820,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
                     shape_prior_weight: float | None = 2.0,
                     give_up_shape_distance: float | None = None, lip_corners: bool = True,
+                    contour_stage: int | None = 1,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
     """One matching run (no plausibility check): see :func:`match_landmarks` and the module docstring.
 
@@ -854,6 +894,12 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         input's lip colour when the input has real colour (and `use_color`):
         :func:`facereg.landmarks.mouth.lip_colour_corners`, measured in the module docstring
         ("Mouth corners from the lip colour").
+    contour_stage : int or None
+        The jaw contour landmarks (``jaw_*``) are carried by the deformation field as it was at
+        the end of this stiffness stage (:attr:`facereg.landmarks.align.Deformation.stage_translations`:
+        0 = the similarity and jaw opening alone, 1 = after the first, stiffest stage); None = the
+        final field, as for the other landmarks. Measured in the module docstring ("Jaw contour
+        from the stiff field").
     rng : Generator, int or None
         Seeds the candidate grid.
 
@@ -912,6 +958,12 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                              **(deform_options or {}))
         sides = landmark_sides(names, aligned, field.seam)
         p0 = field.displace(aligned, sides=sides)
+        if contour_stage is not None:   # the face's outline: see "Jaw contour from the stiff field"
+            contour = np.array([n.startswith(_CONTOUR_PREFIXES) for n in names], dtype=bool)
+            if contour.any():
+                stage = min(contour_stage, len(field.stage_translations) - 1)
+                p0[contour] = field.displace(aligned[contour], sides=None if sides is None else sides[contour],
+                                             stage=stage)
     else:
         field = sides = None
         p0 = aligned.copy()
