@@ -238,10 +238,10 @@ matching, put it there (P0 3.23 mm); across people (protocol III) 4.3 mm against
 person. The contour sits on smooth skin: across the contour the surface normal turns by 2-8
 degrees over +-4 mm at points 0-4 and 12-16, and the largest curvature within 12 mm across the
 contour moves by 3-9 mm (standard deviation over the 28 quick-set scans) relative to the true
-point, so no ridge or crease can place it; it is where the face's layout puts it. The final, soft stages of the field
-(bending stiffness 1 -> 0.1) fit the model's outline to the input by closest points, which slide
-it along the skin; the stiff first stage keeps the model's layout. Jaw points carried by the field
-as it was after stage k (0 = similarity and jaw opening alone; other landmarks unchanged), quick
+point, so no ridge or crease can place it; it is where the face's layout puts it. The final,
+soft stages of the field (bending stiffness 1 -> 0.1) fit the model's outline to the input by
+closest points, which slide it along the skin; the stiff first stage keeps the model's layout.
+Jaw points carried by the field as it was after stage k (0 = similarity and jaw opening alone; other landmarks unchanged), quick
 set (45 pairs, the 44 returned; jaw mismatch % / mm, II / III jaw mm, all mismatch % / mm):
 
 =================  ============  ===========  ===============
@@ -260,12 +260,19 @@ both, same refusals): 0.83 % / 2.030 -> 0.24 % / 1.951 mm; jaw 3.67 % / 3.25 -> 
 (II 2.26 -> 1.99, III 4.18 -> 3.57 mm), the other groups within 0.01 mm; input framing face 1.85
 -> 1.80, head 1.90 -> 1.87, shoulders 2.15 -> 2.03, profile 2.33 -> 2.19 mm. Real cases:
 template -> james 7.63 / 4.42 -> 6.95 / 4.37 mm (68 / inner 51; jaw 17.27 -> 14.68, brows 9.88
--> 9.63 mm through the edges to the jaw), james -> MeshMonk demo face 3.46 mm unchanged. Not kept:
-the whole field stopped after stage 4 (all landmarks: eyes 1.40 -> 1.45 mm); the brows by stage 1
-too (brows 1.98 -> 2.19 mm); the mean of stages 0 and 1 for the jaw (quick set 1.886 -> 1.881 mm,
+-> 9.63 mm through the edges to the jaw), james -> MeshMonk demo face 3.46 mm unchanged
+(template -> james by the stage of the jaw: 0 / 1 / 2 / 3 / final 6.95 / 6.95 / 7.23 / 7.14 /
+7.63 mm). Not kept: the whole field stopped after stage 4 (all landmarks: eyes 1.40 -> 1.45 mm);
+the brows by stage 1 too (brows 1.98 -> 2.19 mm); the eyes (1.41 -> 1.75 mm); the nose (quick set
+nose 1.27 -> 1.10 mm, all 1.886 -> 1.860 mm, but template -> james nose 4.20 -> 5.71 mm and james
+-> demo face 3.46 -> 3.8 mm: real noses depart from the model's layout more than the synthetic
+people's); the mean of stages 0 and 1 for the jaw (quick set 1.886 -> 1.881 mm,
 II jaw 2.08 -> 2.14: within noise); the model's jaw carried by a similarity fitted to the found
 landmarks, alone or averaged with the field's (offline on the quick set: 3.41 / 2.83 mm against
-the final field's 3.27, II worse, III better).
+the final field's 3.27, II worse, III better); a jaw prior of 1.0 instead of 0.3 (no change: the
+matching's +0.07 mm over P0 is not the prior's). On the tests' ICT meshes (the model's face part,
+no scanner; 5 pairs, tests/landmarks/synthetic.py) the jaw is mixed: 7.51 -> 8.58, 6.56 -> 7.24,
+6.65 -> 6.01, 8.41 -> 7.63, 4.57 -> 4.42 mm.
 
 Choices where the paper is vague
 --------------------------------
