@@ -241,8 +241,9 @@ contour moves by 3-9 mm (standard deviation over the 28 quick-set scans) relativ
 point, so no ridge or crease can place it; it is where the face's layout puts it. The final,
 soft stages of the field (bending stiffness 1 -> 0.1) fit the model's outline to the input by
 closest points, which slide it along the skin; the stiff first stage keeps the model's layout.
-Jaw points carried by the field as it was after stage k (0 = similarity and jaw opening alone; other landmarks unchanged), quick
-set (45 pairs, the 44 returned; jaw mismatch % / mm, II / III jaw mm, all mismatch % / mm):
+Jaw points carried by the field as it was after stage k (0 = similarity and jaw opening alone;
+other landmarks unchanged), quick set (45 pairs, the 44 returned; jaw mismatch % / mm, II / III
+jaw mm, all mismatch % / mm):
 
 =================  ============  ===========  ===============
 field for the jaw  jaw           II / III     all
