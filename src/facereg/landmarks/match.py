@@ -259,7 +259,12 @@ start (stage 0)    0.28 / 2.93   2.27 / 3.70  0.15 / 1.914
 Stage 1 (default). On the first 12 people of the 32-person database (149 pairs, 147 returned by
 both, same refusals): 0.83 % / 2.030 -> 0.24 % / 1.951 mm; jaw 3.67 % / 3.25 -> 0.48 % / 2.81 mm
 (II 2.26 -> 1.99, III 4.18 -> 3.57 mm), the other groups within 0.01 mm; input framing face 1.85
--> 1.80, head 1.90 -> 1.87, shoulders 2.15 -> 2.03, profile 2.33 -> 2.19 mm. Real cases:
+-> 1.80, head 1.90 -> 1.87, shoulders 2.15 -> 2.03, profile 2.33 -> 2.19 mm. Every third pair
+of the 409 (137, all 32 people; the analysis set of session 7): refused 3 -> 1 (s14 neutral ->
+joy and s00 -> s17 sadness now returned, 1.88 / 2.81 mm); on the 134 returned by both 0.94 % /
+2.122 -> 0.45 % / 2.101 mm (jaw 4.21 % / 3.33 -> 1.59 % / 3.18 mm, II jaw 2.18 -> 1.95, III
+4.34 -> 4.27 mm; the other groups within 0.03 mm): a smaller gain in the mean than on the
+first 12 people. Real cases:
 template -> james 7.63 / 4.42 -> 6.95 / 4.37 mm (68 / inner 51; jaw 17.27 -> 14.68, brows 9.88
 -> 9.63 mm through the edges to the jaw), james -> MeshMonk demo face 3.46 mm unchanged
 (template -> james by the stage of the jaw: 0 / 1 / 2 / 3 / final 6.95 / 6.95 / 7.23 / 7.14 /
