@@ -25,6 +25,16 @@ def james(menpo_dir):
             read_landmarks(menpo_dir / "james.ljson", unit="mm"))
 
 
+def flat_grid(side: int):
+    """A flat `side` x `side` grid at 1 mm (z = 0): vertices (n, 3), triangles (m, 3) facing +z (split
+    along the +x+y diagonal) and the (side, side) vertex index."""
+    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
+    index = np.arange(side * side).reshape(side, side)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    return vertices, np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]), index
+
+
 def with_holes(mesh: FaceMesh, landmarks, *, cheek_mm: float = 6.0) -> FaceMesh:
     """`mesh` without its triangles within 9 mm of the eye centres and `cheek_mm` of a cheek point."""
     names = list(landmarks.names)
@@ -223,12 +233,7 @@ def test_untangle_free_opens_a_fold_and_leaves_the_rest_alone():
     from facereg.registration.quality import untangle_free
 
     # a flat 9 x 9 grid (1 mm) with one interior vertex pushed 1.6 mm past its right neighbour
-    side = 9
-    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
-    flat = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
-    index = np.arange(side * side).reshape(side, side)
-    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
-    faces = np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    flat, faces, index = flat_grid(9)
     reference = geometry.face_normals(flat, faces)
     folded = flat.copy()
     folded[index[4, 4], 0] += 1.6
@@ -245,12 +250,8 @@ def test_a_derived_point_over_a_scan_hole_takes_the_depth_around_it_and_not_beyo
     from facereg.registration.subdivide import _hole_depth, _ScanIndex
 
     # a flat 41 x 41 mm scan at z = 0 facing +z, with a 8 mm wide square hole in the middle
-    side = 42
-    x, y = np.meshgrid(np.arange(side, dtype=float) - 20.5, np.arange(side, dtype=float) - 20.5)
-    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
-    index = np.arange(side * side).reshape(side, side)
-    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
-    faces = np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    vertices, faces, _ = flat_grid(42)
+    vertices[:, :2] -= 20.5
     centroid = vertices[faces].mean(axis=1)
     scan = _ScanIndex(FaceMesh(vertices, faces[np.abs(centroid[:, :2]).max(axis=1) > 4.0]))
     frontal = np.array([0.0, 0.0, 1.0])
@@ -364,13 +365,8 @@ def test_a_filled_border_stays_along_its_held_points_and_does_not_sag_into_scall
     the held points: the scalloped forehead edge of the registered template)."""
     from facereg.registration.interior import fill_unseen
 
-    side = 21
-    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
-    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(side * side)])
-    index = np.arange(side * side).reshape(side, side)
-    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, 1:].ravel(), index[1:, :-1].ravel()
-    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
-    free = np.zeros(side * side, dtype=bool)
+    vertices, faces, index = flat_grid(21)
+    free = np.zeros(index.size, dtype=bool)
     free[index[-3:, 3:-3].ravel()] = True
     free[index[-1, ::5]] = False
     filled = fill_unseen(vertices, faces, free, reference=np.tile([0.0, 0.0, 1.0], (len(faces), 1)))
@@ -382,14 +378,9 @@ def test_unfold_unseen_opens_a_crumpled_off_scan_patch_and_leaves_the_held_verti
 
     # a flat 12 x 12 grid (1 mm, its own flat base surface); a 4 x 4 block of off-scan vertices
     # mirrored about the block's centre line turns its triangles over, as far-side guesses do
-    side = 12
-    x, y = np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float))
-    flat = np.stack([x.ravel(), y.ravel(), np.zeros(side * side)], axis=1)
-    index = np.arange(side * side).reshape(side, side)
-    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
-    faces = np.vstack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    flat, faces, index = flat_grid(12)
     reference = geometry.face_normals(flat, faces)
-    free = np.zeros(side * side, dtype=bool)
+    free = np.zeros(index.size, dtype=bool)
     free[index[4:8, 4:8].ravel()] = True
     crumpled = flat.copy()
     crumpled[free, 0] = 11.0 - crumpled[free, 0]

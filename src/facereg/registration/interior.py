@@ -331,7 +331,7 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
     def bad(x):
         fine = geometry.face_normals_unnormalized(x, faces)
         vertex_sum = incidence @ fine
-        neighbourhood = vertex_sum[faces].sum(axis=1) - 2.0 * fine
+        neighbourhood = geometry.corner_sum(vertex_sum, faces) - 2.0 * fine
         return ((np.einsum("ij,ij->i", fine, reference) < 0), (np.einsum("ij,ij->i", fine, neighbourhood) < 0),
                 fine, vertex_sum)
 
@@ -355,7 +355,7 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
         trial_fold, trial_local = fold.copy(), local.copy()
         trial_fold[changed] = np.einsum("ij,ij->i", trial_fine[changed], reference[changed]) < 0
         own = trial_fine[affected]
-        trial_local[affected] = np.einsum("ij,ij->i", own, sums[faces[affected]].sum(axis=1) - 2.0 * own) < 0
+        trial_local[affected] = np.einsum("ij,ij->i", own, geometry.corner_sum(sums, faces[affected]) - 2.0 * own) < 0
         return trial_fold, trial_local
 
     fold, local, fine, vertex_sum = bad(vertices)

@@ -41,26 +41,35 @@ from facereg import geometry
 INNER_LIP = tuple(f"lip_inner_{i}" for i in range(8))
 
 
+def _border_walk(neighbours: dict[int, list[int]], start: int, first: int, end: int, stop) -> list[int] | None:
+    """The border vertices from `start` through its neighbour `first` to `end` (both ends included),
+    or None where the walk meets a vertex of `stop` or a branch before `end`."""
+    path, previous, current = [start], start, first
+    while current != end:
+        if current in stop:
+            return None
+        path.append(current)
+        following = [v for v in neighbours.get(current, []) if v != previous]
+        if len(following) != 1 or len(path) > len(neighbours):
+            return None
+        previous, current = current, following[0]
+    return path + [end]
+
+
+def _border_walks(neighbours: dict[int, list[int]], start: int, end: int, stop) -> list[list[int]]:
+    """Every :func:`_border_walk` from `start` (one per border neighbour) that reaches `end`."""
+    walks = (_border_walk(neighbours, start, first, end, stop) for first in neighbours.get(start, []))
+    return [path for path in walks if path is not None]
+
+
 @lru_cache(maxsize=16)
 def _paths_cached(faces_bytes: bytes, upper_first: int, upper_last: int, lower_first: int, lower_last: int,
                   corners: tuple[int, int]) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
     faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
     neighbours = geometry.border_neighbours(faces)
 
-    def walk(start: int, first: int, end: int) -> list[int] | None:
-        path, previous, current = [start], start, first
-        while current != end:
-            if current in corners:
-                return None
-            path.append(current)
-            following = [v for v in neighbours.get(current, []) if v != previous]
-            if len(following) != 1 or len(path) > len(neighbours):
-                return None
-            previous, current = current, following[0]
-        return path + [end]
-
     def between(start: int, end: int) -> list[int] | None:
-        found = [p for p in (walk(start, v, end) for v in neighbours.get(start, [])) if p is not None]
+        found = _border_walks(neighbours, start, end, corners)
         return found[0] if len(found) == 1 else None
 
     upper, lower = between(upper_first, upper_last), between(lower_first, lower_last)
@@ -323,17 +332,7 @@ def _corner_stretches_cached(faces_bytes: bytes, ends: tuple[tuple[int, int, int
     neighbours = geometry.border_neighbours(faces)
 
     def walk(start: int, end: int, avoid: int) -> list[int] | None:
-        found = []
-        for first in neighbours.get(start, []):
-            path, previous, current = [start], start, first
-            while current != end and current != avoid and len(path) <= len(neighbours):
-                following = [v for v in neighbours[current] if v != previous]
-                if len(following) != 1:
-                    break
-                path.append(current)
-                previous, current = current, following[0]
-            if current == end:
-                found.append(path + [end])
+        found = _border_walks(neighbours, start, end, (avoid,))
         return min(found, key=len) if found else None
 
     stretches = []
@@ -431,11 +430,10 @@ def close_corner_slivers(scan_mesh, vertices: NDArray, face: NDArray, bary: NDAr
         vertices[region] += move
         vertices[inner] = targets   # exactly on the held stretch
         off = region[~np.isin(region, inner)]
-        closest = scan_mesh.closest_points(vertices[off])
-        vertices[off] = closest.points
-        face[off], bary[off] = closest.face_index, closest.barycentric
-        at = scan_mesh.closest_points(targets)
-        face[inner], bary[inner] = at.face_index, at.barycentric
+        closest = scan_mesh.closest_points(vertices[np.concatenate([off, inner])])
+        vertices[off] = closest.points[:len(off)]   # the band onto the scan, the stretch kept where laid
+        face[off], bary[off] = closest.face_index[:len(off)], closest.barycentric[:len(off)]
+        face[inner], bary[inner] = closest.face_index[len(off):], closest.barycentric[len(off):]
         status[region] = projected_flag
         laid[inner] = True
         bands.append((corner, around))
@@ -453,7 +451,8 @@ def _corner_band(vertices, faces, inner, step, border, base_count, rings):
     band[inner] = True
     for _ in range(rings):
         band[faces[band[faces].any(axis=1)].ravel()] = True
-    band &= ~border | np.isin(np.arange(n), inner)
+    band &= ~border
+    band[inner] = True   # the moving stretch is on the border itself
     band[:base_count] = False
     around = np.flatnonzero(band[faces].any(axis=1))
     local = np.unique(faces[around])

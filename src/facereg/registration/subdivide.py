@@ -649,9 +649,11 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         from facereg.registration.mouth import corner_stretches
 
         stretches = corner_stretches(base, topology.faces)
+    def folded_against_reference(points):
+        return np.einsum("ij,ij->i", geometry.face_normals_unnormalized(points, topology.faces), reference) < 0
+
     closed = (vertices, face, bary, status)
-    folded_before = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, topology.faces),
-                              reference) < 0
+    folded_before = folded_against_reference(vertices)
     skip: tuple[int, ...] = ()
     while True:
         vertices, face, bary, status = closed
@@ -668,14 +670,12 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
             seam=held_seam, tied=tied, paths=paths, on_eyeball=on_eyeball, max_offset=max_offset,
             repair_folds=repair_folds, fill_holes=fill_holes)
         # a corner whose laying leaves a fold there after the repair stays open (registered again)
-        folded = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, topology.faces), reference) < 0
-        worse = tuple(k for k, around in bands if (folded & ~folded_before)[around].any())
+        fold_mask = folded_against_reference(vertices)
+        worse = tuple(k for k, around in bands if (fold_mask & ~folded_before)[around].any())
         if not worse:
             break
         skip += worse
     status = status | np.where(np.arange(len(status)) < b, BASE, 0).astype(np.uint8)
-    fine_normals = geometry.face_normals(vertices, topology.faces)
-    fold_mask = np.einsum("ij,ij->i", fine_normals, reference) < 0
     uv = None
     if mesh.uv is not None:
         uv = np.einsum("kj,kjd->kd", bary, mesh.uv[mesh.face_uv[face]])
