@@ -54,7 +54,9 @@ Pipeline
    its current G_d position, assigns the globally cheapest pair, and updates G_d. A candidate
    serves one landmark (the paper's isomorphism).
 6. Refinement (``refine_radius_mm``, 5 mm): each landmark moves to the input vertex within that
-   radius minimising the same E with its neighbours at their final positions (two sweeps).
+   radius minimising the same E with its neighbours at their final positions (two sweeps); on a
+   pair with colour on both sides its own deformed-model point P0 competes too
+   (``keep_prior_point``, see "Refinement: the deformed model's own point").
 7. Mouth corners (``lip_corners``, inputs with real colour): moved outward to the ends of the
    input's lip colour (:mod:`facereg.landmarks.mouth`; see "Mouth corners from the lip colour").
 
@@ -279,6 +281,51 @@ the final field's 3.27, II worse, III better); a jaw prior of 1.0 instead of 0.3
 matching's +0.07 mm over P0 is not the prior's). On the tests' ICT meshes (the model's face part,
 no scanner; 5 pairs, tests/landmarks/synthetic.py) the jaw is mixed: 7.51 -> 8.58, 6.56 -> 7.24,
 6.65 -> 6.01, 8.41 -> 7.63, 4.57 -> 4.42 mm.
+
+Refinement: the deformed model's own point (``keep_prior_point``)
+---------------------------------------------------------------
+Session 8 found the matching ending worse than its own start on the widened synthetic database
+(quick set: P0 1.857 mm, final 1.886 mm). Per landmark (bench/landmarks_wide.py's quick set, 44
+returned pairs, 1947 seen points; bench/landmarks_match_gain.py: P0, the greedy and the final
+positions and the run's own E at P0, at P0's nearest vertex, at the truth and at the final point, all with the
+final neighbours):
+
+* The greedy assignment is far worse than P0 (2.43 against 1.86 mm: its candidates are 3 mm
+  apart, the nearest to the truth 1.6 mm off on average); the refinement brings it back to 1.89.
+* The cost is not what misleads: E at the truth is lower than at the final point for only 17 %
+  of the points, and E at P0 itself (on the surface, between vertices) is lower than at the
+  final vertex for 98 %. The refinement can only pick input vertices and P0 is none, so every
+  landmark is forced to move: on textured pairs (prior 0.3 per 2 mm) to whichever vertex within
+  ~1 mm the patch NCC and the curvature class happen to favour (0.76 mm mean move; P0's nearest
+  vertex is the final one for 0-5 % of them), on geometry-only pairs (inner prior 2.0) to P0's
+  nearest vertex (93-97 %).
+* Losses, P0 -> final: textured nose 1.11 -> 1.29, eyes 1.24 -> 1.34, brows 1.86 -> 1.95, jaw
+  2.66 -> 2.74 mm (the mouth gains, 2.12 -> 1.93, from the lip-colour corners); geometry-only
+  nose 1.18 -> 1.25, eyes 1.45 -> 1.51 mm, the rest within 0.04 mm. By framing the loss is
+  largest on the shoulders and profile inputs (1.93 -> 1.96, 2.09 -> 2.19 mm).
+
+On a pair with colour on both sides, each landmark's P0 (when it lies on the input surface, within
+5 mm) is therefore one more point of its own refinement: the "no move" option the vertex search
+lacked. It is kept where nothing scores lower (96 % of the textured points), and a point whose
+texture or structure beats the prior still moves. Quick set, before / after: mean 1.886 ->
+1.834 mm, mismatch 0.31 -> 0.31 %, the same 44 returned pairs; textured 1.867 -> 1.774 (nose 1.29
+-> 1.11, eyes 1.34 -> 1.22, brows 1.95 -> 1.87, jaw 2.74 -> 2.68, mouth 1.93 -> 1.88 mm),
+geometry-only 1.910 mm bit for bit; face 1.748 -> 1.737, head 1.749 -> 1.720, shoulders 1.956 ->
+1.865, profile 2.187 -> 2.101 mm. The real cases are geometry-only, unchanged: template -> james
+6.95 / 4.37 mm, james -> MeshMonk demo face 3.46 mm.
+
+Geometry-only pairs keep vertices, measured: P0 eligible there too takes every landmark to P0
+(quick 1.814 mm, but template -> james 6.95 -> 7.21 mm, demo face 3.46 -> 3.99 mm), and putting
+back to P0 only the landmarks that ended on P0's nearest vertex gives quick 1.815 but james 7.07
+(nose 4.20 -> 4.90, eyes 1.91 -> 2.05) and the demo face 3.68 mm. The two real scans are coarse
+(P0 is 1.7-2.0 mm from its nearest vertex, against ~0.5 mm on the synthetic scans); a likely
+reason (not measured) is that on a coarse ridge or tip the vertices lie on the true surface while
+the flat triangles between them cut inside it. Also not kept (offline on the same
+dumps, choosing per landmark between P0 and the final vertex): the confidence ``1 - E_best /
+E_alt`` above 0.2-0.8 (quick 1.856-1.879 mm, james 7.11-7.22, demo 3.46-4.06 mm: no threshold
+keeps both real cases); a patch or curvature gain of the final vertex over P0 (d_A(P0) - d_A >
+0-0.2; quick 1.838-1.848, james 7.00-7.09, demo 3.52-3.99 mm). Running the refinement to
+convergence instead of two sweeps changes nothing (bit for bit on the real cases).
 
 Choices where the paper is vague
 --------------------------------
@@ -864,7 +911,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                     prior_weight: float = 0.3, prior_mm: float = 2.0,
                     shape_prior_weight: float | None = 2.0,
                     give_up_shape_distance: float | None = None, lip_corners: bool = True,
-                    contour_stage: int | None = 1,
+                    contour_stage: int | None = 1, keep_prior_point: bool = True,
                     rng: np.random.Generator | int | None = 0) -> MatchResult:
     """One matching run (no plausibility check): see :func:`match_landmarks` and the module docstring.
 
@@ -944,6 +991,10 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         0 = the similarity and jaw opening alone, 1 = after the first, stiffest stage); None = the
         final field, as for the other landmarks. Measured in the module docstring ("Jaw contour
         from the stiff field").
+    keep_prior_point : bool
+        On a pair with colour on both sides, each landmark's deformed-model point P0 (on the input
+        surface) is one more point of its refinement, besides the input vertices. Measured in the
+        module docstring ("Refinement: the deformed model's own point").
     rng : Generator, int or None
         Seeds the candidate grid.
 
@@ -1147,21 +1198,32 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
         deformed = _propagate(p0, assigned, positions, mode=propagate, sigma_mm=propagate_sigma_mm)
     greedy_positions = positions.copy()
 
-    # 5. Local refinement over input vertices.
+    # 5. Local refinement over input vertices (and, on a pair with colour on both sides, the
+    # landmark's own deformed-model point P0 on the input surface: see "Refinement" above).
     if refine_radius_mm > 0:
         vertex_tree = crop.kdtree
         movable = np.setdiff1d(np.arange(k), pinned_index)
+        own = both_color & (projected.distance_mm <= _PROJECT_MM) if keep_prior_point else np.zeros(k, dtype=bool)
+        own_corners = crop.faces[projected.face_index]
+        own_hk = np.einsum("kj,kjd->kd", projected.barycentric, input_attr.hk[own_corners])
+        own_color = (None if input_attr.color is None
+                     else np.einsum("kj,kjd->kd", projected.barycentric, input_attr.color[own_corners]))
         for _sweep in range(2):
             for m in movable:
                 near = np.asarray(vertex_tree.query_ball_point(positions[m], refine_radius_mm), dtype=np.int64)
                 if len(near) == 0:
                     continue
+                points = crop.vertices[near]
                 color = None if input_attr.color is None else input_attr.color[near]
-                total, d_a, d_s = costs.total(np.full(len(near), m), crop.vertices[near], color,
-                                              input_attr.hk[near], positions)
+                hk = input_attr.hk[near]
+                if own[m] and np.linalg.norm(p0[m] - positions[m]) <= refine_radius_mm:
+                    points = np.vstack([points, p0[m]])
+                    hk = np.vstack([hk, own_hk[m]])
+                    color = None if color is None else np.vstack([color, own_color[m]])
+                total, d_a, d_s = costs.total(np.full(len(points), m), points, color, hk, positions)
                 j = int(np.argmin(total))
                 if total[j] < cost[m] or _sweep == 0:
-                    positions[m] = crop.vertices[near[j]]
+                    positions[m] = points[j]
                     cost[m], d_a_out[m], d_s_out[m] = total[j], d_a[j], d_s[j]
 
     lip_moved = np.zeros(k, dtype=bool)
