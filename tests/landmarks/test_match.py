@@ -209,6 +209,23 @@ def test_same_person_expression_errors_under_thresholds(ict_ready):
     assert errors.mean() < _errors(rigid, truth.positions).mean()   # the deformation pays
 
 
+def test_textured_pair_can_keep_the_deformed_model_point_between_vertices(ict_ready):
+    from facereg.landmarks.match import match_landmarks
+
+    model, model_lm = ict_face(0)
+    scan, truth = ict_face(0, "joy", pose=pose_matrix(20, -10, 6, (100.0, -40.0, 600.0)))
+    result = match_landmarks(model, model_lm, scan)
+    found, p0 = result.landmarks.positions, result.initial_positions
+    kept = np.linalg.norm(found - p0, axis=1) < 1e-9
+    # most landmarks stay at P0, between the scan's vertices (the vertex search alone moved them all)
+    assert kept.sum() >= 34 and (scan.kdtree.query(found[kept])[0] > 1e-6).all()
+    vertices_only = match_landmarks(model, model_lm, scan, keep_prior_point=False).landmarks.positions
+    assert _errors(found, truth.positions).mean() < _errors(vertices_only, truth.positions).mean()
+    # geometry-only: vertices, as before
+    plain = match_landmarks(model, model_lm, scan, use_color=False).landmarks.positions
+    assert np.median(scan.kdtree.query(plain)[0]) < 1e-9
+
+
 def test_model_landmarks_off_the_model_surface_are_carried_by_the_field(ict_ready):
     from facereg.landmarks.match import match_landmarks
 

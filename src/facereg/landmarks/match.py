@@ -312,7 +312,13 @@ texture or structure beats the prior still moves. Quick set, before / after: mea
 -> 1.11, eyes 1.34 -> 1.22, brows 1.95 -> 1.87, jaw 2.74 -> 2.68, mouth 1.93 -> 1.88 mm),
 geometry-only 1.910 mm bit for bit; face 1.748 -> 1.737, head 1.749 -> 1.720, shoulders 1.956 ->
 1.865, profile 2.187 -> 2.101 mm. The real cases are geometry-only, unchanged: template -> james
-6.95 / 4.37 mm, james -> MeshMonk demo face 3.46 mm.
+6.95 / 4.37 mm, james -> MeshMonk demo face 3.46 mm. All 409 pairs
+(bench/results/landmarks_wide_full_s8.json -> _full_s9.json, ``--no-peers``): 0 / 0 catastrophic,
+the same 8 refused, mismatch 0.41 -> 0.45 %, mean 2.024 -> 1.981 mm (NME 2.30 -> 2.25 %); face
+1.87 -> 1.85, head 1.95 -> 1.90, shoulders 2.07 -> 2.00, profile 2.32 -> 2.28 mm; textured inputs
+-0.06 NME points per pair on average, geometry-only inputs bit for bit. On the tests' ICT pairs
+(tests/landmarks/synthetic.py, textured, no scanner) person 0 -> person 0 joy 1.62 -> 1.45 mm,
+person 0 -> person 1 2.74 -> 2.84 mm (P0 2.82).
 
 Geometry-only pairs keep vertices, measured: P0 eligible there too takes every landmark to P0
 (quick 1.814 mm, but template -> james 6.95 -> 7.21 mm, demo face 3.46 -> 3.99 mm), and putting
