@@ -322,7 +322,8 @@ person 0 -> person 1 2.74 -> 2.84 mm (P0 2.82). Left: the pairs that got worse a
 open mouths whose lip-colour corner step now starts elsewhere (s00 -> s27 surprise, NME +0.69
 points: corner 48 at 2.3 mm after the refinement, 12.4 mm after the lip-colour step, against 1.8
 -> 4.5 mm before; the step's lip colour is read around the inner-lip points, which an opened mouth
-moves over the mouth's opening): the likely source of the 0.04 points more mismatch.
+moves over the mouth's opening; 48 and 60 become mismatches there, 2 of the ~10 more over the
+409 pairs; the others not looked at).
 
 Geometry-only pairs keep vertices, measured: P0 eligible there too takes every landmark to P0
 (quick 1.814 mm, but template -> james 6.95 -> 7.21 mm, demo face 3.46 -> 3.99 mm), and putting
