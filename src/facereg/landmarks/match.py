@@ -318,12 +318,12 @@ the same 8 refused, mismatch 0.41 -> 0.45 %, mean 2.024 -> 1.981 mm (NME 2.30 ->
 1.87 -> 1.85, head 1.95 -> 1.90, shoulders 2.07 -> 2.00, profile 2.32 -> 2.28 mm; textured inputs
 -0.06 NME points per pair on average, geometry-only inputs bit for bit. On the tests' ICT pairs
 (tests/landmarks/synthetic.py, textured, no scanner) person 0 -> person 0 joy 1.62 -> 1.45 mm,
-person 0 -> person 1 2.74 -> 2.84 mm (P0 2.82). Left: the pairs that got worse are mostly
-open mouths whose lip-colour corner step now starts elsewhere (s00 -> s27 surprise, NME +0.69
-points: corner 48 at 2.3 mm after the refinement, 12.4 mm after the lip-colour step, against 1.8
+person 0 -> person 1 2.74 -> 2.84 mm (P0 2.82). Left: the five pairs that got most worse
+(NME +0.14 to +0.69 points) are all across people from s00's surprise, joy and fear; in the worst
+the lip-colour corner step, now starting elsewhere, went wrong (s00 -> s27 surprise: corner 48 at 2.3 mm after the refinement, 12.4 mm after the lip-colour step, against 1.8
 -> 4.5 mm before; the step's lip colour is read around the inner-lip points, which an opened mouth
 moves over the mouth's opening; 48 and 60 become mismatches there, 2 of the ~10 more over the
-409 pairs; the others not looked at).
+409 pairs; s00 -> s12 fear loses on the brows and eyes instead, 2.05 -> 2.40 and 3.08 -> 3.39 mm).
 
 Geometry-only pairs keep vertices, measured: P0 eligible there too takes every landmark to P0
 (quick 1.814 mm, but template -> james 6.95 -> 7.21 mm, demo face 3.46 -> 3.99 mm), and putting
