@@ -63,6 +63,8 @@ def _initialize(initializer: Callable[[], None] | None, owner: int) -> None:
         exit_with(owner)
     # Ctrl+C reaches the whole process group; the parent alone decides what happens.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The pool keeps the cores busy: no threads inside each worker (facereg.geometry.query_workers).
+    os.environ.setdefault("FACEREG_THREADS", "1")
     if initializer is not None:
         initializer()
 

@@ -16,6 +16,29 @@ from facereg._validate import as_points
 # scipy.sparse (0.15 s) and scipy.sparse.csgraph (0.2 s) are imported inside the functions that
 # need them, so commands that only read a mesh and cast rays never pay for them.
 
+# Threads of a kd-tree query: scipy's cKDTree answers each query point on its own and releases the
+# GIL while doing so, so a query split over threads returns the same arrays, bit for bit. Below
+# `_PARALLEL_QUERIES` points the threads' start costs about what they save. FACEREG_THREADS=1 (set in
+# the workers of facereg._pool, which already keep the cores busy) turns them off.
+_PARALLEL_QUERIES = 256
+
+
+def query_workers(count: int) -> int:
+    """Threads for a kd-tree query of `count` points (``workers=`` of ``cKDTree.query``): 1 for
+    small queries or when ``FACEREG_THREADS`` says 1, else the usable cores (at most 4)."""
+    import os
+
+    if count < _PARALLEL_QUERIES:
+        return 1
+    setting = os.environ.get("FACEREG_THREADS", "")
+    if setting.isdigit() and int(setting) >= 1:
+        return int(setting)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 4))
+
 
 def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
     """(m, 3) cross products of two triangle edges; length = 2 x triangle area."""

@@ -174,7 +174,8 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
     centres = vertices[centre_index]
     centre_normals = normals[centre_index] if normals is not None else _vertex_normals_at(vertices, faces, centre_index)
     k = int(min(max_neighbors, len(pool)))
-    distance, neighbor = cKDTree(pool).query(centres, k=k, distance_upper_bound=radius_mm)
+    distance, neighbor = cKDTree(pool).query(centres, k=k, distance_upper_bound=radius_mm,
+                                             workers=geometry.query_workers(len(centres)))
     distance = distance.reshape(len(centres), k)
     valid = np.isfinite(distance)
     neighbor = np.where(valid, neighbor.reshape(len(centres), k), 0)
@@ -191,7 +192,7 @@ def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: fl
 
     # Evaluated at the wanted vertices only (the others get zero anyway): with a mask around a
     # few landmarks this is a small share of the mesh.
-    _, nearest = cKDTree(centres).query(vertices[wanted_index])
+    _, nearest = cKDTree(centres).query(vertices[wanted_index], workers=geometry.query_workers(len(wanted_index)))
     t1, t2, frame_normals = t1[nearest], t2[nearest], centre_normals[nearest]
     local = (vertices[wanted_index] - centres[nearest]) / radius_mm
     u0, v0 = np.einsum("nd,nd->n", local, t1), np.einsum("nd,nd->n", local, t2)

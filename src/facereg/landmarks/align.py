@@ -202,7 +202,7 @@ def _pairs(target: FaceMesh, points: NDArray, exact: bool) -> tuple[NDArray, NDA
     if exact:
         closest = target.closest_points(points)
         return closest.points, closest.distance_mm, target.face_normals[closest.face_index]
-    distance, index = target.kdtree.query(points)
+    distance, index = target.kdtree.query(points, workers=geometry.query_workers(len(points)))
     return target.vertices[index], distance, target.vertex_normals[index]
 
 
@@ -307,7 +307,7 @@ def _batch_icp(source: NDArray, source_normals: NDArray, target, starts: NDArray
     def pairs(m):
         turn = m[:, :3, :3].transpose(0, 2, 1)
         moved = source @ turn + m[:, None, :3, 3]                                   # (a, s, 3)
-        distance, index = target.kdtree.query(moved.reshape(-1, 3))
+        distance, index = target.kdtree.query(moved.reshape(-1, 3), workers=geometry.query_workers(moved.size // 3))
         normal = target.vertex_normals[index].reshape(moved.shape)
         agree = np.einsum("hsi,hsi->hs", geometry.normalize_rows(source_normals @ turn), normal) > 0.3
         return moved, distance.reshape(len(m), s), target.vertices[index].reshape(moved.shape), normal, agree
@@ -736,7 +736,7 @@ def _node_weights(nodes: NDArray, points: NDArray, sigma: float, k: int = 8, *,
     from scipy.spatial import cKDTree
 
     k = int(min(k, len(nodes)))
-    distance, index = cKDTree(nodes).query(points, k=k)
+    distance, index = cKDTree(nodes).query(points, k=k, workers=geometry.query_workers(len(points)))
     distance, index = distance.reshape(len(points), k), index.reshape(len(points), k)
     # Relative to the nearest node: a point far from every node still gets finite weights.
     weight = np.exp(-0.5 * ((distance ** 2 - distance[:, :1] ** 2) / sigma ** 2))
@@ -833,7 +833,7 @@ def _jaw_opening(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input
         moving = turned[lower]
         shift = np.zeros(3)
         for _ in range(iterations):
-            distance, index = tree.query(moving + shift)
+            distance, index = tree.query(moving + shift, workers=geometry.query_workers(len(moving)))
             residual = np.einsum("ij,ij->i", normals[index], vertices[index] - moving - shift)
             keep = distance <= np.quantile(distance, 0.8)
             shift = shift + np.linalg.lstsq(normals[index[keep]], residual[keep], rcond=None)[0]
@@ -841,8 +841,9 @@ def _jaw_opening(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input
             if length > limit:
                 shift *= limit / length
         moved = turned + weight[:, None] * shift
-        forward = np.minimum(tree.query(moved[lower])[0], cap_mm).mean()
-        backward = np.minimum(cKDTree(moved).query(probe)[0], cap_mm).mean() if len(probe) else 0.0
+        forward = np.minimum(tree.query(moved[lower], workers=geometry.query_workers(len(moving)))[0], cap_mm).mean()
+        backward = (np.minimum(cKDTree(moved).query(probe, workers=geometry.query_workers(len(probe)))[0],
+                               cap_mm).mean() if len(probe) else 0.0)
         if forward + backward < best_score - 1e-9:
             best, best_score = (float(angle), hinge, axis, shift), forward + backward
     return best
@@ -943,7 +944,8 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
     if reverse_weight > 0:
         # Only input vertices in the samples' bounding box + 20 mm can be within 20 mm of one.
         box = np.flatnonzero(in_box(input_vertices, samples.min(axis=0) - 20.0, samples.max(axis=0) + 20.0))
-        near = box[np.isfinite(cKDTree(samples).query(input_vertices[box], distance_upper_bound=20.0)[0])]
+        near = box[np.isfinite(cKDTree(samples).query(input_vertices[box], distance_upper_bound=20.0,
+                                                      workers=geometry.query_workers(len(box)))[0])]
         input_index = near[_thin(input_vertices[near], sample_spacing_mm)] if len(near) else near
     else:
         input_index = np.zeros(0, dtype=np.int64)
@@ -979,7 +981,8 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
         for _ in range(iterations_per_stage):
             current = samples + np.einsum("pk,pkd->pd", w_value, translations[w_index])
             # Forward pairs: model sample -> nearest input vertex.
-            distance, index = tree.query(current, distance_upper_bound=limit)
+            distance, index = tree.query(current, distance_upper_bound=limit,
+                                         workers=geometry.query_workers(len(current)))
             found = np.isfinite(distance)
             index = np.where(found, index, 0)
             target, normal = input_vertices[index], input_normals[index]
@@ -987,7 +990,8 @@ def deform_model(model_mesh: FaceMesh, model_landmarks, input_mesh: FaceMesh, al
             which, normals_, targets, row_weight = [np.flatnonzero(keep)], [normal[keep]], [target[keep]], \
                 [np.ones(int(keep.sum()))]
             if len(input_index):   # reverse pairs: input sample -> nearest deformed model sample
-                back_distance, back = cKDTree(current).query(input_samples, distance_upper_bound=limit)
+                back_distance, back = cKDTree(current).query(input_samples, distance_upper_bound=limit,
+                                                             workers=geometry.query_workers(len(input_samples)))
                 ok = np.isfinite(back_distance)
                 back = np.where(ok, back, 0)
                 ok &= usable(input_samples - current[back], back_distance, input_sample_normals,

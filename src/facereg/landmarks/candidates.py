@@ -299,7 +299,8 @@ def _ball_extrema(mesh: FaceMesh, values: NDArray, radius_mm: float, candidates:
             rows = np.searchsorted(known, which)
             distance, neighbor = distance[rows], neighbor[rows]
         else:
-            distance, neighbor = mesh.kdtree.query(mesh.vertices[which], k=k, distance_upper_bound=radius_mm)
+            distance, neighbor = mesh.kdtree.query(mesh.vertices[which], k=k, distance_upper_bound=radius_mm,
+                                                   workers=geometry.query_workers(len(which)))
         neighbor = np.where(np.isfinite(distance), neighbor, which[:, None])
         neighbor_values = values[neighbor]
         mine = values[which]
@@ -325,7 +326,8 @@ def _curvature_extrema(mesh: FaceMesh, curvatures: Curvatures, *, radius_mm: flo
     neighbours = None
     if len(both):
         k = int(min(12, mesh.vertex_count))
-        neighbours = {k: (both, *mesh.kdtree.query(mesh.vertices[both], k=k, distance_upper_bound=radius_mm))}
+        neighbours = {k: (both, *mesh.kdtree.query(mesh.vertices[both], k=k, distance_upper_bound=radius_mm,
+                                                   workers=geometry.query_workers(len(both))))}
     for values in (curvatures.H, root_k):
         significant = interior[np.abs(values[interior]) > min_abs_h]   # only these can qualify
         is_max, is_min = _ball_extrema(mesh, values, radius_mm, significant, neighbours)

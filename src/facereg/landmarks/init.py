@@ -253,7 +253,8 @@ def score_starts(samples: NDArray, sample_normals: NDArray, target: ScoringTarge
     samples, sample_normals = samples[::stride], sample_normals[::stride]
     moved = _turn(starts, samples) + starts[:, None, :3, 3]
     turned = _turn(starts, sample_normals)
-    distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+    distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm,
+                                         workers=geometry.query_workers(moved.size // 3))
     found = np.isfinite(distance)
     index = np.where(found, index, 0)
     agree = np.einsum("ij,ij->i", turned.reshape(-1, 3), target.normals[index]) > 0.3
@@ -279,7 +280,8 @@ def batch_rigid_icp(samples: NDArray, sample_normals: NDArray, target: ScoringTa
     for _ in range(iterations):
         moved = _turn(matrices, samples) + matrices[:, None, :3, 3]
         turned = _turn(matrices, sample_normals)
-        distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm)
+        distance, index = target.tree.query(moved.reshape(-1, 3), distance_upper_bound=cap_mm,
+                                             workers=geometry.query_workers(moved.size // 3))
         found = np.isfinite(distance)
         index = np.where(found, index, 0)
         normal = target.normals[index].reshape(h, s, 3)

@@ -1019,7 +1019,8 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # Only vertices in the landmarks' bounding box + margin can be within the margin of one.
     box = np.flatnonzero(in_box(input_mesh.vertices, p0.min(axis=0) - margin, p0.max(axis=0) + margin))
     input_near = np.full(input_mesh.vertex_count, np.inf)
-    input_near[box] = cKDTree(p0).query(input_mesh.vertices[box], distance_upper_bound=margin)[0]
+    input_near[box] = cKDTree(p0).query(input_mesh.vertices[box], distance_upper_bound=margin,
+                                        workers=geometry.query_workers(len(box)))[0]
     if np.isfinite(input_near).sum() < 30:
         raise LandmarkFitError("the model did not align onto the input (no input surface near the "
                                "aligned landmarks): is the input a face scan in mm?",
@@ -1068,7 +1069,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                    else np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.color[corners]))
     model_hk = np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.hk[corners])
 
-    region_distance = cKDTree(p0).query(crop.vertices)[0]
+    region_distance = cKDTree(p0).query(crop.vertices, workers=geometry.query_workers(crop.vertex_count))[0]
     input_attr = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
                              color_space=color_space, normalize_mask=region_distance <= 15.0,
                              color_normalize=color_normalize,
