@@ -413,6 +413,16 @@ def _check_memory(what: str, nbytes: float, hint: str) -> None:
                            f"{budget / 2**30:.1f} GiB); {hint}")
 
 
+def _blas_single_threaded() -> None:
+    """One OpenBLAS thread for a command whose products are small (``landmark``: 6 x 6 to 7 x 2000):
+    on two cores, waking OpenBLAS's second thread for each of them cost more than it saved, ~0.25 s
+    CPU of a 90k-vertex scan's ~2.2 s, and on a busy machine each product waits for that thread's
+    core (the results are the same: measured byte-identical landmark files). OpenBLAS reads the
+    variable when numpy loads it, so this only acts before that; the user's own setting wins."""
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def _check_suffix(path: Path, allowed: tuple[str, ...], what: str) -> None:
     if path.suffix.lower() not in allowed:
         raise FaceRegError(f"unsupported {what} {path.suffix or '(no extension)'!r}; use "
@@ -740,6 +750,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                                        "commercial use) or none.")] = "none",
                  overwrite: OverwriteOption = False) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
+    _blas_single_threaded()
     import numpy as np
 
     from facereg.io import load_mesh

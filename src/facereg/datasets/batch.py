@@ -1000,11 +1000,12 @@ def worker_environ(workers: int) -> dict:
     ``MALLOC_TRIM_THRESHOLD_=65536``; the latter also switches off glibc's adaptive mmap threshold, so
     every large numpy temporary is a fresh mmap (page faults on each use). Measured with
     bench/batch.py: scans ran ~30 % slower in a worker than in the client. Here the trim setting is
-    left to glibc and the cores are shared out between the workers (variables set by the user win).
+    left to glibc and the cores are shared out between the workers, the kd-tree query threads of
+    :func:`facereg.geometry.query_workers` too (variables set by the user win).
     """
     threads = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
     return {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads,
-            "OPENBLAS_NUM_THREADS": threads}
+            "OPENBLAS_NUM_THREADS": threads, "FACEREG_THREADS": threads}
 
 
 def _stop(client, cluster, futures, *, quick: bool) -> None:
