@@ -18,9 +18,10 @@ from facereg._validate import as_points
 
 # Threads of a kd-tree query: scipy's cKDTree answers each query point on its own and releases the
 # GIL while doing so, so a query split over threads returns the same arrays, bit for bit. Below
-# `_PARALLEL_QUERIES` points the threads' start costs about what they save. FACEREG_THREADS=1 (set in
-# the workers of facereg._pool, which already keep the cores busy) turns them off.
-_PARALLEL_QUERIES = 256
+# `_PARALLEL_QUERIES` points (~1-2 ms on one core) the threads' start, and on a busy machine the wait
+# for the slower one, cost about what they save. FACEREG_THREADS=1 (set in the workers of
+# facereg._pool and of a local batch cluster, which already keep the cores busy) turns them off.
+_PARALLEL_QUERIES = 2000
 
 
 def query_workers(count: int) -> int:

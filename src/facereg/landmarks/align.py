@@ -827,22 +827,35 @@ def _jaw_opening(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input
     axis = seam.axis if np.cross(seam.axis, centre - hinge) @ up < 0 else -seam.axis
     tree, vertices, normals = input_mesh.kdtree, input_mesh.vertices, input_mesh.vertex_normals
     limit = 15.0 * scale
-    best, best_score = none, np.inf
-    for angle in _JAW_ANGLES_DEG:
-        turned = _rotate_about(samples, hinge, axis, angle, weight)
-        moving = turned[lower]
-        shift = np.zeros(3)
-        for _ in range(iterations):
-            distance, index = tree.query(moving + shift, workers=geometry.query_workers(len(moving)))
-            residual = np.einsum("ij,ij->i", normals[index], vertices[index] - moving - shift)
+    # Every opening's iteration queries the input tree at once (each point's answer is its own:
+    # the same as one query per opening, in 1/9 of the calls, large enough for the query threads).
+    turned = [_rotate_about(samples, hinge, axis, angle, weight) for angle in _JAW_ANGLES_DEG]
+    moving = [t[lower] for t in turned]
+    shifts = [np.zeros(3) for _ in turned]
+    rows = len(moving[0])
+
+    def query_all(points: list) -> tuple[list, list]:
+        distance, index = tree.query(np.concatenate(points), workers=geometry.query_workers(rows * len(points)))
+        return ([distance[a * rows:(a + 1) * rows] for a in range(len(points))],
+                [index[a * rows:(a + 1) * rows] for a in range(len(points))])
+
+    for _ in range(iterations):
+        distances, indices = query_all([m + shift for m, shift in zip(moving, shifts)])
+        for a, (m, distance, index) in enumerate(zip(moving, distances, indices)):
+            shift = shifts[a]
+            residual = np.einsum("ij,ij->i", normals[index], vertices[index] - m - shift)
             keep = distance <= np.quantile(distance, 0.8)
             shift = shift + np.linalg.lstsq(normals[index[keep]], residual[keep], rcond=None)[0]
             length = np.linalg.norm(shift)
             if length > limit:
                 shift *= limit / length
-        moved = turned + weight[:, None] * shift
-        forward = np.minimum(tree.query(moved[lower], workers=geometry.query_workers(len(moving)))[0], cap_mm).mean()
-        backward = (np.minimum(cKDTree(moved).query(probe, workers=geometry.query_workers(len(probe)))[0],
+            shifts[a] = shift
+    moved = [t + weight[:, None] * shift for t, shift in zip(turned, shifts)]
+    forwards = query_all([m[lower] for m in moved])[0]
+    best, best_score = none, np.inf
+    for angle, m, shift, forward in zip(_JAW_ANGLES_DEG, moved, shifts, forwards):
+        forward = np.minimum(forward, cap_mm).mean()
+        backward = (np.minimum(cKDTree(m).query(probe, workers=geometry.query_workers(len(probe)))[0],
                                cap_mm).mean() if len(probe) else 0.0)
         if forward + backward < best_score - 1e-9:
             best, best_score = (float(angle), hinge, axis, shift), forward + backward
