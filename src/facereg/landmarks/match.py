@@ -780,6 +780,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         pairs = (model_positions[pinned_index], pinned_positions)
     if pairs is not None:
         return run(align_model(model_mesh, model_landmarks, input_mesh, pinned_pairs=pairs), 1)
+    _tree_soon(input_mesh)
     search = align_hypotheses(model_mesh, model_landmarks, input_mesh, global_init=global_init,
                               count=max(hypotheses, 2))
     results, given_up, plausible = [], [], []
@@ -827,6 +828,25 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                                    path=input_mesh.name or None)
     best = max(results, key=lambda r: r.alignment.inlier_fraction)
     return best._replace(tried=len(queue))
+
+
+def _tree_soon(mesh: FaceMesh) -> None:
+    """Start building `mesh`'s kd-tree on a thread: cKDTree builds without the GIL, and the fine
+    alignment first needs it after the coarse search (~0.3 s of other work; the build is ~30 ms
+    per 100k vertices). A no-op when the tree exists, the mesh is small or threads are off
+    (:func:`facereg.geometry.query_workers`). Whoever asks for the tree meanwhile waits for it
+    (the cached property's lock) or, without that lock (Python >= 3.12), builds the same tree."""
+    if "kdtree" in mesh.__dict__ or mesh.vertex_count < 20000 or geometry.query_workers(mesh.vertex_count) == 1:
+        return
+    import threading
+
+    def build() -> None:
+        try:
+            mesh.kdtree
+        except Exception:   # noqa: BLE001 -- the main thread's own request raises it
+            pass
+
+    threading.Thread(target=build, name="facereg-kdtree", daemon=True).start()
 
 
 # A plausible run this close to a refusal bound of plausibility.check (0.13 all, 0.10 rigid) does not
