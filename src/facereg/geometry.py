@@ -18,15 +18,21 @@ from facereg._validate import as_points
 
 # Threads of a kd-tree query: scipy's cKDTree answers each query point on its own and releases the
 # GIL while doing so, so a query split over threads returns the same arrays, bit for bit. Below
-# `_PARALLEL_QUERIES` points (~1-2 ms on one core) the threads' start, and on a busy machine the wait
-# for the slower one, cost about what they save. FACEREG_THREADS=1 (set in the workers of
-# facereg._pool and of a local batch cluster, which already keep the cores busy) turns them off.
+# `_PARALLEL_QUERIES` points (~1-2 ms on one core) the threads' start costs about what they save.
+# A thread helps only on a core nobody else wants: measured on this 2-core machine at load ~4
+# (`facereg landmark`, 90k / 240k-vertex scans, medians of 5 alternated runs), two threads per
+# query took 3.81 / 7.95 s against 3.00 / 6.40 s with one. So threads are used only while the
+# machine has a spare core: the 1-minute load (this command included) below cores - 0.5 and,
+# now, fewer runnable tasks than cores (/proc/loadavg, read per query, ~20 us).
+# FACEREG_THREADS=N fixes the count (1 in the workers of facereg._pool and of a local batch
+# cluster, which already keep the cores busy).
 _PARALLEL_QUERIES = 2000
 
 
 def query_workers(count: int) -> int:
     """Threads for a kd-tree query of `count` points (``workers=`` of ``cKDTree.query``): 1 for
-    small queries or when ``FACEREG_THREADS`` says 1, else the usable cores (at most 4)."""
+    small queries, ``FACEREG_THREADS`` when set, else 1 + the cores idle right now (at most 4
+    in all; 1 on a busy machine, see above)."""
     import os
 
     if count < _PARALLEL_QUERIES:
@@ -38,7 +44,18 @@ def query_workers(count: int) -> int:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
-    return max(1, min(cores, 4))
+    cores = max(1, min(cores, 4))
+    if cores == 1:
+        return 1
+    try:
+        with open("/proc/loadavg", "rb") as stat:
+            fields = stat.read().split()
+        load, running = float(fields[0]), int(fields[3].split(b"/")[0])   # runnable: this one included
+    except (OSError, ValueError, IndexError):
+        return cores
+    if load >= cores - 0.5:
+        return 1
+    return max(1, min(cores, 1 + cores - running))
 
 
 def face_normals_unnormalized(vertices: NDArray, faces: NDArray) -> NDArray[np.float64]:
