@@ -838,6 +838,7 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         pairs = (model_positions[pinned_index], pinned_positions)
     if pairs is not None:
         return run(align_model(model_mesh, model_landmarks, input_mesh, pinned_pairs=pairs), 1)
+    _tree_soon(input_mesh)
     search = align_hypotheses(model_mesh, model_landmarks, input_mesh, global_init=global_init,
                               count=max(hypotheses, 2))
     results, given_up, plausible = [], [], []
@@ -885,6 +886,25 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                                    path=input_mesh.name or None)
     best = max(results, key=lambda r: r.alignment.inlier_fraction)
     return best._replace(tried=len(queue))
+
+
+def _tree_soon(mesh: FaceMesh) -> None:
+    """Start building `mesh`'s kd-tree on a thread: cKDTree builds without the GIL, and the fine
+    alignment first needs it after the coarse search (~0.3 s of other work; the build is ~30 ms
+    per 100k vertices). A no-op when the tree exists, the mesh is small or threads are off
+    (:func:`facereg.geometry.query_workers`). Whoever asks for the tree meanwhile waits for it
+    (the cached property's lock) or, without that lock (Python >= 3.12), builds the same tree."""
+    if "kdtree" in mesh.__dict__ or mesh.vertex_count < 20000 or geometry.query_workers(mesh.vertex_count) == 1:
+        return
+    import threading
+
+    def build() -> None:
+        try:
+            mesh.kdtree
+        except Exception:   # noqa: BLE001 -- the main thread's own request raises it
+            pass
+
+    threading.Thread(target=build, name="facereg-kdtree", daemon=True).start()
 
 
 # A plausible run this close to a refusal bound of plausibility.check (0.13 all, 0.10 rigid) does not
@@ -1081,7 +1101,8 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
     # Only vertices in the landmarks' bounding box + margin can be within the margin of one.
     box = np.flatnonzero(in_box(input_mesh.vertices, p0.min(axis=0) - margin, p0.max(axis=0) + margin))
     input_near = np.full(input_mesh.vertex_count, np.inf)
-    input_near[box] = cKDTree(p0).query(input_mesh.vertices[box], distance_upper_bound=margin)[0]
+    input_near[box] = cKDTree(p0).query(input_mesh.vertices[box], distance_upper_bound=margin,
+                                        workers=geometry.query_workers(len(box)))[0]
     if np.isfinite(input_near).sum() < 30:
         raise LandmarkFitError("the model did not align onto the input (no input surface near the "
                                "aligned landmarks): is the input a face scan in mm?",
@@ -1130,7 +1151,7 @@ def _match_once(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh: Fa
                    else np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.color[corners]))
     model_hk = np.einsum("kj,kjd->kd", model_closest.barycentric, model_attr.hk[corners])
 
-    region_distance = cKDTree(p0).query(crop.vertices)[0]
+    region_distance = cKDTree(p0).query(crop.vertices, workers=geometry.query_workers(crop.vertex_count))[0]
     input_attr = _attributes(crop, curvature_radius_mm=curvature_radius_mm, use_color=both_color,
                              color_space=color_space, normalize_mask=region_distance <= 15.0,
                              color_normalize=color_normalize,
