@@ -71,6 +71,13 @@ class _OneLineErrors(typer.core.TyperGroup):
             return result
         if result == 130 and args is None:
             _exit_interrupted()
+        if args is None:
+            # The process ends here (the command line's own call, not a test runner's): whatever
+            # exists now is kept out of the interpreter's last collections. They would traverse
+            # every object of every imported module three times (Py_FinalizeEx), 0.1-0.25 s of a
+            # `register` after its outputs are written; objects are still freed as their modules
+            # go, atexit handlers and threads are waited for as before.
+            gc.freeze()
         sys.exit(result if isinstance(result, int) else 0)
 
 
