@@ -52,6 +52,27 @@ def corner_sum(values: NDArray, faces: NDArray) -> NDArray[np.floating]:
     return out
 
 
+def corner_any(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
+    """(m,) True where any of a face's corners is True in the vertex `mask` (n,) bool: the same as
+    ``mask[faces].any(axis=1)``, ~6x faster (three 1-d gathers, no (m, 3) temporary and no
+    reduction along its short rows)."""
+    faces = np.asarray(faces)
+    out = mask[faces[:, 0]]    # a new array (fancy index): combined in place
+    out |= mask[faces[:, 1]]
+    out |= mask[faces[:, 2]]
+    return out
+
+
+def corner_max(values: NDArray, faces: NDArray) -> NDArray:
+    """(m,) the largest of a face's three corner `values` (n,) integers: ``values[faces].max(axis=1)``,
+    ~6x faster."""
+    faces = np.asarray(faces)
+    out = values[faces[:, 0]]
+    np.maximum(out, values[faces[:, 1]], out=out)
+    np.maximum(out, values[faces[:, 2]], out=out)
+    return out
+
+
 def cell_keys(cells: NDArray) -> NDArray[np.int64]:
     """(n,) one int64 key per row of non-negative integer grid cells (n, 3), ordered as the rows
     sort lexicographically: a 1-D sort or unique of the keys groups the cells as the row-wise

@@ -410,6 +410,53 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
         raise InputFileError(f"cannot read: {exc.strerror or exc}", path=path) from None
     data = _normalise(raw)
     lines = _Lines(data)
+    # An OBJ with texture coordinates: its texture is decoded while the OBJ is parsed.
+    texture = _TexturePrefetch(data, path=path) if load_texture and np.any(lines.kind == _VT) else None
+    try:
+        return _read_obj_arrays(lines, raw, path=path, load_texture=load_texture, texture=texture)
+    finally:
+        if texture is not None:
+            texture.close()
+
+
+class _TexturePrefetch:
+    """The texture an OBJ names, decoded on a second thread while the OBJ is parsed.
+
+    Pillow releases the GIL while it inflates a PNG (or decodes a JPEG), so on a second core the
+    decode (~30-50 ms for a scan's photo) is off the wall time. The image path is looked up here,
+    but its errors (a missing material file or image) and the decoder's are raised by
+    :meth:`result`, where :func:`read_obj` raised them before: after the OBJ's own errors.
+    """
+
+    def __init__(self, data: bytes, *, path: Path):
+        self.error: BaseException | None = None
+        self.image_path: Path | None = None
+        self._pool = self._future = None
+        try:
+            self.image_path = _texture_path(data, path=path)
+        except Exception as exc:   # raised where the texture is needed, as before
+            self.error = exc
+            return
+        if self.image_path is not None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1)
+            self._future = self._pool.submit(read_image, self.image_path)
+
+    def result(self) -> tuple[Path | None, np.ndarray | None]:
+        """(image path, decoded image), or (None, None) when the OBJ names none."""
+        if self.error is not None:
+            raise self.error
+        return self.image_path, (self._future.result() if self._future is not None else None)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+
+def _read_obj_arrays(lines: _Lines, raw: bytes, *, path: Path, load_texture: bool,
+                     texture: _TexturePrefetch | None) -> dict:
+    data = lines.data
     _check_last_line(lines, ends_with_newline=raw.endswith((b"\n", b"\r")), path=path)
     vertices = _floats(lines, _V, 3, path=path)
     out: dict = {}
@@ -430,9 +477,13 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
     if uv_faces is not None:
         out.update(uv=uv, face_uv=uv_faces)
     if load_texture and uv_faces is not None:
-        image_path = _texture_path(data, path=path)
+        if texture is not None:
+            image_path, image = texture.result()
+        else:
+            image_path = _texture_path(data, path=path)
+            image = read_image(image_path) if image_path is not None else None
         if image_path is not None:
-            out["texture"] = read_image(image_path)
+            out["texture"] = image
             out["texture_name"] = image_path.name
     return out
 

@@ -65,12 +65,19 @@ def save_registration(path: Path | str, registration: Registration, scan=None, *
     The sidecar ``<stem>.reg.npz`` holds ``status`` (uint8 flags), ``scan_face``,
     ``scan_barycentric``, ``uv``, ``fold_mask``, ``base_name`` and ``levels``. Returns the files.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from facereg.io import save_mesh
 
     path = Path(path)
-    written = list(save_mesh(path, registration.to_mesh(scan, uv_mode=uv_mode, texture_size=texture_size)))
     side = sidecar_path(path) if path.suffix.lower() == ".obj" else path.with_suffix(SIDECAR_SUFFIX)
-    atomic_write_bytes(side, _sidecar_bytes(registration))
+    # The sidecar is compressed while the texture is baked and the mesh written: zlib releases the
+    # GIL (~60 ms of a 17k-vertex registration off the wall time on a second core; the same bytes).
+    # It is written after the mesh, as before, so a mesh that fails leaves no new sidecar.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        sidecar = pool.submit(_sidecar_bytes, registration)
+        written = list(save_mesh(path, registration.to_mesh(scan, uv_mode=uv_mode, texture_size=texture_size)))
+        atomic_write_bytes(side, sidecar.result())
     return written + [side]
 
 

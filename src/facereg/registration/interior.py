@@ -271,7 +271,7 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         # keep the midpoints of the faces the fill would turn over, and one ring around them
         keep = np.zeros(n, dtype=bool)
         keep[faces[turned].ravel()] = True
-        keep[faces[keep[faces].any(axis=1)].ravel()] = True
+        keep[faces[geometry.corner_any(keep, faces)].ravel()] = True
         free &= ~keep
     return vertices if reference is None else start   # still turning something: no fill
 
@@ -339,10 +339,10 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
         # bad(x) when only the vertices `moved` differ from the current state: the triangles around
         # them and their neighbours' fans are redone (bincount adds each CSR row's terms in order, as
         # the sparse product does: the same bits as the whole-mesh masks)
-        changed = moved[faces].any(axis=1)
+        changed = geometry.corner_any(moved, faces)
         corner = np.zeros(n, dtype=bool)
         corner[faces[changed].ravel()] = True
-        affected = corner[faces].any(axis=1)
+        affected = geometry.corner_any(corner, faces)
         trial_fine = fine.copy()
         trial_fine[changed] = geometry.face_normals_unnormalized(x, faces[changed])
         rows = np.flatnonzero(corner)
@@ -382,10 +382,10 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
                 vertex_label[index] = label
                 # faces within a ring of a patch: a local flip depends on the fans around a triangle
                 near = np.full(n, -1)
-                patch_face = vertex_label[faces].max(axis=1)
+                patch_face = geometry.corner_max(vertex_label, faces)
                 on_patch = np.flatnonzero(patch_face >= 0)
                 np.maximum.at(near, faces[on_patch].ravel(), np.repeat(patch_face[on_patch], 3))
-                face_label = near[faces].max(axis=1)
+                face_label = geometry.corner_max(near, faces)
                 trial = vertices.copy()
                 trial[index] = flat[index] + fraction * (vertices[index] - flat[index])
                 trial_fold, trial_local = bad_after_move(trial, region)

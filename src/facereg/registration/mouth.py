@@ -450,11 +450,11 @@ def _corner_band(vertices, faces, inner, step, border, base_count, rings):
     band = np.zeros(n, dtype=bool)
     band[inner] = True
     for _ in range(rings):
-        band[faces[band[faces].any(axis=1)].ravel()] = True
+        band[faces[geometry.corner_any(band, faces)].ravel()] = True
     band &= ~border
     band[inner] = True   # the moving stretch is on the border itself
     band[:base_count] = False
-    around = np.flatnonzero(band[faces].any(axis=1))
+    around = np.flatnonzero(geometry.corner_any(band, faces))
     local = np.unique(faces[around])
     index = np.full(n, -1)
     index[local] = np.arange(len(local))

@@ -668,7 +668,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, incidence, *, pare
         count = int(label.max()) + 1 if len(label) else 0
         vertex_label = np.full(len(vertices), -1)
         vertex_label[index] = label
-        face_label = vertex_label[faces].max(axis=1)   # patches are separated by unreleased rings
+        face_label = geometry.corner_max(vertex_label, faces)   # patches are separated by unreleased rings
         touched = face_label >= 0
         was = np.bincount(face_label[touched & initial], minlength=count)
         now = np.bincount(face_label[touched & flipped], minlength=count)
