@@ -112,3 +112,18 @@ def test_uv_and_texel_tables_from_disk_are_the_fresh_ones(empty_cache):
     assert covered.ravel()[fill].all()
     assert {p.name.split("-")[0] for p in empty_cache.glob("*.npz")} == {"topology", "uv", "texels"}
     assert all(os.stat(p).st_mode & 0o044 for p in empty_cache.glob("*.npz"))
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_entry_read_back_whatever_its_zip_storage(tmp_path, compressed):
+    arrays = {"faces": np.arange(12, dtype=np.int64).reshape(4, 3), "weights": np.asfortranarray(np.ones((3, 2))),
+              "name": np.str_("ibug68"), "levels": np.int64(4), "empty": np.zeros((0, 3), np.float32)}
+    path = tmp_path / "entry.npz"
+    (np.savez_compressed if compressed else np.savez)(path, **arrays)
+    read = layout_cache._read(path, tuple(arrays))
+    assert read is not None and set(read) == set(arrays)
+    for name, value in arrays.items():
+        assert read[name].dtype == np.asarray(value).dtype and np.array_equal(read[name], value), name
+    if not compressed:   # mapped from the file, not copied: read-only views
+        assert not read["faces"].flags.writeable and read["faces"].base is not None
+    assert layout_cache._read(path, ("faces",)) is None   # other names: not this entry

@@ -16,7 +16,10 @@ is always safe.
 from __future__ import annotations
 
 import hashlib
+import io
+import mmap
 import os
+import struct
 import tempfile
 import zipfile
 from collections.abc import Callable
@@ -58,12 +61,63 @@ def layout_folder() -> Path:
 def _read(path: Path, names: tuple[str, ...]) -> dict[str, NDArray] | None:
     try:
         # Our own file handle: np.load leaks its handle when the zip directory is unreadable.
-        with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
-            if set(data.files) != set(names):
+        with open(path, "rb") as stream:
+            with zipfile.ZipFile(stream) as archive:
+                members = archive.infolist()
+            if sorted(m.filename for m in members) != sorted(f"{name}.npy" for name in names):
                 return None
-            return {name: data[name] for name in names}
+            if all(m.compress_type == zipfile.ZIP_STORED for m in members):
+                mapped = _mapped_arrays(stream, members)
+                if mapped is not None:
+                    return {name: mapped[f"{name}.npy"] for name in names}
+            stream.seek(0)
+            with np.load(stream, allow_pickle=False) as data:   # a compressed entry (not ours)
+                return {name: data[name] for name in names}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         return None
+
+
+#: A zip member's local header (APPNOTE 4.3.7): signature, versions, flags, sizes, name and extra lengths.
+_LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")
+
+
+def _mapped_arrays(stream, members) -> dict[str, NDArray] | None:
+    """The arrays of an uncompressed .npz (``np.savez``) as read-only views of the file mapped in
+    memory, by member name; None when a member is not a plain .npy array.
+
+    What ``np.load`` gives without copying the file's bytes into new arrays (its 17 MB texel
+    tables cost 15-40 ms that way on a fresh process, about 1 ms mapped; pages are read when
+    used). As with a plain .npy file, the bytes are not checked against the zip's CRC: the
+    entries are written atomically, and :func:`cached_layout`'s `check` tests their consistency.
+    """
+    size = os.fstat(stream.fileno()).st_size
+    if size == 0:
+        return None
+    mapped = memoryview(mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ))
+    arrays = {}
+    for member in members:
+        at = member.header_offset
+        header = bytes(mapped[at:at + _LOCAL_HEADER.size])
+        if len(header) != _LOCAL_HEADER.size or header[:4] != b"PK\x03\x04":
+            return None
+        fields = _LOCAL_HEADER.unpack(header)   # the name's and the extra field's lengths are the last two
+        start = at + _LOCAL_HEADER.size + fields[-2] + fields[-1]
+        data = mapped[start:start + member.file_size]
+        if len(data) != member.file_size:
+            return None
+        head = io.BytesIO(bytes(data[:min(len(data), 1 << 16)]))
+        version = np.lib.format.read_magic(head)
+        if version not in ((1, 0), (2, 0), (3, 0)):
+            return None
+        reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = reader(head)
+        count = int(np.prod(shape, dtype=np.int64))
+        offset = head.tell()
+        if dtype.hasobject or offset + count * dtype.itemsize != len(data):
+            return None
+        array = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        arrays[member.filename] = array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
+    return arrays
 
 
 def _write(path: Path, arrays: dict[str, NDArray]) -> None:
