@@ -439,25 +439,6 @@ def _claim(path: Path, command: str, *, inputs=(), datasets=(), folder: bool = F
                         overwrite=overwrite)
 
 
-def _prefetch_imports(*modules: str) -> None:
-    """Import `modules` on a second thread while the command reads its inputs.
-
-    For libraries a command needs after reading a scan (libigl, which loads scipy.sparse: ~0.15 s;
-    embree): much of reading an OBJ and decoding its texture runs without the GIL, and the import
-    runs then. The command's own import of a module waits for this one to finish (the import
-    lock); an import that fails here is simply made again there, where its error is raised.
-    """
-    import importlib
-    import threading
-
-    def run() -> None:
-        for name in modules:
-            with contextlib.suppress(Exception):
-                importlib.import_module(name)
-
-    threading.Thread(target=run, name="facereg-imports").start()
-
-
 def _staged(target):
     from facereg.io.outputs import staged_output
 
@@ -956,7 +937,6 @@ def register_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     """Register a scan into the shared topology: base triangulation, subdivision, projection (paper III.B)."""
     _check_suffix(out_path, (".obj", ".ply", ".glb"), "output")
     target = _claim(out_path, "register", inputs=[input_mesh, landmarks_path, _base_file(base)], overwrite=overwrite)
-    _prefetch_imports("igl", "embreex.rtcore_scene", "embreex.mesh_construction")
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on
     from facereg.registration import register as register_scan
