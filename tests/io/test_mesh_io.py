@@ -178,6 +178,9 @@ BAD_CASES = [
     ("nomtl.obj", "mtllib gone.mtl\nv 0 0 0\nv 100 0 0\nv 0 100 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n",
      InputFileError, "material file 'gone.mtl' named by mtllib is missing; put it beside the OBJ or "
      "pass --no-texture"),
+    # the OBJ's own error comes first, whatever its texture (decoded while the OBJ is parsed)
+    ("nomtl_corrupt.obj", "mtllib gone.mtl\nv 0 0 0\nv 1 x 0\nv 0 100 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n",
+     InputFileError, "line 3: cannot read vertex '1 x 0' (corrupt or truncated file?)"),
     ("tiny.obj", "v 0 0 0\nv 0.00001 0 0\nv 0 0.00001 0\nf 1 2 3\n", UnitsError,
      "cannot tell the unit of this mesh from its size (largest extent 1e-05); pass --unit m|cm|mm|um"),
 ]
@@ -213,6 +216,29 @@ def test_wrong_unit_given_is_refused(tmp_path):
     with pytest.raises(UnitsError) as info:
         load_mesh(tmp_path / "m.obj", unit="mm")
     assert info.value.message == "with --unit mm this mesh would be 0.15 mm across, not a face; its size suggests m"
+
+
+def test_corrupt_texture_image_is_a_clear_error_after_the_objs_own(tmp_path):
+    _write(tmp_path, "c.mtl", "newmtl a\nmap_Kd c.png\n")
+    (tmp_path / "c.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a PNG")
+    text = "mtllib c.mtl\nv 0 0 0\nv 100 0 0\nv 0 100 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n"
+    _write(tmp_path, "c.obj", text)
+    with pytest.raises(InputFileError) as info:
+        load_mesh(tmp_path / "c.obj")
+    assert info.value.message.startswith("cannot read image (") and info.value.path == tmp_path / "c.png"
+    _write(tmp_path, "d.obj", text.replace("f 1/1 2/2 3/3", "f 1/1 2/2 x3/3"))
+    with pytest.raises(InputFileError) as info:
+        load_mesh(tmp_path / "d.obj")
+    assert info.value.message == "line 8: cannot read face corner 'x3/3' (corrupt or truncated file?)"
+
+
+def test_texture_decoded_beside_the_parse_is_the_image(tmp_path):
+    from facereg.io.image import read_image
+
+    mesh = grid_mesh(12)
+    save_mesh(tmp_path / "g.obj", mesh)
+    read = load_mesh(tmp_path / "g.obj")
+    assert np.array_equal(read.texture, mesh.texture) and np.array_equal(read.texture, read_image(tmp_path / "g.png"))
 
 
 def test_no_texture_option_ignores_a_missing_image(tmp_path):
