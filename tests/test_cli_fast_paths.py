@@ -188,3 +188,17 @@ def test_info_starts_without_pillow(tmp_path):
 
     result = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
     assert "UVs + texture" in result.stdout and result.stderr.split()[-1] == "False", result.stdout + result.stderr
+
+
+def test_igl_import_leaves_numpys_unused_submodules_lazy_and_working():
+    code = ("import sys\nimport numpy as np\nfrom facereg._imports import import_igl\nigl = import_igl()\n"
+            "print('unittest' in sys.modules, 'numpy.f2py.crackfortran' in sys.modules)\n"
+            "np.testing.assert_allclose([1.0], [1.0])\nfrom numpy.testing import assert_array_equal\n"
+            "from numpy import ma\nprint(ma.masked_array([1, 2], mask=[0, 1]).sum(), callable(np.f2py.run_main))\n"
+            "tree = igl.AABB()\ntree.init(np.eye(3), np.array([[0, 1, 2]]))\n"
+            "print(round(float(tree.squared_distance(np.eye(3), np.array([[0, 1, 2]]), np.zeros((1, 3)))[0][0]), 4))")
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.split() == ["False", "False", "1", "True", "0.3333"], result.stdout + result.stderr

@@ -265,8 +265,9 @@ class FaceMesh:
 
     @cached_property
     def _aabb(self):
-        import igl
+        from facereg._imports import import_igl
 
+        igl = import_igl()
         tree = igl.AABB() if hasattr(igl, "AABB") else None
         if tree is not None:
             tree.init(self.vertices, self.faces)
@@ -274,13 +275,13 @@ class FaceMesh:
 
     def closest_points(self, points: ArrayLike) -> ClosestPoints:
         """Closest points on the surface to `points` (k, 3) mm (libigl AABB tree, built once)."""
-        import igl
-
         query = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if self._aabb is not None:
             sq, face_index, closest = self._aabb.squared_distance(self.vertices, self.faces, query)
         else:
-            sq, face_index, closest = igl.point_mesh_squared_distance(query, self.vertices, self.faces)
+            from facereg._imports import import_igl
+
+            sq, face_index, closest = import_igl().point_mesh_squared_distance(query, self.vertices, self.faces)
         face_index = np.asarray(face_index, dtype=np.int64).ravel()
         closest = np.asarray(closest).reshape(-1, 3)
         bary = geometry.barycentric_coordinates(closest, self.vertices[self.faces[face_index]])

@@ -229,7 +229,9 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     -------
     (n, 3) float64, a new array.
     """
-    import igl   # its sparse Cholesky: scipy.sparse.linalg would cost 0.15 s of import per command
+    from facereg._imports import import_igl
+
+    igl = import_igl()   # its sparse Cholesky: scipy.sparse.linalg would cost 0.15 s of import per command
 
     start = np.array(vertices, dtype=np.float64)
     free = np.array(free, dtype=bool)

@@ -443,8 +443,11 @@ def close_corner_slivers(scan_mesh, vertices: NDArray, face: NDArray, bary: NDAr
 def _corner_band(vertices, faces, inner, step, border, base_count, rings):
     """The band of `rings` rings around a corner's moving stretch and its move (the stretch's
     `step`, bi-harmonically extended, zero beyond the band, on other border vertices and base points)."""
-    import igl
     import scipy.sparse
+
+    from facereg._imports import import_igl
+
+    igl = import_igl()
 
     n = len(vertices)
     band = np.zeros(n, dtype=bool)

@@ -1,0 +1,66 @@
+"""libigl imported without the numpy submodules scipy's import touches but never uses.
+
+libigl's extension loads ``scipy.sparse``, which loads scipy's array-API compatibility layer; that
+layer copies numpy's namespace (``from numpy import *`` and a ``getattr`` of every name numpy
+lists), and numpy imports its lazy submodules on such an access: ``numpy.testing`` (with
+``unittest``), ``numpy.f2py``, ``numpy.random``, ``numpy.ma``, ``numpy.polynomial`` and a few
+smaller ones, about 0.1 s of the 0.15-0.17 s that ``import igl`` costs a command (``register``),
+for modules nothing there calls. :func:`import_igl` imports libigl with those submodules made
+lazy (:class:`importlib.util.LazyLoader`): each is a module object whose code runs on the first
+access to one of its attributes, by whoever makes it, so every use still finds the real module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.machinery
+import importlib.util
+import sys
+from typing import Iterator
+
+#: numpy's lazily imported submodules that scipy's namespace copy reaches (plain Python packages).
+LAZY_NUMPY_SUBMODULES = frozenset({"numpy.testing", "numpy.f2py", "numpy.random", "numpy.ma",
+                                   "numpy.polynomial", "numpy.char", "numpy.rec", "numpy.strings",
+                                   "numpy.ctypeslib"})
+
+
+class _LazyNumpySubmodules:
+    """A meta-path finder: the specs the other finders give for those submodules, with their
+    source loader wrapped in a LazyLoader (anything else is left to the other finders)."""
+
+    def find_spec(self, name, path, target=None):
+        if name not in LAZY_NUMPY_SUBMODULES:
+            return None
+        for finder in sys.meta_path:
+            if finder is self or not hasattr(finder, "find_spec"):
+                continue
+            spec = finder.find_spec(name, path, target)
+            if spec is not None:
+                break
+        else:
+            return None
+        if type(spec.loader) is not importlib.machinery.SourceFileLoader:
+            return spec   # LazyLoader needs a loader that creates no module of its own
+        spec.loader = importlib.util.LazyLoader(spec.loader)
+        return spec
+
+
+@contextlib.contextmanager
+def lazy_numpy_submodules() -> Iterator[None]:
+    """Within the block, numpy's submodules in :data:`LAZY_NUMPY_SUBMODULES` import lazily."""
+    finder = _LazyNumpySubmodules()
+    sys.meta_path.insert(0, finder)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(ValueError):
+            sys.meta_path.remove(finder)
+
+
+def import_igl():
+    """The ``igl`` module (libigl's bindings), imported as the module docstring says."""
+    igl = sys.modules.get("igl")
+    if igl is None:
+        with lazy_numpy_submodules():
+            import igl
+    return igl
