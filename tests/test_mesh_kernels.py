@@ -148,14 +148,33 @@ def test_boundary_edges_are_the_same_with_or_without_the_edge_table():
     assert len(plain.boundary_edges) > 0
 
 
-def test_corner_sum_is_the_gathered_sum_bit_for_bit():
+@pytest.mark.parametrize("face_count", [500, 5000])   # row gathers, and column by column for many faces
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_corner_sum_is_the_gathered_sum_bit_for_bit(face_count, dtype):
     rng = np.random.default_rng(3)
     values = rng.standard_normal((40, 3)) * 10.0 ** rng.integers(-30, 30, (40, 3))
     values[rng.random(values.shape) < 0.3] = -0.0          # signed zeros: numpy's sum starts from 0.0
     values[0] = [np.inf, -np.inf, np.nan]
-    faces = rng.integers(0, 40, (500, 3))
-    with np.errstate(invalid="ignore"):
+    values = values.astype(dtype)
+    faces = rng.integers(0, 40, (face_count, 3))
+    with np.errstate(invalid="ignore", over="ignore"):
         expected = values[faces].sum(axis=1)
         got = geometry.corner_sum(values, faces)
-    assert got.tobytes() == expected.tobytes()
-    assert got.shape == (500, 3)
+        assert geometry.corner_sum(values[:, :2], faces).tobytes() == values[:, :2][faces].sum(axis=1).tobytes()
+    assert got.tobytes() == expected.tobytes() and got.dtype == expected.dtype
+    assert got.shape == (face_count, 3)
+
+
+@pytest.mark.parametrize("face_count", [500, 5000])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_face_normals_unnormalized_are_np_cross_bit_for_bit(face_count, dtype):
+    rng = np.random.default_rng(4)
+    vertices = (rng.standard_normal((300, 3)) * 10.0 ** rng.integers(-20, 20, (300, 3))).astype(dtype)
+    vertices[rng.random(vertices.shape) < 0.2] = -0.0
+    vertices[0] = [np.inf, -np.inf, np.nan]
+    faces = rng.integers(0, 300, (face_count, 3))
+    corners = vertices[faces]
+    with np.errstate(invalid="ignore", over="ignore"):
+        expected = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        got = geometry.face_normals_unnormalized(vertices, faces)
+    assert got.tobytes() == expected.tobytes() and got.dtype == expected.dtype and got.shape == (face_count, 3)
