@@ -422,8 +422,9 @@ def read_obj(path: Path, *, load_texture: bool = True) -> dict:
 class _TexturePrefetch:
     """The texture an OBJ names, decoded on a second thread while the OBJ is parsed.
 
-    Pillow releases the GIL while it inflates a PNG (or decodes a JPEG), so on a second core the
-    decode (~30-50 ms for a scan's photo) is off the wall time. The image path is looked up here,
+    Pillow releases the GIL while it inflates a PNG (or decodes a JPEG), so on a free second core
+    the decode (30-50 ms CPU for a scan's 800 x 1000 photo) leaves the wall time (on a fully loaded
+    machine the threads only take turns). The image path is looked up here,
     but its errors (a missing material file or image) and the decoder's are raised by
     :meth:`result`, where :func:`read_obj` raised them before: after the OBJ's own errors.
     """

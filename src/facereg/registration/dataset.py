@@ -72,7 +72,8 @@ def save_registration(path: Path | str, registration: Registration, scan=None, *
     path = Path(path)
     side = sidecar_path(path) if path.suffix.lower() == ".obj" else path.with_suffix(SIDECAR_SUFFIX)
     # The sidecar is compressed while the texture is baked and the mesh written: zlib releases the
-    # GIL (~60 ms of a 17k-vertex registration off the wall time on a second core; the same bytes).
+    # GIL, so on a free second core its ~65 ms CPU (a 17k-vertex registration) leave the wall time
+    # (the same bytes; on a fully loaded machine the threads only take turns).
     # It is written after the mesh, as before, so a mesh that fails leaves no new sidecar.
     with ThreadPoolExecutor(max_workers=1) as pool:
         sidecar = pool.submit(_sidecar_bytes, registration)
