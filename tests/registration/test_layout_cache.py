@@ -127,3 +127,15 @@ def test_entry_read_back_whatever_its_zip_storage(tmp_path, compressed):
     if not compressed:   # mapped from the file, not copied: read-only views
         assert not read["faces"].flags.writeable and read["faces"].base is not None
     assert layout_cache._read(path, ("faces",)) is None   # other names: not this entry
+
+
+def test_entry_read_without_mmap(tmp_path, monkeypatch):
+    arrays = {"faces": np.arange(12, dtype=np.int64).reshape(4, 3)}
+    np.savez(tmp_path / "entry.npz", **arrays)
+
+    def no_mmap(*args, **kwargs):
+        raise OSError("mmap not supported here")
+
+    monkeypatch.setattr(layout_cache.mmap, "mmap", no_mmap)
+    read = layout_cache._read(tmp_path / "entry.npz", ("faces",))
+    assert read is not None and np.array_equal(read["faces"], arrays["faces"])

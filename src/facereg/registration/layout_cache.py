@@ -67,7 +67,10 @@ def _read(path: Path, names: tuple[str, ...]) -> dict[str, NDArray] | None:
             if sorted(m.filename for m in members) != sorted(f"{name}.npy" for name in names):
                 return None
             if all(m.compress_type == zipfile.ZIP_STORED for m in members):
-                mapped = _mapped_arrays(stream, members)
+                try:
+                    mapped = _mapped_arrays(stream, members)
+                except (OSError, ValueError):   # a file system without mmap: read it as np.load does
+                    mapped = None
                 if mapped is not None:
                     return {name: mapped[f"{name}.npy"] for name in names}
             stream.seek(0)
