@@ -443,18 +443,21 @@ def close_corner_slivers(scan_mesh, vertices: NDArray, face: NDArray, bary: NDAr
 def _corner_band(vertices, faces, inner, step, border, base_count, rings):
     """The band of `rings` rings around a corner's moving stretch and its move (the stretch's
     `step`, bi-harmonically extended, zero beyond the band, on other border vertices and base points)."""
-    import igl
     import scipy.sparse
+
+    from facereg._imports import import_igl
+
+    igl = import_igl()
 
     n = len(vertices)
     band = np.zeros(n, dtype=bool)
     band[inner] = True
     for _ in range(rings):
-        band[faces[band[faces].any(axis=1)].ravel()] = True
+        band[faces[geometry.corner_any(band, faces)].ravel()] = True
     band &= ~border
     band[inner] = True   # the moving stretch is on the border itself
     band[:base_count] = False
-    around = np.flatnonzero(band[faces].any(axis=1))
+    around = np.flatnonzero(geometry.corner_any(band, faces))
     local = np.unique(faces[around])
     index = np.full(n, -1)
     index[local] = np.arange(len(local))
