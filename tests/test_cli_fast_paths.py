@@ -202,3 +202,17 @@ def test_igl_import_leaves_numpys_unused_submodules_lazy_and_working():
 
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.split() == ["False", "False", "1", "True", "0.3333"], result.stdout + result.stderr
+
+
+def test_scipy_primed_for_landmark_leaves_numpys_unused_submodules_lazy_and_working():
+    # `landmark` imports scipy.spatial before libigl: the primed import keeps them lazy there too.
+    code = ("import sys\nimport numpy as np\nfrom facereg._imports import prime_scipy\nprime_scipy()\n"
+            "from scipy.spatial import cKDTree\nfrom scipy.spatial.transform import Rotation\n"
+            "print('unittest' in sys.modules, 'numpy.polynomial.polynomial' in sys.modules)\n"
+            "print(cKDTree(np.eye(3)).query([1.0, 0.0, 0.0])[1], round(float(Rotation.from_euler('z', 90, "
+            "degrees=True).apply([1.0, 0.0, 0.0])[1]), 6), np.polynomial.Polynomial([1, 2])(1.0))")
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.split() == ["False", "False", "0", "1.0", "3.0"], result.stdout + result.stderr

@@ -57,6 +57,19 @@ def lazy_numpy_submodules() -> Iterator[None]:
             sys.meta_path.remove(finder)
 
 
+def prime_scipy() -> None:
+    """Import ``scipy.sparse`` (and with it scipy's array-API layer, which every scipy subpackage
+    loads first) with those numpy submodules lazy, for a command that will use scipy anyway.
+
+    A command whose first scipy import is ``scipy.spatial`` (``landmark``: the pre-alignment's
+    rotations, the kd-trees) would otherwise pay the namespace copy's imports there (~0.15 s CPU),
+    outside :func:`import_igl`'s block; after this call they are lazy whatever imports scipy next.
+    """
+    if "scipy.sparse" not in sys.modules:
+        with lazy_numpy_submodules():
+            import scipy.sparse  # noqa: F401
+
+
 def import_igl():
     """The ``igl`` module (libigl's bindings), imported as the module docstring says."""
     igl = sys.modules.get("igl")

@@ -760,6 +760,10 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     _blas_single_threaded()
     import numpy as np
 
+    from facereg._imports import prime_scipy
+
+    prime_scipy()
+
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
     from facereg.landmarks.match import APPEARANCES, DETECTORS, HINT_NAMES, match_landmarks, require_plausible
