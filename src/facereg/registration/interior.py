@@ -189,6 +189,22 @@ def eyeball_proxy(vertices: NDArray, status: NDArray, base, topology, *, outside
     return vertices
 
 
+def _fill_energy(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
+    """(n, n) ``L.T @ L`` of the uniform Laplacian :func:`fill_unseen` minimises (a vertex on the
+    mesh border takes its border neighbours only)."""
+    adjacency = geometry.vertex_adjacency(faces, n)
+    border_edges = geometry.boundary_edges(faces)
+    if len(border_edges):
+        # border vertices: the Laplacian along the border (see fill_unseen)
+        on_border = np.zeros(n, dtype=bool)
+        on_border[border_edges.ravel()] = True
+        along = geometry.vertex_adjacency(faces, n, edges=border_edges)
+        adjacency = (scipy.sparse.diags((~on_border).astype(np.float64)) @ adjacency
+                     + scipy.sparse.diags(on_border.astype(np.float64)) @ along)
+    laplacian = geometry.uniform_laplacian(adjacency.tocsr())
+    return (laplacian.T @ laplacian).tocsr()
+
+
 def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray | None = None,
                 rounds: int = 6) -> NDArray[np.float64]:
     """Vertices with the `free` ones moved onto the smoothest surface through all the others.
@@ -237,18 +253,8 @@ def fill_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         return start
     faces = np.asarray(faces)
     n = len(start)
-    adjacency = geometry.vertex_adjacency(faces, n)
-    border_edges = geometry.boundary_edges(faces)
-    if len(border_edges):
-        # border vertices: the Laplacian along the border (see above)
-        on_border = np.zeros(n, dtype=bool)
-        on_border[border_edges.ravel()] = True
-        along = geometry.vertex_adjacency(faces, n, edges=border_edges)
-        adjacency = (scipy.sparse.diags((~on_border).astype(np.float64)) @ adjacency
-                     + scipy.sparse.diags(on_border.astype(np.float64)) @ along)
-    laplacian = geometry.uniform_laplacian(adjacency.tocsr())
     # |L x|^2 + 1e-9 |x - start|^2 (the tiny pull keeps a region touching no held vertex regular)
-    energy = (laplacian.T @ laplacian + 1e-9 * scipy.sparse.identity(n)).tocsc()
+    energy = (_fill_energy(faces, n) + 1e-9 * scipy.sparse.identity(n)).tocsc()
     pull = -1e-9 * start
     folded_before = None
     if reference is not None:
@@ -412,6 +418,213 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
         if not progress or not free[faces[fold | local]].any():
             break
     return vertices
+
+
+#: :func:`untangle_unseen`: projected area (along a triangle's fold reference and along its
+#: neighbourhood normal) below which a triangle is pushed open, as a fraction of the median triangle area.
+UNTANGLE_TARGET = 0.2
+#: Weight of the opening term against the smoothness of the fill (both in mm^2, areas over the
+#: median edge length).
+UNTANGLE_WEIGHT = 200.0
+
+
+def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
+                    iterations: int = 30, rings: int = 3, target: float = UNTANGLE_TARGET,
+                    weight: float = UNTANGLE_WEIGHT, damping: float = 1.0) -> NDArray[np.float64]:
+    """Vertices with the `free` vertices around fold-overs moved so that the triangles open.
+
+    What :func:`fill_unseen` and :func:`unfold_unseen` leave folded lies mostly off the scan (issue
+    15, the 48 profile scans of the 210 database with automatic landmarks: 596 of 772 folded
+    triangles have an off-scan corner): beside the unseen mouth corner and along thin base
+    triangles between guessed landmarks of the far brow and eye, where the smooth fill crosses its
+    neighbours. Those vertices have no position to keep, so they are solved for: the fill's energy
+    (the uniform bi-Laplacian, :func:`fill_unseen`) plus a penalty on every triangle whose area
+    projected along its fold `reference`, or along the normal of its neighbourhood (a local flip),
+    is below `target` x the median triangle area, minimised by Gauss-Newton steps (the projected
+    area is linear in each corner) over the free vertices within `rings` rings of a folded or
+    locally flipped triangle, each step halved until the energy goes down. A patch of moved
+    vertices is kept only if it leaves fewer folded plus locally flipped triangles around it and no
+    more folded ones, so fold-overs never grow. Vertices on the scan, base points and other held
+    vertices never move.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Registered vertices (mm).
+    faces : (m, 3) int
+    free : (n,) bool
+        Vertices that may move (off the scan, not base points, not held by the lip seam or an eyeball).
+    reference : (m, 3) float
+        Per-triangle fold reference (:func:`facereg.registration.quality.fold_reference_normals`).
+    iterations : int
+        Most Gauss-Newton steps.
+    rings : int
+        Free vertices within this many rings of a bad triangle move.
+    target, weight, damping : float
+        Opening area (fraction of the median triangle area), weight of the opening term, and the
+        step damping (mm^-2 x mm^2: a Levenberg-Marquardt term on the step).
+
+    Returns
+    -------
+    (n, 3) float64, a new array.
+    """
+    import igl
+
+    start = np.array(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    free = np.asarray(free, dtype=bool)
+    n = len(start)
+    incidence = geometry.vertex_face_incidence(faces, n)
+    unit_reference = geometry.normalize_rows(np.asarray(reference, dtype=np.float64))
+
+    def flags(fine, vertex_sum, ids):
+        """Folded and locally flipped marks of faces `ids`, and their areas projected along the
+        reference and along the neighbourhood normal with those unit normals."""
+        own = fine[ids]
+        neighbourhood = geometry.corner_sum(vertex_sum, faces[ids]) - 2.0 * own
+        unit_neighbourhood = geometry.normalize_rows(neighbourhood)
+        folded = np.einsum("ij,ij->i", own, unit_reference[ids]) < 0
+        flipped = np.einsum("ij,ij->i", own, neighbourhood) < 0
+        return folded, flipped, ((0.5 * np.einsum("ij,ij->i", own, unit_reference[ids]), unit_reference[ids]),
+                                 (0.5 * np.einsum("ij,ij->i", own, unit_neighbourhood), unit_neighbourhood))
+
+    fine = geometry.face_normals_unnormalized(start, faces)   # length 2 x area
+    vertex_sum = incidence @ fine
+    everything = np.arange(len(faces))
+    folded, flipped, _ = flags(fine, vertex_sum, everything)
+    seeds = (folded | flipped) & free[faces].any(axis=1)
+    if not seeds.any():
+        return start
+    adjacency = geometry.vertex_adjacency(faces, n).tocsr()
+
+    def grow(mask, times):
+        for _ in range(times):
+            mask = mask | ((adjacency @ mask.astype(np.float64)) > 0)
+        return mask
+
+    def faces_touching(mask):
+        return np.flatnonzero(mask[faces].any(axis=1))
+
+    # The vertices that may move: free ones within `rings` of the bad triangles found now. Only the
+    # triangles around them (`window`) and their neighbours' fans change; the work is done there.
+    seed_vertices = np.zeros(n, dtype=bool)
+    seed_vertices[faces[seeds].ravel()] = True
+    movable = grow(seed_vertices, 2 * rings) & free
+    window = faces_touching(grow(movable, 1))            # normals or fans change
+    window_corners = np.zeros(n, dtype=bool)
+    window_corners[faces[window].ravel()] = True
+    around = faces_touching(window_corners)              # their normals enter the fans
+    corner_ids = np.flatnonzero(window_corners)
+    corner_incidence = incidence[corner_ids]
+    energy = _fill_energy(faces, n)
+    area = 0.5 * np.linalg.norm(fine, axis=1)
+    edges = geometry.unique_edges(faces)
+    scale = float(np.median(np.linalg.norm(start[edges[:, 0]] - start[edges[:, 1]], axis=1))) + 1e-12
+    goal = target * float(np.median(area))
+    strength = weight / scale ** 2
+
+    def evaluate(x):
+        """Flags and projected areas of the window's faces at positions x (only movable vertices differ)."""
+        trial_fine = fine.copy()
+        trial_fine[around] = geometry.face_normals_unnormalized(x, faces[around])
+        sums = vertex_sum.copy()
+        sums[corner_ids] = corner_incidence @ trial_fine
+        return flags(trial_fine, sums, window), trial_fine, sums
+
+    def merit(x, projected):
+        shortfall = sum(float((np.minimum(a - goal, 0.0) ** 2).sum()) for a, _ in projected)
+        d = x[moving_ids] - start[moving_ids]
+        # |L x|^2 / 2 relative to the start, from the rows of the movable vertices only
+        smooth = float(np.einsum("ij,ij->", d, energy_rows @ start)) + 0.5 * float(np.einsum("ij,ij->", d, energy_block @ d))
+        return smooth + 0.5 * strength * shortfall
+
+    moving_ids = np.flatnonzero(movable)
+    energy_rows = energy[moving_ids]
+    energy_block = energy_rows[:, moving_ids]
+    x = start.copy()
+    (window_folded, window_flipped, projected), _, _ = evaluate(x)
+    current = merit(x, projected)
+    position = np.full(n, -1)
+    position[moving_ids] = np.arange(len(moving_ids))
+    for _ in range(iterations):
+        bad = (window_folded | window_flipped) & free[faces[window]].any(axis=1)
+        if not bad.any():
+            break
+        region = np.zeros(n, dtype=bool)
+        region[faces[window[bad]].ravel()] = True
+        region = grow(region, rings) & movable
+        index = np.flatnonzero(region)
+        column = np.full(n, -1)
+        column[index] = np.arange(len(index))
+        rows, columns, values, rhs = [], [], [], []
+        count = 0
+        for along, normal in projected:
+            active = np.flatnonzero((along < goal) & region[faces[window]].any(axis=1))
+            corners = x[faces[window[active]]]
+            for k in range(3):
+                # d(area along normal) / d(corner k) = normal x (next-next corner - next corner) / 2
+                gradient = 0.5 * np.cross(normal[active], corners[:, (k + 2) % 3] - corners[:, (k + 1) % 3])
+                at = column[faces[window[active], k]]
+                moving = at >= 0
+                row = count + np.flatnonzero(moving)
+                for axis in range(3):
+                    rows.append(row)
+                    columns.append(3 * at[moving] + axis)
+                    values.append(gradient[moving, axis])
+            rhs.append(goal - along[active])
+            count += len(active)
+        m = len(index)
+        jacobian = scipy.sparse.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(columns))),
+                                           shape=(count, 3 * m))
+        block = energy_block[position[index]][:, position[index]]
+        smooth = scipy.sparse.kron(block, scipy.sparse.identity(3), format="csr")
+        system = (smooth + strength * (jacobian.T @ jacobian) + damping * scipy.sparse.identity(3 * m)).tocsc()
+        gradient_smooth = energy_rows[position[index]] @ x
+        linear = gradient_smooth.reshape(-1) - strength * (jacobian.T @ np.concatenate(rhs))
+        step = igl.min_quad_with_fixed(system, linear[:, None], np.zeros(0, dtype=np.int64), np.zeros((0, 1)),
+                                       pd=True)[:, 0].reshape(-1, 3)
+        fraction = 1.0
+        for _ in range(8):   # halve the step until the energy goes down
+            trial = x.copy()
+            trial[index] += fraction * step
+            trial_flags = evaluate(trial)[0]
+            value = merit(trial, trial_flags[2])
+            if value < current:
+                break
+            fraction *= 0.5
+        else:
+            break
+        x, current = trial, value
+        window_folded, window_flipped, projected = trial_flags
+    # keep each connected patch of moved vertices only where it leaves fewer bad triangles around it
+    moved = np.flatnonzero(np.any(x != start, axis=1))
+    if not len(moved):
+        return start
+    sub = adjacency[moved][:, moved].tocoo()
+    label = geometry.graph_component_labels(np.column_stack([sub.row, sub.col]), len(moved))
+    patches = int(label.max()) + 1
+    vertex_label = np.full(n, -1)
+    vertex_label[moved] = label
+    near = np.full(n, -1)
+    patch_face = vertex_label[faces].max(axis=1)
+    on_patch = np.flatnonzero(patch_face >= 0)
+    np.maximum.at(near, faces[on_patch].ravel(), np.repeat(patch_face[on_patch], 3))
+    face_label = near[faces[window]].max(axis=1)
+    touched = face_label >= 0
+    folded_before, flipped_before = folded[window], flipped[window]
+
+    def per_patch(mask):
+        return np.bincount(face_label[touched & mask], minlength=patches)
+
+    fold_before, fold_after = per_patch(folded_before), per_patch(window_folded)
+    bad_before = fold_before + per_patch(flipped_before)
+    bad_after = fold_after + per_patch(window_flipped)
+    keep = (fold_after <= fold_before) & (bad_after < bad_before)
+    result = start.copy()
+    taken = moved[keep[label]]
+    result[taken] = x[taken]
+    (result_folded, _, _), _, _ = evaluate(result)
+    return result if result_folded.sum() <= folded_before.sum() else start
 
 
 # ----- attaching the bag to a mesh to export or render ------------------------------------------------

@@ -711,11 +711,16 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
             unseen[tied.ravel()] = False
         vertices = fill_unseen(vertices, topology.faces, unseen, reference=reference)
         if repair_folds:
-            from facereg.registration.interior import unfold_unseen
+            from facereg.registration.interior import unfold_unseen, untangle_unseen
 
             flat = np.einsum("nj,njd->nd", topology.vertex_barycentric,
                              vertices[:b][np.asarray(base_faces)[topology.vertex_parent_face]])
             vertices = unfold_unseen(vertices, topology.faces, unseen, reference=reference, flat=flat)
+            # the eyeball proxy's vertices are off the scan too: the folds beside an unseen eye open there
+            loose = unseen | (on_eyeball & ~seam)
+            if tied is not None:
+                loose[tied.ravel()] = False
+            vertices = untangle_unseen(vertices, topology.faces, loose, reference=reference)
     return vertices, face, bary, status
 
 
