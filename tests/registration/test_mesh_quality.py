@@ -13,7 +13,7 @@ from facereg.mesh import FaceMesh
 from facereg.registration import OUTSIDE, register
 from facereg.registration.interior import mouth_bag
 from facereg.registration.mouth import lip_seam_paths, seam_gaps
-from facereg.registration.quality import base_fold_mask, local_flip_mask, mesh_quality
+from facereg.registration.quality import base_fold_mask, local_flip_mask, mesh_quality, normal_jump_count
 
 
 @pytest.fixture(scope="module")
@@ -394,13 +394,9 @@ def test_unfold_unseen_opens_a_crumpled_off_scan_patch_and_leaves_the_held_verti
     assert np.array_equal(unfold_unseen(flat, faces, free, reference=reference, flat=flat), flat)
 
 
-def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_the_seen_side_stays(james,
-                                                                                                 monkeypatch):
-    """A profile-like scan: james without his left side, the landmarks there guessed 10 mm off
-    (the automatic landmarker's guesses for points the scanner did not see). The off-scan vertices
-    of what is still folded after the repair and the fill move toward the flat base surface."""
-    import facereg.registration.interior as interior
-
+def _profile_like(james):
+    """james without his left side, the landmarks there guessed 10 mm off (the automatic
+    landmarker's guesses for points the scanner did not see): the cut scan and the landmarks."""
     mesh, landmarks = james
     names = list(landmarks.names)
     positions = np.array(landmarks.positions, dtype=np.float64)
@@ -412,7 +408,66 @@ def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_th
     unseen = (positions - middle) @ axis > 22.0
     assert unseen.sum() >= 12
     positions[unseen] += 10.0 * np.random.default_rng(0).normal(size=(int(unseen.sum()), 3))
-    guessed = landmarks.with_positions(positions)
+    return cut, landmarks.with_positions(positions)
+
+
+def test_untangle_unseen_opens_a_crumpled_off_scan_patch_and_leaves_the_held_vertices_alone():
+    from facereg.registration.interior import untangle_unseen
+
+    # a flat 14 x 14 grid (1 mm); a 6 x 6 block of off-scan vertices jittered by 0.8 mm across and
+    # 0.5 mm up turns triangles over and flips them against their neighbours
+    flat, faces, index = flat_grid(14)
+    reference = geometry.face_normals(flat, faces)
+    free = np.zeros(index.size, dtype=bool)
+    free[index[4:10, 4:10].ravel()] = True
+    rng = np.random.default_rng(0)
+    crumpled = flat.copy()
+    crumpled[free, :2] += rng.normal(scale=0.8, size=(int(free.sum()), 2))
+    crumpled[free, 2] += rng.normal(scale=0.5, size=int(free.sum()))
+    folded = np.einsum("ij,ij->i", geometry.face_normals(crumpled, faces), reference) < 0
+    assert folded.sum() >= 10 and local_flip_mask(crumpled, faces).sum() >= 10
+    opened = untangle_unseen(crumpled, faces, free, reference=reference)
+    assert not (np.einsum("ij,ij->i", geometry.face_normals(opened, faces), reference) < 0).any()
+    assert not local_flip_mask(opened, faces).any()
+    assert np.array_equal(opened[~free], crumpled[~free])      # vertices on the scan never move
+    # nothing folded: nothing moves
+    assert np.array_equal(untangle_unseen(flat, faces, free, reference=reference), flat)
+
+
+def test_a_side_the_scanner_did_not_see_has_at_most_five_fold_overs_and_its_seen_side_and_landmarks_stay(
+        james, monkeypatch):
+    """Issue 15's target on a profile-like scan (:func:`_profile_like`): what the repair, the fill
+    and unfold_unseen leave folded (35 fold-overs, off the scan: beside the unseen eye and mouth
+    corner) is opened by untangle_unseen; the vertices on the scan, the base points (landmarks) and
+    the flags are those of the registration without it, and it adds no local flip or crease."""
+    import facereg.registration.interior as interior
+
+    cut, guessed = _profile_like(james)
+    registration = register(cut, guessed, base="ibug68", levels=4)
+    monkeypatch.setattr(interior, "untangle_unseen", lambda vertices, *args, **options: np.array(vertices))
+    without = register(cut, guessed, base="ibug68", levels=4)
+    assert without.fold_count >= 20                            # 35 measured
+    assert registration.fold_count <= 5                        # 1 measured
+    assert local_flip_mask(registration.vertices, registration.faces).sum() <= \
+        local_flip_mask(without.vertices, without.faces).sum()  # 4 vs 24
+    assert normal_jump_count(registration.vertices, registration.faces) <= \
+        normal_jump_count(without.vertices, without.faces)      # 201 vs 254
+    moved = np.any(registration.vertices != without.vertices, axis=1)
+    assert moved.any() and not registration.on_scan_mask[moved].any()
+    assert not moved[:registration.topology.base_count].any()
+    assert np.array_equal(registration.status, without.status)
+
+
+def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_the_seen_side_stays(james,
+                                                                                                 monkeypatch):
+    """A profile-like scan: james without his left side, the landmarks there guessed 10 mm off
+    (the automatic landmarker's guesses for points the scanner did not see). The off-scan vertices
+    of what is still folded after the repair and the fill move toward the flat base surface."""
+    import facereg.registration.interior as interior
+
+    cut, guessed = _profile_like(james)
+    # unfold_unseen's own share: the stage after it (untangle_unseen, tested below) is off in both
+    monkeypatch.setattr(interior, "untangle_unseen", lambda vertices, *args, **options: np.array(vertices))
     registration = register(cut, guessed, base="ibug68", levels=4)
     monkeypatch.setattr(interior, "unfold_unseen", lambda vertices, *args, **options: np.array(vertices))
     without = register(cut, guessed, base="ibug68", levels=4)

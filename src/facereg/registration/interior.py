@@ -422,7 +422,7 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
 
 #: :func:`untangle_unseen`: projected area (along a triangle's fold reference and along its
 #: neighbourhood normal) below which a triangle is pushed open, as a fraction of the median triangle area.
-UNTANGLE_TARGET = 0.2
+UNTANGLE_TARGET = 0.05
 #: Weight of the opening term against the smoothness of the fill (both in mm^2, areas over the
 #: median edge length).
 UNTANGLE_WEIGHT = 200.0
