@@ -435,17 +435,21 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
 
     What :func:`fill_unseen` and :func:`unfold_unseen` leave folded lies mostly off the scan (issue
     15, the 48 profile scans of the 210 database with automatic landmarks: 596 of 772 folded
-    triangles have an off-scan corner): beside the unseen mouth corner and along thin base
-    triangles between guessed landmarks of the far brow and eye, where the smooth fill crosses its
-    neighbours. Those vertices have no position to keep, so they are solved for: the fill's energy
-    (the uniform bi-Laplacian, :func:`fill_unseen`) plus a penalty on every triangle whose area
-    projected along its fold `reference`, or along the normal of its neighbourhood (a local flip),
-    is below `target` x the median triangle area, minimised by Gauss-Newton steps (the projected
-    area is linear in each corner) over the free vertices within `rings` rings of a folded or
-    locally flipped triangle, each step halved until the energy goes down. A patch of moved
-    vertices is kept only if it leaves fewer folded plus locally flipped triangles around it and no
-    more folded ones, so fold-overs never grow. Vertices on the scan, base points and other held
-    vertices never move.
+    triangles have a corner off the scan, 357 all three): beside the unseen mouth corner (its lip
+    triangles standing on edge), in the unseen eye (the eyeball proxy's vertices) and along thin
+    base triangles between guessed landmarks of the far brow and eye, where the smooth fill crosses
+    its neighbours. Moving them toward the flat base surface does not open most of them: there the
+    flat surface lies far from the fill and the seen side beside it. Those vertices have no
+    position to keep, so they are solved for: the fill's energy (the uniform bi-Laplacian,
+    :func:`fill_unseen`) plus a penalty on every triangle whose area projected along its fold
+    `reference`, or along the normal of its neighbourhood (a local flip), is below `target` x the
+    median triangle area, minimised by Gauss-Newton steps (the projected area is linear in each
+    corner) over the free vertices within `rings` rings of a folded or locally flipped triangle
+    (and within 2 x `rings` of those found at the start), each step halved until the energy goes
+    down. A connected patch of moved vertices is kept only if it leaves fewer folded plus locally
+    flipped triangles around it and no more folded ones, so fold-overs never grow. Vertices on the
+    scan, base points and other held vertices never move. Only the triangles around the movable
+    vertices are recomputed per step.
 
     Parameters
     ----------
@@ -453,7 +457,8 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
         Registered vertices (mm).
     faces : (m, 3) int
     free : (n,) bool
-        Vertices that may move (off the scan, not base points, not held by the lip seam or an eyeball).
+        Vertices that may move (off the scan, not base points, not held by the lip seam; the
+        registration lets the eyeball proxy's move too).
     reference : (m, 3) float
         Per-triangle fold reference (:func:`facereg.registration.quality.fold_reference_normals`).
     iterations : int

@@ -541,7 +541,8 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         through the others (:func:`facereg.registration.interior.fill_unseen`; default on; they
         stay flagged OUTSIDE). With `repair_folds` too, those of them in triangles still folded
         then move toward the flat base surface until the folds open
-        (:func:`facereg.registration.interior.unfold_unseen`).
+        (:func:`facereg.registration.interior.unfold_unseen`), and what is still folded there (and
+        in the eyeball proxy) is solved open (:func:`facereg.registration.interior.untangle_unseen`).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
@@ -716,8 +717,9 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
             flat = np.einsum("nj,njd->nd", topology.vertex_barycentric,
                              vertices[:b][np.asarray(base_faces)[topology.vertex_parent_face]])
             vertices = unfold_unseen(vertices, topology.faces, unseen, reference=reference, flat=flat)
-            # the eyeball proxy's vertices are off the scan too: the folds beside an unseen eye open there
-            loose = unseen | (on_eyeball & ~seam)
+            # the eyeball proxy's vertices still off the scan may move too: the folds of an unseen eye open there
+            loose = unseen | (on_eyeball & ((status & OUTSIDE) > 0) & ~seam)
+            loose[:b] = False
             if tied is not None:
                 loose[tied.ravel()] = False
             vertices = untangle_unseen(vertices, topology.faces, loose, reference=reference)
