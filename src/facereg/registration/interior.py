@@ -191,7 +191,15 @@ def eyeball_proxy(vertices: NDArray, status: NDArray, base, topology, *, outside
 
 def _fill_energy(faces: NDArray, n: int) -> scipy.sparse.csr_matrix:
     """(n, n) ``L.T @ L`` of the uniform Laplacian :func:`fill_unseen` minimises (a vertex on the
-    mesh border takes its border neighbours only)."""
+    mesh border takes its border neighbours only). Made once per topology (every scan registered
+    with one base and level count shares it); not to be modified."""
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    return _fill_energy_of(faces.tobytes(), int(n))
+
+
+@lru_cache(maxsize=4)
+def _fill_energy_of(faces_bytes: bytes, n: int) -> scipy.sparse.csr_matrix:
+    faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
     adjacency = geometry.vertex_adjacency(faces, n)
     border_edges = geometry.boundary_edges(faces)
     if len(border_edges):
