@@ -457,7 +457,14 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     down. A connected patch of moved vertices is kept only if it leaves fewer folded plus locally
     flipped triangles around it and no more folded ones, so fold-overs never grow. Vertices on the
     scan, base points and other held vertices never move. Only the triangles around the movable
-    vertices are recomputed per step.
+    vertices are recomputed per step. Measured on the 210 database (bench/batch210.py, automatic
+    landmarks): fold-overs per scan mean / median / max, profile 16.1 / 10 / 75 -> 5.8 / 5.5 / 18,
+    face 3.6 / 2 / 36 -> 2.3 / 2 / 22, all 6.7 / 4 / 75 -> 3.4 / 3 / 22, no scan more; local flips
+    (50 scans) 612 -> 371, normal jumps 13,055 -> 12,830; landmark error and the vertices on the scan
+    unchanged (one scan's mouth corner is now laid, see :func:`facereg.registration.subdivide.register`);
+    the mesh-quality bench (21 scans + james) unchanged. Also tried: a target of 0.2 (more creases:
+    normal jumps 13,361) or 0.02 (360 fold-overs left on 50 scans, 304 now), a patch guard that
+    also counts normal jumps (326; with no more jumps allowed at all 648).
 
     Parameters
     ----------
