@@ -506,11 +506,9 @@ def closest_points_near(mesh: FaceMesh, points: NDArray):
     are always candidates; the others are found by one kd-tree ball query; the exact query runs on
     the candidates. Falls back to the mesh's own tree when it exists or the candidates are many.
     """
-    import igl
-
-    from facereg.mesh import ClosestPoints
-
+    from facereg._imports import import_igl
     from facereg.landmarks.memo import memoised
+    from facereg.mesh import ClosestPoints
 
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     if "_aabb" in mesh.__dict__ or len(points) == 0 or mesh.face_count < 1000:
@@ -523,7 +521,7 @@ def closest_points_near(mesh: FaceMesh, points: NDArray):
     candidates = np.flatnonzero(_any_corner(near, mesh.faces) | long_faces)
     if len(candidates) > mesh.face_count // 3:
         return mesh.closest_points(points)
-    sq, face_index, closest = igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces[candidates])
+    sq, face_index, closest = import_igl().point_mesh_squared_distance(points, mesh.vertices, mesh.faces[candidates])
     face_index = candidates[np.asarray(face_index, dtype=np.int64).ravel()]
     closest = np.asarray(closest).reshape(-1, 3)
     bary = geometry.barycentric_coordinates(closest, mesh.vertices[mesh.faces[face_index]])

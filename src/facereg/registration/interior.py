@@ -490,8 +490,9 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     -------
     (n, 3) float64, a new array.
     """
-    import igl
+    from facereg._imports import import_igl
 
+    igl = import_igl()
     start = np.array(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     free = np.asarray(free, dtype=bool)
