@@ -6,6 +6,8 @@ pydantic; plain text is printed without rich. Each is checked against the path i
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import zlib
 from pathlib import Path
 
@@ -20,6 +22,11 @@ from facereg.io import load_mesh, save_mesh
 from facereg.io.obj import obj_texture_size
 from facereg.mesh import format_mesh_report, mesh_report
 from helpers import grid_mesh
+
+
+def _fresh_python(code: str, *args) -> subprocess.CompletedProcess:
+    """`code` run by a new interpreter (what a command imports is seen from a clean start)."""
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, check=True)
 
 
 def _plain_parameters():
@@ -69,11 +76,7 @@ def test_commands_start_without_pydantic(tmp_path):
     code = ("import sys\nfrom facereg.cli import app\nsys.argv = ['facereg', 'register', sys.argv[1], sys.argv[1], "
             "'-o', sys.argv[2]]\ntry:\n    app()\nexcept SystemExit as exc:\n    code = exc.code\n"
             "print(code, 'pydantic' in sys.modules)")
-    import subprocess
-    import sys
-
-    result = subprocess.run([sys.executable, "-c", code, str(tmp_path / "missing.obj"), str(tmp_path / "out.obj")],
-                            capture_output=True, text=True, check=True)
+    result = _fresh_python(code, tmp_path / "missing.obj", tmp_path / "out.obj")
     assert result.stdout.split() == ["2", "False"], result.stdout + result.stderr
 
 
@@ -183,10 +186,7 @@ def test_info_starts_without_pillow(tmp_path):
     save_mesh(path, grid_mesh(8))
     code = ("import sys\nfrom facereg.cli import app\nsys.argv = ['facereg', 'info', sys.argv[1]]\ntry:\n    app()\n"
             "except SystemExit as exc:\n    assert not exc.code, exc.code\nprint('PIL' in sys.modules, file=sys.stderr)")
-    import subprocess
-    import sys
-
-    result = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
+    result = _fresh_python(code, path)
     assert "UVs + texture" in result.stdout and result.stderr.split()[-1] == "False", result.stdout + result.stderr
 
 
@@ -197,10 +197,7 @@ def test_igl_import_leaves_numpys_unused_submodules_lazy_and_working():
             "from numpy import ma\nprint(ma.masked_array([1, 2], mask=[0, 1]).sum(), callable(np.f2py.run_main))\n"
             "tree = igl.AABB()\ntree.init(np.eye(3), np.array([[0, 1, 2]]))\n"
             "print(round(float(tree.squared_distance(np.eye(3), np.array([[0, 1, 2]]), np.zeros((1, 3)))[0][0]), 4))")
-    import subprocess
-    import sys
-
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = _fresh_python(code)
     assert result.stdout.split() == ["False", "False", "1", "True", "0.3333"], result.stdout + result.stderr
 
 
@@ -211,8 +208,5 @@ def test_scipy_primed_for_landmark_leaves_numpys_unused_submodules_lazy_and_work
             "print('unittest' in sys.modules, 'numpy.polynomial.polynomial' in sys.modules)\n"
             "print(cKDTree(np.eye(3)).query([1.0, 0.0, 0.0])[1], round(float(Rotation.from_euler('z', 90, "
             "degrees=True).apply([1.0, 0.0, 0.0])[1]), 6), np.polynomial.Polynomial([1, 2])(1.0))")
-    import subprocess
-    import sys
-
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = _fresh_python(code)
     assert result.stdout.split() == ["False", "False", "0", "1.0", "3.0"], result.stdout + result.stderr

@@ -165,6 +165,18 @@ def test_corner_sum_is_the_gathered_sum_bit_for_bit(face_count, dtype):
     assert got.shape == (face_count, 3)
 
 
+def test_corner_any_all_max_are_the_per_face_reductions():
+    rng = np.random.default_rng(5)
+    faces = rng.integers(0, 60, (2000, 3))
+    mask = rng.random(60) < 0.2
+    labels = rng.integers(-1, 7, 60)
+    assert np.array_equal(geometry.corner_any(mask, faces), mask[faces].any(axis=1))
+    dense = rng.random(60) < 0.8
+    assert np.array_equal(geometry.corner_all(dense, faces), dense[faces].all(axis=1))
+    assert np.array_equal(geometry.corner_max(labels, faces), labels[faces].max(axis=1))
+    assert not mask.all() and geometry.corner_all(dense, faces).any() and not geometry.corner_all(dense, faces).all()
+
+
 @pytest.mark.parametrize("face_count", [500, 5000])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_face_normals_unnormalized_are_np_cross_bit_for_bit(face_count, dtype):

@@ -135,6 +135,16 @@ def corner_any(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
     return out
 
 
+def corner_all(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
+    """(m,) True where all three of a face's corners are True in the vertex `mask` (n,) bool: the
+    same as ``mask[faces].all(axis=1)``, as :func:`corner_any`."""
+    faces = np.asarray(faces)
+    out = mask[faces[:, 0]]
+    out &= mask[faces[:, 1]]
+    out &= mask[faces[:, 2]]
+    return out
+
+
 def corner_max(values: NDArray, faces: NDArray) -> NDArray:
     """(m,) the largest of a face's three corner `values` (n,) integers: ``values[faces].max(axis=1)``,
     ~6x faster."""
@@ -332,6 +342,18 @@ def graph_component_labels(edges: NDArray, vertex_count: int) -> NDArray[np.int6
     # Every root is its component's smallest vertex, so ranking the roots numbers components by it.
     _, labels = np.unique(graph_component_roots(edges, vertex_count), return_inverse=True)
     return labels.astype(np.int64).ravel()
+
+
+def vertex_set_patches(adjacency, index: NDArray, vertex_count: int) -> tuple[NDArray[np.int64], int, NDArray]:
+    """The connected patches of the vertex set `index` (k,) in the graph `adjacency` (n, n) (a
+    scipy CSR matrix): (k,) the patch of each of those vertices (:func:`graph_component_labels`),
+    the number of patches, and (n,) the patch of every vertex (-1 outside the set)."""
+    sub = adjacency[index][:, index].tocoo()
+    label = graph_component_labels(np.column_stack([sub.row, sub.col]), len(index))
+    count = int(label.max()) + 1 if len(label) else 0
+    vertex_label = np.full(vertex_count, -1)
+    vertex_label[index] = label
+    return label, count, vertex_label
 
 
 def graph_component_roots(edges: NDArray, vertex_count: int) -> NDArray[np.int64]:

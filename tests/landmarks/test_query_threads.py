@@ -34,26 +34,14 @@ def test_query_workers_follow_the_setting_and_the_query_size(monkeypatch):
 
 def _old_jaw_opening(seam, samples, sample_normals, input_mesh, input_samples, *, cap_mm=10.0, iterations=4):
     """The jaw opening as it was written before its queries were batched: one query per opening."""
-    from facereg.landmarks.align import _JAW_ANGLES_DEG, _JAW_HINGE_MM, _rotate_about
+    from facereg.landmarks.align import _JAW_ANGLES_DEG, _jaw_frame, _rotate_about
 
-    facing = sample_normals.mean(axis=0)
-    facing = facing - (facing @ seam.axis) * seam.axis
-    facing = facing / max(np.linalg.norm(facing), 1e-12)
-    up = np.cross(facing, seam.axis)
-    up = up if up @ seam.up > 0 else -up
-    scale = seam.width_mm / 50.0
-    centre = seam.left + 0.5 * seam.width_mm * seam.axis
-    hinge = centre + scale * (_JAW_HINGE_MM[0] * up - _JAW_HINGE_MM[1] * facing)
-    weight = seam.jaw_weight(samples)
-    lower = weight > 0.5
-    none = (0.0, hinge, seam.axis, np.zeros(3))
-    if lower.sum() < 10:
+    frame = _jaw_frame(seam, samples, sample_normals, input_samples)
+    none = (0.0, frame.hinge, seam.axis, np.zeros(3))
+    if frame.lower.sum() < 10:
         return none
-    near_lower = np.isfinite(cKDTree(samples[lower]).query(input_samples, distance_upper_bound=25.0)[0])
-    probe = input_samples[near_lower]
-    axis = seam.axis if np.cross(seam.axis, centre - hinge) @ up < 0 else -seam.axis
+    hinge, axis, weight, lower, probe, limit = frame
     tree, vertices, normals = input_mesh.kdtree, input_mesh.vertices, input_mesh.vertex_normals
-    limit = 15.0 * scale
     best, best_score = none, np.inf
     for angle in _JAW_ANGLES_DEG:
         turned = _rotate_about(samples, hinge, axis, angle, weight)

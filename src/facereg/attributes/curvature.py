@@ -104,8 +104,7 @@ def _vertex_normals_at(vertices: NDArray, faces: NDArray, index: NDArray) -> NDA
     alone: each vertex's face vectors are added in the same (face) order, the same sums."""
     mark = np.zeros(len(vertices), dtype=bool)
     mark[index] = True
-    corners = mark[faces]
-    return geometry.vertex_normals(vertices, faces[corners[:, 0] | corners[:, 1] | corners[:, 2]])[index]
+    return geometry.vertex_normals(vertices, faces[geometry.corner_any(mark, faces)])[index]
 
 
 def principal_curvatures(vertices: ArrayLike, faces: ArrayLike, *, radius_mm: float = 12.0,

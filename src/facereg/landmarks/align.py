@@ -792,6 +792,40 @@ _JAW_ANGLES_DEG = np.arange(0.0, 22.5, 2.5)
 _JAW_HINGE_MM = (25.0, 85.0)   # the jaw's hinge: above and behind the mouth centre (~condyles)
 
 
+class _JawFrame(NamedTuple):
+    hinge: NDArray      # (3,) the jaw's hinge point, mm
+    axis: NDArray       # (3,) the rotation axis that opens the jaw (moves the lower lip away from the nose)
+    weight: NDArray     # (s,) how much each model sample moves with the jaw (LipSeam.jaw_weight)
+    lower: NDArray      # (s,) bool, the samples of the lower face (weight > 0.5)
+    probe: NDArray      # (q, 3) the input samples within 25 mm of the lower face
+    limit: float        # the longest jaw slide fitted, mm
+
+
+def _jaw_frame(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input_samples: NDArray) -> _JawFrame:
+    """Where :func:`_jaw_opening` turns the model's lower face: the hinge behind the mouth, the
+    opening axis, the samples that move, and the input samples that score the fit."""
+    from scipy.spatial import cKDTree
+
+    # The face's frame at the mouth: across (corner to corner), forward (mean normal) and up.
+    facing = sample_normals.mean(axis=0)
+    facing = facing - (facing @ seam.axis) * seam.axis
+    facing = facing / max(np.linalg.norm(facing), 1e-12)
+    up = np.cross(facing, seam.axis)
+    up = up if up @ seam.up > 0 else -up
+    scale = seam.width_mm / 50.0    # hinge distances are for a 50 mm wide mouth
+    centre = seam.left + 0.5 * seam.width_mm * seam.axis
+    hinge = centre + scale * (_JAW_HINGE_MM[0] * up - _JAW_HINGE_MM[1] * facing)
+    weight = seam.jaw_weight(samples)
+    lower = weight > 0.5
+    probe = np.zeros((0, 3))
+    if lower.sum() >= 10:
+        near_lower = np.isfinite(cKDTree(samples[lower]).query(input_samples, distance_upper_bound=25.0)[0])
+        probe = input_samples[near_lower]
+    # The opening direction: the rotation that moves the lower lip down (away from the nose).
+    axis = seam.axis if np.cross(seam.axis, centre - hinge) @ up < 0 else -seam.axis
+    return _JawFrame(hinge, axis, weight, lower, probe, 15.0 * scale)
+
+
 def _jaw_opening(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input_mesh: FaceMesh,
                  input_samples: NDArray, *, cap_mm: float = 10.0, iterations: int = 4
                  ) -> tuple[float, NDArray, NDArray, NDArray]:
@@ -807,26 +841,12 @@ def _jaw_opening(seam: LipSeam, samples: NDArray, sample_normals: NDArray, input
     """
     from scipy.spatial import cKDTree
 
-    # The face's frame at the mouth: across (corner to corner), forward (mean normal) and up.
-    facing = sample_normals.mean(axis=0)
-    facing = facing - (facing @ seam.axis) * seam.axis
-    facing = facing / max(np.linalg.norm(facing), 1e-12)
-    up = np.cross(facing, seam.axis)
-    up = up if up @ seam.up > 0 else -up
-    scale = seam.width_mm / 50.0    # hinge distances are for a 50 mm wide mouth
-    centre = seam.left + 0.5 * seam.width_mm * seam.axis
-    hinge = centre + scale * (_JAW_HINGE_MM[0] * up - _JAW_HINGE_MM[1] * facing)
-    weight = seam.jaw_weight(samples)
-    lower = weight > 0.5
-    none = (0.0, hinge, seam.axis, np.zeros(3))
-    if lower.sum() < 10:
+    frame = _jaw_frame(seam, samples, sample_normals, input_samples)
+    none = (0.0, frame.hinge, seam.axis, np.zeros(3))
+    if frame.lower.sum() < 10:
         return none
-    near_lower = np.isfinite(cKDTree(samples[lower]).query(input_samples, distance_upper_bound=25.0)[0])
-    probe = input_samples[near_lower]
-    # The opening direction: the rotation that moves the lower lip down (away from the nose).
-    axis = seam.axis if np.cross(seam.axis, centre - hinge) @ up < 0 else -seam.axis
+    hinge, axis, weight, lower, probe, limit = frame
     tree, vertices, normals = input_mesh.kdtree, input_mesh.vertices, input_mesh.vertex_normals
-    limit = 15.0 * scale
     # Every opening's iteration queries the input tree at once (each point's answer is its own:
     # the same as one query per opening, in 1/9 of the calls, large enough for the query threads).
     turned = [_rotate_about(samples, hinge, axis, angle, weight) for angle in _JAW_ANGLES_DEG]

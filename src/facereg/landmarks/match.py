@@ -465,22 +465,10 @@ class _Attributes(NamedTuple):
     curvatures: object       # the Curvatures behind mu_HK
 
 
-def _all_corners(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
-    """(m,) ``mask[faces].all(axis=1)`` for triangles (m, 3), column by column (~5x cheaper)."""
-    corners = mask[faces]
-    return corners[:, 0] & corners[:, 1] & corners[:, 2]
-
-
-def _any_corner(mask: NDArray, faces: NDArray) -> NDArray[np.bool_]:
-    """(m,) ``mask[faces].any(axis=1)`` for triangles (m, 3), column by column (~5x cheaper)."""
-    corners = mask[faces]
-    return corners[:, 0] | corners[:, 1] | corners[:, 2]
-
-
 def crop_mesh(mesh: FaceMesh, vertex_mask: NDArray) -> tuple[FaceMesh, NDArray[np.int64]]:
     """Sub-mesh of the faces whose three vertices are in `vertex_mask`; returns it and the
     original index (n_sub,) of each of its vertices."""
-    face_keep = _all_corners(vertex_mask, mesh.faces)
+    face_keep = geometry.corner_all(vertex_mask, mesh.faces)
     faces = mesh.faces[face_keep]
     used = np.zeros(mesh.vertex_count, dtype=bool)   # np.unique(faces) without its sort
     used[faces.ravel()] = True
@@ -518,7 +506,7 @@ def closest_points_near(mesh: FaceMesh, points: NDArray):
     groups = mesh.kdtree.query_ball_point(points, nearest + bound * (1.0 + 1e-9) + 1e-9)
     near = np.zeros(mesh.vertex_count, dtype=bool)
     near[np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])] = True
-    candidates = np.flatnonzero(_any_corner(near, mesh.faces) | long_faces)
+    candidates = np.flatnonzero(geometry.corner_any(near, mesh.faces) | long_faces)
     if len(candidates) > mesh.face_count // 3:
         return mesh.closest_points(points)
     sq, face_index, closest = import_igl().point_mesh_squared_distance(points, mesh.vertices, mesh.faces[candidates])
@@ -1454,7 +1442,7 @@ def _on_border(faces: NDArray, vertices: NDArray) -> NDArray[np.bool_]:
     mark = np.zeros(int(faces.max(initial=-1)) + 1 if faces.size else 0, dtype=bool)
     vertices = np.asarray(vertices, dtype=np.int64)
     mark[vertices[vertices < len(mark)]] = True
-    around = faces[_any_corner(mark, faces)]   # = np.isin(faces, vertices), without its sort
+    around = faces[geometry.corner_any(mark, faces)]   # = np.isin(faces, vertices), without its sort
     edges = np.sort(np.concatenate([around[:, [0, 1]], around[:, [1, 2]], around[:, [2, 0]]]), axis=1)
     unique, count = np.unique(edges, axis=0, return_counts=True)
     border = np.unique(unique[count == 1])

@@ -391,17 +391,8 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
                 index = np.flatnonzero(region)
                 if not len(index):
                     continue
-                sub = adjacency[index][:, index].tocoo()
-                label = geometry.graph_component_labels(np.column_stack([sub.row, sub.col]), len(index))
-                count = int(label.max()) + 1
-                vertex_label = np.full(n, -1)
-                vertex_label[index] = label
-                # faces within a ring of a patch: a local flip depends on the fans around a triangle
-                near = np.full(n, -1)
-                patch_face = geometry.corner_max(vertex_label, faces)
-                on_patch = np.flatnonzero(patch_face >= 0)
-                np.maximum.at(near, faces[on_patch].ravel(), np.repeat(patch_face[on_patch], 3))
-                face_label = geometry.corner_max(near, faces)
+                label, count, vertex_label = geometry.vertex_set_patches(adjacency, index, n)
+                face_label = _faces_near_patches(vertex_label, faces)
                 trial = vertices.copy()
                 trial[index] = flat[index] + fraction * (vertices[index] - flat[index])
                 trial_fold, trial_local = bad_after_move(trial, region)
@@ -428,6 +419,17 @@ def unfold_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference
         if not progress or not free[faces[fold | local]].any():
             break
     return vertices
+
+
+def _faces_near_patches(vertex_label: NDArray, faces: NDArray, ids: NDArray | None = None) -> NDArray:
+    """The patch of each face (of `ids`, default all) within one ring of a patch of `vertex_label`
+    (n,) (:func:`facereg.geometry.vertex_set_patches`), -1 elsewhere: a local flip depends on
+    the fans around a triangle, so a patch's move is judged on those faces too."""
+    near = np.full(len(vertex_label), -1)
+    patch_face = geometry.corner_max(vertex_label, faces)
+    on_patch = np.flatnonzero(patch_face >= 0)
+    np.maximum.at(near, faces[on_patch].ravel(), np.repeat(patch_face[on_patch], 3))
+    return geometry.corner_max(near, faces if ids is None else faces[ids])
 
 
 #: :func:`untangle_unseen`: projected area (along a triangle's fold reference and along its
@@ -515,7 +517,7 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     vertex_sum = incidence @ fine
     everything = np.arange(len(faces))
     folded, flipped, _ = flags(fine, vertex_sum, everything)
-    seeds = (folded | flipped) & free[faces].any(axis=1)
+    seeds = (folded | flipped) & geometry.corner_any(free, faces)
     if not seeds.any():
         return start
     adjacency = geometry.vertex_adjacency(faces, n).tocsr()
@@ -526,7 +528,7 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
         return mask
 
     def faces_touching(mask):
-        return np.flatnonzero(mask[faces].any(axis=1))
+        return np.flatnonzero(geometry.corner_any(mask, faces))
 
     # The vertices that may move: free ones within `rings` of the bad triangles found now. Only the
     # triangles around them (`window`) and their neighbours' fans change; the work is done there.
@@ -623,16 +625,8 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     moved = np.flatnonzero(np.any(x != start, axis=1))
     if not len(moved):
         return start
-    sub = adjacency[moved][:, moved].tocoo()
-    label = geometry.graph_component_labels(np.column_stack([sub.row, sub.col]), len(moved))
-    patches = int(label.max()) + 1
-    vertex_label = np.full(n, -1)
-    vertex_label[moved] = label
-    near = np.full(n, -1)
-    patch_face = vertex_label[faces].max(axis=1)
-    on_patch = np.flatnonzero(patch_face >= 0)
-    np.maximum.at(near, faces[on_patch].ravel(), np.repeat(patch_face[on_patch], 3))
-    face_label = near[faces[window]].max(axis=1)
+    label, patches, vertex_label = geometry.vertex_set_patches(adjacency, moved, n)
+    face_label = _faces_near_patches(vertex_label, faces, window)
     touched = face_label >= 0
     folded_before, flipped_before = folded[window], flipped[window]
 

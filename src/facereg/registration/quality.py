@@ -663,11 +663,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, incidence, *, pare
         # Components numbered as scipy.sparse.csgraph.connected_components numbers them, without its
         # import (0.15-0.2 s: it pulls in scipy.linalg).
         index = np.flatnonzero(released)
-        sub = adjacency[index][:, index].tocoo()
-        label = geometry.graph_component_labels(np.column_stack([sub.row, sub.col]), len(index))
-        count = int(label.max()) + 1 if len(label) else 0
-        vertex_label = np.full(len(vertices), -1)
-        vertex_label[index] = label
+        label, count, vertex_label = geometry.vertex_set_patches(adjacency, index, len(vertices))
         face_label = geometry.corner_max(vertex_label, faces)   # patches are separated by unreleased rings
         touched = face_label >= 0
         was = np.bincount(face_label[touched & initial], minlength=count)
