@@ -20,7 +20,8 @@ Methods, all measured in this run:
   nricp_sumner   vertices) from the same similarity start, landmarks carried by barycentric
                  transfer; slow, so on `--peer-pairs` pairs spread over the job list
   ours_dlib      real cases only: `--detector dlib` (the structural result fused with dlib's 2-D
-                 iBUG-68 detector on renders; when facereg[detector] is installed)
+                 iBUG-68 detector on renders, calibrated on the model; when facereg[detector] is
+                 installed); ours_dlib_ibug: `--detector dlib-ibug` (towards its iBUG convention)
   meshmonk       meshmonk.pyramid_register (rigid + visco-elastic pyramid, its defaults) of the same
                  crop from the same start, the same transfer; same subset
 
@@ -30,6 +31,10 @@ the MeshMonk demo face (head, neck and shoulders in a shirt, geometry only; 5 po
 
     PYTHONPATH=src python bench/landmarks_wide.py [DATASET_DIR] [--quick] [--subjects N] [--peer-pairs N]
         [--no-peers] [--no-real | --real-only] [--rerun-bad EARLIER.json] [--results OUT.json]
+        [--detector none|auto|dlib|dlib-ibug]
+
+`--detector` is the "ours" method's (match_landmarks' detector; default none); `--no-peers` also
+leaves the peers out of the real cases.
 
 Without DATASET_DIR the database is made in the cache when missing: 32 people x 7 expressions (409
 pairs: 192 of II, 217 of III), seed 0; ``--quick`` uses 4 people (45 pairs) and 4 peer pairs (one per input framing).
@@ -67,23 +72,38 @@ class PeerFailed(FaceRegError):
     """A peer library raised (counted as a failed run)."""
 
 
+#: `--detector` of the bench's "ours" (match_landmarks' default "none" unless given).
+OURS_DETECTOR = ["none"]
+
+
 def ours(model_mesh, model_lm, input_mesh):
     # As `facereg landmark` does: an implausible face is refused (exit 3), not returned.
-    return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh)).landmarks.positions
+    return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh,
+                                             detector=OURS_DETECTOR[0])).landmarks.positions
 
 
 def ours_dlib(model_mesh, model_lm, input_mesh):
-    # `facereg landmark --detector dlib`: the structural result fused with dlib's 2-D iBUG-68 detector.
+    # `facereg landmark --detector dlib`: the structural result fused with dlib's 2-D iBUG-68
+    # detector calibrated on the model (the landmarks keep the model's convention).
     return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh, detector="dlib")).landmarks.positions
 
 
-def _real_methods() -> dict:
-    real = {"ours": _guarded(ours), "snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
-            "nricp_sumner": _guarded(nricp("sumner"))}
-    if meshmonk_status().startswith("meshmonk"):
-        real["meshmonk"] = _guarded(peer_meshmonk)
+def ours_dlib_ibug(model_mesh, model_lm, input_mesh):
+    # `facereg landmark --detector dlib-ibug`: fused towards the detector's iBUG 300-W convention.
+    return require_plausible(match_landmarks(model_mesh, model_lm, input_mesh,
+                                             detector="dlib-ibug")).landmarks.positions
+
+
+def _real_methods(*, peers: bool = True) -> dict:
+    real = {"ours": _guarded(ours)}
+    if peers:
+        real |= {"snap": _guarded(_snap), "nricp_amberg": _guarded(nricp("amberg")),
+                 "nricp_sumner": _guarded(nricp("sumner"))}
+        if meshmonk_status().startswith("meshmonk"):
+            real["meshmonk"] = _guarded(peer_meshmonk)
     if _detector_installed():
         real["ours_dlib"] = _guarded(ours_dlib)
+        real["ours_dlib_ibug"] = _guarded(ours_dlib_ibug)
     return real
 
 
@@ -244,10 +264,14 @@ def main() -> None:
                         "bench/results/landmarks_wide.json, _quick.json with --quick)")
     parser.add_argument("--real-only", action="store_true", help="only the real cases (writes "
                         "bench/results/landmarks_real.json unless --results)")
+    parser.add_argument("--detector", default="none", choices=("none", "auto", "dlib", "dlib-ibug"),
+                        help="the 2-D detector of the 'ours' method (default none: match_landmarks' default)")
     args = parser.parse_args()
+    OURS_DETECTOR[0] = args.detector
     if args.real_only:
         path = args.results or RESULTS / "landmarks_real.json"
-        path.write_text(json.dumps({"real_cases": real_cases(_real_methods())}, indent=1) + "\n", encoding="utf-8")
+        path.write_text(json.dumps({"real_cases": real_cases(_real_methods(peers=not args.no_peers))}, indent=1) + "\n",
+                        encoding="utf-8")
         print(f"wrote {path}")
         return
     dataset = Path(args.dataset) if args.dataset else _default_dataset(args.quick)
@@ -258,7 +282,7 @@ def main() -> None:
                            preview=False, **WIDE)
     peer_pairs = args.peer_pairs if args.peer_pairs is not None else (4 if args.quick else 24)
     manifest = json.loads((dataset / "manifest.json").read_text(encoding="utf-8"))
-    report = {"dataset": str(dataset), "subjects": args.subjects, "seed": manifest.get("seed"), "parameters": manifest.get("parameters"),
+    report = {"dataset": str(dataset), "subjects": args.subjects, "ours_detector": args.detector, "seed": manifest.get("seed"), "parameters": manifest.get("parameters"),
               "catastrophic_definition": "NME > 15 %, NME = mean error over visible landmarks / true outer "
                                          "eye-corner distance (iBUG 36-45)",
               "vertices": {f: [int(np.min(v)), int(np.median(v)), int(np.max(v))] for f, v in
@@ -331,7 +355,7 @@ def main() -> None:
     report["ratios"] = ratios
     print("ratios:", json.dumps({k: round(v, 2) for k, v in ratios.items()}), flush=True)
     if not args.no_real:
-        report["real_cases"] = real_cases(_real_methods())
+        report["real_cases"] = real_cases(_real_methods(peers=not args.no_peers))
     path = args.results or RESULTS / ("landmarks_wide_quick.json" if args.quick else "landmarks_wide.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")

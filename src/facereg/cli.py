@@ -752,9 +752,12 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
                                                              "(subject's sides), as 'x,y,z;x,y,z;x,y,z' in the input's "
                                                              "unit or a landmark file holding iBUG 39, 42, 30.")] = None,
                  detector: Annotated[str, typer.Option("--detector", help="Fuse the result with a 2-D face-landmark "
-                                                       "detector run on renders of the scan: dlib (iBUG-68 points, "
+                                                       "detector run on renders of the scan: dlib (iBUG-68 points "
+                                                       "calibrated on the model, so they keep the model's convention; "
                                                        "pip install 'facereg[detector]'; its model excludes "
-                                                       "commercial use) or none.")] = "none",
+                                                       "commercial use), dlib-ibug (towards the detector's own iBUG "
+                                                       "300-W image convention), auto (dlib when installed) or "
+                                                       "none.")] = "auto",
                  overwrite: OverwriteOption = False) -> None:
     """Find the model's landmarks on INPUT_MESH by structural graph matching (paper III.A)."""
     _blas_single_threaded()
@@ -773,8 +776,15 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     if appearance not in APPEARANCES:
         raise FaceRegError(f"unknown --appearance {appearance!r}; use {' or '.join(APPEARANCES)}")
     if detector not in DETECTORS:
-        raise FaceRegError(f"unknown --detector {detector!r}; use {' or '.join(DETECTORS)}")
-    if detector == "dlib":   # before any work: say what to install
+        raise FaceRegError(f"unknown --detector {detector!r}; use one of {', '.join(DETECTORS)}")
+    if detector == "auto":   # decided before any work, said in the last line
+        from facereg.landmarks.detect2d import detector_installed
+
+        detector = "dlib" if detector_installed() else "none"
+        detector_note = "" if detector == "dlib" else " (auto: facereg[detector] is not installed)"
+    else:
+        detector_note = ""
+    if detector in ("dlib", "dlib-ibug"):   # before any work: say what to install
         from facereg.landmarks.detect2d import require_detector
 
         require_detector()
@@ -819,9 +829,14 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     hidden = int((~landmarks.extras["visible"].astype(bool)).sum())
     err.print(f"{out_path}: {len(confidence)} landmarks; {int((confidence < 0.1).sum())} with low confidence, "
               f"{hidden} not visible on the scan; fit: {verdict.coverage:.0%} of the model face on the scan, "
-              f"shape distance {verdict.shape_distance:.2f} (check them with `facereg correct`)"
-              + (f"; 2-D detector: {int(landmarks.extras['detector_found'].sum())} fused" if detector == "dlib" else ""),
+              f"shape distance {verdict.shape_distance:.2f} (check them with `facereg correct`)",
               highlight=False)
+    if detector == "none":
+        err.print(f"2-D detector: none{detector_note}", highlight=False)
+    else:
+        fused = int(np.asarray(landmarks.extras["detector_found"]).sum())
+        how = "towards its iBUG 300-W convention" if detector == "dlib-ibug" else "calibrated on the model"
+        err.print(f"2-D detector: {detector} ({how}), {fused} landmarks fused", highlight=False)
 
 
 @app.command("correct", rich_help_panel="2. Landmarks")

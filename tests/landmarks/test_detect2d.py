@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from facereg.cli import app
 from facereg.io.landmarks import Landmarks
 from facereg.landmarks import detect2d
+from facereg.landmarks.align import Alignment
 from facereg.landmarks.evaluate import LANDMARK_GROUPS
 from facereg.mesh import FaceMesh
 from facereg.schemes import IBUG68_NAMES
@@ -39,7 +40,7 @@ def _bump(n: int = 81, *, colour: bool = False) -> FaceMesh:
 
 class _Result(NamedTuple):   # the MatchResult fields fuse_with_detector reads
     landmarks: Landmarks
-    alignment: object = None
+    alignment: object = Alignment(np.eye(4), 1.0, 0.0, 1.0, 0)
 
 
 def test_back_projection_returns_the_surface_point_seen_at_a_pixel():
@@ -77,7 +78,7 @@ def test_detector_finds_james_face_near_its_own_landmarks(menpo_dir):
 
 
 @pytest.mark.parametrize("colour", [True, False])
-def test_fusion_replaces_brows_halves_the_rest_and_keeps_pinned_and_hidden(monkeypatch, colour):
+def test_ibug_fusion_replaces_brows_halves_the_rest_and_keeps_pinned_and_hidden(monkeypatch, colour):
     mesh = _bump(colour=colour)
     k = len(IBUG68_NAMES)
     rng = np.random.default_rng(0)
@@ -95,7 +96,8 @@ def test_fusion_replaces_brows_halves_the_rest_and_keeps_pinned_and_hidden(monke
     monkeypatch.setattr(detect2d, "detect_landmarks_2d", lambda *a, **kw: fake)
     monkeypatch.setattr(detect2d, "frame_from_alignment", lambda *a: (np.eye(3), np.zeros(3)))
 
-    fused = detect2d.fuse_with_detector(_Result(landmarks), mesh, model_mesh=mesh, model_landmarks=landmarks).landmarks
+    fused = detect2d.fuse_with_detector(_Result(landmarks), mesh, model_mesh=mesh, model_landmarks=landmarks,
+                                        convention="ibug").landmarks
     moved = fused.extras["detector_found"]
     brows = np.arange(17, 27)
     kept = [8, 30, 48] + ([] if colour else list(brows))   # shaded geometry: the brows are not seen
@@ -107,6 +109,69 @@ def test_fusion_replaces_brows_halves_the_rest_and_keeps_pinned_and_hidden(monke
     halfway = mesh.closest_points((start[rest] + target[rest]) / 2).points
     np.testing.assert_allclose(fused.positions[rest], halfway, atol=1e-6)
     assert mesh.closest_points(fused.positions).distance_mm.max() < 1e-6     # on the scan
+
+
+@pytest.mark.parametrize("colour", [True, False])
+def test_calibrated_fusion_moves_only_trusted_points_by_the_model_offset(monkeypatch, colour):
+    """The detector is run on the model and on the input (here the same fake detector: the truth
+    shifted by a per-point offset); after the model's calibration the detected points land on
+    the truth, so fused = structural + 0.3 (brows 0.5) of the way to it. Points the detector put
+    more than 3 mm from the model's own landmark, pinned and not visible ones, and the brows of a
+    scan without colour keep the structural position."""
+    mesh = _bump(colour=colour)
+    k = len(IBUG68_NAMES)
+    rng = np.random.default_rng(1)
+    truth = mesh.closest_points(np.c_[rng.uniform(-30, 30, (k, 2)), np.full(k, 40.0)]).points
+    shift = np.c_[rng.uniform(-2.0, 2.0, (k, 2)), np.zeros(k)]
+    shift[:17] = [6.0, 0.0, 0.0]            # the jaw: another convention (6 mm off on the model)
+    start = mesh.closest_points(truth + np.c_[rng.uniform(-4, 4, (k, 2)), np.zeros(k)]).points
+    pinned = np.zeros(k, dtype=bool)
+    pinned[30] = True
+    visible = np.ones(k, dtype=bool)
+    visible[40] = False
+    model = Landmarks("ibug68", IBUG68_NAMES, truth)
+    landmarks = Landmarks("ibug68", IBUG68_NAMES, start, pinned=pinned, extras={"visible": visible})
+    fake = detect2d.Detection2D(truth - shift, np.ones(k, dtype=bool), np.zeros((k, 2)), np.zeros(4), 1.0,
+                                None, 0.0, np.zeros(k), 5)
+    monkeypatch.setattr(detect2d, "detect_landmarks_2d", lambda *a, **kw: fake)
+    monkeypatch.setattr(detect2d, "frame_from_alignment", lambda *a: (np.eye(3), np.zeros(3)))
+    monkeypatch.setattr(detect2d, "model_face_frame", lambda *a: np.eye(3))
+
+    calibration = detect2d.calibrate_on_model(mesh, model, use_color=colour)
+    np.testing.assert_allclose(calibration.offset_mm, shift, atol=1e-9)   # reproduces the model's landmarks
+    fused = detect2d.fuse_with_detector(_Result(landmarks), mesh, model_mesh=mesh, model_landmarks=model).landmarks
+    moved = fused.extras["detector_found"]
+    brows = np.arange(17, 27)
+    kept = list(range(17)) + [30, 40] + ([] if colour else list(brows))
+    assert not moved[kept].any() and moved.sum() == k - len(kept)
+    np.testing.assert_array_equal(fused.positions[kept], start[kept])
+    weight = np.where(np.isin(np.arange(k), brows), 0.5, 0.3)[moved, None]
+    expected = mesh.closest_points((1 - weight) * start[moved] + weight * truth[moved]).points
+    np.testing.assert_allclose(fused.positions[moved], expected, atol=1e-6)
+
+
+def test_calibration_on_james_reproduces_its_own_landmarks(menpo_dir):
+    """The detector calibrated on james (its texture) and run on james again, from the view an
+    input gets with the identity alignment: the calibrated points are james's own landmarks, so
+    a fusion that starts there leaves them there (and keeps the points it does not trust)."""
+    _need_detector()
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+
+    james = load_mesh(menpo_dir / "james.obj")
+    given = read_landmarks(menpo_dir / "james.ljson", unit="mm")
+    truth = Landmarks("ibug68", IBUG68_NAMES, james.closest_points(given.positions).points)
+    calibration = detect2d.calibrate_on_model(james, truth, use_color=True)
+    trusted = calibration.distance_mm <= 3.0
+    assert 20 <= trusted.sum() < 68 and np.isfinite(calibration.offset_mm[trusted]).all()
+    rotation, centre = detect2d.frame_from_alignment(james, truth, _Result(truth).alignment)
+    detection = detect2d.detect_landmarks_2d(james, rotation=rotation, centre=centre)
+    np.testing.assert_allclose(detection.positions[trusted] + calibration.offset_mm[trusted],
+                               truth.positions[trusted], atol=1e-6)
+    fused = detect2d.fuse_with_detector(_Result(truth), james, model_mesh=james, model_landmarks=truth,
+                                        detection=detection).landmarks
+    np.testing.assert_array_equal(fused.extras["detector_found"], trusted)
+    assert np.linalg.norm(fused.positions - truth.positions, axis=1).max() < 0.05
 
 
 def test_missing_model_file_says_how_to_install(monkeypatch):
@@ -160,4 +225,30 @@ def test_fusion_leaves_the_result_alone_when_the_detector_found_another_face(mon
 def test_unknown_detector_is_one_line_exit_2(tmp_path):
     result = _landmark_with_detector(tmp_path, "bogus")
     assert result.exit_code == 2, result.output
-    assert result.stderr == "error: unknown --detector 'bogus'; use none or dlib\n"
+    assert result.stderr == "error: unknown --detector 'bogus'; use one of auto, none, dlib, dlib-ibug\n"
+
+
+@pytest.mark.parametrize("installed", [True, False])
+def test_landmark_says_which_detector_ran(menpo_dir, tmp_path, monkeypatch, installed):
+    """`--detector auto` (the default) runs dlib when it is installed and says so in one line,
+    with how many landmarks it fused (written as the landmark file's `detector_found`); without
+    it, the line says none ran and why."""
+    import json
+
+    if installed:
+        _need_detector()
+    else:
+        monkeypatch.setattr(detect2d, "detector_installed", lambda: False)
+    out = tmp_path / "james.json"
+    result = CliRunner().invoke(app, ["landmark", str(menpo_dir / "james.obj"), "--model", str(menpo_dir / "template.ply"),
+                                      "--model-landmarks", str(menpo_dir / "template.ljson"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    last = result.stderr.strip().splitlines()[-1]
+    entries = json.loads(out.read_text())["landmarks"]
+    if installed:
+        fused = sum(bool(e["detector_found"]) for e in entries)
+        assert last == f"2-D detector: dlib (calibrated on the model), {fused} landmarks fused"
+        assert fused > 30    # the template has no colour: james is fused wherever the detector found it
+    else:
+        assert last == "2-D detector: none (auto: facereg[detector] is not installed)"
+        assert all("detector_found" not in e for e in entries)

@@ -92,6 +92,7 @@ _BEHIND_MM = 45.0       # a hit this far behind the face's frontmost point near 
 _SNAP_MM = 6.0         # a contour pixel off the face moves this far at most onto it
 _AGREE_MM = 15.0        # fuse only when the median inner point is this close to the structural one
 _FACING_MIN = 0.05      # cosine between the hit's normal and the view direction (grazing / back side)
+_GATE_MM = 3.0          # calibrated fusion: only points the detector put this close to the model's own
 
 
 class DetectorMissingError(FaceRegError):
@@ -145,6 +146,20 @@ _CACHE = None
 def require_detector() -> None:
     """Raise :class:`DetectorMissingError` (one line: what to install) unless dlib and its model load."""
     _models()
+
+
+def detector_installed() -> bool:
+    """True when dlib and its 68-point model file are installed (found without loading the
+    model: ``--detector auto`` decides with it before any work)."""
+    from importlib.util import find_spec
+
+    if find_spec("dlib") is None:
+        return False
+    try:
+        model_path()
+    except DetectorMissingError:
+        return False
+    return True
 
 
 def render_scan(mesh: FaceMesh, view: FrontalView, *, use_color: bool = True
@@ -380,57 +395,140 @@ def _back_project(mesh: FaceMesh, view: FrontalView, pixels: NDArray, depth: NDA
     return positions, found
 
 
-def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment
-                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The model's face frame (columns right, up, forward) and landmark centroid (mm), carried
-    into the input's frame by `alignment` (model -> input similarity): the frontal view of the
-    input the way the model's face looks.
-
-    The frame's forward axis is the mean normal of the model surface within 20 mm of its
-    landmarks (not of the whole model: a whole head's normals cancel out).
-    """
+def model_face_frame(model_mesh: FaceMesh, model_landmarks) -> NDArray[np.float64]:
+    """The model's face frame (3, 3), columns right, up, forward: forward is the mean normal of the
+    model surface within 20 mm of its landmarks (not of the whole model: a whole head's normals
+    cancel out)."""
     from facereg.landmarks.align import face_frame, face_region_mask
 
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     near = face_region_mask(model_mesh, positions, margin_mm=20.0)
     faces = model_mesh.faces[near[model_mesh.faces].all(axis=1)]
-    rotation = face_frame(model_landmarks.names, positions, model_mesh.vertices,
-                          faces if len(faces) else model_mesh.faces)
+    return face_frame(model_landmarks.names, positions, model_mesh.vertices,
+                      faces if len(faces) else model_mesh.faces)
+
+
+def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment
+                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The model's face frame (:func:`model_face_frame`: columns right, up, forward) and landmark
+    centroid (mm), carried into the input's frame by `alignment` (model -> input similarity): the
+    frontal view of the input the way the model's face looks."""
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    rotation = model_face_frame(model_mesh, model_landmarks)
     linear = np.asarray(alignment.matrix, dtype=np.float64)[:3, :3] / alignment.scale
     return linear @ rotation, geometry.transform_points(positions, alignment.matrix).mean(axis=0)
 
 
-def _pull_weights(names) -> NDArray[np.float64]:
-    """How far each landmark moves from the structural matcher's position towards the detector's:
-    brows all the way (iBUG's upper brow edge, where the model's 3-D convention differs most), the
-    jaw contour and the inner points halfway (two estimates of about equal error). See the module
-    docstring's measurements."""
-    return np.array([1.0 if n.startswith("brow_") else 0.5 for n in names])
+class Calibration(NamedTuple):
+    """How the detector's points sit relative to the model's own landmarks, on the model."""
+
+    offset_mm: NDArray[np.float64]     # (68,) x 3: model landmark - detector point, model frame, NaN = not calibrated
+    distance_mm: NDArray[np.float64]   # (68,) its length (the two conventions' gap plus the detector's error)
+    spread_mm: NDArray[np.float64]     # (68,) the pooled views' spread on the model (the detector's own noise)
 
 
-def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, model_landmarks):
+#: Part of the calibration's memo key: raise it when the detector's views or rendering change.
+CALIBRATION_VERSION = 1
+
+
+def calibrate_on_model(model_mesh: FaceMesh, model_landmarks, *, use_color: bool) -> Calibration:
+    """The detector run on the model itself, from the model's own face frame (as
+    :func:`fuse_with_detector` looks at an input from the alignment's carried frame), rendered
+    with the model's texture (`use_color`, when it has real colour) or shaded: per iBUG-68 point
+    the offset from the detector's point to the model's landmark of that name, in the model's
+    frame (mm). NaN where the model has no landmark of that name, its landmark is not finite, or
+    the detector did not find it (all NaN when no view finds a face).
+
+    Memoised on the model (:func:`facereg.landmarks.memo.memoised`): a model from
+    :func:`facereg.landmarks.memo.load_model` keeps it in its cache entry (keyed by the model
+    file's content hash), so it is computed once per model, landmarks and rendering mode.
+    """
+    from facereg.landmarks.memo import landmarks_key, memoised
+    from facereg.schemes import IBUG68_NAMES
+
+    use_color = bool(use_color and model_mesh.has_real_color)
+
+    def compute():
+        positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+        visible = np.asarray(model_landmarks.extras.get("visible", np.ones(len(positions), dtype=bool)), dtype=bool)
+        truth = np.full((len(IBUG68_NAMES), 3), np.nan)
+        where = {n: i for i, n in enumerate(model_landmarks.names)}
+        for j, name in enumerate(IBUG68_NAMES):
+            if name in where and visible[where[name]]:
+                truth[j] = positions[where[name]]
+        # the view an input gets (frame_from_alignment), with the identity alignment
+        detection = detect_landmarks_2d(model_mesh, rotation=model_face_frame(model_mesh, model_landmarks),
+                                        centre=positions.mean(axis=0), use_color=use_color)
+        if detection is None:
+            nan = np.full(len(IBUG68_NAMES), np.nan)
+            return np.full((len(IBUG68_NAMES), 3), np.nan), nan, nan.copy()
+        offset = truth - detection.positions
+        return offset, np.linalg.norm(offset, axis=1), np.asarray(detection.spread_mm, dtype=np.float64)
+
+    key = f"detcal:v{CALIBRATION_VERSION}:{landmarks_key(model_landmarks)}:{'colour' if use_color else 'shaded'}"
+    return Calibration(*memoised(model_mesh, key, compute))
+
+
+def _pull_weights(names, convention: str) -> NDArray[np.float64]:
+    """How far each landmark moves from the structural matcher's position towards the detector's.
+
+    ``"ibug"``: brows all the way (iBUG's upper brow edge, where a 3-D convention differs most),
+    the jaw contour and the inner points halfway (two estimates of about equal error on james).
+    ``"model"``: brows halfway, the rest 0.3 (the structural point, which follows the model's
+    convention, weighs more). See the module docstring's measurements."""
+    brows = np.array([n.startswith("brow_") for n in names])
+    if convention == "ibug":
+        return np.where(brows, 1.0, 0.5)
+    return np.where(brows, 0.5, 0.3)
+
+
+#: Conventions the fused landmarks follow (:func:`fuse_with_detector`).
+CONVENTIONS = ("model", "ibug")
+
+
+def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, model_landmarks,
+                       convention: str = "model", detection: Detection2D | None | bool = False):
     """`result` (a :class:`facereg.landmarks.match.MatchResult` on `input_mesh`) with its visible,
-    unpinned iBUG-named landmarks moved towards the 2-D detector's (brows replaced, the rest
-    halfway) and put back on the scan; the others unchanged. On a scan without real colour the
-    brows are left alone: they are hair, not shape, and the detector only guesses them on shaded
-    geometry.
+    unpinned iBUG-named landmarks moved towards the 2-D detector's and put back on the scan; the
+    others unchanged. On a scan without real colour the brows are left alone: they are hair, not
+    shape, and the detector only guesses them on shaded geometry.
 
     The detector looks at the input from the frontal direction of the run's alignment
-    (:func:`frame_from_alignment`). Adds extras ``detector_found`` (k,) bool (the detector found
-    that landmark and it was fused) and ``detector_distance_mm`` (k,) (detector to structural
-    position before fusing, -1 where not found). The landmarks are unchanged and
-    ``detector_found`` is all False when no view finds a face, or when the detector's inner
-    points (not the jaw) are more than ``_AGREE_MM`` from the structural ones in the median
-    (measured 2.2-4.9 mm on james, the demo face and 7 synthetic pairs): the two did not find the
-    same face, and the structural run's own checks decide.
+    (:func:`frame_from_alignment`).
+
+    ``convention="model"`` (the default; ``--detector auto`` / ``dlib``): the landmarks keep the
+    model's convention. The detector is calibrated on the model (:func:`calibrate_on_model`,
+    rendered the way the input is: the model's texture when both have real colour, shaded
+    geometry when the input has none): a point fuses only where the detector on the model came
+    within ``_GATE_MM`` of the model's own landmark (elsewhere the two conventions differ, or the
+    detector cannot see the point: the structural point stays), after moving by that
+    calibration offset (carried to the input by the alignment's linear part); brows then move
+    halfway, the rest 0.3 of the way. A model without real colour for a textured input cannot be
+    calibrated in the input's rendering: it is assumed to follow the detector's iBUG-68 2-D
+    convention (no offset, no gate, the same weights).
+
+    ``convention="ibug"`` (``--detector dlib-ibug``): the landmarks follow the detector's iBUG
+    300-W image convention, as 2-D-annotated real scans are marked: no calibration, brows
+    replaced, the rest halfway.
+
+    Adds extras ``detector_found`` (k,) bool (the detector found that landmark and it was fused)
+    and ``detector_distance_mm`` (k,) (detector to structural position before fusing, -1 where
+    not found). The landmarks are unchanged and ``detector_found`` is all False when no view
+    finds a face, or when the detector's inner points (not the jaw) are more than ``_AGREE_MM``
+    from the structural ones in the median (measured 2.2-4.9 mm on james, the demo face and 7
+    synthetic pairs): the two did not find the same face, and the structural run's own checks
+    decide. `detection`: a detection of the input made before (bench use; ``False``: detect now).
     """
     from facereg.schemes import IBUG68_NAMES
 
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
     landmarks = result.landmarks
     names = tuple(landmarks.names)
     k = len(names)
-    rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
-    detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre)
+    if detection is False:
+        rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
+        detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre)
     found = np.zeros(k, dtype=bool)
     distance = np.full(k, np.nan)
     positions = np.array(landmarks.positions, dtype=np.float64)
@@ -447,10 +545,20 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
         inner = np.array([not n.startswith("jaw_") for n in names]) & found
         if inner.any() and np.median(distance[inner]) > _AGREE_MM:   # another face, or another place
             found[:] = False
+        if convention == "model" and found.any() and (model_mesh.has_real_color or not input_mesh.has_real_color):
+            calibration = calibrate_on_model(model_mesh, model_landmarks, use_color=input_mesh.has_real_color)
+            offset = np.full((k, 3), np.nan)
+            gap = np.full(k, np.inf)
+            offset[index >= 0] = calibration.offset_mm[index[index >= 0]]
+            gap[index >= 0] = np.nan_to_num(calibration.distance_mm[index[index >= 0]], nan=np.inf)
+            trusted = np.isfinite(offset).all(axis=1) & (gap <= _GATE_MM)
+            linear = np.asarray(result.alignment.matrix, dtype=np.float64)[:3, :3]
+            detected[trusted] += offset[trusted] @ linear.T
+            found &= trusted   # elsewhere the structural point (the model's convention) stays
         if not input_mesh.has_real_color:   # shaded geometry: the brows are not in the picture
             found &= ~np.array([n.startswith("brow_") for n in names])
         if found.any():
-            weight = _pull_weights(names)[found, None]
+            weight = _pull_weights(names, convention)[found, None]
             moved = (1.0 - weight) * positions[found] + weight * detected[found]
             positions[found] = input_mesh.closest_points(moved).points
             if vertex_index is not None:

@@ -144,18 +144,22 @@ deformation + structural matching (default)             0.59       1.99     13/1
     behind and 5-19 mm above james's, point 26 21 mm) are where the two files' conventions
     differ; snap and NICP peers are as far off there.
 
-2-D detector (``detector="dlib"``, :mod:`facereg.landmarks.detect2d`)
--------------------------------------------------------------------
+2-D detector (``detector="auto"`` / ``"dlib"`` / ``"dlib-ibug"``, :mod:`facereg.landmarks.detect2d`)
+-----------------------------------------------------------------------------------------------
 A plausible result is fused with dlib's iBUG-68 detector run on renders of the input seen from the
-run's frontal direction: brows replaced (on scans with colour only), every other found, visible,
-unpinned landmark moved halfway (the structural matching stays the method; the detector is a second opinion). Measured
-(one run each): template -> james 7.63 / 4.42 mm -> 4.50 / 2.51 mm (68 / inner 51; jaw 17.3 ->
-10.5, brows 9.9 -> 2.8); james -> MeshMonk demo face 3.46 -> 2.33 mm; widened synthetic database,
-first 2 people of ``--quick``: 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %, 0 catastrophic (brows 1.8 -> 4.2, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Default ``"none"``: the synthetic truth is the model's
-own 3-D convention, which the detector does not follow, and its model excludes commercial use.
-Replacing instead of fusing, only where the two disagree by more than 4-12 mm, only where the
-structural confidence is low, or pinning the detector's jaw and brows and re-running the matching
-were all measured worse on one of the three sets (numbers in :mod:`facereg.landmarks.detect2d`).
+run's frontal direction (the structural matching stays the method; the detector is a second
+opinion). ``"dlib"`` (and ``"auto"`` when ``facereg[detector]`` is installed; ``facereg landmark``'s
+default) keeps the model's landmark convention: the detector is first run on the model itself
+and a point fuses only where it reproduced the model's own landmark within 3 mm (after that
+offset; brows halfway, the rest 0.3 of the way); ``"dlib-ibug"`` follows the detector's iBUG 300-W
+image convention (brows replaced, the rest halfway, no calibration), for scans annotated that way.
+Measured in one run (template -> james 68 / inner 51 mm, james -> demo face 5 points, the first 2
+people of the widened ``--quick`` set, 18 plausible pairs): structural 6.95 / 4.37, 3.46, 1.72 mm
+(mismatch 0.12 %); ``"dlib"`` 5.07 / 2.97, 3.11, 1.69 mm (0.12 %); ``"dlib-ibug"`` 4.44 / 2.51,
+2.33, 2.50 mm (1.84 %). The detector's model excludes commercial use. Replacing instead of
+fusing, only where the two disagree by more than 4-12 mm, only where the structural confidence
+is low, or pinning the detector's jaw and brows and re-running the matching were all measured
+worse on one of the three sets (numbers in :mod:`facereg.landmarks.detect2d`).
 
 Unseen model landmarks (a model scan that did not see its far side)
 -------------------------------------------------------------------
@@ -431,7 +435,7 @@ from facereg.mesh import FaceMesh
 ORDERS = ("confident-first", "best-first", "fixed")
 PROPAGATIONS = ("shepard", "none")
 APPEARANCES = ("patch", "point")
-DETECTORS = ("none", "dlib")
+DETECTORS = ("auto", "none", "dlib", "dlib-ibug")
 _ALT_DISTANCE_MM = 5.0
 _SHEPARD_PRIOR = 0.05
 _ON_SURFACE_MM = 2.0      # a model landmark farther from the model surface is "off the surface"
@@ -768,11 +772,14 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
         Alignment hypotheses tried at most.
     global_init : bool
         Add the pose- and framing-independent starts of :mod:`facereg.landmarks.init`.
-    detector : {"none", "dlib"}
+    detector : {"none", "auto", "dlib", "dlib-ibug"}
         ``"dlib"``: a plausible result's landmarks are then fused with dlib's 2-D iBUG-68 detector
-        run on renders of the input (:func:`facereg.landmarks.detect2d.fuse_with_detector`; needs
-        ``facereg[detector]``, whose model excludes commercial use). Default ``"none"``: see
-        "2-D detector" in the module docstring.
+        run on renders of the input, calibrated on the model (the landmarks keep the model's
+        convention); ``"dlib-ibug"``: fused towards the detector's own iBUG 300-W convention
+        (:func:`facereg.landmarks.detect2d.fuse_with_detector`; both need ``facereg[detector]``,
+        whose model excludes commercial use: DetectorMissingError without it); ``"auto"``:
+        ``"dlib"`` when it is installed, else ``"none"``. Default ``"none"`` here (``facereg
+        landmark`` defaults to ``"auto"``): see "2-D detector" in the module docstring.
 
     Returns
     -------
@@ -784,7 +791,11 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
 
     if detector not in DETECTORS:
         raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
-    if detector == "dlib":   # the structural result first, then the 2-D detector's fusion
+    if detector == "auto":
+        from facereg.landmarks.detect2d import detector_installed
+
+        detector = "dlib" if detector_installed() else "none"
+    if detector in ("dlib", "dlib-ibug"):   # the structural result first, then the 2-D detector's fusion
         from facereg.landmarks.detect2d import fuse_with_detector, require_detector
 
         require_detector()
@@ -792,7 +803,8 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
                                  hint=hint, hypotheses=hypotheses, global_init=global_init, **options)
         if not result.plausibility.plausible:
             return result
-        return fuse_with_detector(result, input_mesh, model_mesh=model_mesh, model_landmarks=model_landmarks)
+        return fuse_with_detector(result, input_mesh, model_mesh=model_mesh, model_landmarks=model_landmarks,
+                                  convention="ibug" if detector == "dlib-ibug" else "model")
     from facereg.landmarks.symmetry import complete_by_symmetry
 
     names = tuple(model_landmarks.names)
