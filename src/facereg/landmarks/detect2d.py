@@ -261,11 +261,13 @@ def _view(centre: NDArray, rotation: NDArray, size_mm: float, mm_per_pixel: floa
 
 
 #: The views whose detections are pooled (yaw, pitch) degrees about the face plane's frame.
-VIEWS_DEG = ((0.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (0.0, -10.0), (0.0, 10.0))
+VIEWS_DEG = ((0.0, 0.0), (-10.0, 0.0), (10.0, 0.0))
+#: Resolution of the renders, mm per pixel (a 150 mm face is ~150 px).
+MM_PER_PIXEL = 1.0
 
 
 def detect_landmarks_2d(mesh: FaceMesh, *, rotation: ArrayLike, centre: ArrayLike | None = None,
-                        size_mm: float = 260.0, mm_per_pixel: float = 0.7,
+                        size_mm: float = 260.0, mm_per_pixel: float = MM_PER_PIXEL,
                         search_deg: tuple[float, ...] = (0.0, -20.0, 20.0),
                         views_deg: tuple[tuple[float, float], ...] = VIEWS_DEG,
                         use_color: bool = True) -> Detection2D | None:
@@ -289,7 +291,7 @@ def detect_landmarks_2d(mesh: FaceMesh, *, rotation: ArrayLike, centre: ArrayLik
     size_mm : float
         Side of the square view, mm (a whole face with margin: dlib's detector needs some).
     mm_per_pixel : float
-        Resolution (0.7: a 150 mm face is ~210 px).
+        Resolution (1.0: a 150 mm face is ~150 px).
     search_deg : tuple of float
         Yaws tried in turn for the first detection.
     views_deg : tuple of (float, float)
@@ -443,7 +445,7 @@ def calibrate_on_model(model_mesh: FaceMesh, model_landmarks, *, use_color: bool
     :func:`facereg.landmarks.memo.load_model` keeps it in its cache entry (keyed by the model
     file's content hash), so it is computed once per model, landmarks and rendering mode.
     """
-    from facereg.landmarks.memo import landmarks_key, memoised
+    from facereg.landmarks.memo import landmarks_key, memoised, points_key
     from facereg.schemes import IBUG68_NAMES
 
     use_color = bool(use_color and model_mesh.has_real_color)
@@ -458,14 +460,16 @@ def calibrate_on_model(model_mesh: FaceMesh, model_landmarks, *, use_color: bool
                 truth[j] = positions[where[name]]
         # the view an input gets (frame_from_alignment), with the identity alignment
         detection = detect_landmarks_2d(model_mesh, rotation=model_face_frame(model_mesh, model_landmarks),
-                                        centre=positions.mean(axis=0), use_color=use_color)
+                                        centre=positions.mean(axis=0), use_color=use_color,
+                                        mm_per_pixel=MM_PER_PIXEL, views_deg=VIEWS_DEG)
         if detection is None:
             nan = np.full(len(IBUG68_NAMES), np.nan)
             return np.full((len(IBUG68_NAMES), 3), np.nan), nan, nan.copy()
         offset = truth - detection.positions
         return offset, np.linalg.norm(offset, axis=1), np.asarray(detection.spread_mm, dtype=np.float64)
 
-    key = f"detcal:v{CALIBRATION_VERSION}:{landmarks_key(model_landmarks)}:{'colour' if use_color else 'shaded'}"
+    views = points_key(np.array(VIEWS_DEG + ((MM_PER_PIXEL, 0.0),)))
+    key = f"detcal:v{CALIBRATION_VERSION}:{landmarks_key(model_landmarks)}:{views}:{'colour' if use_color else 'shaded'}"
     return Calibration(*memoised(model_mesh, key, compute))
 
 
@@ -528,7 +532,8 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
     k = len(names)
     if detection is False:
         rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
-        detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre)
+        detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre, mm_per_pixel=MM_PER_PIXEL,
+                                        views_deg=VIEWS_DEG)
     found = np.zeros(k, dtype=bool)
     distance = np.full(k, np.nan)
     positions = np.array(landmarks.positions, dtype=np.float64)
