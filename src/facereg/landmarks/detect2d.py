@@ -21,14 +21,15 @@ Views
 -----
 :func:`detect_landmarks_2d` searches the face in the view given (e.g. the run's alignment,
 :func:`frame_from_alignment`), takes the face plane of what it finds (eyes and outer lips,
-:func:`plane_frame`) as the frontal view, and pools five views about it (frontal, +-10 deg yaw
-and pitch) by a per-point median. Measured on james (template -> james's alignment): the
+:func:`plane_frame`) as the frontal view, and pools three views about it (frontal, +-10 deg
+yaw; :data:`VIEWS_DEG`, five with +-10 deg pitch before session 10) by a per-point median. Measured on james (template -> james's alignment): the
 alignment's own frame looked from 30 deg below (the template's mean normal near its landmarks
 points down); from it, one view gave brows 4.1, nose 5.3, eyes 2.8 mm; each of nine views of a
 +-10 deg grid about it gave brows 2.5-9.5, nose 3.6-5.7 mm (the detector is view-sensitive); the
 face-plane frame plus the five-view median: brows 2.7-2.8, nose 2.7, eyes 2.2-2.4, mouth 2.9 mm.
-0.7 mm per pixel (a face ~210 px) measured as good as 0.5 (0.35: jaw worse, 18 mm); the HOG
-detector finds the face without upsampling (0.17 s a view instead of 0.6 s). Shaded geometry
+0.7 mm per pixel (a face ~210 px) measured as good as 0.5 (0.35: jaw worse, 18 mm); 1.0 mm and
+three views are the default since session 10 (see "Cost" below); the HOG detector finds the face
+without upsampling. Shaded geometry
 instead of james's texture: brows 7.0, eyes 4.3, jaw 18.7 mm (so a textured scan is rendered
 with its texture), but on the geometry-only MeshMonk demo face the shaded views still put its eye
 corners within 0.9 mm.
@@ -57,16 +58,84 @@ brows replaced, the rest halfway (kept)         4.52 / 2.51    2.35   4.47
 pin the detector's jaw + brows, match again     6.79 / 4.53    --     --
 ==============================================  =============  =====  =========
 
-End to end (``match_landmarks(detector="dlib")``, points put back on the scan): james 4.50 / 2.51
-mm, demo 2.33 mm; the first 2 people of ``bench/landmarks_wide.py --quick`` (19 pairs, 18
-accepted by both): 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %, 0 catastrophic (brows 1.8 -> 4.2, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Before the brows of scans without colour were left
-alone: 2.87 mm, mismatch 3.56 %, the 4 untextured pairs 1.47 -> 3.34 mm (brows 2.0 -> 8.9; after:
-2.17 mm, brows 2.0). The synthetic ground truth is ICT's 3-D landmark convention, which the model
-carries and the structural matcher follows to 1-2 mm; the detector run on the synthetic models
-themselves is 15-17 mm from their jaw and 3.7-8 mm from their brows, so no per-point gate found
-here separates "the structural point is wrong" (james's brows) from "the detector follows
-another convention" (the synthetic brows and jaw). Hence ``detector="none"`` by default, and
-``"dlib"`` for real scans whose landmarks should follow the iBUG 300-W image convention.
+End to end with that fusion (``detector="dlib"`` of session 9, now ``"dlib-ibug"``; points put
+back on the scan): james 4.50 / 2.51 mm, demo 2.33 mm; the first 2 people of
+``bench/landmarks_wide.py --quick`` (19 pairs): 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %. The
+synthetic ground truth is ICT's 3-D landmark convention, which the model carries and the
+structural matcher follows to 1-2 mm; the detector run on the synthetic models themselves is
+15-17 mm from their jaw and 3.7-8 mm from their brows, so no per-point gate *on the input*
+separates "the structural point is wrong" (james's brows) from "the detector follows another
+convention" (the synthetic brows and jaw).
+
+Calibration on the model (session 10)
+-------------------------------------
+The model's landmarks are known, so :func:`calibrate_on_model` runs the detector on the model
+itself, from the model's own face frame (the view an input gets through
+:func:`frame_from_alignment`, with the identity alignment), in the rendering the input gets
+(texture when both have real colour, shaded geometry when the input has none), and keeps per
+iBUG point the offset from the detector's point to the model's landmark (model frame, mm) and
+its length (the *gap*: the two conventions' difference plus the detector's error on that face).
+It depends only on the model mesh, its landmarks and the views, so it is memoised on the model
+(:func:`facereg.landmarks.memo.memoised`): `facereg landmark` keeps it in the model's cache entry,
+keyed by the model file's content hash (computed once per model; ~0.3 CPU s). Gaps measured
+(0.7 mm, 5 views): james, textured: jaw 13.2, brows 3.0, nose 2.9, eyes 2.3, mouth 3.1 mm; the
+menpo3d template, shaded (it has no colour): 14.4 / 7.0 / 4.9 / 4.2 / 1.6 mm.
+
+Fusions tried (one code, one run: structural once per pair, each fusion on the same detection;
+"quick": ``--quick``, 4 people, 45 pairs, 44 plausible; "first 2": its first 2 people, the 18
+plausible of 19 pairs (the bench's former subset); mean mm / mismatch %; 0.7 mm, 5 views unless
+said; "w": the pull towards the detector, brows / the rest):
+
+=========================================================  ===========  ===========  ===========  =====
+fusion                                                     quick        first 2      james 68/51  demo
+=========================================================  ===========  ===========  ===========  =====
+structural alone                                           1.83 / 0.31  1.72 / 0.12  6.95 / 4.37  3.46
+uncalibrated, w 1 / 0.5 (session 9's, ``"dlib-ibug"``)     2.59 / 2.16  2.50 / 1.84  4.44 / 2.51  2.33
+(a) offset, w 1 / 0.5                                      --           2.07 / 1.10  4.44 / 2.51  2.73
+(a) offset, w 0.5 / 0.3                                    --           1.75 / 0.25  5.07 / 2.97  3.00
+(b) gate 3 mm, no offset, w 1 / 0.5                        --           1.86 / 0.37  4.44 / 2.51  2.80
+(b) gate 5 mm, no offset, w 1 / 0.5                        --           2.09 / 0.49  4.44 / 2.51  2.33
+(a)+(b) gate 3 mm, w 1 / 0.5                               --           1.81 / 0.37  4.44 / 2.51  2.91
+(a)+(b) gate 3 mm, w 0.5 / 0.3 (**chosen**)                1.82 / 0.31  1.69 / 0.12  5.07 / 2.97  3.11
+  the same, gate 5 mm                                      1.85 / 0.31  1.70 / 0.12  5.07 / 2.97  3.00
+  the same, no offset (gate only)                          1.83 / 0.31  1.71 / 0.12  5.07 / 2.97  3.05
+  the same, uncalibrated pairs with w 1 / 0.5              1.92 / 0.77  1.74 / 0.37  4.44 / 2.51  3.11
+  the same, uncalibrated pairs with w 1 / 0.3              1.88 / 0.46  1.75 / 0.37  4.83 / 2.64  3.11
+  the same, colourless models calibrated shaded            1.81 / 0.31  1.70 / 0.12  6.75 / 4.08  3.11
+  chosen, gate 2 / 4 mm, or w 0.5 / 0.2-0.4 (uncal. 1/0.5) 1.92 / 0.77  1.72-1.75    4.44 / 2.51  3.0-3.2
+=========================================================  ===========  ===========  ===========  =====
+
+What they show: the gate (b) does the work; the offset (a) adds 0-0.05 mm on the synthetic set
+with the 3 mm gate (0.2 mm with a 5 mm one) and costs 0.4-0.7 mm on james -> demo face (james's
+offsets are the detector's error on that one face, which does not carry to another). On the
+synthetic models only the points the detector already puts within 3 mm of the ICT landmarks
+fuse (few jaw points, some brows); the rest keep the structural point. A colourless model for a
+textured input (the template for james; a quarter of the synthetic models) cannot be calibrated
+in the input's rendering: calibrating it shaded instead gates nearly everything out on james
+(the shaded gaps above), so such a model is assumed to follow the detector's iBUG-68 convention
+(no offset, no gate). That assumption is right for the template (iBUG-annotated) and wrong for
+the colourless ICT models, and the weight is the trade-off: w 1 / 0.5 there gives james 4.44 but
+the quick set 1.92 / 0.77 (worse than structural), w 0.5 / 0.3 everywhere keeps the quick set
+level. Held out (people 3-4 of the quick set, 26 pairs, not in the "first 2" the weights were
+first looked at on): structural 1.92 / 0.44, chosen 1.91 / 0.44.
+
+Cost (``MM_PER_PIXEL``, ``VIEWS_DEG``; same run, detector CPU s per pair on the quick set including
+the calibration of each new model; quick mean / mismatch; james 68 / 51; demo):
+0.7 mm, 5 views 1.00 s, 1.82 / 0.31, 5.07 / 2.97, 3.11; 1.0 mm, 5 views 0.47 s, 1.86 / 0.41, 4.90 /
+2.80, 3.10; 0.7 mm, 3 views 0.58 s, 1.84 / 0.31, 4.98 / 2.95, 3.11; **1.0 mm, 3 views** 0.33 s,
+1.83 / 0.31, 4.83 / 2.78, 3.09; 0.7 mm, 1 view 0.32 s, 1.83 / 0.31, 5.03 / 2.85, 3.10. The
+differences in accuracy are within the run-to-run spread of these choices; 1.0 mm and three
+views (four renders with the search view) cost a third. Components (idle machine, james): dlib's
+shape predictor load 0.84 CPU s (once per process, the largest part), one 260 x 260 mm render
+0.11-0.14 s at 0.7 mm (ray casting; about half at 1.0 mm), HOG 0.01 s, the predictor 0.003 s.
+CLI_COST_PLACEHOLDER
+
+Decision rule (written before the final measurement): the calibrated detector becomes the
+default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
+installed, else ``none``) if it is at least as good as structural alone on the quick synthetic
+set (mean and mismatch) and better on both real cases; otherwise ``none`` stays the default.
+Measured with the final code (``bench/landmarks_wide.py --quick --no-peers --no-real --detector
+X`` and ``--real-only --no-peers``): FINAL_PLACEHOLDER
 
 Not done: the detector as a global-initialisation hypothesis (three detected points -> a
 similarity start) and as an independent plausibility check; both need views from directions
