@@ -128,14 +128,44 @@ differences in accuracy are within the run-to-run spread of these choices; 1.0 m
 views (four renders with the search view) cost a third. Components (idle machine, james): dlib's
 shape predictor load 0.84 CPU s (once per process, the largest part), one 260 x 260 mm render
 0.11-0.14 s at 0.7 mm (ray casting; about half at 1.0 mm), HOG 0.01 s, the predictor 0.003 s.
-CLI_COST_PLACEHOLDER
+End to end through the CLI (``facereg landmark`` with the template as the model, warm model
+cache, ``--detector none`` and ``dlib`` alternated, 3 runs each, median; load 5.7-5.9): james
+(6.4k vertices, textured) 1.96 -> 3.52 CPU s (2.9 -> 5.6 s wall), the 90k-vertex synthetic
+scan of bench/perf.py 2.26 -> 4.11 CPU s (3.5 -> 6.3 s wall); in-process at load 6.5: the
+fusion itself 0.24-0.28 CPU s on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s
+(0.84 idle). With 0.7 mm and five views (load 3.5): james 1.41 -> 3.28, 90k 2.05 -> 4.09 CPU s.
+So the detector costs ~1.5-2 CPU s per call, most of it loading dlib's 100 MB shape predictor;
+``--detector none`` skips it.
 
 Decision rule (written before the final measurement): the calibrated detector becomes the
 default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
 installed, else ``none``) if it is at least as good as structural alone on the quick synthetic
 set (mean and mismatch) and better on both real cases; otherwise ``none`` stays the default.
 Measured with the final code (``bench/landmarks_wide.py --quick --no-peers --no-real --detector
-X`` and ``--real-only --no-peers``): FINAL_PLACEHOLDER
+X`` and ``--real-only --no-peers``, 1.0 mm, three views):
+
+================================  =============  =============  =============
+                                  none           dlib           dlib-ibug
+================================  =============  =============  =============
+quick (45 pairs): mean / mism.    1.834 / 0.31   1.834 / 0.31   2.75 / 3.29
+  textured (34) / untextured (11) 1.88 / 1.70    1.88 / 1.69    --
+  jaw/brows/nose/eyes/mouth mm    2.76/1.93/     2.91/2.02/     --
+                                  1.17/1.35/1.89 1.15/1.29/1.79
+  catastrophic / refused          0 / 1          0 / 1          0 / 1
+template -> james 68 / 51 mm      6.95 / 4.37    4.83 / 2.78    4.32 / 2.36
+  jaw/brows/nose/eyes/mouth mm    14.7/9.6/4.2/  11.0/4.4/3.4/  10.2/3.3/3.2/
+                                  1.9/3.3        1.6/2.4        1.5/2.0
+  mismatch 68 / 51 %              26.5 / 5.9     16.2 / 2.0     13.2 / 0.0
+james -> demo face, 5 points mm   3.46           3.09           2.29
+================================  =============  =============  =============
+
+(the quick set's groups: the same code in-process, structural once per pair and each fusion on
+the same detection; the bench reports no per-group table.) The rule holds (level on the synthetic set: 1.8338 against 1.8343 mm, the
+same mismatches; better on both real cases), so ``auto`` is ``facereg landmark``'s default.
+:func:`facereg.landmarks.match.match_landmarks` keeps ``detector="none"`` as its default (the
+batch pipeline, the benchmarks and the correction tool stay bit for bit), and ``dlib-ibug`` is
+for scans whose landmarks should follow the iBUG 300-W image convention (best on james, worst
+on the synthetic set).
 
 Not done: the detector as a global-initialisation hypothesis (three detected points -> a
 similarity start) and as an independent plausibility check; both need views from directions
