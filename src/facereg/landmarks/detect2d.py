@@ -22,15 +22,15 @@ Views
 :func:`detect_landmarks_2d` searches the face in the view given (e.g. the run's alignment,
 :func:`frame_from_alignment`), takes the face plane of what it finds (eyes and outer lips,
 :func:`plane_frame`) as the frontal view, and pools three views about it (frontal, +-10 deg
-yaw; :data:`VIEWS_DEG`, five with +-10 deg pitch before session 10) by a per-point median. Measured on james (template -> james's alignment): the
+yaw; :data:`VIEWS_DEG`, five with +-10 deg pitch before session 10) by a per-point median.
+Measured on james (template -> james's alignment): the
 alignment's own frame looked from 30 deg below (the template's mean normal near its landmarks
 points down); from it, one view gave brows 4.1, nose 5.3, eyes 2.8 mm; each of nine views of a
 +-10 deg grid about it gave brows 2.5-9.5, nose 3.6-5.7 mm (the detector is view-sensitive); the
 face-plane frame plus the five-view median: brows 2.7-2.8, nose 2.7, eyes 2.2-2.4, mouth 2.9 mm.
 0.7 mm per pixel (a face ~210 px) measured as good as 0.5 (0.35: jaw worse, 18 mm); 1.0 mm and
 three views are the default since session 10 (see "Cost" below); the HOG detector finds the face
-without upsampling. Shaded geometry
-instead of james's texture: brows 7.0, eyes 4.3, jaw 18.7 mm (so a textured scan is rendered
+without upsampling. Shaded geometry instead of james's texture: brows 7.0, eyes 4.3, jaw 18.7 mm (so a textured scan is rendered
 with its texture), but on the geometry-only MeshMonk demo face the shaded views still put its eye
 corners within 0.9 mm.
 
@@ -40,7 +40,7 @@ finds all 17 (jaw 13.6 mm from james's namesakes, 11 mm from james's contour pol
 stays the detector's weakest group everywhere: a 2-D contour point's depth is ill-defined (a
 1 mm shift in the image moves it several mm along the cheek), and james's beard shifts the chin.
 
-Fusion with the structural result (:func:`fuse_with_detector`), measured on template -> james
+Fusion with the structural result (session 9, before the calibration), measured on template -> james
 (68 / inner 51 mm), james -> demo face (5 points), and 7 pairs of the widened synthetic database
 (mean over the visible truth; structural alone 7.63 / 4.42, 3.46, 3.32):
 
@@ -106,10 +106,10 @@ uncalibrated, w 1 / 0.5 (session 9's, ``"dlib-ibug"``)     2.59 / 2.16  2.50 / 1
 =========================================================  ===========  ===========  ===========  =====
 
 What they show: the gate (b) does the work; the offset (a) adds 0-0.05 mm on the synthetic set
-with the 3 mm gate (0.2 mm with a 5 mm one) and costs 0.4-0.7 mm on james -> demo face (james's
-offsets are the detector's error on that one face, which does not carry to another). On the
-synthetic models only the points the detector already puts within 3 mm of the ICT landmarks
-fuse (few jaw points, some brows); the rest keep the structural point. A colourless model for a
+with the 3 mm gate (0.2 mm with a 5 mm gate and w 1 / 0.5) and costs 0.06-0.4 mm on james ->
+demo face (james's offsets are the detector's error on that one face, which does not carry to
+another). On the synthetic models only the points the detector already puts within 3 mm of the
+ICT landmarks fuse; the rest keep the structural point. A colourless model for a
 textured input (the template for james; a quarter of the synthetic models) cannot be calibrated
 in the input's rendering: calibrating it shaded instead gates nearly everything out on james
 (the shaded gaps above), so such a model is assumed to follow the detector's iBUG-68 convention
@@ -127,17 +127,17 @@ the calibration of each new model; quick mean / mismatch; james 68 / 51; demo):
 differences in accuracy are within the run-to-run spread of these choices; 1.0 mm and three
 views (four renders with the search view) cost a third. Components (idle machine, james): dlib's
 shape predictor load 0.84 CPU s (once per process, the largest part), one 260 x 260 mm render
-0.11-0.14 s at 0.7 mm (ray casting; about half at 1.0 mm), HOG 0.01 s, the predictor 0.003 s.
+0.11-0.14 s at 0.7 mm (ray casting; half the rays at 1.0 mm), HOG 0.01 s, the predictor 0.003 s.
 End to end through the CLI (``facereg landmark`` with the template as the model, warm model
 cache, ``--detector none`` and ``dlib`` alternated, 3 runs each, median; load 5.7-5.9): james
 (6.4k vertices, textured) 1.96 -> 3.52 CPU s (2.9 -> 5.6 s wall), the 90k-vertex synthetic
 scan of bench/perf.py 2.26 -> 4.11 CPU s (3.5 -> 6.3 s wall); in-process at load 6.5: the
 fusion itself 0.24-0.28 CPU s on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s
-(0.84 idle). With 0.7 mm and five views (load 3.5): james 1.41 -> 3.28, 90k 2.05 -> 4.09 CPU s.
+(0.84 idle). With 0.7 mm and five views (load 3.5): james 1.41 -> 3.28, 90k 2.24 -> 4.39 CPU s.
 So the detector costs ~1.5-2 CPU s per call, most of it loading dlib's 100 MB shape predictor;
 ``--detector none`` skips it.
 
-Decision rule (written before the final measurement): the calibrated detector becomes the
+Decision rule (the task's, set before the final measurement): the calibrated detector becomes the
 default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
 installed, else ``none``) if it is at least as good as structural alone on the quick synthetic
 set (mean and mismatch) and better on both real cases; otherwise ``none`` stays the default.
@@ -568,7 +568,8 @@ def calibrate_on_model(model_mesh: FaceMesh, model_landmarks, *, use_color: bool
         return offset, np.linalg.norm(offset, axis=1), np.asarray(detection.spread_mm, dtype=np.float64)
 
     views = points_key(np.array(VIEWS_DEG + ((MM_PER_PIXEL, 0.0),)))
-    key = f"detcal:v{CALIBRATION_VERSION}:{landmarks_key(model_landmarks)}:{views}:{'colour' if use_color else 'shaded'}"
+    mode = "colour" if use_color else "shaded"
+    key = f"detcal:v{CALIBRATION_VERSION}:{landmarks_key(model_landmarks)}:{views}:{mode}"
     return Calibration(*memoised(model_mesh, key, compute))
 
 
