@@ -630,6 +630,8 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
     landmarks = result.landmarks
     names = tuple(landmarks.names)
     k = len(names)
+    if not set(names) & set(IBUG68_NAMES):   # another scheme: nothing to fuse, nothing to detect
+        detection = None
     if detection is False:
         rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
         detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre, mm_per_pixel=MM_PER_PIXEL,
