@@ -129,13 +129,16 @@ views (four renders with the search view) cost a third. Components (idle machine
 shape predictor load 0.84 CPU s (once per process, the largest part), one 260 x 260 mm render
 0.11-0.14 s at 0.7 mm (ray casting; half the rays at 1.0 mm), HOG 0.01 s, the predictor 0.003 s.
 End to end through the CLI (``facereg landmark`` with the template as the model, warm model
-cache, ``--detector none`` and ``dlib`` alternated, 3 runs each, median; load 5.7-5.9): james
-(6.4k vertices, textured) 1.96 -> 3.52 CPU s (2.9 -> 5.6 s wall), the 90k-vertex synthetic
-scan of bench/perf.py 2.26 -> 4.11 CPU s (3.5 -> 6.3 s wall); in-process at load 6.5: the
-fusion itself 0.24-0.28 CPU s on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s
-(0.84 idle). With 0.7 mm and five views (load 3.5): james 1.41 -> 3.28, 90k 2.24 -> 4.39 CPU s.
-So the detector costs ~1.5-2 CPU s per call, most of it loading dlib's 100 MB shape predictor;
-``--detector none`` skips it.
+cache, ``--detector none`` and ``dlib`` alternated, 4 runs each, median; load 4.0-4.4): james
+(6.4k vertices, textured) 1.24 -> 2.49 CPU s (1.46 -> 2.80 s wall), the 90k-vertex synthetic
+scan of bench/perf.py 2.00 -> 3.32 CPU s (2.20 -> 3.62 s wall); an earlier run at load 5.8 (3
+each): james 1.96 -> 3.52, 90k 2.26 -> 4.11 CPU s; with 0.7 mm and five views (load 3.5): james
+1.41 -> 3.28, 90k 2.24 -> 4.39 CPU s. In-process at load 6.5: the fusion itself 0.24-0.28 CPU s
+on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s (0.84 idle).
+So the detector costs ~1.3 CPU s per call, most of it loading dlib's 100 MB shape predictor;
+``--detector none`` skips it. Loading it in a background thread while the structural matching
+runs (dlib releases the GIL while reading it) was tried: no gain measured at load 5.5 on the two
+cores (90k: 3.3-3.6 s wall either way), so not kept.
 
 Decision rule (the task's, set before the final measurement): the calibrated detector becomes the
 default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
