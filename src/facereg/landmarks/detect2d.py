@@ -77,7 +77,7 @@ iBUG point the offset from the detector's point to the model's landmark (model f
 its length (the *gap*: the two conventions' difference plus the detector's error on that face).
 It depends only on the model mesh, its landmarks and the views, so it is memoised on the model
 (:func:`facereg.landmarks.memo.memoised`): `facereg landmark` keeps it in the model's cache entry,
-keyed by the model file's content hash (computed once per model; ~0.3 CPU s). Gaps measured
+keyed by the model file's content hash (computed once per model: 0.18-0.42 CPU s measured). Gaps measured
 (0.7 mm, 5 views): james, textured: jaw 13.2, brows 3.0, nose 2.9, eyes 2.3, mouth 3.1 mm; the
 menpo3d template, shaded (it has no colour): 14.4 / 7.0 / 4.9 / 4.2 / 1.6 mm.
 
@@ -109,7 +109,8 @@ What they show: the gate (b) does the work; the offset (a) adds 0-0.05 mm on the
 with the 3 mm gate (0.2 mm with a 5 mm gate and w 1 / 0.5) and costs 0.06-0.4 mm on james ->
 demo face (james's offsets are the detector's error on that one face, which does not carry to
 another). On the synthetic models only the points the detector already puts within 3 mm of the
-ICT landmarks fuse; the rest keep the structural point. A colourless model for a
+ICT landmarks fuse (the 90k scan of bench/perf.py as the model: 30 of its 51 visible ones; jaw 1,
+brows 5, nose 7, eyes 8, mouth 9; james, textured: 27 of 68); the rest keep the structural point. A colourless model for a
 textured input (the template for james; a quarter of the synthetic models) cannot be calibrated
 in the input's rendering: calibrating it shaded instead gates nearly everything out on james
 (the shaded gaps above), so such a model is assumed to follow the detector's iBUG-68 convention
