@@ -21,15 +21,16 @@ Views
 -----
 :func:`detect_landmarks_2d` searches the face in the view given (e.g. the run's alignment,
 :func:`frame_from_alignment`), takes the face plane of what it finds (eyes and outer lips,
-:func:`plane_frame`) as the frontal view, and pools five views about it (frontal, +-10 deg yaw
-and pitch) by a per-point median. Measured on james (template -> james's alignment): the
+:func:`plane_frame`) as the frontal view, and pools three views about it (frontal, +-10 deg
+yaw; :data:`VIEWS_DEG`, five with +-10 deg pitch before session 10) by a per-point median.
+Measured on james (template -> james's alignment): the
 alignment's own frame looked from 30 deg below (the template's mean normal near its landmarks
 points down); from it, one view gave brows 4.1, nose 5.3, eyes 2.8 mm; each of nine views of a
 +-10 deg grid about it gave brows 2.5-9.5, nose 3.6-5.7 mm (the detector is view-sensitive); the
 face-plane frame plus the five-view median: brows 2.7-2.8, nose 2.7, eyes 2.2-2.4, mouth 2.9 mm.
-0.7 mm per pixel (a face ~210 px) measured as good as 0.5 (0.35: jaw worse, 18 mm); the HOG
-detector finds the face without upsampling (0.17 s a view instead of 0.6 s). Shaded geometry
-instead of james's texture: brows 7.0, eyes 4.3, jaw 18.7 mm (so a textured scan is rendered
+0.7 mm per pixel (a face ~210 px) measured as good as 0.5 (0.35: jaw worse, 18 mm); 1.0 mm and
+three views are the default since session 10 (see "Cost" below); the HOG detector finds the face
+without upsampling. Shaded geometry instead of james's texture: brows 7.0, eyes 4.3, jaw 18.7 mm (so a textured scan is rendered
 with its texture), but on the geometry-only MeshMonk demo face the shaded views still put its eye
 corners within 0.9 mm.
 
@@ -39,7 +40,7 @@ finds all 17 (jaw 13.6 mm from james's namesakes, 11 mm from james's contour pol
 stays the detector's weakest group everywhere: a 2-D contour point's depth is ill-defined (a
 1 mm shift in the image moves it several mm along the cheek), and james's beard shifts the chin.
 
-Fusion with the structural result (:func:`fuse_with_detector`), measured on template -> james
+Fusion with the structural result (session 9, before the calibration), measured on template -> james
 (68 / inner 51 mm), james -> demo face (5 points), and 7 pairs of the widened synthetic database
 (mean over the visible truth; structural alone 7.63 / 4.42, 3.46, 3.32):
 
@@ -57,16 +58,118 @@ brows replaced, the rest halfway (kept)         4.52 / 2.51    2.35   4.47
 pin the detector's jaw + brows, match again     6.79 / 4.53    --     --
 ==============================================  =============  =====  =========
 
-End to end (``match_landmarks(detector="dlib")``, points put back on the scan): james 4.50 / 2.51
-mm, demo 2.33 mm; the first 2 people of ``bench/landmarks_wide.py --quick`` (19 pairs, 18
-accepted by both): 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %, 0 catastrophic (brows 1.8 -> 4.2, jaw 3.4 -> 4.4 mm; mouth 2.3 -> 1.9 mm). Before the brows of scans without colour were left
-alone: 2.87 mm, mismatch 3.56 %, the 4 untextured pairs 1.47 -> 3.34 mm (brows 2.0 -> 8.9; after:
-2.17 mm, brows 2.0). The synthetic ground truth is ICT's 3-D landmark convention, which the model
-carries and the structural matcher follows to 1-2 mm; the detector run on the synthetic models
-themselves is 15-17 mm from their jaw and 3.7-8 mm from their brows, so no per-point gate found
-here separates "the structural point is wrong" (james's brows) from "the detector follows
-another convention" (the synthetic brows and jaw). Hence ``detector="none"`` by default, and
-``"dlib"`` for real scans whose landmarks should follow the iBUG 300-W image convention.
+End to end with that fusion (``detector="dlib"`` of session 9, now ``"dlib-ibug"``; points put
+back on the scan): james 4.50 / 2.51 mm, demo 2.33 mm; the first 2 people of
+``bench/landmarks_wide.py --quick`` (19 pairs): 1.98 -> 2.60 mm, mismatch 1.35 -> 1.96 %. The
+synthetic ground truth is ICT's 3-D landmark convention, which the model carries and the
+structural matcher follows to 1-2 mm; the detector run on the synthetic models themselves is
+15-17 mm from their jaw and 3.7-8 mm from their brows, so no per-point gate *on the input*
+separates "the structural point is wrong" (james's brows) from "the detector follows another
+convention" (the synthetic brows and jaw).
+
+Calibration on the model (session 10)
+-------------------------------------
+The model's landmarks are known, so :func:`calibrate_on_model` runs the detector on the model
+itself, from the model's own face frame (the view an input gets through
+:func:`frame_from_alignment`, with the identity alignment), in the rendering the input gets
+(texture when both have real colour, shaded geometry when the input has none), and keeps per
+iBUG point the offset from the detector's point to the model's landmark (model frame, mm) and
+its length (the *gap*: the two conventions' difference plus the detector's error on that face).
+It depends only on the model mesh, its landmarks and the views, so it is memoised on the model
+(:func:`facereg.landmarks.memo.memoised`): `facereg landmark` keeps it in the model's cache entry,
+keyed by the model file's content hash (computed once per model: 0.18-0.42 CPU s measured). Gaps measured
+(0.7 mm, 5 views): james, textured: jaw 13.2, brows 3.0, nose 2.9, eyes 2.3, mouth 3.1 mm; the
+menpo3d template, shaded (it has no colour): 14.4 / 7.0 / 4.9 / 4.2 / 1.6 mm.
+
+Fusions tried (one code, one run: structural once per pair, each fusion on the same detection;
+"quick": ``--quick``, 4 people, 45 pairs, 44 plausible; "first 2": its first 2 people, the 18
+plausible of 19 pairs (the bench's former subset); mean mm / mismatch %; 0.7 mm, 5 views unless
+said; "w": the pull towards the detector, brows / the rest):
+
+=========================================================  ===========  ===========  ===========  =====
+fusion                                                     quick        first 2      james 68/51  demo
+=========================================================  ===========  ===========  ===========  =====
+structural alone                                           1.83 / 0.31  1.72 / 0.12  6.95 / 4.37  3.46
+uncalibrated, w 1 / 0.5 (session 9's, ``"dlib-ibug"``)     2.59 / 2.16  2.50 / 1.84  4.44 / 2.51  2.33
+(a) offset, w 1 / 0.5                                      --           2.07 / 1.10  4.44 / 2.51  2.73
+(a) offset, w 0.5 / 0.3                                    --           1.75 / 0.25  5.07 / 2.97  3.00
+(b) gate 3 mm, no offset, w 1 / 0.5                        --           1.86 / 0.37  4.44 / 2.51  2.80
+(b) gate 5 mm, no offset, w 1 / 0.5                        --           2.09 / 0.49  4.44 / 2.51  2.33
+(a)+(b) gate 3 mm, w 1 / 0.5                               --           1.81 / 0.37  4.44 / 2.51  2.91
+(a)+(b) gate 3 mm, w 0.5 / 0.3 (**chosen**)                1.82 / 0.31  1.69 / 0.12  5.07 / 2.97  3.11
+  the same, gate 5 mm                                      1.85 / 0.31  1.70 / 0.12  5.07 / 2.97  3.00
+  the same, no offset (gate only)                          1.83 / 0.31  1.71 / 0.12  5.07 / 2.97  3.05
+  the same, uncalibrated pairs with w 1 / 0.5              1.92 / 0.77  1.74 / 0.37  4.44 / 2.51  3.11
+  the same, uncalibrated pairs with w 1 / 0.3              1.88 / 0.46  1.75 / 0.37  4.83 / 2.64  3.11
+  the same, colourless models calibrated shaded            1.81 / 0.31  1.70 / 0.12  6.75 / 4.08  3.11
+  chosen, gate 2 / 4 mm, or w 0.5 / 0.2-0.4 (uncal. 1/0.5) 1.92 / 0.77  1.72-1.75    4.44 / 2.51  3.0-3.2
+=========================================================  ===========  ===========  ===========  =====
+
+What they show: the gate (b) does the work; the offset (a) adds 0-0.05 mm on the synthetic set
+with the 3 mm gate (0.2 mm with a 5 mm gate and w 1 / 0.5) and costs 0.06-0.4 mm on james ->
+demo face (james's offsets are the detector's error on that one face, which does not carry to
+another). On the synthetic models only the points the detector already puts within 3 mm of the
+ICT landmarks fuse (the 90k scan of bench/perf.py as the model: 30 of its 51 visible ones; jaw 1,
+brows 5, nose 7, eyes 8, mouth 9; james, textured: 27 of 68); the rest keep the structural point. A colourless model for a
+textured input (the template for james; a quarter of the synthetic models) cannot be calibrated
+in the input's rendering: calibrating it shaded instead gates nearly everything out on james
+(the shaded gaps above), so such a model is assumed to follow the detector's iBUG-68 convention
+(no offset, no gate). That assumption is right for the template (iBUG-annotated) and wrong for
+the colourless ICT models, and the weight is the trade-off: w 1 / 0.5 there gives james 4.44 but
+the quick set 1.92 / 0.77 (worse than structural), w 0.5 / 0.3 everywhere keeps the quick set
+level. Held out (people 3-4 of the quick set, 26 pairs, not in the "first 2" the weights were
+first looked at on): structural 1.92 / 0.44, chosen 1.91 / 0.44.
+
+Cost (``MM_PER_PIXEL``, ``VIEWS_DEG``; same run, detector CPU s per pair on the quick set including
+the calibration of each new model; quick mean / mismatch; james 68 / 51; demo):
+0.7 mm, 5 views 1.00 s, 1.82 / 0.31, 5.07 / 2.97, 3.11; 1.0 mm, 5 views 0.47 s, 1.86 / 0.41, 4.90 /
+2.80, 3.10; 0.7 mm, 3 views 0.58 s, 1.84 / 0.31, 4.98 / 2.95, 3.11; **1.0 mm, 3 views** 0.33 s,
+1.83 / 0.31, 4.83 / 2.78, 3.09; 0.7 mm, 1 view 0.32 s, 1.83 / 0.31, 5.03 / 2.85, 3.10. The
+differences in accuracy are within the run-to-run spread of these choices; 1.0 mm and three
+views (four renders with the search view) cost a third. Components (idle machine, james): dlib's
+shape predictor load 0.84 CPU s (once per process, the largest part), one 260 x 260 mm render
+0.11-0.14 s at 0.7 mm (ray casting; half the rays at 1.0 mm), HOG 0.01 s, the predictor 0.003 s.
+End to end through the CLI (``facereg landmark`` with the template as the model, warm model
+cache, ``--detector none`` and ``dlib`` alternated, 4 runs each, median; load 4.0-4.4): james
+(6.4k vertices, textured) 1.24 -> 2.49 CPU s (1.46 -> 2.80 s wall), the 90k-vertex synthetic
+scan of bench/perf.py 2.00 -> 3.32 CPU s (2.20 -> 3.62 s wall); an earlier run at load 5.8 (3
+each): james 1.96 -> 3.52, 90k 2.26 -> 4.11 CPU s; with 0.7 mm and five views (load 3.5): james
+1.41 -> 3.28, 90k 2.24 -> 4.39 CPU s. In-process at load 6.5: the fusion itself 0.24-0.28 CPU s
+on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s (0.84 idle).
+So the detector costs ~1.3 CPU s per call, most of it loading dlib's 100 MB shape predictor;
+``--detector none`` skips it. Loading it in a background thread while the structural matching
+runs (dlib releases the GIL while reading it) was tried: no gain measured at load 5.5 on the two
+cores (90k: 3.3-3.6 s wall either way), so not kept.
+
+Decision rule (the task's, set before the final measurement): the calibrated detector becomes the
+default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
+installed, else ``none``) if it is at least as good as structural alone on the quick synthetic
+set (mean and mismatch) and better on both real cases; otherwise ``none`` stays the default.
+Measured with the final code (``bench/landmarks_wide.py --quick --no-peers --no-real --detector
+X`` and ``--real-only --no-peers``, 1.0 mm, three views):
+
+================================  =============  =============  =============
+                                  none           dlib           dlib-ibug
+================================  =============  =============  =============
+quick (45 pairs): mean / mism.    1.834 / 0.31   1.834 / 0.31   2.75 / 3.29
+  textured (34) / untextured (11) 1.88 / 1.70    1.88 / 1.69    --
+  jaw/brows/nose/eyes/mouth mm    2.76/1.93/     2.91/2.02/     --
+                                  1.17/1.35/1.89 1.15/1.29/1.79
+  catastrophic / refused          0 / 1          0 / 1          0 / 1
+template -> james 68 / 51 mm      6.95 / 4.37    4.83 / 2.78    4.32 / 2.36
+  jaw/brows/nose/eyes/mouth mm    14.7/9.6/4.2/  11.0/4.4/3.4/  10.2/3.3/3.2/
+                                  1.9/3.3        1.6/2.4        1.5/2.0
+  mismatch 68 / 51 %              26.5 / 5.9     16.2 / 2.0     13.2 / 0.0
+james -> demo face, 5 points mm   3.46           3.09           2.29
+================================  =============  =============  =============
+
+(the quick set's groups: the same code in-process, structural once per pair and each fusion on
+the same detection; the bench reports no per-group table.) The rule holds (level on the synthetic set: 1.8338 against 1.8343 mm, the
+same mismatches; better on both real cases), so ``auto`` is ``facereg landmark``'s default.
+:func:`facereg.landmarks.match.match_landmarks` keeps ``detector="none"`` as its default (the
+batch pipeline, the benchmarks and the correction tool stay bit for bit), and ``dlib-ibug`` is
+for scans whose landmarks should follow the iBUG 300-W image convention (best on james, worst
+on the synthetic set).
 
 Not done: the detector as a global-initialisation hypothesis (three detected points -> a
 similarity start) and as an independent plausibility check; both need views from directions
@@ -92,6 +195,7 @@ _BEHIND_MM = 45.0       # a hit this far behind the face's frontmost point near 
 _SNAP_MM = 6.0         # a contour pixel off the face moves this far at most onto it
 _AGREE_MM = 15.0        # fuse only when the median inner point is this close to the structural one
 _FACING_MIN = 0.05      # cosine between the hit's normal and the view direction (grazing / back side)
+_GATE_MM = 3.0          # calibrated fusion: only points the detector put this close to the model's own
 
 
 class DetectorMissingError(FaceRegError):
@@ -145,6 +249,20 @@ _CACHE = None
 def require_detector() -> None:
     """Raise :class:`DetectorMissingError` (one line: what to install) unless dlib and its model load."""
     _models()
+
+
+def detector_installed() -> bool:
+    """True when dlib and its 68-point model file are installed (found without loading the
+    model: ``--detector auto`` decides with it before any work)."""
+    from importlib.util import find_spec
+
+    if find_spec("dlib") is None:
+        return False
+    try:
+        model_path()
+    except DetectorMissingError:
+        return False
+    return True
 
 
 def render_scan(mesh: FaceMesh, view: FrontalView, *, use_color: bool = True
@@ -246,11 +364,13 @@ def _view(centre: NDArray, rotation: NDArray, size_mm: float, mm_per_pixel: floa
 
 
 #: The views whose detections are pooled (yaw, pitch) degrees about the face plane's frame.
-VIEWS_DEG = ((0.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (0.0, -10.0), (0.0, 10.0))
+VIEWS_DEG = ((0.0, 0.0), (-10.0, 0.0), (10.0, 0.0))
+#: Resolution of the renders, mm per pixel (a 150 mm face is ~150 px).
+MM_PER_PIXEL = 1.0
 
 
 def detect_landmarks_2d(mesh: FaceMesh, *, rotation: ArrayLike, centre: ArrayLike | None = None,
-                        size_mm: float = 260.0, mm_per_pixel: float = 0.7,
+                        size_mm: float = 260.0, mm_per_pixel: float = MM_PER_PIXEL,
                         search_deg: tuple[float, ...] = (0.0, -20.0, 20.0),
                         views_deg: tuple[tuple[float, float], ...] = VIEWS_DEG,
                         use_color: bool = True) -> Detection2D | None:
@@ -274,7 +394,7 @@ def detect_landmarks_2d(mesh: FaceMesh, *, rotation: ArrayLike, centre: ArrayLik
     size_mm : float
         Side of the square view, mm (a whole face with margin: dlib's detector needs some).
     mm_per_pixel : float
-        Resolution (0.7: a 150 mm face is ~210 px).
+        Resolution (1.0: a 150 mm face is ~150 px).
     search_deg : tuple of float
         Yaws tried in turn for the first detection.
     views_deg : tuple of (float, float)
@@ -380,57 +500,146 @@ def _back_project(mesh: FaceMesh, view: FrontalView, pixels: NDArray, depth: NDA
     return positions, found
 
 
-def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment
-                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The model's face frame (columns right, up, forward) and landmark centroid (mm), carried
-    into the input's frame by `alignment` (model -> input similarity): the frontal view of the
-    input the way the model's face looks.
-
-    The frame's forward axis is the mean normal of the model surface within 20 mm of its
-    landmarks (not of the whole model: a whole head's normals cancel out).
-    """
+def model_face_frame(model_mesh: FaceMesh, model_landmarks) -> NDArray[np.float64]:
+    """The model's face frame (3, 3), columns right, up, forward: forward is the mean normal of the
+    model surface within 20 mm of its landmarks (not of the whole model: a whole head's normals
+    cancel out)."""
     from facereg.landmarks.align import face_frame, face_region_mask
 
     positions = np.asarray(model_landmarks.positions, dtype=np.float64)
     near = face_region_mask(model_mesh, positions, margin_mm=20.0)
     faces = model_mesh.faces[near[model_mesh.faces].all(axis=1)]
-    rotation = face_frame(model_landmarks.names, positions, model_mesh.vertices,
-                          faces if len(faces) else model_mesh.faces)
+    return face_frame(model_landmarks.names, positions, model_mesh.vertices,
+                      faces if len(faces) else model_mesh.faces)
+
+
+def frame_from_alignment(model_mesh: FaceMesh, model_landmarks, alignment
+                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The model's face frame (:func:`model_face_frame`: columns right, up, forward) and landmark
+    centroid (mm), carried into the input's frame by `alignment` (model -> input similarity): the
+    frontal view of the input the way the model's face looks."""
+    positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+    rotation = model_face_frame(model_mesh, model_landmarks)
     linear = np.asarray(alignment.matrix, dtype=np.float64)[:3, :3] / alignment.scale
     return linear @ rotation, geometry.transform_points(positions, alignment.matrix).mean(axis=0)
 
 
-def _pull_weights(names) -> NDArray[np.float64]:
-    """How far each landmark moves from the structural matcher's position towards the detector's:
-    brows all the way (iBUG's upper brow edge, where the model's 3-D convention differs most), the
-    jaw contour and the inner points halfway (two estimates of about equal error). See the module
-    docstring's measurements."""
-    return np.array([1.0 if n.startswith("brow_") else 0.5 for n in names])
+class Calibration(NamedTuple):
+    """How the detector's points sit relative to the model's own landmarks, on the model."""
+
+    offset_mm: NDArray[np.float64]     # (68,) x 3: model landmark - detector point, model frame, NaN = not calibrated
+    distance_mm: NDArray[np.float64]   # (68,) its length (the two conventions' gap plus the detector's error)
+    spread_mm: NDArray[np.float64]     # (68,) the pooled views' spread on the model (the detector's own noise)
 
 
-def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, model_landmarks):
+#: Part of the calibration's memo key: raise it when the detector's views or rendering change.
+CALIBRATION_VERSION = 1
+
+
+def calibrate_on_model(model_mesh: FaceMesh, model_landmarks, *, use_color: bool) -> Calibration:
+    """The detector run on the model itself, from the model's own face frame (as
+    :func:`fuse_with_detector` looks at an input from the alignment's carried frame), rendered
+    with the model's texture (`use_color`, when it has real colour) or shaded: per iBUG-68 point
+    the offset from the detector's point to the model's landmark of that name, in the model's
+    frame (mm). NaN where the model has no landmark of that name, its landmark is not finite, or
+    the detector did not find it (all NaN when no view finds a face).
+
+    Memoised on the model (:func:`facereg.landmarks.memo.memoised`): a model from
+    :func:`facereg.landmarks.memo.load_model` keeps it in its cache entry (keyed by the model
+    file's content hash), so it is computed once per model, landmarks and rendering mode.
+    """
+    from facereg.landmarks.memo import landmarks_key, memoised, points_key
+    from facereg.schemes import IBUG68_NAMES
+
+    use_color = bool(use_color and model_mesh.has_real_color)
+
+    def compute():
+        positions = np.asarray(model_landmarks.positions, dtype=np.float64)
+        visible = np.asarray(model_landmarks.extras.get("visible", np.ones(len(positions), dtype=bool)), dtype=bool)
+        truth = np.full((len(IBUG68_NAMES), 3), np.nan)
+        where = {n: i for i, n in enumerate(model_landmarks.names)}
+        for j, name in enumerate(IBUG68_NAMES):
+            if name in where and visible[where[name]]:
+                truth[j] = positions[where[name]]
+        # the view an input gets (frame_from_alignment), with the identity alignment
+        detection = detect_landmarks_2d(model_mesh, rotation=model_face_frame(model_mesh, model_landmarks),
+                                        centre=positions.mean(axis=0), use_color=use_color,
+                                        mm_per_pixel=MM_PER_PIXEL, views_deg=VIEWS_DEG)
+        if detection is None:
+            nan = np.full(len(IBUG68_NAMES), np.nan)
+            return np.full((len(IBUG68_NAMES), 3), np.nan), nan, nan.copy()
+        offset = truth - detection.positions
+        return offset, np.linalg.norm(offset, axis=1), np.asarray(detection.spread_mm, dtype=np.float64)
+
+    views = points_key(np.array(VIEWS_DEG + ((MM_PER_PIXEL, 0.0),)))
+    mode = "colour" if use_color else "shaded"
+    key = f"detcal:v{CALIBRATION_VERSION}:{landmarks_key(model_landmarks)}:{views}:{mode}"
+    return Calibration(*memoised(model_mesh, key, compute))
+
+
+def _pull_weights(names, convention: str) -> NDArray[np.float64]:
+    """How far each landmark moves from the structural matcher's position towards the detector's.
+
+    ``"ibug"``: brows all the way (iBUG's upper brow edge, where a 3-D convention differs most),
+    the jaw contour and the inner points halfway (two estimates of about equal error on james).
+    ``"model"``: brows halfway, the rest 0.3 (the structural point, which follows the model's
+    convention, weighs more). See the module docstring's measurements."""
+    brows = np.array([n.startswith("brow_") for n in names])
+    if convention == "ibug":
+        return np.where(brows, 1.0, 0.5)
+    return np.where(brows, 0.5, 0.3)
+
+
+#: Conventions the fused landmarks follow (:func:`fuse_with_detector`).
+CONVENTIONS = ("model", "ibug")
+
+
+def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, model_landmarks,
+                       convention: str = "model", detection: Detection2D | None | bool = False):
     """`result` (a :class:`facereg.landmarks.match.MatchResult` on `input_mesh`) with its visible,
-    unpinned iBUG-named landmarks moved towards the 2-D detector's (brows replaced, the rest
-    halfway) and put back on the scan; the others unchanged. On a scan without real colour the
-    brows are left alone: they are hair, not shape, and the detector only guesses them on shaded
-    geometry.
+    unpinned iBUG-named landmarks moved towards the 2-D detector's and put back on the scan; the
+    others unchanged. On a scan without real colour the brows are left alone: they are hair, not
+    shape, and the detector only guesses them on shaded geometry.
 
     The detector looks at the input from the frontal direction of the run's alignment
-    (:func:`frame_from_alignment`). Adds extras ``detector_found`` (k,) bool (the detector found
-    that landmark and it was fused) and ``detector_distance_mm`` (k,) (detector to structural
-    position before fusing, -1 where not found). The landmarks are unchanged and
-    ``detector_found`` is all False when no view finds a face, or when the detector's inner
-    points (not the jaw) are more than ``_AGREE_MM`` from the structural ones in the median
-    (measured 2.2-4.9 mm on james, the demo face and 7 synthetic pairs): the two did not find the
-    same face, and the structural run's own checks decide.
+    (:func:`frame_from_alignment`).
+
+    ``convention="model"`` (the default; ``--detector auto`` / ``dlib``): the landmarks keep the
+    model's convention. The detector is calibrated on the model (:func:`calibrate_on_model`,
+    rendered the way the input is: the model's texture when both have real colour, shaded
+    geometry when the input has none): a point fuses only where the detector on the model came
+    within ``_GATE_MM`` of the model's own landmark (elsewhere the two conventions differ, or the
+    detector cannot see the point: the structural point stays), after moving by that
+    calibration offset (carried to the input by the alignment's linear part); brows then move
+    halfway, the rest 0.3 of the way. A model without real colour for a textured input cannot be
+    calibrated in the input's rendering: it is assumed to follow the detector's iBUG-68 2-D
+    convention (no offset, no gate, the same weights).
+
+    ``convention="ibug"`` (``--detector dlib-ibug``): the landmarks follow the detector's iBUG
+    300-W image convention, as 2-D-annotated real scans are marked: no calibration, brows
+    replaced, the rest halfway.
+
+    Adds extras ``detector_found`` (k,) bool (the detector found that landmark and it was fused)
+    and ``detector_distance_mm`` (k,) (detector to structural position before fusing, -1 where
+    not found). The landmarks are unchanged and ``detector_found`` is all False when no view
+    finds a face, or when the detector's inner points (not the jaw) are more than ``_AGREE_MM``
+    from the structural ones in the median (measured 2.2-4.9 mm on james, the demo face and 7
+    synthetic pairs): the two did not find the same face, and the structural run's own checks
+    decide. `detection`: a detection of the input made before (bench use; ``False``: detect now).
     """
     from facereg.schemes import IBUG68_NAMES
 
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
     landmarks = result.landmarks
     names = tuple(landmarks.names)
     k = len(names)
-    rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
-    detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre)
+    if not set(names) & set(IBUG68_NAMES):   # another scheme: nothing to fuse, nothing to detect
+        detection = None
+    if detection is False:
+        rotation, centre = frame_from_alignment(model_mesh, model_landmarks, result.alignment)
+        detection = detect_landmarks_2d(input_mesh, rotation=rotation, centre=centre, mm_per_pixel=MM_PER_PIXEL,
+                                        views_deg=VIEWS_DEG)
     found = np.zeros(k, dtype=bool)
     distance = np.full(k, np.nan)
     positions = np.array(landmarks.positions, dtype=np.float64)
@@ -447,10 +656,20 @@ def fuse_with_detector(result, input_mesh: FaceMesh, *, model_mesh: FaceMesh, mo
         inner = np.array([not n.startswith("jaw_") for n in names]) & found
         if inner.any() and np.median(distance[inner]) > _AGREE_MM:   # another face, or another place
             found[:] = False
+        if convention == "model" and found.any() and (model_mesh.has_real_color or not input_mesh.has_real_color):
+            calibration = calibrate_on_model(model_mesh, model_landmarks, use_color=input_mesh.has_real_color)
+            offset = np.full((k, 3), np.nan)
+            gap = np.full(k, np.inf)
+            offset[index >= 0] = calibration.offset_mm[index[index >= 0]]
+            gap[index >= 0] = np.nan_to_num(calibration.distance_mm[index[index >= 0]], nan=np.inf)
+            trusted = np.isfinite(offset).all(axis=1) & (gap <= _GATE_MM)
+            linear = np.asarray(result.alignment.matrix, dtype=np.float64)[:3, :3]
+            detected[trusted] += offset[trusted] @ linear.T
+            found &= trusted   # elsewhere the structural point (the model's convention) stays
         if not input_mesh.has_real_color:   # shaded geometry: the brows are not in the picture
             found &= ~np.array([n.startswith("brow_") for n in names])
         if found.any():
-            weight = _pull_weights(names)[found, None]
+            weight = _pull_weights(names, convention)[found, None]
             moved = (1.0 - weight) * positions[found] + weight * detected[found]
             positions[found] = input_mesh.closest_points(moved).points
             if vertex_index is not None:
