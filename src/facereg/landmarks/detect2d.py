@@ -232,23 +232,67 @@ def model_path():
 
 
 def _models():
-    """(face detector, shape predictor) or DetectorMissingError with the install line."""
-    global _CACHE
+    """(face detector, shape predictor) or DetectorMissingError with the install line; waits for a
+    load :func:`require_detector` started in the background."""
+    if _LOADING is not None:
+        _LOADING.join()
     if _CACHE is None:
-        try:
-            import dlib
-        except ImportError:
-            raise DetectorMissingError(f"the dlib face-landmark detector is not installed: {INSTALL_HINT}") from None
-        _CACHE = (dlib.get_frontal_face_detector(), dlib.shape_predictor(str(model_path())))
+        if _LOAD_ERROR is not None:
+            raise _LOAD_ERROR
+        _models_now()
     return _CACHE
 
 
 _CACHE = None
+_LOADING = None      # the background load's thread, while it runs
+_LOAD_ERROR = None   # what it raised
 
 
-def require_detector() -> None:
-    """Raise :class:`DetectorMissingError` (one line: what to install) unless dlib and its model load."""
-    _models()
+def _import_dlib():
+    try:
+        import dlib
+    except ImportError:
+        raise DetectorMissingError(f"the dlib face-landmark detector is not installed: {INSTALL_HINT}") from None
+    return dlib
+
+
+def require_detector(*, background: bool = False) -> None:
+    """Raise :class:`DetectorMissingError` (one line: what to install) unless dlib and its model
+    file are there; load the model now, or with `background` on a thread, so that its ~0.85 CPU s
+    (deserialising the 100 MB shape predictor; dlib releases the GIL) overlap the structural
+    matching on a second core. The first detection waits for it."""
+    global _LOADING
+    if _CACHE is not None or _LOADING is not None:
+        return
+    if not background:
+        _models()
+        return
+    import threading
+
+    _import_dlib()
+    model_path()
+
+    def load():
+        global _LOAD_ERROR
+        try:
+            _models_now()
+        except BaseException as error:   # re-raised by the first _models() call
+            _LOAD_ERROR = error
+
+    _LOADING = threading.Thread(target=load, name="facereg-dlib-load", daemon=True)
+    _LOADING.start()
+
+
+def _models_now() -> None:
+    global _CACHE
+    dlib = _import_dlib()
+    path = model_path()
+    try:
+        predictor = dlib.shape_predictor(str(path))
+    except RuntimeError as error:   # a truncated or foreign file
+        raise DetectorMissingError(f"{path}: dlib cannot read its 68-point model ({str(error).strip()}); "
+                                   f"reinstall it: {INSTALL_HINT}") from None
+    _CACHE = (dlib.get_frontal_face_detector(), predictor)
 
 
 def detector_installed() -> bool:

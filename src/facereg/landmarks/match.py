@@ -153,10 +153,11 @@ default) keeps the model's landmark convention: the detector is first run on the
 and a point fuses only where it reproduced the model's own landmark within 3 mm (after that
 offset; brows halfway, the rest 0.3 of the way); ``"dlib-ibug"`` follows the detector's iBUG 300-W
 image convention (brows replaced, the rest halfway, no calibration), for scans annotated that way.
-Measured in one run (template -> james 68 / inner 51 mm, james -> demo face 5 points, the first 2
-people of the widened ``--quick`` set, 18 plausible pairs): structural 6.95 / 4.37, 3.46, 1.72 mm
-(mismatch 0.12 %); ``"dlib"`` 5.07 / 2.97, 3.11, 1.69 mm (0.12 %); ``"dlib-ibug"`` 4.44 / 2.51,
-2.33, 2.50 mm (1.84 %). The detector's model excludes commercial use. Replacing instead of
+Measured (template -> james 68 / inner 51 mm, james -> demo face 5 points, the widened
+``--quick`` set of 45 pairs, mean mm / mismatch %; 1.0 mm renders, three views): structural
+6.95 / 4.37, 3.46, 1.83 / 0.31; ``"dlib"`` 4.83 / 2.78, 3.09, 1.83 / 0.31; ``"dlib-ibug"`` 4.32 /
+2.36, 2.29, 2.75 / 3.29 (other render settings gave ``"dlib"`` 4.90-5.07 / 2.80-2.97 on james:
+the margin under 5 mm is within that spread). The detector's model excludes commercial use. Replacing instead of
 fusing, only where the two disagree by more than 4-12 mm, only where the structural confidence
 is low, or pinning the detector's jaw and brows and re-running the matching were all measured
 worse on one of the three sets (numbers in :mod:`facereg.landmarks.detect2d`).
