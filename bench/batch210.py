@@ -13,11 +13,15 @@ ground truth, each registered scan's landmark error (mean over the landmarks vis
 scanner, mm, and NME = that / the true outer-eye-corner distance), the catastrophic count (NME >
 15 %), refusals, fold-overs and coverage per input framing. Writes bench/results/batch210.json.
 
-    PYTHONPATH=src .venv/bin/python bench/batch210.py
+    PYTHONPATH=src .venv/bin/python bench/batch210.py [--keep DIR] [--results FILE]
+
+``--keep DIR`` leaves the batch's output (registered scans, landmarks, report) in DIR (it must not
+exist) instead of deleting it; ``--results FILE`` writes the figures there instead.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -80,8 +84,14 @@ def evaluate(db: Path, out: Path) -> dict:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--keep", type=Path, help="keep the batch output in this (new) folder")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where to write the figures")
+    options = parser.parse_args()
     db = database()
-    out = Path(tempfile.mkdtemp(prefix="facereg-batch210-")) / "out"
+    if options.keep is not None and options.keep.exists():
+        raise SystemExit(f"{options.keep} exists")
+    out = options.keep if options.keep is not None else Path(tempfile.mkdtemp(prefix="facereg-batch210-")) / "out"
     exe = str(Path(sys.executable).with_name("facereg"))
     argv = [exe, "batch", str(db), "--out", str(out), "--landmarks", "auto", "--workers", "2", "--quiet"]
     env = dict(os.environ)
@@ -97,9 +107,10 @@ def main() -> None:
               "cpu_s": round(usage.ru_utime + usage.ru_stime, 1), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
               "load_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)], "cpu_count": os.cpu_count(),
               **evaluate(db, out)}
-    shutil.rmtree(out.parent, ignore_errors=True)
-    RESULTS.parent.mkdir(exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=1) + "\n")
+    if options.keep is None:
+        shutil.rmtree(out.parent, ignore_errors=True)
+    options.results.parent.mkdir(exist_ok=True)
+    options.results.write_text(json.dumps(result, indent=1) + "\n")
     a = result["all"]
     print(f"210 scans, 2 workers: {result['wall_s']} s wall (target {TARGET_S:.0f} s), {result['cpu_s']} CPU s; "
           f"{a['registered']} registered, {a['refused']} refused, {a['failed']} failed; catastrophic {a['catastrophic']}; "
@@ -108,7 +119,7 @@ def main() -> None:
         print(f"  {framing:9s} {s['registered']}/{s['scans']} registered, {s['refused']} refused, error "
               f"{s['mean_error_mm']} mm, fold-overs mean/median/max {s['fold_overs_mean']}/{s['fold_overs_median']}/"
               f"{s['fold_overs_max']}, coverage {s['coverage_mean']}")
-    print(f"wrote {RESULTS}")
+    print(f"wrote {options.results}")
 
 
 if __name__ == "__main__":

@@ -440,6 +440,14 @@ UNTANGLE_TARGET = 0.05
 UNTANGLE_WEIGHT = 200.0
 
 
+#: :func:`untangle_on_scan`: largest distance (fraction of the median edge length) a vertex may be
+#: put back onto the scan after a step in its scan triangle's plane; a step jumping farther is halved.
+ON_SCAN_JUMP = 0.5
+#: :func:`untangle_on_scan`: weight of the pull of an on-scan vertex to where it was (mm^2 per mm^2 of
+#: squared move, against the fill energy's mm^2).
+ON_SCAN_TETHER = 0.0
+
+
 def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
                     iterations: int = 30, rings: int = 3, target: float = UNTANGLE_TARGET,
                     weight: float = UNTANGLE_WEIGHT, damping: float = 1.0) -> NDArray[np.float64]:
@@ -492,6 +500,60 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     -------
     (n, 3) float64, a new array.
     """
+    return _open_folds(vertices, faces, free, reference=reference, iterations=iterations, rings=rings,
+                       target=target, weight=weight, damping=damping)[0]
+
+
+def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
+                     on_scan: NDArray, scan_face: NDArray, scan_barycentric: NDArray, iterations: int = 30,
+                     rings: int = 3, target: float = UNTANGLE_TARGET, weight: float = UNTANGLE_WEIGHT,
+                     damping: float = 1.0, tether: float = ON_SCAN_TETHER) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """Vertices around fold-overs on the scan moved along the scan until the triangles open.
+
+    TODO doc.
+
+    Parameters
+    ----------
+    mesh : FaceMesh
+        The scan (mm).
+    vertices : (n, 3) float
+        Registered vertices (mm).
+    faces : (m, 3) int
+    free : (n,) bool
+        Vertices that may move (not base points, not held by the lip seam).
+    reference : (m, 3) float
+        Per-triangle fold reference (:func:`facereg.registration.quality.fold_reference_normals`).
+    on_scan : (n,) bool
+        Free vertices that lie on the scan: they move along it; the other free ones move freely.
+    scan_face, scan_barycentric : (n,) int, (n, 3) float
+        The scan triangle and barycentric coordinates of each vertex.
+    iterations, rings, target, weight, damping
+        As :func:`untangle_unseen`.
+
+    Returns
+    -------
+    vertices, scan_face, scan_barycentric : new arrays, the last two updated for the on-scan
+    vertices that moved.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    free = np.asarray(free, dtype=bool)
+    folded = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0
+    if not (folded & geometry.corner_any(free, faces)).any():   # no fold-over it could open
+        return np.array(vertices, dtype=np.float64), np.array(scan_face), np.array(scan_barycentric)
+    return _open_folds(vertices, faces, free, reference=reference, iterations=iterations, rings=rings,
+                       target=target, weight=weight, damping=damping, tether=tether,
+                       surface=(mesh, np.asarray(on_scan, bool) & np.asarray(free, bool), scan_face,
+                                scan_barycentric))
+
+
+def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray, iterations: int,
+                rings: int, target: float, weight: float, damping: float, surface=None, tether: float = 0.0):
+    """The solve of :func:`untangle_unseen` and :func:`untangle_on_scan`: (positions, scan face,
+    scan barycentric), the last two None without `surface` (``(mesh, on_surface, face, bary)``:
+    the `on_surface` vertices step in their scan triangle's plane and go back onto `mesh` by
+    closest point after every step, a step halved while one would jump farther than
+    :data:`ON_SCAN_JUMP` x the median edge length; `face`, `bary` are their scan triangle and
+    barycentric coordinates, updated for those that move)."""
     from facereg._imports import import_igl
 
     igl = import_igl()
@@ -518,8 +580,9 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     everything = np.arange(len(faces))
     folded, flipped, _ = flags(fine, vertex_sum, everything)
     seeds = (folded | flipped) & geometry.corner_any(free, faces)
+    original = (None, None) if surface is None else surface[2:]
     if not seeds.any():
-        return start
+        return start, *original
     adjacency = geometry.vertex_adjacency(faces, n).tocsr()
 
     def grow(mask, times):
@@ -561,9 +624,18 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
         d = x[moving_ids] - start[moving_ids]
         # |L x|^2 / 2 relative to the start, from the rows of the movable vertices only
         smooth = float(np.einsum("ij,ij->", d, energy_rows @ start)) + 0.5 * float(np.einsum("ij,ij->", d, energy_block @ d))
+        if surface is not None:   # on the scan: a pull to where the vertex was (its correspondence)
+            smooth += 0.5 * tether * float((d[on_moving] ** 2).sum())
         return smooth + 0.5 * strength * shortfall
 
+    if surface is not None:
+        mesh, on_surface, scan_face, scan_bary = surface
+        on_surface = np.asarray(on_surface, dtype=bool)
+        scan_face, scan_bary = np.array(scan_face, dtype=np.int64), np.array(scan_bary, dtype=np.float64)
+        jump = ON_SCAN_JUMP * scale
     moving_ids = np.flatnonzero(movable)
+    if surface is not None:
+        on_moving = on_surface[moving_ids]
     energy_rows = energy[moving_ids]
     energy_block = energy_rows[:, moving_ids]
     x = start.copy()
@@ -603,15 +675,32 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
                                            shape=(count, 3 * m))
         block = energy_block[position[index]][:, position[index]]
         smooth = scipy.sparse.kron(block, scipy.sparse.identity(3), format="csr")
-        system = (smooth + strength * (jacobian.T @ jacobian) + damping * scipy.sparse.identity(3 * m)).tocsc()
         gradient_smooth = energy_rows[position[index]] @ x
         linear = gradient_smooth.reshape(-1) - strength * (jacobian.T @ np.concatenate(rhs))
+        if surface is None:
+            system = (smooth + strength * (jacobian.T @ jacobian) + damping * scipy.sparse.identity(3 * m)).tocsc()
+        else:   # on-scan vertices step in their scan triangle's plane: x = x0 + basis @ u
+            basis = _step_basis(mesh, scan_face[index], on_surface[index])
+            pulled = np.repeat(on_surface[index], 3) * tether
+            system = (basis.T @ (smooth + strength * (jacobian.T @ jacobian) + scipy.sparse.diags(pulled)) @ basis
+                      + damping * scipy.sparse.identity(basis.shape[1])).tocsc()
+            linear = basis.T @ (linear + pulled * (x[index] - start[index]).reshape(-1))
         step = igl.min_quad_with_fixed(system, linear[:, None], np.zeros(0, dtype=np.int64), np.zeros((0, 1)),
-                                       pd=True)[:, 0].reshape(-1, 3)
+                                       pd=True)[:, 0]
+        step = (step if surface is None else basis @ step).reshape(-1, 3)
+        if surface is not None:
+            on_step = on_surface[index]
+            on_index = index[on_step]
         fraction = 1.0
         for _ in range(8):   # halve the step until the energy goes down
             trial = x.copy()
             trial[index] += fraction * step
+            if surface is not None and len(on_index):   # back onto the scan
+                closest = mesh.closest_points(trial[on_index])
+                if closest.distance_mm.max() > jump:
+                    fraction *= 0.5
+                    continue
+                trial[on_index] = closest.points
             trial_flags = evaluate(trial)[0]
             value = merit(trial, trial_flags[2])
             if value < current:
@@ -621,10 +710,12 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
             break
         x, current = trial, value
         window_folded, window_flipped, projected = trial_flags
+        if surface is not None and len(on_index):
+            scan_face[on_index], scan_bary[on_index] = closest.face_index, closest.barycentric
     # keep each connected patch of moved vertices only where it leaves fewer bad triangles around it
     moved = np.flatnonzero(np.any(x != start, axis=1))
     if not len(moved):
-        return start
+        return start, *original
     label, patches, vertex_label = geometry.vertex_set_patches(adjacency, moved, n)
     face_label = _faces_near_patches(vertex_label, faces, window)
     touched = face_label >= 0
@@ -641,7 +732,35 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
     taken = moved[keep[label]]
     result[taken] = x[taken]
     (result_folded, _, _), _, _ = evaluate(result)
-    return result if result_folded.sum() <= folded_before.sum() else start
+    if result_folded.sum() > folded_before.sum():
+        return start, *original
+    if surface is None:
+        return result, None, None
+    kept_face, kept_bary = np.array(original[0]), np.array(original[1])
+    kept_face[taken], kept_bary[taken] = scan_face[taken], scan_bary[taken]
+    return result, kept_face, kept_bary
+
+
+def _step_basis(mesh, scan_face: NDArray, on_surface: NDArray) -> scipy.sparse.csr_matrix:
+    """(3k, j) the step basis of :func:`_open_folds` for k vertices: two unit tangents of its scan
+    triangle for a vertex `on_surface`, the three axes for the others."""
+    k = len(scan_face)
+    normal = geometry.face_normals(mesh.vertices, mesh.faces[scan_face[on_surface]])
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    first = geometry.normalize_rows(np.cross(normal, helper))
+    second = np.cross(normal, first)
+    width = np.where(on_surface, 2, 3)
+    column_start = np.cumsum(width) - width
+    rows, columns, values = [], [], []
+    on, off = np.flatnonzero(on_surface), np.flatnonzero(~on_surface)
+    for axis in range(3):
+        rows += [3 * on + axis, 3 * on + axis, 3 * off + axis]
+        columns += [column_start[on], column_start[on] + 1, column_start[off] + axis]
+        values += [first[:, axis], second[:, axis], np.ones(len(off))]
+    return scipy.sparse.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(columns))),
+                                   shape=(3 * k, int(width.sum())))
+
+
 
 
 # ----- attaching the bag to a mesh to export or render ------------------------------------------------

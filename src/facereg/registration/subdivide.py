@@ -723,6 +723,16 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
             if tied is not None:
                 loose[tied.ravel()] = False
             vertices = untangle_unseen(vertices, topology.faces, loose, reference=reference)
+    if repair_folds:
+        from facereg.registration.interior import untangle_on_scan
+
+        free = (np.arange(len(vertices)) >= b) & ~seam
+        free[geometry.boundary_edges(topology.faces).ravel()] = False
+        if tied is not None:
+            free[tied.ravel()] = False
+        vertices, face, bary = untangle_on_scan(mesh, vertices, topology.faces, free, reference=reference,
+                                                on_scan=(status & OUTSIDE) == 0, scan_face=face,
+                                                scan_barycentric=bary)
     return vertices, face, bary, status
 
 
