@@ -402,7 +402,10 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     is flagged OUTSIDE and keeps its position across the face, at the depth of the scan around it
     (over a hole) or beside it (beyond the border; :func:`_hole_depth`). Moving it to the depth of
     the other derived points instead gave 0.4 % more coverage but a worse side p95, 2.6 -> 4.0 mm
-    same-person.
+    same-person. A ray whose first hit lies more than :data:`FRONTAL_BEHIND_MM` behind the point
+    passed beside the face (a chin point of a shoulders scan, on the chest 70-90 mm behind, and the
+    base triangles between it and the jaw turned over: 35 fold-overs): the point takes its closest
+    scan point (flagged FALLBACK) when that is nearer than the same distance.
     """
     from facereg.registration.rigid import FRAME_LANDMARKS, face_frame
 
@@ -415,7 +418,18 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     facing = np.zeros(len(index), dtype=bool)
     facing[rays.hit] = (scan.sign * scan.face_normals(rays.face_index[rays.hit])) @ frontal > 0.0
     ok = rays.hit & facing
-    missed = index[~ok]
+    # a ray that passed beside the face (under the chin) and met the chest or a shoulder far behind
+    behind = np.zeros(len(index), dtype=bool)
+    behind[ok] = (rays.points[ok] - base_points[index[ok]]) @ frontal < -FRONTAL_BEHIND_MM
+    if behind.any():
+        closest = scan.mesh.closest_points(base_points[index[behind]])
+        near = closest.distance_mm <= FRONTAL_BEHIND_MM
+        at = index[behind][near]
+        vertices[at], face[at], bary[at] = closest.points[near], closest.face_index[near], closest.barycentric[near]
+        status[at] = FALLBACK
+        ok &= ~behind
+        behind[behind] = near
+    missed = index[~ok & ~behind]
     vertices[missed] = _hole_depth(scan, base_points[missed], frontal, extent)
     status[missed] = OUTSIDE
     index = index[ok]
@@ -427,6 +441,13 @@ def _frontal_projection(scan: _ScanIndex, landmarks, base_points, derived, verti
     status[index] = PROJECTED
 
 
+#: A derived point whose frontal ray first meets the scan farther than this behind it (mm) takes its
+#: closest scan point instead, if that is as near: the ray passed beside the face (below a chin on a
+#: shoulders scan) and hit the chest. Measured over the 204 registered scans of the 210 database
+#: (bench/batch210.py): the hit lies from 3 mm behind to 50 mm in front of the derived point, except
+#: for 5 points with ground-truth landmarks and 5 with automatic ones (chin_right / chin_left, one
+#: forehead and one low-cheek point) 67-146 mm behind, whose closest scan point is 1-11 mm away.
+FRONTAL_BEHIND_MM = 20.0
 #: Ring radii (mm) tried around a derived point whose frontal ray falls into a hole of the scan.
 HOLE_RING_MM = (3.0, 6.0, 10.0, 15.0)
 
