@@ -335,9 +335,13 @@ def test_a_landmark_that_turns_its_base_triangles_over_moves_and_the_registratio
                                                    untangle_base=False).vertices)
 
 
-def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold(james):
+def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold(james, monkeypatch):
     """Vertices over a 12 mm hole in the cheek sit on the smoothest surface through the rest
-    (``fill_holes``): near the surface that was cut away, not on the faceted coarse triangles."""
+    (``fill_holes``): near the surface that was cut away, not on the faceted coarse triangles. (The
+    on-scan fold repair after the fill, tested below, is off in both registrations: the fill's share.)"""
+    import facereg.registration.interior as interior
+
+    monkeypatch.setattr(interior, "untangle_on_scan", _without_on_scan_repair)
     mesh, landmarks = james
     holey = with_holes(mesh, landmarks, cheek_mm=12.0)
     faceted = register(holey, landmarks, base="ibug68", levels=4, fill_holes=False)
@@ -356,6 +360,11 @@ def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold
     assert local_flip_mask(filled.vertices, filled.faces).sum() <= local_flip_mask(faceted.vertices, faceted.faces).sum()
     normals = geometry.vertex_normals(filled.vertices, filled.faces)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+
+
+def _without_on_scan_repair(mesh, vertices, faces, free, **options):
+    """A stand-in for interior.untangle_on_scan that moves nothing."""
+    return np.array(vertices), np.array(options["scan_face"]), np.array(options["scan_barycentric"])
 
 
 def test_a_filled_border_stays_along_its_held_points_and_does_not_sag_into_scallops():
@@ -439,9 +448,11 @@ def test_a_side_the_scanner_did_not_see_has_at_most_five_fold_overs_and_its_seen
     """Issue 15's target on a profile-like scan (:func:`_profile_like`): what the repair, the fill
     and unfold_unseen leave folded (35 fold-overs, off the scan: beside the unseen eye and mouth
     corner) is opened by untangle_unseen; the vertices on the scan, the base points (landmarks) and
-    the flags are those of the registration without it, and it adds no local flip or crease."""
+    the flags are those of the registration without it, and it adds no local flip or crease. (The
+    on-scan fold repair after it is off in both registrations: untangle_unseen's share.)"""
     import facereg.registration.interior as interior
 
+    monkeypatch.setattr(interior, "untangle_on_scan", _without_on_scan_repair)
     cut, guessed = _profile_like(james)
     registration = register(cut, guessed, base="ibug68", levels=4)
     monkeypatch.setattr(interior, "untangle_unseen", lambda vertices, *args, **options: np.array(vertices))
@@ -462,9 +473,11 @@ def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_th
                                                                                                  monkeypatch):
     """A profile-like scan: james without his left side, the landmarks there guessed 10 mm off
     (the automatic landmarker's guesses for points the scanner did not see). The off-scan vertices
-    of what is still folded after the repair and the fill move toward the flat base surface."""
+    of what is still folded after the repair and the fill move toward the flat base surface. (The
+    stages after it are off in both registrations: unfold_unseen's share.)"""
     import facereg.registration.interior as interior
 
+    monkeypatch.setattr(interior, "untangle_on_scan", _without_on_scan_repair)
     cut, guessed = _profile_like(james)
     # unfold_unseen's own share: the stage after it (untangle_unseen, tested below) is off in both
     monkeypatch.setattr(interior, "untangle_unseen", lambda vertices, *args, **options: np.array(vertices))
@@ -478,3 +491,99 @@ def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_th
     moved = np.any(registration.vertices != without.vertices, axis=1)
     assert moved.any() and not registration.on_scan_mask[moved].any()
     assert np.array_equal(registration.status, without.status)
+
+
+def _folded(vertices, faces, reference):
+    return np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0
+
+
+def test_untangle_on_scan_opens_a_fold_on_a_curved_scan_keeping_its_vertices_on_it_and_the_landmarks_fixed():
+    from facereg.registration.interior import untangle_on_scan
+
+    # the scan: a finely triangulated bowl z = (x^2 + y^2) / 60 (mm); the registration: a 14 x 14 grid
+    # (1 mm) on it, a 6 x 6 block of vertices slid along the scan by up to ~1 mm, which turns
+    # triangles over; four vertices inside the block stand for landmarks (held)
+    fine, fine_faces, _ = flat_grid(57)
+    fine = fine / 4.0 - 0.5
+    fine[:, 2] = (fine[:, 0] ** 2 + fine[:, 1] ** 2) / 60.0
+    scan = FaceMesh(fine, fine_faces)
+    flat, faces, index = flat_grid(14)
+    flat[:, 2] = (flat[:, 0] ** 2 + flat[:, 1] ** 2) / 60.0
+    reference = geometry.face_normals(flat, faces)
+    landmarks = index[[5, 5, 8, 8], [5, 8, 5, 8]]
+    free = np.zeros(index.size, dtype=bool)
+    free[index[4:10, 4:10].ravel()] = True
+    free[landmarks] = False
+    rng = np.random.default_rng(3)
+    slid = flat.copy()
+    slid[free, :2] += rng.normal(scale=0.7, size=(int(free.sum()), 2))
+    closest = scan.closest_points(slid)
+    slid = closest.points
+    assert scan.closest_points(slid).distance_mm.max() < 1e-9      # the fold lies on the scan
+    before = _folded(slid, faces, reference)
+    assert before.sum() >= 6
+    on_scan = np.ones(index.size, dtype=bool)
+    opened, scan_face, scan_bary = untangle_on_scan(scan, slid, faces, free, reference=reference, on_scan=on_scan,
+                                                    scan_face=closest.face_index,
+                                                    scan_barycentric=closest.barycentric)
+    after = _folded(opened, faces, reference)
+    assert after.sum() < before.sum() and after.sum() <= 1
+    assert local_flip_mask(opened, faces).sum() <= local_flip_mask(slid, faces).sum()
+    assert scan.closest_points(opened).distance_mm.max() < 1e-6   # every vertex still on the scan
+    assert np.array_equal(opened[~free], slid[~free])              # landmarks and the rest never move
+    moved = np.any(opened != slid, axis=1)
+    assert moved.any()
+    # the scan triangle and barycentric coordinates follow the moved vertices
+    assert np.allclose(np.einsum("kj,kjd->kd", scan_bary, fine[fine_faces[scan_face]]), opened, atol=1e-6)
+    # nothing folded: nothing moves
+    same = untangle_on_scan(scan, flat, faces, free, reference=reference, on_scan=on_scan,
+                            scan_face=closest.face_index, scan_barycentric=closest.barycentric)
+    assert np.array_equal(same[0], flat)
+
+
+def test_a_fold_slid_along_james_is_opened_on_the_scan_by_the_registration_stage(james):
+    """A real scan: two vertices of james's registered cheek slid along the scan past their
+    neighbours (on the scan, triangles turned over); untangle_on_scan with the registration's fold
+    reference opens them, every vertex stays on the scan and no base point (landmark) moves."""
+    from facereg.registration.interior import untangle_on_scan
+    from facereg.registration.quality import fold_reference_normals
+
+    mesh, landmarks = james
+    registration = register(mesh, landmarks, base="ibug68", levels=4)
+    assert registration.fold_count == 0
+    b = registration.topology.base_count
+    reference = fold_reference_normals(registration.vertices[:b], registration.base.triangles,
+                                       candidates=registration.base.region_mask("lips"))[
+        registration.topology.face_parent]
+    names = list(registration.base.point_names)
+    cheek = registration.vertices[names.index("cheek_right")]
+    vertices = registration.vertices.copy()
+    adjacency = geometry.vertex_adjacency(registration.faces, len(vertices)).tocsr()
+    distance = np.linalg.norm(vertices - cheek, axis=1)
+    distance[:b] = np.inf
+    slid = []
+    for vertex in np.argsort(distance)[:40:20]:           # two vertices near the cheek point, apart
+        neighbours = adjacency.indices[adjacency.indptr[vertex]:adjacency.indptr[vertex + 1]]
+        target = vertices[vertex] + 2.0 * (vertices[neighbours[0]] - vertices[vertex])
+        vertices[vertex] = mesh.closest_points(target[None]).points[0]
+        slid.append(vertex)
+    before = _folded(vertices, registration.faces, reference)
+    assert before.sum() >= 4
+    closest = mesh.closest_points(vertices)
+    free = np.arange(len(vertices)) >= b
+    opened, _, _ = untangle_on_scan(mesh, vertices, registration.faces, free, reference=reference,
+                                    on_scan=registration.on_scan_mask, scan_face=closest.face_index,
+                                    scan_barycentric=closest.barycentric)
+    assert _folded(opened, registration.faces, reference).sum() < before.sum()
+    assert not _folded(opened, registration.faces, reference).any()
+    moved = np.any(opened != vertices, axis=1)
+    on_scan = registration.on_scan_mask
+    assert (moved & on_scan).sum() >= 2
+    assert mesh.closest_points(opened[moved & on_scan]).distance_mm.max() < 1e-6   # still on the scan
+    assert np.array_equal(opened[:b], vertices[:b])
+    # on the scan only the vertices within a few rings (3-5 mm edges here) of the folds move (the
+    # fill energy evens their spacing), those beyond 10 mm by a fraction of a millimetre
+    ends = np.vstack([vertices[slid], registration.vertices[slid]])    # where they were and went
+    around = np.linalg.norm(vertices[moved & on_scan][:, None] - ends[None], axis=2).min(axis=1)
+    shift = np.linalg.norm(opened - vertices, axis=1)[moved & on_scan]
+    assert around.max() < 25.0 and shift[around > 10.0].max() < 0.5   # 15.8 mm, 0.30 mm measured
