@@ -510,7 +510,21 @@ def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, 
                      damping: float = 1.0, tether: float = ON_SCAN_TETHER) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Vertices around fold-overs on the scan moved along the scan until the triangles open.
 
-    TODO doc.
+    The last stage of the fold-over repair in ``register``. What the repair
+    (:func:`facereg.registration.quality.untangle`) and the off-scan stages leave folded lies partly
+    on the scan (issue 15, the 210 database with automatic landmarks: on profile scans 196 of 304
+    folded triangles, on the far side of the nose bridge, under the nose, at the mouth corners and
+    in the thin base triangle ``chin, chin_right, jaw_07``): pleats where projecting along the
+    normals put neighbouring vertices in the wrong order on the scan. It is the solve of
+    :func:`untangle_unseen` (the fill energy plus a penalty on triangles whose area projected along
+    their fold reference or their neighbourhood normal is below `target`, Gauss-Newton, a connected
+    patch kept only if it leaves fewer folded plus locally flipped triangles around it and no more
+    folded ones) with the `on_scan` vertices stepping in the plane of their scan triangle and put
+    back onto the scan by closest point after every step (a step is halved while one of them would
+    land farther than :data:`ON_SCAN_JUMP` x the median edge length from where it stepped to), so
+    they end on the scan; the other free vertices move freely as in :func:`untangle_unseen`. Nothing
+    runs unless a folded triangle touches a free vertex. Base points (landmarks) are never free.
+    Measured: see ``register`` and the README (*Mesh quality*).
 
     Parameters
     ----------

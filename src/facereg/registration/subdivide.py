@@ -563,7 +563,9 @@ def register(mesh, landmarks, *, base: BaseModel | str | None = None, levels: in
         stay flagged OUTSIDE). With `repair_folds` too, those of them in triangles still folded
         then move toward the flat base surface until the folds open
         (:func:`facereg.registration.interior.unfold_unseen`), and what is still folded there (and
-        in the eyeball proxy) is solved open (:func:`facereg.registration.interior.untangle_unseen`).
+        in the eyeball proxy) is solved open (:func:`facereg.registration.interior.untangle_unseen`);
+        last, what is still folded on the scan is solved open along the scan
+        (:func:`facereg.registration.interior.untangle_on_scan`; also with `fill_holes` off).
     eye_proxy : bool
         Put eye-region vertices the scan does not reach (holes at the eyes) on a proxy eyeball
         (:func:`facereg.registration.interior.eyeball_proxy`; default on).
