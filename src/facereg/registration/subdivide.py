@@ -749,8 +749,7 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
     if repair_folds:
         from facereg.registration.interior import untangle_on_scan
 
-        free = (np.arange(len(vertices)) >= b) & ~seam
-        free[geometry.boundary_edges(topology.faces).ravel()] = False
+        free = (np.arange(len(vertices)) >= b) & ~seam   # border vertices too: the mouth corners fold there
         if tied is not None:
             free[tied.ravel()] = False
         vertices, face, bary = untangle_on_scan(mesh, vertices, topology.faces, free, reference=reference,
