@@ -587,3 +587,38 @@ def test_a_fold_slid_along_james_is_opened_on_the_scan_by_the_registration_stage
     around = np.linalg.norm(vertices[moved & on_scan][:, None] - ends[None], axis=2).min(axis=1)
     shift = np.linalg.norm(opened - vertices, axis=1)[moved & on_scan]
     assert around.max() < 25.0 and shift[around > 10.0].max() < 0.5   # 15.8 mm, 0.30 mm measured
+
+
+def test_a_chin_point_whose_frontal_ray_passes_under_the_chin_stays_on_the_face_not_on_the_chest(james):
+    """A derived base point is projected along the face's frontal axis. Where that ray misses the
+    chin (cut away here around ``chin_right``'s ray) and meets a surface far behind (a chest plane
+    80 mm back), the point takes its closest scan point on the face instead, and the base triangles
+    around it do not fold."""
+    from facereg.registration.rigid import face_frame
+
+    mesh, landmarks = james
+    base = register(mesh, landmarks, base="ibug68", levels=4).base
+    names = list(base.point_names)
+    k = names.index("chin_right")
+    affine = base.point_positions(landmarks)[k]
+    frontal = face_frame(landmarks)[2, :3]
+    centroid = mesh.vertices[mesh.faces].mean(axis=1)
+    offset = centroid - affine
+    across = np.linalg.norm(offset - (offset @ frontal)[:, None] * frontal, axis=1)
+    kept = mesh.faces[across > 4.0]                      # the chin around the ray cut away
+    helper = np.eye(3)[int(np.argmin(np.abs(frontal)))]
+    u = geometry.normalize_rows(np.cross(frontal, helper)[None])[0]
+    v = np.cross(frontal, u)
+    centre = affine - 80.0 * frontal                     # a chest 80 mm behind, facing the front
+    corners = np.array([centre + 60.0 * (sx * u + sy * v) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    n = len(mesh.vertices)
+    chest = np.array([[n, n + 1, n + 2], [n, n + 2, n + 3]])
+    if np.cross(corners[1] - corners[0], corners[2] - corners[0]) @ frontal < 0:
+        chest = chest[:, ::-1]
+    scan = FaceMesh(np.vstack([mesh.vertices, corners]), np.vstack([kept, chest]))
+    assert scan.cast_rays((affine + 300.0 * frontal)[None], (-frontal)[None]).hit[0]   # the ray meets the chest
+    registration = register(scan, landmarks, base="ibug68", levels=4)
+    point = registration.vertices[k]
+    assert (point - affine) @ frontal > -20.0                # not on the chest (80 mm behind)
+    assert mesh.closest_points(point[None]).distance_mm[0] < 1e-6   # on the face
+    assert registration.fold_count <= 5
