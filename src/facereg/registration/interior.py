@@ -523,8 +523,15 @@ def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, 
     back onto the scan by closest point after every step (a step is halved while one of them would
     land farther than :data:`ON_SCAN_JUMP` x the median edge length from where it stepped to), so
     they end on the scan; the other free vertices move freely as in :func:`untangle_unseen`. Nothing
-    runs unless a folded triangle touches a free vertex. Base points (landmarks) are never free.
-    Measured: see ``register`` and the README (*Mesh quality*).
+    runs unless a folded triangle touches a free vertex. Base points (landmarks) are never free;
+    the registration frees mesh-border vertices too (the mouth corners fold there). Measured on the
+    210 database (bench/batch210.py, automatic landmarks, with the chin-point fix of
+    :func:`facereg.registration.subdivide._frontal_projection`): fold-overs per scan mean / median /
+    max 3.7 / 3 / 35 -> 0.7 / 0 / 7, profile 5.9 / 5 / 16 -> 1.7 / 1 / 7, scans over 5: 39 -> 4, none
+    got more; landmark error unchanged; on-scan vertices moved at most 2.7 mm (profile scans); 0.11 s
+    CPU per profile scan where it runs. Also tried: a pull of each on-scan vertex to where it was
+    (opened fewer), capping every step at half an edge (stalls: with the neighbourhood normals held,
+    the Gauss-Newton direction need not descend), the mesh border held (168 fold-overs left, 147 now).
 
     Parameters
     ----------
