@@ -325,3 +325,25 @@ def test_automatic_landmarks_that_find_no_plausible_face_are_refused_not_registe
     assert records["ball"]["status"] == "refused", records["ball"]
     assert "no plausible face" in records["ball"]["reason"] or "no face found" in records["ball"]["reason"]
     assert not (tmp_path / "out" / "ball" / "neutral.obj").exists()
+
+
+def test_a_worker_reads_the_landmark_model_once_and_again_after_it_changed(tmp_path, monkeypatch):
+    """Every scan of a batch is matched against one model: a worker keeps it (and what is memoised
+    on it) for its next scans, and reads it again once its files changed."""
+    from facereg.datasets import batch
+
+    monkeypatch.setenv("FACEREG_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(batch, "_MODELS", {})
+    mesh_path, landmarks_path = tmp_path / "model.ply", tmp_path / "model.json"
+    save_mesh(mesh_path, plane())
+    write_landmarks(landmarks_path, plane_landmarks(), unit="mm")
+    task = {"model": str(mesh_path), "model_landmarks": str(landmarks_path), "model_unit": "mm"}
+    mesh, landmarks = batch._landmark_model(task)
+    again, landmarks_again = batch._landmark_model(dict(task))
+    assert again is mesh and landmarks_again is landmarks
+    write_landmarks(landmarks_path, plane_landmarks(shift_mm=2.0), unit="mm")   # edited between two runs
+    changed_mesh, changed = batch._landmark_model(task)
+    assert changed_mesh is not mesh
+    assert np.allclose(changed.positions[:, 0], landmarks.positions[:, 0] + 2.0)
+    save_mesh(mesh_path, plane(half_mm=90.0))
+    assert batch._landmark_model(task)[0].vertex_count < mesh.vertex_count

@@ -117,7 +117,13 @@ def test_symmetric_completion_of_a_cached_model_is_kept_on_disk_bit_for_bit(tmp_
 
     monkeypatch.setattr(symmetry, "_complete", not_again)
     from_cache = match_landmarks(load_model(mesh_path), plain_lm, scan).landmarks
-    for other in (from_file, from_cache):
+    # the same model object again (a batch worker's next scan): its completion is kept in memory,
+    # neither rebuilt nor read back from the entry
+    from facereg.landmarks import memo
+
+    monkeypatch.setattr(memo, "_read_entry", not_again)
+    again = match_landmarks(first, plain_lm, scan).landmarks
+    for other in (from_file, from_cache, again):
         assert np.array_equal(other.positions, plain.positions)
         assert np.array_equal(other.vertex_index, plain.vertex_index)
         assert np.array_equal(other.extras["cost"], plain.extras["cost"])

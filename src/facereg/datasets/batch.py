@@ -244,13 +244,25 @@ def _file_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
-def scan_hash(scan: Scan, parameters: dict, model_files: tuple[Path, ...] = ()) -> str:
-    """sha256 of the scan's input files (mesh and the files it uses, landmarks, model) + parameters."""
+def scan_hash(scan: Scan, parameters: dict, model_files: tuple[Path, ...] = (), *,
+              digests: dict[Path, str] | None = None) -> str:
+    """sha256 of the scan's input files (mesh and the files it uses, landmarks, model) + parameters.
+
+    `digests` : the model files' digests by path, filled on first use (a batch hashes the same
+    model files for every scan: once is enough).
+    """
     digest = hashlib.sha256(json.dumps(parameters, sort_keys=True).encode())
-    files = input_files([scan.mesh]) + ([scan.landmarks] if scan.landmarks else []) + list(model_files)
-    for path in files:
-        if Path(path).is_file():
-            digest.update(f"\0{Path(path).name}\0{_file_digest(Path(path))}".encode())
+    files = input_files([scan.mesh]) + ([scan.landmarks] if scan.landmarks else [])
+    for path in files + list(model_files):
+        path = Path(path)
+        if path.is_file():
+            if digests is not None and path in model_files:
+                if path not in digests:
+                    digests[path] = _file_digest(path)
+                content = digests[path]
+            else:
+                content = _file_digest(path)
+            digest.update(f"\0{path.name}\0{content}".encode())
     return digest.hexdigest()
 
 
@@ -302,6 +314,46 @@ def _given_landmarks(path: Path, mesh):
     return landmarks
 
 
+#: The model of the automatic landmarks, kept by a worker process between its scans:
+#: ``{(model, model landmarks, unit): (file stamps, mesh, landmarks)}`` (one entry).
+_MODELS: dict[tuple, tuple] = {}
+
+
+def _file_stamp(path: Path) -> tuple:
+    try:
+        stat = path.stat()
+    except OSError:
+        return (str(path), None)
+    return (str(path), stat.st_size, stat.st_mtime_ns, stat.st_ino)   # (a file replaced atomically: new inode)
+
+
+def _landmark_model(task: dict):
+    """The model mesh and its landmarks of `task` (automatic landmarks), read once per worker.
+
+    Every scan of a batch is matched against the same model: the worker keeps the mesh (from
+    :func:`facereg.landmarks.memo.load_model`, as `facereg landmark` reads it) and with it every
+    value memoised on it (its face crop and curvature, samples, nose, symmetric completion...) for
+    the next scans instead of reading and recomputing them for each (~0.4 CPU s per scan on the
+    synthetic database). Kept while the model's files (mesh, material, texture, landmarks) keep
+    their size, modification time and inode: a worker of a long-running ``--scheduler`` cluster rereads
+    a model edited between two runs.
+    """
+    from facereg.io.landmarks import read_landmarks_on
+    from facereg.landmarks.memo import load_model
+
+    model, model_landmarks = Path(task["model"]), Path(task["model_landmarks"])
+    key = (str(model), str(model_landmarks), task["model_unit"])
+    stamps = tuple(_file_stamp(Path(p)) for p in input_files([model, model_landmarks]))
+    cached = _MODELS.get(key)
+    if cached is not None and cached[0] == stamps:
+        return cached[1], cached[2]
+    _MODELS.clear()
+    model_mesh = load_model(model, unit=task["model_unit"])
+    landmarks = read_landmarks_on(model_landmarks, model_mesh)
+    _MODELS[key] = (stamps, model_mesh, landmarks)
+    return model_mesh, landmarks
+
+
 def _process(task: dict, started: float) -> dict:
     from facereg.io import load_mesh
     from facereg.io.landmarks import read_landmarks_on, write_landmarks
@@ -319,8 +371,7 @@ def _process(task: dict, started: float) -> dict:
         from facereg.landmarks.match import match_landmarks, require_plausible
         from facereg.registration.dataset import _visible_or_carried
 
-        model_mesh = load_mesh(Path(task["model"]), unit=task["model_unit"])
-        model_landmarks = read_landmarks_on(Path(task["model_landmarks"]), model_mesh)
+        model_mesh, model_landmarks = _landmark_model(task)
         # as `facereg landmark`: an implausible face is refused (recorded 'refused'), never registered
         match = require_plausible(match_landmarks(model_mesh, model_landmarks, mesh), path=mesh_path)
         landmarks = _visible_or_carried(match, mesh)
@@ -786,6 +837,7 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
         records: dict[str, dict] = {}
         tasks = []
         automatic = set(missing)
+        model_digests: dict[Path, str] = {}
         for scan in scans:
             given = scan.landmarks if scan not in automatic else None
             corrected = out_dir / scan.person / f"{scan.expression}{CORRECTED_SUFFIX}"
@@ -793,7 +845,7 @@ def run_batch(input_dir: Path | str, out_dir: Path | str, *, pattern: str | None
                 given = corrected
             digest = scan_hash(dataclasses.replace(scan, landmarks=given),
                                dict(parameters, landmarks="given" if given else "auto", scan_unit=scan.unit),
-                               () if given else model_files)
+                               () if given else model_files, digests=model_digests)
             old = known.get(scan.key)
             # A FaceRegError is a property of the inputs: the same inputs fail the same way, so they are
             # skipped too; a bug ('error') or a worker that died ('retry') is tried again.

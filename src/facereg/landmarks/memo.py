@@ -64,7 +64,7 @@ class _Store:
         self.values: dict[str, object] = {}
         self.dirty = False
         self.path: Path | None = None
-        self.derived: list[FaceMesh] = []   # models made from this one (kept on disk beside it)
+        self.derived: dict[str, FaceMesh] = {}   # models made from this one, by key (kept on disk beside it)
 
 
 _STORES: "weakref.WeakKeyDictionary[FaceMesh, _Store]" = weakref.WeakKeyDictionary()
@@ -178,10 +178,14 @@ def derived_model(mesh: FaceMesh, key: str, compute: Callable[[], FaceMesh]) -> 
     computed; :func:`save_model` of `mesh` writes it. `key` must name everything the mesh depends
     on besides `mesh` (parameters, :func:`points_key` of landmarks); raise
     :data:`MODEL_CACHE_VERSION` when `compute` changes. A `mesh` not from :func:`load_model`, or
-    a `compute` returning `mesh` itself, is plain ``compute()``."""
+    a `compute` returning `mesh` itself, is plain ``compute()``. Once made or read, the derived
+    model is kept with `mesh` for its life: a process that matches many scans against one model
+    (a `facereg batch` worker) makes it once."""
     store = _STORES.get(mesh)
     if store is None or store.path is None:
         return compute()
+    if key in store.derived:     # made (or read) earlier in this process: a model kept in memory
+        return store.derived[key]
     entry = store.path.with_name(f"{store.path.stem}.{key}.npz")
     derived = _read_entry(entry, name=mesh.name)
     if derived is None:
@@ -192,7 +196,7 @@ def derived_model(mesh: FaceMesh, key: str, compute: Callable[[], FaceMesh]) -> 
         derived.__dict__.update({p: plain.__dict__[p] for p in _PROPERTIES if p in plain.__dict__})
         _store(derived).dirty = True
     _store(derived).path = entry
-    store.derived.append(derived)
+    store.derived[key] = derived
     return derived
 
 
@@ -233,7 +237,7 @@ def save_model(mesh: FaceMesh) -> None:
     store = _STORES.get(mesh)
     if store is None or store.path is None:
         return
-    for derived in store.derived:
+    for derived in store.derived.values():
         save_model(derived)
     if not store.dirty:
         return
