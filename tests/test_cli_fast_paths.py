@@ -210,3 +210,20 @@ def test_scipy_primed_for_landmark_leaves_numpys_unused_submodules_lazy_and_work
             "degrees=True).apply([1.0, 0.0, 0.0])[1]), 6), np.polynomial.Polynomial([1, 2])(1.0))")
     result = _fresh_python(code)
     assert result.stdout.split() == ["False", "False", "0", "1.0", "3.0"], result.stdout + result.stderr
+
+
+
+def test_scipy_primed_for_landmark_imports_its_subpackages_with_working_functions_and_their_docstrings():
+    # prime_scipy leaves scipy's import-time docstring rewriting out: the decorated functions work
+    # as before (batched linalg, rng-keyword functions, special's ufuncs) and keep their own text
+    # (cholesky's without the batching note scipy appends).
+    code = ("import numpy as np\nfrom facereg._imports import prime_scipy\nprime_scipy()\n"
+            "import scipy.linalg, scipy.special\nfrom scipy.spatial.transform import Rotation\n"
+            "a = np.stack([np.eye(3) * 2.0, np.eye(3) * 4.0])\n"
+            "print(scipy.linalg.solve(a, np.ones((2, 3, 1)))[:, 0, 0].tolist(), float(scipy.special.gamma(5.0)),\n"
+            "      Rotation.random(3, rng=0).as_quat().shape, scipy.linalg.cholesky(a)[:, 0, 0].tolist(),\n"
+            "      'Cholesky decomposition' in scipy.linalg.cholesky.__doc__,\n"
+            "      'may have additional' in scipy.linalg.cholesky.__doc__)")
+    result = _fresh_python(code)
+    assert result.stdout.split() == ["[0.5,", "0.25]", "24.0", "(3,", "4)", "[1.4142135623730951,", "2.0]",
+                                     "True", "False"], result.stdout + result.stderr

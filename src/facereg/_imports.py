@@ -57,6 +57,25 @@ def lazy_numpy_submodules() -> Iterator[None]:
             sys.meta_path.remove(finder)
 
 
+class _UnchangedDoc:
+    """Stands in for scipy's ``FunctionDoc`` in its import-time docstring decorators: no sections
+    parsed, nothing added; ``str()`` gives the object's docstring back (after the signature line
+    the decorators strip)."""
+
+    def __init__(self, obj, *args, **kwargs):
+        self._doc = getattr(obj, "__doc__", None) or ""
+
+    def __getitem__(self, section):
+        return []     # a section the decorator appends its note to, or reads parameters from
+
+    def __str__(self):
+        return "\n" + self._doc
+
+
+#: scipy's modules whose import-time decorators rewrite docstrings through ``FunctionDoc``.
+_DOC_DECORATOR_MODULES = ("scipy._lib._util", "scipy._lib._array_api")
+
+
 def prime_scipy() -> None:
     """Import ``scipy.sparse`` (and with it scipy's array-API layer, which every scipy subpackage
     loads first) with those numpy submodules lazy, for a command that will use scipy anyway.
@@ -64,10 +83,21 @@ def prime_scipy() -> None:
     A command whose first scipy import is ``scipy.spatial`` (``landmark``: the pre-alignment's
     rotations, the kd-trees) would otherwise pay the namespace copy's imports there (~0.15 s CPU),
     outside :func:`import_igl`'s block; after this call they are lazy whatever imports scipy next.
+
+    Also for the rest of the process: scipy's decorators leave the docstrings of the functions
+    they wrap as written. scipy 1.15+ parses ~230 of them with its numpydoc parser while
+    ``scipy.special``, ``scipy.linalg`` and ``scipy.spatial`` import, to append notes (array-API
+    support, batching, ``rng``) that only ``help()`` shows: ~0.05 CPU s of ``landmark``'s imports.
+    Only the CLI calls this (a command's process, where nobody reads scipy's docstrings); with a
+    scipy without these decorators nothing is replaced.
     """
     if "scipy.sparse" not in sys.modules:
         with lazy_numpy_submodules():
             import scipy.sparse  # noqa: F401
+    for name in _DOC_DECORATOR_MODULES:
+        module = sys.modules.get(name)
+        if module is not None and isinstance(getattr(module, "FunctionDoc", None), type):
+            module.FunctionDoc = _UnchangedDoc
 
 
 def import_igl():
