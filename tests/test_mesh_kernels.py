@@ -190,3 +190,22 @@ def test_face_normals_unnormalized_are_np_cross_bit_for_bit(face_count, dtype):
         expected = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         got = geometry.face_normals_unnormalized(vertices, faces)
     assert got.tobytes() == expected.tobytes() and got.dtype == expected.dtype and got.shape == (face_count, 3)
+
+
+def test_kdtree_answers_are_the_brute_force_nearest_vertices_and_sorted_ball_queries():
+    """The mesh's kd-tree (built without compact nodes) finds, for points on and several mm off the
+    surface, the nearest vertex and its distance bit for bit as a brute-force search does, and ball
+    queries of several points give each point's vertices in ascending order, as the default tree."""
+    from scipy.spatial import cKDTree
+
+    mesh = grid_mesh(30, textured=False)
+    rng = np.random.default_rng(3)
+    points = mesh.vertices[rng.integers(0, mesh.vertex_count, 400)] + rng.normal(0.0, 4.0, (400, 3))
+    distance, index = mesh.kdtree.query(points)
+    squared = ((points[:, None, :] - mesh.vertices[None, :, :]) ** 2).sum(axis=2)
+    assert np.array_equal(index, squared.argmin(axis=1))
+    assert np.array_equal(distance, cKDTree(mesh.vertices).query(points)[0])
+    assert np.allclose(distance, np.sqrt(squared.min(axis=1)), rtol=1e-15, atol=0.0)
+    groups = mesh.kdtree.query_ball_point(points[:20], 6.0)
+    expected = [np.flatnonzero(np.sqrt(row) <= 6.0) for row in squared[:20]]
+    assert all(list(g) == list(e) for g, e in zip(groups, expected))
