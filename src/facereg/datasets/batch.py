@@ -356,7 +356,7 @@ def _landmark_model(task: dict):
 
 def _process(task: dict, started: float) -> dict:
     from facereg.io import load_mesh
-    from facereg.io.landmarks import read_landmarks_on, write_landmarks
+    from facereg.io.landmarks import write_landmarks
     from facereg.registration.dataset import write_registered_scan
     from facereg.registration.subdivide import register
 
