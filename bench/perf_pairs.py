@@ -8,7 +8,8 @@ package has its ``.pyc`` files; see bench/perf.py) and one unmeasured run of eac
 
 Commands: ``--help``, ``mpeg4 info`` on a sample .fap, ``info``, ``register`` and ``landmark`` (model:
 the menpo3d template, ``facereg data sample``, as in bench/perf.py) on the synthetic 90k-vertex (and,
-with --sizes, 240k) scan of bench/perf.py. ``python -c pass`` is the floor. ``--only`` picks
+with --sizes, 240k) scan of bench/perf.py; ``landmark`` runs with its default detector (``auto``) and
+again as ``landmark-none`` with ``--detector none``. ``python -c pass`` is the floor. ``--only`` picks
 commands by name prefix (e.g. ``--only landmark``). The unmeasured first run of each version also
 fills its caches (the layout cache, the model cache of ``landmark``), as a user's second call finds
 them.
@@ -55,6 +56,8 @@ def commands(sizes: list[str], out: Path) -> dict[str, list[str]]:
         cases[f"landmark {size}"] = exe + ["landmark", str(scan), "--model", str(sample / "template.ply"),
                                            "--model-landmarks", str(sample / "template.ljson"),
                                            "-o", str(out / f"lm_{size}.json"), "--overwrite"]
+        # the structural matching alone (what `landmark` cost before its default became --detector auto)
+        cases[f"landmark-none {size}"] = cases[f"landmark {size}"] + ["--detector", "none"]
     return cases
 
 

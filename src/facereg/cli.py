@@ -787,7 +787,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     if detector in ("dlib", "dlib-ibug"):   # before any work: say what to install
         from facereg.landmarks.detect2d import require_detector
 
-        require_detector(background=True)   # loads while the structural matching runs
+        require_detector()
     _check_suffix(out_path, (".json", ".pp", ".ljson"), "output")
     hint_file = Path(hint) if hint is not None and Path(hint).suffix.lower() in (".json", ".pp", ".ljson") else None
     target = _claim(out_path, "landmark", inputs=[input_mesh, model, model_landmarks, pinned, hint_file],
@@ -1068,6 +1068,9 @@ def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", hel
                                                                    "person's neutral.")] = None,
               transfer_method: Annotated[str, typer.Option(help="Method of --transfer-from: plain, scaled or "
                                                            "deformation.")] = "plain",
+              detector: Annotated[str, typer.Option("--detector", help="2-D face-landmark detector fused into the "
+                                                     "automatic landmarks, as in `facereg landmark`: none (default "
+                                                     "here), auto, dlib or dlib-ibug.")] = "none",
               overwrite: OverwriteOption = False) -> None:
     """Landmark and register a folder of scans (or a CSV manifest) on Dask: per-scan commits, resumable, a report.
 
@@ -1080,7 +1083,7 @@ def batch_cmd(input_dir: Annotated[Path, typer.Argument(metavar="INPUT_DIR", hel
                        model_unit=model_unit, levels=levels, base=base, write_obj=write_obj, workers=workers,
                        memory_limit=f"{memory_limit}GiB", scheduler=scheduler, force=force, landmarks=landmarks,
                        animate=animate, transfer_from=transfer_from, transfer_method=transfer_method,
-                       overwrite=overwrite)
+                       detector=detector, overwrite=overwrite)
 
 
 def _count(number: int, noun: str) -> str:

@@ -166,6 +166,8 @@ def test_refusals_before_any_work(tmp_path):
         run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS)
     with pytest.raises(DatasetError, match="unknown --landmarks 'truth'; use given or auto"):
         run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, landmarks="truth")
+    with pytest.raises(DatasetError, match="^unknown --detector 'opencv'; use one of auto, none, dlib, dlib-ibug$"):
+        run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, detector="opencv")
     with pytest.raises(DatasetError, match=r"use \{person\} and \{expression\}"):
         find_scans(tmp_path / "scans", pattern="{name}.obj")
     assert not (tmp_path / "out").exists()
@@ -347,3 +349,34 @@ def test_a_worker_reads_the_landmark_model_once_and_again_after_it_changed(tmp_p
     assert np.allclose(changed.positions[:, 0], landmarks.positions[:, 0] + 2.0)
     save_mesh(mesh_path, plane(half_mm=90.0))
     assert batch._landmark_model(task)[0].vertex_count < mesh.vertex_count
+
+
+def test_the_detector_option_reaches_every_automatic_scan_and_is_part_of_its_hash(tmp_path, monkeypatch):
+    """`--detector` goes to the matcher of each automatic scan (decided once: 'auto' is 'dlib' when
+    installed, else 'none'), is recorded in the manifest, and a run with another detector redoes
+    the automatic scans only (the model's given landmarks stay)."""
+    from facereg.landmarks import detect2d, match
+
+    seen = []
+    real = match.match_landmarks
+
+    def matcher(model, model_landmarks, mesh, *, detector="none", **options):
+        seen.append(detector)
+        return real(model, model_landmarks, mesh, **options)    # the structural result: no dlib needed
+
+    monkeypatch.setattr(match, "match_landmarks", matcher)
+    monkeypatch.setattr(detect2d, "detector_installed", lambda: True)
+    make_study(tmp_path / "scans", corrupt=False)
+    first = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False,
+                      landmarks="auto")
+    assert seen == ["none", "none"] and len(first.done) == 3
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["detector"] == "none"
+    again = run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, workers=1, processes=False,
+                      landmarks="auto", detector="auto")
+    assert seen[2:] == ["dlib", "dlib"] and len(again.done) == 2 and again.skipped == ["anna/neutral"]
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["detector"] == "dlib"
+    monkeypatch.setattr(detect2d, "detector_installed", lambda: False)
+    with pytest.raises(DatasetError, match=r"^--detector dlib needs dlib and its 68-point model: "
+                                           r"pip install 'facereg\[detector\]'$"):
+        run_batch(tmp_path / "scans", tmp_path / "out", levels=LEVELS, landmarks="auto", detector="dlib")

@@ -138,8 +138,9 @@ each): james 1.96 -> 3.52, 90k 2.26 -> 4.11 CPU s; with 0.7 mm and five views (l
 on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s (0.84 idle).
 So the detector costs ~1.3 CPU s per call, most of it loading dlib's 100 MB shape predictor;
 ``--detector none`` skips it. Loading it in a background thread while the structural matching
-runs (dlib releases the GIL while reading it) was tried: no gain measured at load 5.5 on the two
-cores (90k: 3.3-3.6 s wall either way), so not kept.
+runs was tried twice: no gain at load 5.5 on the two cores (90k: 3.3-3.6 s wall either way), and
+a loss on a quiet machine (90k, 5 alternated CLI runs, load 0.8-1.5: 4.86 s wall / 4.95 CPU s on a
+thread against 4.06 / 4.28 loaded first; ``--detector none`` 2.21-2.24 s in the same run), so not kept.
 
 Decision rule (the task's, set before the final measurement): the calibrated detector becomes the
 default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
@@ -232,20 +233,21 @@ def model_path():
 
 
 def _models():
-    """(face detector, shape predictor) or DetectorMissingError with the install line; waits for a
-    load :func:`require_detector` started in the background."""
-    if _LOADING is not None:
-        _LOADING.join()
+    """(face detector, shape predictor) or DetectorMissingError with the install line."""
+    global _CACHE
     if _CACHE is None:
-        if _LOAD_ERROR is not None:
-            raise _LOAD_ERROR
-        _models_now()
+        dlib = _import_dlib()
+        path = model_path()
+        try:
+            predictor = dlib.shape_predictor(str(path))
+        except RuntimeError as error:   # a truncated or foreign file
+            raise DetectorMissingError(f"{path}: dlib cannot read its 68-point model ({str(error).strip()}); "
+                                       f"reinstall it: {INSTALL_HINT}") from None
+        _CACHE = (dlib.get_frontal_face_detector(), predictor)
     return _CACHE
 
 
 _CACHE = None
-_LOADING = None      # the background load's thread, while it runs
-_LOAD_ERROR = None   # what it raised
 
 
 def _import_dlib():
@@ -256,43 +258,12 @@ def _import_dlib():
     return dlib
 
 
-def require_detector(*, background: bool = False) -> None:
-    """Raise :class:`DetectorMissingError` (one line: what to install) unless dlib and its model
-    file are there; load the model now, or with `background` on a thread, so that its ~0.85 CPU s
-    (deserialising the 100 MB shape predictor; dlib releases the GIL) overlap the structural
-    matching on a second core. The first detection waits for it."""
-    global _LOADING
-    if _CACHE is not None or _LOADING is not None:
-        return
-    if not background:
-        _models()
-        return
-    import threading
-
-    _import_dlib()
-    model_path()
-
-    def load():
-        global _LOAD_ERROR
-        try:
-            _models_now()
-        except BaseException as error:   # re-raised by the first _models() call
-            _LOAD_ERROR = error
-
-    _LOADING = threading.Thread(target=load, name="facereg-dlib-load", daemon=True)
-    _LOADING.start()
-
-
-def _models_now() -> None:
-    global _CACHE
-    dlib = _import_dlib()
-    path = model_path()
-    try:
-        predictor = dlib.shape_predictor(str(path))
-    except RuntimeError as error:   # a truncated or foreign file
-        raise DetectorMissingError(f"{path}: dlib cannot read its 68-point model ({str(error).strip()}); "
-                                   f"reinstall it: {INSTALL_HINT}") from None
-    _CACHE = (dlib.get_frontal_face_detector(), predictor)
+def require_detector() -> None:
+    """Raise :class:`DetectorMissingError` (one line: what to install, or which model file is
+    unreadable) unless dlib and its model load. Loaded up front, not on a thread beside the
+    structural matching: measured so (landmark, 90k scan, 5 alternated CLI runs, load 0.8-1.5)
+    4.86 s wall / 4.95 CPU s against 4.06 / 4.28 loaded first."""
+    _models()
 
 
 def detector_installed() -> bool:
