@@ -87,9 +87,13 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     from facereg.landmarks.evaluate import real_case_errors
 
     t0 = time.perf_counter()
-    match = match_landmarks(sample.template, sample.template_landmarks, sample.james)
+    # as `facereg landmark` by default: fused with the 2-D detector when facereg[detector] is installed
+    match = match_landmarks(sample.template, sample.template_landmarks, sample.james, detector="auto")
     seconds = time.perf_counter() - t0
     matched = match.landmarks
+    fused = matched.extras.get("detector_found")
+    how = ("structural matching alone (facereg[detector] is not installed)" if fused is None else
+           f"structural matching, {int(np.asarray(fused).sum())} of them fused with the 2-D detector")
     truth = sample.james.closest_points(sample.james_landmarks.positions).points
     report = real_case_errors(matched.positions, truth)
     iod = float(np.linalg.norm(truth[36] - truth[45]))
@@ -102,7 +106,7 @@ def run_demo(out_dir: Path, *, subjects: int = 3, levels: int = 4, size: int = 3
     save_png(out_dir / "landmarks_template_to_james.png", picture)
     log.results["landmarks"] = {**{k: v for k, v in report.items() if k != "per_landmark_error_mm"},
                                 "seconds": seconds}
-    log.say(f"68 landmarks found in {seconds:.1f} s: mean error {report['mean_error_mm']:.2f} mm (median "
+    log.say(f"68 landmarks found in {seconds:.1f} s by {how}: mean error {report['mean_error_mm']:.2f} mm (median "
             f"{report['median_error_mm']:.2f}), NME {report['nme_pct']:.1f} %, mismatches (> 0.1 x outer IOD = "
             f"{0.1 * iod:.1f} mm) {report['mismatch_pct']:.1f} %; the 51 inner points {report['inner51_mean_error_mm']:.2f} mm "
             f"({report['inner51_mismatch_pct']:.1f} % mismatches), the jaw points {report['jaw_to_contour_mean_mm']:.1f} mm "

@@ -959,8 +959,11 @@ def _run_tasks(tasks, records, known, manifest, out_dir, result, *, workers, mem
         try:
             # The nannies hand this configuration on to the worker processes they start.
             with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_CLUSTER_CONFIG}):
+                # Workers log only what is fatal (50, CRITICAL): an ERROR there is a traceback the
+                # user cannot act on (a heartbeat that missed the busy scheduler and is retried, seen
+                # in the 210 batch); what happens to a scan is in its record and its one line.
                 cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=processes,
-                                       memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=40,
+                                       memory_limit=memory_limit or 0, dashboard_address=None, silence_logs=50,
                                        # no dashboard; its HTTP server on any free port (no warning about 8787)
                                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         finally:
