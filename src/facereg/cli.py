@@ -621,17 +621,18 @@ def ict_instance(out_path: Annotated[Path, typer.Argument(metavar="OUT", help="O
 
     _check_suffix(out_path, (".obj", ".ply", ".glb"), "output")
     target = _claim(out_path, "ict instance", inputs=[source], overwrite=overwrite)
-    model = load_ict(source)
     weights = {}
-    for item in expression or []:
+    for item in expression or []:   # the weights before any work; the names need the model
         name, _, value = item.partition("=")
         try:
             weights[name] = float(value)
         except ValueError:
             weights[name] = None
-        if weights[name] is not None and not (math.isfinite(weights[name]) and abs(weights[name]) <= 10):
-            weights[name] = None
-        if name not in model.expression_names or weights[name] is None:
+        if weights[name] is None or not (math.isfinite(weights[name]) and abs(weights[name]) <= 10):
+            raise FaceRegError(f"bad --expression {item!r}; use NAME=WEIGHT with WEIGHT a number in [-10, 10]")
+    model = load_ict(source)
+    for item in expression or []:
+        if item.partition("=")[0] not in model.expression_names:
             raise FaceRegError(f"bad --expression {item!r}; use NAME=WEIGHT with NAME one of "
                                f"{', '.join(model.expression_names)}")
     part_list = parts.split(",") if parts else None

@@ -19,8 +19,14 @@ from facereg.schemes import IBUG68_NAMES
 
 @lru_cache(maxsize=1)
 def ict():
-    from facereg.models.ict import load_ict
+    """The ICT-FaceKit model; the calling test is skipped (the reason says how to get it) without it."""
+    import pytest
 
+    from facereg.models.ict import load_ict
+    from facereg.paths import find_data, missing_data_hint
+
+    if find_data("ict") is None:
+        pytest.skip(missing_data_hint("ict"))
     return load_ict()
 
 
