@@ -788,7 +788,7 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     if detector in ("dlib", "dlib-ibug"):   # before any work: say what to install
         from facereg.landmarks.detect2d import require_detector
 
-        require_detector()
+        require_detector(prefetch=True)   # loads in a child process while the matching runs
     _check_suffix(out_path, (".json", ".pp", ".ljson"), "output")
     hint_file = Path(hint) if hint is not None and Path(hint).suffix.lower() in (".json", ".pp", ".ljson") else None
     target = _claim(out_path, "landmark", inputs=[input_mesh, model, model_landmarks, pinned, hint_file],

@@ -301,3 +301,48 @@ def test_an_unreadable_model_file_is_one_line_naming_it(monkeypatch, tmp_path):
     assert message.startswith(f"{broken}: dlib cannot read its 68-point model (") and "\n" not in message
     assert message.endswith(f"reinstall it: {INSTALL}")
     assert detect2d._CACHE is None
+
+
+def _james_detection(menpo_dir):
+    from facereg.io import load_mesh
+    from facereg.io.landmarks import read_landmarks
+
+    james = load_mesh(menpo_dir / "james.obj")
+    truth = james.closest_points(read_landmarks(menpo_dir / "james.ljson", unit="mm").positions).points
+    return detect2d.detect_landmarks_2d(james, rotation=detect2d.plane_frame(truth), centre=truth[17:].mean(axis=0))
+
+
+def test_the_prefetched_detector_process_answers_as_this_process_does(menpo_dir, monkeypatch):
+    # `facereg landmark` loads dlib's model in a child process while the matching runs; its
+    # detections are the same numbers as this process's, and a child that is gone is replaced by
+    # this process's own detector, not an error.
+    _need_detector()
+    monkeypatch.setattr(detect2d, "_CACHE", None)
+    monkeypatch.setattr(detect2d, "_PROCESS", None)
+    detect2d.require_detector(prefetch=True)
+    child = detect2d._PROCESS
+    assert child is not None and detect2d._CACHE is None
+    remote = _james_detection(menpo_dir)
+    assert detect2d._PROCESS is child and child.ready and detect2d._CACHE is None   # all answered by the child
+    child.process.kill()
+    child.process.wait()
+    local = _james_detection(menpo_dir)
+    assert detect2d._PROCESS is None and detect2d._CACHE is not None
+    assert remote.found.sum() >= 64
+    assert np.array_equal(remote.found, local.found)
+    assert np.array_equal(remote.positions, local.positions, equal_nan=True)
+
+
+def test_a_model_file_the_prefetched_process_cannot_read_is_one_line_at_the_first_detection(monkeypatch, tmp_path):
+    _need_detector()
+    broken = tmp_path / "shape_predictor_68_face_landmarks.dat"
+    broken.write_bytes(b"not a model")
+    monkeypatch.setattr(detect2d, "_CACHE", None)
+    monkeypatch.setattr(detect2d, "_PROCESS", None)
+    monkeypatch.setattr(detect2d, "model_path", lambda: broken)
+    detect2d.require_detector(prefetch=True)     # returns at once: the child loads
+    with pytest.raises(detect2d.DetectorMissingError) as raised:
+        detect2d._detect(np.zeros((40, 40, 3), dtype=np.uint8))
+    message = str(raised.value)
+    assert message.startswith(f"{broken}: dlib cannot read its 68-point model (") and "\n" not in message
+    assert detect2d._PROCESS is None

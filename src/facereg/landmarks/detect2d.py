@@ -136,11 +136,15 @@ scan of bench/perf.py 2.00 -> 3.32 CPU s (2.20 -> 3.62 s wall); an earlier run a
 each): james 1.96 -> 3.52, 90k 2.26 -> 4.11 CPU s; with 0.7 mm and five views (load 3.5): james
 1.41 -> 3.28, 90k 2.24 -> 4.39 CPU s. In-process at load 6.5: the fusion itself 0.24-0.28 CPU s
 on james, 0.34-0.68 s on the 90k scan, dlib's model load 1.5 s (0.84 idle).
-So the detector costs ~1.3 CPU s per call, most of it loading dlib's 100 MB shape predictor;
-``--detector none`` skips it. Loading it in a background thread while the structural matching
-runs was tried twice: no gain at load 5.5 on the two cores (90k: 3.3-3.6 s wall either way), and
-a loss on a quiet machine (90k, 5 alternated CLI runs, load 0.8-1.5: 4.86 s wall / 4.95 CPU s on a
-thread against 4.06 / 4.28 loaded first; ``--detector none`` 2.21-2.24 s in the same run), so not kept.
+So the detector costs ~1.3 CPU s per call, most of it loading dlib's 100 MB shape predictor
+(0.85 s) and building its HOG face detector (0.40 s); ``--detector none`` skips it. ``facereg
+landmark`` has both done in a child process (:mod:`facereg.landmarks.dlib_process`, started by
+``require_detector(prefetch=True)`` before the structural matching, which then runs beside it on
+the other core): 90k scan, 5 alternated CLI runs, load 1.1-1.4, 3.37 -> 2.86 s wall (the child's
+own interpreter start and imports: 3.72 -> 4.38 CPU s), the landmark files byte-identical (90k
+scan, james). A thread instead was tried first: dlib holds the GIL while it reads the model, so
+no gain at load 5.5 (90k: 3.3-3.6 s wall either way) and a loss on a quiet machine (4.86 s against
+4.06 loaded first).
 
 Decision rule (the task's, set before the final measurement): the calibrated detector becomes the
 default of ``facereg landmark`` (``--detector auto``: ``dlib`` when ``facereg[detector]`` is
@@ -258,12 +262,103 @@ def _import_dlib():
     return dlib
 
 
-def require_detector() -> None:
+def require_detector(*, prefetch: bool = False) -> None:
     """Raise :class:`DetectorMissingError` (one line: what to install, or which model file is
-    unreadable) unless dlib and its model load. Loaded up front, not on a thread beside the
-    structural matching: measured so (landmark, 90k scan, 5 alternated CLI runs, load 0.8-1.5)
-    4.86 s wall / 4.95 CPU s against 4.06 / 4.28 loaded first."""
-    _models()
+    unreadable) unless dlib and its model are there.
+
+    Without `prefetch` the model is loaded here. With it (``facereg landmark``), dlib's import and
+    the model's load run in a child process (:mod:`facereg.landmarks.dlib_process`) on the other
+    core while the caller goes on; this process's detections are then answered by the child. A
+    model the child cannot load is loaded here at the first detection instead (whose error is
+    the one line). Measured (CLI, 90k scan, template model, quiet machine, medians of 5 alternated):
+    see the README's landmarking section; a thread instead of a process measured 0.8 s slower than
+    loading first (dlib holds the GIL while it reads the model).
+    """
+    global _PROCESS
+    if _CACHE is not None or _PROCESS is not None:   # loaded, or loading in the child
+        return
+    if not prefetch:
+        _models()
+        return
+    from importlib.util import find_spec
+
+    if find_spec("dlib") is None:
+        _import_dlib()   # its one line
+    path = model_path()
+    try:
+        _PROCESS = _DetectorProcess(path)
+    except OSError:   # no child process: loaded here at the first detection
+        _PROCESS = None
+
+
+class _DetectorProcess:
+    """The child process of :func:`require_detector` (``prefetch``) and its pipes."""
+
+    def __init__(self, path):
+        import atexit
+        import subprocess
+        import sys
+
+        from pathlib import Path
+
+        # this process's facereg, wherever sys.path found it
+        package_parent = str(Path(__file__).resolve().parents[2])
+        code = ("import sys; sys.path.insert(0, sys.argv[1]); from facereg.landmarks.dlib_process import serve; "
+                "sys.exit(serve(sys.argv[2], sys.stdin.buffer, sys.stdout.buffer))")
+        self.process = subprocess.Popen([sys.executable, "-c", code, package_parent, str(path)],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.ready = None
+        atexit.register(self.close)
+
+    def detect(self, image: NDArray[np.uint8]):
+        """As :func:`facereg.landmarks.dlib_process.best_face`; OSError / EOFError when the child
+        failed or is gone."""
+        from facereg.landmarks.dlib_process import HEADER, decode_answer
+
+        if self.ready is None:
+            self.ready = self.process.stdout.readline() == b"ready\n"
+        if not self.ready:
+            raise EOFError("the detector process could not load the model")
+        image = np.ascontiguousarray(image, dtype=np.uint8)
+        channels = image.shape[2] if image.ndim == 3 else 1
+        self.process.stdin.write(HEADER.pack(image.shape[0], image.shape[1], channels) + image.tobytes())
+        self.process.stdin.flush()
+        return decode_answer(self.process.stdout)
+
+    def close(self) -> None:
+        if self.process.poll() is None and self.ready is None:   # never used (a refused face): no wait for its load
+            self.process.kill()
+            self.process.wait()
+        elif self.process.poll() is None:
+            try:
+                self.process.stdin.close()   # the child's loop ends on EOF
+                self.process.wait(timeout=2)
+            except Exception:
+                self.process.kill()
+        for stream in (self.process.stdin, self.process.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
+
+
+_PROCESS: _DetectorProcess | None = None
+
+
+def _detect(image: NDArray[np.uint8]):
+    """(pixels (68, 2), box (4,), score) of the best face dlib finds in `image`, or None: by the
+    prefetched child process when there is one, else in this process."""
+    global _PROCESS
+    from facereg.landmarks.dlib_process import best_face
+
+    if _PROCESS is not None:
+        try:
+            return _PROCESS.detect(image)
+        except (OSError, EOFError, ValueError):   # gone or failed: this process from now on
+            _PROCESS.close()
+            _PROCESS = None
+    detector, predictor = _models()
+    return best_face(detector, predictor, image)
 
 
 def detector_installed() -> bool:
@@ -359,17 +454,8 @@ def plane_frame(positions: ArrayLike) -> NDArray[np.float64] | None:
 
 def _detect_view(mesh: FaceMesh, view: FrontalView, use_color: bool = True):
     """(pixels (68, 2), box (4,), score) of the best face in the rendered view, or None; and the depth image."""
-    detector, predictor = _models()
     image, _, depth = render_scan(mesh, view, use_color=use_color)
-    boxes, scores, _ = detector.run(image, 0, 0.0)
-    if not len(boxes):
-        return None, depth
-    best = int(np.argmax(scores))
-    box = boxes[best]
-    shape = predictor(image, box)
-    pixels = np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64)
-    return (pixels, np.array([box.left(), box.top(), box.right(), box.bottom()], dtype=np.float64),
-            float(scores[best])), depth
+    return _detect(image), depth
 
 
 def _view(centre: NDArray, rotation: NDArray, size_mm: float, mm_per_pixel: float) -> FrontalView:
