@@ -779,9 +779,9 @@ def landmark_cmd(input_mesh: Annotated[Path, typer.Argument(metavar="INPUT_MESH"
     if detector not in DETECTORS:
         raise FaceRegError(f"unknown --detector {detector!r}; use one of {', '.join(DETECTORS)}")
     if detector == "auto":   # decided before any work, said in the last line
-        from facereg.landmarks.detect2d import detector_installed
+        from facereg.landmarks.detect2d import resolve_detector
 
-        detector = "dlib" if detector_installed() else "none"
+        detector = resolve_detector(detector)
         detector_note = "" if detector == "dlib" else " (auto: facereg[detector] is not installed)"
     else:
         detector_note = ""

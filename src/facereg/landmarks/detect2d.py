@@ -361,6 +361,14 @@ def _detect(image: NDArray[np.uint8]):
     return best_face(detector, predictor, image)
 
 
+def resolve_detector(detector: str) -> str:
+    """`detector` (:data:`facereg.landmarks.match.DETECTORS`) with ``"auto"`` decided: ``"dlib"``
+    when :func:`detector_installed`, else ``"none"``; any other name as it is."""
+    if detector != "auto":
+        return detector
+    return "dlib" if detector_installed() else "none"
+
+
 def detector_installed() -> bool:
     """True when dlib and its 68-point model file are installed (found without loading the
     model: ``--detector auto`` decides with it before any work)."""

@@ -1,6 +1,6 @@
 """dlib's face detector and 68-point shape predictor, in this process or serving another over pipes.
 
-``facereg landmark`` starts this module as a child process before the structural matching
+``facereg landmark`` runs :func:`serve` in a child process before the structural matching
 (:func:`facereg.landmarks.detect2d.require_detector` with ``prefetch``): loading the 100 MB shape
 predictor (0.5-0.9 s here) then runs on the second core while the matching runs on the first, so
 the first detection finds it loaded. A thread could not do that: dlib holds the GIL while it
@@ -17,7 +17,6 @@ request ``<3I h, w, channels>`` + ``h*w*channels`` uint8 bytes with ``\\x00`` (n
 from __future__ import annotations
 
 import struct
-import sys
 
 import numpy as np
 
@@ -54,6 +53,7 @@ def read_exact(stream, size: int) -> bytes:
 
 
 def encode_answer(found) -> bytes:
+    """The child's answer to one request: `found` as :func:`best_face` returns it."""
     if found is None:
         return b"\0"
     pixels, box, score = found
@@ -90,6 +90,3 @@ def serve(model_path: str, stdin, stdout) -> int:
         stdout.write(encode_answer(best_face(detector, predictor, image)))
         stdout.flush()
 
-
-if __name__ == "__main__":
-    sys.exit(serve(sys.argv[1], sys.stdin.buffer, sys.stdout.buffer))

@@ -793,9 +793,9 @@ def match_landmarks(model_mesh: FaceMesh, model_landmarks: Landmarks, input_mesh
     if detector not in DETECTORS:
         raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
     if detector == "auto":
-        from facereg.landmarks.detect2d import detector_installed
+        from facereg.landmarks.detect2d import resolve_detector
 
-        detector = "dlib" if detector_installed() else "none"
+        detector = resolve_detector(detector)
     if detector in ("dlib", "dlib-ibug"):   # the structural result first, then the 2-D detector's fusion
         from facereg.landmarks.detect2d import fuse_with_detector, require_detector
 

@@ -443,9 +443,6 @@ UNTANGLE_WEIGHT = 200.0
 #: :func:`untangle_on_scan`: largest distance (fraction of the median edge length) a vertex may be
 #: put back onto the scan after a step in its scan triangle's plane; a step jumping farther is halved.
 ON_SCAN_JUMP = 0.5
-#: :func:`untangle_on_scan`: weight of the pull of an on-scan vertex to where it was (mm^2 per mm^2 of
-#: squared move, against the fill energy's mm^2).
-ON_SCAN_TETHER = 0.0
 
 
 def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
@@ -507,7 +504,7 @@ def untangle_unseen(vertices: NDArray, faces: NDArray, free: NDArray, *, referen
 def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
                      on_scan: NDArray, scan_face: NDArray, scan_barycentric: NDArray, iterations: int = 30,
                      rings: int = 3, target: float = UNTANGLE_TARGET, weight: float = UNTANGLE_WEIGHT,
-                     damping: float = 1.0, tether: float = ON_SCAN_TETHER) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+                     damping: float = 1.0) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Vertices around fold-overs on the scan moved along the scan until the triangles open.
 
     The last stage of the fold-over repair in ``register``. What the repair
@@ -562,13 +559,13 @@ def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, 
     if not (folded & geometry.corner_any(free, faces)).any():   # no fold-over it could open
         return np.array(vertices, dtype=np.float64), np.array(scan_face), np.array(scan_barycentric)
     return _open_folds(vertices, faces, free, reference=reference, iterations=iterations, rings=rings,
-                       target=target, weight=weight, damping=damping, tether=tether,
+                       target=target, weight=weight, damping=damping,
                        surface=(mesh, np.asarray(on_scan, bool) & np.asarray(free, bool), scan_face,
                                 scan_barycentric))
 
 
 def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray, iterations: int,
-                rings: int, target: float, weight: float, damping: float, surface=None, tether: float = 0.0):
+                rings: int, target: float, weight: float, damping: float, surface=None):
     """The solve of :func:`untangle_unseen` and :func:`untangle_on_scan`: (positions, scan face,
     scan barycentric), the last two None without `surface` (``(mesh, on_surface, face, bary)``:
     the `on_surface` vertices step in their scan triangle's plane and go back onto `mesh` by
@@ -645,8 +642,6 @@ def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         d = x[moving_ids] - start[moving_ids]
         # |L x|^2 / 2 relative to the start, from the rows of the movable vertices only
         smooth = float(np.einsum("ij,ij->", d, energy_rows @ start)) + 0.5 * float(np.einsum("ij,ij->", d, energy_block @ d))
-        if surface is not None:   # on the scan: a pull to where the vertex was (its correspondence)
-            smooth += 0.5 * tether * float((d[on_moving] ** 2).sum())
         return smooth + 0.5 * strength * shortfall
 
     if surface is not None:
@@ -655,8 +650,6 @@ def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         scan_face, scan_bary = np.array(scan_face, dtype=np.int64), np.array(scan_bary, dtype=np.float64)
         jump = ON_SCAN_JUMP * scale
     moving_ids = np.flatnonzero(movable)
-    if surface is not None:
-        on_moving = on_surface[moving_ids]
     energy_rows = energy[moving_ids]
     energy_block = energy_rows[:, moving_ids]
     x = start.copy()
@@ -702,10 +695,9 @@ def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
             system = (smooth + strength * (jacobian.T @ jacobian) + damping * scipy.sparse.identity(3 * m)).tocsc()
         else:   # on-scan vertices step in their scan triangle's plane: x = x0 + basis @ u
             basis = _step_basis(mesh, scan_face[index], on_surface[index])
-            pulled = np.repeat(on_surface[index], 3) * tether
-            system = (basis.T @ (smooth + strength * (jacobian.T @ jacobian) + scipy.sparse.diags(pulled)) @ basis
+            system = (basis.T @ (smooth + strength * (jacobian.T @ jacobian)) @ basis
                       + damping * scipy.sparse.identity(basis.shape[1])).tocsc()
-            linear = basis.T @ (linear + pulled * (x[index] - start[index]).reshape(-1))
+            linear = basis.T @ linear
         step = igl.min_quad_with_fixed(system, linear[:, None], np.zeros(0, dtype=np.int64), np.zeros((0, 1)),
                                        pd=True)[:, 0]
         step = (step if surface is None else basis @ step).reshape(-1, 3)
@@ -780,7 +772,6 @@ def _step_basis(mesh, scan_face: NDArray, on_surface: NDArray) -> scipy.sparse.c
         values += [first[:, axis], second[:, axis], np.ones(len(off))]
     return scipy.sparse.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(columns))),
                                    shape=(3 * k, int(width.sum())))
-
 
 
 
