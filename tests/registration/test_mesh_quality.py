@@ -342,6 +342,7 @@ def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold
     import facereg.registration.interior as interior
 
     monkeypatch.setattr(interior, "untangle_on_scan", _without_on_scan_repair)
+    monkeypatch.setattr(interior, "release_folds_off_scan", _without_release)
     mesh, landmarks = james
     holey = with_holes(mesh, landmarks, cheek_mm=12.0)
     faceted = register(holey, landmarks, base="ibug68", levels=4, fill_holes=False)
@@ -365,6 +366,12 @@ def test_a_hole_is_filled_smoothly_close_to_the_missing_surface_and_adds_no_fold
 def _without_on_scan_repair(mesh, vertices, faces, free, **options):
     """A stand-in for interior.untangle_on_scan that moves nothing."""
     return np.array(vertices), np.array(options["scan_face"]), np.array(options["scan_barycentric"])
+
+
+def _without_release(mesh, vertices, faces, free, **options):
+    """A stand-in for interior.release_folds_off_scan that moves nothing."""
+    return (np.array(vertices), np.array(options["scan_face"]), np.array(options["scan_barycentric"]),
+            np.array(options["status"]))
 
 
 def test_a_filled_border_stays_along_its_held_points_and_does_not_sag_into_scallops():
@@ -453,6 +460,7 @@ def test_a_side_the_scanner_did_not_see_has_at_most_five_fold_overs_and_its_seen
     import facereg.registration.interior as interior
 
     monkeypatch.setattr(interior, "untangle_on_scan", _without_on_scan_repair)
+    monkeypatch.setattr(interior, "release_folds_off_scan", _without_release)
     cut, guessed = _profile_like(james)
     registration = register(cut, guessed, base="ibug68", levels=4)
     monkeypatch.setattr(interior, "untangle_unseen", lambda vertices, *args, **options: np.array(vertices))
@@ -478,6 +486,7 @@ def test_a_side_the_scanner_did_not_see_with_misplaced_guesses_folds_less_and_th
     import facereg.registration.interior as interior
 
     monkeypatch.setattr(interior, "untangle_on_scan", _without_on_scan_repair)
+    monkeypatch.setattr(interior, "release_folds_off_scan", _without_release)
     cut, guessed = _profile_like(james)
     # unfold_unseen's own share: the stage after it (untangle_unseen, tested below) is off in both
     monkeypatch.setattr(interior, "untangle_unseen", lambda vertices, *args, **options: np.array(vertices))
@@ -539,6 +548,57 @@ def test_untangle_on_scan_opens_a_fold_on_a_curved_scan_keeping_its_vertices_on_
     same = untangle_on_scan(scan, flat, faces, free, reference=reference, on_scan=on_scan,
                             scan_face=closest.face_index, scan_barycentric=closest.barycentric)
     assert np.array_equal(same[0], flat)
+
+
+def test_a_pleat_across_a_crease_of_the_scan_opens_off_it_flagged_and_the_held_vertices_stay():
+    """release_folds_off_scan: on a scan with a sharp crease (a V-shaped valley), vertices slid
+    across the crease fold triangles that no position on the scan opens well; the fold count drops,
+    every moved vertex is either back on the scan or flagged OUTSIDE (and only those), held vertices
+    and the inputs do not change, and nothing folded means nothing moves."""
+    from facereg.registration.interior import release_folds_off_scan
+
+    def valley(points):
+        out = points.copy()
+        out[:, 2] = 0.8 * np.abs(points[:, 0] - 6.5)
+        return out
+
+    fine, fine_faces, _ = flat_grid(57)
+    scan = FaceMesh(valley(fine / 4.0 - 0.5), fine_faces)
+    flat, faces, index = flat_grid(14)
+    rest = valley(flat)
+    reference = geometry.face_normals(rest, faces)
+    free = np.zeros(index.size, dtype=bool)
+    free[index[4:10, 4:10].ravel()] = True
+    free[index[[6, 7], [6, 7]]] = False                        # two held points (landmarks) inside
+    slid = flat.copy()
+    across = index[5:9, 6:8]                                   # the columns beside the crease swap sides
+    slid[across[:, 0], 0], slid[across[:, 1], 0] = 7.4, 5.6
+    slid = scan.closest_points(valley(slid)).points
+    closest = scan.closest_points(slid)
+    before = _folded(slid, faces, reference)
+    assert before.sum() >= 4
+    status = np.ones(index.size, dtype=np.uint8)               # PROJECTED
+    inputs = [a.copy() for a in (slid, closest.face_index, closest.barycentric, status)]
+    vertices, scan_face, scan_bary, flags = release_folds_off_scan(
+        scan, slid, faces, free, reference=reference, status=status, scan_face=closest.face_index,
+        scan_barycentric=closest.barycentric, outside_flag=OUTSIDE)
+    assert _folded(vertices, faces, reference).sum() < before.sum()
+    for given, kept in zip((slid, closest.face_index, closest.barycentric, status), inputs):
+        assert np.array_equal(given, kept)                     # the inputs are not modified
+    assert np.array_equal(vertices[~free], slid[~free])
+    moved = np.any(vertices != slid, axis=1)
+    assert moved.any() and not moved[~free].any()
+    distance = scan.closest_points(vertices).distance_mm
+    off = distance > 1e-9
+    assert np.array_equal((flags & OUTSIDE) > 0, off)          # flagged exactly where off the scan
+    assert np.array_equal(flags[~moved], status[~moved])
+    assert distance.max() < 2.0
+    # the scan triangle of every moved vertex is its closest one
+    assert np.array_equal(scan_face[moved], scan.closest_points(vertices[moved]).face_index)
+    same = release_folds_off_scan(scan, rest, faces, free, reference=reference, status=status,
+                                  scan_face=closest.face_index, scan_barycentric=closest.barycentric,
+                                  outside_flag=OUTSIDE)
+    assert np.array_equal(same[0], rest) and np.array_equal(same[3], status)
 
 
 def test_a_fold_slid_along_james_is_opened_on_the_scan_by_the_registration_stage(james):

@@ -54,7 +54,7 @@ from facereg.registration import subdivide
 from facereg.registration.base import load_base
 
 NAME_SETS = ("arkit", "ict")
-_RIG_CACHE_FORMAT = 17  # bump when the registration or evaluation that builds the cache changes
+_RIG_CACHE_FORMAT = 18  # bump when the registration or evaluation that builds the cache changes
 #: Relative lid-gap change above which a shape counts as opening or closing the eyes.
 _LID_CHANGE = 0.15
 #: Default weight of the eye openings' triangles in the deformation-transfer solve (build_rig).

@@ -564,6 +564,107 @@ def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, 
                                 scan_barycentric))
 
 
+def release_folds_off_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
+                           status: NDArray, scan_face: NDArray, scan_barycentric: NDArray, outside_flag: int,
+                           iterations: int = 30, rings: int = 1, target: float = UNTANGLE_TARGET,
+                           weight: float = UNTANGLE_WEIGHT, damping: float = 1.0
+                           ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.uint8]]:
+    """Fold-overs still there after every on-scan stage, opened by letting their vertices leave the scan.
+
+    The last stage of the fold-over repair in ``register``. What :func:`untangle_on_scan` leaves
+    folded are pleats the scan's own surface cannot open: in the crease between the nose bridge and
+    an inner eye corner, at a lip corner, beside a brow point, where an automatic landmark put a
+    base point a millimetre or two from where the surface would let its fan lie flat. The solve of
+    :func:`untangle_unseen` is run with every `free` vertex within `rings` of such a fold movable
+    (on the scan or not); each moved vertex then goes back to its closest scan point unless that
+    turns a triangle over (folded or locally flipped) that the solve had opened; the ones that stay
+    off the scan are flagged `outside_flag` with their closest scan triangle (as every OUTSIDE
+    vertex). The solve's own patch guard keeps a patch only if it leaves fewer bad triangles around
+    it and no more folded ones, and the put-back never leaves more folded triangles than the solve.
+
+    Only free vertices within ``2 * rings + 1`` rings of a fold-over take part: the local flips
+    elsewhere (a crease of the scan itself) stay on the scan.
+
+    Measured on the 210 database with automatic landmarks (bench/batch210.py, session 11):
+    fold-overs per scan mean / max 0.7 / 7 -> 0.1 / 3, scans over 5: 4 -> 0, landmark error and
+    wall time unchanged, coverage 0.8141 -> 0.8138; it moved vertices on 60 of the 204 scans, 7.4
+    per scan on average (max 82), of which 3.1 (max 36) stay off the scan, at most 0.75 mm from it
+    (95th percentile of the per-scan largest 0.51 mm). Tried: 3 rings (on the four worst scans 7, 6,
+    5, 3 -> 2, 2, 2, 0 instead of 3, 3, 2, 0 with 9-36 off the scan, but 53-98 off, up to 4 mm); every free
+    vertex near a fold *or a local flip* (it then ran on 193 scans and took vertices up to 6.7 mm
+    off); the uniform membrane of :func:`facereg.registration.quality._release_folds` over the whole
+    patch (more folds: the membrane of a curved crease turns over).
+
+    Parameters
+    ----------
+    mesh : FaceMesh
+        The scan (mm).
+    vertices : (n, 3) float
+        Registered vertices (mm).
+    faces : (m, 3) int
+    free : (n,) bool
+        Vertices that may move (not base points, not held by the lip seam).
+    reference : (m, 3) float
+        Per-triangle fold reference.
+    status, scan_face, scan_barycentric : (n,) uint8, (n,) int, (n, 3) float
+        The registration's flags and where each vertex lies on the scan.
+    outside_flag : int
+        The flag of a vertex off the scan (low three bits of `status` replaced).
+    iterations, rings, target, weight, damping
+        As :func:`untangle_unseen`.
+
+    Returns
+    -------
+    vertices, scan_face, scan_barycentric, status : new arrays.
+    """
+    from facereg.registration.quality import _flip_mask
+
+    vertices = np.array(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    free = np.asarray(free, dtype=bool)
+    scan_face, scan_barycentric = np.array(scan_face, dtype=np.int64), np.array(scan_barycentric, dtype=np.float64)
+    status = np.array(status, dtype=np.uint8)
+
+    def folded(points):
+        return np.einsum("ij,ij->i", geometry.face_normals_unnormalized(points, faces), reference) < 0
+
+    fold = folded(vertices) & geometry.corner_any(free, faces)
+    if not fold.any():
+        return vertices, scan_face, scan_barycentric, status
+    # only around the fold-overs: a local flip elsewhere (a crease of the scan itself) stays on the scan
+    near = np.zeros(len(vertices), dtype=bool)
+    near[faces[fold].ravel()] = True
+    adjacency = geometry.vertex_adjacency(faces, len(vertices)).tocsr()
+    for _ in range(2 * rings + 1):
+        near |= (adjacency @ near.astype(np.float64)) > 0
+    opened = _open_folds(vertices, faces, free & near, reference=reference, iterations=iterations, rings=rings,
+                         target=target, weight=weight, damping=damping)[0]
+    moved = np.flatnonzero(np.any(opened != vertices, axis=1))
+    if not len(moved):
+        return vertices, scan_face, scan_barycentric, status
+    closest = mesh.closest_points(opened[moved])
+    result = opened.copy()
+    result[moved] = closest.points
+    incidence = geometry.vertex_face_incidence(faces, len(vertices))
+    bad_opened = _flip_mask(opened, faces, reference, incidence)
+    trying = np.zeros(len(vertices), dtype=bool)
+    trying[moved] = True
+    for _ in range(8):   # undo the put-back around triangles it turned over
+        undo = np.zeros(len(vertices), dtype=bool)
+        undo[faces[_flip_mask(result, faces, reference, incidence) & ~bad_opened].ravel()] = True
+        undo &= trying
+        if not undo.any():
+            break
+        result[undo] = opened[undo]
+        trying &= ~undo
+    if folded(result).sum() > folded(opened).sum():
+        result, trying[:] = opened, False
+    off = moved[~trying[moved]]
+    scan_face[moved], scan_barycentric[moved] = closest.face_index, closest.barycentric
+    status[off] = (status[off] & ~np.uint8(7)) | np.uint8(outside_flag)
+    return result, scan_face, scan_barycentric, status
+
+
 def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray, iterations: int,
                 rings: int, target: float, weight: float, damping: float, surface=None):
     """The solve of :func:`untangle_unseen` and :func:`untangle_on_scan`: (positions, scan face,

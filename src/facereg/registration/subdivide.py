@@ -747,7 +747,7 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
                 loose[tied.ravel()] = False
             vertices = untangle_unseen(vertices, topology.faces, loose, reference=reference)
     if repair_folds:
-        from facereg.registration.interior import untangle_on_scan
+        from facereg.registration.interior import release_folds_off_scan, untangle_on_scan
 
         free = (np.arange(len(vertices)) >= b) & ~seam   # border vertices too: the mouth corners fold there
         if tied is not None:
@@ -755,6 +755,9 @@ def _repair_and_fill(scan, mesh, arrays, topology, base_faces, base, reference, 
         vertices, face, bary = untangle_on_scan(mesh, vertices, topology.faces, free, reference=reference,
                                                 on_scan=(status & OUTSIDE) == 0, scan_face=face,
                                                 scan_barycentric=bary)
+        vertices, face, bary, status = release_folds_off_scan(mesh, vertices, topology.faces, free,
+                                                              reference=reference, status=status, scan_face=face,
+                                                              scan_barycentric=bary, outside_flag=OUTSIDE)
     return vertices, face, bary, status
 
 
