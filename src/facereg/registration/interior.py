@@ -587,7 +587,7 @@ def release_folds_off_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArra
 
     Measured on the 210 database with automatic landmarks (bench/batch210.py, session 11):
     fold-overs per scan mean / max 0.7 / 7 -> 0.1 / 3, scans over 5: 4 -> 0, landmark error and
-    wall time unchanged, coverage 0.8141 -> 0.8138; it moved vertices on 60 of the 204 scans, 7.4
+    wall time unchanged, coverage 0.8141 -> 0.8139; it moved vertices on 60 of the 204 scans, 7.4
     per scan on average (max 82), of which 3.1 (max 36) stay off the scan, at most 0.75 mm from it
     (95th percentile of the per-scan largest 0.51 mm). Tried: 3 rings (on the four worst scans 7, 6,
     5, 3 -> 2, 2, 2, 0 instead of 3, 3, 2, 0 with 9-36 off the scan, but 53-98 off, up to 4 mm); every free
