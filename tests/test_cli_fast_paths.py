@@ -68,6 +68,13 @@ def test_plain_coercion_matches_typer(value):
     assert {d.annotation for _, d in parameters} >= {str, Path, int, float}
     for param, descriptor in parameters:
         expected = _outcome(_typer_runtime_param(descriptor), value, param)
+        info = descriptor.parameter_info
+        if (value == "nan" and descriptor.annotation is float and (info.min, info.max) != (None, None)
+                and expected[0] == "error"):
+            # the one deliberate difference: typer refuses a bounded float's NaN as out of range
+            kind, message = _outcome(_PlainValue(descriptor), value, param)
+            assert kind == "error" and message.endswith("'nan' is not a number"), message
+            continue
         assert _outcome(_PlainValue(descriptor), value, param) == expected, (descriptor.annotation, value)
 
 

@@ -123,6 +123,8 @@ def test_non_finite_message_names_the_option(tmp_path, value):
                                  str(tmp_path / "c.obj"), "--factor", value])
     assert result.exit_code == 2
     assert result.stderr.startswith("error: --factor: ")
+    if value == "nan":   # not a bound it broke
+        assert result.stderr.startswith("error: --factor: 'nan' is not a number; see `")
 
 
 def test_unbounded_float_nan_is_refused_before_any_work(tmp_path):

@@ -138,6 +138,10 @@ class _PlainValue(_RuntimeParam or object):
                 if not (info.readable and os.path.exists(path) and not os.access(path, os.R_OK)):
                     return path
         else:   # int or float: the value itself (a default) or a plain decimal string, within range
+            if (annotation is float and (info.min is not None or info.max is not None) and type(value) is str
+                    and value.strip().lower().lstrip("+-") == "nan"):
+                # typer refuses it too, but as "input should be less than or equal to" the bound
+                raise click_exceptions.BadParameter(f"{value!r} is not a number", ctx=ctx, param=param)
             number = value if type(value) is annotation else None
             if type(value) is str and (_INTEGER if annotation is int else _DECIMAL).fullmatch(value):
                 number = annotation(value)

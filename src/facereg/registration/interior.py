@@ -507,7 +507,7 @@ def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, 
                      damping: float = 1.0) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Vertices around fold-overs on the scan moved along the scan until the triangles open.
 
-    The last stage of the fold-over repair in ``register``. What the repair
+    The on-scan stage of the fold-over repair in ``register`` (before :func:`release_folds_off_scan`). What the repair
     (:func:`facereg.registration.quality.untangle`) and the off-scan stages leave folded lies partly
     on the scan (issue 15, the 210 database with automatic landmarks: on profile scans 196 of 304
     folded triangles, on the far side of the nose bridge, under the nose, at the mouth corners and
