@@ -309,3 +309,36 @@ def test_register_dataset_auto_refuses_an_implausible_face(tmp_path, model):
     with pytest.raises(UntrustedResultError, match=r"s00/sphere: no plausible face found by automatic landmarking"):
         register_dataset(tmp_path / "scans", out, landmarks="auto", levels=1, workers=1, write_obj=False)
     assert not out.exists()
+
+
+def _crop(mesh: FaceMesh, centre, radius_mm: float) -> FaceMesh:
+    """The faces of `mesh` whose corners all lie within `radius_mm` of `centre` (texture kept)."""
+    keep = (np.linalg.norm(mesh.vertices - centre, axis=1) < radius_mm)[mesh.faces].all(axis=1)
+    used = np.unique(mesh.faces[keep])
+    remap = np.full(mesh.vertex_count, -1)
+    remap[used] = np.arange(len(used))
+    return FaceMesh(mesh.vertices[used], remap[mesh.faces[keep]], uv=mesh.uv,
+                    face_uv=None if mesh.face_uv is None else mesh.face_uv[keep], texture=mesh.texture)
+
+
+def test_a_cropped_copy_of_a_real_scan_gives_the_same_landmarks(menpo_dir):
+    """james cropped to a 120 mm ball around its face (ears, back of the head and neck gone, 45 % of
+    its triangles kept) and matched from the template: most points land exactly where they land on
+    the whole scan, and the error against james's own landmarks stays (measured: median 0.00, mean
+    0.74, max 5.7 mm from the uncropped run, brows and one jaw point; 6.95 -> 7.06 mm from truth)."""
+    from facereg.io.landmarks import read_landmarks_on
+
+    james = load_mesh(menpo_dir / "james.obj")
+    truth = read_landmarks_on(menpo_dir / "james.ljson", james)
+    template = load_mesh(menpo_dir / "template.ply")
+    template_lm = read_landmarks_on(menpo_dir / "template.ljson", template)
+    cropped = _crop(james, np.nanmean(truth.positions, axis=0), 120.0)
+    assert 0.3 < cropped.face_count / james.face_count < 0.6
+    whole = match_landmarks(template, template_lm, james).landmarks
+    crop = match_landmarks(template, template_lm, cropped).landmarks
+    order = [list(truth.names).index(name) for name in whole.names]
+    moved = np.linalg.norm(crop.positions - whole.positions, axis=1)
+    assert np.median(moved) < 0.5 and moved.mean() < 2.0 and moved.max() < 12.0, moved
+    error_whole = np.linalg.norm(whole.positions - truth.positions[order], axis=1).mean()
+    error_crop = np.linalg.norm(crop.positions - truth.positions[order], axis=1).mean()
+    assert error_crop < error_whole + 1.0, (error_whole, error_crop)
