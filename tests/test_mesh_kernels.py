@@ -209,3 +209,15 @@ def test_kdtree_answers_are_the_brute_force_nearest_vertices_and_sorted_ball_que
     groups = mesh.kdtree.query_ball_point(points[:20], 6.0)
     expected = [np.flatnonzero(np.sqrt(row) <= 6.0) for row in squared[:20]]
     assert all(list(g) == list(e) for g, e in zip(groups, expected))
+
+
+def test_grow_rings_adds_the_vertices_within_that_many_edges_and_leaves_the_input_alone():
+    # a path 0 - 1 - 2 - 3 - 4 - 5 and a lone vertex 6
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5]])
+    adjacency = scipy.sparse.coo_matrix((np.ones(10), (edges.ravel(), edges[:, ::-1].ravel())), shape=(7, 7)).tocsr()
+    mask = np.zeros(7, dtype=bool)
+    mask[[1, 6]] = True
+    grown = geometry.grow_rings(mask, adjacency, 2)
+    assert np.flatnonzero(grown).tolist() == [0, 1, 2, 3, 6]
+    assert np.flatnonzero(mask).tolist() == [1, 6]
+    assert np.array_equal(geometry.grow_rings(mask, adjacency, 0), mask)

@@ -344,6 +344,15 @@ def graph_component_labels(edges: NDArray, vertex_count: int) -> NDArray[np.int6
     return labels.astype(np.int64).ravel()
 
 
+def grow_rings(mask: NDArray, adjacency, rings: int) -> NDArray[np.bool_]:
+    """(n,) bool: the vertices of `mask` (n,) and those within `rings` edges of them in the graph
+    `adjacency` (n, n) (a symmetric scipy CSR matrix); a new array."""
+    grown = np.array(mask, dtype=bool)
+    for _ in range(rings):
+        grown |= (adjacency @ grown.astype(np.float64)) > 0
+    return grown
+
+
 def vertex_set_patches(adjacency, index: NDArray, vertex_count: int) -> tuple[NDArray[np.int64], int, NDArray]:
     """The connected patches of the vertex set `index` (k,) in the graph `adjacency` (n, n) (a
     scipy CSR matrix): (k,) the patch of each of those vertices (:func:`graph_component_labels`),

@@ -555,13 +555,17 @@ def untangle_on_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, 
     """
     faces = np.asarray(faces, dtype=np.int64)
     free = np.asarray(free, dtype=bool)
-    folded = np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0
-    if not (folded & geometry.corner_any(free, faces)).any():   # no fold-over it could open
+    if not (_folded(vertices, faces, reference) & geometry.corner_any(free, faces)).any():   # none it could open
         return np.array(vertices, dtype=np.float64), np.array(scan_face), np.array(scan_barycentric)
     return _open_folds(vertices, faces, free, reference=reference, iterations=iterations, rings=rings,
                        target=target, weight=weight, damping=damping,
                        surface=(mesh, np.asarray(on_scan, bool) & np.asarray(free, bool), scan_face,
                                 scan_barycentric))
+
+
+def _folded(vertices: NDArray, faces: NDArray, reference: NDArray) -> NDArray[np.bool_]:
+    """(m,) triangles whose normal points against their fold `reference` (m, 3)."""
+    return np.einsum("ij,ij->i", geometry.face_normals_unnormalized(vertices, faces), reference) < 0
 
 
 def release_folds_off_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArray, *, reference: NDArray,
@@ -597,15 +601,8 @@ def release_folds_off_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArra
 
     Parameters
     ----------
-    mesh : FaceMesh
-        The scan (mm).
-    vertices : (n, 3) float
-        Registered vertices (mm).
-    faces : (m, 3) int
-    free : (n,) bool
-        Vertices that may move (not base points, not held by the lip seam).
-    reference : (m, 3) float
-        Per-triangle fold reference.
+    mesh, vertices, faces, free, reference
+        As :func:`untangle_on_scan`.
     status, scan_face, scan_barycentric : (n,) uint8, (n,) int, (n, 3) float
         The registration's flags and where each vertex lies on the scan.
     outside_flag : int
@@ -625,18 +622,13 @@ def release_folds_off_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArra
     scan_face, scan_barycentric = np.array(scan_face, dtype=np.int64), np.array(scan_barycentric, dtype=np.float64)
     status = np.array(status, dtype=np.uint8)
 
-    def folded(points):
-        return np.einsum("ij,ij->i", geometry.face_normals_unnormalized(points, faces), reference) < 0
-
-    fold = folded(vertices) & geometry.corner_any(free, faces)
+    fold = _folded(vertices, faces, reference) & geometry.corner_any(free, faces)
     if not fold.any():
         return vertices, scan_face, scan_barycentric, status
     # only around the fold-overs: a local flip elsewhere (a crease of the scan itself) stays on the scan
     near = np.zeros(len(vertices), dtype=bool)
     near[faces[fold].ravel()] = True
-    adjacency = geometry.vertex_adjacency(faces, len(vertices)).tocsr()
-    for _ in range(2 * rings + 1):
-        near |= (adjacency @ near.astype(np.float64)) > 0
+    near = geometry.grow_rings(near, geometry.vertex_adjacency(faces, len(vertices)).tocsr(), 2 * rings + 1)
     opened = _open_folds(vertices, faces, free & near, reference=reference, iterations=iterations, rings=rings,
                          target=target, weight=weight, damping=damping)[0]
     moved = np.flatnonzero(np.any(opened != vertices, axis=1))
@@ -657,7 +649,7 @@ def release_folds_off_scan(mesh, vertices: NDArray, faces: NDArray, free: NDArra
             break
         result[undo] = opened[undo]
         trying &= ~undo
-    if folded(result).sum() > folded(opened).sum():
+    if _folded(result, faces, reference).sum() > _folded(opened, faces, reference).sum():
         result, trying[:] = opened, False
     off = moved[~trying[moved]]
     scan_face[moved], scan_barycentric[moved] = closest.face_index, closest.barycentric
@@ -704,11 +696,6 @@ def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
         return start, *original
     adjacency = geometry.vertex_adjacency(faces, n).tocsr()
 
-    def grow(mask, times):
-        for _ in range(times):
-            mask = mask | ((adjacency @ mask.astype(np.float64)) > 0)
-        return mask
-
     def faces_touching(mask):
         return np.flatnonzero(geometry.corner_any(mask, faces))
 
@@ -716,8 +703,8 @@ def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
     # triangles around them (`window`) and their neighbours' fans change; the work is done there.
     seed_vertices = np.zeros(n, dtype=bool)
     seed_vertices[faces[seeds].ravel()] = True
-    movable = grow(seed_vertices, 2 * rings) & free
-    window = faces_touching(grow(movable, 1))            # normals or fans change
+    movable = geometry.grow_rings(seed_vertices, adjacency, 2 * rings) & free
+    window = faces_touching(geometry.grow_rings(movable, adjacency, 1))   # normals or fans change
     window_corners = np.zeros(n, dtype=bool)
     window_corners[faces[window].ravel()] = True
     around = faces_touching(window_corners)              # their normals enter the fans
@@ -764,7 +751,7 @@ def _open_folds(vertices: NDArray, faces: NDArray, free: NDArray, *, reference: 
             break
         region = np.zeros(n, dtype=bool)
         region[faces[window[bad]].ravel()] = True
-        region = grow(region, rings) & movable
+        region = geometry.grow_rings(region, adjacency, rings) & movable
         index = np.flatnonzero(region)
         column = np.full(n, -1)
         column[index] = np.arange(len(index))

@@ -645,9 +645,7 @@ def _release_folds(scan, vertices, face, bary, status, faces, incidence, *, pare
         if not flipped.any():
             break
         seed[faces[flipped].ravel()] = True
-        region = seed.copy()
-        for _ in range(ring):
-            region |= (adjacency @ region.astype(np.float64)) > 0
+        region = geometry.grow_rings(seed, adjacency, ring)
         index = np.flatnonzero(region & movable)
         if not len(index):
             break
